@@ -1,0 +1,36 @@
+# The two commands of the quick start: `make demo` and `make test`. Each makes its own venv.
+PY ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: demo test lint typecheck pytest model evaluate bench clean
+
+$(STAMP): pyproject.toml
+	$(PY) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+	$(BIN)/pip install -q -e '.[dev]'
+	touch $(STAMP)
+
+venv: $(STAMP)
+
+demo: $(STAMP)
+	$(BIN)/python -m uwbposed.demo
+
+test: $(STAMP)
+	$(BIN)/ruff check uwbposed tests benchmarks
+	$(BIN)/mypy
+	$(BIN)/pytest -q
+
+# Rebuild the bundled default model from ../shared/datasets/uwb-posture.
+model: $(STAMP)
+	$(BIN)/uwbposed train --data ../shared/datasets/uwb-posture --output models/default.onnx
+
+evaluate: $(STAMP)
+	$(BIN)/uwbposed evaluate --data ../shared/datasets/uwb-posture --output reports/evaluate
+
+bench: $(STAMP)
+	$(BIN)/uwbposed bench
+
+clean:
+	rm -rf $(VENV) .mypy_cache .pytest_cache .ruff_cache

@@ -1,0 +1,113 @@
+"""Frame assembly: range samples in, fixed-rate vectors over a chosen pair set out.
+
+The one assembler used for training, evaluation, replay and the live daemon, so a model never
+sees features built another way than the ones it was trained on.
+
+Time is the samples' own: frames fall on the grid ``k / rate_hz`` of sample time (absolute, so
+the same samples always give the same frames), and a frame at tick ``T`` holds, for every pair,
+the latest sample with ``t <= T``. A frame is emitted only when every pair has a value no older
+than ``stale_s``; otherwise it is counted as incomplete.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from uwbposed.types import Frame, RangeSample, pairs_of
+
+DEFAULT_RATE_HZ = 15.0
+DEFAULT_STALE_S = 0.3
+# A gap in the samples longer than this is skipped in one step instead of tick by tick.
+_MAX_TICKS_PER_GAP = 10_000
+
+
+@dataclass
+class FrameStats:
+    frames: int = 0
+    incomplete: int = 0
+    ignored_samples: int = 0
+
+
+@dataclass
+class FrameAssembler:
+    nodes: tuple[int, ...]
+    rate_hz: float = DEFAULT_RATE_HZ
+    stale_s: float = DEFAULT_STALE_S
+    stats: FrameStats = field(default_factory=FrameStats)
+
+    def __post_init__(self) -> None:
+        if len(set(self.nodes)) < 2:
+            raise ValueError("a frame needs at least two distinct nodes")
+        if self.rate_hz <= 0 or self.stale_s <= 0:
+            raise ValueError("rate_hz and stale_s must be positive")
+        self.nodes = tuple(sorted(set(self.nodes)))
+        self.pairs = pairs_of(self.nodes)
+        self._index = {p: i for i, p in enumerate(self.pairs)}
+        self._period = 1.0 / self.rate_hz
+        n = len(self.pairs)
+        self._values = np.zeros(n, dtype=np.float32)
+        self._times = np.full(n, -math.inf)
+        self._next_k: int | None = None  # index of the next tick on the grid
+
+    def reset(self) -> None:
+        """Forget all values (a new recording or a reconnected source)."""
+        self._values[:] = 0.0
+        self._times[:] = -math.inf
+        self._next_k = None
+
+    def push(self, sample: RangeSample) -> list[Frame]:
+        """Add one sample; return the frames whose ticks fall before it (usually 0 or 1)."""
+        idx = self._index.get((sample.a, sample.b))
+        if idx is None:
+            self.stats.ignored_samples += 1
+            return []
+        out: list[Frame] = []
+        t = sample.t
+        if self._next_k is None:
+            self._next_k = math.floor(t * self.rate_hz) + 1
+        else:
+            self._ticks_until(t, out)
+        self._values[idx] = sample.metres
+        if t > self._times[idx]:
+            self._times[idx] = t
+        return out
+
+    def push_many(self, samples: Iterable[RangeSample]) -> Iterator[Frame]:
+        for s in samples:
+            yield from self.push(s)
+
+    def _ticks_until(self, t: float, out: list[Frame]) -> None:
+        assert self._next_k is not None
+        k = self._next_k
+        last_k = math.ceil(t * self.rate_hz) - 1  # the last tick strictly before t
+        if last_k < k:
+            return
+        if last_k - k > _MAX_TICKS_PER_GAP:
+            # A long silence: every tick in it is incomplete; count them without looping.
+            skipped = last_k - k - _MAX_TICKS_PER_GAP
+            self.stats.incomplete += skipped
+            k += skipped
+        oldest_ok = self._times.min()
+        while k <= last_k:
+            tick = k * self._period
+            if tick - oldest_ok <= self.stale_s:
+                out.append(Frame(tick, self._values.copy()))
+                self.stats.frames += 1
+            else:
+                self.stats.incomplete += 1
+            k += 1
+        self._next_k = k
+
+
+def assemble(
+    samples: Iterable[RangeSample],
+    nodes: tuple[int, ...],
+    rate_hz: float = DEFAULT_RATE_HZ,
+    stale_s: float = DEFAULT_STALE_S,
+) -> list[Frame]:
+    """All frames of one sample stream (one recording)."""
+    return list(FrameAssembler(nodes, rate_hz, stale_s).push_many(samples))

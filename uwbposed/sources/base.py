@@ -1,0 +1,48 @@
+"""Range sources: a line format turns received lines into range samples.
+
+A source plugin is registered in the entry-point group ``uwbposed.sources`` and names a class
+that implements :class:`LineFormat`. The transports (live serial port, .uwblog replay) are the
+core's; a plugin only knows its line format.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections import Counter
+from typing import ClassVar
+
+from pydantic import BaseModel, ConfigDict
+
+from uwbposed.types import RangeSample
+
+
+class LineFormatConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class LineFormat(ABC):
+    """Parses one line at a time. Never raises on bad input: it counts it and returns None."""
+
+    Config: ClassVar[type[LineFormatConfig]] = LineFormatConfig
+
+    def __init__(self, config: LineFormatConfig | None = None) -> None:
+        self.config = config if config is not None else self.Config()
+        self.lines = 0
+        self.samples = 0
+        self.skipped: Counter[str] = Counter()
+
+    def parse(self, t: float, text: str) -> RangeSample | None:
+        self.lines += 1
+        result = self._parse(t, text)
+        if isinstance(result, str):
+            self.skipped[result] += 1
+            return None
+        self.samples += 1
+        return result
+
+    @abstractmethod
+    def _parse(self, t: float, text: str) -> RangeSample | str:
+        """Return a sample, or the reason (a short snake_case word) why the line is skipped."""
+
+    def stats(self) -> dict[str, object]:
+        return {"lines": self.lines, "samples": self.samples, "skipped": dict(self.skipped)}

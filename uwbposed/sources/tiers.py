@@ -1,0 +1,80 @@
+"""The TIERS ToF listener's line format (University of Turku, dynamic-uwb-firmware).
+
+One line per node pair after its reversed exchange::
+
+    responder;sender;d_sr;d_rs;tdoa_sr;tdoa_rs      e.g.  3;2;1.55;1.55;0.00;0.00
+
+two node ids, two one-way SS-TWR distances in metres, two TDoA differences. Everything else on
+the port (start banner, ``RESET …`` lines, node 1's ``-`` while it waits for its start byte,
+cut lines, garbage bytes) is counted by reason and skipped.
+"""
+
+from __future__ import annotations
+
+import re
+
+from pydantic import Field
+
+from uwbposed.sources.base import LineFormat, LineFormatConfig
+from uwbposed.types import RangeSample
+
+# Two integer ids, two decimal distances (signed: a negative SS-TWR result is a bad value, not
+# a bad line), then two more fields. Matching first keeps exceptions off the common path.
+_RANGE = re.compile(r"\s*(\d{1,9});(\d{1,9});(-?\d{1,6}(?:\.\d*)?);(-?\d{1,6}(?:\.\d*)?);[^;]*;[^;]*\s*")
+
+
+class TiersConfig(LineFormatConfig):
+    min_m: float = Field(0.05, ge=0.0, description="distances below this are bogus (m)")
+    max_m: float = Field(20.0, gt=0.0, description="distances above this are bogus (m)")
+
+
+class TiersFormat(LineFormat):
+    Config = TiersConfig
+    config: TiersConfig
+
+    def __init__(self, config: LineFormatConfig | None = None) -> None:
+        super().__init__(config)
+        self._min = self.config.min_m
+        self._max = self.config.max_m
+
+    def _parse(self, t: float, text: str) -> RangeSample | str:
+        m = _RANGE.fullmatch(text)
+        if m is None:
+            return _why_not(text)
+        a, b = int(m[1]), int(m[2])
+        if a == b:
+            return "self_pair"
+        lo, hi = self._min, self._max
+        d1, d2 = float(m[3]), float(m[4])
+        ok1 = lo <= d1 <= hi
+        ok2 = lo <= d2 <= hi
+        if ok1 and ok2:
+            d = (d1 + d2) * 0.5
+        elif ok1:
+            d = d1
+        elif ok2:
+            d = d2
+        else:
+            return "out_of_range"
+        if a > b:
+            a, b = b, a
+        return RangeSample(t, a, b, d)
+
+
+def _why_not(text: str) -> str:
+    s = text.strip()
+    if not s:
+        return "empty"
+    if set(s) <= {"-"}:
+        return "waiting"  # node 1 prints '-' every 100 ms until it gets its start byte
+    if s.startswith("RESET"):
+        return "reset"
+    if "Ranging" in s or "Listener" in s:
+        return "banner"
+    fields = s.split(";")
+    if len(fields) == 6:
+        if any(f.strip().lower() in ("nan", "-nan", "inf", "-inf") for f in fields[2:4]):
+            return "not_a_number"
+        return "malformed"
+    return "cut_line" if 1 < len(fields) < 6 else "garbage"
+
