@@ -1,0 +1,80 @@
+"""Import without ROS: ROS 2 bags of ``sensor_msgs/msg/Range`` and labelled .uwblog files.
+
+The paper's dataset is ``<root>/<wearer>/<posture>/<posture>_0.db3``: one bag per wearer and
+posture, topics ``/uwb/tof/n_A/n_B/distance``. Every unordered pair is published on both topics
+(A/B and B/A) with the same value; only the A < B topic is read.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Iterator
+from pathlib import Path
+
+from uwbposed.sources.tiers import TiersFormat
+from uwbposed.training.dataset import Recording, normalise_label
+from uwbposed.types import RangeSample
+from uwbposed.uwblog import open_uwblog
+
+_TOPIC = re.compile(r"/uwb/tof/n_(\d+)/n_(\d+)/distance")
+RANGE_TYPE = "sensor_msgs/msg/Range"
+
+
+def read_bag(path: str | Path) -> list[RangeSample]:
+    """The range samples of one rosbag2 folder (or .db3 file), sorted by header stamp."""
+    from rosbags.rosbag2 import Reader
+    from rosbags.typesys import Stores, get_typestore
+
+    typestore = get_typestore(Stores.ROS2_HUMBLE)
+    p = Path(path)
+    folder = p.parent if p.suffix in (".db3", ".mcap") else p
+    samples: list[RangeSample] = []
+    with Reader(folder) as reader:
+        conns = []
+        for c in reader.connections:
+            m = _TOPIC.fullmatch(c.topic)
+            if m and c.msgtype == RANGE_TYPE and int(m[1]) < int(m[2]):
+                conns.append(c)
+        pair = {c.id: tuple(int(x) for x in _TOPIC.fullmatch(c.topic).groups()) for c in conns}  # type: ignore[union-attr]
+        for conn, _ts, raw in reader.messages(connections=conns):
+            msg = typestore.deserialize_cdr(raw, conn.msgtype)
+            a, b = pair[conn.id]
+            t = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+            samples.append(RangeSample(t, a, b, float(round(msg.range, 4))))
+    samples.sort()
+    return samples
+
+
+def iter_dataset_dir(root: str | Path) -> Iterator[Recording]:
+    """Every bag under ``root/<wearer>/<posture>/`` as a Recording (label from the folder)."""
+    base = Path(root)
+    if not base.is_dir():
+        raise FileNotFoundError(f"{base}: no such dataset folder")
+    found = False
+    for meta in sorted(base.glob("*/*/metadata.yaml")):
+        folder = meta.parent
+        found = True
+        yield Recording(
+            wearer=folder.parent.name,
+            label=normalise_label(folder.name),
+            samples=read_bag(folder),
+            source=str(folder.relative_to(base)),
+        )
+    if not found:
+        raise FileNotFoundError(f"{base}: no <wearer>/<posture>/metadata.yaml bags found")
+
+
+def read_uwblog_recording(path: str | Path, wearer: str | None = None) -> Recording:
+    """A labelled .uwblog (``# label:`` header, as ``uwbposed record --label`` writes)."""
+    log = open_uwblog(path)
+    label = log.header.get("label")
+    if not label:
+        raise ValueError(f"{path}: no '# label:' header; record it with --label POSTURE")
+    fmt = TiersFormat()
+    samples = [s for line in log.lines() if (s := fmt.parse(line.t, line.text)) is not None]
+    return Recording(
+        wearer=wearer or log.header.get("wearer", Path(path).stem),
+        label=normalise_label(label),
+        samples=samples,
+        source=str(path),
+    )
