@@ -58,7 +58,8 @@ class FeatureStream:
         self._buf.append(values)
         if len(self._buf) < self.pipeline.spec.window:
             return None
-        return self.pipeline.features(np.stack(self._buf)[None, :, :])[0]
+        out: Array = self.pipeline.features(np.stack(self._buf)[None, :, :])[0]
+        return out
 
 
 class FeaturePipeline:

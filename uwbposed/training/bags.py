@@ -10,6 +10,7 @@ from __future__ import annotations
 import re
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 from uwbposed.sources.tiers import TiersFormat
 from uwbposed.training.dataset import Recording, normalise_label
@@ -37,7 +38,7 @@ def read_bag(path: str | Path) -> list[RangeSample]:
                 conns.append(c)
         pair = {c.id: tuple(int(x) for x in _TOPIC.fullmatch(c.topic).groups()) for c in conns}  # type: ignore[union-attr]
         for conn, _ts, raw in reader.messages(connections=conns):
-            msg = typestore.deserialize_cdr(raw, conn.msgtype)
+            msg: Any = typestore.deserialize_cdr(raw, conn.msgtype)
             a, b = pair[conn.id]
             t = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
             samples.append(RangeSample(t, a, b, float(round(msg.range, 4))))

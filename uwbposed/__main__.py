@@ -1,0 +1,3 @@
+from uwbposed.cli import main
+
+raise SystemExit(main())

@@ -1,0 +1,102 @@
+"""Clocks. Everything after the source runs on the samples' time.
+
+Live, that is the host's time (:class:`WallClock`). In replay it is a :class:`VirtualClock`
+that the replay advances to each line's log time: robot tasks sleeping on it wake at exactly
+the log time they asked for, in order, so a replay at any speed sends the same commands at the
+same log times, and tests need no sleeps.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import heapq
+import itertools
+import time
+from typing import Protocol
+
+
+class Clock(Protocol):
+    def now(self) -> float: ...
+
+    async def sleep_until(self, t: float) -> None: ...
+
+    async def wait_event(self, event: asyncio.Event, deadline: float) -> bool:
+        """Wait for ``event`` or until ``deadline``; True if the event was set."""
+        ...
+
+
+class WallClock:
+    """Unix time that never goes backwards (monotonic, offset to the epoch once)."""
+
+    def __init__(self) -> None:
+        self._offset = time.time() - time.monotonic()
+
+    def now(self) -> float:
+        return time.monotonic() + self._offset
+
+    async def sleep_until(self, t: float) -> None:
+        await asyncio.sleep(max(0.0, t - self.now()))
+
+    async def wait_event(self, event: asyncio.Event, deadline: float) -> bool:
+        if event.is_set():
+            return True
+        try:
+            async with asyncio.timeout(max(0.0, deadline - self.now())):
+                await event.wait()
+        except TimeoutError:
+            return False
+        return True
+
+
+class VirtualClock:
+    """Time set by the replay; sleepers wake in deadline order as it advances."""
+
+    def __init__(self, start: float = 0.0) -> None:
+        self._now = start
+        self._heap: list[tuple[float, int, asyncio.Future[None]]] = []
+        self._seq = itertools.count()
+
+    def now(self) -> float:
+        return self._now
+
+    async def sleep_until(self, t: float) -> None:
+        if t <= self._now:
+            await asyncio.sleep(0)
+            return
+        fut: asyncio.Future[None] = asyncio.get_running_loop().create_future()
+        heapq.heappush(self._heap, (t, next(self._seq), fut))
+        await fut
+
+    async def wait_event(self, event: asyncio.Event, deadline: float) -> bool:
+        if event.is_set():
+            return True
+        waiter = asyncio.ensure_future(event.wait())
+        sleeper = asyncio.ensure_future(self.sleep_until(deadline))
+        try:
+            await asyncio.wait((waiter, sleeper), return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            waiter.cancel()
+            sleeper.cancel()
+        return event.is_set()
+
+    async def advance(self, t: float) -> None:
+        """Move time to ``t``, waking every sleeper due by then at its own deadline."""
+        while self._heap and self._heap[0][0] <= t:
+            deadline, _, fut = heapq.heappop(self._heap)
+            if fut.done():  # cancelled sleeper
+                continue
+            self._now = max(self._now, deadline)
+            fut.set_result(None)
+            # Let the woken task run up to its next await at this time.
+            await settle()
+        self._now = max(self._now, t)
+        await settle()
+
+    def pending(self) -> int:
+        return sum(1 for _, _, f in self._heap if not f.done())
+
+
+async def settle(rounds: int = 3) -> None:
+    """Yield to the loop a few times so woken tasks run before time moves on."""
+    for _ in range(rounds):
+        await asyncio.sleep(0)

@@ -1,0 +1,99 @@
+"""Posture state: debounced classifier output.
+
+A posture is entered when it wins ``k`` of the last ``n`` confident predictions and keeps
+winning for ``hold_s`` (``long_hold_s`` for the costly ones, takeoff and land). It is kept while
+it has at least ``k_exit`` of the last ``n`` (hysteresis); below that the state is None (unsure)
+and robots hold still. A gap in the frames starts over from unsure. All on frame time.
+"""
+
+from __future__ import annotations
+
+from collections import Counter, deque
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from uwbposed.types import Posture, Prediction
+
+
+class PostureConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    n: int = Field(8, ge=1, le=200, description="window of recent predictions (frames)")
+    k: int = Field(6, ge=1, description="votes of n needed to enter a posture")
+    k_exit: int = Field(3, ge=0, description="votes of n below which the posture is left (unsure)")
+    min_confidence: float = Field(0.6, ge=0.0, le=1.0, description="predictions below this do not vote")
+    hold_s: float = Field(0.2, ge=0.0, description="how long a posture must win before it is entered (s)")
+    long_hold_s: float = Field(1.0, ge=0.0, description="the same for long_hold postures (s)")
+    long_hold: list[str] = Field(default_factory=lambda: ["takeoff", "land"])
+    gap_s: float = Field(0.5, gt=0.0, description="a gap between frames longer than this resets the state (s)")
+
+    @model_validator(mode="after")
+    def _votes_fit(self) -> PostureConfig:
+        if self.k > self.n:
+            raise ValueError(f"k ({self.k}) must not exceed n ({self.n})")
+        if self.k_exit > self.k:
+            raise ValueError(f"k_exit ({self.k_exit}) must not exceed k ({self.k})")
+        return self
+
+
+class Debouncer:
+    def __init__(self, config: PostureConfig | None = None) -> None:
+        self.config = config or PostureConfig()
+        self._votes: deque[str | None] = deque(maxlen=self.config.n)
+        self._counts: Counter[str | None] = Counter()
+        self._long = frozenset(self.config.long_hold)
+        self.state: str | None = None
+        self._candidate: str | None = None
+        self._candidate_since = 0.0
+        self._last_t: float | None = None
+        self.changes = 0
+
+    def reset(self) -> None:
+        self._votes.clear()
+        self._counts.clear()
+        self._candidate = None
+        if self.state is not None:
+            self.changes += 1
+        self.state = None
+
+    def push(self, t: float, pred: Prediction | None) -> Posture:
+        c = self.config
+        if self._last_t is not None and t - self._last_t > c.gap_s:
+            self.reset()
+        self._last_t = t
+        vote = pred.label if pred is not None and pred.confidence >= c.min_confidence else None
+        if len(self._votes) == self._votes.maxlen:
+            self._counts[self._votes[0]] -= 1
+        self._votes.append(vote)
+        self._counts[vote] += 1
+
+        leader, votes = _leader(self._counts)
+        if leader is not None and votes >= c.k and leader != self.state:
+            if leader != self._candidate:
+                self._candidate, self._candidate_since = leader, t
+            hold = c.long_hold_s if leader in self._long else c.hold_s
+            if t - self._candidate_since >= hold - 1e-9:
+                self._enter(leader)
+        elif leader is None or votes < c.k:
+            self._candidate = None
+        if self.state is not None and self._counts[self.state] < max(c.k_exit, 1):
+            self._enter(None)
+        label = pred.label if pred is not None else None
+        conf = pred.confidence if pred is not None else 0.0
+        return Posture(t, self.state, label, conf)
+
+    def _enter(self, state: str | None) -> None:
+        if state != self.state:
+            self.state = state
+            self.changes += 1
+        self._candidate = None
+
+
+def _leader(counts: Counter[str | None]) -> tuple[str | None, int]:
+    best: str | None = None
+    best_n = 0
+    for label, n in counts.items():
+        # Ties go to the alphabetically first label so the result never depends on order.
+        if label is not None and (n > best_n or (n == best_n and best is not None and label < best)):
+            best, best_n = label, n
+    return best, best_n

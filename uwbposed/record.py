@@ -1,0 +1,70 @@
+"""``uwbposed record``: the serial stream into a .uwblog, with a live count of lines and pairs."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import signal
+import sys
+from typing import TextIO
+
+from uwbposed.clock import WallClock
+from uwbposed.config import SerialConfig
+from uwbposed.sources.serial import SerialLines, SourceLost
+from uwbposed.sources.tiers import TiersFormat
+from uwbposed.uwblog import UwblogWriter
+
+
+async def record(args: argparse.Namespace, out: TextIO = sys.stderr) -> int:
+    cfg = SerialConfig(port=args.port, baudrate=args.baudrate, bytesize=args.bytesize, parity=args.parity,
+                       stopbits=args.stopbits, start_byte=args.start_byte)
+    header = {"port": args.port}
+    if args.label:
+        header["label"] = args.label
+    if args.wearer:
+        header["wearer"] = args.wearer
+    clock = WallClock()
+    port = SerialLines(cfg, clock)
+    try:
+        await port.open()
+    except SourceLost as e:
+        print(f"error: {e}", file=out)
+        return 69  # EX_UNAVAILABLE
+    fmt = TiersFormat()
+    pairs: dict[tuple[int, int], int] = {}
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    with contextlib.suppress(NotImplementedError):
+        loop.add_signal_handler(signal.SIGINT, stop.set)
+        loop.add_signal_handler(signal.SIGTERM, stop.set)
+    start = clock.now()
+    end = start + args.duration if args.duration else None
+    rc = 0
+    with UwblogWriter(args.output, header) as w:
+
+        async def pump() -> None:
+            async for lines in port.chunks():
+                for line in lines:
+                    w.write(line.t, line.text)
+                    s = fmt.parse(line.t, line.text)
+                    if s is not None:
+                        pairs[(s.a, s.b)] = pairs.get((s.a, s.b), 0) + 1
+                w.flush()
+                el = clock.now() - start
+                print(f"\r{el:6.1f} s  lines {w.lines}  pairs {len(pairs)}  skipped {sum(fmt.skipped.values())}",
+                      end="", file=out, flush=True)
+
+        task = asyncio.create_task(pump())
+        stopper = asyncio.create_task(stop.wait())
+        timeout = None if end is None else max(0.0, end - clock.now())
+        await asyncio.wait({task, stopper}, timeout=timeout, return_when=asyncio.FIRST_COMPLETED)
+        for t in (task, stopper):
+            t.cancel()
+        results = await asyncio.gather(task, stopper, return_exceptions=True)
+        if isinstance(results[0], SourceLost):
+            print(f"\nerror: {results[0]}", file=out)
+            rc = 74  # EX_IOERR: what was received is kept
+        await port.close()
+        print(f"\nwrote {args.output}: {w.lines} lines, pairs {sorted(pairs)}", file=out)
+    return rc

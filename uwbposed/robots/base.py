@@ -1,0 +1,289 @@
+"""Robot backends, and the one runner that drives them all.
+
+A backend (entry-point group ``uwbposed.robots``) only turns an action into its wire format:
+``connect``, ``perform(action)``, ``close``. The core's :class:`RobotRunner` owns everything
+shared: the posture-to-action mapping, streaming at a fixed rate, fail-safe on stale or unsure
+input, the operator override, timeouts, reconnects with backoff, and the safe state on shutdown.
+
+Actions are of two kinds: ``STREAM`` actions are setpoints re-sent at ``rate_hz`` (a velocity),
+``ONCE`` actions are sent once when entered and never re-sent blindly (takeoff, land); after a
+``ONCE`` action the runner streams the safe action, which also keeps the link alive.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import enum
+from abc import ABC, abstractmethod
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import structlog
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from uwbposed.backoff import Backoff
+from uwbposed.clock import Clock
+from uwbposed.types import POSTURES, Posture
+
+log = structlog.get_logger("uwbposed.robot")
+
+
+class ActionKind(enum.Enum):
+    STREAM = "stream"
+    ONCE = "once"
+
+
+class RobotError(Exception):
+    """The robot refused a command (it answered, but not ``ok``). The link is still up."""
+
+
+class RobotConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    name: str = Field(min_length=1)
+    type: str
+    mapping: dict[str, str] = Field(
+        default_factory=dict, description="posture -> action; merged over the backend's defaults"
+    )
+    rate_hz: float = Field(10.0, gt=0.0, le=100.0, description="stream rate of setpoints (Hz)")
+    stall_s: float = Field(0.5, gt=0.0, description="no fresh posture for this long -> safe action (s)")
+    stall_action: str | None = Field(None, description="action after stall_action_after_s of stall")
+    stall_action_after_s: float = Field(10.0, gt=0.0)
+    shutdown_action: str | None = Field(None, description="action sent on shutdown (default: safe action)")
+    command_timeout_s: float = Field(3.0, gt=0.0, description="wait this long for one command (s)")
+    reconnect_min_s: float = Field(0.5, gt=0.0)
+    reconnect_max_s: float = Field(10.0, gt=0.0)
+
+
+class Robot(ABC):
+    Config: ClassVar[type[RobotConfig]] = RobotConfig
+    ACTIONS: ClassVar[dict[str, ActionKind]] = {}
+    DEFAULT_MAPPING: ClassVar[dict[str, str]] = {}
+    SAFE_ACTION: ClassVar[str] = "stop"
+    LAND_ACTION: ClassVar[str | None] = None  # what `ctl land` sends, if the robot can land
+
+    def __init__(self, config: RobotConfig, emit: Callable[[str], None]) -> None:
+        self.config = config
+        self.name = config.name
+        self._emit = emit
+
+    def emit(self, command: str) -> None:
+        """Record one command as sent on the wire (exact text where there is one)."""
+        self._emit(command)
+
+    @abstractmethod
+    async def connect(self) -> None:
+        """Open the link; raise OSError/ConnectionError/TimeoutError if the robot is not there."""
+
+    @abstractmethod
+    async def perform(self, action: str, posture: Posture | None, repeat: bool) -> None:
+        """Send ``action``. Raise RobotError if refused, OSError/ConnectionError if the link is gone."""
+
+    async def close(self) -> None:  # noqa: B027 - optional hook
+        """Release the link. Never raises."""
+
+    def status(self) -> dict[str, Any]:
+        return {}
+
+    @classmethod
+    def validate_mapping(cls, config: RobotConfig) -> dict[str, str]:
+        """The effective mapping; raises ValueError naming unknown postures or actions."""
+        mapping = {**cls.DEFAULT_MAPPING, **config.mapping}
+        bad_postures = sorted(set(mapping) - set(POSTURES))
+        if bad_postures:
+            raise ValueError(f"unknown posture(s) {', '.join(bad_postures)}; postures are {', '.join(POSTURES)}")
+        actions = set(mapping.values()) | {a for a in (config.stall_action, config.shutdown_action) if a}
+        bad = sorted(actions - set(cls.ACTIONS))
+        if bad:
+            raise ValueError(f"unknown action(s) {', '.join(bad)}; {config.type} knows {', '.join(cls.ACTIONS)}")
+        return mapping
+
+
+class RobotConfigCheck(BaseModel):
+    """Used by the config loader to read just the discriminator of a robot entry."""
+
+    model_config = ConfigDict(extra="allow")
+    name: str = Field(min_length=1)
+    type: str
+
+    @model_validator(mode="after")
+    def _name_ok(self) -> RobotConfigCheck:
+        if "/" in self.name or self.name.strip() != self.name:
+            raise ValueError("name must not contain '/' or surrounding spaces")
+        return self
+
+
+class PostureMailbox:
+    """The latest posture, a latest-value slot: a slow robot never queues stale postures."""
+
+    def __init__(self) -> None:
+        self.posture: Posture | None = None
+        self.received = float("-inf")  # clock time of the last frame's posture
+        self.override: str | None = None  # "hover" | "land" from the operator, until "resume"
+        self.changed = asyncio.Event()
+        self.stopping = False
+
+    def put(self, posture: Posture, now: float) -> None:
+        old = self.posture
+        self.posture, self.received = posture, now
+        if old is None or old.state != posture.state:
+            self.changed.set()
+
+    def set_override(self, override: str | None) -> None:
+        self.override = override
+        self.changed.set()
+
+    def stop(self) -> None:
+        self.stopping = True
+        self.changed.set()
+
+
+@dataclass
+class RunnerStats:
+    commands: int = 0
+    errors: int = 0
+    reconnects: int = 0
+    connected: bool = False
+    last_action: str | None = None
+    last_error: str | None = None
+    fail_safe: bool = False
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+class RobotRunner:
+    """Drives one robot from its mailbox, on the given clock. One task per robot."""
+
+    def __init__(self, robot: Robot, clock: Clock, mailbox: PostureMailbox) -> None:
+        self.robot = robot
+        self.clock = clock
+        self.mailbox = mailbox
+        self.config = robot.config
+        self.mapping = type(robot).validate_mapping(robot.config)
+        self.stats = RunnerStats()
+        self._backoff = Backoff(self.config.reconnect_min_s, self.config.reconnect_max_s)
+        self._period = 1.0 / self.config.rate_hz
+        self._action: str | None = None  # the action last entered
+        self._stall_since: float | None = None
+        self._stall_action_done = False
+        self._log = log.bind(robot=robot.name)
+
+    def desired(self, now: float) -> str:
+        """The action the robot should be doing now."""
+        robot = type(self.robot)
+        mb = self.mailbox
+        if mb.override == "land" and robot.LAND_ACTION:
+            return robot.LAND_ACTION
+        if mb.override is not None:
+            return robot.SAFE_ACTION
+        fresh = mb.posture is not None and now - mb.received <= self.config.stall_s
+        if not fresh:
+            if self._stall_since is None:
+                self._stall_since = now
+                self.stats.fail_safe = True
+                self._log.warning("fail_safe", reason="no fresh posture", stall_s=self.config.stall_s)
+            if self.config.stall_action and now - self._stall_since >= self.config.stall_action_after_s:
+                return self.config.stall_action
+            return robot.SAFE_ACTION
+        if self._stall_since is not None:
+            self._stall_since = None
+            self.stats.fail_safe = False
+            self._log.info("fail_safe_cleared")
+        assert mb.posture is not None
+        state = mb.posture.state
+        if state is None:
+            return robot.SAFE_ACTION
+        return self.mapping.get(state, robot.SAFE_ACTION)
+
+    async def run(self) -> None:
+        next_tick = self.clock.now()
+        while not self.mailbox.stopping:
+            if not self.stats.connected and not await self._connect():
+                continue
+            now = self.clock.now()
+            action = self.desired(now)
+            kind = type(self.robot).ACTIONS[action]
+            if action != self._action:
+                if kind is ActionKind.ONCE and action == self.config.stall_action:
+                    # A stall action (say, land) is sent once per stall.
+                    if self._stall_action_done:
+                        action = type(self.robot).SAFE_ACTION
+                    self._stall_action_done = True
+                await self._perform(action, repeat=False)
+                next_tick = self.clock.now() + self._period
+            elif now >= next_tick:
+                # ONCE actions are not re-sent: stream the safe setpoint after them instead.
+                stream = action if kind is ActionKind.STREAM else type(self.robot).SAFE_ACTION
+                await self._perform(stream, repeat=True)
+                next_tick = max(next_tick + self._period, self.clock.now())
+            if self._stall_since is None:
+                self._stall_action_done = False
+            self.mailbox.changed.clear()
+            await self.clock.wait_event(self.mailbox.changed, next_tick)
+
+    async def _perform(self, action: str, repeat: bool) -> None:
+        if not repeat:
+            self._action = action
+            self.stats.last_action = action
+            self._log.info("robot_action", action=action)
+        try:
+            async with asyncio.timeout(self.config.command_timeout_s):
+                await self.robot.perform(action, self.mailbox.posture, repeat)
+        except RobotError as e:
+            self.stats.errors += 1
+            self.stats.last_error = str(e)
+            self._log.warning("robot_refused", action=action, error=str(e))
+        except (OSError, TimeoutError, ConnectionError) as e:
+            self.stats.errors += 1
+            self.stats.last_error = f"{type(e).__name__}: {e}"
+            self.stats.connected = False
+            self._action = None  # re-enter the action once the link is back
+            self._log.warning("robot_lost", action=action, error=self.stats.last_error)
+            await self.robot.close()
+
+    async def _connect(self) -> bool:
+        try:
+            async with asyncio.timeout(self.config.command_timeout_s):
+                await self.robot.connect()
+        except (OSError, TimeoutError, ConnectionError) as e:
+            first = self._backoff.failures == 0
+            delay = self._backoff.next_delay()
+            msg = f"{type(e).__name__}: {e}"
+            report = self._log.warning if first else self._log.debug
+            report("robot_connect_failed", error=msg, retry_in_s=round(delay, 2))
+            self.stats.last_error = msg
+            await self.robot.close()
+            await self._sleep_or_stop(delay)
+            return False
+        if self._backoff.failures:
+            self.stats.reconnects += 1
+        self._backoff.reset()
+        self.stats.connected = True
+        self._log.info("robot_connected")
+        return True
+
+    async def _sleep_or_stop(self, delay: float) -> None:
+        # Reconnect delays are wall time: the robot is a real device even during a replay.
+        self.mailbox.changed.clear()
+        try:
+            async with asyncio.timeout(delay):
+                while not self.mailbox.stopping:
+                    await self.mailbox.changed.wait()
+                    self.mailbox.changed.clear()
+        except TimeoutError:
+            pass
+
+    async def shutdown(self) -> None:
+        """Send the safe (or configured shutdown) action once, then close. Never raises."""
+        land = type(self.robot).LAND_ACTION
+        action = self.config.shutdown_action or type(self.robot).SAFE_ACTION
+        if self.mailbox.override == "land" and land:
+            action = land
+        if self.stats.connected:
+            try:
+                async with asyncio.timeout(self.config.command_timeout_s):
+                    await self.robot.perform(action, self.mailbox.posture, False)
+                self._log.info("robot_shutdown_action", action=action)
+            except (RobotError, OSError, TimeoutError, ConnectionError) as e:
+                self._log.warning("robot_shutdown_failed", action=action, error=str(e))
+        await self.robot.close()

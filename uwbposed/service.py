@@ -1,0 +1,336 @@
+"""The daemon: one pipeline and one supervisor, live (``run``) or from a recording (``replay``).
+
+    lines -> RangeSample -> Frame -> Prediction -> Posture -> one mailbox per robot -> runner
+
+The pipeline is synchronous and runs on the samples' time; each robot's runner is its own task
+that reads the latest posture from its mailbox, so a slow or dead robot never delays the
+classifier or another robot.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import signal
+import time
+from collections import Counter
+from collections.abc import AsyncIterator, Callable, Sequence
+from pathlib import Path
+from typing import IO, Any
+
+import structlog
+
+from uwbposed import plugins
+from uwbposed.clock import Clock, VirtualClock, WallClock, settle
+from uwbposed.config import Config
+from uwbposed.frames import FrameAssembler
+from uwbposed.model import PostureModel, check_classes
+from uwbposed.posture import Debouncer
+from uwbposed.robots.base import PostureMailbox, Robot, RobotConfig, RobotRunner
+from uwbposed.sources.base import LineFormat, LineFormatConfig
+from uwbposed.types import Frame, Line, Posture, Prediction
+from uwbposed.uwblog import open_uwblog
+
+log = structlog.get_logger("uwbposed.service")
+
+SHUTDOWN_TIMEOUT_S = 1.5
+REPLAY_CHUNK_LINES = 2048
+REPLAY_TAIL_S = 1.0  # after the last line, let robots see the stall and go safe
+
+
+FrameListener = Callable[[Frame, Prediction | None, Posture | None], None]
+
+
+def make_format(name: str, **options: Any) -> LineFormat:
+    cls = plugins.load(plugins.SOURCES, name)
+    cfg: LineFormatConfig = cls.Config(**options)
+    fmt: LineFormat = cls(cfg)
+    return fmt
+
+
+class JsonlSink:
+    """``--jsonl``: one object per frame and one per robot command, in log time."""
+
+    def __init__(self, out: IO[str]) -> None:
+        self.out = out
+
+    def frame(self, frame: Frame, pairs: Sequence[tuple[int, int]], pred: Prediction | None, posture: Posture | None,
+              with_model: bool) -> None:
+        d: dict[str, Any] = {"t": round(frame.t, 6)}
+        if with_model:
+            d["label"] = pred.label if pred else None
+            d["confidence"] = round(pred.confidence, 4) if pred else None
+            d["posture"] = posture.state if posture else None
+        else:
+            d["ranges"] = {f"{a}-{b}": round(float(v), 3) for (a, b), v in zip(pairs, frame.values, strict=True)}
+        self.out.write(json.dumps(d) + "\n")
+
+    def command(self, t: float, robot: str, command: str) -> None:
+        self.out.write(json.dumps({"t": round(t, 6), "robot": robot, "command": command}) + "\n")
+
+
+class Pipeline:
+    """Lines in, postures out to every mailbox. Synchronous work, on the samples' clock."""
+
+    def __init__(self, fmt: LineFormat, model: PostureModel | None, nodes: tuple[int, ...],
+                 rate_hz: float, stale_s: float, debouncer: Debouncer, clock: Clock) -> None:
+        self.fmt = fmt
+        self.model = model
+        self.stream = model.stream() if model else None
+        self.assembler = FrameAssembler(nodes, rate_hz, stale_s)
+        self.debouncer = debouncer
+        self.clock = clock
+        self.mailboxes: list[PostureMailbox] = []
+        self.listeners: list[FrameListener] = []
+        self.posture: Posture | None = None
+        self.last_frame_t: float | None = None
+        self.postures: Counter[str] = Counter()
+
+    async def feed(self, lines: Sequence[Line]) -> None:
+        frames: list[Frame] = []
+        parse, push = self.fmt.parse, self.assembler.push
+        for line in lines:
+            s = parse(line.t, line.text)
+            if s is not None:
+                frames.extend(push(s))
+        preds: Sequence[Prediction | None] = (
+            self.stream.push_many(frames) if self.stream is not None else [None] * len(frames)
+        )
+        virtual = isinstance(self.clock, VirtualClock)
+        for frame, pred in zip(frames, preds, strict=True):
+            if virtual:
+                await self.clock.advance(frame.t)  # type: ignore[attr-defined]
+            self._publish(frame, pred)
+            if virtual:
+                await settle()
+        if virtual and lines:
+            await self.clock.advance(lines[-1].t)  # type: ignore[attr-defined]
+
+    def _publish(self, frame: Frame, pred: Prediction | None) -> None:
+        posture = self.debouncer.push(frame.t, pred) if self.model is not None else None
+        if posture is not None:
+            if self.posture is None or posture.state != self.posture.state:
+                log.info("posture", state=posture.state, label=posture.label,
+                         confidence=round(posture.confidence, 3), t=round(frame.t, 3))
+                if posture.state is not None:
+                    self.postures[posture.state] += 1
+            self.posture = posture
+            now = self.clock.now()
+            for mb in self.mailboxes:
+                mb.put(posture, now)
+        self.last_frame_t = frame.t
+        for listener in self.listeners:
+            listener(frame, pred, posture)
+
+
+class Service:
+    """Builds the pipeline and robots from a Config and runs them under one supervisor."""
+
+    def __init__(self, config: Config, *, replay: Path | None = None, speed: float | None = None,
+                 jsonl: IO[str] | None = None, model: PostureModel | None = None,
+                 use_model: bool = True) -> None:
+        self.config = config
+        root = config.root
+        if replay is None and root.source.replay is not None:
+            replay = root.source.replay.file
+            speed = root.source.replay.speed if speed is None else speed
+        self.replay = replay
+        self.speed = speed or 0.0
+        self.clock: Clock = VirtualClock(_first_time(replay)) if replay is not None else WallClock()
+        self.jsonl = JsonlSink(jsonl) if jsonl is not None else None
+        if model is None and use_model:
+            model = PostureModel.load(root.model)
+        self.model = model
+        nodes = model.info.nodes if model else (2, 3, 4, 5, 6)
+        src = root.source.serial or root.source.replay
+        assert src is not None
+        fmt = make_format(src.format, min_m=src.min_m, max_m=src.max_m)
+        self.pipeline = Pipeline(fmt, model, nodes, root.frames.rate_hz, root.frames.stale_s,
+                                 Debouncer(root.posture), self.clock)
+        if self.jsonl is not None:
+            sink, pairs = self.jsonl, self.pipeline.assembler.pairs
+            self.pipeline.listeners.append(
+                lambda f, p, s: sink.frame(f, pairs, p, s, self.model is not None))
+        self.runners: list[RobotRunner] = []
+        self.failed_robots: dict[str, str] = {}
+        self.commands: Counter[str] = Counter()
+        for cls, rcfg in config.robots:
+            self._add_robot(cls, rcfg)
+        self.stop_event = asyncio.Event()
+        self.started = time.monotonic()
+
+    def _add_robot(self, cls: type[Robot], rcfg: RobotConfig) -> None:
+        if self.model is not None:
+            check_classes(self.model.info, set(cls.validate_mapping(rcfg)))
+        name = rcfg.name
+
+        def emit(command: str, name: str = name) -> None:
+            self.commands[name] += 1
+            if self.jsonl is not None:
+                self.jsonl.command(self.clock.now(), name, command)
+
+        try:
+            robot = cls(rcfg, emit)
+        except Exception as e:  # noqa: BLE001 - one bad plugin is reported, the rest run
+            self.failed_robots[name] = f"{type(e).__name__}: {e}"
+            log.error("robot_failed_to_start", robot=name, error=self.failed_robots[name])
+            return
+        mb = PostureMailbox()
+        self.pipeline.mailboxes.append(mb)
+        self.runners.append(RobotRunner(robot, self.clock, mb))
+
+    # -- operator override ------------------------------------------------------------------
+    def override(self, command: str) -> None:
+        """``hover`` or ``land`` hold every robot until ``resume``."""
+        if command not in ("hover", "land", "resume"):
+            raise ValueError(f"unknown override {command!r}")
+        value = None if command == "resume" else command
+        log.warning("override", command=command)
+        for r in self.runners:
+            r.mailbox.set_override(value)
+
+    def status(self) -> dict[str, Any]:
+        p = self.pipeline
+        return {
+            "posture": p.posture.state if p.posture else None,
+            "label": p.posture.label if p.posture else None,
+            "confidence": p.posture.confidence if p.posture else None,
+            "lines": p.fmt.lines,
+            "samples": p.fmt.samples,
+            "skipped": dict(p.fmt.skipped),
+            "frames": p.assembler.stats.frames,
+            "incomplete_frames": p.assembler.stats.incomplete,
+            "commands": dict(self.commands),
+            "robots": {
+                r.robot.name: {
+                    "connected": r.stats.connected, "action": r.stats.last_action, "errors": r.stats.errors,
+                    "fail_safe": r.stats.fail_safe, "last_error": r.stats.last_error, **r.robot.status(),
+                }
+                for r in self.runners
+            },
+            "failed_robots": dict(self.failed_robots),
+        }
+
+    # -- the supervisor -------------------------------------------------------------------
+    async def run(self) -> int:
+        loop = asyncio.get_running_loop()
+        signals = 0
+
+        def on_signal() -> None:
+            nonlocal signals
+            signals += 1
+            if signals > 1:
+                log.warning("second_signal_exit")
+                raise SystemExit(1)
+            log.info("stopping")
+            self.stop_event.set()
+
+        with contextlib.suppress(NotImplementedError, RuntimeError):
+            for sig in (signal.SIGTERM, signal.SIGINT):
+                loop.add_signal_handler(sig, on_signal)
+        try:
+            return await self._supervise()
+        finally:
+            with contextlib.suppress(NotImplementedError, RuntimeError):
+                for sig in (signal.SIGTERM, signal.SIGINT):
+                    loop.remove_signal_handler(sig)
+
+    async def _supervise(self) -> int:
+        runner_tasks = [asyncio.create_task(r.run(), name=f"robot:{r.robot.name}") for r in self.runners]
+        source = asyncio.create_task(self._source(), name="source")
+        stats = asyncio.create_task(self._stats_loop(), name="stats")
+        stopper = asyncio.create_task(self.stop_event.wait(), name="stop")
+        try:
+            await asyncio.wait([source, stopper], return_when=asyncio.FIRST_COMPLETED)
+            if source.done() and not source.cancelled() and source.exception() is not None:
+                raise source.exception()  # type: ignore[misc]
+        finally:
+            for t in (source, stopper, stats):
+                t.cancel()
+            await asyncio.gather(source, stopper, stats, return_exceptions=True)
+            await self._shutdown(runner_tasks)
+        return 0
+
+    async def _shutdown(self, runner_tasks: list[asyncio.Task[None]]) -> None:
+        for r in self.runners:
+            r.mailbox.stop()
+        _, pending = await asyncio.wait(runner_tasks, timeout=0.3) if runner_tasks else (set(), set())
+        for t in pending:
+            t.cancel()
+        await asyncio.gather(*runner_tasks, return_exceptions=True)
+        if self.runners:
+            await asyncio.wait([asyncio.create_task(r.shutdown()) for r in self.runners], timeout=SHUTDOWN_TIMEOUT_S)
+        log.info("stopped", **self.counters())
+
+    def counters(self) -> dict[str, Any]:
+        s = self.status()
+        return {k: s[k] for k in ("lines", "skipped", "frames", "incomplete_frames", "commands")} | {
+            "robot_errors": {n: r["errors"] for n, r in s["robots"].items()}
+        }
+
+    async def _stats_loop(self) -> None:
+        interval = self.config.root.log.stats_interval_s
+        while True:
+            await asyncio.sleep(interval)
+            log.info("stats", **self.counters())
+
+    async def _source(self) -> None:
+        async for lines in self._lines():
+            await self.pipeline.feed(lines)
+        if isinstance(self.clock, VirtualClock):
+            # The recording ended: let time run on a little so robots see the stall and go safe.
+            end = self.clock.now() + REPLAY_TAIL_S
+            step = 1.0 / max(r.config.rate_hz for r in self.runners) if self.runners else REPLAY_TAIL_S
+            t = self.clock.now()
+            while t < end:
+                t = min(end, t + step)
+                await self.clock.advance(t)
+
+    async def _lines(self) -> AsyncIterator[Sequence[Line]]:
+        if self.replay is not None:
+            async for chunk in replay_lines(self.replay, self.speed):
+                yield chunk
+            return
+        from uwbposed.sources.serial import serial_forever
+
+        serial = self.config.root.source.serial
+        assert serial is not None
+        async for chunk in serial_forever(serial, self.clock, self.stop_event):
+            yield chunk
+
+
+def _first_time(path: Path) -> float:
+    """The log time of a recording's first line (where its virtual clock starts)."""
+    for line in open_uwblog(path).lines():
+        return line.t
+    return 0.0
+
+
+async def replay_lines(path: Path, speed: float) -> AsyncIterator[list[Line]]:
+    """The lines of a .uwblog in chunks; paced at ``speed`` x real time (0: flat out)."""
+    log_file = open_uwblog(path)
+    chunk: list[Line] = []
+    t0_log: float | None = None
+    t0_wall = time.monotonic()
+    for line in log_file.lines():
+        if speed > 0:
+            if t0_log is None:
+                t0_log = line.t
+            due = t0_wall + (line.t - t0_log) / speed
+            delay = due - time.monotonic()
+            if delay > 0.002:
+                if chunk:
+                    yield chunk
+                    chunk = []
+                await asyncio.sleep(delay)
+        chunk.append(line)
+        if len(chunk) >= REPLAY_CHUNK_LINES:
+            yield chunk
+            chunk = []
+            await asyncio.sleep(0)
+    if chunk:
+        yield chunk
+    if log_file.bad_records:
+        log.warning("replay_bad_records", file=str(path), count=log_file.bad_records)
+
