@@ -15,7 +15,7 @@ import json
 import signal
 import time
 from collections import Counter
-from collections.abc import AsyncIterator, Callable, Sequence
+from collections.abc import AsyncIterator, Callable, Coroutine, Sequence
 from pathlib import Path
 from typing import IO, Any
 
@@ -40,6 +40,9 @@ REPLAY_TAIL_S = 1.0  # after the last line, let robots see the stall and go safe
 
 
 FrameListener = Callable[[Frame, Prediction | None, Posture | None], None]
+Component = Callable[["Service"], Coroutine[Any, Any, None]]
+"""A long-running part started with the service (notify, control socket, web UI): it runs until
+cancelled at shutdown, after the robots were sent their safe state."""
 
 
 def make_format(name: str, **options: Any) -> LineFormat:
@@ -159,6 +162,7 @@ class Service:
             self._add_robot(cls, rcfg)
         self.stop_event = asyncio.Event()
         self.started = time.monotonic()
+        self.components: list[Component] = []
 
     def _add_robot(self, cls: type[Robot], rcfg: RobotConfig) -> None:
         if self.model is not None:
@@ -241,6 +245,7 @@ class Service:
         source = asyncio.create_task(self._source(), name="source")
         stats = asyncio.create_task(self._stats_loop(), name="stats")
         stopper = asyncio.create_task(self.stop_event.wait(), name="stop")
+        parts = [asyncio.create_task(c(self), name=getattr(c, "__name__", "component")) for c in self.components]
         try:
             await asyncio.wait([source, stopper], return_when=asyncio.FIRST_COMPLETED)
             if source.done() and not source.cancelled() and source.exception() is not None:
@@ -250,6 +255,9 @@ class Service:
                 t.cancel()
             await asyncio.gather(source, stopper, stats, return_exceptions=True)
             await self._shutdown(runner_tasks)
+            for t in parts:
+                t.cancel()
+            await asyncio.gather(*parts, return_exceptions=True)
         return 0
 
     async def _shutdown(self, runner_tasks: list[asyncio.Task[None]]) -> None:

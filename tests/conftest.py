@@ -1,0 +1,42 @@
+"""Shared fixtures. Everything here is made by the tests themselves: no ../shared needed."""
+
+from __future__ import annotations
+
+import asyncio
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from tests.helpers import train_tiny_model
+from uwbposed.simulate import SimOptions, parse_script, simulate
+
+DEMO_SCRIPT = "standby:4,takeoff:3,standby:2,up:3,forward:3,left:3,right:3,backward:3,down:3,standby:2,land:3,standby:2"
+
+
+@pytest.fixture(autouse=True)
+def _no_leftover_tasks() -> Iterator[None]:
+    """Fail a test that leaves asyncio tasks running behind it."""
+    yield
+    try:
+        loop = asyncio.get_event_loop_policy().get_event_loop()
+    except RuntimeError:
+        return
+    if loop.is_closed():
+        return
+    left = [t for t in asyncio.all_tasks(loop) if not t.done()]
+    assert not left, f"tasks left behind: {left}"
+
+
+@pytest.fixture(scope="session")
+def tiny_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A real ONNX posture model trained on simulated frames (fast, deterministic)."""
+    return train_tiny_model(tmp_path_factory.mktemp("model") / "tiny.onnx")
+
+
+@pytest.fixture(scope="session")
+def demo_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A simulated log of every posture, with garbage lines, outliers and dropouts."""
+    path = tmp_path_factory.mktemp("logs") / "demo.uwblog"
+    simulate(parse_script(DEMO_SCRIPT), path, SimOptions(seed=1), header={"wearer": "sim"})
+    return path
