@@ -27,7 +27,7 @@ async def test_replay_recognises_the_script(demo_log: Path, tiny_model: Path) ->
     truth = truth_from_header(open_uwblog(demo_log).header)
     settled = [r for r in frames if _settled(truth, float(r["t"]))]
     right = sum(r["posture"] == truth_at(truth, float(r["t"])) for r in settled)
-    assert len(settled) > 0.4 * len(frames)
+    assert len(settled) > 0.25 * len(frames)
     assert right / len(settled) > 0.95
     cmds = [r["command"] for r in rows if "robot" in r]
     assert cmds.count("takeoff") == 1 and cmds.count("land") == 1

@@ -15,12 +15,51 @@ import time
 from typing import Protocol
 
 
+class Wakeup:
+    """A one-loop-step event: ``set()`` resolves the waiters' futures directly, so a task
+    woken by it runs at the very next turn of the loop (no helper task in between), which is
+    what keeps a virtual-time replay deterministic."""
+
+    def __init__(self) -> None:
+        self._flag = False
+        self._waiters: list[asyncio.Future[None]] = []
+
+    def is_set(self) -> bool:
+        return self._flag
+
+    def set(self) -> None:
+        self._flag = True
+        for f in self._waiters:
+            if not f.done():
+                f.set_result(None)
+        self._waiters.clear()
+
+    def clear(self) -> None:
+        self._flag = False
+
+    def add_waiter(self, fut: asyncio.Future[None]) -> None:
+        self._waiters = [f for f in self._waiters if not f.done()]
+        self._waiters.append(fut)
+
+    async def wait(self, seconds: float) -> bool:
+        """Wall-clock wait, for what is not on the samples' time (reconnect delays)."""
+        if self._flag:
+            return True
+        fut: asyncio.Future[None] = asyncio.get_running_loop().create_future()
+        self.add_waiter(fut)
+        try:
+            await asyncio.wait_for(fut, seconds)
+        except TimeoutError:
+            return False
+        return True
+
+
 class Clock(Protocol):
     def now(self) -> float: ...
 
     async def sleep_until(self, t: float) -> None: ...
 
-    async def wait_event(self, event: asyncio.Event, deadline: float) -> bool:
+    async def wait_event(self, event: Wakeup, deadline: float) -> bool:
         """Wait for ``event`` or until ``deadline``; True if the event was set."""
         ...
 
@@ -37,15 +76,8 @@ class WallClock:
     async def sleep_until(self, t: float) -> None:
         await asyncio.sleep(max(0.0, t - self.now()))
 
-    async def wait_event(self, event: asyncio.Event, deadline: float) -> bool:
-        if event.is_set():
-            return True
-        try:
-            async with asyncio.timeout(max(0.0, deadline - self.now())):
-                await event.wait()
-        except TimeoutError:
-            return False
-        return True
+    async def wait_event(self, event: Wakeup, deadline: float) -> bool:
+        return await event.wait(max(0.0, deadline - self.now()))
 
 
 class VirtualClock:
@@ -67,36 +99,40 @@ class VirtualClock:
         heapq.heappush(self._heap, (t, next(self._seq), fut))
         await fut
 
-    async def wait_event(self, event: asyncio.Event, deadline: float) -> bool:
+    async def wait_event(self, event: Wakeup, deadline: float) -> bool:
         if event.is_set():
             return True
-        waiter = asyncio.ensure_future(event.wait())
-        sleeper = asyncio.ensure_future(self.sleep_until(deadline))
+        if deadline <= self._now:
+            await asyncio.sleep(0)
+            return event.is_set()
+        # One future, resolved by whichever comes first: the deadline or the event.
+        fut: asyncio.Future[None] = asyncio.get_running_loop().create_future()
+        heapq.heappush(self._heap, (deadline, next(self._seq), fut))
+        event.add_waiter(fut)
         try:
-            await asyncio.wait((waiter, sleeper), return_when=asyncio.FIRST_COMPLETED)
+            await fut
         finally:
-            waiter.cancel()
-            sleeper.cancel()
+            if not fut.done():
+                fut.cancel()
         return event.is_set()
 
     async def advance(self, t: float) -> None:
         """Move time to ``t``, waking every sleeper due by then at its own deadline."""
         while self._heap and self._heap[0][0] <= t:
             deadline, _, fut = heapq.heappop(self._heap)
-            if fut.done():  # cancelled sleeper
+            if fut.done():  # woken by its event already, or cancelled
                 continue
             self._now = max(self._now, deadline)
             fut.set_result(None)
             # Let the woken task run up to its next await at this time.
             await settle()
         self._now = max(self._now, t)
-        await settle()
 
     def pending(self) -> int:
         return sum(1 for _, _, f in self._heap if not f.done())
 
 
-async def settle(rounds: int = 3) -> None:
+async def settle(rounds: int = 2) -> None:
     """Yield to the loop a few times so woken tasks run before time moves on."""
     for _ in range(rounds):
         await asyncio.sleep(0)

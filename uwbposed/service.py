@@ -104,16 +104,18 @@ class Pipeline:
         for frame, pred in zip(frames, preds, strict=True):
             if virtual:
                 await self.clock.advance(frame.t)  # type: ignore[attr-defined]
-            self._publish(frame, pred)
-            if virtual:
-                await settle()
+            if self._publish(frame, pred) and virtual:
+                await settle()  # let the robots act on the new posture at this frame's time
         if virtual and lines:
             await self.clock.advance(lines[-1].t)  # type: ignore[attr-defined]
 
-    def _publish(self, frame: Frame, pred: Prediction | None) -> None:
+    def _publish(self, frame: Frame, pred: Prediction | None) -> bool:
+        """Hand the frame's posture to every robot; True if the posture state changed."""
         posture = self.debouncer.push(frame.t, pred) if self.model is not None else None
+        changed = False
         if posture is not None:
             if self.posture is None or posture.state != self.posture.state:
+                changed = True
                 log.info("posture", state=posture.state, label=posture.label,
                          confidence=round(posture.confidence, 3), t=round(frame.t, 3))
                 if posture.state is not None:
@@ -125,6 +127,7 @@ class Pipeline:
         self.last_frame_t = frame.t
         for listener in self.listeners:
             listener(frame, pred, posture)
+        return changed
 
 
 class Service:

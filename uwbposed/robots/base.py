@@ -23,7 +23,7 @@ import structlog
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from uwbposed.backoff import Backoff
-from uwbposed.clock import Clock
+from uwbposed.clock import Clock, Wakeup
 from uwbposed.types import POSTURES, Posture
 
 log = structlog.get_logger("uwbposed.robot")
@@ -121,7 +121,7 @@ class PostureMailbox:
         self.posture: Posture | None = None
         self.received = float("-inf")  # clock time of the last frame's posture
         self.override: str | None = None  # "hover" | "land" from the operator, until "resume"
-        self.changed = asyncio.Event()
+        self.changed = Wakeup()
         self.stopping = False
 
     def put(self, posture: Posture, now: float) -> None:
@@ -264,14 +264,13 @@ class RobotRunner:
 
     async def _sleep_or_stop(self, delay: float) -> None:
         # Reconnect delays are wall time: the robot is a real device even during a replay.
-        self.mailbox.changed.clear()
-        try:
-            async with asyncio.timeout(delay):
-                while not self.mailbox.stopping:
-                    await self.mailbox.changed.wait()
-                    self.mailbox.changed.clear()
-        except TimeoutError:
-            pass
+        end = asyncio.get_running_loop().time() + delay
+        while not self.mailbox.stopping:
+            left = end - asyncio.get_running_loop().time()
+            if left <= 0:
+                return
+            self.mailbox.changed.clear()
+            await self.mailbox.changed.wait(left)
 
     async def shutdown(self) -> None:
         """Send the safe (or configured shutdown) action once, then close. Never raises."""
