@@ -125,10 +125,18 @@ def cmd_run(args: argparse.Namespace) -> int:
     cfg = _load_config(args.config)
     _setup_logs(args, cfg.root.log.format, cfg.root.log.level)
     try:
-        service = Service(cfg)
+        service = Service(cfg)  # everything is checked here; nothing is opened before run()
     except ModelError as e:
         print(f"config error: model: {e}", file=sys.stderr)
         return EX_CONFIG
+    from uwbposed.notify import notify_component
+
+    # systemd notify (a no-op unless started by systemd), then the operator's control socket.
+    service.components.append(notify_component)
+    if cfg.root.control.enabled:
+        from uwbposed.control import control_component
+
+        service.components.append(control_component)
     return asyncio.run(service.run())
 
 

@@ -89,7 +89,9 @@ class FramesConfig(_Strict):
 
 
 class ControlConfig(_Strict):
-    socket: Path | None = Field(None, description="Unix socket for `uwbposed ctl` (owner-only)")
+    enabled: bool = Field(True, description="serve the operator override socket (`uwbposed ctl`)")
+    socket: Path | None = Field(None, description="Unix socket for `uwbposed ctl` (owner-only); default: "
+                                "$RUNTIME_DIRECTORY, /run/uwbposed or the user's runtime dir")
 
 
 class UiConfig(_Strict):
@@ -106,6 +108,8 @@ class LogConfig(_Strict):
 class RootConfig(_Strict):
     source: SourceConfig
     model: Path | None = None
+    nodes: list[int] | None = Field(
+        None, min_length=2, description="node ids the worn radios have; a model needing others is refused")
     wearer: str | None = None
     frames: FramesConfig = Field(default_factory=FramesConfig)
     posture: PostureConfig = Field(default_factory=PostureConfig)
@@ -183,6 +187,13 @@ def parse_config(data: Any, base_dir: Path | None = None, path: Path | None = No
         root.source.replay.file = base / root.source.replay.file
     if root.control.socket is not None and not root.control.socket.is_absolute():
         root.control.socket = base / root.control.socket
+    for key in ("serial", "replay"):
+        src = getattr(root.source, key)
+        if src is not None:
+            try:
+                plugins.load(plugins.SOURCES, src.format)
+            except plugins.PluginError as e:
+                errors.append(f"source.{key}.format: {e}")
     if root.model is not None and not root.model.is_file():
         errors.append(f"model: no such model file {root.model}")
     if root.source.replay is not None and not root.source.replay.file.is_file():

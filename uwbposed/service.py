@@ -12,7 +12,9 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import os
 import signal
+import sys
 import time
 from collections import Counter
 from collections.abc import AsyncIterator, Callable, Coroutine, Sequence
@@ -25,7 +27,7 @@ from uwbposed import plugins
 from uwbposed.clock import Clock, VirtualClock, WallClock, settle
 from uwbposed.config import Config
 from uwbposed.frames import FrameAssembler
-from uwbposed.model import PostureModel, check_classes
+from uwbposed.model import PostureModel, check_classes, check_nodes
 from uwbposed.posture import Debouncer
 from uwbposed.robots.base import PostureMailbox, Robot, RobotConfig, RobotRunner
 from uwbposed.sources.base import LineFormat, LineFormatConfig
@@ -90,6 +92,14 @@ class Pipeline:
         self.last_frame_t: float | None = None
         self.postures: Counter[str] = Counter()
 
+    def reset(self) -> None:
+        """Forget everything built from earlier samples (the source reconnected): stale ranges
+        must not fill the first frames after the gap, nor old votes decide the posture."""
+        self.assembler.reset()
+        if self.stream is not None:
+            self.stream.reset()
+        self.debouncer.reset()
+
     async def feed(self, lines: Sequence[Line]) -> None:
         frames: list[Frame] = []
         parse, push = self.fmt.parse, self.assembler.push
@@ -148,6 +158,8 @@ class Service:
         if model is None and use_model:
             model = PostureModel.load(root.model)
         self.model = model
+        if model is not None and root.nodes is not None:
+            check_nodes(model.info, root.nodes)  # refuse a model the worn radios cannot feed
         nodes = model.info.nodes if model else (2, 3, 4, 5, 6)
         src = root.source.serial or root.source.replay
         assert src is not None
@@ -166,6 +178,12 @@ class Service:
         self.stop_event = asyncio.Event()
         self.started = time.monotonic()
         self.components: list[Component] = []
+        self.override_state: str | None = None  # the operator's hover/land, until resume
+        self.control_socket: Path | None = None  # set by the control component once listening
+        self._source_task: asyncio.Task[None] | None = None
+        self._runner_tasks: list[asyncio.Task[None]] = []
+        self._rate_mark = (time.monotonic(), 0)
+        self._frame_rate = 0.0
 
     def _add_robot(self, cls: type[Robot], rcfg: RobotConfig) -> None:
         if self.model is not None:
@@ -193,14 +211,40 @@ class Service:
         if command not in ("hover", "land", "resume"):
             raise ValueError(f"unknown override {command!r}")
         value = None if command == "resume" else command
+        self.override_state = value
         log.warning("override", command=command)
         for r in self.runners:
             r.mailbox.set_override(value)
+
+    def frame_rate(self) -> float:
+        """Complete frames per second of wall time, over the last second or more."""
+        now, frames = time.monotonic(), self.pipeline.assembler.stats.frames
+        t0, f0 = self._rate_mark
+        if now - t0 >= 1.0:
+            self._frame_rate = (frames - f0) / (now - t0)
+            self._rate_mark = (now, frames)
+        return self._frame_rate
+
+    def health(self) -> str | None:
+        """None when healthy, else why not (the systemd watchdog stops being fed).
+
+        A lost serial port is not unhealthy: the source is retrying by itself and a restart
+        would not bring the radio back. A task that died is: only a restart recovers it."""
+        src = self._source_task
+        if src is not None and src.done() and not self.stop_event.is_set():
+            return "the source task ended"
+        dead = [t.get_name() for t in self._runner_tasks if t.done()]
+        if dead and not self.stop_event.is_set():
+            return "robot task(s) ended: " + ", ".join(dead)
+        return None
 
     def status(self) -> dict[str, Any]:
         p = self.pipeline
         return {
             "posture": p.posture.state if p.posture else None,
+            "override": self.override_state,
+            "uptime_s": round(time.monotonic() - self.started, 1),
+            "frames_per_s": round(self._frame_rate, 2),
             "label": p.posture.label if p.posture else None,
             "confidence": p.posture.confidence if p.posture else None,
             "lines": p.fmt.lines,
@@ -228,8 +272,11 @@ class Service:
             nonlocal signals
             signals += 1
             if signals > 1:
+                # Exit at once: not even the safe-state sends get to finish (Home Assistant does
+                # the same). os._exit, because SystemExit would wait on the tasks' cleanups.
                 log.warning("second_signal_exit")
-                raise SystemExit(1)
+                sys.stderr.flush()
+                os._exit(1)
             log.info("stopping")
             self.stop_event.set()
 
@@ -246,6 +293,7 @@ class Service:
     async def _supervise(self) -> int:
         runner_tasks = [asyncio.create_task(r.run(), name=f"robot:{r.robot.name}") for r in self.runners]
         source = asyncio.create_task(self._source(), name="source")
+        self._source_task, self._runner_tasks = source, runner_tasks
         stats = asyncio.create_task(self._stats_loop(), name="stats")
         stopper = asyncio.create_task(self.stop_event.wait(), name="stop")
         parts = [asyncio.create_task(c(self), name=getattr(c, "__name__", "component")) for c in self.components]
@@ -307,7 +355,7 @@ class Service:
 
         serial = self.config.root.source.serial
         assert serial is not None
-        async for chunk in serial_forever(serial, self.clock, self.stop_event):
+        async for chunk in serial_forever(serial, self.clock, self.stop_event, on_open=self.pipeline.reset):
             yield chunk
 
 

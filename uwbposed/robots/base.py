@@ -48,8 +48,10 @@ class RobotConfig(BaseModel):
     )
     rate_hz: float = Field(10.0, gt=0.0, le=100.0, description="stream rate of setpoints (Hz)")
     stall_s: float = Field(0.5, gt=0.0, description="no fresh posture for this long -> safe action (s)")
-    stall_action: str | None = Field(None, description="action after stall_action_after_s of stall")
-    stall_action_after_s: float = Field(10.0, gt=0.0)
+    unsure_s: float = Field(
+        2.0, gt=0.0, description="posture unsure (fresh frames, no state) this long counts as a stall (s)")
+    stall_action: str | None = Field(None, description="action after stall_action_after_s of stall, e.g. land")
+    stall_action_after_s: float = Field(10.0, gt=0.0, description="stall this long -> stall_action (s)")
     shutdown_action: str | None = Field(None, description="action sent on shutdown (default: safe action)")
     command_timeout_s: float = Field(3.0, gt=0.0, description="wait this long for one command (s)")
     reconnect_min_s: float = Field(0.5, gt=0.0)
@@ -165,6 +167,7 @@ class RobotRunner:
         self._period = 1.0 / self.config.rate_hz
         self._action: str | None = None  # the action last entered
         self._stall_since: float | None = None
+        self._unsure_since: float | None = None
         self._stall_action_done = False
         self._log = log.bind(robot=robot.name)
 
@@ -177,11 +180,21 @@ class RobotRunner:
         if mb.override is not None:
             return robot.SAFE_ACTION
         fresh = mb.posture is not None and now - mb.received <= self.config.stall_s
-        if not fresh:
+        # Unsure (frames arrive but no posture wins) is held still at once; when it lasts, it
+        # is treated as a stall, so the per-robot stall_action (land after N s) covers it too.
+        unsure = fresh and mb.posture is not None and mb.posture.state is None
+        if not unsure:
+            self._unsure_since = None
+        elif self._unsure_since is None:
+            self._unsure_since = now
+        unsure_too_long = self._unsure_since is not None and now - self._unsure_since >= self.config.unsure_s
+        if not fresh or unsure_too_long:
             if self._stall_since is None:
                 self._stall_since = now
                 self.stats.fail_safe = True
-                self._log.warning("fail_safe", reason="no fresh posture", stall_s=self.config.stall_s)
+                reason = "no fresh posture" if not fresh else "posture unsure"
+                self._log.warning("fail_safe", reason=reason, stall_s=self.config.stall_s,
+                                  unsure_s=self.config.unsure_s)
             if self.config.stall_action and now - self._stall_since >= self.config.stall_action_after_s:
                 return self.config.stall_action
             return robot.SAFE_ACTION
@@ -203,12 +216,15 @@ class RobotRunner:
             now = self.clock.now()
             action = self.desired(now)
             kind = type(self.robot).ACTIONS[action]
-            if action != self._action:
-                if kind is ActionKind.ONCE and action == self.config.stall_action:
-                    # A stall action (say, land) is sent once per stall.
-                    if self._stall_action_done:
-                        action = type(self.robot).SAFE_ACTION
+            if kind is ActionKind.ONCE and action == self.config.stall_action and action != self._action:
+                # A ONCE stall action (say, land) is sent once per stall; after it (or when the
+                # link came back mid-stall) the safe setpoint streams instead.
+                if self._stall_action_done:
+                    action = type(self.robot).SAFE_ACTION
+                    kind = type(self.robot).ACTIONS[action]
+                else:
                     self._stall_action_done = True
+            if action != self._action:
                 await self._perform(action, repeat=False)
                 next_tick = self.clock.now() + self._period
             elif now >= next_tick:

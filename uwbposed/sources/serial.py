@@ -8,7 +8,8 @@ real tty, so tests open one through exactly this code.
 from __future__ import annotations
 
 import asyncio
-from collections.abc import AsyncIterator
+import contextlib
+from collections.abc import AsyncIterator, Callable
 from typing import Any
 
 import structlog
@@ -40,6 +41,8 @@ class SerialLines:
         self._buf = b""
 
     async def open(self) -> None:
+        import termios
+
         import serial
         import serial_asyncio_fast
 
@@ -53,8 +56,16 @@ class SerialLines:
         }
         try:
             self._reader, self._writer = await serial_asyncio_fast.open_serial_connection(**kwargs)
-        except serial.SerialException as e:
+        except (serial.SerialException, OSError) as e:
             raise SourceLost(f"cannot open {c.port}: {e}") from None
+        except termios.error as e:
+            # Not an OSError. Seen on Linux ptys: 7 data bits are taken once (kept as CS8
+            # silently), then the next tcsetattr fails with EINVAL. A device refusing the line
+            # settings fails the same way, or a port vanishing between open and configure.
+            setting = f"{c.bytesize}{c.parity}{c.stopbits:g}"
+            raise SourceLost(f"cannot configure {c.port} as {c.baudrate} baud {setting}: {e.args[-1]} "
+                             "(check source.serial.bytesize/parity/stopbits; a pty needs bytesize 8, parity N)"
+                             ) from None
         self._buf = b""
         if c.start_byte:
             # The gate node (node 1) starts the ranging cycle when it reads this byte.
@@ -100,27 +111,38 @@ class SerialLines:
 
 
 async def serial_forever(
-    config: SerialConfig, clock: Clock, stop: asyncio.Event
+    config: SerialConfig, clock: Clock, stop: asyncio.Event, on_open: Callable[[], None] | None = None
 ) -> AsyncIterator[list[Line]]:
     """Lines from the port, reopening it with backoff whenever it fails or vanishes.
 
     One WARNING when the source is lost, DEBUG while retrying, one INFO when it is back.
+    ``on_open`` runs each time the port is (re)opened, before its first line: the pipeline
+    forgets the values it had, so no frame mixes ranges from before and after the gap.
     """
     backoff = Backoff(config.reconnect_min_s, config.reconnect_max_s)
     lost_since: float | None = None
+    first = True
     while not stop.is_set():
         port = SerialLines(config, clock)
         try:
             await port.open()
-            if lost_since is not None:
-                log.info("source_back", port=config.port, down_s=round(clock.now() - lost_since, 2))
-            else:
+            if on_open is not None:
+                on_open()
+            if first:
                 log.info("source_open", port=config.port)
-            lost_since = None
-            backoff.reset()
+                first = False
             async for lines in port.chunks():
+                # Back means data again, not just an open port: a reopened port that stays
+                # silent (radio unpowered) must not log "back" at every retry.
+                if lost_since is not None:
+                    log.info("source_back", port=config.port, down_s=round(clock.now() - lost_since, 2),
+                             attempts=backoff.failures)
+                    lost_since = None
+                backoff.reset()
                 yield lines
-        except SourceLost as e:
+        except (SourceLost, OSError) as e:
+            # OSError too: a port that vanishes between open and the first read (or a start
+            # byte written to an unplugged device) fails there, not in chunks().
             if lost_since is None:
                 lost_since = clock.now()
                 log.warning("source_lost", port=config.port, error=str(e))
@@ -128,8 +150,8 @@ async def serial_forever(
                 log.debug("source_retry", port=config.port, error=str(e))
         finally:
             await port.close()
-        try:
+        if stop.is_set():
+            break
+        with contextlib.suppress(TimeoutError):
             async with asyncio.timeout(backoff.next_delay()):
                 await stop.wait()
-        except TimeoutError:
-            pass
