@@ -168,7 +168,9 @@ class RobotRunner:
         self._action: str | None = None  # the action last entered
         self._stall_since: float | None = None
         self._unsure_since: float | None = None
-        self._stall_action_done = False
+        # Whether the robot moved since the last stall action: a robot that never took off
+        # (or already landed in this stall) is not sent the stall action (say, land) again.
+        self._moved = False
         self._log = log.bind(robot=robot.name)
 
     def desired(self, now: float) -> str:
@@ -188,14 +190,16 @@ class RobotRunner:
         elif self._unsure_since is None:
             self._unsure_since = now
         unsure_too_long = self._unsure_since is not None and now - self._unsure_since >= self.config.unsure_s
-        if not fresh or unsure_too_long:
+        # Once in fail-safe, only a fresh *confident* posture ends it: unsure frames do not.
+        if not fresh or unsure_too_long or (unsure and self._stall_since is not None):
             if self._stall_since is None:
                 self._stall_since = now
                 self.stats.fail_safe = True
                 reason = "no fresh posture" if not fresh else "posture unsure"
                 self._log.warning("fail_safe", reason=reason, stall_s=self.config.stall_s,
                                   unsure_s=self.config.unsure_s)
-            if self.config.stall_action and now - self._stall_since >= self.config.stall_action_after_s:
+            if (self.config.stall_action and self._moved
+                    and now - self._stall_since >= self.config.stall_action_after_s):
                 return self.config.stall_action
             return robot.SAFE_ACTION
         if self._stall_since is not None:
@@ -216,15 +220,12 @@ class RobotRunner:
             now = self.clock.now()
             action = self.desired(now)
             kind = type(self.robot).ACTIONS[action]
-            if kind is ActionKind.ONCE and action == self.config.stall_action and action != self._action:
-                # A ONCE stall action (say, land) is sent once per stall; after it (or when the
-                # link came back mid-stall) the safe setpoint streams instead.
-                if self._stall_action_done:
-                    action = type(self.robot).SAFE_ACTION
-                    kind = type(self.robot).ACTIONS[action]
-                else:
-                    self._stall_action_done = True
             if action != self._action:
+                if action == self.config.stall_action:
+                    # A ONCE stall action (land) is sent once: the safe setpoint streams after it.
+                    self._moved = self._moved and kind is ActionKind.STREAM
+                elif action not in (type(self.robot).SAFE_ACTION, type(self.robot).LAND_ACTION):
+                    self._moved = True
                 await self._perform(action, repeat=False)
                 next_tick = self.clock.now() + self._period
             elif now >= next_tick:
@@ -232,8 +233,6 @@ class RobotRunner:
                 stream = action if kind is ActionKind.STREAM else type(self.robot).SAFE_ACTION
                 await self._perform(stream, repeat=True)
                 next_tick = max(next_tick + self._period, self.clock.now())
-            if self._stall_since is None:
-                self._stall_action_done = False
             self.mailbox.changed.clear()
             await self.clock.wait_event(self.mailbox.changed, next_tick)
 

@@ -1,0 +1,162 @@
+"""The live serial source through the real serial stack, on pseudo-terminals.
+
+A symlink to the pty's slave plays the udev symlink (/dev/uwb-listener); unplugging closes the
+pty (reads fail, the path dangles), plugging makes a new pty and re-points the link.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+from collections.abc import AsyncIterator
+from pathlib import Path
+
+import pytest
+from structlog.testing import capture_logs
+
+from tests.pty_helpers import FakeListener
+from uwbposed.clock import WallClock
+from uwbposed.config import SerialConfig
+from uwbposed.sources.serial import SerialLines, SourceLost, serial_forever
+from uwbposed.types import Line
+
+# Linux ptys refuse 7 data bits on the second tcsetattr (see test_pty_refuses_7o2): tests use 8N1.
+PTY = {"bytesize": 8, "parity": "N", "stopbits": 1}
+WAIT_S = 5.0  # generous bound for anything to arrive; tests finish as soon as it does
+
+
+def _cfg(link: Path, **kw: object) -> SerialConfig:
+    opts: dict[str, object] = {"port": str(link), **PTY, "reconnect_min_s": 0.02, "reconnect_max_s": 0.1,
+                               "stall_timeout_s": 2.0}
+    opts.update(kw)
+    return SerialConfig.model_validate(opts)
+
+
+class Collector:
+    """Runs serial_forever in a task and collects its lines."""
+
+    def __init__(self, cfg: SerialConfig) -> None:
+        self.cfg = cfg
+        self.stop = asyncio.Event()
+        self.lines: list[Line] = []
+        self.opens = 0
+        self._new = asyncio.Event()
+        self.task: asyncio.Task[None] | None = None
+
+    def _on_open(self) -> None:
+        self.opens += 1
+        self._new.set()
+
+    async def _run(self) -> None:
+        async for chunk in serial_forever(self.cfg, WallClock(), self.stop, on_open=self._on_open):
+            self.lines.extend(chunk)
+            self._new.set()
+
+    async def wait_for(self, text: str) -> None:
+        async with asyncio.timeout(WAIT_S):
+            while not any(ln.text == text for ln in self.lines):
+                self._new.clear()
+                await self._new.wait()
+
+    async def wait_opens(self, n: int) -> None:
+        async with asyncio.timeout(WAIT_S):
+            while self.opens < n:
+                self._new.clear()
+                await self._new.wait()
+
+    @contextlib.asynccontextmanager
+    async def running(self) -> AsyncIterator[Collector]:
+        self.task = asyncio.create_task(self._run())
+        try:
+            yield self
+        finally:
+            self.stop.set()
+            self.task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self.task
+
+
+async def test_lines_bytewise_bursts_garbage_and_cut_lines(tmp_path: Path) -> None:
+    lis = FakeListener(tmp_path / "uwb")
+    port = SerialLines(_cfg(lis.link), WallClock())
+    await port.open()
+    try:
+        await lis.write_bytewise(b"3;2;1.55;1.55;0.00;0.00\r\n")
+        lis.write(b"\xff\xfe\x00junk\r\n4;5;0.90;0.91;0.00;0.00\r\n6;1;1.2")  # garbage, a line, a cut line
+        lis.write(b"0;1.20;0.00;0.00\r\n" + b"x" * 600)  # the rest of it, then a run with no newline
+        got: list[str] = []
+        async with asyncio.timeout(WAIT_S):
+            async for chunk in port.chunks():
+                got.extend(ln.text for ln in chunk)
+                if len(got) >= 5:
+                    break
+    finally:
+        await port.close()
+        lis.unplug()
+    assert got[0] == "3;2;1.55;1.55;0.00;0.00"
+    assert got[2] == "4;5;0.90;0.91;0.00;0.00"
+    assert got[3] == "6;1;1.20;1.20;0.00;0.00"  # reassembled across two writes
+    assert got[1].endswith("junk") and got[4].startswith("x")  # garbage kept as lines, for the parser to count
+
+
+async def test_pty_refuses_7o2_with_a_clear_error(tmp_path: Path) -> None:
+    """The TIERS default 7O2 on a pty: a SourceLost naming the settings, not a termios traceback."""
+    lis = FakeListener(tmp_path / "uwb")
+    port = SerialLines(_cfg(lis.link, bytesize=7, parity="O", stopbits=2), WallClock())
+    try:
+        with pytest.raises(SourceLost, match="bytesize"):
+            await port.open()
+    finally:
+        await port.close()
+        lis.unplug()
+
+
+async def test_unplug_and_replug_resumes_by_itself(tmp_path: Path) -> None:
+    lis = FakeListener(tmp_path / "uwb")
+    with capture_logs() as logs:
+        async with Collector(_cfg(lis.link)).running() as c:
+            await c.wait_opens(1)
+            lis.write(b"3;2;1.55;1.55;0.00;0.00\r\n")
+            await c.wait_for("3;2;1.55;1.55;0.00;0.00")
+            lis.unplug()  # USB gone: reads fail, the link dangles, reopening fails for a while
+            await asyncio.sleep(0.3)  # several retries at the test's short backoff
+            lis.plug()
+            await c.wait_opens(2)
+            lis.write(b"4;5;0.90;0.90;0.00;0.00\r\n")
+            await c.wait_for("4;5;0.90;0.90;0.00;0.00")
+    lis.unplug()
+    events = [(e["log_level"], e["event"]) for e in logs]
+    assert events.count(("warning", "source_lost")) == 1
+    assert events.count(("info", "source_back")) == 1
+    assert ("debug", "source_retry") in events  # the retries in between are DEBUG
+    assert events.index(("warning", "source_lost")) < events.index(("info", "source_back"))
+
+
+async def test_port_absent_at_start_then_plugged(tmp_path: Path) -> None:
+    link = tmp_path / "uwb"
+    link.symlink_to(tmp_path / "nothing-here")  # udev has not made the device yet
+    with capture_logs() as logs:
+        async with Collector(_cfg(link)).running() as c:
+            await asyncio.sleep(0.2)
+            assert c.opens == 0
+            lis = FakeListener(link)
+            await c.wait_opens(1)
+            lis.write(b"3;2;1.55;1.55;0.00;0.00\r\n")
+            await c.wait_for("3;2;1.55;1.55;0.00;0.00")
+    lis.unplug()
+    levels = [(e["log_level"], e["event"]) for e in logs]
+    assert levels.count(("warning", "source_lost")) == 1
+    assert levels.count(("info", "source_back")) == 1
+
+
+async def test_silent_port_is_reopened_and_logs_back_only_on_data(tmp_path: Path) -> None:
+    lis = FakeListener(tmp_path / "uwb")
+    with capture_logs() as logs:
+        async with Collector(_cfg(lis.link, stall_timeout_s=0.1)).running() as c:
+            await c.wait_opens(3)  # no byte for stall_timeout_s: the port is reopened, repeatedly
+            lis.write(b"3;2;1.55;1.55;0.00;0.00\r\n")
+            await c.wait_for("3;2;1.55;1.55;0.00;0.00")
+    lis.unplug()
+    events = [(e["log_level"], e["event"]) for e in logs]
+    assert events.count(("warning", "source_lost")) == 1
+    assert events.count(("info", "source_back")) == 1

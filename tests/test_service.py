@@ -1,0 +1,274 @@
+"""The daemon live, on a pty source: fail-safe on a stall, reconnects, and clean shutdown.
+
+Real parts: a pty through the real serial stack, a real ONNX model, the console robot, a UDP
+listener on 127.0.0.1 standing in for a drone, and real ``uwbposed run`` subprocesses for the
+signal tests. Bounds are the issue's generous ones (safe within 1 s, exit within 2 s); the
+precise figures are in ``benchmarks/soak.py`` and ``benchmarks/service_latency.py``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import io
+import json
+import os
+import signal
+import sys
+import time
+from collections.abc import AsyncIterator
+from pathlib import Path
+from typing import Any, ClassVar, Literal
+
+import pytest
+
+from tests.pty_helpers import FakeListener, feed, tiers_lines, with_noise
+from uwbposed.config import Config, RootConfig, parse_config
+from uwbposed.model import PostureModel
+from uwbposed.robots.base import ActionKind, Robot, RobotConfig
+from uwbposed.service import Service
+from uwbposed.types import Posture
+
+PTY = {"bytesize": 8, "parity": "N", "stopbits": 1}  # a pty refuses 7O2 (see test_serial)
+UWBPOSED = [sys.executable, "-m", "uwbposed"]
+
+
+def _config(link: Path, model: Path, **robot: Any) -> Config:
+    return parse_config({
+        "source": {"serial": {"port": str(link), **PTY, "reconnect_min_s": 0.05, "reconnect_max_s": 0.2}},
+        "model": str(model),
+        "robots": [{"name": "c", "type": "console", **robot}],
+    })
+
+
+def _commands(out: io.StringIO) -> list[tuple[float, str]]:
+    rows = [json.loads(x) for x in out.getvalue().splitlines()]
+    return [(r["t"], r["command"]) for r in rows if "command" in r]
+
+
+@contextlib.asynccontextmanager
+async def running(service: Service) -> AsyncIterator[asyncio.Task[int]]:
+    task = asyncio.create_task(service.run())
+    try:
+        yield task
+    finally:
+        service.stop_event.set()
+        async with asyncio.timeout(5):
+            await task
+
+
+async def test_stall_goes_safe_within_a_second_and_stays_safe(tmp_path: Path, tiny_model: Path) -> None:
+    lis = FakeListener(tmp_path / "uwb")
+    out = io.StringIO()
+    svc = Service(_config(lis.link, tiny_model), jsonl=out, model=PostureModel.load(tiny_model))
+    async with running(svc):
+        await feed(lis, with_noise(tiers_lines("standby:0.5,up:2.5")), speed=3.0, bytewise_every=50)
+        stopped_at = svc.clock.now()
+        await asyncio.sleep(1.2)  # no line at all: a stall
+    lis.unplug()
+    cmds = _commands(out)
+    moving = [t for t, c in cmds if c == "up"]
+    assert moving, f"never moved: {cmds[-20:]}"
+    after = [(t, c) for t, c in cmds if t > moving[-1]]
+    assert after and all(c == "hold" for _, c in after), after  # safe, and no motion afterwards
+    assert after[0][0] - stopped_at < 1.0
+    assert after[-1][0] - after[0][0] > 0.5  # and it keeps getting the safe setpoint
+
+
+async def test_replug_resumes_and_needs_a_fresh_confident_posture(tmp_path: Path, tiny_model: Path) -> None:
+    lis = FakeListener(tmp_path / "uwb")
+    out = io.StringIO()
+    svc = Service(_config(lis.link, tiny_model), jsonl=out, model=PostureModel.load(tiny_model))
+    up = tiers_lines("up:3")
+    async with running(svc):
+        await feed(lis, up, speed=3.0)
+        lis.unplug()
+        unplugged_at = svc.clock.now()
+        await asyncio.sleep(1.2)
+        lis.plug()
+        replugged_at = svc.clock.now()
+        await asyncio.sleep(0.3)  # the source's backoff (at most 0.2 s here) before it reopens
+        await feed(lis, up, speed=3.0)
+        await asyncio.sleep(0.3)
+    lis.unplug()
+    cmds = _commands(out)
+    first_leg = [c for t, c in cmds if t < unplugged_at]
+    gap = [c for t, c in cmds if unplugged_at + 0.7 < t < replugged_at]
+    second_leg = [(t, c) for t, c in cmds if t > replugged_at]
+    assert "up" in first_leg
+    assert gap and set(gap) == {"hold"}
+    resumed = [t for t, c in second_leg if c == "up"]
+    assert resumed, "the stream did not resume after the replug"
+    # The assembler and the debouncer started over: the first frames after the replug are not
+    # enough for a posture, so the robot held still for a moment before moving again.
+    assert second_leg[0][1] == "hold"
+    assert svc.pipeline.assembler.stats.frames > 0
+
+
+async def test_unsure_too_long_counts_as_stall_and_lands(tmp_path: Path, tiny_model: Path) -> None:
+    """Per-robot stall action: land after N s of stall; an unsure posture that lasts is a stall."""
+    lis = FakeListener(tmp_path / "uwb")
+    out = io.StringIO()
+    cfg = _config(lis.link, tiny_model, unsure_s=0.3, stall_action="land", stall_action_after_s=0.3)
+    svc = Service(cfg, jsonl=out, model=PostureModel.load(tiny_model))
+    lines = tiers_lines("up:4")
+    half = len(lines) // 2
+    async with running(svc):
+        await asyncio.sleep(0.8)  # no data yet, past stall_action_after_s: never moved, so no land
+        await feed(lis, lines[:half], speed=3.0)  # confident: it moves
+        # From now on no prediction reaches a confidence above 1: none votes, so the posture
+        # turns unsure while frames keep flowing.
+        svc.pipeline.debouncer.config.min_confidence = 1.01
+        await feed(lis, [(t - lines[half][0], x) for t, x in lines[half:]], speed=3.0)
+        await asyncio.sleep(1.0)
+    lis.unplug()
+    cmds = [c for _, c in _commands(out)]
+    assert "up" in cmds
+    assert cmds.count("land") == 1  # sent once, then the safe setpoint streams
+    after = cmds[cmds.index("land") + 1:]
+    assert after and set(after) == {"hold"}
+    assert cmds.index("land") > max(i for i, c in enumerate(cmds) if c == "up")
+
+
+# -- a drone-like robot over UDP, to a bare listener on 127.0.0.1 ----------------------------------
+class UdpConfig(RobotConfig):
+    type: Literal["udp-test"] = "udp-test"
+    port: int
+
+
+class UdpRobot(Robot):
+    """A test-local backend: one text datagram per command, Tello style (``rc a b c d``)."""
+
+    Config = UdpConfig
+    config: UdpConfig
+    ACTIONS: ClassVar[dict[str, ActionKind]] = {"hover": ActionKind.STREAM, "up": ActionKind.STREAM,
+                                                "land": ActionKind.ONCE}
+    DEFAULT_MAPPING: ClassVar[dict[str, str]] = {"up": "up", "land": "land"}
+    SAFE_ACTION = "hover"
+    LAND_ACTION = "land"
+    WIRE: ClassVar[dict[str, str]] = {"hover": "rc 0 0 0 0", "up": "rc 0 0 40 0", "land": "land"}
+
+    async def connect(self) -> None:
+        loop = asyncio.get_running_loop()
+        self.transport, _ = await loop.create_datagram_endpoint(
+            asyncio.DatagramProtocol, remote_addr=("127.0.0.1", self.config.port))
+
+    async def perform(self, action: str, posture: Posture | None, repeat: bool) -> None:
+        self.transport.sendto(self.WIRE[action].encode())
+        self.emit(self.WIRE[action])
+
+    async def close(self) -> None:
+        with contextlib.suppress(AttributeError):
+            self.transport.close()
+
+
+class Listener(asyncio.DatagramProtocol):
+    def __init__(self) -> None:
+        self.got: list[tuple[float, str]] = []
+
+    def datagram_received(self, data: bytes, addr: tuple[str | Any, int]) -> None:
+        self.got.append((time.monotonic(), data.decode()))
+
+
+@pytest.mark.parametrize("shutdown_action", [None, "land"])
+async def test_udp_drone_stall_then_stop_last_datagram_is_safe(tmp_path: Path, tiny_model: Path,
+                                                               shutdown_action: str | None) -> None:
+    loop = asyncio.get_running_loop()
+    transport, drone = await loop.create_datagram_endpoint(Listener, local_addr=("127.0.0.1", 0))
+    port = transport.get_extra_info("sockname")[1]
+    lis = FakeListener(tmp_path / "uwb")
+    base = _config(lis.link, tiny_model)
+    rcfg = UdpConfig(name="drone", port=port, shutdown_action=shutdown_action)
+    cfg = Config(RootConfig.model_validate(base.root.model_dump()), [(UdpRobot, rcfg)], None)
+    svc = Service(cfg, model=PostureModel.load(tiny_model))
+    try:
+        async with running(svc):
+            await feed(lis, tiers_lines("up:2.5"), speed=3.0)
+            fed = time.monotonic()
+            await asyncio.sleep(1.2)
+    finally:
+        transport.close()
+        lis.unplug()
+    texts = [d for _, d in drone.got]
+    assert "rc 0 0 40 0" in texts
+    last_up = max(t for t, d in drone.got if d == "rc 0 0 40 0")
+    after = [(t, d) for t, d in drone.got if t > last_up]
+    assert after[0][0] - fed < 1.0
+    safe = "land" if shutdown_action == "land" else "rc 0 0 0 0"
+    assert texts[-1] == safe
+    assert {d for _, d in after} <= {"rc 0 0 0 0", "land"}
+
+
+# -- real `uwbposed run` subprocesses and signals ----------------------------------------------------
+def _write_config(tmp_path: Path, link: Path, model: Path, **robot: Any) -> Path:
+    import yaml
+
+    cfg = {
+        "source": {"serial": {"port": str(link), **PTY, "reconnect_min_s": 0.05}},
+        "model": str(model),
+        "control": {"socket": str(tmp_path / "ctl.sock")},
+        "robots": [{"name": "c", "type": "console", **robot}],
+    }
+    path = tmp_path / "config.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    return path
+
+
+async def _wait_line(stream: asyncio.StreamReader, want: str, seen: list[str]) -> None:
+    while True:
+        raw = await stream.readline()
+        if not raw:
+            raise AssertionError(f"stdout ended before {want!r}: {seen}")
+        seen.append(raw.decode().strip())
+        if seen[-1].startswith(want):
+            return
+
+
+@pytest.mark.parametrize(("sig", "shutdown_action", "last"), [
+    (signal.SIGTERM, None, "[c] hold"),
+    (signal.SIGINT, "land", "[c] land"),
+])
+async def test_signal_during_motion_sends_safe_state_and_exits_0(
+        tmp_path: Path, tiny_model: Path, sig: signal.Signals, shutdown_action: str | None, last: str) -> None:
+    lis = FakeListener(tmp_path / "uwb")
+    extra = {"shutdown_action": shutdown_action} if shutdown_action else {}
+    config = _write_config(tmp_path, lis.link, tiny_model, **extra)
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    proc = await asyncio.create_subprocess_exec(*UWBPOSED, "run", "--config", str(config), env=env,
+                                                stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE)
+    assert proc.stdout is not None
+    seen: list[str] = []
+    feeder = asyncio.create_task(feed(lis, tiers_lines("up:8"), speed=1.0))
+    try:
+        async with asyncio.timeout(30):
+            await _wait_line(proc.stdout, "[c] up", seen)  # in motion
+        sent = time.monotonic()
+        proc.send_signal(sig)
+        async with asyncio.timeout(5):
+            out, err = await proc.communicate()
+        took = time.monotonic() - sent
+    finally:
+        feeder.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await feeder
+        if proc.returncode is None:
+            proc.kill()
+            await proc.wait()
+        lis.unplug()
+    lines = seen + out.decode().split("\n")
+    lines = [x for x in lines if x.strip()]
+    assert proc.returncode == 0, err.decode()[-2000:]
+    assert took < 2.0
+    assert lines[-1].startswith(last), lines[-5:]
+    assert "robot_shutdown_action" in err.decode()
+    assert not (tmp_path / "ctl.sock").exists()  # the control socket is removed on exit
+
+
+async def test_bad_config_exits_78_before_opening_anything(tmp_path: Path) -> None:
+    cfg = tmp_path / "bad.yaml"
+    cfg.write_text("source: {serial: {port: not-a-port}}\nrobots: [{name: c, type: console}]\n")
+    proc = await asyncio.create_subprocess_exec(*UWBPOSED, "run", "--config", str(cfg),
+                                                stderr=asyncio.subprocess.PIPE)
+    _, err = await proc.communicate()
+    assert proc.returncode == 78
+    assert "source.serial.port:" in err.decode()
