@@ -1,0 +1,174 @@
+"""Bad configs: every error names its field path, and the CLI exits 78 (EX_CONFIG)."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import subprocess
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+import structlog
+import yaml
+
+from uwbposed.cli import main
+from uwbposed.config import ConfigError, parse_config
+
+UWBPOSED = [sys.executable, "-m", "uwbposed"]
+
+
+@pytest.fixture(autouse=True)
+def _restore_logging() -> Iterator[None]:
+    """`run` configures structlog for this process: put the defaults back after each test."""
+    yield
+    structlog.reset_defaults()
+
+
+def _base(tmp_path: Path, **root: Any) -> dict[str, Any]:
+    log = tmp_path / "x.uwblog"
+    log.write_text("# uwbposed-log 1\n")
+    d: dict[str, Any] = {"source": {"replay": str(log)}, "robots": [{"name": "c", "type": "console"}]}
+    d.update(root)
+    return d
+
+
+def _errors(data: Any, base: Path) -> list[str]:
+    with pytest.raises(ConfigError) as e:
+        parse_config(data, base)
+    return e.value.errors
+
+
+@pytest.mark.parametrize(("patch", "field"), [
+    ({"source": {"serial": {"port": "not-a-port"}}}, "source.serial.port: "),
+    ({"source": {"serial": {"port": "/dev/ttyACM0", "baudrate": "fast"}}}, "source.serial.baudrate: "),
+    ({"source": {"serial": {"port": "/dev/ttyACM0", "stopbits": 3}}}, "source.serial.stopbits: "),
+    ({"source": {"serial": {"port": "/dev/ttyACM0", "parity": "X"}}}, "source.serial.parity: "),
+    ({"source": {"serial": {"port": "/dev/ttyACM0", "format": "nmea"}}}, "source.serial.format: "),
+    ({"source": {"serial": {"port": "/dev/ttyACM0", "colour": "red"}}}, "source.serial.colour: "),
+    ({"source": {}}, "source: "),
+    ({"frames": {"rate_hz": -1}}, "frames.rate_hz: "),
+    ({"posture": {"k": 9, "n": 8}}, "posture: "),
+    ({"log": {"level": "loud"}}, "log.level: "),
+    ({"control": {"socket": 5}}, "control.socket: "),
+    ({"nodes": [1]}, "nodes: "),
+    ({"unknown_key": 1}, "unknown_key: "),
+    ({"model": "nope.onnx"}, "model: "),
+    ({"source": {"replay": "missing.uwblog"}}, "source.replay.file: "),
+    ({"robots": [{"name": "c", "type": "warpdrive"}]}, "robots.0.type: "),
+    ({"robots": [{"name": "c"}]}, "robots.0.type: "),
+    ({"robots": [{"name": "c", "type": "console", "rate_hz": "often"}]}, "robots.0.rate_hz: "),
+    ({"robots": [{"name": "c", "type": "console", "wheels": 4}]}, "robots.0.wheels: "),
+    ({"robots": [{"name": "c", "type": "console", "mapping": {"up": "fly"}}]}, "robots.0.mapping: "),
+    ({"robots": [{"name": "c", "type": "console", "stall_action": "explode"}]}, "robots.0.mapping: "),
+    ({"robots": [{"name": "c", "type": "console"}, {"name": "c", "type": "console"}]}, "robots.1.name: "),
+])
+def test_each_error_names_its_field(tmp_path: Path, patch: dict[str, Any], field: str) -> None:
+    errors = _errors(_base(tmp_path, **patch), tmp_path)
+    assert any(e.startswith(field) for e in errors), errors
+
+
+def test_tello_port_not_a_port_names_robots_0_port(tmp_path: Path) -> None:
+    pytest.importorskip("uwbposed.robots.tello")  # the Tello backend lands from its own branch
+    errors = _errors(_base(tmp_path, robots=[{"name": "d", "type": "tello", "port": "not-a-port"}]), tmp_path)
+    assert any(e.startswith("robots.0.port: ") for e in errors), errors
+
+
+def test_all_errors_at_once(tmp_path: Path) -> None:
+    data = _base(tmp_path, frames={"rate_hz": 0}, log={"level": "loud"})
+    errors = _errors(data, tmp_path)
+    assert len(errors) == 2
+
+
+def _run(*args: str) -> subprocess.CompletedProcess[str]:
+    """The real CLI, in this process (fast); ``check-config`` on not-a-port runs as a subprocess."""
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            rc = main(list(args))
+        except SystemExit as e:
+            rc = int(e.code or 0)
+    return subprocess.CompletedProcess(list(args), rc, out.getvalue(), err.getvalue())
+
+
+def _write(tmp_path: Path, data: Any, name: str = "config.yaml") -> Path:
+    p = tmp_path / name
+    p.write_text(data if isinstance(data, str) else yaml.safe_dump(data))
+    return p
+
+
+def test_check_config_not_a_port_exits_78_naming_port(tmp_path: Path) -> None:
+    cfg = _write(tmp_path, {"source": {"serial": {"port": "not-a-port"}}, "robots": [{"name": "c", "type": "console"}]})
+    r = subprocess.run([*UWBPOSED, "check-config", "--config", str(cfg)], capture_output=True, text=True,
+                       timeout=60, check=False)
+    assert r.returncode == 78
+    assert "source.serial.port: 'not-a-port' is not a serial device path" in r.stderr
+    assert "Traceback" not in r.stderr
+
+
+@pytest.mark.parametrize(("text", "needle"), [
+    ("source: [1, 2", "not valid YAML"),
+    ("- just\n- a list\n", "(top level)"),
+    ("source: {replay: x.uwblog}\nrobots: [{name: c, type: submarine}]\n", "robots.0.type: unknown robot type"),
+])
+def test_check_config_garbage_files(tmp_path: Path, text: str, needle: str) -> None:
+    r = _run("check-config", "--config", str(_write(tmp_path, text)))
+    assert r.returncode == 78
+    assert needle in r.stderr and "Traceback" not in r.stderr
+
+
+def test_missing_config_file(tmp_path: Path) -> None:
+    r = _run("check-config", "--config", str(tmp_path / "nope.yaml"))
+    assert r.returncode == 78
+    assert "cannot read the config" in r.stderr
+
+
+def test_corrupt_model_is_a_clear_error(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.onnx"
+    bad.write_bytes(b"\x08\x01garbage, not a protobuf" * 10)
+    cfg = _write(tmp_path, _base(tmp_path, model=str(bad)))
+    for cmd in ("check-config", "run"):
+        r = _run(cmd, "--config", str(cfg))
+        assert r.returncode == 78, r.stderr
+        assert "model: " in r.stderr and "bad.onnx" in r.stderr
+        assert "Traceback" not in r.stderr
+
+
+def _relabelled(tiny_model: Path, out: Path, key: str, value: Any) -> Path:
+    import onnx
+
+    m = onnx.load(str(tiny_model))
+    for p in m.metadata_props:
+        if p.key == key:
+            p.value = json.dumps(value)
+    onnx.save(m, str(out))
+    return out
+
+
+def test_model_classes_not_fitting_the_mapping_are_named(tmp_path: Path, tiny_model: Path) -> None:
+    from uwbposed.types import POSTURES
+
+    classes = [("wave" if p == "left" else p) for p in POSTURES]  # a model that cannot see "left"
+    model = _relabelled(tiny_model, tmp_path / "m.onnx", "uwbposed.classes", classes)
+    r = _run("check-config", "--config", str(_write(tmp_path, _base(tmp_path, model=str(model)))))
+    assert r.returncode == 78
+    assert "left" in r.stderr and "m.onnx" in r.stderr
+
+
+def test_model_nodes_not_worn_are_named(tmp_path: Path, tiny_model: Path) -> None:
+    cfg = _write(tmp_path, _base(tmp_path, model=str(tiny_model), nodes=[2, 3, 4, 5]))
+    r = _run("check-config", "--config", str(cfg))
+    assert r.returncode == 78
+    assert "needs node(s) 6" in r.stderr
+
+
+def test_good_config_prints_the_effective_one(tmp_path: Path, tiny_model: Path) -> None:
+    cfg = _write(tmp_path, _base(tmp_path, model=str(tiny_model)))
+    r = _run("check-config", "--config", str(cfg))
+    assert r.returncode == 0, r.stderr
+    eff = yaml.safe_load(r.stdout)
+    assert eff["robots"][0]["stall_s"] == 0.5 and eff["robots"][0]["unsure_s"] == 2.0
+    assert eff["control"]["enabled"] is True
