@@ -302,6 +302,9 @@ class Service:
             if source.done() and not source.cancelled() and source.exception() is not None:
                 raise source.exception()  # type: ignore[misc]
         finally:
+            # Stopping however we got here (signal, end of a replay, a failed source): the
+            # components see it (notify sends STOPPING=1) while the robots are made safe.
+            self.stop_event.set()
             for t in (source, stopper, stats):
                 t.cancel()
             await asyncio.gather(source, stopper, stats, return_exceptions=True)

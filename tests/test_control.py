@@ -1,0 +1,170 @@
+"""The operator override over the real Unix socket, driven by the real ``uwbposed ctl``."""
+
+from __future__ import annotations
+
+import asyncio
+import io
+import json
+import socket
+import stat
+import sys
+from collections.abc import Callable
+from pathlib import Path
+
+import pytest
+
+from uwbposed.config import parse_config
+from uwbposed.control import ControlError, bind_socket, client_path, control_component, request
+from uwbposed.model import PostureModel
+from uwbposed.service import Service
+from uwbposed.simulate import SimOptions, parse_script, simulate
+
+UWBPOSED = [sys.executable, "-m", "uwbposed"]
+
+
+def test_socket_is_owner_only_in_a_private_dir(tmp_path: Path) -> None:
+    path = tmp_path / "run" / "uwbposed" / "control.sock"
+    sock = bind_socket(path)
+    try:
+        assert stat.S_IMODE(path.stat().st_mode) == 0o600
+        assert stat.S_IMODE(path.parent.stat().st_mode) == 0o700
+        with pytest.raises(ControlError, match="already listening"):
+            bind_socket(path)  # a second daemon must not steal the first one's socket
+    finally:
+        sock.close()
+    # The daemon died without removing it: the next one replaces the stale socket.
+    bind_socket(path).close()
+
+
+def test_refuses_a_world_writable_dir_and_non_sockets(tmp_path: Path) -> None:
+    d = tmp_path / "open"
+    d.mkdir()
+    d.chmod(0o777)
+    with pytest.raises(ControlError, match="world-writable"):
+        bind_socket(d / "control.sock")
+    f = tmp_path / "file"
+    f.write_text("x")
+    with pytest.raises(ControlError, match="not a socket"):
+        bind_socket(f)
+
+
+def test_client_finds_no_socket_with_a_clear_message(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    monkeypatch.setenv("RUNTIME_DIRECTORY", str(tmp_path))
+    monkeypatch.setenv("XDG_RUNTIME_DIR", str(tmp_path))
+    if Path("/run/uwbposed/control.sock").exists():
+        pytest.skip("a real daemon runs here")
+    with pytest.raises(ControlError, match="is the daemon running"):
+        client_path(None)
+
+
+async def _ctl(*args: str) -> tuple[int, str, str]:
+    proc = await asyncio.create_subprocess_exec(*UWBPOSED, "ctl", *args, stdout=asyncio.subprocess.PIPE,
+                                                stderr=asyncio.subprocess.PIPE)
+    out, err = await proc.communicate()
+    assert proc.returncode is not None
+    return proc.returncode, out.decode(), err.decode()
+
+
+async def eventually(cond: Callable[[], bool], timeout_s: float, step_s: float = 0.005) -> None:
+    """Poll ``cond`` until true; fail after ``timeout_s`` (a generous bound, not a measurement)."""
+    for _ in range(int(timeout_s / step_s) + 1):
+        if cond():
+            return
+        await asyncio.sleep(step_s)
+    raise AssertionError(f"not true after {timeout_s} s")
+
+
+def _commands(out: io.StringIO) -> list[str]:
+    return [r["command"] for r in map(json.loads, out.getvalue().splitlines()) if "command" in r]
+
+
+async def test_hover_land_resume_status(tmp_path: Path, tiny_model: Path) -> None:
+    log = tmp_path / "up.uwblog"
+    simulate(parse_script("up:12"), log, SimOptions(seed=4))
+    sock = tmp_path / "ctl" / "control.sock"
+    cfg = parse_config({"source": {"replay": {"file": str(log), "speed": 2.0}},
+                        "control": {"socket": str(sock)}, "robots": [{"name": "c", "type": "console"}]})
+    out = io.StringIO()
+    svc = Service(cfg, jsonl=out, model=PostureModel.load(tiny_model))
+    svc.components.append(control_component)
+    run = asyncio.create_task(svc.run())
+    try:
+        await eventually(lambda: "up" in _commands(out), 10)
+        rc, text, err = await _ctl("hover", "--socket", str(sock))
+        assert rc == 0, err
+        assert "override: hover" in text
+        n_hover = len(_commands(out))
+        await asyncio.sleep(0.4)
+        rc, text, _ = await _ctl("status", "--socket", str(sock))
+        status = json.loads(text)
+        assert status["override"] == "hover" and status["posture"] == "up"  # the wearer still says up
+        assert status["robots"]["c"]["connected"] is True
+        n_land = len(_commands(out))
+        rc, text, _ = await _ctl("land", "--socket", str(sock))
+        assert rc == 0
+        await asyncio.sleep(0.4)
+        answer = await asyncio.to_thread(request, sock, "resume")
+        assert answer == {"ok": True, "override": None}
+        await asyncio.sleep(0.4)
+        bad = await asyncio.to_thread(request, sock, "fly")
+        assert bad["ok"] is False and "unknown command" in bad["error"]
+    finally:
+        svc.stop_event.set()
+        await run
+    cmds = _commands(out)
+    held = cmds[n_hover:n_land]
+    assert held and set(held) == {"hold"}  # held until land: no "up" although the wearer says up
+    landed = [c for c in cmds[n_land:] if c != "hold"]
+    assert landed[:2] == ["land", "up"]  # land once, then hold until resume, then the wearer again
+    resumed = cmds.index("up", n_land)
+    assert cmds[n_land:resumed].count("land") == 1
+    assert not sock.exists()
+
+
+async def test_override_reaches_robots_at_once_not_at_their_next_tick(tmp_path: Path, tiny_model: Path) -> None:
+    """The runner wakes on the mailbox change: with a 1 Hz robot the hover still comes at once."""
+    log = tmp_path / "up.uwblog"
+    simulate(parse_script("up:8"), log, SimOptions(seed=5))
+    sock = tmp_path / "c.sock"
+    cfg = parse_config({"source": {"replay": {"file": str(log), "speed": 1.0}},
+                        "control": {"socket": str(sock)},
+                        "robots": [{"name": "c", "type": "console", "rate_hz": 1.0}]})
+    out = io.StringIO()
+    svc = Service(cfg, jsonl=out, model=PostureModel.load(tiny_model))
+    svc.components.append(control_component)
+    run = asyncio.create_task(svc.run())
+    try:
+        await eventually(lambda: "up" in _commands(out), 10)
+        await asyncio.sleep(0.05)
+        before = len(_commands(out))
+        loop = asyncio.get_running_loop()
+        t0 = loop.time()
+        await asyncio.to_thread(request, sock, "hover")
+        await eventually(lambda: len(_commands(out)) > before, 0.9)  # far less than this robot's 1 s tick
+        assert _commands(out)[before] == "hold"
+        assert loop.time() - t0 < 0.9
+    finally:
+        svc.stop_event.set()
+        await run
+
+
+async def test_status_without_robots_and_a_stale_client(tmp_path: Path) -> None:
+    """A client that connects and says nothing is dropped; the server keeps serving."""
+    log = tmp_path / "s.uwblog"
+    simulate(parse_script("standby:3"), log, SimOptions(seed=6))
+    sock = tmp_path / "c.sock"
+    cfg = parse_config({"source": {"replay": {"file": str(log), "speed": 1.0}}, "control": {"socket": str(sock)}})
+    svc = Service(cfg, use_model=False)
+    svc.components.append(control_component)
+    run = asyncio.create_task(svc.run())
+    silent = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    try:
+        await eventually(sock.exists, 5)
+        silent.connect(str(sock))
+        answer = await asyncio.to_thread(request, sock, "status")
+        assert answer["ok"] and answer["status"]["robots"] == {}
+    finally:
+        silent.close()
+        svc.stop_event.set()
+        await run
+    assert not sock.exists()  # removed on exit
