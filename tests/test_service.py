@@ -31,12 +31,13 @@ from uwbposed.types import Posture
 
 PTY = {"bytesize": 8, "parity": "N", "stopbits": 1}  # a pty refuses 7O2 (see test_serial)
 UWBPOSED = [sys.executable, "-m", "uwbposed"]
+REPO = Path(__file__).resolve().parent.parent
 
 
-def _config(link: Path, model: Path, **robot: Any) -> Config:
+def _config(link: Path, model: Path | None, **robot: Any) -> Config:
     return parse_config({
         "source": {"serial": {"port": str(link), **PTY, "reconnect_min_s": 0.05, "reconnect_max_s": 0.2}},
-        "model": str(model),
+        **({"model": str(model)} if model else {}),
         "robots": [{"name": "c", "type": "console", **robot}],
     })
 
@@ -272,3 +273,78 @@ async def test_bad_config_exits_78_before_opening_anything(tmp_path: Path) -> No
     _, err = await proc.communicate()
     assert proc.returncode == 78
     assert "source.serial.port:" in err.decode()
+
+
+class StuckConfig(RobotConfig):
+    type: Literal["stuck"] = "stuck"
+
+
+class StuckRobot(Robot):
+    """A link that stops answering at shutdown: the service still exits in time."""
+
+    Config = StuckConfig
+    ACTIONS: ClassVar[dict[str, ActionKind]] = {"stop": ActionKind.STREAM}
+    SAFE_ACTION = "stop"
+    stuck = False
+
+    async def connect(self) -> None:
+        return None
+
+    async def perform(self, action: str, posture: Posture | None, repeat: bool) -> None:
+        if self.stuck:
+            await asyncio.sleep(3600)
+
+
+async def test_a_stuck_robot_does_not_hold_up_shutdown(tmp_path: Path) -> None:
+    lis = FakeListener(tmp_path / "uwb")
+    base = _config(lis.link, None)
+    cfg = Config(base.root, [(StuckRobot, StuckConfig(name="s", command_timeout_s=30)),
+                             (UdpRobot, UdpConfig(name="d", port=9))], None)
+    svc = Service(cfg, use_model=False)
+    task = asyncio.create_task(svc.run())
+    await asyncio.sleep(0.3)
+    StuckRobot.stuck = True
+    t0 = time.monotonic()
+    svc.stop_event.set()
+    assert await task == 0
+    StuckRobot.stuck = False
+    lis.unplug()
+    assert time.monotonic() - t0 < 2.0
+    assert svc.commands["d"] >= 1
+
+
+SECOND_SIGNAL_SCRIPT = """
+import asyncio, sys
+from tests.test_service import StuckConfig, StuckRobot
+from uwbposed.config import Config, parse_config
+from uwbposed.service import Service
+
+StuckRobot.stuck = True  # every command hangs: the first signal's shutdown takes its full time
+base = parse_config({"source": {"serial": {"port": sys.argv[1]}}})
+svc = Service(Config(base.root, [(StuckRobot, StuckConfig(name="s", command_timeout_s=30))], None), use_model=False)
+print("ready", flush=True)
+sys.exit(asyncio.run(svc.run()))
+"""
+
+
+async def test_second_signal_exits_at_once(tmp_path: Path) -> None:
+    proc = await asyncio.create_subprocess_exec(sys.executable, "-c", SECOND_SIGNAL_SCRIPT, str(tmp_path / "none"),
+                                                stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
+                                                cwd=REPO)
+    assert proc.stdout is not None
+    try:
+        async with asyncio.timeout(30):
+            assert (await proc.stdout.readline()).strip() == b"ready"
+        await asyncio.sleep(0.5)
+        proc.send_signal(signal.SIGTERM)
+        await asyncio.sleep(0.2)  # shutting down, stuck in the robot's safe-state send
+        assert proc.returncode is None
+        proc.send_signal(signal.SIGTERM)
+        async with asyncio.timeout(5):
+            out, err = await proc.communicate()
+    finally:
+        if proc.returncode is None:
+            proc.kill()
+            await proc.wait()
+    assert proc.returncode == 1, err.decode()[-2000:]  # the first signal alone would have exited 0
+    assert b"second_signal_exit" in out + err  # structlog's default logger prints to stdout

@@ -36,7 +36,8 @@ from uwbposed.uwblog import open_uwblog
 
 log = structlog.get_logger("uwbposed.service")
 
-SHUTDOWN_TIMEOUT_S = 1.5
+SHUTDOWN_TIMEOUT_S = 1.4  # each robot's safe-state send and close, at shutdown
+RUNNER_STOP_S = 0.3  # a runner finishing the command it is in, before the shutdown action
 REPLAY_CHUNK_LINES = 2048
 REPLAY_TAIL_S = 1.0  # after the last line, let robots see the stall and go safe
 
@@ -307,8 +308,10 @@ class Service:
             self.stop_event.set()
             for t in (source, stopper, stats):
                 t.cancel()
-            await asyncio.gather(source, stopper, stats, return_exceptions=True)
+            # The robots first: the source's own cleanup (closing the port, up to a second)
+            # goes on meanwhile, and must not delay anybody's safe state.
             await self._shutdown(runner_tasks)
+            await asyncio.gather(source, stopper, stats, return_exceptions=True)
             for t in parts:
                 t.cancel()
             await asyncio.gather(*parts, return_exceptions=True)
@@ -317,12 +320,19 @@ class Service:
     async def _shutdown(self, runner_tasks: list[asyncio.Task[None]]) -> None:
         for r in self.runners:
             r.mailbox.stop()
-        _, pending = await asyncio.wait(runner_tasks, timeout=0.3) if runner_tasks else (set(), set())
+        _, pending = await asyncio.wait(runner_tasks, timeout=RUNNER_STOP_S) if runner_tasks else (set(), set())
         for t in pending:
             t.cancel()
         await asyncio.gather(*runner_tasks, return_exceptions=True)
         if self.runners:
-            await asyncio.wait([asyncio.create_task(r.shutdown()) for r in self.runners], timeout=SHUTDOWN_TIMEOUT_S)
+            # All robots at once, each bounded: a dead link must not keep the others waiting,
+            # and the whole shutdown stays inside systemd's (and the issue's) 2 s.
+            tasks = [asyncio.create_task(r.shutdown(), name=f"shutdown:{r.robot.name}") for r in self.runners]
+            _, late = await asyncio.wait(tasks, timeout=SHUTDOWN_TIMEOUT_S)
+            for t in late:
+                log.warning("robot_shutdown_timeout", task=t.get_name(), timeout_s=SHUTDOWN_TIMEOUT_S)
+                t.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)
         log.info("stopped", **self.counters())
 
     def counters(self) -> dict[str, Any]:
