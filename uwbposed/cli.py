@@ -48,8 +48,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", type=Path, default=None)
     p.add_argument("--model", type=Path, default=None, help="ONNX model (default: the config's, else the bundled one)")
     p.add_argument("--no-model", action="store_true", help="frames only, no classifier")
-    p.add_argument("--speed", type=float, default=0.0, help="1 = real time, 0 = as fast as possible")
+    p.add_argument("--speed", type=float, default=None,
+                   help="1 = real time, 0 = as fast as possible (default 0; 1 with --ui)")
     p.add_argument("--jsonl", default=None, help="write frames and commands as JSON lines to FILE or -")
+    p.add_argument("--ui", nargs="?", const="127.0.0.1:8080", default=None, metavar="HOST:PORT",
+                   help="serve the live view while replaying (default 127.0.0.1:8080; a non-loopback address "
+                        "needs ui.token in --config); it stays up after the end until Ctrl-C")
     p.set_defaults(func=cmd_replay)
 
     p = sub.add_parser("record", help="record the serial stream to a .uwblog")
@@ -129,6 +133,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     except ModelError as e:
         print(f"config error: model: {e}", file=sys.stderr)
         return EX_CONFIG
+    if cfg.root.ui is not None:
+        from uwbposed.ui import ui_component
+
+        service.components.append(ui_component)
     return asyncio.run(service.run())
 
 
@@ -144,16 +152,34 @@ def cmd_replay(args: argparse.Namespace) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 66  # EX_NOINPUT
     cfg = _load_config(args.config) if args.config else parse_config({"source": {"replay": str(args.log.resolve())}})
+    ui_cfg = None
+    if args.ui is not None:
+        from pydantic import ValidationError
+
+        from uwbposed.config import UiConfig
+
+        try:
+            ui_cfg = UiConfig(listen=args.ui, token=cfg.root.ui.token if cfg.root.ui else None)
+        except ValidationError as e:
+            for err in e.errors():
+                print(f"error: --ui: {err['msg'].removeprefix('Value error, ')}", file=sys.stderr)
+            return 64  # EX_USAGE
+    speed = args.speed if args.speed is not None else (1.0 if ui_cfg is not None else 0.0)
     _setup_logs(args, cfg.root.log.format, "warning")
     out = sys.stdout if args.jsonl == "-" else (open(args.jsonl, "w", encoding="utf-8") if args.jsonl else None)  # noqa: SIM115
     try:
         model = None if args.no_model else PostureModel.load(args.model or cfg.root.model)
-        service = Service(cfg, replay=args.log, speed=args.speed, jsonl=out, model=model, use_model=not args.no_model)
+        service = Service(cfg, replay=args.log, speed=speed, jsonl=out, model=model, use_model=not args.no_model)
     except ModelError as e:
         print(f"error: model: {e}", file=sys.stderr)
         return EX_CONFIG
     try:
-        rc = asyncio.run(service.run())
+        if ui_cfg is not None:
+            from uwbposed.ui.server import replay_with_ui
+
+            rc = asyncio.run(replay_with_ui(service, ui_cfg))
+        else:
+            rc = asyncio.run(service.run())
     finally:
         if out is not None and out is not sys.stdout:
             out.close()

@@ -6,6 +6,7 @@ Relative paths resolve against the config file's folder.
 
 from __future__ import annotations
 
+import ipaddress
 from pathlib import Path
 from typing import Any, Literal
 
@@ -92,9 +93,51 @@ class ControlConfig(_Strict):
     socket: Path | None = Field(None, description="Unix socket for `uwbposed ctl` (owner-only)")
 
 
+LOOPBACK_NAMES = ("localhost",)
+
+
+def parse_listen(listen: str) -> tuple[str, int]:
+    """``HOST:PORT`` (``[v6]:PORT`` for IPv6; port 0 picks a free one) -> (host, port)."""
+    host, sep, port_text = listen.rpartition(":")
+    if not sep or not host:
+        raise ValueError(f"{listen!r} is not HOST:PORT (e.g. 127.0.0.1:8080)")
+    if host.startswith("[") and host.endswith("]"):
+        host = host[1:-1]
+    try:
+        port = int(port_text)
+    except ValueError:
+        raise ValueError(f"{listen!r}: port {port_text!r} is not a number") from None
+    if not 0 <= port <= 65535:
+        raise ValueError(f"{listen!r}: port must be 0..65535")
+    return host, port
+
+
+def is_loopback(host: str) -> bool:
+    if host.lower() in LOOPBACK_NAMES:
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False  # a host name: it may resolve to anything
+
+
 class UiConfig(_Strict):
-    listen: str = "127.0.0.1:8080"
-    token: str | None = None
+    listen: str = Field("127.0.0.1:8080", description="HOST:PORT of the web UI; loopback unless a token is set")
+    token: str | None = Field(None, min_length=8, description="required to bind a non-loopback address")
+
+    @field_validator("listen")
+    @classmethod
+    def _listen(cls, v: str) -> str:
+        parse_listen(v)
+        return v
+
+    @model_validator(mode="after")
+    def _token_off_loopback(self) -> UiConfig:
+        host, _ = parse_listen(self.listen)
+        if not is_loopback(host) and not self.token:
+            # Anyone on the robot's Wi-Fi could otherwise land or resume the robots.
+            raise ValueError(f"listening on {host} (not loopback) needs a ui.token")
+        return self
 
 
 class LogConfig(_Strict):

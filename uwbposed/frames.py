@@ -16,6 +16,7 @@ from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
+import numpy.typing as npt
 
 from uwbposed.types import Frame, RangeSample, pairs_of
 
@@ -58,6 +59,11 @@ class FrameAssembler:
         self._values[:] = 0.0
         self._times[:] = -math.inf
         self._next_k = None
+
+    def last_samples(self) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float64]]:
+        """Copies of every pair's latest distance and its sample time (-inf: none yet), in
+        ``pairs`` order: what a live view shows, including pairs gone stale between frames."""
+        return self._values.copy(), self._times.copy()
 
     def push(self, sample: RangeSample) -> list[Frame]:
         """Add one sample; return the frames whose ticks fall before it (usually 0 or 1)."""

@@ -40,6 +40,8 @@ REPLAY_TAIL_S = 1.0  # after the last line, let robots see the stall and go safe
 
 
 FrameListener = Callable[[Frame, Prediction | None, Posture | None], None]
+CommandListener = Callable[[float, str, str], None]
+"""Called with (clock time, robot name, command text) for each command a robot puts on the wire."""
 Component = Callable[["Service"], Coroutine[Any, Any, None]]
 """A long-running part started with the service (notify, control socket, web UI): it runs until
 cancelled at shutdown, after the robots were sent their safe state."""
@@ -161,6 +163,7 @@ class Service:
         self.runners: list[RobotRunner] = []
         self.failed_robots: dict[str, str] = {}
         self.commands: Counter[str] = Counter()
+        self.command_listeners: list[CommandListener] = []
         for cls, rcfg in config.robots:
             self._add_robot(cls, rcfg)
         self.stop_event = asyncio.Event()
@@ -176,6 +179,8 @@ class Service:
             self.commands[name] += 1
             if self.jsonl is not None:
                 self.jsonl.command(self.clock.now(), name, command)
+            for listener in self.command_listeners:
+                listener(self.clock.now(), name, command)
 
         try:
             robot = cls(rcfg, emit)
