@@ -120,6 +120,7 @@ class UiServer:
             maxlen=math.ceil(HISTORY_S * p.assembler.rate_hz) + 1)
         self._recent: dict[str, deque[list[Any]]] = {}
         self._clients: set[_Client] = set()
+        self.viewer_connected = asyncio.Event()  # set when the first event stream opens
         self._dropped_gone = 0  # frames dropped for clients that have since left
         self._closing = False
         self._runner: web.AppRunner | None = None
@@ -292,6 +293,7 @@ class UiServer:
         await resp.prepare(request)
         client = _Client(self.queue_events)
         self._clients.add(client)
+        self.viewer_connected.set()
         try:
             await resp.write(b"retry: 1000\n" + _sse("hello", self.hello()) + _sse("status", self.status()))
             while not self._closing:
