@@ -10,6 +10,7 @@ $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 	$(BIN)/pip install -q -e '.[dev]'
+	$(BIN)/pip install -q -e plugins/uwbposed-udpjson
 	touch $(STAMP)
 
 venv: $(STAMP)
@@ -18,7 +19,7 @@ demo: $(STAMP)
 	$(BIN)/python -m uwbposed.demo
 
 test: $(STAMP)
-	$(BIN)/ruff check uwbposed tests benchmarks
+	$(BIN)/ruff check uwbposed tests benchmarks plugins
 	$(BIN)/mypy
 	$(BIN)/pytest -q
 

@@ -26,9 +26,9 @@ def train_tiny_model(path: Path, seed: int = 0) -> Path:
 
     recs = []
     for i, posture in enumerate(POSTURES):
-        for scale in (0.95, 1.0, 1.05):
+        for scale in (0.96, 1.04):
             log = path.parent / f"train-{posture}-{scale}.uwblog"
-            simulate([Segment(posture, 8.0)], log, SimOptions(seed=seed * 100 + i, body_scale=scale, banner=False))
+            simulate([Segment(posture, 5.0)], log, SimOptions(seed=seed * 100 + i, body_scale=scale, banner=False))
             fmt = TiersFormat()
             samples = [s for ln in open_uwblog(log).lines() if (s := fmt.parse(ln.t, ln.text)) is not None]
             recs.append(Recording("sim", posture, samples, str(log)))

@@ -161,6 +161,8 @@ class Service:
         self.runners: list[RobotRunner] = []
         self.failed_robots: dict[str, str] = {}
         self.commands: Counter[str] = Counter()
+        # Called for every command a robot puts on the wire: (clock time, robot name, command).
+        self.command_listeners: list[Callable[[float, str, str], None]] = []
         for cls, rcfg in config.robots:
             self._add_robot(cls, rcfg)
         self.stop_event = asyncio.Event()
@@ -174,8 +176,11 @@ class Service:
 
         def emit(command: str, name: str = name) -> None:
             self.commands[name] += 1
+            now = self.clock.now()
             if self.jsonl is not None:
-                self.jsonl.command(self.clock.now(), name, command)
+                self.jsonl.command(now, name, command)
+            for listener in self.command_listeners:
+                listener(now, name, command)
 
         try:
             robot = cls(rcfg, emit)

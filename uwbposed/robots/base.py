@@ -181,7 +181,8 @@ class RobotRunner:
             if self._stall_since is None:
                 self._stall_since = now
                 self.stats.fail_safe = True
-                self._log.warning("fail_safe", reason="no fresh posture", stall_s=self.config.stall_s)
+                if mb.posture is not None:  # before the first posture, holding still is normal
+                    self._log.warning("fail_safe", reason="no fresh posture", stall_s=self.config.stall_s)
             if self.config.stall_action and now - self._stall_since >= self.config.stall_action_after_s:
                 return self.config.stall_action
             return robot.SAFE_ACTION
