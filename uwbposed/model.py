@@ -1,26 +1,33 @@
-"""The classifier at run time: an ONNX model that carries its own contract.
+"""The posture classifier at run time: an ONNX file that carries its own contract.
 
-(Minimal version; the full runtime lands with the training work.)
+The model's metadata names its classes, nodes, pair order and feature pipeline, so the daemon
+builds the matching frame assembler and feature stream from the file alone. Only ONNX is ever
+loaded here (no pickle): a model file cannot run code on the host.
 """
 
 from __future__ import annotations
 
 import json
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
-from uwbposed.features import FeaturePipeline, FeatureSpec, FeatureStream
+from uwbposed.features import FeaturePipeline, FeatureSpec
 from uwbposed.types import Frame, Prediction, pairs_of
 
-DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "models" / "default.onnx"
+DEFAULT_MODEL: Path = Path(__file__).resolve().parent.parent / "models" / "default.onnx"
+
+META_PREFIX = "uwbposed."
+# Metadata keys every uwbposed model must carry; the rest are provenance.
+REQUIRED_KEYS = ("classes", "nodes", "pairs", "feature_spec")
 
 
 class ModelError(Exception):
-    pass
+    """A model file that is missing, corrupt or incompatible. The message is one clear sentence."""
 
 
 @dataclass(frozen=True)
@@ -33,11 +40,59 @@ class ModelInfo:
     metadata: dict[str, str]
 
 
+def parse_metadata(path: Path, meta: dict[str, str]) -> ModelInfo:
+    """The model's contract from its ``uwbposed.*`` metadata; ModelError if it is not sound."""
+    missing = [k for k in REQUIRED_KEYS if META_PREFIX + k not in meta]
+    if missing:
+        raise ModelError(
+            f"{path}: not a uwbposed model (metadata {', '.join(META_PREFIX + k for k in missing)} missing)"
+        )
+    try:
+        classes = tuple(str(c) for c in json.loads(meta[META_PREFIX + "classes"]))
+        nodes = tuple(int(n) for n in json.loads(meta[META_PREFIX + "nodes"]))
+        pairs = tuple((int(a), int(b)) for a, b in json.loads(meta[META_PREFIX + "pairs"]))
+        spec = FeatureSpec.from_json(meta[META_PREFIX + "feature_spec"])
+    except (ValueError, TypeError) as exc:
+        raise ModelError(f"{path}: unreadable uwbposed metadata ({exc})") from None
+    if not classes:
+        raise ModelError(f"{path}: the model names no classes")
+    if pairs != pairs_of(nodes):
+        raise ModelError(f"{path}: pair order {pairs} does not match nodes {nodes} (expected sorted pairs)")
+    if spec.n_pairs != len(pairs):
+        raise ModelError(f"{path}: feature spec expects {spec.n_pairs} pairs but the model has {len(pairs)}")
+    try:
+        FeaturePipeline(spec)
+    except ValueError as exc:
+        raise ModelError(f"{path}: {exc}") from None
+    return ModelInfo(path, classes, nodes, pairs, spec, dict(meta))
+
+
+def _session_options() -> Any:
+    import onnxruntime as ort
+
+    # One frame at a time on a small host: threads only add wake-up latency.
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = 1
+    so.inter_op_num_threads = 1
+    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    so.log_severity_level = 3
+    return so
+
+
 class PostureModel:
-    def __init__(self, info: ModelInfo, session: object) -> None:
-        self.info = info
+    """A loaded ONNX posture classifier. Use :meth:`load`."""
+
+    def __init__(self, session: Any, info: ModelInfo) -> None:
         self._session = session
-        self.pipeline = FeaturePipeline(info.spec)
+        self.info = info
+        self._pipeline = FeaturePipeline(info.spec)
+        self._input = session.get_inputs()[0].name
+        outputs = [o.name for o in session.get_outputs()]
+        if len(outputs) < 2:
+            raise ModelError(f"{info.path}: the model has no probabilities output (outputs: {outputs})")
+        # skl2onnx classifiers: first output the label, second the probabilities.
+        self._outputs = outputs[:2]
 
     @classmethod
     def load(cls, path: str | Path | None = None) -> PostureModel:
@@ -45,67 +100,114 @@ class PostureModel:
 
         p = Path(path) if path is not None else DEFAULT_MODEL
         if not p.is_file():
-            raise ModelError(f"model file {p} does not exist")
-        opts = ort.SessionOptions()
-        opts.intra_op_num_threads = 1
-        opts.inter_op_num_threads = 1
+            raise ModelError(f"{p}: model file not found")
         try:
-            sess = ort.InferenceSession(str(p), opts, providers=["CPUExecutionProvider"])
-            meta = dict(sess.get_modelmeta().custom_metadata_map)
-            classes = tuple(json.loads(meta["uwbposed.classes"]))
-            nodes = tuple(int(n) for n in json.loads(meta["uwbposed.nodes"]))
-            spec = FeatureSpec.from_json(meta["uwbposed.feature_spec"])
-        except KeyError as e:
-            raise ModelError(f"{p}: not a uwbposed model (metadata {e} missing)") from None
-        except Exception as e:  # noqa: BLE001 - onnxruntime raises its own types for corrupt files
-            raise ModelError(f"{p}: cannot load the model: {e}") from None
-        return cls(ModelInfo(p, classes, nodes, pairs_of(nodes), spec, meta), sess)
+            session = ort.InferenceSession(str(p), _session_options(), providers=["CPUExecutionProvider"])
+        except Exception as exc:  # noqa: BLE001 - onnxruntime raises several private types
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise ModelError(f"{p}: not a loadable ONNX model ({first[:200]})") from None
+        info = parse_metadata(p, dict(session.get_modelmeta().custom_metadata_map))
+        model = cls(session, info)
+        want = model._pipeline.n_features
+        shape = session.get_inputs()[0].shape
+        got = shape[1] if len(shape) == 2 else None
+        if isinstance(got, int) and got != want:
+            raise ModelError(f"{p}: the model takes {got} features but its feature spec makes {want}")
+        return model
 
-    def predict_features(self, F: npt.NDArray[np.float32]) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float32]]:
-        sess = self._session
-        inp = sess.get_inputs()[0].name  # type: ignore[attr-defined]
-        label, proba = sess.run(None, {inp: F.astype(np.float32)})  # type: ignore[attr-defined]
-        return np.asarray(label, np.int64), np.asarray(proba, np.float32)
+    @property
+    def n_features(self) -> int:
+        return self._pipeline.n_features
 
     def stream(self) -> ModelStream:
         return ModelStream(self)
 
+    def predict_features(
+        self, F: npt.NDArray[np.float32]
+    ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float32]]:
+        """Class indices and probabilities (n, n_classes) of a batch of feature rows, in one run."""
+        F = np.ascontiguousarray(F, dtype=np.float32)
+        if F.ndim != 2 or F.shape[1] != self.n_features:
+            raise ModelError(
+                f"{self.info.path}: expected features of shape (n, {self.n_features}), got {F.shape}"
+            )
+        n_classes = len(self.info.classes)
+        if len(F) == 0:
+            return np.zeros(0, np.int64), np.zeros((0, n_classes), np.float32)
+        labels, probs = self._session.run(self._outputs, {self._input: F})
+        return np.asarray(labels, np.int64).reshape(-1), np.asarray(probs, np.float32).reshape(
+            len(F), n_classes
+        )
+
+    def prediction(self, t: float, label: int, probs: npt.NDArray[np.float32]) -> Prediction:
+        # Confidence is the probability of the predicted class, which is the maximum class
+        # probability for every estimator we ship (their label is the argmax).
+        return Prediction(t, self.info.classes[label], float(probs[label]))
+
 
 class ModelStream:
+    """The model applied to one live stream of frames (its own feature window)."""
+
     def __init__(self, model: PostureModel) -> None:
         self.model = model
-        self._features: FeatureStream = model.pipeline.stream()
+        self._features = FeaturePipeline(model.info.spec).stream()
+        self._n_pairs = len(model.info.pairs)
 
     def reset(self) -> None:
         self._features.reset()
 
+    def _feature(self, frame: Frame) -> npt.NDArray[np.float32] | None:
+        if len(frame.values) != self._n_pairs:
+            raise ModelError(
+                f"{self.model.info.path}: frame has {len(frame.values)} values, "
+                f"the model expects {self._n_pairs} pairs"
+            )
+        return self._features.push(frame.t, frame.values)
+
     def push(self, frame: Frame) -> Prediction | None:
-        return self.push_many([frame])[0]
+        """The prediction for this frame, or None while the feature window fills."""
+        f = self._feature(frame)
+        if f is None:
+            return None
+        labels, probs = self.model.predict_features(f[None, :])
+        return self.model.prediction(frame.t, int(labels[0]), probs[0])
 
     def push_many(self, frames: Sequence[Frame]) -> list[Prediction | None]:
-        feats = [self._features.push(f.t, f.values) for f in frames]
-        rows = [i for i, f in enumerate(feats) if f is not None]
+        """Same results as push() one by one, with one onnxruntime call for the whole chunk."""
+        rows: list[npt.NDArray[np.float32]] = []
+        where: list[int] = []
+        for i, frame in enumerate(frames):
+            f = self._feature(frame)
+            if f is not None:
+                rows.append(f)
+                where.append(i)
         out: list[Prediction | None] = [None] * len(frames)
-        if not rows:
-            return out
-        F = np.stack([feats[i] for i in rows])  # type: ignore[misc]
-        _, proba = self.model.predict_features(F)
-        best = proba.argmax(axis=1)
-        classes = self.model.info.classes
-        for j, i in enumerate(rows):
-            out[i] = Prediction(frames[i].t, classes[int(best[j])], float(proba[j, best[j]]))
+        if rows:
+            labels, probs = self.model.predict_features(np.stack(rows))
+            for j, i in enumerate(where):
+                out[i] = self.model.prediction(frames[i].t, int(labels[j]), probs[j])
         return out
 
 
-def check_nodes(info: ModelInfo, available: Sequence[int]) -> None:
-    missing = sorted(set(info.nodes) - set(available))
+def _ids(xs: Iterable[int]) -> str:
+    return ",".join(str(x) for x in sorted(xs))
+
+
+def check_nodes(info: ModelInfo, available_nodes: Iterable[int]) -> None:
+    """Refuse a model that needs nodes the configuration cannot supply, naming them."""
+    missing = set(info.nodes) - set(available_nodes)
     if missing:
-        names = ", ".join(map(str, missing))
-        raise ModelError(f"model {info.path.name} needs node(s) {names}, which the source does not supply")
+        raise ModelError(
+            f"model {info.path.name} needs nodes {_ids(info.nodes)} but node(s) {_ids(missing)} "
+            "are not configured"
+        )
 
 
-def check_classes(info: ModelInfo, mapped: set[str]) -> None:
-    unknown = sorted(mapped - set(info.classes))
+def check_classes(info: ModelInfo, mapped_postures: Iterable[str]) -> None:
+    """Refuse a posture mapping that names postures this model can never output."""
+    unknown = sorted(set(mapped_postures) - set(info.classes))
     if unknown:
-        names = ", ".join(unknown)
-        raise ModelError(f"the mapping uses posture(s) {names} that model {info.path.name} cannot recognise")
+        raise ModelError(
+            f"model {info.path.name} cannot recognise posture(s) {', '.join(unknown)} "
+            f"(it knows {', '.join(info.classes)})"
+        )

@@ -1,0 +1,167 @@
+"""The ONNX runtime model: real models trained here on synthetic frames, and the bundled one."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from uwbposed.model import DEFAULT_MODEL, ModelError, PostureModel, check_classes, check_nodes
+from uwbposed.training import export, models
+from uwbposed.training.dataset import BODY_NODES, Dataset
+from uwbposed.training.train import train
+from uwbposed.types import POSTURES, Frame, pairs_of
+
+RATE = 15.0
+
+
+def synthetic_dataset(
+    wearers: tuple[str, ...] = ("w1", "w2"), frames: int = 40, nodes: tuple[int, ...] = BODY_NODES, seed: int = 0
+) -> Dataset:
+    """Frames of every posture around a per-class centre, one recording per wearer and posture,
+    each wearer slightly scaled (a different body)."""
+    rng = np.random.default_rng(seed)
+    n_pairs = len(pairs_of(nodes))
+    centres = rng.uniform(0.3, 2.5, (len(POSTURES), n_pairs))
+    xs, ys, ts, ws, segs = [], [], [], [], []
+    seg = 0
+    for wi, w in enumerate(wearers):
+        scale = 1.0 + 0.03 * wi
+        for c in range(len(POSTURES)):
+            xs.append(centres[c] * scale + rng.normal(0, 0.03, (frames, n_pairs)))
+            ys.append(np.full(frames, c))
+            ts.append(1000.0 * seg + np.arange(frames) / RATE)
+            ws.append(np.full(frames, w))
+            segs.append(np.full(frames, seg))
+            seg += 1
+    return Dataset(
+        np.concatenate(xs).astype(np.float32),
+        np.concatenate(ys).astype(np.int64),
+        np.concatenate(ts),
+        np.concatenate(ws),
+        np.concatenate(segs).astype(np.int64),
+        POSTURES,
+        tuple(nodes),
+        RATE,
+    )
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Dataset]:
+    ds = synthetic_dataset()
+    path = tmp_path_factory.mktemp("model") / "m.onnx"
+    train(ds, "svm-paper", path, source="tests: synthetic", log=lambda _s: None)
+    return path, ds
+
+
+def test_metadata_round_trip(trained: tuple[Path, Dataset]) -> None:
+    path, _ds = trained
+    info = PostureModel.load(path).info
+    assert info.path == path
+    assert info.classes == POSTURES
+    assert info.nodes == BODY_NODES and info.pairs == pairs_of(BODY_NODES)
+    assert info.spec.n_pairs == 10
+    meta = info.metadata
+    assert json.loads(meta["uwbposed.training_wearers"]) == ["w1", "w2"]
+    assert meta["uwbposed.source"] == "tests: synthetic"
+    assert meta["uwbposed.feature_version"] == str(info.spec.version)
+    assert meta["uwbposed.estimator"].startswith("svm-paper:")
+    lowo = json.loads(meta["uwbposed.lowo"])
+    assert set(lowo["fold_accuracy"]) == {"w1", "w2"} and 0 <= lowo["mean_accuracy"] <= 1
+    assert "uwbposed.created" in meta
+    card = json.loads(path.with_suffix(".json").read_text())
+    assert card["training_wearers"] == ["w1", "w2"] and card["lowo"] == lowo
+    assert "Intended use" in path.with_suffix(".md").read_text()
+
+
+def test_push_many_equals_push(trained: tuple[Path, Dataset]) -> None:
+    path, ds = trained
+    model = PostureModel.load(path)
+    # A gap in the middle restarts any feature window, in both paths alike.
+    times = np.concatenate([np.arange(30) / RATE, 100 + np.arange(30) / RATE])
+    frames = [Frame(float(t), ds.X[(i * 7) % len(ds.X)]) for i, t in enumerate(times)]
+    one, many = model.stream(), model.stream()
+    singles = [one.push(f) for f in frames]
+    batched = many.push_many(frames[:17]) + many.push_many(frames[17:])
+    assert singles == batched
+    got = [p for p in singles if p is not None]
+    assert got and all(p.label in POSTURES and 0.0 <= p.confidence <= 1.0 for p in got)
+    many.reset()
+    assert many.push_many([]) == []
+
+
+def test_onnxruntime_matches_sklearn(tmp_path: Path) -> None:
+    ds = synthetic_dataset(seed=3)
+    fitted = models.fit("svm-paper", ds, models.FitOptions(probabilities=True))
+    F, _y = models.features(ds, fitted.spec)
+    onx = export.to_onnx(fitted.estimator, F.shape[1])
+    export.set_metadata(
+        onx,
+        export.contract_metadata(ds.classes, ds.nodes, fitted.spec, wearers=ds.wearers, source="t", estimator="svm"),
+    )
+    model = PostureModel.load(export.save(onx, tmp_path / "svm.onnx"))
+    noisy = F + np.random.default_rng(0).normal(0, 0.05, F.shape).astype(np.float32)
+    labels, probs = model.predict_features(noisy)
+    assert np.mean(labels == fitted.estimator.predict(noisy)) >= 0.999
+    assert probs.shape == (len(F), len(POSTURES))
+    assert np.allclose(probs.sum(axis=1), 1.0, atol=1e-4)
+    assert model.predict_features(F[:0])[0].shape == (0,)
+
+
+def test_missing_and_corrupt_files(tmp_path: Path) -> None:
+    with pytest.raises(ModelError, match="model file not found"):
+        PostureModel.load(tmp_path / "nope.onnx")
+    bad = tmp_path / "bad.onnx"
+    bad.write_bytes(b"\x08\x07garbage" * 10)
+    with pytest.raises(ModelError, match="not a loadable ONNX model"):
+        PostureModel.load(bad)
+
+
+def test_onnx_without_contract_is_refused(tmp_path: Path) -> None:
+    ds = synthetic_dataset()
+    fitted = models.fit("svm-paper", ds)
+    onx = export.to_onnx(fitted.estimator, 10)
+    path = export.save(onx, tmp_path / "plain.onnx")
+    with pytest.raises(ModelError, match=r"not a uwbposed model \(metadata uwbposed.classes"):
+        PostureModel.load(path)
+    # Wrong feature count for its spec: the contract does not fit the graph.
+    meta = export.contract_metadata(ds.classes, (2, 3, 4), models.raw_spec(3), wearers=[], source="t", estimator="t")
+    export.set_metadata(onx, meta)
+    export.save(onx, path)
+    with pytest.raises(ModelError, match="takes 10 features but its feature spec makes 3"):
+        PostureModel.load(path)
+
+
+def test_wrong_nodes_and_postures_are_named(trained: tuple[Path, Dataset]) -> None:
+    info = PostureModel.load(trained[0]).info
+    check_nodes(info, [1, 2, 3, 4, 5, 6])
+    with pytest.raises(ModelError, match=r"needs nodes 2,3,4,5,6 but node\(s\) 5,6 are not configured"):
+        check_nodes(info, [2, 3, 4])
+    check_classes(info, {"up", "land"})
+    with pytest.raises(ModelError, match=r"cannot recognise posture\(s\) dance, wave"):
+        check_classes(info, {"up", "wave", "dance"})
+
+
+def test_frame_of_wrong_width_is_refused(trained: tuple[Path, Dataset]) -> None:
+    stream = PostureModel.load(trained[0]).stream()
+    with pytest.raises(ModelError, match="frame has 3 values, the model expects 10 pairs"):
+        stream.push(Frame(0.0, np.ones(3, np.float32)))
+
+
+@pytest.mark.skipif(not DEFAULT_MODEL.is_file(), reason="no bundled models/default.onnx")
+def test_bundled_default_model() -> None:
+    model = PostureModel.load()
+    info = model.info
+    assert info.path == DEFAULT_MODEL
+    assert info.classes == POSTURES
+    assert info.nodes == (2, 3, 4, 5, 6) and info.pairs == pairs_of((2, 3, 4, 5, 6))
+    assert json.loads(info.metadata["uwbposed.training_wearers"]) == ["person1", "person2", "person3", "person4"]
+    assert "salmasalimii/UWB-based-posture-recognition" in info.metadata["uwbposed.source"]
+    lowo = json.loads(info.metadata["uwbposed.lowo"])
+    assert len(lowo["fold_accuracy"]) == 4
+    assert DEFAULT_MODEL.with_suffix(".md").is_file()
+    stream = model.stream()
+    preds = [stream.push(Frame(i / RATE, np.full(10, 1.0, np.float32))) for i in range(info.spec.window + 2)]
+    assert preds[-1] is not None and preds[-1].label in POSTURES

@@ -1,0 +1,187 @@
+"""The training subcommands of ``uwbposed``: ``dataset import``, ``train``, ``evaluate``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import sys
+from pathlib import Path
+
+from uwbposed.frames import DEFAULT_RATE_HZ
+
+EX_USAGE = 64
+EX_DATAERR = 65
+EX_SOFTWARE = 70
+
+
+def _nodes(text: str) -> tuple[int, ...]:
+    try:
+        nodes = tuple(sorted({int(x) for x in text.split(",") if x.strip()}))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--nodes wants comma-separated node ids, not {text!r}") from None
+    if len(nodes) < 2:
+        raise argparse.ArgumentTypeError("--nodes needs at least two node ids")
+    return nodes
+
+
+def _rate(text: str) -> float:
+    try:
+        rate = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--rate wants a number of Hz, not {text!r}") from None
+    if rate <= 0:
+        raise argparse.ArgumentTypeError("--rate must be positive")
+    return rate
+
+
+def _err(msg: str) -> None:
+    print(f"uwbposed: {msg}", file=sys.stderr)
+
+
+def _command_line() -> str:
+    return "uwbposed " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+
+
+def cmd_dataset_import(args: argparse.Namespace) -> int:
+    from uwbposed.training.bags import iter_dataset_dir, read_uwblog_recording
+    from uwbposed.training.dataset import frames_dataset
+
+    try:
+        recordings = []
+        for src in args.paths:
+            p = Path(src)
+            if p.is_dir() and any(p.glob("*/*/metadata.yaml")):
+                recordings += list(iter_dataset_dir(p))
+            elif p.is_dir():
+                logs = sorted(p.rglob("*.uwblog"))
+                if not logs:
+                    raise FileNotFoundError(f"{p}: no <wearer>/<posture>/ bags and no .uwblog files")
+                recordings += [read_uwblog_recording(f) for f in logs]
+            elif p.is_file():
+                recordings.append(read_uwblog_recording(p))
+            else:
+                raise FileNotFoundError(f"{p}: no such file or folder")
+        ds = frames_dataset(recordings, args.nodes, args.rate)
+    except (OSError, ValueError) as exc:
+        _err(str(exc))
+        return EX_DATAERR
+    out = Path(args.output)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    ds.save(out)
+    samples = sum(len(r.samples) for r in recordings)
+    print(
+        f"{len(recordings)} recordings, {samples} samples -> {len(ds.X)} frames of {len(ds.pairs)} pairs "
+        f"(wearers {', '.join(ds.wearers)}) -> {out}"
+    )
+    return 0
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from uwbposed.training import train
+
+    try:
+        ds, source = train.load_data(args.data, args.nodes, args.rate)
+        evaluation = json.loads(Path(args.report).read_text()) if args.report else None
+        result = train.train(
+            ds,
+            args.model,
+            args.output,
+            source=args.source or source,
+            seed=args.seed,
+            lowo=not args.no_lowo,
+            quick=args.quick,
+        )
+    except train.TrainError as exc:
+        _err(str(exc))
+        return EX_SOFTWARE
+    except (OSError, ValueError) as exc:
+        _err(str(exc))
+        return EX_DATAERR
+    if evaluation is not None:
+        from uwbposed.training.report import write_model_card
+
+        write_model_card(result.path, result.card, evaluation)
+    return 0
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from uwbposed.training import evaluate, report, train
+
+    names = tuple(m.strip() for m in args.models.split(",") if m.strip())
+    cfg = evaluate.EvalConfig(
+        models=names,
+        quick=args.quick,
+        paper_config=args.paper_config,
+        seed=args.seed,
+        noise=not args.no_noise,
+        ablation=not args.no_ablation,
+        latency=not args.no_latency,
+        n_jobs=args.jobs,
+    )
+    try:
+        ds, source = train.load_data(args.data, args.nodes, args.rate)
+        results = evaluate.evaluate(ds, cfg, log=lambda s: print(s, file=sys.stderr))
+    except (OSError, ValueError) as exc:
+        _err(str(exc))
+        return EX_DATAERR
+    results["meta"]["command"] = _command_line()
+    results["meta"]["source"] = source
+    path = report.write_report(results, args.output)
+    print(report.headline_table(results))
+    print(f"report: {path}")
+    return 0
+
+
+def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    """Add ``dataset``, ``train`` and ``evaluate`` to the ``uwbposed`` command line."""
+    from uwbposed.training.dataset import BODY_NODES
+    from uwbposed.training.models import REGISTRY
+
+    body = ",".join(map(str, BODY_NODES))
+
+    ds = sub.add_parser("dataset", help="build training datasets")
+    ds_sub = ds.add_subparsers(dest="dataset_command", required=True)
+    imp = ds_sub.add_parser(
+        "import",
+        help="ROS 2 bags (<wearer>/<posture>/) or labelled .uwblog files -> frames .npz",
+    )
+    imp.add_argument("paths", nargs="+", metavar="PATH", help="bag dataset folder, .uwblog file or folder")
+    imp.add_argument("--output", "-o", required=True, help="the .npz to write")
+    imp.add_argument("--nodes", type=_nodes, default=BODY_NODES, help=f"node ids (default {body})")
+    imp.add_argument("--rate", type=_rate, default=DEFAULT_RATE_HZ, help="frame rate in Hz (default 15)")
+    imp.set_defaults(func=cmd_dataset_import)
+
+    tr = sub.add_parser("train", help="fit a model on all wearers, export ONNX and its model card")
+    tr.add_argument("--data", required=True, help="bag dataset folder, .uwblog file/folder, or .npz")
+    tr.add_argument("--output", "-o", default="models/default.onnx", help="the .onnx to write")
+    tr.add_argument("--model", default="ours", choices=list(REGISTRY), help="which model (default ours)")
+    tr.add_argument("--nodes", type=_nodes, default=None, help=f"node ids (default {body})")
+    tr.add_argument("--rate", type=_rate, default=DEFAULT_RATE_HZ, help="frame rate in Hz (default 15)")
+    tr.add_argument("--seed", type=int, default=0)
+    tr.add_argument("--source", default=None, help="provenance text for the metadata and card")
+    tr.add_argument("--no-lowo", action="store_true", help="skip the leave-one-wearer-out figures")
+    tr.add_argument("--quick", action="store_true", help="smaller tuning grids")
+    tr.add_argument("--report", default=None, help="an evaluate results.json to put in the model card")
+    tr.set_defaults(func=cmd_train)
+
+    ev = sub.add_parser("evaluate", help="leave-one-wearer-out benchmark with report and plots")
+    ev.add_argument("--data", required=True, help="bag dataset folder, .uwblog file/folder, or .npz")
+    ev.add_argument("--output", "-o", default="reports/evaluate", help="report folder")
+    ev.add_argument(
+        "--models", default="knn,svm,mlp,ours", help="comma-separated, from: " + ", ".join(REGISTRY)
+    )
+    ev.add_argument(
+        "--paper-config",
+        action="store_true",
+        help="also the dataset README's configurations (KNN k=2, SVM C=1 gamma=0.1, MLP (100,))",
+    )
+    ev.add_argument("--quick", action="store_true", help="fewer grid points, noise levels, latency frames")
+    ev.add_argument("--nodes", type=_nodes, default=None, help=f"node ids (default {body})")
+    ev.add_argument("--rate", type=_rate, default=DEFAULT_RATE_HZ, help="frame rate in Hz (default 15)")
+    ev.add_argument("--seed", type=int, default=0)
+    ev.add_argument("--jobs", type=int, default=2, help="parallel worker processes (default 2)")
+    ev.add_argument("--no-noise", action="store_true")
+    ev.add_argument("--no-ablation", action="store_true")
+    ev.add_argument("--no-latency", action="store_true")
+    ev.set_defaults(func=cmd_evaluate)

@@ -1,0 +1,457 @@
+"""Leave-one-wearer-out evaluation: the paper's benchmark, noise and node ablations, latency.
+
+Every figure is measured on wearers the model never saw: each fold trains on all wearers but
+one and tests on that one. Tuning (KNN's k, SVM's C and gamma) happens inside the training
+wearers only (see :mod:`uwbposed.training.models`).
+"""
+
+from __future__ import annotations
+
+import itertools
+import statistics
+import sys
+import tempfile
+import time
+import warnings
+from collections import Counter
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from uwbposed.training import models
+from uwbposed.training.dataset import Dataset
+
+NOISE_MODES = ("train", "test", "both")
+NOISE_LEVELS_CM: tuple[int, ...] = (0, 5, 10, 20, 30)
+NOISE_LEVELS_CM_QUICK: tuple[int, ...] = (0, 10, 30)
+# The noise and ablation runs fit many models; they train on every EXP_STRIDE-th frame (15 Hz
+# frames of a held posture are near duplicates) and use the hyperparameters the main run chose.
+EXP_STRIDE = 3
+EXP_STRIDE_QUICK = 6
+LATENCY_FRAMES = 300
+LATENCY_FRAMES_QUICK = 100
+N_JOBS = 2
+
+
+@dataclass
+class FoldResult:
+    wearer: str
+    accuracy: float
+    balanced_accuracy: float
+    n: int
+    fit_s: float
+    params: dict[str, Any] = field(default_factory=dict)
+    y_true: list[int] = field(default_factory=list)
+    y_pred: list[int] = field(default_factory=list)
+
+
+def add_noise(ds: Dataset, level_m: float, rng: np.random.Generator) -> Dataset:
+    """The same frames with uniform noise in [-level, +level] metres on every distance."""
+    if level_m <= 0:
+        return ds
+    noisy = ds.X + rng.uniform(-level_m, level_m, ds.X.shape).astype(np.float32)
+    return Dataset(noisy, ds.y, ds.t, ds.wearer, ds.segment, ds.classes, ds.nodes, ds.rate_hz)
+
+
+def stride_frames(ds: Dataset, stride: int) -> Dataset:
+    """Every stride-th frame of each recording, with the times kept.
+
+    A windowed feature pipeline sees the gaps as breaks, so it is only used for the raw-frame
+    baselines' fits; :func:`fit_fold` hands ``ours`` the full training set instead.
+    """
+    if stride <= 1:
+        return ds
+    mask = np.zeros(len(ds.X), bool)
+    mask[::stride] = True
+    return ds.subset(mask)
+
+
+def fit_fold(
+    name: str,
+    ds: Dataset,
+    wearer: str,
+    opt: models.FitOptions,
+    *,
+    noise_m: float = 0.0,
+    noise_mode: str = "train",
+    stride: int = 1,
+    noise_seed: Sequence[int] = (0,),
+    keep_predictions: bool = True,
+) -> tuple[FoldResult, models.Fitted, npt.NDArray[np.float32]]:
+    """Train on every wearer but ``wearer``, test on ``wearer``. Also the fitted model and the
+    held-out features (for ONNX checks)."""
+    from sklearn.metrics import accuracy_score, balanced_accuracy_score
+
+    rng = np.random.default_rng(list(noise_seed))
+    test_mask = ds.wearer == wearer
+    train, test = ds.subset(~test_mask), ds.subset(test_mask)
+    if noise_mode in ("train", "both"):
+        train = add_noise(train, noise_m, rng)
+    if noise_mode in ("test", "both"):
+        test = add_noise(test, noise_m, rng)
+    # Windowed pipelines need consecutive frames: subsample only raw-frame models.
+    if stride > 1 and name != "ours":
+        train = stride_frames(train, stride)
+    t0 = time.perf_counter()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # convergence chatter would garble the progress bar
+        fitted = models.fit(name, train, opt)
+    fit_s = time.perf_counter() - t0
+    F, y = models.features(test, fitted.spec)
+    pred = np.asarray(fitted.estimator.predict(F)).astype(np.int64) if len(F) else np.zeros(0, np.int64)
+    res = FoldResult(
+        wearer,
+        float(accuracy_score(y, pred)) if len(y) else float("nan"),
+        float(balanced_accuracy_score(y, pred)) if len(y) else float("nan"),
+        len(y),
+        round(fit_s, 3),
+        fitted.params | ({"tuning": fitted.tuning} if fitted.tuning else {}),
+        y.tolist() if keep_predictions else [],
+        pred.tolist() if keep_predictions else [],
+    )
+    return res, fitted, F
+
+
+def summarise(folds: Sequence[FoldResult], classes: Sequence[str]) -> dict[str, Any]:
+    """Fold figures, their mean and worst, and pooled per-class figures and confusion matrix."""
+    from sklearn.metrics import confusion_matrix, f1_score, recall_score
+
+    y = np.concatenate([np.asarray(f.y_true, np.int64) for f in folds]) if folds else np.zeros(0, np.int64)
+    p = np.concatenate([np.asarray(f.y_pred, np.int64) for f in folds]) if folds else np.zeros(0, np.int64)
+    labels = list(range(len(classes)))
+    accs = [f.accuracy for f in folds]
+    out: dict[str, Any] = {
+        "folds": [{k: v for k, v in asdict(f).items() if k not in ("y_true", "y_pred")} for f in folds],
+        "fold_accuracy": {f.wearer: round(f.accuracy, 4) for f in folds},
+        "mean_accuracy": round(float(np.mean(accs)), 4) if accs else None,
+        "worst_accuracy": round(float(np.min(accs)), 4) if accs else None,
+        "mean_balanced_accuracy": round(float(np.mean([f.balanced_accuracy for f in folds])), 4)
+        if folds
+        else None,
+    }
+    if len(y):
+        f1 = f1_score(y, p, labels=labels, average=None, zero_division=0)
+        rec = recall_score(y, p, labels=labels, average=None, zero_division=0)
+        out["pooled_accuracy"] = round(float(np.mean(y == p)), 4)
+        out["per_class"] = {
+            c: {"f1": round(float(f1[i]), 4), "recall": round(float(rec[i]), 4)}
+            for i, c in enumerate(classes)
+        }
+        out["confusion"] = confusion_matrix(y, p, labels=labels).tolist()
+    return out
+
+
+def common_params(folds: Sequence[FoldResult]) -> dict[str, Any]:
+    """The hyperparameters most folds chose (for the noise and ablation runs)."""
+    keyed = Counter(
+        tuple(sorted((k, v) for k, v in f.params.items() if k != "tuning" and not isinstance(v, list | dict)))
+        for f in folds
+    )
+    if not keyed:
+        return {}
+    return dict(keyed.most_common(1)[0][0])
+
+
+# ---- latency ---------------------------------------------------------------------------------
+
+
+def _percentiles(us: Sequence[float]) -> dict[str, float]:
+    a = np.asarray(us)
+    return {
+        "median": round(float(np.median(a)), 2),
+        "p90": round(float(np.percentile(a, 90)), 2),
+        "p99": round(float(np.percentile(a, 99)), 2),
+        "mean": round(float(np.mean(a)), 2),
+    }
+
+
+def measure_latency(
+    fitted: models.Fitted, F: npt.NDArray[np.float32], ds: Dataset, n_frames: int
+) -> dict[str, Any]:
+    """Per-frame latency in microseconds: scikit-learn predict of one row, onnxruntime run of one
+    row, and the daemon's path (ModelStream.push: features + onnxruntime)."""
+    from uwbposed.model import PostureModel
+    from uwbposed.training import export
+    from uwbposed.types import Frame
+
+    rows = F[: max(1, n_frames)]
+    sk: list[float] = []
+    for i in range(len(rows)):
+        x = rows[i : i + 1]
+        t0 = time.perf_counter()
+        fitted.estimator.predict(x)
+        sk.append((time.perf_counter() - t0) * 1e6)
+    onx = export.to_onnx(fitted.estimator, F.shape[1])
+    agreement = export.agreement(fitted.estimator, onx, F)
+    export.set_metadata(
+        onx,
+        export.contract_metadata(
+            ds.classes, ds.nodes, fitted.spec, wearers=[], source="evaluate", estimator="latency probe"
+        ),
+    )
+    with tempfile.TemporaryDirectory() as tmp:
+        path = export.save(onx, Path(tmp) / "probe.onnx")
+        model = PostureModel.load(path)
+        ort: list[float] = []
+        for i in range(len(rows)):
+            x = rows[i : i + 1]
+            t0 = time.perf_counter()
+            model.predict_features(x)
+            ort.append((time.perf_counter() - t0) * 1e6)
+        stream = model.stream()
+        period = 1.0 / ds.rate_hz
+        frames = [Frame(i * period, ds.X[i]) for i in range(len(rows) + fitted.spec.window)]
+        st: list[float] = []
+        for fr in frames:
+            t0 = time.perf_counter()
+            pred = stream.push(fr)
+            if pred is not None:
+                st.append((time.perf_counter() - t0) * 1e6)
+    return {
+        "frames": len(rows),
+        "onnx_agreement": round(agreement, 5),
+        "sklearn_us": _percentiles(sk),
+        "onnx_us": _percentiles(ort),
+        "stream_us": _percentiles(st),
+        "samples_us": {"sklearn": [round(v, 1) for v in sk], "onnx": [round(v, 1) for v in ort]},
+    }
+
+
+# ---- the whole evaluation -------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    models: tuple[str, ...] = ("knn", "svm", "mlp", "ours")
+    quick: bool = False
+    paper_config: bool = False
+    seed: int = 0
+    noise: bool = True
+    ablation: bool = True
+    latency: bool = True
+    n_jobs: int = N_JOBS
+
+    @property
+    def noise_levels_cm(self) -> tuple[int, ...]:
+        return NOISE_LEVELS_CM_QUICK if self.quick else NOISE_LEVELS_CM
+
+    @property
+    def exp_stride(self) -> int:
+        return EXP_STRIDE_QUICK if self.quick else EXP_STRIDE
+
+
+def node_subsets(nodes: Sequence[int], size: int) -> list[tuple[int, ...]]:
+    return [tuple(c) for c in itertools.combinations(sorted(nodes), size)]
+
+
+def _run_tasks(
+    tasks: list[tuple[Any, Callable[[], Any]]], n_jobs: int, bar: Any
+) -> Iterator[tuple[Any, Any]]:
+    """Run (key, thunk) tasks, in parallel processes if n_jobs > 1, updating the bar per task."""
+    if n_jobs <= 1 or len(tasks) <= 1:
+        for key, fn in tasks:
+            yield key, fn()
+            bar.update(1)
+        return
+    from joblib import Parallel, delayed  # type: ignore[import-untyped]
+
+    def call(key: Any, fn: Callable[[], Any]) -> tuple[Any, Any]:
+        return key, fn()
+
+    par = Parallel(n_jobs=n_jobs, return_as="generator_unordered")
+    for key, value in par(delayed(call)(k, f) for k, f in tasks):
+        bar.update(1)
+        yield key, value
+
+
+class _Fold:
+    """A picklable thunk for one fold (joblib ships it to a worker process)."""
+
+    def __init__(self, name: str, ds: Dataset, wearer: str, opt: models.FitOptions, **kw: Any) -> None:
+        self.name, self.ds, self.wearer, self.opt, self.kw = name, ds, wearer, opt, kw
+
+    def __call__(self) -> tuple[FoldResult, models.Fitted | None, npt.NDArray[np.float32] | None]:
+        res, fitted, F = fit_fold(self.name, self.ds, self.wearer, self.opt, **self.kw)
+        if self.kw.get("keep_predictions", True):
+            return res, fitted, F
+        return res, None, None
+
+
+def evaluate(ds: Dataset, cfg: EvalConfig, log: Callable[[str], None] | None = None) -> dict[str, Any]:
+    """Every figure of the report, as one JSON-able dict."""
+    from tqdm import tqdm
+
+    for name in cfg.models:
+        models.get(name)
+    wearers = ds.wearers
+    if len(wearers) < 2:
+        raise ValueError("leave-one-wearer-out needs recordings of at least two wearers")
+    main_models = list(cfg.models) + (
+        [m for m in models.PAPER_MODELS if m not in cfg.models] if cfg.paper_config else []
+    )
+    exp_models = list(cfg.models)
+    levels = list(cfg.noise_levels_cm)
+    noise_cfgs = [("train", 0)] + [(mode, lv) for lv in levels if lv > 0 for mode in NOISE_MODES]
+    sizes = [s for s in (5, 4, 3, 2) if s <= len(ds.nodes)]
+    subsets = {s: node_subsets(ds.nodes, s) for s in sizes}
+    # The full node set is the noise run's 0 cm point; the other subsets are extra fits.
+    n_ablation = sum(len(v) for s, v in subsets.items() if s != len(ds.nodes))
+    total = len(main_models) * len(wearers)
+    if cfg.noise or cfg.ablation:
+        total += (
+            len(exp_models)
+            * len(wearers)
+            * ((len(noise_cfgs) if cfg.noise else 1) + (n_ablation if cfg.ablation else 0))
+        )
+    if cfg.latency:
+        total += len(main_models)
+    bar = tqdm(total=total, desc="evaluate", unit="fit", file=sys.stderr, dynamic_ncols=True)
+    started = time.time()
+    results: dict[str, Any] = {
+        "meta": {
+            "frames": len(ds.X),
+            "wearers": wearers,
+            "frames_per_wearer": {w: int(np.sum(ds.wearer == w)) for w in wearers},
+            "classes": list(ds.classes),
+            "nodes": list(ds.nodes),
+            "pairs": [list(p) for p in ds.pairs],
+            "rate_hz": ds.rate_hz,
+            "quick": cfg.quick,
+            "paper_config": cfg.paper_config,
+            "seed": cfg.seed,
+            "models": {m: models.get(m).description for m in main_models},
+            "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(started)),
+        }
+    }
+
+    # 1. Leave one wearer out, every model, all frames.
+    opt = models.FitOptions(seed=cfg.seed, quick=cfg.quick)
+    tasks: list[tuple[Any, Callable[[], Any]]] = [
+        ((m, w), _Fold(m, ds, w, opt)) for m in main_models for w in wearers
+    ]
+    folds: dict[str, dict[str, FoldResult]] = {m: {} for m in main_models}
+    last_fit: dict[str, tuple[models.Fitted, npt.NDArray[np.float32]]] = {}
+    for (m, w), (res, fitted, F) in _run_tasks(tasks, cfg.n_jobs, bar):
+        folds[m][w] = res
+        if w == wearers[-1]:
+            last_fit[m] = (fitted, F)
+        bar.set_postfix_str(f"{m} {w} {res.accuracy:.3f}")
+    results["lowo"] = {
+        m: {"description": models.get(m).description} | summarise([folds[m][w] for w in wearers], ds.classes)
+        for m in main_models
+    }
+    params = {m: common_params(list(folds[m].values())) for m in exp_models}
+    if log:
+        log("lowo: " + ", ".join(f"{m} {results['lowo'][m]['mean_accuracy']}" for m in main_models))
+
+    # 2 and 3. Noise and node-count ablations, with the main run's hyperparameters.
+    if cfg.noise or cfg.ablation:
+        stride = cfg.exp_stride
+        tasks = []
+        mode_idx = {m: i for i, m in enumerate(NOISE_MODES)}
+        for m in exp_models:
+            eopt = models.FitOptions(seed=cfg.seed, quick=cfg.quick, params=params[m] or None)
+            for mode, lv in noise_cfgs if cfg.noise else [("train", 0)]:
+                for wi, w in enumerate(wearers):
+                    seed = (cfg.seed, lv, mode_idx[mode], wi)
+                    tasks.append(
+                        (
+                            (m, "noise", mode, lv, w),
+                            _Fold(
+                                m,
+                                ds,
+                                w,
+                                eopt,
+                                noise_m=lv / 100.0,
+                                noise_mode=mode,
+                                stride=stride,
+                                noise_seed=seed,
+                                keep_predictions=False,
+                            ),
+                        )
+                    )
+            if cfg.ablation:
+                for s in sizes:
+                    if s == len(ds.nodes):
+                        continue
+                    for sub in subsets[s]:
+                        sds = ds.select_nodes(sub)
+                        for w in wearers:
+                            tasks.append(
+                                (
+                                    (m, "ablation", sub, 0, w),
+                                    _Fold(
+                                        m,
+                                        sds,
+                                        w,
+                                        eopt,
+                                        stride=stride,
+                                        keep_predictions=False,
+                                    ),
+                                )
+                            )
+        exp: dict[tuple[Any, ...], dict[str, float]] = {}
+        for key, (res, _, _) in _run_tasks(tasks, cfg.n_jobs, bar):
+            exp.setdefault(key[:4], {})[key[4]] = res.accuracy
+        results["experiment_setup"] = {
+            "train_stride": stride,
+            "params": params,
+            "note": f"fits on every {stride}-th training frame with the main run's hyperparameters",
+        }
+        full = tuple(ds.nodes)
+        if cfg.noise:
+            noise: dict[str, Any] = {"levels_cm": levels, "modes": list(NOISE_MODES), "results": {}}
+            for m in exp_models:
+                per_mode: dict[str, Any] = {}
+                for mode in NOISE_MODES:
+                    per_level: dict[str, Any] = {}
+                    for lv in levels:
+                        key = (m, "noise", "train" if lv == 0 else mode, lv)
+                        accs = exp.get(key, {})
+                        per_level[str(lv)] = {
+                            "folds": {w: round(a, 4) for w, a in accs.items()},
+                            "mean": round(statistics.fmean(accs.values()), 4) if accs else None,
+                        }
+                    per_mode[mode] = per_level
+                noise["results"][m] = per_mode
+            results["noise"] = noise
+        if cfg.ablation:
+            abl: dict[str, Any] = {}
+            for m in exp_models:
+                per_size: dict[str, Any] = {}
+                for s in sizes:
+                    subs: dict[str, Any] = {}
+                    for sub in subsets[s]:
+                        key = (m, "noise", "train", 0) if sub == full else (m, "ablation", sub, 0)
+                        accs = exp.get(key, {})
+                        subs[",".join(map(str, sub))] = {
+                            "folds": {w: round(a, 4) for w, a in accs.items()},
+                            "mean": round(statistics.fmean(accs.values()), 4) if accs else None,
+                        }
+                    means = [v["mean"] for v in subs.values() if v["mean"] is not None]
+                    per_size[str(s)] = {
+                        "mean": round(statistics.fmean(means), 4) if means else None,
+                        "subsets": subs,
+                    }
+                abl[m] = per_size
+            results["ablation"] = abl
+
+    # 4. Latency per frame, on the last fold's model and its held-out frames.
+    if cfg.latency:
+        n_frames = LATENCY_FRAMES_QUICK if cfg.quick else LATENCY_FRAMES
+        lat: dict[str, Any] = {}
+        for m in main_models:
+            fitted, F = last_fit[m]
+            # skl2onnx's KNN graph takes milliseconds per frame: fewer frames keep this short.
+            n = n_frames // 3 if m.startswith("knn") else n_frames
+            lat[m] = measure_latency(fitted, F, ds, n)
+            results["lowo"][m]["onnx_agreement"] = lat[m]["onnx_agreement"]
+            bar.update(1)
+        results["latency"] = lat
+    bar.close()
+    results["meta"]["duration_s"] = round(time.time() - started, 1)
+    return results

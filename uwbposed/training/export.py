@@ -1,0 +1,108 @@
+"""A fitted scikit-learn estimator to an ONNX file that carries the model's contract."""
+
+from __future__ import annotations
+
+import json
+import time
+import warnings
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from uwbposed.features import FEATURE_VERSION, FeatureSpec
+from uwbposed.model import META_PREFIX
+from uwbposed.types import pairs_of
+
+INPUT_NAME = "features"
+TARGET_OPSET = {"": 17, "ai.onnx.ml": 3}
+
+
+def to_onnx(estimator: Any, n_features: int) -> Any:
+    """The estimator as an onnx.ModelProto: float32 input (n, n_features); label and
+    probabilities outputs (no ZipMap)."""
+    from skl2onnx import to_onnx as skl_to_onnx
+    from skl2onnx.common.data_types import FloatTensorType
+
+    from uwbposed.training import ours
+
+    # ours may bring its own converter (custom transformers need one registered).
+    custom = getattr(ours, "to_onnx", None)
+    if callable(custom) and getattr(ours, "owns", lambda _e: False)(estimator):
+        return custom(estimator, n_features)
+    with warnings.catch_warnings():
+        # skl2onnx reads SVC.probA_/probB_, which scikit-learn >= 1.9 flags as deprecated.
+        warnings.simplefilter("ignore", FutureWarning)
+        return skl_to_onnx(
+            estimator,
+            initial_types=[(INPUT_NAME, FloatTensorType([None, n_features]))],
+            options={"zipmap": False},
+            target_opset=TARGET_OPSET,
+        )
+
+
+def contract_metadata(
+    classes: tuple[str, ...],
+    nodes: tuple[int, ...],
+    spec: FeatureSpec,
+    *,
+    wearers: list[str],
+    source: str,
+    estimator: str,
+    lowo: Mapping[str, Any] | None = None,
+) -> dict[str, str]:
+    """The ``uwbposed.*`` metadata of a model (string values; JSON where structured)."""
+    return {
+        META_PREFIX + "classes": json.dumps(list(classes)),
+        META_PREFIX + "nodes": json.dumps(list(nodes)),
+        META_PREFIX + "pairs": json.dumps([list(p) for p in pairs_of(nodes)]),
+        META_PREFIX + "feature_spec": spec.to_json(),
+        META_PREFIX + "feature_version": str(FEATURE_VERSION),
+        META_PREFIX + "training_wearers": json.dumps(wearers),
+        META_PREFIX + "source": source,
+        META_PREFIX + "estimator": estimator,
+        META_PREFIX + "lowo": json.dumps(dict(lowo or {}), sort_keys=True),
+        META_PREFIX + "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    }
+
+
+def set_metadata(onx: Any, metadata: Mapping[str, str]) -> None:
+    del onx.metadata_props[:]
+    for k, v in metadata.items():
+        entry = onx.metadata_props.add()
+        entry.key, entry.value = k, v
+    onx.producer_name = "uwbposed"
+
+
+def session(onx: Any) -> Any:
+    """An onnxruntime session of an in-memory model, configured as the daemon configures it."""
+    import onnxruntime as ort
+
+    from uwbposed.model import _session_options
+
+    return ort.InferenceSession(onx.SerializeToString(), _session_options(), providers=["CPUExecutionProvider"])
+
+
+def onnx_predict(sess: Any, F: npt.NDArray[np.float32]) -> npt.NDArray[np.int64]:
+    labels = sess.run([sess.get_outputs()[0].name], {sess.get_inputs()[0].name: F.astype(np.float32)})[0]
+    return np.asarray(labels, np.int64).reshape(-1)
+
+
+def agreement(estimator: Any, onx: Any, F: npt.NDArray[np.float32]) -> float:
+    """Fraction of rows where onnxruntime and scikit-learn predict the same label."""
+    if len(F) == 0:
+        return 1.0
+    ref = np.asarray(estimator.predict(F)).reshape(-1)
+    got = onnx_predict(session(onx), F)
+    return float(np.mean(ref == got))
+
+
+def save(onx: Any, path: str | Path) -> Path:
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    tmp = p.with_suffix(p.suffix + ".tmp")
+    tmp.write_bytes(onx.SerializeToString())
+    tmp.replace(p)  # never leave a half-written model where the daemon looks
+    return p

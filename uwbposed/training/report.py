@@ -1,0 +1,423 @@
+"""The evaluation report (Markdown + PNG plots + results.json) and the model card."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+# ---- model card ------------------------------------------------------------------------------
+
+INTENDED_USE = (
+    "Recognising nine held body postures (standby, up, down, takeoff, land, left, right, forward, "
+    "backward) from the ten distances between five DWM1001 UWB nodes worn on both wrists, both "
+    "ankles and the belly (TIERS ToF firmware), to command a robot through uwbposed, with a human "
+    "supervising and the debouncer and fail-safe of the daemon in the loop."
+)
+LIMITS = [
+    "Trained on four wearers only; accuracy on a new wearer varies a lot between people "
+    "(see the leave-one-wearer-out folds). Record a few minutes of your own postures and train on "
+    "them (`uwbposed record --label`, `uwbposed train`) before relying on it.",
+    "Postures were held still while recording; transitions between postures are not in the data "
+    "and are misclassified for a moment.",
+    "The node ids and their placement must match the training (nodes 2,3 wrists; 4,5 ankles; 6 belly).",
+    "Not a safety function: never the only barrier between a person and a moving robot.",
+]
+
+
+def headline_table(results: dict[str, Any], models: Sequence[str] | None = None) -> str:
+    """Markdown table: model, per-fold accuracies, mean, worst, balanced accuracy."""
+    lowo = results["lowo"]
+    names = list(models) if models else list(lowo)
+    wearers = results["meta"]["wearers"]
+    head = "| model | " + " | ".join(wearers) + " | mean | worst | mean balanced acc. |"
+    sep = "|---" * (len(wearers) + 4) + "|"
+    rows = [head, sep]
+    for m in names:
+        if m not in lowo:
+            continue
+        r = lowo[m]
+        folds = " | ".join(f"{r['fold_accuracy'].get(w, float('nan')):.3f}" for w in wearers)
+        rows.append(
+            f"| {m} | {folds} | **{r['mean_accuracy']:.3f}** | {r['worst_accuracy']:.3f} | "
+            f"{r['mean_balanced_accuracy']:.3f} |"
+        )
+    return "\n".join(rows)
+
+
+def write_model_card(
+    model_path: Path, card: dict[str, Any], evaluation: dict[str, Any] | None = None
+) -> None:
+    """``<model>.md`` and ``<model>.json`` beside the model."""
+    if evaluation is not None:
+        card = card | {"evaluation": _evaluation_summary(evaluation)}
+    model_path.with_suffix(".json").write_text(json.dumps(card, indent=2, sort_keys=True) + "\n")
+    lowo = card.get("lowo") or {}
+    lines = [
+        f"# Model card: `{card['model']}`",
+        "",
+        f"- **Estimator**: {card['estimator']} {json.dumps(card.get('params', {}))}",
+        f"- **Features**: `{json.dumps(card['feature_spec'], sort_keys=True)}`",
+        f"- **Classes**: {', '.join(card['classes'])}",
+        f"- **Nodes**: {', '.join(map(str, card['nodes']))}; pairs in this order: "
+        + " ".join(f"({a},{b})" for a, b in card["pairs"]),
+        f"- **Source**: {card['source']}",
+        f"- **Paper**: {card['paper']}",
+        f"- **Training wearers**: {', '.join(card['training_wearers'])} "
+        f"({card['frames']} frames at 15 Hz, {card['training_rows']} training rows)",
+        f"- **Created**: {card['created']} on {card['host']}; {card['size_bytes']} bytes",
+        "- **onnxruntime vs scikit-learn label agreement**: "
+        + ", ".join(f"{k} {v:.3%}" for k, v in card["onnx_agreement"].items()),
+        f"- **Latency** (onnxruntime, one frame, 1 thread): median {card['latency_us']['median']} µs, "
+        f"p99 {card['latency_us']['p99']} µs over {card['latency_us']['frames']} frames",
+        "",
+        "## Intended use",
+        "",
+        INTENDED_USE,
+        "",
+        "## Leave-one-wearer-out accuracy of this recipe",
+        "",
+    ]
+    if lowo:
+        folds = lowo["fold_accuracy"]
+        lines += [
+            "Trained on three wearers, tested on the fourth (frame accuracy):",
+            "",
+            "| " + " | ".join(folds) + " | mean | worst |",
+            "|---" * (len(folds) + 2) + "|",
+            "| "
+            + " | ".join(f"{v:.3f}" for v in folds.values())
+            + f" | **{lowo['mean_accuracy']:.3f}** | {lowo['worst_accuracy']:.3f} |",
+            "",
+        ]
+        if lowo.get("per_class"):
+            lines += [
+                "| class | F1 | recall |",
+                "|---|---|---|",
+                *[f"| {c} | {v['f1']:.3f} | {v['recall']:.3f} |" for c, v in lowo["per_class"].items()],
+                "",
+            ]
+    else:
+        lines += ["Not measured (fewer than two wearers).", ""]
+    if evaluation is not None:
+        ev = card["evaluation"]
+        lines += [
+            "## Benchmark (`uwbposed evaluate`)",
+            "",
+            f"Command: `{ev.get('command', '')}`",
+            "",
+            ev["table"],
+            "",
+        ]
+    lines += ["## Limits", "", *[f"- {x}" for x in LIMITS], ""]
+    model_path.with_suffix(".md").write_text("\n".join(lines))
+
+
+def _evaluation_summary(results: dict[str, Any]) -> dict[str, Any]:
+    return {
+        "command": results["meta"].get("command", ""),
+        "table": headline_table(results),
+        "mean_accuracy": {m: r["mean_accuracy"] for m, r in results["lowo"].items()},
+    }
+
+
+# ---- evaluation report -----------------------------------------------------------------------
+
+
+def _plt() -> Any:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_confusion(results: dict[str, Any], out: Path) -> list[str]:
+    plt = _plt()
+    classes = results["meta"]["classes"]
+    files = []
+    for m, r in results["lowo"].items():
+        if "confusion" not in r:
+            continue
+        cm = np.asarray(r["confusion"], float)
+        norm = cm / np.maximum(cm.sum(axis=1, keepdims=True), 1)
+        fig, ax = plt.subplots(figsize=(6.4, 5.6))
+        im = ax.imshow(norm, cmap="Blues", vmin=0, vmax=1)
+        for i in range(len(classes)):
+            for j in range(len(classes)):
+                ax.text(
+                    j,
+                    i,
+                    f"{norm[i, j]:.2f}",
+                    ha="center",
+                    va="center",
+                    fontsize=7,
+                    color="white" if norm[i, j] > 0.6 else "black",
+                )
+        ax.set_xticks(range(len(classes)), classes, rotation=45, ha="right")
+        ax.set_yticks(range(len(classes)), classes)
+        ax.set_xlabel("predicted")
+        ax.set_ylabel("true")
+        ax.set_title(
+            f"{m}: confusion summed over the leave-one-wearer-out folds (row-normalised)", fontsize=8
+        )
+        fig.colorbar(im, ax=ax, fraction=0.046)
+        fig.tight_layout()
+        name = f"confusion_{m}.png"
+        fig.savefig(out / name, dpi=110)
+        plt.close(fig)
+        files.append(name)
+    return files
+
+
+def plot_per_class(results: dict[str, Any], out: Path, metric: str) -> str:
+    plt = _plt()
+    classes = results["meta"]["classes"]
+    names = [m for m, r in results["lowo"].items() if "per_class" in r]
+    width = 0.8 / max(1, len(names))
+    fig, ax = plt.subplots(figsize=(10, 4))
+    for i, m in enumerate(names):
+        vals = [results["lowo"][m]["per_class"][c][metric] for c in classes]
+        ax.bar(np.arange(len(classes)) + i * width - 0.4 + width / 2, vals, width, label=m)
+    ax.set_xticks(range(len(classes)), classes)
+    ax.set_ylim(0, 1)
+    ax.set_ylabel(metric)
+    ax.set_title(f"per-class {metric}, pooled over the leave-one-wearer-out folds")
+    ax.legend(fontsize=7, ncol=4)
+    fig.tight_layout()
+    name = f"per_class_{metric}.png"
+    fig.savefig(out / name, dpi=110)
+    plt.close(fig)
+    return name
+
+
+def plot_folds(results: dict[str, Any], out: Path) -> str:
+    plt = _plt()
+    wearers = results["meta"]["wearers"]
+    names = list(results["lowo"])
+    width = 0.8 / max(1, len(names))
+    fig, ax = plt.subplots(figsize=(9, 4))
+    for i, m in enumerate(names):
+        vals = [results["lowo"][m]["fold_accuracy"][w] for w in wearers]
+        ax.bar(np.arange(len(wearers)) + i * width - 0.4 + width / 2, vals, width, label=m)
+    ax.set_xticks(range(len(wearers)), [f"test {w}" for w in wearers])
+    ax.set_ylim(0, 1)
+    ax.axhline(0.9, color="grey", lw=0.8, ls="--")
+    ax.set_ylabel("accuracy")
+    ax.set_title("accuracy on each left-out wearer")
+    ax.legend(fontsize=7, ncol=4)
+    fig.tight_layout()
+    fig.savefig(out / "folds.png", dpi=110)
+    plt.close(fig)
+    return "folds.png"
+
+
+def plot_noise(results: dict[str, Any], out: Path) -> str:
+    plt = _plt()
+    noise = results["noise"]
+    modes = noise["modes"]
+    fig, axes = plt.subplots(1, len(modes), figsize=(4 * len(modes), 3.6), sharey=True)
+    for ax, mode in zip(np.atleast_1d(axes), modes, strict=True):
+        for m, per_mode in noise["results"].items():
+            lv = noise["levels_cm"]
+            ax.plot(lv, [per_mode[mode][str(x)]["mean"] for x in lv], marker="o", label=m)
+        ax.set_title(f"noise on {mode}")
+        ax.set_xlabel("uniform noise amplitude (cm)")
+        ax.set_ylim(0, 1)
+        ax.grid(alpha=0.3)
+    np.atleast_1d(axes)[0].set_ylabel("mean LOWO accuracy")
+    np.atleast_1d(axes)[0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / "noise.png", dpi=110)
+    plt.close(fig)
+    return "noise.png"
+
+
+def plot_ablation(results: dict[str, Any], out: Path) -> str:
+    plt = _plt()
+    abl = results["ablation"]
+    names = list(abl)
+    sizes = list(next(iter(abl.values())).keys())
+    grid = np.array([[abl[m][s]["mean"] or np.nan for s in sizes] for m in names], float)
+    fig, ax = plt.subplots(figsize=(1.4 * len(sizes) + 2, 0.6 * len(names) + 1.6))
+    im = ax.imshow(grid, cmap="viridis", vmin=0, vmax=1, aspect="auto")
+    for i in range(len(names)):
+        for j in range(len(sizes)):
+            ax.text(
+                j,
+                i,
+                f"{grid[i, j]:.3f}",
+                ha="center",
+                va="center",
+                color="black" if grid[i, j] > 0.6 else "white",
+            )
+    ax.set_xticks(range(len(sizes)), [f"{s} nodes" for s in sizes])
+    ax.set_yticks(range(len(names)), names)
+    ax.set_title("mean LOWO accuracy, averaged over node subsets", fontsize=9)
+    fig.colorbar(im, ax=ax, fraction=0.046)
+    fig.tight_layout()
+    fig.savefig(out / "ablation.png", dpi=110)
+    plt.close(fig)
+    return "ablation.png"
+
+
+def plot_latency(results: dict[str, Any], out: Path) -> str:
+    plt = _plt()
+    lat = results["latency"]
+    data, labels = [], []
+    for m, r in lat.items():
+        data += [r["samples_us"]["sklearn"], r["samples_us"]["onnx"]]
+        labels += [f"{m}\nsklearn", f"{m}\nonnx"]
+    fig, ax = plt.subplots(figsize=(max(6, 0.9 * len(data)), 4))
+    ax.boxplot(data, showfliers=False)
+    ax.set_xticks(range(1, len(labels) + 1), labels, fontsize=7)
+    ax.set_yscale("log")
+    ax.set_ylabel("µs per frame (one frame per call)")
+    ax.axhline(50, color="grey", lw=0.8, ls="--")
+    ax.set_title("prediction latency per frame: scikit-learn predict vs onnxruntime")
+    fig.tight_layout()
+    fig.savefig(out / "latency.png", dpi=110)
+    plt.close(fig)
+    return "latency.png"
+
+
+def write_report(results: dict[str, Any], out_dir: str | Path) -> Path:
+    """results.json, the PNG plots and report.md into ``out_dir``."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "results.json").write_text(json.dumps(results, indent=1, sort_keys=False) + "\n")
+    meta = results["meta"]
+    classes = meta["classes"]
+    md = [
+        "# uwbposed evaluation: leave one wearer out",
+        "",
+        f"Command: `{meta.get('command', '')}`",
+        "",
+        f"{meta['frames']} frames at {meta['rate_hz']:g} Hz of {len(meta['wearers'])} wearers "
+        f"({', '.join(f'{w} {n}' for w, n in meta['frames_per_wearer'].items())}), nodes "
+        f"{','.join(map(str, meta['nodes']))} ({len(meta['pairs'])} pairs), {len(classes)} postures. "
+        f"Started {meta['started']}, took {meta.get('duration_s', 0):.0f} s"
+        f"{' (--quick)' if meta['quick'] else ''}.",
+        "",
+        "Each fold trains on all wearers but one and tests on every frame of the one left out. "
+        "Tuning happens on inner folds that leave one *training* wearer out.",
+        "",
+        "## Accuracy per left-out wearer",
+        "",
+        headline_table(results),
+        "",
+        *[f"- **{m}**: {d}" for m, d in meta["models"].items()],
+        "",
+        "![folds](folds.png)",
+        "",
+    ]
+    chosen = []
+    for m, r in results["lowo"].items():
+        ps = [
+            f"{f['wearer']}: " + json.dumps({k: v for k, v in f["params"].items() if k != "tuning"})
+            for f in r["folds"]
+            if f["params"]
+        ]
+        if ps:
+            chosen.append(f"- {m}: " + "; ".join(ps))
+    if chosen:
+        md += ["Hyperparameters chosen per fold (inner folds by wearer):", "", *chosen, ""]
+    md += [
+        "## Per class (pooled over folds)",
+        "",
+        "| model | " + " | ".join(classes) + " |",
+        "|---" * (len(classes) + 1) + "|",
+    ]
+    for m, r in results["lowo"].items():
+        if "per_class" in r:
+            md.append(f"| {m} F1 | " + " | ".join(f"{r['per_class'][c]['f1']:.2f}" for c in classes) + " |")
+            md.append(
+                f"| {m} recall | " + " | ".join(f"{r['per_class'][c]['recall']:.2f}" for c in classes) + " |"
+            )
+    md += [
+        "",
+        "![per-class F1](" + plot_per_class(results, out, "f1") + ")",
+        "![per-class recall](" + plot_per_class(results, out, "recall") + ")",
+        "",
+        "## Confusion matrices (summed over folds)",
+        "",
+    ]
+    md += [f"![{f}]({f})" for f in plot_confusion(results, out)]
+    plot_folds(results, out)
+    md.append("")
+    setup = results.get("experiment_setup", {})
+    if "noise" in results:
+        noise = results["noise"]
+        md += [
+            "## Noise (uniform, ± amplitude on every distance)",
+            "",
+            f"Mean leave-one-wearer-out accuracy; {setup.get('note', '')}.",
+            "",
+            "| model | noise on | " + " | ".join(f"{lv} cm" for lv in noise["levels_cm"]) + " |",
+            "|---" * (len(noise["levels_cm"]) + 2) + "|",
+        ]
+        for m, per_mode in noise["results"].items():
+            for mode in noise["modes"]:
+                vals = [per_mode[mode][str(lv)]["mean"] for lv in noise["levels_cm"]]
+                md.append(
+                    f"| {m} | {mode} | " + " | ".join("–" if v is None else f"{v:.3f}" for v in vals) + " |"
+                )
+        md += ["", f"![noise]({plot_noise(results, out)})", ""]
+    if "ablation" in results:
+        abl = results["ablation"]
+        sizes = list(next(iter(abl.values())).keys())
+        md += [
+            "## Fewer nodes",
+            "",
+            "Mean leave-one-wearer-out accuracy averaged over every subset of the body nodes of that "
+            f"size; {setup.get('note', '')}.",
+            "",
+            "| model | " + " | ".join(f"{s} nodes" for s in sizes) + " |",
+            "|---" * (len(sizes) + 1) + "|",
+        ]
+        for m, per in abl.items():
+            md.append(
+                f"| {m} | "
+                + " | ".join("–" if per[s]["mean"] is None else f"{per[s]['mean']:.3f}" for s in sizes)
+                + " |"
+            )
+        best = []
+        for m, per in abl.items():
+            for s in sizes:
+                subs = {k: v["mean"] for k, v in per[s]["subsets"].items() if v["mean"] is not None}
+                if len(subs) > 1:
+                    k = max(subs, key=lambda x: subs[x])
+                    best.append(f"{m} {s} nodes: best {k} ({subs[k]:.3f})")
+        md += [
+            "",
+            f"![ablation]({plot_ablation(results, out)})",
+            "",
+            "Best subset per size: " + "; ".join(best),
+            "",
+        ]
+    if "latency" in results:
+        lat = results["latency"]
+        md += [
+            "## Latency per frame",
+            "",
+            "One frame per call, 1 thread (µs; median / p99). `stream` is the daemon's path "
+            "(ModelStream.push: feature window + onnxruntime).",
+            "",
+            "| model | scikit-learn predict | onnxruntime | stream | onnx agreement |",
+            "|---|---|---|---|---|",
+        ]
+        for m, r in lat.items():
+            md.append(
+                f"| {m} | {r['sklearn_us']['median']:.0f} / {r['sklearn_us']['p99']:.0f} | "
+                f"{r['onnx_us']['median']:.1f} / {r['onnx_us']['p99']:.1f} | "
+                f"{r['stream_us']['median']:.1f} / {r['stream_us']['p99']:.1f} | {r['onnx_agreement']:.4f} |"
+            )
+        md += ["", f"![latency]({plot_latency(results, out)})", ""]
+    md += ["Every figure is in `results.json`.", ""]
+    path = out / "report.md"
+    path.write_text("\n".join(md))
+    return path
