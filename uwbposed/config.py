@@ -146,15 +146,21 @@ def _errors(e: ValidationError, prefix: str = "") -> list[str]:
 def parse_config(data: Any, base_dir: Path | None = None, path: Path | None = None) -> Config:
     if not isinstance(data, dict):
         raise ConfigError(["(top level): the config must be a mapping of keys to values"])
+    errors: list[str] = []
+    root: RootConfig | None = None
     try:
         root = RootConfig.model_validate(data)
     except ValidationError as e:
-        raise ConfigError(_errors(e)) from None
-    errors: list[str] = []
+        errors.extend(_errors(e))
+    # Robots are checked even when the root has errors, so one run reports every mistake.
+    entries = data.get("robots") or []
     robots: list[tuple[type[Robot], RobotConfig]] = []
     names: set[str] = set()
-    for i, entry in enumerate(root.robots):
+    for i, entry in enumerate(entries if isinstance(entries, list) else []):
         prefix = f"robots.{i}."
+        if not isinstance(entry, dict):
+            errors.append(f"robots.{i}: a robot is a mapping with at least 'name' and 'type'")
+            continue
         if not isinstance(entry.get("type"), str):
             errors.append(f"robots.{i}.type: a robot needs a 'type' (e.g. console, tello, turtlebot4, zenoh)")
             continue
@@ -176,6 +182,8 @@ def parse_config(data: Any, base_dir: Path | None = None, path: Path | None = No
             errors.append(f"robots.{i}.name: duplicate robot name {cfg.name!r}")
         names.add(cfg.name)
         robots.append((cls, cfg))
+    if root is None:
+        raise ConfigError(errors)
     base = base_dir or Path.cwd()
     if root.model is not None and not root.model.is_absolute():
         root.model = base / root.model
