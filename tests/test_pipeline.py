@@ -45,3 +45,13 @@ async def test_replay_is_deterministic_across_speeds(tmp_path: Path, tiny_model:
     fast = await _replay(log, tiny_model, speed=0.0)
     slow = await _replay(log, tiny_model, speed=8.0)
     assert fast == slow
+
+
+def test_a_model_needing_nodes_the_config_lacks_is_refused(demo_log: Path, tiny_model: Path) -> None:
+    import pytest
+
+    from uwbposed.model import ModelError
+
+    cfg = parse_config({"source": {"replay": str(demo_log)}, "nodes": [2, 3, 4, 5]})
+    with pytest.raises(ModelError, match="6"):
+        Service(cfg, model=PostureModel.load(tiny_model))

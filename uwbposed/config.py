@@ -106,7 +106,10 @@ class LogConfig(_Strict):
 class RootConfig(_Strict):
     source: SourceConfig
     model: Path | None = None
-    wearer: str | None = None
+    wearer: str | None = Field(None, description="who wears the nodes: in logs and the posture stream")
+    nodes: list[int] | None = Field(
+        None, description="the node ids worn; a model that needs others is refused (default: the model's)"
+    )
     frames: FramesConfig = Field(default_factory=FramesConfig)
     posture: PostureConfig = Field(default_factory=PostureConfig)
     robots: list[dict[str, Any]] = Field(default_factory=list)

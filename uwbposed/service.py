@@ -25,7 +25,7 @@ from uwbposed import plugins
 from uwbposed.clock import Clock, VirtualClock, WallClock, settle
 from uwbposed.config import Config
 from uwbposed.frames import FrameAssembler
-from uwbposed.model import PostureModel, check_classes
+from uwbposed.model import PostureModel, check_classes, check_nodes
 from uwbposed.posture import Debouncer
 from uwbposed.robots.base import PostureMailbox, Robot, RobotConfig, RobotRunner
 from uwbposed.sources.base import LineFormat, LineFormatConfig
@@ -89,6 +89,7 @@ class Pipeline:
         self.posture: Posture | None = None
         self.last_frame_t: float | None = None
         self.postures: Counter[str] = Counter()
+        self.wearer: str | None = None
 
     async def feed(self, lines: Sequence[Line]) -> None:
         frames: list[Frame] = []
@@ -116,7 +117,7 @@ class Pipeline:
         if posture is not None:
             if self.posture is None or posture.state != self.posture.state:
                 changed = True
-                log.info("posture", state=posture.state, label=posture.label,
+                log.info("posture", state=posture.state, label=posture.label, wearer=self.wearer,
                          confidence=round(posture.confidence, 3), t=round(frame.t, 3))
                 if posture.state is not None:
                     self.postures[posture.state] += 1
@@ -148,12 +149,15 @@ class Service:
         if model is None and use_model:
             model = PostureModel.load(root.model)
         self.model = model
-        nodes = model.info.nodes if model else (2, 3, 4, 5, 6)
+        if model is not None and root.nodes is not None:
+            check_nodes(model.info, root.nodes)
+        nodes = model.info.nodes if model else tuple(root.nodes or (2, 3, 4, 5, 6))
         src = root.source.serial or root.source.replay
         assert src is not None
         fmt = make_format(src.format, min_m=src.min_m, max_m=src.max_m)
         self.pipeline = Pipeline(fmt, model, nodes, root.frames.rate_hz, root.frames.stale_s,
                                  Debouncer(root.posture), self.clock)
+        self.pipeline.wearer = root.wearer
         if self.jsonl is not None:
             sink, pairs = self.jsonl, self.pipeline.assembler.pairs
             self.pipeline.listeners.append(
