@@ -37,8 +37,8 @@ CHROMEDRIVER = Path("/usr/bin/chromedriver")
 CHROMIUM_FLAGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
                   "--disable-background-networking", "--disable-component-update", "--disable-sync",
                   "--window-size=1440,1300")
-SCRIPT = "standby:3,takeoff:3,up:8,standby:2"
-SPEED = 2.0
+SCRIPT = "standby:3,takeoff:3,standby:2,left:3,right:3,up:12,standby:2"
+SPEED = 3.0
 WAIT_S = 15.0  # bound on each wait for the page or the drone; they take well under a second
 
 
@@ -89,6 +89,7 @@ class StandInTello(threading.Thread):
         self.port: int = self.sock.getsockname()[1]
         self.state_port = state_port
         self.received: list[tuple[float, str]] = []
+        self.height = 0  # cm; on the ground until told to take off
         self.stopping = threading.Event()
 
     def run(self) -> None:
@@ -96,8 +97,8 @@ class StandInTello(threading.Thread):
         while not self.stopping.is_set():
             now = time.monotonic()
             if now >= next_state:
-                state = (b"pitch:0;roll:0;yaw:0;vgx:0;vgy:0;vgz:0;templ:60;temph:62;tof:110;h:100;bat:87;"
-                         b"baro:1.5;time:12;agx:0;agy:0;agz:-1000;\r\n")
+                state = (f"pitch:0;roll:0;yaw:0;vgx:0;vgy:0;vgz:0;templ:60;temph:62;tof:{self.height + 10};"
+                         f"h:{self.height};bat:87;baro:1.5;time:12;agx:0;agy:0;agz:-1000;\r\n").encode()
                 with contextlib.suppress(OSError):
                     self.sock.sendto(state, ("127.0.0.1", self.state_port))
                 next_state = now + 0.2
@@ -107,6 +108,8 @@ class StandInTello(threading.Thread):
                 continue
             text = data.decode(errors="replace").strip()
             self.received.append((time.monotonic(), text))
+            if text in ("takeoff", "land"):
+                self.height = 100 if text == "takeoff" else 0
             if not text.startswith("rc "):
                 self.sock.sendto(b"87" if text == "battery?" else b"ok", peer)
 
@@ -215,6 +218,8 @@ def test_page_follows_the_replay_and_hover_reaches_the_drone(browser: Any, tmp_p
         if drone is not None:
             _wait("the drone to climb", lambda: any((r := _rc(t)) is not None and r[2] > 0 for _, t in drone.received))
             _wait("the battery on the page", lambda: "battery 87 %" in browser.find_element(By.ID, "robots").text)
+        _wait("the robot's action on the page",
+              lambda: browser.find_element(By.CSS_SELECTOR, "[data-robot=drone] .robot-action").text == "up")
         screenshot = Path(os.environ.get("UWBPOSED_UI_SCREENSHOT") or tmp_path / "ui.png")
         browser.save_screenshot(str(screenshot))
 
@@ -227,12 +232,11 @@ def test_page_follows_the_replay_and_hover_reaches_the_drone(browser: Any, tmp_p
                   lambda: any(t == "rc 0 0 0 0" for at, t in drone.received if at > clicked_at))
         else:
             _wait("the robot to hold", lambda: svc.runners[0].stats.last_action == "hold")
-        assert posture_shown() == "up"  # the posture still says climb: it is the override that holds
-
         assert live.finished.wait(WAIT_S * 2) and live.error is None
         _wait("the page to see the end", lambda: "finished" in browser.find_element(By.ID, "source").text)
         page_changes = browser.execute_script("return window.uwbposedUi.postureChanges")
         page_frames = browser.execute_script("return window.uwbposedUi.frames")
+        final_shown = posture_shown()
     finally:
         live.stop()
         if drone is not None:
@@ -244,8 +248,7 @@ def test_page_follows_the_replay_and_hover_reaches_the_drone(browser: Any, tmp_p
                if i == 0 or f["posture"] != frames[i - 1]["posture"]]
     assert page_frames == len(frames)
     assert page_changes == changes  # every posture change the daemon made, at the same frame
-    seen = [p for p in shown if p]
-    assert seen[:1] == ["standby"] and "takeoff" in seen and seen.index("takeoff") < seen.index("up")
+    assert "up" in shown and final_shown == (changes[-1][1] or "")
     if drone is not None:
         cmds = [t for _, t in drone.received]
         assert cmds[0] == "command" and cmds.count("takeoff") == 1

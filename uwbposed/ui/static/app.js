@@ -155,6 +155,8 @@ function showPosture(f) {
   text($("confidence"), f.confidence === null ? "—" : `${(f.confidence * 100).toFixed(0)} %`);
   $("confidence-bar").style.width = `${((f.confidence ?? 0) * 100).toFixed(1)}%`;
   text($("frame-t"), fmtClock(f.t));
+  const since = ui.postureChanges.length ? ui.postureChanges[ui.postureChanges.length - 1][0] : f.t;
+  text($("posture-since"), `for ${(f.t - since).toFixed(1)} s`);
 }
 
 // ---- status: robots, counters, override -------------------------------------------------------
@@ -190,7 +192,17 @@ function escapeHtml(v) {
   return String(v).replace(/[&<>"']/g, (c) => ({"&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;", "'": "&#39;"}[c]));
 }
 
-const KNOWN_ROBOT_KEYS = new Set(["connected", "action", "errors", "fail_safe", "last_error", "battery", "height"]);
+// Robot status keys shown with their own words and units; other simple values are listed as they come.
+const ROBOT_FACTS = [
+  ["flight", "flight", ""], ["battery", "battery", " %"], ["height_cm", "height", " cm"], ["height", "height", " cm"],
+  ["tof_cm", "ToF", " cm"], ["state_age_s", "state age", " s"],
+];
+const ROBOT_HIDDEN = new Set(["connected", "action", "errors", "fail_safe", "last_error", "state_packets", "motor_time_s",
+                              ...ROBOT_FACTS.map(([k]) => k)]);
+
+function fact(label, value) {
+  return `<span>${escapeHtml(label)} <b>${escapeHtml(value)}</b></span>`;
+}
 
 function showRobots(s) {
   const robots = Object.entries(s.robots || {});
@@ -203,11 +215,12 @@ function showRobots(s) {
   const html = robots.map(([name, r]) => {
     const link = r.connected ? `<span class="pill pill-ok">link up</span>` : `<span class="pill pill-down">link down</span>`;
     const safe = r.fail_safe ? `<span class="pill pill-warn">fail-safe</span>` : "";
-    const facts = [`commands <b>${(s.commands || {})[name] ?? 0}</b>`, `errors <b>${r.errors}</b>`];
-    if (r.battery !== undefined && r.battery !== null) facts.push(`battery <b>${r.battery} %</b>`);
-    if (r.height !== undefined && r.height !== null) facts.push(`height <b>${r.height} cm</b>`);
+    const facts = [fact("commands", (s.commands || {})[name] ?? 0), fact("errors", r.errors)];
+    for (const [key, label, unit] of ROBOT_FACTS) {
+      if (r[key] !== undefined && r[key] !== null) facts.push(fact(label, `${r[key]}${unit}`));
+    }
     for (const [k, v] of Object.entries(r)) {
-      if (!KNOWN_ROBOT_KEYS.has(k) && v !== null && typeof v !== "object") facts.push(`${escapeHtml(k)} <b>${escapeHtml(v)}</b>`);
+      if (!ROBOT_HIDDEN.has(k) && v !== null && typeof v !== "object") facts.push(fact(k.replaceAll("_", " "), v));
     }
     const recent = ((s.recent_commands || {})[name] || []).slice().reverse().map(([t, cmd, n]) =>
       `<li><span class="when">${fmtAgo(now - t)}</span><span>${escapeHtml(cmd)}</span>` +
