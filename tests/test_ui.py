@@ -181,6 +181,22 @@ async def test_an_event_per_frame_while_replaying(demo_log: Path, tiny_model: Pa
     assert {"takeoff", "up", "left", "land"} <= {f["posture"] for f in frames}
     assert statuses and statuses[0]["robots"]["c"]["action"] is None
     assert any(s["recent_commands"].get("c") for s in statuses)
+    # After the end the clock ran on (the replay's tail): every pair is now stale.
+    assert all(age > 0.3 for age in ui.status()["ranges"]["age"])
+
+
+async def test_a_failing_view_never_stops_the_pipeline(demo_log: Path, tiny_model: Path,
+                                                       monkeypatch: pytest.MonkeyPatch) -> None:
+    svc = _service(demo_log, tiny_model)
+    async with UiServer(svc, "127.0.0.1:0") as ui:
+        ui._clients.add(_Client(4))  # as if a viewer were connected, so the listener does its work
+
+        def broken() -> None:
+            raise RuntimeError("view bug")
+
+        monkeypatch.setattr(svc.pipeline.assembler, "last_samples", broken)
+        assert await svc.run() == 0
+    assert svc.pipeline.assembler.stats.frames > 300 and svc.pipeline.postures["land"] == 1
 
 
 async def test_ui_component_runs_with_the_service(demo_log: Path, tiny_model: Path) -> None:
@@ -202,9 +218,12 @@ async def test_busy_port_is_reported_not_fatal(demo_log: Path, tiny_model: Path)
 
 
 # -- the command line ------------------------------------------------------------------------------
-def test_replay_with_ui_serves_until_interrupted(demo_log: Path, tiny_model: Path) -> None:
-    cmd = [sys.executable, "-m", "uwbposed", "replay", str(demo_log), "--model", str(tiny_model),
-           "--ui", "127.0.0.1:0", "--speed", "0"]
+def test_replay_with_ui_serves_until_interrupted(demo_log: Path, tiny_model: Path, tmp_path: Path) -> None:
+    config = tmp_path / "replay.yaml"
+    config.write_text(json.dumps({"source": {"replay": str(demo_log)}, "model": str(tiny_model),
+                                  "ui": {"listen": "127.0.0.1:0"}}))  # JSON is YAML
+    # A bare --ui takes the config's address.
+    cmd = [sys.executable, "-m", "uwbposed", "replay", str(demo_log), "--config", str(config), "--ui", "--speed", "0"]
     proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True,
                             env={**os.environ, "PYTHONUNBUFFERED": "1"})
     try:

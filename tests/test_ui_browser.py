@@ -237,6 +237,8 @@ def test_page_follows_the_replay_and_hover_reaches_the_drone(browser: Any, tmp_p
         page_changes = browser.execute_script("return window.uwbposedUi.postureChanges")
         page_frames = browser.execute_script("return window.uwbposedUi.frames")
         final_shown = posture_shown()
+        errors = [e for e in browser.get_log("browser") if e["level"] == "SEVERE"]
+        assert not errors, errors  # no script error, no failed request
     finally:
         live.stop()
         if drone is not None:

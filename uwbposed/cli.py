@@ -51,9 +51,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--speed", type=float, default=None,
                    help="1 = real time, 0 = as fast as possible (default 0; 1 with --ui)")
     p.add_argument("--jsonl", default=None, help="write frames and commands as JSON lines to FILE or -")
-    p.add_argument("--ui", nargs="?", const="127.0.0.1:8080", default=None, metavar="HOST:PORT",
-                   help="serve the live view while replaying (default 127.0.0.1:8080; a non-loopback address "
-                        "needs ui.token in --config); it stays up after the end until Ctrl-C")
+    p.add_argument("--ui", nargs="?", const="", default=None, metavar="HOST:PORT",
+                   help="serve the live view while replaying (default: --config's ui.listen, else 127.0.0.1:8080; "
+                        "a non-loopback address needs ui.token in --config); it stays up after the end until Ctrl-C")
     p.set_defaults(func=cmd_replay)
 
     p = sub.add_parser("record", help="record the serial stream to a .uwblog")
@@ -158,8 +158,9 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
         from uwbposed.config import UiConfig
 
+        configured = cfg.root.ui or UiConfig()
         try:
-            ui_cfg = UiConfig(listen=args.ui, token=cfg.root.ui.token if cfg.root.ui else None)
+            ui_cfg = UiConfig(listen=args.ui or configured.listen, token=configured.token)
         except ValidationError as e:
             for err in e.errors():
                 print(f"error: --ui: {err['msg'].removeprefix('Value error, ')}", file=sys.stderr)

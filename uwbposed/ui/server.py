@@ -123,6 +123,7 @@ class UiServer:
         self.viewer_connected = asyncio.Event()  # set when the first event stream opens
         self._dropped_gone = 0  # frames dropped for clients that have since left
         self._closing = False
+        self._frame_error_logged = False
         self._runner: web.AppRunner | None = None
         self._ticker: asyncio.Task[None] | None = None
 
@@ -185,6 +186,14 @@ class UiServer:
 
     # -- data from the pipeline (synchronous, must stay cheap) ---------------------------------
     def _on_frame(self, frame: Frame, pred: Prediction | None, posture: Posture | None) -> None:
+        try:
+            self._take_frame(frame, pred, posture)
+        except Exception as e:  # noqa: BLE001 - a bug in the view must never stop the robots' pipeline
+            if not self._frame_error_logged:
+                self._frame_error_logged = True
+                log.error("ui_frame_error", error=f"{type(e).__name__}: {e}")
+
+    def _take_frame(self, frame: Frame, pred: Prediction | None, posture: Posture | None) -> None:
         label = pred.label if pred is not None else None
         conf = pred.confidence if pred is not None else None
         state = posture.state if posture is not None else None
@@ -244,7 +253,11 @@ class UiServer:
         while True:
             await asyncio.sleep(self.status_interval_s)
             if self._clients:
-                item = _Lazy.ready(_sse("status", self.status()))
+                try:
+                    item = _Lazy.ready(_sse("status", self.status()))
+                except Exception as e:  # noqa: BLE001 - e.g. a robot plugin's status(); try again next tick
+                    log.warning("ui_status_error", error=f"{type(e).__name__}: {e}")
+                    continue
                 for c in self._clients:
                     c.put(item)
 
