@@ -1,0 +1,252 @@
+"""The Tello backend against the stand-in drone: real UDP on 127.0.0.1, a real ONNX model."""
+
+from __future__ import annotations
+
+import asyncio
+import io
+import itertools
+import json
+from pathlib import Path
+from typing import Any
+
+import pytest
+from structlog.testing import capture_logs
+
+from uwbposed.config import ConfigError, parse_config
+from uwbposed.model import PostureModel
+from uwbposed.robots.base import RobotError
+from uwbposed.robots.tello import TelloConfig, TelloRobot, parse_state, rc_command
+from uwbposed.service import Service
+from uwbposed.simulate import SimOptions, parse_script, simulate, truth_from_header
+from uwbposed.standins import StandInTello, free_udp_port
+from uwbposed.uwblog import open_uwblog
+
+SPEED = 20.0  # replay at 20x: robots run on the log's clock, the UDP link on the wall clock
+FAST = {"answer_timeout_s": 0.2, "reconnect_min_s": 0.05, "reconnect_max_s": 0.2}
+
+
+def tello(drone: StandInTello, name: str = "t", **extra: Any) -> dict[str, Any]:
+    return {"name": name, "type": "tello", "host": drone.host, "port": drone.port, "state_port": None, **extra}
+
+
+async def replay(log: Path, model: Path, robots: list[dict[str, Any]],
+                 speed: float = SPEED) -> tuple[Service, list[dict[str, Any]]]:
+    cfg = parse_config({"source": {"replay": str(log)}, "robots": robots})
+    out = io.StringIO()
+    svc = Service(cfg, jsonl=out, model=PostureModel.load(model), speed=speed)
+    assert await svc.run() == 0
+    return svc, [json.loads(x) for x in out.getvalue().splitlines()]
+
+
+def commands(rows: list[dict[str, Any]], robot: str) -> list[dict[str, Any]]:
+    return [r for r in rows if r.get("robot") == robot]
+
+
+def segment(log: Path, posture: str) -> dict[str, Any]:
+    (seg,) = [s for s in truth_from_header(open_uwblog(log).header) if s["posture"] == posture]
+    return seg
+
+
+def rc_values(text: str) -> tuple[int, ...]:
+    word, *vals = text.split()
+    assert word == "rc" and len(vals) == 4, text
+    return tuple(int(v) for v in vals)
+
+
+@pytest.fixture(scope="module")
+def short_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("tello") / "short.uwblog"
+    simulate(parse_script("standby:3,takeoff:3,standby:2,up:2,standby:2,land:3,standby:2"), path, SimOptions(seed=5))
+    return path
+
+
+# -- the full replay -------------------------------------------------------------------------
+async def test_full_replay_flies_the_script(demo_log: Path, tiny_model: Path) -> None:
+    async with StandInTello() as drone:
+        svc, rows = await replay(demo_log, tiny_model, [tello(drone)])
+    sent = commands(rows, "t")
+    # What the jsonl says was sent is exactly what the drone received, in order.
+    assert [r["command"] for r in sent] == drone.texts()
+    assert drone.texts()[0] == "command"
+    assert drone.texts("takeoff") == ["takeoff"]
+    assert drone.texts("land") == ["land"]
+    (takeoff_t,) = [r["t"] for r in sent if r["command"] == "takeoff"]
+    (land_t,) = [r["t"] for r in sent if r["command"] == "land"]
+    for t, posture in ((takeoff_t, "takeoff"), (land_t, "land")):
+        seg = segment(demo_log, posture)
+        assert seg["start"] <= t < seg["end"]
+    # Climbing rc during up, and only then.
+    up = segment(demo_log, "up")
+    climbs = [r["t"] for r in sent if r["command"].startswith("rc") and rc_values(r["command"])[2] > 0]
+    # The exit lags the segment end by the transition and the hysteresis (k_exit of n frames).
+    assert climbs and all(up["start"] <= t <= up["end"] + 1.5 for t in climbs)
+    assert any(rc_values(r["command"]) == (0, 0, 40, 0) for r in sent if up["start"] <= r["t"] < up["end"])
+    # Every rc value in range; every datagram is a known SDK command.
+    for text in drone.texts():
+        if text.startswith("rc"):
+            assert all(-100 <= v <= 100 for v in rc_values(text))
+        else:
+            assert text in ("command", "takeoff", "land")
+    # Keepalive: never 5 s of log time without a datagram, takeoff and land included.
+    times = [r["t"] for r in sent]
+    assert max(b - a for a, b in itertools.pairwise(times)) < 5.0
+    assert times[-1] - times[0] > 30.0
+    st = svc.status()["robots"]["t"]
+    assert st["errors"] == 0 and st["flight"] == "landed"
+
+
+# -- a drone that refuses or is not there ----------------------------------------------------
+async def test_takeoff_refused_is_reported_and_never_resent(short_log: Path, tiny_model: Path) -> None:
+    async with StandInTello(answers={"takeoff": "error No valid imu"}) as drone:
+        with capture_logs() as logs:
+            svc, rows = await replay(short_log, tiny_model, [tello(drone)])
+    assert drone.texts("takeoff") == ["takeoff"]
+    st = svc.status()["robots"]["t"]
+    assert st["errors"] == 1 and st["connected"]
+    assert "'error No valid imu'" in st["last_error"] and "'takeoff'" in st["last_error"]
+    refused = [e for e in logs if e["event"] == "robot_refused"]
+    assert len(refused) == 1 and refused[0]["log_level"] == "warning"
+    # Still landed, so land was not sent; the daemon kept streaming to the end.
+    assert st["flight"] == "landed" and drone.texts("land") == []
+    times = [r["t"] for r in commands(rows, "t")]
+    assert times[-1] - times[0] > 12.0
+
+
+async def test_mute_drone_is_retried_and_others_still_run(short_log: Path, tiny_model: Path) -> None:
+    async with StandInTello(respond=False) as drone:
+        svc, rows = await replay(short_log, tiny_model, [tello(drone, **FAST), {"name": "c", "type": "console"}])
+    # connect() was retried with backoff, never got further than `command`.
+    assert len(drone.texts("command")) >= 2
+    assert set(drone.texts()) == {"command"}
+    st = svc.status()["robots"]["t"]
+    assert not st["connected"] and "TimeoutError" in st["last_error"]
+    console = [r["command"] for r in commands(rows, "c")]
+    assert console.count("takeoff") == 1 and console.count("land") == 1
+
+
+async def test_drone_not_listening_is_refused_fast() -> None:
+    async with StandInTello() as drone:
+        port = drone.port
+    robot = TelloRobot(TelloConfig(name="t", host="127.0.0.1", port=port, state_port=None), lambda _: None)
+    # 127.0.0.1 answers with ICMP port unreachable: reported as a refused link, not a long wait.
+    with pytest.raises(ConnectionError):
+        await robot.connect()
+    await robot.close()
+
+
+async def test_a_mute_second_tello_does_not_slow_the_first(short_log: Path, tiny_model: Path) -> None:
+    async with StandInTello() as drone:
+        _, alone = await replay(short_log, tiny_model, [tello(drone)])
+    async with StandInTello() as drone, StandInTello(respond=False) as mute:
+        svc, paired = await replay(short_log, tiny_model, [tello(drone), tello(mute, "mute", **FAST)])
+    assert len(mute.texts("command")) >= 2 and not svc.status()["robots"]["mute"]["connected"]
+    a, b = commands(alone, "t"), commands(paired, "t")
+
+    def runs(rows: list[dict[str, Any]]) -> list[str]:
+        texts = [r["command"] for r in rows]
+        return [x for i, x in enumerate(texts) if i == 0 or texts[i - 1] != x]
+
+    assert runs(a) == runs(b)
+    assert abs(len(a) - len(b)) <= 0.05 * len(a)
+    for cmd in ("takeoff", "land"):
+        (ta,) = [r["t"] for r in a if r["command"] == cmd]
+        (tb,) = [r["t"] for r in b if r["command"] == cmd]
+        assert abs(ta - tb) < 0.5  # log time; the frame that entered the posture is the same
+
+
+# -- state stream ----------------------------------------------------------------------------
+async def test_state_stream_shows_in_the_status(short_log: Path, tiny_model: Path) -> None:
+    port = free_udp_port()
+    async with StandInTello(state_port=port, battery=64) as drone:
+        svc, _ = await replay(short_log, tiny_model, [tello(drone, state_port=port)], speed=8.0)
+    st = svc.status()["robots"]["t"]
+    assert st["battery"] == 64 and st["height_cm"] in (0, 80) and st["tof_cm"] in (10, 90)
+    assert st["state_packets"] >= 5 and st["state_age_s"] is not None
+
+
+def test_parse_state_sdk13_and_edu() -> None:
+    sdk13 = ("pitch:0;roll:-1;yaw:12;vgx:0;vgy:0;vgz:0;templ:60;temph:62;tof:95;h:80;bat:71;baro:121.34;"
+             "time:9;agx:-3.00;agy:1.00;agz:-999.00;\r\n")
+    s = parse_state(sdk13)
+    assert s["bat"] == 71 and s["h"] == 80 and s["tof"] == 95 and s["time"] == 9 and s["baro"] == 121.34
+    edu = parse_state("mid:-1;x:0;y:0;z:0;mpry:0,0,0;" + sdk13)
+    assert edu["mid"] == -1 and edu["mpry"] == "0,0,0" and edu["bat"] == 71
+    assert parse_state("garbage\r\n") == {} and parse_state("") == {}
+
+
+# -- the backend on its own ------------------------------------------------------------------
+async def connected(drone: StandInTello, sent: list[str], **extra: Any) -> TelloRobot:
+    cfg = TelloConfig(name="t", host=drone.host, port=drone.port, state_port=None, **extra)
+    robot = TelloRobot(cfg, sent.append)
+    await robot.connect()
+    return robot
+
+
+async def test_flight_state_guards_takeoff_and_land() -> None:
+    sent: list[str] = []
+    async with StandInTello() as drone:
+        robot = await connected(drone, sent)
+        await robot.perform("land", None, False)  # landed: skipped
+        await robot.perform("takeoff", None, False)
+        await robot.perform("takeoff", None, False)  # flying: skipped
+        await robot.perform("forward", None, True)
+        await robot.perform("land", None, False)
+        await robot.close()
+    assert sent == drone.texts() == ["command", "takeoff", "rc 0 40 0 0", "land"]
+    assert robot.flight == "landed"
+
+
+async def test_late_answer_is_never_taken_for_the_next_command() -> None:
+    sent: list[str] = []
+    async with StandInTello(answers={"takeoff": "error Motor stop"}) as drone:
+        robot = await connected(drone, sent, takeoff_timeout_s=0.05)
+        drone.delay_s = 0.2
+        with pytest.raises(TimeoutError, match="takeoff"):
+            await robot.perform("takeoff", None, False)
+        assert robot.flight == "unknown"  # sent, unanswered: no second takeoff, land allowed
+        await robot.perform("takeoff", None, False)
+        assert drone.texts("takeoff") == ["takeoff"]
+        await asyncio.sleep(0.3)  # the late "error Motor stop" arrives while nothing is outstanding
+        drone.delay_s = 0.0
+        await robot.perform("land", None, False)  # gets its own "ok", not the stale error
+        assert robot.flight == "landed" and robot.stale_answers == 1
+        # After a timeout the runner reconnects: a fresh socket, where no late answer can land.
+        first_port = drone.received[0].addr[1]
+        await robot.close()
+        await robot.connect()
+        assert drone.received[-1].text == "command" and drone.received[-1].addr[1] != first_port
+        await robot.close()
+
+
+async def test_refusals_raise_robot_error_with_command_and_answer() -> None:
+    async with StandInTello(answers={"land": "error Auto land"}) as drone:
+        robot = await connected(drone, [])
+        await robot.perform("takeoff", None, False)
+        with pytest.raises(RobotError, match=r"'error Auto land' to 'land'"):
+            await robot.perform("land", None, False)
+        assert robot.flight == "flying"  # so land can be tried again on the next land posture
+        await robot.close()
+    async with StandInTello(answers={"command": "error"}) as drone:
+        with pytest.raises(ConnectionError, match="'error' to 'command'"):
+            await connected(drone, [])
+
+
+def test_rc_speeds_and_limits() -> None:
+    assert rc_command(150, -150, 3, 0) == "rc 100 -100 3 0"
+    robot = TelloRobot(TelloConfig(name="t", speed=30, speed_ud=60), lambda _: None)
+    assert robot._rc["up"] == "rc 0 0 60 0" and robot._rc["left"] == "rc -30 0 0 0"
+    assert robot._rc["backward"] == "rc 0 -30 0 0" and robot._rc["hover"] == "rc 0 0 0 0"
+
+
+def test_config_defaults_and_errors() -> None:
+    cfg = TelloConfig(name="t")
+    assert (cfg.host, cfg.port, cfg.local_port, cfg.state_port) == ("192.168.10.1", 8889, 0, 8890)
+    mapping = TelloRobot.validate_mapping(cfg)
+    assert mapping == {p: ("hover" if p == "standby" else p) for p in TelloRobot.DEFAULT_MAPPING}
+    for bad, msg in (({"speed": 101}, "robots.0.speed: Input should be less than or equal to 100"),
+                     ({"command_timeout_s": 5}, "command_timeout_s (5) must exceed"),
+                     ({"mapping": {"up": "flip"}}, "robots.0.mapping: unknown action(s) flip")):
+        with pytest.raises(ConfigError) as e:
+            parse_config({"source": {"serial": {"port": "/dev/uwb"}},
+                          "robots": [{"name": "t", "type": "tello", **bad}]})
+        assert msg in str(e.value)

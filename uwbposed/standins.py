@@ -1,0 +1,186 @@
+"""Stand-in robots on 127.0.0.1, for tests, the demo and benchmarks.
+
+:class:`StandInTello` is a UDP server that speaks the Tello SDK's side of the conversation::
+
+    async with StandInTello() as drone:            # listens on 127.0.0.1, ephemeral port
+        cfg = {"type": "tello", "name": "t", "host": drone.host, "port": drone.port}
+        ...
+        drone.texts("takeoff")                     # every "takeoff" datagram received
+        drone.received                             # [Received(t, text, addr)], t = time.monotonic()
+
+It answers ``ok`` to ``command``, ``takeoff``, ``land``, ``emergency``, ``stop``, ``speed x`` and
+the moves, a value to the read commands (``battery?`` -> ``87``), and nothing to ``rc``, like the
+drone. ``answers={"takeoff": "error"}`` overrides the answer of one command word (``None``: no
+answer at all), ``respond=False`` makes it mute, ``delay_s`` delays every answer.
+``state_port=P`` streams state datagrams (SDK 1.3, or 2.0 EDU with ``edu=True``) at
+``state_rate_hz`` to the sender's address on port ``P`` once it has seen ``command``, as the drone
+does; the height follows the flight (0 cm landed, ``flying_height_cm`` in the air).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import socket
+import time
+from dataclasses import dataclass
+from typing import Any, NamedTuple
+
+__all__ = ["Received", "StandInTello", "free_udp_port"]
+
+
+class Received(NamedTuple):
+    t: float  # time.monotonic() at arrival
+    text: str
+    addr: tuple[str, int]
+
+
+_OK_WORDS = frozenset(
+    {"command", "takeoff", "land", "emergency", "stop", "streamon", "streamoff", "speed", "up", "down", "left",
+     "right", "forward", "back", "cw", "ccw", "flip", "go", "curve", "wifi", "mon", "moff"}
+)
+
+
+def free_udp_port() -> int:
+    """A UDP port on 127.0.0.1 that was free a moment ago (for a listener a test must name)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port: int = s.getsockname()[1]
+        return port
+
+
+@dataclass
+class _Flight:
+    flying: bool = False
+    took_off_at: float | None = None
+    motor_time_s: float = 0.0
+
+
+class StandInTello(asyncio.DatagramProtocol):
+    def __init__(self, *, host: str = "127.0.0.1", port: int = 0, respond: bool = True,
+                 answers: dict[str, str | None] | None = None, delay_s: float = 0.0, battery: int = 87,
+                 state_port: int | None = None, state_rate_hz: float = 10.0, edu: bool = False,
+                 flying_height_cm: int = 80) -> None:
+        self.host = host
+        self.port = port  # the bound port once started
+        self.respond = respond
+        self.answers = dict(answers or {})
+        self.delay_s = delay_s
+        self.battery = battery
+        self.state_port = state_port
+        self.state_rate_hz = state_rate_hz
+        self.edu = edu
+        self.flying_height_cm = flying_height_cm
+        self.received: list[Received] = []
+        self._flight = _Flight()
+        self._transport: asyncio.DatagramTransport | None = None
+        self._state_transport: asyncio.DatagramTransport | None = None
+        self._state_to: tuple[str, int] | None = None
+        self._tasks: set[asyncio.Task[None]] = set()
+
+    # -- lifecycle ---------------------------------------------------------------------------
+    async def start(self) -> StandInTello:
+        loop = asyncio.get_running_loop()
+        self._transport, _ = await loop.create_datagram_endpoint(lambda: self, local_addr=(self.host, self.port))
+        self.port = self._transport.get_extra_info("sockname")[1]
+        if self.state_port is not None:
+            self._state_transport, _ = await loop.create_datagram_endpoint(
+                asyncio.DatagramProtocol, local_addr=(self.host, 0))
+            self._spawn(self._stream_state())
+        return self
+
+    async def stop(self) -> None:
+        for task in list(self._tasks):
+            task.cancel()
+        await asyncio.gather(*self._tasks, return_exceptions=True)
+        for t in (self._transport, self._state_transport):
+            if t is not None:
+                t.close()
+        self._transport = self._state_transport = None
+
+    async def __aenter__(self) -> StandInTello:
+        return await self.start()
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.stop()
+
+    # -- what was received -------------------------------------------------------------------
+    @property
+    def flying(self) -> bool:
+        return self._flight.flying
+
+    def texts(self, word: str | None = None) -> list[str]:
+        """Every datagram text received, or those whose first word is ``word``."""
+        return [r.text for r in self.received if word is None or r.text.split(" ", 1)[0] == word]
+
+    # -- the drone's side --------------------------------------------------------------------
+    def datagram_received(self, data: bytes, addr: tuple[str | Any, int]) -> None:
+        text = data.decode("utf-8", errors="replace")
+        self.received.append(Received(time.monotonic(), text, (str(addr[0]), int(addr[1]))))
+        word = text.split(" ", 1)[0]
+        if word == "command" and self.state_port is not None:
+            self._state_to = (str(addr[0]), self.state_port)
+        answer = self._answer(word, text)
+        if answer is None or not self.respond:
+            return
+        if self.delay_s > 0:
+            self._spawn(self._answer_later(answer, addr, word))
+        else:
+            self._reply(answer, addr, word)
+
+    def _answer(self, word: str, text: str) -> str | None:
+        if word in self.answers:
+            return self.answers[word]
+        if word == "rc":
+            return None  # the SDK: rc gets no answer
+        if word in _OK_WORDS:
+            return "ok"
+        reads = {"battery?": str(self.battery), "speed?": "100.0", "time?": f"{int(self._motor_time())}s",
+                 "height?": f"{self._height() // 10}dm", "sdk?": "20" if self.edu else "unknown command: sdk?",
+                 "sn?": "0TQZSTANDIN01", "wifi?": "90", "temp?": "60~62C"}
+        return reads.get(word, f"unknown command: {text}")
+
+    def _reply(self, answer: str, addr: tuple[str | Any, int], word: str) -> None:
+        if self._transport is None:
+            return
+        if answer == "ok":
+            if word == "takeoff":
+                self._flight.flying, self._flight.took_off_at = True, time.monotonic()
+            elif word in ("land", "emergency"):
+                self._flight.motor_time_s = self._motor_time()
+                self._flight.flying, self._flight.took_off_at = False, None
+        self._transport.sendto(answer.encode(), addr)
+
+    async def _answer_later(self, answer: str, addr: tuple[str | Any, int], word: str) -> None:
+        await asyncio.sleep(self.delay_s)
+        self._reply(answer, addr, word)
+
+    def _motor_time(self) -> float:
+        f = self._flight
+        return f.motor_time_s + (time.monotonic() - f.took_off_at if f.took_off_at is not None else 0.0)
+
+    def _height(self) -> int:
+        return self.flying_height_cm if self._flight.flying else 0
+
+    def state_text(self) -> str:
+        """One state datagram as the drone sends it."""
+        h = self._height()
+        tof = h + 10 if self._flight.flying else 10
+        text = (f"pitch:0;roll:0;yaw:0;vgx:0;vgy:0;vgz:0;templ:60;temph:62;tof:{tof};h:{h};bat:{self.battery};"
+                f"baro:{120.5 + h / 100:.2f};time:{int(self._motor_time())};agx:0.00;agy:0.00;agz:-1000.00;\r\n")
+        if self.edu:
+            text = "mid:-1;x:0;y:0;z:0;mpry:0,0,0;" + text
+        return text
+
+    async def _stream_state(self) -> None:
+        period = 1.0 / self.state_rate_hz
+        while True:
+            await asyncio.sleep(period)
+            if self._state_to is not None and self._state_transport is not None:
+                with contextlib.suppress(OSError):
+                    self._state_transport.sendto(self.state_text().encode(), self._state_to)
+
+    def _spawn(self, coro: Any) -> None:
+        task = asyncio.get_running_loop().create_task(coro)
+        self._tasks.add(task)
+        task.add_done_callback(self._tasks.discard)
