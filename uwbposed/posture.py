@@ -86,7 +86,10 @@ class Debouncer:
         if state != self.state:
             self.state = state
             self.changes += 1
-        self._candidate = None
+        # Leaving for unsure keeps a candidate that is already holding: its hold started when it
+        # reached k votes, which is often the very frame the old state lost its k_exit.
+        if state is not None:
+            self._candidate = None
 
 
 def _leader(counts: Counter[str | None]) -> tuple[str | None, int]:
