@@ -66,10 +66,10 @@ async def test_full_replay_flies_the_script(demo_log: Path, tiny_model: Path) ->
         svc, rows = await replay(demo_log, tiny_model, [tello(drone)])
     sent = commands(rows, "t")
     # What the jsonl says was sent is exactly what the drone received, in order.
-    assert [r["command"] for r in sent] == drone.texts()
-    assert drone.texts()[0] == "command"
-    assert drone.texts("takeoff") == ["takeoff"]
-    assert drone.texts("land") == ["land"]
+    assert [r["command"] for r in sent] == drone.commands()
+    assert drone.commands()[0] == "command"
+    assert drone.commands("takeoff") == ["takeoff"]
+    assert drone.commands("land") == ["land"]
     (takeoff_t,) = [r["t"] for r in sent if r["command"] == "takeoff"]
     (land_t,) = [r["t"] for r in sent if r["command"] == "land"]
     for t, posture in ((takeoff_t, "takeoff"), (land_t, "land")):
@@ -82,7 +82,7 @@ async def test_full_replay_flies_the_script(demo_log: Path, tiny_model: Path) ->
     assert climbs and all(up["start"] <= t <= up["end"] + 1.5 for t in climbs)
     assert any(rc_values(r["command"]) == (0, 0, 40, 0) for r in sent if up["start"] <= r["t"] < up["end"])
     # Every rc value in range; every datagram is a known SDK command.
-    for text in drone.texts():
+    for text in drone.commands():
         if text.startswith("rc"):
             assert all(-100 <= v <= 100 for v in rc_values(text))
         else:
@@ -100,14 +100,14 @@ async def test_takeoff_refused_is_reported_and_never_resent(short_log: Path, tin
     async with StandInTello(answers={"takeoff": "error No valid imu"}) as drone:
         with capture_logs() as logs:
             svc, rows = await replay(short_log, tiny_model, [tello(drone)])
-    assert drone.texts("takeoff") == ["takeoff"]
+    assert drone.commands("takeoff") == ["takeoff"]
     st = svc.status()["robots"]["t"]
     assert st["errors"] == 1 and st["connected"]
     assert "'error No valid imu'" in st["last_error"] and "'takeoff'" in st["last_error"]
     refused = [e for e in logs if e["event"] == "robot_refused"]
     assert len(refused) == 1 and refused[0]["log_level"] == "warning"
     # Still landed, so land was not sent; the daemon kept streaming to the end.
-    assert st["flight"] == "landed" and drone.texts("land") == []
+    assert st["flight"] == "landed" and drone.commands("land") == []
     times = [r["t"] for r in commands(rows, "t")]
     assert times[-1] - times[0] > 12.0
 
@@ -116,8 +116,8 @@ async def test_mute_drone_is_retried_and_others_still_run(short_log: Path, tiny_
     async with StandInTello(respond=False) as drone:
         svc, rows = await replay(short_log, tiny_model, [tello(drone, **FAST), {"name": "c", "type": "console"}])
     # connect() was retried with backoff, never got further than `command`.
-    assert len(drone.texts("command")) >= 2
-    assert set(drone.texts()) == {"command"}
+    assert len(drone.commands("command")) >= 2
+    assert set(drone.commands()) == {"command"}
     st = svc.status()["robots"]["t"]
     assert not st["connected"] and "TimeoutError" in st["last_error"]
     console = [r["command"] for r in commands(rows, "c")]
@@ -139,7 +139,7 @@ async def test_a_mute_second_tello_does_not_slow_the_first(short_log: Path, tiny
         _, alone = await replay(short_log, tiny_model, [tello(drone)])
     async with StandInTello() as drone, StandInTello(respond=False) as mute:
         svc, paired = await replay(short_log, tiny_model, [tello(drone), tello(mute, "mute", **FAST)])
-    assert len(mute.texts("command")) >= 2 and not svc.status()["robots"]["mute"]["connected"]
+    assert len(mute.commands("command")) >= 2 and not svc.status()["robots"]["mute"]["connected"]
     a, b = commands(alone, "t"), commands(paired, "t")
 
     def runs(rows: list[dict[str, Any]]) -> list[str]:
@@ -192,7 +192,7 @@ async def test_flight_state_guards_takeoff_and_land() -> None:
         await robot.perform("forward", None, True)
         await robot.perform("land", None, False)
         await robot.close()
-    assert sent == drone.texts() == ["command", "takeoff", "rc 0 40 0 0", "land"]
+    assert sent == drone.commands() == ["command", "takeoff", "rc 0 40 0 0", "land"]
     assert robot.flight == "landed"
 
 
@@ -205,7 +205,7 @@ async def test_late_answer_is_never_taken_for_the_next_command() -> None:
             await robot.perform("takeoff", None, False)
         assert robot.flight == "unknown"  # sent, unanswered: no second takeoff, land allowed
         await robot.perform("takeoff", None, False)
-        assert drone.texts("takeoff") == ["takeoff"]
+        assert drone.commands("takeoff") == ["takeoff"]
         await asyncio.sleep(0.3)  # the late "error Motor stop" arrives while nothing is outstanding
         drone.delay_s = 0.0
         await robot.perform("land", None, False)  # gets its own "ok", not the stale error

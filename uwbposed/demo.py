@@ -35,7 +35,7 @@ async def run_demo(speed: float, log: Path) -> int:
     robots: list[dict[str, Any]] = [{"name": "console", "type": "console"}]
     tello_cm: Any = contextlib.nullcontext(None)
     try:
-        from uwbposed.standins import StandInTello  # type: ignore[import-not-found]
+        from uwbposed.standins import StandInTello
 
         tello_cm = StandInTello()
     except ImportError:

@@ -5,7 +5,7 @@
     async with StandInTello() as drone:            # listens on 127.0.0.1, ephemeral port
         cfg = {"type": "tello", "name": "t", "host": drone.host, "port": drone.port}
         ...
-        drone.texts("takeoff")                     # every "takeoff" datagram received
+        drone.commands("takeoff")                  # every "takeoff" datagram received
         drone.received                             # [Received(t, text, addr)], t = time.monotonic()
 
 It answers ``ok`` to ``command``, ``takeoff``, ``land``, ``emergency``, ``stop``, ``speed x`` and
@@ -109,7 +109,7 @@ class StandInTello(asyncio.DatagramProtocol):
     def flying(self) -> bool:
         return self._flight.flying
 
-    def texts(self, word: str | None = None) -> list[str]:
+    def commands(self, word: str | None = None) -> list[str]:
         """Every datagram text received, or those whose first word is ``word``."""
         return [r.text for r in self.received if word is None or r.text.split(" ", 1)[0] == word]
 
