@@ -12,7 +12,7 @@ from typing import Any
 import pytest
 from structlog.testing import capture_logs
 
-from uwbposed.config import ConfigError, parse_config
+from uwbposed.config import ConfigError, load_config, parse_config
 from uwbposed.model import PostureModel
 from uwbposed.robots.base import RobotError
 from uwbposed.robots.tello import TelloConfig, TelloRobot, parse_state, rc_command
@@ -164,6 +164,23 @@ async def test_state_stream_shows_in_the_status(short_log: Path, tiny_model: Pat
     assert st["state_packets"] >= 5 and st["state_age_s"] is not None
 
 
+async def test_silent_state_stream_means_the_link_is_lost() -> None:
+    port = free_udp_port()
+    async with StandInTello(state_port=port, state_rate_hz=50) as drone:
+        cfg = TelloConfig(name="t", host=drone.host, port=drone.port, state_port=port, state_timeout_s=0.1)
+        robot = TelloRobot(cfg, lambda _: None)
+        await robot.connect()
+        await asyncio.sleep(0.15)  # wall time: the stand-in streams at 50 Hz
+        assert robot.state_packets >= 2
+        await robot.perform("hover", None, True)
+        drone.send_state = False
+        await asyncio.sleep(0.2)
+        # rc gets no answer: only the silence of the state stream tells the drone is gone.
+        with pytest.raises(ConnectionError, match="no state from the drone"):
+            await robot.perform("hover", None, True)
+        await robot.close()
+
+
 def test_parse_state_sdk13_and_edu() -> None:
     sdk13 = ("pitch:0;roll:-1;yaw:12;vgx:0;vgy:0;vgz:0;templ:60;temph:62;tof:95;h:80;bat:71;baro:121.34;"
              "time:9;agx:-3.00;agy:1.00;agz:-999.00;\r\n")
@@ -236,6 +253,14 @@ def test_rc_speeds_and_limits() -> None:
     robot = TelloRobot(TelloConfig(name="t", speed=30, speed_ud=60), lambda _: None)
     assert robot._rc["up"] == "rc 0 0 60 0" and robot._rc["left"] == "rc -30 0 0 0"
     assert robot._rc["backward"] == "rc 0 -30 0 0" and robot._rc["hover"] == "rc 0 0 0 0"
+
+
+def test_example_config_is_valid() -> None:
+    cfg = load_config(Path(__file__).resolve().parent.parent / "etc" / "tello.yaml")
+    ((cls, robot),) = cfg.robots
+    assert cls is TelloRobot and isinstance(robot, TelloConfig)
+    assert cls.validate_mapping(robot) == {p: ("hover" if p == "standby" else p) for p in TelloRobot.DEFAULT_MAPPING}
+    assert cfg.root.source.serial is not None and cfg.root.source.serial.port == "/dev/uwb-listener"
 
 
 def test_config_defaults_and_errors() -> None:

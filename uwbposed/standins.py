@@ -14,7 +14,8 @@ drone. ``answers={"takeoff": "error"}`` overrides the answer of one command word
 answer at all), ``respond=False`` makes it mute, ``delay_s`` delays every answer.
 ``state_port=P`` streams state datagrams (SDK 1.3, or 2.0 EDU with ``edu=True``) at
 ``state_rate_hz`` to the sender's address on port ``P`` once it has seen ``command``, as the drone
-does; the height follows the flight (0 cm landed, ``flying_height_cm`` in the air).
+does; the height follows the flight (0 cm landed, ``flying_height_cm`` in the air);
+``send_state = False`` pauses it (a drone gone from the Wi-Fi).
 """
 
 from __future__ import annotations
@@ -71,6 +72,7 @@ class StandInTello(asyncio.DatagramProtocol):
         self.state_rate_hz = state_rate_hz
         self.edu = edu
         self.flying_height_cm = flying_height_cm
+        self.send_state = True
         self.received: list[Received] = []
         self._flight = _Flight()
         self._transport: asyncio.DatagramTransport | None = None
@@ -176,7 +178,7 @@ class StandInTello(asyncio.DatagramProtocol):
         period = 1.0 / self.state_rate_hz
         while True:
             await asyncio.sleep(period)
-            if self._state_to is not None and self._state_transport is not None:
+            if self.send_state and self._state_to is not None and self._state_transport is not None:
                 with contextlib.suppress(OSError):
                     self._state_transport.sendto(self.state_text().encode(), self._state_to)
 

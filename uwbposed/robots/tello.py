@@ -47,6 +47,8 @@ class TelloConfig(RobotConfig):
     port: int = Field(8889, gt=0, lt=65536, description="the drone's command port")
     local_port: int = Field(0, ge=0, lt=65536, description="our command port (0: ephemeral)")
     state_port: int | None = Field(8890, ge=0, lt=65536, description="listen for the state stream here (null: off)")
+    state_timeout_s: float | None = Field(
+        3.0, gt=0.0, description="the state stream, once seen, silent this long: the link is lost (null: no check)")
     speed: int = Field(40, ge=0, le=100, description="rc setpoint magnitude for moves, % of full")
     speed_lr: int | None = Field(None, ge=0, le=100, description="left/right speed (default: speed)")
     speed_fb: int | None = Field(None, ge=0, le=100, description="forward/backward speed (default: speed)")
@@ -173,6 +175,7 @@ class TelloRobot(Robot):
         self.last_answer: str | None = None
         self.stale_answers = 0
         self._ground_since: float | None = None
+        self._state_since_connect = False
 
     def _rc_table(self) -> dict[str, str]:
         c = self.config
@@ -194,6 +197,7 @@ class TelloRobot(Robot):
         c = self.config
         loop = asyncio.get_running_loop()
         self._link_error = None
+        self._state_since_connect = False
         local = ("0.0.0.0", c.local_port) if c.local_port else None
         transport, _ = await loop.create_datagram_endpoint(
             lambda: _Endpoint(self._on_answer, self._on_link_error), local_addr=local, remote_addr=(c.host, c.port)
@@ -226,6 +230,16 @@ class TelloRobot(Robot):
         self._transport = self._state_transport = None
         if self._waiter is not None and not self._waiter.done():
             self._waiter.cancel()
+
+    def _check_state_stream(self) -> None:
+        """rc gets no answer, so a drone gone from the Wi-Fi shows only as its state stream
+        stopping: then report the link as lost, and the runner reconnects (``command``)."""
+        timeout = self.config.state_timeout_s
+        if timeout is None or not self._state_since_connect or self.state_at is None:
+            return
+        silent = time.monotonic() - self.state_at
+        if silent > timeout:
+            raise ConnectionError(f"no state from the drone for {silent:.1f} s")
 
     def _on_link_error(self, exc: Exception) -> None:
         # ICMP port/host unreachable arrives here; the next perform reports the link as lost.
@@ -283,6 +297,7 @@ class TelloRobot(Robot):
 
     # -- actions -----------------------------------------------------------------------------
     async def perform(self, action: str, posture: Posture | None, repeat: bool) -> None:
+        self._check_state_stream()
         if action in self._rc:
             # rc gets no answer: send and go on.
             self._send(self._rc[action])
@@ -332,6 +347,7 @@ class TelloRobot(Robot):
         now = time.monotonic()
         self.state, self.state_at = state, now
         self.state_packets += 1
+        self._state_since_connect = True
         h = state.get("h")
         if isinstance(h, int | float) and self._outstanding not in ("takeoff", "land"):
             self._flight_from_height(float(h), now)

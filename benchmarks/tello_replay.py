@@ -1,0 +1,399 @@
+"""Held-out wearers flying the stand-in Tello: the issue's "done when", and the debouncer sweep.
+
+For each held-out wearer: a leave-one-wearer-out model (``uwbposed.training.train`` on the other
+three wearers' frames), a .uwblog made of that wearer's own recordings (one recording per
+posture, cut to ``--seconds`` and put one after the other in a scripted order, TIERS lines), and
+a replay of it through the daemon's ``Service`` at ``--speed`` (1 = real time) to a
+``StandInTello`` on 127.0.0.1. Then, offline on the same predictions (the runner sends a command
+on the very frame the posture state changes, so this gives the same command times), a sweep of
+debouncer settings: latency from a posture change to its command vs wrong commands.
+
+    .venv/bin/python benchmarks/tello_replay.py --data ../shared/datasets/uwb-posture \
+        --cache /tmp/ds_body.npz --out reports/tello_replay
+
+Reads the dataset, so it is a benchmark, never a test. Prints tables; writes ``results.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import bisect
+import io
+import itertools
+import json
+import statistics
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from uwbposed.config import parse_config
+from uwbposed.frames import DEFAULT_RATE_HZ, DEFAULT_STALE_S, FrameAssembler
+from uwbposed.logs import setup_logging
+from uwbposed.model import PostureModel
+from uwbposed.posture import Debouncer, PostureConfig
+from uwbposed.service import Service
+from uwbposed.simulate import truth_at
+from uwbposed.sources.tiers import TiersFormat
+from uwbposed.standins import StandInTello, free_udp_port
+from uwbposed.training.bags import read_bag
+from uwbposed.training.dataset import Dataset, normalise_label
+from uwbposed.types import Prediction
+from uwbposed.uwblog import UwblogWriter, open_uwblog
+
+SCRIPT = ("standby", "takeoff", "standby", "up", "down", "left", "right", "forward", "backward", "standby",
+          "land", "standby")
+SETTLE_S = 1.5  # the issue: accuracy counted from 1.5 s into each posture
+TELLO_SPEED = 40
+COMMAND_OF = {  # the Tello's default mapping, as SDK text
+    "takeoff": "takeoff", "land": "land", "up": f"rc 0 0 {TELLO_SPEED} 0", "down": f"rc 0 0 -{TELLO_SPEED} 0",
+    "left": f"rc -{TELLO_SPEED} 0 0 0", "right": f"rc {TELLO_SPEED} 0 0 0", "forward": f"rc 0 {TELLO_SPEED} 0 0",
+    "backward": f"rc 0 -{TELLO_SPEED} 0 0",
+}
+
+
+# -- the log -------------------------------------------------------------------------------
+def build_log(data: Path, wearer: str, path: Path, seconds: float, skip_s: float,
+              start: float = 1_750_000_000.0) -> list[dict[str, Any]]:
+    """Write the wearer's recordings in SCRIPT order as one .uwblog; return the truth segments."""
+    folders = {normalise_label(f.name): f for f in (data / wearer).iterdir() if (f / "metadata.yaml").is_file()}
+    samples = {label: read_bag(folder) for label, folder in folders.items()}
+    used: dict[str, int] = {}
+    truth: list[dict[str, Any]] = []
+    t = start
+    header = {"wearer": wearer, "script": ",".join(f"{p}:{seconds:g}" for p in SCRIPT), "start": f"{start:.6f}",
+              "made": "benchmarks/tello_replay.py from the uwb-posture recordings"}
+    with UwblogWriter(path, header) as w:
+        for posture in SCRIPT:
+            rec = samples[posture]
+            t_first, t_last = rec[0].t, rec[-1].t
+            # A posture used again takes the next stretch of its recording (wrapping around).
+            room = max(0.0, (t_last - t_first) - skip_s - seconds)
+            offset = skip_s + ((used.get(posture, 0) * seconds) % room if room > 0 else 0.0)
+            used[posture] = used.get(posture, 0) + 1
+            lo = t_first + offset
+            for s in rec:
+                if lo <= s.t < lo + seconds:
+                    # The listener prints responder;sender;d_sr;d_rs;tdoa;tdoa.
+                    w.write(t + (s.t - lo), f"{s.b};{s.a};{s.metres:.2f};{s.metres:.2f};0.00;0.00")
+            truth.append({"posture": posture, "start": t, "end": t + seconds})
+            t += seconds
+    return truth
+
+
+# -- the model -----------------------------------------------------------------------------
+def lowo_model(cache: Path, wearer: str, path: Path, kind: str) -> Path:
+    if path.is_file():
+        return path
+    from uwbposed.training.train import train
+
+    ds = Dataset.load(cache)
+    rest = ds.subset(ds.wearer != wearer)
+    train(rest, kind, path, source=f"uwb-posture minus {wearer} (benchmarks/tello_replay.py)", lowo=False,
+          log=lambda msg: print(f"  [{wearer}] {msg}", file=sys.stderr))
+    return path
+
+
+def predictions(log: Path, model: PostureModel) -> list[tuple[float, Prediction | None]]:
+    """Every frame's prediction, made as the daemon makes it."""
+    fmt = TiersFormat()
+    asm = FrameAssembler(model.info.nodes, DEFAULT_RATE_HZ, DEFAULT_STALE_S)
+    frames = []
+    for line in open_uwblog(log).lines():
+        s = fmt.parse(line.t, line.text)
+        if s is not None:
+            frames.extend(asm.push(s))
+    preds = model.stream().push_many(frames)
+    return [(f.t, p) for f, p in zip(frames, preds, strict=True)]
+
+
+# -- scoring -------------------------------------------------------------------------------
+@dataclass
+class Score:
+    accuracy: float  # posture state == truth, from SETTLE_S into each segment
+    latencies: dict[int, float]  # segment index -> time from its start to entering its posture
+    missed: list[int]  # segments whose posture was never entered within them
+    wrong: int  # postures entered that the wearer was not showing (each is a command)
+    wrong_costly: int  # ... of them takeoff or land
+    costly_ok: bool  # takeoff and land entered exactly once each, in their segments
+
+
+def score(times: Sequence[float], states: Sequence[str | None], truth: list[dict[str, Any]]) -> Score:
+    settled = right = 0
+    for t, s in zip(times, states, strict=True):
+        want = truth_at(truth, t)
+        seg = next((g for g in truth if g["start"] <= t < g["end"]), None)
+        if want is not None and seg is not None and t >= seg["start"] + SETTLE_S:
+            settled += 1
+            right += s == want
+    entries = [(t, s) for i, (t, s) in enumerate(zip(times, states, strict=True))
+               if s is not None and (i == 0 or states[i - 1] != s)]
+    latencies: dict[int, float] = {}
+    missed: list[int] = []
+    for i, seg in enumerate(truth):
+        hit = [t for t, s in entries if s == seg["posture"] and seg["start"] <= t < seg["end"]]
+        if hit:
+            latencies[i] = hit[0] - seg["start"]
+        elif not (i > 0 and truth[i - 1]["posture"] == seg["posture"]):
+            missed.append(i)
+    wrong = [(t, s) for t, s in entries if s != truth_at(truth, t)]
+    costly = {p: [t for t, s in entries if s == p] for p in ("takeoff", "land")}
+    costly_ok = all(
+        len(ts) == 1 and any(g["posture"] == p and g["start"] <= ts[0] < g["end"] for g in truth)
+        for p, ts in costly.items()
+    )
+    return Score(right / settled if settled else float("nan"), latencies, missed, len(wrong),
+                 sum(s in ("takeoff", "land") for _, s in wrong), costly_ok)
+
+
+def debounce(preds: list[tuple[float, Prediction | None]], cfg: PostureConfig) -> list[str | None]:
+    d = Debouncer(cfg)
+    return [d.push(t, p).state for t, p in preds]
+
+
+def pct(xs: Sequence[float], q: float) -> float:
+    return float(np.percentile(xs, q)) if xs else float("nan")
+
+
+# -- the real-speed replay to the stand-in -------------------------------------------------
+async def fly(log: Path, model_path: Path, truth: list[dict[str, Any]], speed: float,
+              posture: PostureConfig) -> dict[str, Any]:
+    state_port = free_udp_port()
+    async with StandInTello(state_port=state_port, battery=76) as drone:
+        cfg = parse_config({
+            "source": {"replay": str(log)}, "posture": posture.model_dump(),
+            "robots": [{"name": "tello", "type": "tello", "host": drone.host, "port": drone.port,
+                        "state_port": state_port, "speed": TELLO_SPEED}],
+        })
+        out = io.StringIO()
+        svc = Service(cfg, jsonl=out, model=PostureModel.load(model_path), speed=speed)
+        frame_wall: dict[float, float] = {}
+        svc.pipeline.listeners.append(lambda f, p, s: frame_wall.setdefault(round(f.t, 6), time.monotonic()))
+        t0 = time.monotonic()
+        await svc.run()
+        wall_s = time.monotonic() - t0
+        status = svc.status()["robots"]["tello"]
+        received = list(drone.received)
+    rows = [json.loads(x) for x in out.getvalue().splitlines()]
+    frames = [r for r in rows if "posture" in r]
+    sent = [r for r in rows if r.get("robot") == "tello"]
+    assert [r["command"] for r in sent] == [r.text for r in received], "jsonl and stand-in disagree"
+    sc = score([r["t"] for r in frames], [r["posture"] for r in frames], truth)
+    # Log time -> wall time of the replay: the least-delayed frame gives the offset.
+    offset = min(w - t for t, w in frame_wall.items())
+    frame_times = sorted(frame_wall)
+
+    def wall_of_frame(t: float) -> float:
+        # The frame at (or just before) a command's log time: the one whose posture it acted on.
+        i = max(0, bisect.bisect_right(frame_times, round(t, 6)) - 1)
+        return frame_wall[frame_times[i]]
+
+    per_segment = []
+    for i, seg in enumerate(truth):
+        want = COMMAND_OF.get(seg["posture"])
+        if want is None:
+            continue
+        j = next((k for k, r in enumerate(sent) if r["command"] == want and r["t"] >= seg["start"]), None)
+        if j is None or sent[j]["t"] >= seg["end"]:
+            per_segment.append({"segment": i, "posture": seg["posture"], "command": want, "missed": True})
+            continue
+        arrival = received[j].t
+        per_segment.append({
+            "segment": i, "posture": seg["posture"], "command": want, "missed": False,
+            "latency_s": round(sent[j]["t"] - seg["start"], 4),  # log time: debouncing
+            "delivery_ms": round((arrival - wall_of_frame(sent[j]["t"])) * 1e3, 3),  # frame -> datagram
+            "end_to_end_s": round(arrival - (seg["start"] + offset), 4),  # wall: change -> datagram at drone
+        })
+    gaps = [b - a for a, b in itertools.pairwise([r["t"] for r in sent])]
+    texts = [r.text for r in received]
+    take = [r["t"] for r in sent if r["command"] == "takeoff"]
+    land = [r["t"] for r in sent if r["command"] == "land"]
+
+    def seg_of(t: float) -> str | None:
+        return truth_at(truth, t)
+
+    return {
+        "wall_s": round(wall_s, 1),
+        "takeoff_sent": texts.count("takeoff"), "land_sent": texts.count("land"),
+        "takeoff_segment": [seg_of(t) for t in take], "land_segment": [seg_of(t) for t in land],
+        "accuracy_settled": round(sc.accuracy, 4), "wrong_postures_entered": sc.wrong,
+        "max_gap_s": round(max(gaps), 3) if gaps else None, "datagrams": len(texts),
+        "rc_in_range": all(all(-100 <= int(v) <= 100 for v in x.split()[1:]) for x in texts if x.startswith("rc")),
+        "errors": status["errors"], "battery": status.get("battery"), "state_packets": status.get("state_packets"),
+        "segments": per_segment, "jsonl_postures": [r["posture"] for r in frames],
+    }
+
+
+# -- the sweep -----------------------------------------------------------------------------
+def sweep_configs() -> list[PostureConfig]:
+    out = []
+    for n, kf, hold, long_hold, conf in itertools.product(
+        (4, 8, 12, 16), (0.5, 0.75, 0.9), (0.0, 0.2, 0.4), (0.5, 1.0, 1.5), (0.4, 0.6, 0.8)
+    ):
+        k = max(1, round(n * kf))
+        out.append(PostureConfig(n=n, k=k, k_exit=max(1, round(k / 2)), hold_s=hold, long_hold_s=long_hold,
+                                 min_confidence=conf))
+    return out
+
+
+def label(cfg: PostureConfig) -> str:
+    return (f"n={cfg.n:<2} k={cfg.k:<2} k_exit={cfg.k_exit:<2} hold={cfg.hold_s:<3} long={cfg.long_hold_s:<3} "
+            f"conf={cfg.min_confidence}")
+
+
+def summarise(per_wearer: dict[str, Score], truth: list[dict[str, Any]]) -> dict[str, Any]:
+    lat = [v for s in per_wearer.values() for i, v in s.latencies.items() if truth[i]["posture"] != "standby"]
+    costly_lat = [v for s in per_wearer.values() for i, v in s.latencies.items()
+                  if truth[i]["posture"] in ("takeoff", "land")]
+    return {
+        "latency_median_s": round(statistics.median(lat), 3) if lat else None,
+        "latency_p95_s": round(pct(lat, 95), 3),
+        "costly_latency_median_s": round(statistics.median(costly_lat), 3) if costly_lat else None,
+        "missed": sum(len(s.missed) for s in per_wearer.values()),
+        "wrong": sum(s.wrong for s in per_wearer.values()),
+        "wrong_costly": sum(s.wrong_costly for s in per_wearer.values()),
+        "costly_ok": sum(s.costly_ok for s in per_wearer.values()),
+        "accuracy": {w: round(s.accuracy, 3) for w, s in per_wearer.items()},
+        "accuracy_mean": round(float(np.mean([s.accuracy for s in per_wearer.values()])), 3),
+    }
+
+
+@dataclass
+class Prepared:
+    wearers: list[str]
+    logs: dict[str, Path]
+    models: dict[str, Path]
+    truths: dict[str, list[dict[str, Any]]]
+
+
+def prepare(args: argparse.Namespace) -> Prepared:
+    """Logs and leave-one-wearer-out models (cached in --out)."""
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    wearers = args.wearers or sorted(p.name for p in args.data.iterdir() if p.is_dir())
+    p = Prepared(wearers, {}, {}, {})
+    for w in wearers:
+        p.logs[w] = out / f"{w}.uwblog"
+        p.truths[w] = build_log(args.data, w, p.logs[w], args.seconds, args.skip)
+        p.models[w] = lowo_model(args.cache, w, out / f"lowo-{args.model}-{w}.onnx", args.model)
+    return p
+
+
+async def main_async(args: argparse.Namespace, prep: Prepared) -> int:
+    out: Path = args.out
+    wearers, logs, models, truths = prep.wearers, prep.logs, prep.models, prep.truths
+    default = PostureConfig()
+    truth = truths[wearers[0]]
+    results: dict[str, Any] = {"command": " ".join(sys.argv), "seconds": args.seconds, "speed": args.speed,
+                               "script": list(SCRIPT), "model": args.model, "wearers": {}}
+
+    # The real-speed replays, all wearers at once (each its own Service and stand-in).
+    flights = await asyncio.gather(*(fly(logs[w], models[w], truths[w], args.speed, default) for w in wearers))
+    preds = {w: predictions(logs[w], PostureModel.load(models[w])) for w in wearers}
+    print(f"\n== replay at speed {args.speed:g} to the stand-in Tello, default debouncer ({label(default)})")
+    print(f"{'wearer':8} {'takeoff':>7} {'land':>5} {'at right segment':>17} {'accuracy':>9} {'wrong':>6} "
+          f"{'max gap':>8} {'latency med/p95 (s)':>20} {'e2e med (s)':>11} {'delivery med (ms)':>17}")
+    for w, f in zip(wearers, flights, strict=True):
+        offline = debounce(preds[w], default)
+        f["offline_matches_service"] = offline == f.pop("jsonl_postures")
+        segs = [s for s in f["segments"] if not s["missed"]]
+        lat = [s["latency_s"] for s in segs]
+        e2e = [s["end_to_end_s"] for s in segs]
+        dl = [s["delivery_ms"] for s in segs]
+        right = f["takeoff_segment"] == ["takeoff"] and f["land_segment"] == ["land"]
+        print(f"{w:8} {f['takeoff_sent']:>7} {f['land_sent']:>5} {right!s:>17} {f['accuracy_settled']:>9.3f} "
+              f"{f['wrong_postures_entered']:>6} {f['max_gap_s']:>8} "
+              f"{statistics.median(lat) if lat else float('nan'):>9.3f} / {pct(lat, 95):<8.3f} "
+              f"{statistics.median(e2e) if e2e else float('nan'):>11.3f} "
+              f"{statistics.median(dl) if dl else float('nan'):>17.3f}")
+        results["wearers"][w] = f
+    all_lat = [s["latency_s"] for f in flights for s in f["segments"] if not s["missed"]]
+    all_e2e = [s["end_to_end_s"] for f in flights for s in f["segments"] if not s["missed"]]
+    all_dl = [s["delivery_ms"] for f in flights for s in f["segments"] if not s["missed"]]
+    missed = sum(s["missed"] for f in flights for s in f["segments"])
+    results["flight_summary"] = {
+        "latency_median_s": statistics.median(all_lat), "latency_p95_s": pct(all_lat, 95),
+        "end_to_end_median_s": statistics.median(all_e2e), "end_to_end_p95_s": pct(all_e2e, 95),
+        "delivery_median_ms": statistics.median(all_dl), "delivery_p95_ms": pct(all_dl, 95),
+        "missed_segments": missed, "segments": sum(len(f["segments"]) for f in flights),
+    }
+    fs = results["flight_summary"]
+    print(f"all: posture change -> command (log time) median {fs['latency_median_s']:.3f} s, p95 "
+          f"{fs['latency_p95_s']:.3f} s; end to end at the drone median {fs['end_to_end_median_s']:.3f} s, "
+          f"p95 {fs['end_to_end_p95_s']:.3f} s; frame -> datagram median {fs['delivery_median_ms']:.2f} ms, "
+          f"p95 {fs['delivery_p95_ms']:.2f} ms; {missed} of {fs['segments']} move segments got no command")
+
+    # The sweep, offline on the same predictions.
+    rows = []
+    for cfg in sweep_configs():
+        per = {w: score([t for t, _ in preds[w]], debounce(preds[w], cfg), truths[w]) for w in wearers}
+        rows.append((cfg, summarise(per, truth)))
+    results["sweep"] = [{"config": c.model_dump(), **s} for c, s in rows]
+    base = summarise({w: score([t for t, _ in preds[w]], debounce(preds[w], default), truths[w])
+                      for w in wearers}, truth)
+    results["default_offline"] = base
+
+    def show(title: str, items: list[tuple[PostureConfig, dict[str, Any]]]) -> None:
+        print(f"\n== {title}")
+        print(f"{'config':52} {'lat med':>7} {'lat p95':>7} {'to/land':>7} {'missed':>6} {'wrong':>5} "
+              f"{'wrong to/land':>13} {'exact once':>10} {'accuracy mean':>13}  per wearer")
+        for c, s in items:
+            print(f"{label(c):52} {s['latency_median_s']!s:>7} {s['latency_p95_s']:>7} "
+                  f"{s['costly_latency_median_s']!s:>7} {s['missed']:>6} {s['wrong']:>5} {s['wrong_costly']:>13} "
+                  f"{s['costly_ok']:>6}/{len(wearers)} {s['accuracy_mean']:>13}  "
+                  + " ".join(f"{v:.3f}" for v in s["accuracy"].values()))
+
+    show("default", [(default, base)])
+    one_at_a_time = []
+    for field, values in (("n", (4, 12, 16)), ("hold_s", (0.0, 0.4)), ("long_hold_s", (0.5, 1.5)),
+                          ("min_confidence", (0.4, 0.8))):
+        for v in values:
+            upd: dict[str, Any] = {field: v}
+            if field == "n":
+                upd |= {"k": max(1, round(v * 0.75)), "k_exit": max(1, round(v * 0.75 / 2))}
+            c = default.model_copy(update=upd)
+            per = {w: score([t for t, _ in preds[w]], debounce(preds[w], c), truths[w]) for w in wearers}
+            one_at_a_time.append((c, summarise(per, truth)))
+    show("one setting at a time from the default", one_at_a_time)
+    safe = [(c, s) for c, s in rows if s["wrong_costly"] == 0 and s["costly_ok"] == len(wearers)]
+    safe.sort(key=lambda cs: (cs[1]["wrong"] + cs[1]["missed"], cs[1]["latency_median_s"] or 99))
+    show("sweep: no wrong takeoff/land, takeoff+land exactly once for every wearer; fewest wrong+missed first",
+         safe[:12])
+    pareto = []
+    for c, s in sorted(rows, key=lambda cs: cs[1]["latency_median_s"] or 99):
+        if s["missed"] > base["missed"] + 2:
+            continue
+        if not pareto or s["wrong"] < pareto[-1][1]["wrong"]:
+            pareto.append((c, s))
+    show("sweep: latency vs wrong commands (Pareto front; missed segments at most default + 2)", pareto)
+    (out / "results.json").write_text(json.dumps(results, indent=1, default=str))
+    print(f"\nwrote {out / 'results.json'}")
+    return 0
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", type=Path, default=Path("../shared/datasets/uwb-posture"))
+    ap.add_argument("--cache", type=Path, default=Path("/tmp/ds_body.npz"), help="Dataset.save of the body frames")
+    ap.add_argument("--out", type=Path, default=Path("reports/tello_replay"))
+    ap.add_argument("--wearers", nargs="*", default=None)
+    ap.add_argument("--model", default="ours", help="a model name of `uwbposed train` (default: ours)")
+    ap.add_argument("--seconds", type=float, default=8.0, help="length of each posture in the log")
+    ap.add_argument("--skip", type=float, default=5.0, help="skip this much of each recording's start")
+    ap.add_argument("--speed", type=float, default=1.0, help="replay speed (1 = real time)")
+    args = ap.parse_args()
+    if not args.data.is_dir():
+        print(f"{args.data}: no dataset here", file=sys.stderr)
+        return 2
+    setup_logging("console", "warning")
+    prep = prepare(args)
+    return asyncio.run(main_async(args, prep))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
