@@ -9,12 +9,10 @@ the screenshot.
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import io
 import json
 import os
 import shutil
-import socket
 import subprocess
 import tempfile
 import threading
@@ -25,11 +23,11 @@ from typing import Any
 
 import pytest
 
-from uwbposed import plugins
 from uwbposed.config import parse_config
 from uwbposed.model import PostureModel
 from uwbposed.service import Service
 from uwbposed.simulate import SimOptions, parse_script, simulate
+from uwbposed.standins import Received, StandInTello, free_udp_port
 from uwbposed.ui.server import UiServer
 
 CHROMIUM = Path("/usr/bin/chromium")
@@ -77,62 +75,17 @@ def browser() -> Iterator[Any]:
         shutil.rmtree(profile, ignore_errors=True)
 
 
-class StandInTello(threading.Thread):
-    """A Tello on 127.0.0.1: answers ``ok`` (``87`` to ``battery?``), never answers ``rc`` (as the
-    drone does not), records what it got, and sends the state stream to the backend's port."""
-
-    def __init__(self, state_port: int) -> None:
-        super().__init__(daemon=True)
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind(("127.0.0.1", 0))
-        self.sock.settimeout(0.1)
-        self.port: int = self.sock.getsockname()[1]
-        self.state_port = state_port
-        self.received: list[tuple[float, str]] = []
-        self.height = 0  # cm; on the ground until told to take off
-        self.stopping = threading.Event()
-
-    def run(self) -> None:
-        next_state = 0.0
-        while not self.stopping.is_set():
-            now = time.monotonic()
-            if now >= next_state:
-                state = (f"pitch:0;roll:0;yaw:0;vgx:0;vgy:0;vgz:0;templ:60;temph:62;tof:{self.height + 10};"
-                         f"h:{self.height};bat:87;baro:1.5;time:12;agx:0;agy:0;agz:-1000;\r\n").encode()
-                with contextlib.suppress(OSError):
-                    self.sock.sendto(state, ("127.0.0.1", self.state_port))
-                next_state = now + 0.2
-            try:
-                data, peer = self.sock.recvfrom(2048)
-            except TimeoutError:
-                continue
-            text = data.decode(errors="replace").strip()
-            self.received.append((time.monotonic(), text))
-            if text in ("takeoff", "land"):
-                self.height = 100 if text == "takeoff" else 0
-            if not text.startswith("rc "):
-                self.sock.sendto(b"87" if text == "battery?" else b"ok", peer)
-
-    def stop(self) -> None:
-        self.stopping.set()
-        self.join(2)
-        self.sock.close()
-
-
-def _free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        port: int = s.getsockname()[1]
-        return port
-
-
 class LiveReplay(threading.Thread):
-    """The daemon replaying a log with its UI, in its own thread and event loop (Selenium blocks).
-    The replay starts once the page is connected, so the page sees it from the first frame."""
+    """The daemon replaying a log with its UI and a stand-in Tello on 127.0.0.1, in its own thread
+    and event loop (Selenium blocks). The replay starts once the page is connected, so the page
+    sees it from the first frame."""
 
-    def __init__(self, service: Service) -> None:
+    def __init__(self, log: Path, model: Path) -> None:
         super().__init__(daemon=True)
-        self.service = service
+        self.log, self.model = log, model
+        self.service: Service | None = None
+        self.drone: StandInTello | None = None
+        self.jsonl = io.StringIO()
         self.url: str | None = None
         self.ready = threading.Event()
         self.finished = threading.Event()
@@ -150,15 +103,26 @@ class LiveReplay(threading.Thread):
 
     async def _main(self) -> None:
         self._loop, self._quit = asyncio.get_running_loop(), asyncio.Event()
-        async with UiServer(self.service, "127.0.0.1:0", queue_events=100_000) as ui:
-            self.url = ui.url
-            self.ready.set()
-            async with asyncio.timeout(WAIT_S):
-                await ui.viewer_connected.wait()
-            await self.service.run()
-            ui.finished = True
-            self.finished.set()
-            await self._quit.wait()
+        state_port = free_udp_port()
+        async with StandInTello(state_port=state_port) as drone:
+            robot = {"name": "drone", "type": "tello", "host": drone.host, "port": drone.port,
+                     "state_port": state_port, "answer_timeout_s": 1.0, "takeoff_timeout_s": 2.0,
+                     "land_timeout_s": 2.0, "command_timeout_s": 3.0}
+            svc = Service(parse_config({"source": {"replay": str(self.log)}, "robots": [robot]}),
+                          model=PostureModel.load(self.model), speed=SPEED, jsonl=self.jsonl)
+            self.service, self.drone = svc, drone
+            async with UiServer(svc, "127.0.0.1:0", queue_events=100_000) as ui:
+                self.url = ui.url
+                self.ready.set()
+                async with asyncio.timeout(WAIT_S):
+                    await ui.viewer_connected.wait()
+                await svc.run()
+                ui.finished = True
+                self.finished.set()
+                await self._quit.wait()
+
+    def received(self) -> list[Received]:
+        return list(self.drone.received) if self.drone is not None else []
 
     def stop(self) -> None:
         if self._loop is not None and self._quit is not None:
@@ -185,55 +149,45 @@ def test_page_follows_the_replay_and_hover_reaches_the_drone(browser: Any, tmp_p
 
     log = tmp_path / "flight.uwblog"
     simulate(parse_script(SCRIPT), log, SimOptions(seed=5))
-    try:
-        plugins.load(plugins.ROBOTS, "tello")
-        have_tello = True
-    except plugins.PluginError:
-        have_tello = False  # the backend is not in this tree yet: a console robot stands in
-    drone = StandInTello(_free_udp_port()) if have_tello else None
-    robot: dict[str, Any] = (
-        {"name": "drone", "type": "tello", "host": "127.0.0.1", "port": drone.port, "state_port": drone.state_port,
-         "answer_timeout_s": 1.0, "takeoff_timeout_s": 2.0, "land_timeout_s": 2.0, "command_timeout_s": 3.0}
-        if drone is not None else {"name": "drone", "type": "console"}
-    )
-    out = io.StringIO()
-    svc = Service(parse_config({"source": {"replay": str(log)}, "robots": [robot]}),
-                  model=PostureModel.load(tiny_model), speed=SPEED, jsonl=out)
-    live = LiveReplay(svc)
-    if drone is not None:
-        drone.start()
+    live = LiveReplay(log, tiny_model)
     live.start()
     try:
         assert live.ready.wait(WAIT_S) and live.error is None and live.url is not None
+        svc = live.service
+        assert svc is not None
         browser.get(live.url)
         shown: list[str] = []
 
+        def page_text(selector: str) -> str:
+            # Read in one script: the page re-renders the robot cards, an element handle could go stale.
+            text: str = browser.execute_script(
+                "const el = document.querySelector(arguments[0]); return el ? el.innerText : '';", selector)
+            return text
+
         def posture_shown() -> str:
-            p: str = browser.find_element(By.ID, "posture").get_attribute("data-posture") or ""
+            p: str = browser.execute_script("return document.getElementById('posture').dataset.posture")
             if p and (not shown or shown[-1] != p):
                 shown.append(p)
             return p
 
         _wait("the page to show 'up'", lambda: posture_shown() == "up")
-        if drone is not None:
-            _wait("the drone to climb", lambda: any((r := _rc(t)) is not None and r[2] > 0 for _, t in drone.received))
-            _wait("the battery on the page", lambda: "battery 87 %" in browser.find_element(By.ID, "robots").text)
-        _wait("the robot's action on the page",
-              lambda: browser.find_element(By.CSS_SELECTOR, "[data-robot=drone] .robot-action").text == "up")
+        _wait("the drone to climb", lambda: any((r := _rc(x.text)) is not None and r[2] > 0 for x in live.received()))
+        _wait("the robot's action and battery on the page",
+              lambda: page_text("[data-robot=drone] .robot-action") == "up"
+              and "battery 87 %" in page_text("[data-robot=drone]"))
         screenshot = Path(os.environ.get("UWBPOSED_UI_SCREENSHOT") or tmp_path / "ui.png")
         browser.save_screenshot(str(screenshot))
 
         clicked_at = time.monotonic()
         browser.find_element(By.ID, "btn-hover").click()
-        _wait("the override on the page", lambda: "HOVER" in browser.find_element(By.ID, "override").text)
+        _wait("the override on the page", lambda: "HOVER" in page_text("#override"))
         assert svc.runners[0].mailbox.override == "hover"
-        if drone is not None:
-            _wait("rc 0 0 0 0 at the drone",
-                  lambda: any(t == "rc 0 0 0 0" for at, t in drone.received if at > clicked_at))
-        else:
-            _wait("the robot to hold", lambda: svc.runners[0].stats.last_action == "hold")
+        held_at = time.monotonic()  # the page shows the override: the service has held the robots since
+        _wait("rc 0 0 0 0 at the drone",
+              lambda: any(x.text == "rc 0 0 0 0" for x in live.received() if x.t > clicked_at))
+
         assert live.finished.wait(WAIT_S * 2) and live.error is None
-        _wait("the page to see the end", lambda: "finished" in browser.find_element(By.ID, "source").text)
+        _wait("the page to see the end", lambda: "finished" in page_text("#source"))
         page_changes = browser.execute_script("return window.uwbposedUi.postureChanges")
         page_frames = browser.execute_script("return window.uwbposedUi.frames")
         final_shown = posture_shown()
@@ -241,18 +195,15 @@ def test_page_follows_the_replay_and_hover_reaches_the_drone(browser: Any, tmp_p
         assert not errors, errors  # no script error, no failed request
     finally:
         live.stop()
-        if drone is not None:
-            drone.stop()
     assert live.error is None
 
-    frames = [json.loads(x) for x in out.getvalue().splitlines() if '"label"' in x]
+    frames = [json.loads(x) for x in live.jsonl.getvalue().splitlines() if '"label"' in x]
     changes = [[round(f["t"], 3), f["posture"]] for i, f in enumerate(frames)
                if i == 0 or f["posture"] != frames[i - 1]["posture"]]
     assert page_frames == len(frames)
     assert page_changes == changes  # every posture change the daemon made, at the same frame
     assert "up" in shown and final_shown == (changes[-1][1] or "")
-    if drone is not None:
-        cmds = [t for _, t in drone.received]
-        assert cmds[0] == "command" and cmds.count("takeoff") == 1
-        # After the click, the drone was never told to move again.
-        assert all(_rc(t) in (None, (0, 0, 0, 0)) for at, t in drone.received if at > clicked_at + 0.5)
+    sent = live.received()
+    assert sent[0].text == "command" and [x.text for x in sent].count("takeoff") == 1
+    # After the click the drone was never told to move again (the override holds until resume).
+    assert all(_rc(x.text) in (None, (0, 0, 0, 0)) for x in sent if x.t > held_at)
