@@ -238,6 +238,7 @@ def test_replay_with_ui_serves_until_interrupted(demo_log: Path, tiny_model: Pat
         status = asyncio.run(_get_json(url + "api/status"))
         assert status["source"]["finished"] is True
         assert status["frames"] > 300
+        assert asyncio.run(_post_status(url + "api/override/hover")) == 409  # nothing left to hold
         proc.send_signal(signal.SIGINT)
         _, err = proc.communicate(timeout=10)
         assert proc.returncode == 0, err
@@ -252,3 +253,8 @@ async def _get_json(url: str) -> Any:
     async with aiohttp.ClientSession() as http, http.get(url) as r:
         assert r.status == 200
         return await r.json()
+
+
+async def _post_status(url: str) -> int:
+    async with aiohttp.ClientSession() as http, http.post(url) as r:
+        return r.status

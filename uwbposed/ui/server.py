@@ -294,6 +294,8 @@ class UiServer:
 
     async def _override(self, request: web.Request) -> web.Response:
         command = request.match_info["command"]
+        if self.finished:
+            raise web.HTTPConflict(text="409: the replay has ended; its robots were already sent their safe state\n")
         self.service.override(command)
         log.warning("ui_override", command=command, peer=request.remote)
         return web.json_response({"ok": True, "override": None if command == "resume" else command})

@@ -346,6 +346,16 @@ function connect() {
     ui.hello = hello;
     buildBody(hello);
     ui.history = hello.history.map(([t, d, , , p]) => [t, d, p]);
+    // Opened late (or after a replay's end): show where things stand from the history.
+    ui.postureChanges = [];
+    hello.history.forEach(([t, , , , p], i) => {
+      if (i === 0 || p !== hello.history[i - 1][4]) ui.postureChanges.push([t, p]);
+    });
+    const last = hello.history[hello.history.length - 1];
+    if (last) {
+      ui.frame = {t: last[0], d: last[1], label: last[2], confidence: last[3], posture: last[4]};
+      showPosture(ui.frame);
+    }
     if (ui.history.length) pushHistory(...ui.history.pop());
     else requestAnimationFrame(drawPlot);
   });
