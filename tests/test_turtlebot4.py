@@ -1,0 +1,350 @@
+"""The turtlebot4 backend against real Zenoh sessions on 127.0.0.1 (scouting off).
+
+The test's :class:`Bus` plays the zenoh-bridge-ros2dds end: a Zenoh peer listening on a free
+port that records what arrives on its keys; the backend connects to it as a client.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import io
+import json
+import socket
+import threading
+import time
+from collections.abc import AsyncIterator, Callable
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from uwbposed.clock import WallClock
+from uwbposed.config import ConfigError, parse_config
+from uwbposed.model import PostureModel
+from uwbposed.robots.base import PostureMailbox, RobotRunner
+from uwbposed.robots.turtlebot4 import MAX_ANGULAR_RAD_S, MAX_LINEAR_M_S, TurtleBot4Robot, decode_twist
+from uwbposed.service import Service
+from uwbposed.simulate import truth_from_header
+from uwbposed.types import Posture
+from uwbposed.uwblog import open_uwblog
+
+CMD_VEL = "robot1/cmd_vel"
+POSTURE_KEY = "uwbposed/posture"
+FAST_RECONNECT = {"reconnect_min_s": 0.05, "reconnect_max_s": 0.2, "connect_timeout_s": 0.2}
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port: int = s.getsockname()[1]
+        return port
+
+
+class Bus:
+    """A listening Zenoh peer on 127.0.0.1 recording each payload that arrives on ``keys``."""
+
+    def __init__(self, port: int, keys: list[str]) -> None:
+        self.endpoint = f"tcp/127.0.0.1:{port}"
+        self.keys = keys
+        self.received: dict[str, list[bytes]] = {k: [] for k in keys}
+        self._session: Any = None
+        self._subs: list[Any] = []
+        self._arrived = asyncio.Event()
+
+    async def open(self) -> Bus:
+        import zenoh
+
+        loop = asyncio.get_running_loop()
+
+        def on_sample(sample: Any) -> None:  # a Zenoh thread: hand it to the loop
+            loop.call_soon_threadsafe(self._got, str(sample.key_expr), bytes(sample.payload.to_bytes()))
+
+        def open_blocking() -> None:
+            cfg = zenoh.Config()
+            cfg.insert_json5("mode", '"peer"')
+            cfg.insert_json5("scouting/multicast/enabled", "false")
+            cfg.insert_json5("listen/endpoints", json.dumps([self.endpoint]))
+            self._session = zenoh.open(cfg)
+            self._subs = [self._session.declare_subscriber(k, on_sample) for k in self.keys]
+
+        await asyncio.to_thread(open_blocking)
+        return self
+
+    def _got(self, key: str, payload: bytes) -> None:
+        if self._session is not None:
+            self.received[key].append(payload)
+            self._arrived.set()
+
+    async def wait_for(self, done: Callable[[], bool], within_s: float = 5.0) -> None:
+        async with asyncio.timeout(within_s):
+            while not done():
+                self._arrived.clear()
+                await self._arrived.wait()
+
+    async def close(self) -> None:
+        session, subs = self._session, self._subs
+        self._session, self._subs = None, []
+
+        def close_blocking() -> None:
+            for s in subs:
+                s.undeclare()
+            session.close()
+
+        if session is not None:
+            await asyncio.to_thread(close_blocking)
+
+    def twists(self, message: str = "Twist", key: str = CMD_VEL) -> list[tuple[float, float]]:
+        out = []
+        for payload in self.received[key]:
+            m = decode_twist(message, payload)
+            twist = m.twist if message == "TwistStamped" else m
+            out.append((twist.linear.x, twist.angular.z))
+        return out
+
+
+@contextlib.asynccontextmanager
+async def bus(port: int | None = None, keys: tuple[str, ...] = (CMD_VEL,)) -> AsyncIterator[Bus]:
+    b = await Bus(port or free_port(), list(keys)).open()
+    try:
+        yield b
+    finally:
+        await b.close()
+
+
+async def eventually(done: Callable[[], bool], within_s: float = 5.0) -> None:
+    """Poll a runner's state (it has no event to wait on) until ``done()``."""
+    for _ in range(int(within_s / 0.01)):
+        if done():
+            return
+        await asyncio.sleep(0.01)
+    raise AssertionError(f"not within {within_s} s")
+
+
+def tb4_config(endpoint: str, **extra: Any) -> dict[str, Any]:
+    return {"name": "tb4", "type": "turtlebot4", "connect": [endpoint], "namespace": "robot1", **extra}
+
+
+def make_robot(cfg: dict[str, Any], emitted: list[str] | None = None) -> TurtleBot4Robot:
+    config = parse_config({"source": {"serial": {"port": "/dev/null"}}, "robots": [cfg]})
+    _, rcfg = config.robots[0]
+    sink = emitted if emitted is not None else []
+    return TurtleBot4Robot(rcfg, sink.append)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("message", ["Twist", "TwistStamped"])
+async def test_cmd_vel_decodes_to_the_expected_twist(message: str) -> None:
+    emitted: list[str] = []
+    async with bus() as b:
+        robot = make_robot(tb4_config(b.endpoint, message=message, frame_id="base_link"), emitted)
+        await robot.connect()
+        for action in ("forward", "backward", "turn_left", "turn_right", "stop"):
+            await robot.perform(action, None, repeat=False)
+        await b.wait_for(lambda: len(b.received[CMD_VEL]) >= 6)
+        await robot.close()
+        assert robot.link.session is None
+    v, w = 0.2, 0.5  # the defaults
+    # connect() sends a zero twist first.
+    assert b.twists(message) == [(0.0, 0.0), (v, 0.0), (-v, 0.0), (0.0, w), (0.0, -w), (0.0, 0.0)]
+    assert emitted[1] == "robot1/cmd_vel linear.x=0.20 angular.z=0.00"
+    assert emitted[3] == "robot1/cmd_vel linear.x=0.00 angular.z=0.50"
+    if message == "TwistStamped":
+        m = decode_twist(message, b.received[CMD_VEL][0])
+        assert m.header.frame_id == "base_link"
+        assert abs(m.header.stamp.sec + m.header.stamp.nanosec * 1e-9 - time.time()) < 60
+        # 4 encapsulation + 8 stamp + 4 length + "base_link\0" + 2 pad to 8 + 6 float64 = 76
+        # (68 with an empty frame_id).
+        assert len(b.received[CMD_VEL][0]) == 76
+    else:
+        assert {len(p) for p in b.received[CMD_VEL]} == {52}
+        assert b.received[CMD_VEL][0][:4] == b"\x00\x01\x00\x00"  # CDR little-endian header
+
+
+async def test_speeds_are_configurable_and_empty_namespace_is_plain_cmd_vel() -> None:
+    async with bus(keys=("cmd_vel",)) as b:
+        robot = make_robot({**tb4_config(b.endpoint, linear_speed=0.46, angular_speed=1.9), "namespace": ""})
+        assert robot.key == "cmd_vel"
+        await robot.connect()
+        await robot.perform("backward", None, repeat=False)
+        await robot.perform("turn_right", None, repeat=True)
+        await b.wait_for(lambda: len(b.received["cmd_vel"]) >= 3)
+        await robot.close()
+    assert b.twists(key="cmd_vel") == [(0.0, 0.0), (-0.46, 0.0), (0.0, -1.9)]
+
+
+async def test_connect_fails_fast_without_a_router() -> None:
+    robot = make_robot(tb4_config(f"tcp/127.0.0.1:{free_port()}", **FAST_RECONNECT))
+    with pytest.raises(ConnectionError, match="zenoh"):
+        await robot.connect()
+    await robot.close()
+    # A listening peer with nobody there is not connected either.
+    peer = make_robot({"name": "p", "type": "turtlebot4", "mode": "peer", "connect_timeout_s": 0.2,
+                       "listen": [f"tcp/127.0.0.1:{free_port()}"]})
+    with pytest.raises(ConnectionError, match="no router or peer"):
+        await peer.connect()
+    await peer.close()
+    with pytest.raises(ConnectionError):
+        await peer.perform("stop", None, repeat=False)
+
+
+async def _feed(mailbox: PostureMailbox, clock: WallClock, state: str, stop: asyncio.Event) -> None:
+    """Fresh postures every 50 ms, as the pipeline would hand them over."""
+    while not stop.is_set():
+        mailbox.put(Posture(clock.now(), state, state, 0.9), clock.now())
+        with contextlib.suppress(TimeoutError):
+            await asyncio.wait_for(stop.wait(), 0.05)
+
+
+async def test_late_router_is_joined_and_lost_router_gets_zero_velocity_first() -> None:
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    robot = make_robot(tb4_config(endpoint, rate_hz=20, **FAST_RECONNECT))
+    clock, mailbox, stop = WallClock(), PostureMailbox(), asyncio.Event()
+    runner = RobotRunner(robot, clock, mailbox)
+    feeder = asyncio.create_task(_feed(mailbox, clock, "forward", stop))
+    task = asyncio.create_task(runner.run())
+    try:
+        # The router is not there yet: the runner retries with backoff.
+        await eventually(lambda: runner.stats.last_error is not None)
+        assert not runner.stats.connected and "zenoh" in runner.stats.last_error
+        async with bus(port) as b:  # the router appears late
+            await b.wait_for(lambda: len(b.received[CMD_VEL]) >= 5)
+            assert b.twists()[0] == (0.0, 0.0)
+            assert set(b.twists()[1:5]) == {(0.2, 0.0)}
+            assert runner.stats.connected
+        # The router vanished: the runner notices, and keeps trying.
+        await eventually(lambda: not runner.stats.connected)
+        lost_at = time.monotonic()
+        await asyncio.sleep(0.3)
+        async with bus(port) as b:  # back again, on the same endpoint
+            await b.wait_for(lambda: len(b.received[CMD_VEL]) >= 5)
+            back_s = time.monotonic() - lost_at
+            twists = b.twists()
+        assert twists[0] == (0.0, 0.0), "the first message after a reconnect is a stop"
+        assert set(twists[1:5]) == {(0.2, 0.0)}
+        assert runner.stats.reconnects >= 2
+        print(f"reconnected {back_s:.2f} s after the loss (router was away 0.3 s)")
+    finally:
+        stop.set()
+        mailbox.stop()
+        await asyncio.gather(feeder, task)
+        await runner.shutdown()
+    assert robot.link.session is None
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "words"),
+    [
+        ("linear_speed", 0.5, "above the TurtleBot 4's limit of 0.46"),
+        ("angular_speed", 2.0, "above the TurtleBot 4's limit of 1.9"),
+        ("linear_speed", -0.1, "greater than 0"),
+        ("namespace", "/robot1", "may not start or end with '/'"),
+        ("namespace", "robot1/", "may not start or end with '/'"),
+        ("namespace", "a//b", "may not contain '//'"),
+        ("namespace", "robot*", "may not contain"),
+        ("message", "Twist2", "'Twist' or 'TwistStamped'"),
+        ("connect", ["192.168.1.20:7447"], "<protocol>/<address>"),
+        ("connect", [], "a client needs an endpoint"),
+        ("tls", {"root_ca_certificate": "/nonexistent/ca.pem"}, "no such file"),
+        ("tls", {"no_such_setting": True}, "unknown key"),
+        ("connect_timeout_s", 5.0, "below command_timeout_s"),
+    ],
+)
+def test_bad_settings_name_the_field(field: str, value: Any, words: str) -> None:
+    robot = {**tb4_config("tcp/127.0.0.1:7447"), field: value}
+    with pytest.raises(ConfigError) as e:
+        parse_config({"source": {"serial": {"port": "/dev/null"}}, "robots": [robot]})
+    assert len(e.value.errors) == 1, e.value.errors
+    assert e.value.errors[0].startswith(f"robots.0.{field}: ")
+    assert words in e.value.errors[0]
+
+
+def test_limits_and_tls_settings_reach_zenoh(tmp_path: Path) -> None:
+    from uwbposed.zenoh_session import zenoh_config
+
+    ca = tmp_path / "ca.pem"
+    ca.write_text("not a real certificate; zenoh reads it only on open\n")
+    config = parse_config({"source": {"serial": {"port": "/dev/null"}}, "robots": [
+        tb4_config("tls/192.168.1.20:7447", linear_speed=MAX_LINEAR_M_S, angular_speed=MAX_ANGULAR_RAD_S,
+                   tls={"root_ca_certificate": str(ca), "verify_name_on_connect": False})]})
+    zc = zenoh_config(config.robots[0][1])  # type: ignore[arg-type]
+    assert json.loads(zc.get_json("transport/link/tls/root_ca_certificate")) == str(ca)
+    assert json.loads(zc.get_json("transport/link/tls/verify_name_on_connect")) is False
+    assert json.loads(zc.get_json("scouting/multicast/enabled")) is False
+    assert json.loads(zc.get_json("mode")) == "client"
+
+
+def test_default_mapping_is_the_papers_ground_robot() -> None:
+    robot = make_robot(tb4_config("tcp/127.0.0.1:7447", mapping={"up": "forward"}))
+    mapping = TurtleBot4Robot.validate_mapping(robot.config)
+    assert mapping == {"standby": "stop", "forward": "forward", "backward": "backward", "left": "turn_left",
+                       "right": "turn_right", "up": "forward"}
+    with pytest.raises(ConfigError, match="unknown action"):
+        parse_config({"source": {"serial": {"port": "/dev/null"}},
+                      "robots": [tb4_config("tcp/127.0.0.1:7447", mapping={"up": "fly"})]})
+
+
+def _segment(truth: list[dict[str, Any]], t: float, margin: float) -> str | None:
+    """The scripted posture at ``t`` if ``t`` is well inside its segment (the debouncer needs time)."""
+    for s in truth:
+        if float(s["start"]) + margin <= t < float(s["end"]):
+            return str(s["posture"])
+    return None
+
+
+async def test_replay_drives_robot1_cmd_vel_and_publishes_postures(demo_log: Path, tiny_model: Path) -> None:
+    """The done-when of issue 5, on a simulated log: a replay with a turtlebot4 and a zenoh robot."""
+    threads_before = set(threading.enumerate())
+    async with bus(keys=(CMD_VEL, POSTURE_KEY)) as b:
+        cfg = parse_config({"source": {"replay": str(demo_log)}, "wearer": "sim", "robots": [
+            tb4_config(b.endpoint, **FAST_RECONNECT),
+            {"name": "bus", "type": "zenoh", "connect": [b.endpoint], "wearer": "sim", **FAST_RECONNECT},
+        ]})
+        out = io.StringIO()
+        # Speed 10 (3.5 s): the replay does not wait for robots to connect, and at speed 0 the
+        # first seconds of log time would pass while the Zenoh session opens.
+        svc = Service(cfg, jsonl=out, model=PostureModel.load(tiny_model), speed=10.0)
+        assert await svc.run() == 0
+        rows = [json.loads(x) for x in out.getvalue().splitlines()]
+        sent = [r for r in rows if r.get("robot") == "tb4"]
+        reports = [r for r in rows if r.get("robot") == "bus"]
+        await b.wait_for(lambda: len(b.received[CMD_VEL]) >= len(sent)
+                         and len(b.received[POSTURE_KEY]) >= len(reports))
+        twists = b.twists()
+        postures = [json.loads(p) for p in b.received[POSTURE_KEY]]
+    await asyncio.get_running_loop().shutdown_default_executor()
+    assert set(threading.enumerate()) <= threads_before, "a thread was left behind"
+    assert svc.runners[0].robot.link.session is None  # type: ignore[attr-defined]
+
+    # Every command sent arrived, in order, so each bus message has its log time from the jsonl.
+    assert len(twists) == len(sent)
+    truth = truth_from_header(open_uwblog(demo_log).header)
+    span = truth[-1]["end"] - truth[0]["start"]
+    rate = (len(sent) - 1) / (float(sent[-1]["t"]) - float(sent[0]["t"]))
+    assert 9.0 < rate < 11.5, f"{rate:.2f} Hz of log time"  # rate_hz 10, plus one message per change
+    seen: dict[str, set[tuple[int, int]]] = {}
+    for row, (lin, ang) in zip(sent, twists, strict=True):
+        assert abs(lin) <= MAX_LINEAR_M_S and abs(ang) <= MAX_ANGULAR_RAD_S
+        posture = _segment(truth, float(row["t"]), margin=1.5)
+        if posture is not None:
+            seen.setdefault(posture, set()).add((_sign(lin), _sign(ang)))
+    assert seen["forward"] == {(1, 0)}
+    assert seen["backward"] == {(-1, 0)}
+    assert seen["left"] == {(0, 1)}
+    assert seen["right"] == {(0, -1)}
+    for still in ("standby", "up", "down", "takeoff", "land"):
+        assert seen[still] == {(0, 0)}, still
+    assert twists[-1] == (0.0, 0.0)  # shutdown (and the stall at the end) stop the robot
+
+    # The posture stream: every change at once plus a heartbeat, the same text as the jsonl.
+    assert [json.loads(r["command"]) for r in reports] == postures
+    assert {p["wearer"] for p in postures} == {"sim"}
+    states = [p["posture"] for p in postures]
+    changes = [s for i, s in enumerate(states) if i == 0 or s != states[i - 1]]
+    for posture in ("standby", "takeoff", "up", "forward", "left", "right", "backward", "down", "land"):
+        assert posture in changes
+    assert len(postures) < 2 * span  # about 1 Hz heartbeats, not a message per frame
+
+
+def _sign(x: float) -> int:
+    return (x > 0) - (x < 0)
