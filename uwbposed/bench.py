@@ -1,0 +1,779 @@
+"""``uwbposed bench``: the speed figures of the daemon, measured side by side on this machine.
+
+Everything it needs it makes itself (simulated logs, a pseudo-terminal, a stand-in Tello on
+127.0.0.1), so it runs on a fresh clone. It measures
+
+- inference: onnxruntime one frame at a time on the default model, and the same model family
+  in scikit-learn (fitted here on simulated frames) the paper's way, ``predict`` on one frame;
+- replay: the whole pipeline (parse, assemble, classify, debounce, dispatch to a console robot
+  writing to /dev/null) flat out on a simulated 10-minute log;
+- live: a ``uwbposed run`` daemon in a subprocess reading a pty, driving a Tello backend pointed at
+  a stand-in drone: latency from the line that completes a posture change to the new command's
+  datagram, and the daemon's CPU and RSS at the real line rate.
+
+``--json`` prints one JSON object as the last line. See docs/performance.md for what each
+figure means and how the live latency is designed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+import warnings
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, ClassVar, Literal
+
+import numpy as np
+import numpy.typing as npt
+
+from uwbposed.robots.base import ActionKind, Robot, RobotConfig
+from uwbposed.types import POSTURES, Frame, Posture
+
+# What the issue asks of this machine (2 cores): figure -> (limit, "max" | "min").
+TARGETS: dict[str, tuple[float, str]] = {
+    "inference_us_p50": (20.0, "max"),
+    "onnx_vs_sklearn_speedup": (20.0, "min"),
+    "frames_per_s": (20_000.0, "min"),
+    "line_to_command_ms_p99": (2.0, "max"),
+    "cpu_percent": (2.0, "max"),
+    "rss_mb": (120.0, "max"),
+}
+
+REPLAY_SCRIPT_S = 600.0  # the replay benchmark's simulated log (quick: 60 s)
+LIVE_TRIALS = 80  # posture changes timed on the live path (quick: 12)
+LIVE_CPU_S = 10.0  # seconds of real-rate input for the CPU figure (quick: 3)
+DAEMON_START_TIMEOUT_S = 20.0
+COMMAND_TIMEOUT_S = 1.0  # a posture change with no new command by then counts as lost
+TICK_MARGIN_S = 0.010  # write this long after a frame tick, well clear of the boundary
+
+
+# -- the command -------------------------------------------------------------------------------
+
+def add_commands(sub: Any) -> None:
+    p = sub.add_parser("bench", help="measure inference, replay throughput and live latency on this machine")
+    p.add_argument("--json", action="store_true", help="print the figures as one JSON object on the last line")
+    p.add_argument("--model", type=Path, default=None, help="ONNX model (default: the bundled one)")
+    p.add_argument("--quick", action="store_true", help="fewer repetitions (a smoke test; figures are noisier)")
+    p.set_defaults(func=cmd_bench)
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    from uwbposed.logs import setup_logging
+
+    # The pipeline logs every posture change at INFO; the benchmark is not about the logger.
+    setup_logging(args.log_format or "console", args.log_level or "error")
+    with tempfile.TemporaryDirectory(prefix="uwbposed-bench-") as tmp:
+        result = run_bench(args.model, quick=args.quick, workdir=Path(tmp),
+                           progress=lambda msg: print(f"bench: {msg}", file=sys.stderr, flush=True))
+    print(format_table(result))
+    if args.json:
+        print(json.dumps(result, sort_keys=True))
+    return 0
+
+
+def run_bench(model_path: Path | None, *, quick: bool, workdir: Path,
+              progress: Callable[[str], None] = lambda _msg: None) -> dict[str, Any]:
+    """All figures, as one flat dict (the ``--json`` object)."""
+    from uwbposed.model import DEFAULT_MODEL
+
+    started = time.perf_counter()
+    result: dict[str, Any] = {"quick": quick, **_machine()}
+
+    progress("fitting the scikit-learn model on simulated frames")
+    sim = simulated_frames(workdir)
+    if model_path is None and DEFAULT_MODEL.is_file():
+        model_path = DEFAULT_MODEL
+    if model_path is None:
+        # No bundled model yet (fresh branch): export one like the test fixture, and say so.
+        model_path = workdir / "bench-model.onnx"
+        family = Family("mlp", hidden=(32,), activation="relu", scaled=True)
+        export_model(fit_sklearn(family, sim.X, sim.y), sim, model_path)
+        result["model_note"] = "no bundled model: a StandardScaler+MLP(32) exported by the bench"
+    family = family_of(model_path)
+    F, y = features_of(model_path, sim)
+    estimator = fit_sklearn(family, F, y)
+    result["model"] = str(model_path)
+    result["model_family"] = family.describe()
+
+    progress("inference, one frame at a time")
+    result |= bench_inference(model_path, estimator, sim, quick=quick)
+
+    progress("replay throughput")
+    result |= bench_replay(model_path, workdir, quick=quick)
+
+    progress("live path: pty -> daemon -> stand-in Tello")
+    result |= asyncio.run(bench_live(model_path, workdir, quick=quick))
+
+    result["targets"] = {k: {"limit": lim, "kind": kind, "met": _met(result.get(k), lim, kind)}
+                         for k, (lim, kind) in TARGETS.items()}
+    result["bench_s"] = round(time.perf_counter() - started, 1)
+    return result
+
+
+def _met(value: Any, limit: float, kind: str) -> bool | None:
+    if not isinstance(value, int | float):
+        return None
+    return bool(value <= limit) if kind == "max" else bool(value >= limit)
+
+
+def _machine() -> dict[str, Any]:
+    import onnxruntime
+    import sklearn
+
+    return {"python": platform.python_version(), "cpus": os.cpu_count(), "machine": platform.machine(),
+            "onnxruntime": onnxruntime.__version__, "sklearn": sklearn.__version__}
+
+
+def _pct(samples_ns: Sequence[int] | npt.NDArray[np.int64], q: float, scale: float) -> float:
+    return float(np.percentile(np.asarray(samples_ns, dtype=np.float64), q)) / scale
+
+
+# -- models ------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Family:
+    """A model family and architecture, read off an ONNX graph, to fit the same in scikit-learn."""
+
+    kind: Literal["mlp", "svm", "knn", "forest", "linear"]
+    hidden: tuple[int, ...] = ()
+    activation: str = "relu"
+    scaled: bool = False  # a StandardScaler in front
+    kernel: str = "rbf"
+    neighbours: int = 5
+    trees: int = 100
+    note: str = ""
+
+    def describe(self) -> str:
+        front = "StandardScaler+" if self.scaled else ""
+        body = {
+            "mlp": f"MLP{self.hidden} {self.activation}",
+            "svm": f"SVC(kernel={self.kernel})",
+            "knn": f"KNN(k={self.neighbours})",
+            "forest": f"RandomForest({self.trees})",
+            "linear": "LogisticRegression",
+        }[self.kind]
+        return front + body + (f" ({self.note})" if self.note else "")
+
+
+def family_of(path: Path) -> Family:
+    """The model family of a skl2onnx-exported classifier, from its graph."""
+    import onnx
+    from onnx import numpy_helper
+
+    g = onnx.load(str(path)).graph
+    ops = [n.op_type for n in g.node]
+    scaled = "Scaler" in ops
+    if "SVMClassifier" in ops:
+        node = g.node[ops.index("SVMClassifier")]
+        kernel = next((a.s.decode().lower() for a in node.attribute if a.name == "kernel_type"), "rbf")
+        return Family("svm", scaled=scaled, kernel=kernel)
+    if "TreeEnsembleClassifier" in ops:
+        node = g.node[ops.index("TreeEnsembleClassifier")]
+        ids = next((list(a.ints) for a in node.attribute if a.name == "nodes_treeids"), [])
+        return Family("forest", scaled=scaled, trees=max(1, len(set(ids))))
+    if "TopK" in ops:
+        inits = {i.name: numpy_helper.to_array(i) for i in g.initializer}
+        node = g.node[ops.index("TopK")]
+        k = inits.get(node.input[1]) if len(node.input) > 1 else None
+        return Family("knn", scaled=scaled, neighbours=int(np.asarray(k).ravel()[0]) if k is not None else 5)
+    if "LinearClassifier" in ops:
+        return Family("linear", scaled=scaled)
+    if "MatMul" in ops or "Gemm" in ops:
+        dims = {i.name: tuple(i.dims) for i in g.initializer}
+        widths = [dims[n.input[1]][-1] for n in g.node if n.op_type in ("MatMul", "Gemm") and n.input[1] in dims]
+        act = {"Relu": "relu", "Tanh": "tanh", "Sigmoid": "logistic"}
+        activation = next((act[o] for o in ops if o in act), "identity")
+        return Family("mlp", hidden=tuple(int(w) for w in widths[:-1]), activation=activation, scaled=scaled)
+    return Family("mlp", hidden=(100,), scaled=True, note="graph not recognised; the paper's MLP")
+
+
+@dataclass
+class SimFrames:
+    """Simulated frames of every posture, over the body nodes, and their features."""
+
+    frames: list[Frame]
+    X: npt.NDArray[np.float32]  # frame values (n, n_pairs)
+    y: npt.NDArray[np.int64]
+    t: npt.NDArray[np.float64]
+    segment: npt.NDArray[np.int64]
+    nodes: tuple[int, ...]
+    classes: tuple[str, ...] = POSTURES
+
+
+def simulated_frames(workdir: Path, seconds: float = 6.0) -> SimFrames:
+    from uwbposed.simulate import Segment, SimOptions, simulate
+    from uwbposed.sources.tiers import TiersFormat
+    from uwbposed.training.dataset import BODY_NODES, Recording, frames_dataset
+    from uwbposed.uwblog import open_uwblog
+
+    recs = []
+    for i, posture in enumerate(POSTURES):
+        for j, scale in enumerate((0.95, 1.05)):
+            log = workdir / f"fit-{posture}-{j}.uwblog"
+            simulate([Segment(posture, seconds)], log, SimOptions(seed=1000 + 10 * i + j, body_scale=scale,
+                                                                  banner=False))
+            fmt = TiersFormat()
+            samples = [s for ln in open_uwblog(log).lines() if (s := fmt.parse(ln.t, ln.text)) is not None]
+            recs.append(Recording("sim", posture, samples, str(log)))
+            log.unlink()
+    ds = frames_dataset(recs, BODY_NODES)
+    frames = [Frame(float(t), x) for t, x in zip(ds.t, ds.X, strict=True)]
+    return SimFrames(frames, ds.X, ds.y, ds.t, ds.segment, ds.nodes, ds.classes)
+
+
+def features_of(model_path: Path, sim: SimFrames) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.int64]]:
+    """The model's own features of the simulated frames (its feature pipeline, in batch), and labels."""
+    from uwbposed.model import PostureModel
+
+    model = PostureModel.load(model_path)
+    F, keep = model.pipeline.transform(sim.X, sim.t, sim.segment)
+    return F, sim.y[keep]
+
+
+def fit_sklearn(family: Family, X: npt.NDArray[np.float32], y: npt.NDArray[np.int64]) -> Any:
+    """The same family and architecture in scikit-learn, fitted on simulated frames' features.
+
+    Its predict time does not depend on how well it converged (an MLP's cost is its layer sizes),
+    so the fit is kept short; a SVM or KNN is fitted fully (their cost grows with the data).
+    """
+    from sklearn.ensemble import RandomForestClassifier
+    from sklearn.exceptions import ConvergenceWarning
+    from sklearn.linear_model import LogisticRegression
+    from sklearn.neighbors import KNeighborsClassifier
+    from sklearn.neural_network import MLPClassifier
+    from sklearn.pipeline import make_pipeline
+    from sklearn.preprocessing import StandardScaler
+    from sklearn.svm import SVC
+
+    clf: Any
+    if family.kind == "mlp":
+        clf = MLPClassifier(family.hidden, activation=family.activation, max_iter=200, random_state=0)
+    elif family.kind == "svm":
+        clf = SVC(kernel=family.kernel, probability=False)
+    elif family.kind == "knn":
+        clf = KNeighborsClassifier(family.neighbours)
+    elif family.kind == "forest":
+        clf = RandomForestClassifier(family.trees, random_state=0)
+    else:
+        clf = LogisticRegression(max_iter=500)
+    est = make_pipeline(StandardScaler(), clf) if family.scaled else clf
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        est.fit(X, y)
+    return est
+
+
+def export_model(est: Any, sim: SimFrames, path: Path) -> None:
+    """ONNX with the daemon's metadata contract (as tests/helpers.py:train_tiny_model does)."""
+    import onnx
+    from skl2onnx import to_onnx
+
+    from uwbposed.features import FeatureSpec
+    from uwbposed.types import pairs_of
+
+    final = est.steps[-1][1] if hasattr(est, "steps") else est
+    model = to_onnx(est, sim.X[:1], options={id(final): {"zipmap": False}})
+    meta = {
+        "uwbposed.classes": json.dumps(list(sim.classes)),
+        "uwbposed.nodes": json.dumps(list(sim.nodes)),
+        "uwbposed.pairs": json.dumps([list(p) for p in pairs_of(sim.nodes)]),
+        "uwbposed.feature_spec": FeatureSpec(n_pairs=len(pairs_of(sim.nodes))).to_json(),
+        "uwbposed.feature_version": "1",
+        "uwbposed.source": "uwbposed bench: simulated",
+    }
+    for k, v in meta.items():
+        prop = model.metadata_props.add()
+        prop.key, prop.value = k, v
+    onnx.save(model, str(path))
+
+
+# -- inference -------------------------------------------------------------------------------
+
+def _time_calls(fn: Callable[[int], object], n: int, warmup: int = 200) -> npt.NDArray[np.int64]:
+    for i in range(warmup):
+        fn(i)
+    out = np.empty(n, np.int64)
+    clock = time.perf_counter_ns
+    for i in range(n):
+        t0 = clock()
+        fn(i)
+        out[i] = clock() - t0
+    return out
+
+
+def bench_inference(model_path: Path, estimator: Any, sim: SimFrames, *, quick: bool) -> dict[str, Any]:
+    """One frame at a time, as the daemon classifies: onnxruntime vs scikit-learn ``predict``."""
+    from uwbposed.model import PostureModel
+
+    model = PostureModel.load(model_path)
+    F, _ = features_of(model_path, sim)
+    rows = [np.ascontiguousarray(F[i : i + 1]) for i in range(len(F))]
+    n_ort = 4000 if quick else 20000
+    n_skl = 300 if quick else 2000
+
+    def predict(i: int) -> object:
+        return model.predict_features(rows[i % len(rows)])
+
+    sess: Any = model._session  # the floor: one bare session.run, no wrapper at all
+    inp = sess.get_inputs()[0].name
+    outs = [o.name for o in sess.get_outputs()]
+
+    def session_run(i: int) -> object:
+        return sess.run(outs, {inp: rows[i % len(rows)]})
+
+    stream = model.stream()
+    frames = sim.frames
+
+    def push(i: int) -> object:
+        return stream.push(frames[i % len(frames)])
+
+    def sk_predict(i: int) -> object:
+        return estimator.predict(rows[i % len(rows)])
+
+    ort_ns = _time_calls(predict, n_ort)
+    run_ns = _time_calls(session_run, n_ort)
+    push_ns = _time_calls(push, n_ort)
+    skl_ns = _time_calls(sk_predict, n_skl, warmup=20)
+
+    # Batch: one push_many over a replay-sized chunk, per frame; and the same labels as one by one.
+    chunk = frames[:2048]
+    t0 = time.perf_counter_ns()
+    batch = model.stream().push_many(chunk)
+    batch_ns = (time.perf_counter_ns() - t0) / max(1, len(chunk))
+    single = model.stream()
+    same = all(a == single.push(f) for a, f in zip(batch, chunk, strict=True))
+
+    inf_p50 = _pct(ort_ns, 50, 1e3)
+    skl_p50 = _pct(skl_ns, 50, 1e3)
+    return {
+        "inference_us_p50": round(inf_p50, 2),
+        "inference_us_p99": round(_pct(ort_ns, 99, 1e3), 2),
+        "inference_what": "PostureModel.predict_features on one row of features (model only, features excluded)",
+        "session_run_us_p50": round(_pct(run_ns, 50, 1e3), 2),
+        "stream_push_us_p50": round(_pct(push_ns, 50, 1e3), 2),
+        "stream_push_us_p99": round(_pct(push_ns, 99, 1e3), 2),
+        "batch_us_per_frame": round(batch_ns / 1e3, 3),
+        "batch_equals_single": same,
+        "sklearn_us_p50": round(skl_p50, 2),
+        "sklearn_us_p99": round(_pct(skl_ns, 99, 1e3), 2),
+        "onnx_vs_sklearn_speedup": round(skl_p50 / inf_p50, 1),
+    }
+
+
+# -- replay -------------------------------------------------------------------------------------
+
+def replay_script(seconds: float) -> str:
+    """Every posture in turn, takeoff and land included, for about ``seconds``."""
+    cycle = [("standby", 20), ("takeoff", 10), ("up", 15), ("forward", 15), ("left", 15), ("right", 15),
+             ("backward", 15), ("down", 15), ("land", 10)]
+    period = sum(s for _, s in cycle)
+    reps = max(1, round(seconds / period))
+    return ",".join(f"{p}:{s}" for p, s in cycle * reps)
+
+
+def bench_replay(model_path: Path, workdir: Path, *, quick: bool) -> dict[str, Any]:
+    from uwbposed.simulate import SimOptions, parse_script, simulate
+
+    log = workdir / "replay.uwblog"
+    info = simulate(parse_script(replay_script(60.0 if quick else REPLAY_SCRIPT_S)), log, SimOptions(seed=7))
+    # The console robot prints each new command: to /dev/null, as a daemon's journal would cost.
+    with open(os.devnull, "w", encoding="utf-8") as null, contextlib.redirect_stdout(null):
+        runs = [asyncio.run(_replay_once(model_path, log)) for _ in range(1 if quick else 3)]
+    runs.sort(key=lambda r: r["seconds"])
+    mid = runs[len(runs) // 2]  # the median run
+    return {
+        "frames_per_s": round(mid["frames"] / mid["seconds"]),
+        "lines_per_s": round(mid["lines"] / mid["seconds"]),
+        "replay_s": round(mid["seconds"], 3),
+        "replay_log_s": round(info["end"] - info["start"], 1),
+        "replay_frames": mid["frames"],
+        "replay_lines": mid["lines"],
+        "replay_commands": mid["commands"],
+    }
+
+
+async def _replay_once(model_path: Path, log: Path) -> dict[str, Any]:
+    from uwbposed.config import parse_config
+    from uwbposed.model import PostureModel
+    from uwbposed.service import Service
+
+    cfg = parse_config({"source": {"replay": str(log)}, "robots": [{"name": "console", "type": "console"}]})
+    svc = Service(cfg, model=PostureModel.load(model_path))
+    t0 = time.perf_counter()
+    await svc.run()
+    seconds = time.perf_counter() - t0
+    s = svc.status()
+    return {"seconds": seconds, "frames": s["frames"], "lines": s["lines"], "commands": sum(s["commands"].values())}
+
+
+# -- live -----------------------------------------------------------------------------------------
+
+class StandInTello(asyncio.DatagramProtocol):
+    """A bare stand-in drone: records every datagram with its arrival time, answers like SDK 1.3."""
+
+    def __init__(self) -> None:
+        self.transport: asyncio.DatagramTransport | None = None
+        self.received: list[tuple[int, str]] = []  # (perf_counter_ns, text)
+        self.arrived = asyncio.Event()
+
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        assert isinstance(transport, asyncio.DatagramTransport)
+        self.transport = transport
+
+    def datagram_received(self, data: bytes, addr: tuple[str | Any, int]) -> None:
+        self.received.append((time.perf_counter_ns(), data.decode("utf-8", "replace")))
+        self.arrived.set()
+        text = data.decode("ascii", "replace").strip()
+        if self.transport is not None and not text.startswith("rc "):
+            # rc setpoints get no answer; control commands answer ok, read commands a value.
+            self.transport.sendto(b"90" if text.endswith("?") else b"ok", addr)
+
+
+class BenchUdpConfig(RobotConfig):
+    type: Literal["bench-udp"] = "bench-udp"
+    host: str = "127.0.0.1"
+    port: int = 8889
+
+
+class BenchUdpRobot(Robot):
+    """Stand-in for the Tello backend while it is not in this tree: one datagram per command."""
+
+    Config = BenchUdpConfig
+    config: BenchUdpConfig
+    ACTIONS: ClassVar[dict[str, ActionKind]] = {
+        "hold": ActionKind.STREAM,
+        **{p: ActionKind.STREAM for p in POSTURES if p != "standby"},
+    }
+    DEFAULT_MAPPING: ClassVar[dict[str, str]] = {"standby": "hold", **{p: p for p in POSTURES if p != "standby"}}
+    SAFE_ACTION = "hold"
+    _transport: asyncio.DatagramTransport | None = None
+
+    async def connect(self) -> None:
+        loop = asyncio.get_running_loop()
+        self._transport, _ = await loop.create_datagram_endpoint(
+            asyncio.DatagramProtocol, remote_addr=(self.config.host, self.config.port))
+
+    async def perform(self, action: str, posture: Posture | None, repeat: bool) -> None:
+        if self._transport is None:
+            raise ConnectionError("not connected")
+        self._transport.sendto(action.encode())
+        self.emit(action)
+
+    async def close(self) -> None:
+        if self._transport is not None:
+            self._transport.close()
+            self._transport = None
+
+
+def _tello_available() -> bool:
+    from uwbposed import plugins
+
+    try:
+        plugins.load(plugins.ROBOTS, "tello")
+    except plugins.PluginError:
+        return False
+    return True
+
+
+def _posture_lines(posture: str) -> list[str]:
+    """One line per pair at the posture's median geometry (the simulator's numbers, no noise)."""
+    from uwbposed.simulate import geometry
+
+    g = geometry()
+    med = g["postures"][posture]["median"]
+    out = []
+    for name, d in zip(g["pairs"], med, strict=True):
+        a, b = name.split("-")
+        out.append(f"{b};{a};{d:.2f};{d:.2f};0.00;0.00")
+    return out
+
+
+def _choose_postures(model_path: Path) -> tuple[str, str]:
+    """Two postures the model tells apart on their median frames, each mapped to its own command."""
+    from uwbposed.model import PostureModel
+
+    model = PostureModel.load(model_path)
+    pairs = model.info.pairs
+    from uwbposed.simulate import geometry
+
+    g = geometry()
+    index = {tuple(int(x) for x in p.split("-")): i for i, p in enumerate(g["pairs"])}
+    for a, b in (("left", "right"), ("up", "down"), ("forward", "backward")):
+        labels = []
+        for posture in (a, b):
+            med = g["postures"][posture]["median"]
+            x = np.array([[med[index[p]] for p in pairs]], np.float32)
+            window = np.repeat(x[:, None, :], model.info.spec.window, axis=1)
+            _, proba = model.predict_features(model.pipeline.features(window))
+            labels.append(model.info.classes[int(proba.argmax())])
+        if labels == [a, b]:
+            return a, b
+    raise RuntimeError("the model confuses left/right, up/down and forward/backward on clean frames")
+
+
+def _daemon_config(path: Path, port: str, model_path: Path, udp_port: int, tello: bool) -> list[str]:
+    import yaml
+
+    robot: dict[str, Any] = {"name": "drone", "type": "tello" if tello else "bench-udp",
+                             "host": "127.0.0.1", "port": udp_port, "rate_hz": 10.0}
+    cfg = {
+        "source": {"serial": {"port": port, "stall_timeout_s": 30.0}},
+        "model": str(model_path),
+        # One frame is enough to enter a posture: the latency measured is the pipeline's, not the
+        # debouncer's hold (which adds n/15 s + hold_s by design).
+        "posture": {"n": 1, "k": 1, "k_exit": 1, "min_confidence": 0.0, "hold_s": 0.0, "long_hold_s": 0.0},
+        "robots": [robot],
+        "log": {"format": "json", "level": "warning", "stats_interval_s": 3600.0},
+    }
+    path.write_text(yaml.safe_dump(cfg), encoding="utf-8")
+    if tello:
+        return [sys.executable, "-m", "uwbposed", "run", "--config", str(path)]
+    return [sys.executable, "-m", "uwbposed.bench", "serve", str(path)]
+
+
+def _cpu_ns(pid: int) -> int:
+    """CPU time of every thread of a process, in ns (schedstat: finer than utime's 10 ms ticks)."""
+    total = 0
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        with contextlib.suppress(OSError):
+            total += int((task / "schedstat").read_text().split()[0])
+    return total
+
+
+def _rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024.0
+    return float("nan")
+
+
+class Ticks:
+    """The frame grid the daemon's assembler uses (k / rate of unix time), to write off-boundary."""
+
+    def __init__(self, rate_hz: float = 15.0) -> None:
+        self.period = 1.0 / rate_hz
+
+    async def next(self, margin: float = TICK_MARGIN_S) -> None:
+        """Sleep until ``margin`` after the next tick."""
+        now = time.time()
+        k = int(now / self.period) + 1
+        await asyncio.sleep(max(0.0, k * self.period + margin - now))
+
+
+async def bench_live(model_path: Path, workdir: Path, *, quick: bool) -> dict[str, Any]:
+    loop = asyncio.get_running_loop()
+    stand_in = StandInTello()
+    transport, _ = await loop.create_datagram_endpoint(lambda: stand_in, local_addr=("127.0.0.1", 0))
+    udp_port = transport.get_extra_info("sockname")[1]
+    master, slave = os.openpty()
+    tello = _tello_available()
+    x, y = _choose_postures(model_path)
+    lines = {p: _posture_lines(p) for p in (x, y, "standby")}
+    cmd = _daemon_config(workdir / "daemon.yaml", os.ttyname(slave), model_path, udp_port, tello)
+    err_path = workdir / "daemon.stderr"
+    with err_path.open("wb") as err:  # noqa: ASYNC230 - a local file, opened once
+        proc = await asyncio.create_subprocess_exec(*cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                                    stderr=err)
+    try:
+        return await _drive(proc, master, stand_in, lines, x, y, quick) | {
+            "live_robot": "tello" if tello else "bench-udp (no tello backend in this tree)",
+            "live_postures": f"{x}<->{y}",
+        }
+    except (TimeoutError, RuntimeError) as e:
+        raise RuntimeError(f"live benchmark failed: {e}; daemon stderr:\n{err_path.read_text()[-2000:]}") from None
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            proc.terminate()
+        try:
+            await asyncio.wait_for(proc.wait(), 5.0)
+        except TimeoutError:
+            proc.kill()
+            await proc.wait()
+        transport.close()
+        os.close(master)
+        os.close(slave)
+
+
+async def _drive(proc: asyncio.subprocess.Process, master: int, stand_in: StandInTello, lines: dict[str, list[str]],
+                 x: str, y: str, quick: bool) -> dict[str, Any]:
+    ticks = Ticks()
+
+    def write(text: Sequence[str]) -> None:
+        os.write(master, "".join(s + "\r\n" for s in text).encode("ascii"))
+
+    # Ready when the robot's first command (its safe setpoint) arrives.
+    deadline = time.monotonic() + DAEMON_START_TIMEOUT_S
+    while not stand_in.received:
+        if proc.returncode is not None:
+            raise RuntimeError(f"daemon exited with {proc.returncode}")
+        if time.monotonic() > deadline:
+            raise TimeoutError("daemon did not start")
+        with contextlib.suppress(TimeoutError):
+            await asyncio.wait_for(stand_in.arrived.wait(), 0.2)
+    await asyncio.sleep(0.3)  # the serial source opens concurrently with the robot
+
+    async def settle_on(posture: str) -> str:
+        """Feed ``posture`` until its command streams; return that command's text."""
+        before = len(stand_in.received)
+        for _ in range(30):
+            await ticks.next()
+            write(lines[posture])
+        texts = [t for _, t in stand_in.received[before:]]
+        if len(set(texts[-3:])) != 1:
+            raise RuntimeError(f"no steady command for {posture}: {texts[-5:]}")
+        return texts[-1]
+
+    cmd = {x: await settle_on(x), y: await settle_on(y)}
+    if cmd[x] == cmd[y]:
+        raise RuntimeError(f"{x} and {y} give the same command {cmd[x]!r}")
+
+    # One trial: at tick k write the new posture's lines (their first line completes frame k
+    # with the old values); at tick k+1 write one line of the new posture alone: it completes a
+    # frame of new values only, which enters the new posture at once (n=k=1, hold 0).
+    latencies: list[int] = []
+    lost = 0
+    current = y
+    for _ in range(12 if quick else LIVE_TRIALS):
+        new = x if current == y else y
+        await ticks.next()
+        write(lines[new])
+        await ticks.next()
+        seen = len(stand_in.received)
+        stand_in.arrived.clear()
+        t0 = time.perf_counter_ns()
+        write(lines[new][:1])
+        got = await _wait_for_text(stand_in, seen, cmd[new], COMMAND_TIMEOUT_S)
+        if got is None:
+            lost += 1
+        else:
+            latencies.append(got - t0)
+        write(lines[new][1:])
+        current = new
+
+    # CPU and RSS at the real rate: each pair at ~13 Hz, one line per exchange (18 per 76 ms).
+    cpu_s = 3.0 if quick else LIVE_CPU_S
+    cycle = _tiers_cycle(lines["standby"])
+    dt = 0.076 / len(cycle)
+    start_cpu, start_wall = _cpu_ns(proc.pid), time.perf_counter()
+    next_t = start_wall
+    rss = 0.0
+    i = 0
+    while next_t - start_wall < cpu_s:
+        write(cycle[i % len(cycle)])
+        i += 1
+        next_t += dt
+        await asyncio.sleep(max(0.0, next_t - time.perf_counter()))
+        if i % 500 == 0:
+            rss = max(rss, _rss_mb(proc.pid))
+    cpu = (_cpu_ns(proc.pid) - start_cpu) / ((time.perf_counter() - start_wall) * 1e9) * 100.0
+    rss = max(rss, _rss_mb(proc.pid))
+    if proc.returncode is not None:
+        raise RuntimeError(f"daemon exited with {proc.returncode}")
+    if not latencies:
+        raise RuntimeError("no posture change reached the stand-in")
+    return {
+        "line_to_command_ms_p50": round(_pct(latencies, 50, 1e6), 3),
+        "line_to_command_ms_p99": round(_pct(latencies, 99, 1e6), 3),
+        "line_to_command_ms_max": round(max(latencies) / 1e6, 3),
+        "live_trials": len(latencies),
+        "live_lost": lost,
+        "cpu_percent": round(cpu, 2),
+        "cpu_lines_per_s": round(i / cpu_s),
+        "rss_mb": round(rss, 1),
+    }
+
+
+def _tiers_cycle(lines: list[str]) -> list[list[str]]:
+    """The firmware's cycle: every pair once, then (4,5), (2,3), (1,6) again; one write per line."""
+    again = {"5;4", "3;2", "6;1"}
+    return [[s] for s in lines] + [[s] for s in lines if s[:3] in again]
+
+
+async def _wait_for_text(stand_in: StandInTello, start: int, text: str, within_s: float) -> int | None:
+    """Arrival time of the first datagram ``text`` received after index ``start``."""
+    deadline = time.monotonic() + within_s
+    while True:
+        for t, got in stand_in.received[start:]:
+            if got == text:
+                return t
+        left = deadline - time.monotonic()
+        if left <= 0:
+            return None
+        stand_in.arrived.clear()
+        with contextlib.suppress(TimeoutError):
+            await asyncio.wait_for(stand_in.arrived.wait(), left)
+
+
+def _serve(config: Path) -> int:
+    """The daemon with the bench's UDP robot registered (while the tree has no Tello backend)."""
+    from uwbposed import cli, plugins
+
+    plugins._BUILTIN[plugins.ROBOTS]["bench-udp"] = "uwbposed.bench:BenchUdpRobot"
+    return cli.main(["run", "--config", str(config)])
+
+
+# -- output ---------------------------------------------------------------------------------------
+
+ROWS: tuple[tuple[str, str, str], ...] = (
+    ("inference_us_p50", "onnxruntime predict, 1 frame, p50", "µs"),
+    ("inference_us_p99", "onnxruntime predict, 1 frame, p99", "µs"),
+    ("session_run_us_p50", "bare session.run, 1 frame, p50", "µs"),
+    ("stream_push_us_p50", "ModelStream.push (features+model), p50", "µs"),
+    ("batch_us_per_frame", "ModelStream.push_many, per frame", "µs"),
+    ("sklearn_us_p50", "scikit-learn predict, 1 frame, p50", "µs"),
+    ("onnx_vs_sklearn_speedup", "speed-up onnxruntime vs sklearn", "x"),
+    ("frames_per_s", "replay pipeline, flat out", "frames/s"),
+    ("lines_per_s", "replay pipeline, flat out", "lines/s"),
+    ("line_to_command_ms_p50", "live line -> command datagram, p50", "ms"),
+    ("line_to_command_ms_p99", "live line -> command datagram, p99", "ms"),
+    ("cpu_percent", "daemon CPU at the live rate", "% core"),
+    ("rss_mb", "daemon RSS while running", "MB"),
+)
+
+
+def format_table(r: dict[str, Any]) -> str:
+    out = [f"uwbposed bench{' --quick' if r.get('quick') else ''}: model {r.get('model_family')} "
+           f"(python {r.get('python')}, onnxruntime {r.get('onnxruntime')}, {r.get('cpus')} cpus)", ""]
+    out.append(f"{'figure':<42} {'value':>12}  {'unit':<9} target")
+    for key, label, unit in ROWS:
+        if key not in r:
+            continue
+        value = r[key]
+        shown = f"{value:,.0f}" if isinstance(value, int | float) and abs(value) >= 1000 else f"{value}"
+        target = ""
+        if key in TARGETS:
+            lim, kind = TARGETS[key]
+            met = _met(value, lim, kind)
+            target = f"{'<=' if kind == 'max' else '>='} {lim:g} {'ok' if met else 'MISSED'}"
+        out.append(f"{label:<42} {shown:>12}  {unit:<9} {target}")
+    out.append("")
+    out.append(f"live: {r.get('live_trials')} posture changes ({r.get('live_postures')}), lost "
+               f"{r.get('live_lost')}, robot {r.get('live_robot')}; replay {r.get('replay_frames')} frames "
+               f"in {r.get('replay_s')} s; batch == one by one: {r.get('batch_equals_single')}; "
+               f"bench took {r.get('bench_s')} s")
+    return "\n".join(out)
+
+
+def _iter_keys() -> Iterator[str]:
+    """Every key the ``--json`` object always has (the test checks them)."""
+    yield from (k for k, _, _ in ROWS)
+    yield from ("model", "model_family", "inference_what", "live_trials", "live_lost", "targets", "bench_s")
+
+
+REQUIRED_KEYS: tuple[str, ...] = tuple(_iter_keys())
+
+
+if __name__ == "__main__":
+    if len(sys.argv) == 3 and sys.argv[1] == "serve":
+        raise SystemExit(_serve(Path(sys.argv[2])))
+    raise SystemExit("usage: python -m uwbposed.bench serve CONFIG (the live benchmark's daemon)")
