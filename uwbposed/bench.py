@@ -31,13 +31,16 @@ import warnings
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, ClassVar, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 import numpy.typing as npt
 
-from uwbposed.robots.base import ActionKind, Robot, RobotConfig
-from uwbposed.types import POSTURES, Frame, Posture
+from uwbposed.features import FeaturePipeline
+from uwbposed.types import POSTURES, Frame
+
+if TYPE_CHECKING:
+    from uwbposed.standins import StandInTello
 
 # What the issue asks of this machine (2 cores): figure -> (limit, "max" | "min").
 TARGETS: dict[str, tuple[float, str]] = {
@@ -73,8 +76,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
     # The pipeline logs every posture change at INFO; the benchmark is not about the logger.
     setup_logging(args.log_format or "console", args.log_level or "error")
     with tempfile.TemporaryDirectory(prefix="uwbposed-bench-") as tmp:
+        t0 = time.perf_counter()
         result = run_bench(args.model, quick=args.quick, workdir=Path(tmp),
-                           progress=lambda msg: print(f"bench: {msg}", file=sys.stderr, flush=True))
+                           progress=lambda msg: print(f"bench [{time.perf_counter() - t0:4.1f} s]: {msg}",
+                                                      file=sys.stderr, flush=True))
     print(format_table(result))
     if args.json:
         print(json.dumps(result, sort_keys=True))
@@ -91,14 +96,7 @@ def run_bench(model_path: Path | None, *, quick: bool, workdir: Path,
 
     progress("fitting the scikit-learn model on simulated frames")
     sim = simulated_frames(workdir)
-    if model_path is None and DEFAULT_MODEL.is_file():
-        model_path = DEFAULT_MODEL
-    if model_path is None:
-        # No bundled model yet (fresh branch): export one like the test fixture, and say so.
-        model_path = workdir / "bench-model.onnx"
-        family = Family("mlp", hidden=(32,), activation="relu", scaled=True)
-        export_model(fit_sklearn(family, sim.X, sim.y), sim, model_path)
-        result["model_note"] = "no bundled model: a StandardScaler+MLP(32) exported by the bench"
+    model_path = model_path or DEFAULT_MODEL
     family = family_of(model_path)
     F, y = features_of(model_path, sim)
     estimator = fit_sklearn(family, F, y)
@@ -236,7 +234,7 @@ def features_of(model_path: Path, sim: SimFrames) -> tuple[npt.NDArray[np.float3
     from uwbposed.model import PostureModel
 
     model = PostureModel.load(model_path)
-    F, keep = model.pipeline.transform(sim.X, sim.t, sim.segment)
+    F, keep = FeaturePipeline(model.info.spec).transform(sim.X, sim.t, sim.segment)
     return F, sim.y[keep]
 
 
@@ -271,30 +269,6 @@ def fit_sklearn(family: Family, X: npt.NDArray[np.float32], y: npt.NDArray[np.in
         warnings.simplefilter("ignore", ConvergenceWarning)
         est.fit(X, y)
     return est
-
-
-def export_model(est: Any, sim: SimFrames, path: Path) -> None:
-    """ONNX with the daemon's metadata contract (as tests/helpers.py:train_tiny_model does)."""
-    import onnx
-    from skl2onnx import to_onnx
-
-    from uwbposed.features import FeatureSpec
-    from uwbposed.types import pairs_of
-
-    final = est.steps[-1][1] if hasattr(est, "steps") else est
-    model = to_onnx(est, sim.X[:1], options={id(final): {"zipmap": False}})
-    meta = {
-        "uwbposed.classes": json.dumps(list(sim.classes)),
-        "uwbposed.nodes": json.dumps(list(sim.nodes)),
-        "uwbposed.pairs": json.dumps([list(p) for p in pairs_of(sim.nodes)]),
-        "uwbposed.feature_spec": FeatureSpec(n_pairs=len(pairs_of(sim.nodes))).to_json(),
-        "uwbposed.feature_version": "1",
-        "uwbposed.source": "uwbposed bench: simulated",
-    }
-    for k, v in meta.items():
-        prop = model.metadata_props.add()
-        prop.key, prop.value = k, v
-    onnx.save(model, str(path))
 
 
 # -- inference -------------------------------------------------------------------------------
@@ -418,84 +392,19 @@ async def _replay_once(model_path: Path, log: Path) -> dict[str, Any]:
 
 # -- live -----------------------------------------------------------------------------------------
 
-class StandInTello(asyncio.DatagramProtocol):
-    """A bare stand-in drone: records every datagram with its arrival time, answers like SDK 1.3."""
-
-    def __init__(self) -> None:
-        self.transport: asyncio.DatagramTransport | None = None
-        self.received: list[tuple[int, str]] = []  # (perf_counter_ns, text)
-        self.arrived = asyncio.Event()
-
-    def connection_made(self, transport: asyncio.BaseTransport) -> None:
-        assert isinstance(transport, asyncio.DatagramTransport)
-        self.transport = transport
-
-    def datagram_received(self, data: bytes, addr: tuple[str | Any, int]) -> None:
-        self.received.append((time.perf_counter_ns(), data.decode("utf-8", "replace")))
-        self.arrived.set()
-        text = data.decode("ascii", "replace").strip()
-        if self.transport is not None and not text.startswith("rc "):
-            # rc setpoints get no answer; control commands answer ok, read commands a value.
-            self.transport.sendto(b"90" if text.endswith("?") else b"ok", addr)
-
-
-class BenchUdpConfig(RobotConfig):
-    type: Literal["bench-udp"] = "bench-udp"
-    host: str = "127.0.0.1"
-    port: int = 8889
-
-
-class BenchUdpRobot(Robot):
-    """Stand-in for the Tello backend while it is not in this tree: one datagram per command."""
-
-    Config = BenchUdpConfig
-    config: BenchUdpConfig
-    ACTIONS: ClassVar[dict[str, ActionKind]] = {
-        "hold": ActionKind.STREAM,
-        **{p: ActionKind.STREAM for p in POSTURES if p != "standby"},
-    }
-    DEFAULT_MAPPING: ClassVar[dict[str, str]] = {"standby": "hold", **{p: p for p in POSTURES if p != "standby"}}
-    SAFE_ACTION = "hold"
-    _transport: asyncio.DatagramTransport | None = None
-
-    async def connect(self) -> None:
-        loop = asyncio.get_running_loop()
-        self._transport, _ = await loop.create_datagram_endpoint(
-            asyncio.DatagramProtocol, remote_addr=(self.config.host, self.config.port))
-
-    async def perform(self, action: str, posture: Posture | None, repeat: bool) -> None:
-        if self._transport is None:
-            raise ConnectionError("not connected")
-        self._transport.sendto(action.encode())
-        self.emit(action)
-
-    async def close(self) -> None:
-        if self._transport is not None:
-            self._transport.close()
-            self._transport = None
-
-
-def _tello_available() -> bool:
-    from uwbposed import plugins
-
-    try:
-        plugins.load(plugins.ROBOTS, "tello")
-    except plugins.PluginError:
-        return False
-    return True
-
-
 def _posture_lines(posture: str) -> list[str]:
     """One line per pair at the posture's median geometry (the simulator's numbers, no noise)."""
     from uwbposed.simulate import geometry
 
     g = geometry()
     med = g["postures"][posture]["median"]
-    out = []
+    body, node1 = [], []
     for name, d in zip(g["pairs"], med, strict=True):
         a, b = name.split("-")
-        out.append(f"{b};{a};{d:.2f};{d:.2f};0.00;0.00")
-    return out
+        # Node 1's pairs are not in the body model: the assembler ignores them without looking
+        # at their time, so they cannot complete a frame. Body pairs first, the trigger among them.
+        (node1 if a == "1" else body).append(f"{b};{a};{d:.2f};{d:.2f};0.00;0.00")
+    return body + node1
 
 
 def _choose_postures(model_path: Path) -> tuple[str, str]:
@@ -514,31 +423,28 @@ def _choose_postures(model_path: Path) -> tuple[str, str]:
             med = g["postures"][posture]["median"]
             x = np.array([[med[index[p]] for p in pairs]], np.float32)
             window = np.repeat(x[:, None, :], model.info.spec.window, axis=1)
-            _, proba = model.predict_features(model.pipeline.features(window))
+            _, proba = model.predict_features(FeaturePipeline(model.info.spec).features(window))
             labels.append(model.info.classes[int(proba.argmax())])
         if labels == [a, b]:
             return a, b
     raise RuntimeError("the model confuses left/right, up/down and forward/backward on clean frames")
 
 
-def _daemon_config(path: Path, port: str, model_path: Path, udp_port: int, tello: bool) -> list[str]:
+def _daemon_config(path: Path, port: str, model_path: Path, udp_port: int) -> None:
     import yaml
 
-    robot: dict[str, Any] = {"name": "drone", "type": "tello" if tello else "bench-udp",
-                             "host": "127.0.0.1", "port": udp_port, "rate_hz": 10.0}
     cfg = {
-        "source": {"serial": {"port": port, "stall_timeout_s": 30.0}},
+        # A pty takes 8N1 only (termios refuses 7O2 on it); the daemon's code path is the same.
+        "source": {"serial": {"port": port, "bytesize": 8, "parity": "N", "stopbits": 1, "stall_timeout_s": 30.0}},
         "model": str(model_path),
         # One frame is enough to enter a posture: the latency measured is the pipeline's, not the
-        # debouncer's hold (which adds n/15 s + hold_s by design).
+        # debouncer's hold (which adds about k/15 s + hold_s by design).
         "posture": {"n": 1, "k": 1, "k_exit": 1, "min_confidence": 0.0, "hold_s": 0.0, "long_hold_s": 0.0},
-        "robots": [robot],
+        "robots": [{"name": "drone", "type": "tello", "host": "127.0.0.1", "port": udp_port, "state_port": None,
+                    "rate_hz": 10.0}],
         "log": {"format": "json", "level": "warning", "stats_interval_s": 3600.0},
     }
     path.write_text(yaml.safe_dump(cfg), encoding="utf-8")
-    if tello:
-        return [sys.executable, "-m", "uwbposed", "run", "--config", str(path)]
-    return [sys.executable, "-m", "uwbposed.bench", "serve", str(path)]
 
 
 def _cpu_ns(pid: int) -> int:
@@ -557,79 +463,67 @@ def _rss_mb(pid: int) -> float:
     return float("nan")
 
 
-class Ticks:
-    """The frame grid the daemon's assembler uses (k / rate of unix time), to write off-boundary."""
-
-    def __init__(self, rate_hz: float = 15.0) -> None:
-        self.period = 1.0 / rate_hz
-
-    async def next(self, margin: float = TICK_MARGIN_S) -> None:
-        """Sleep until ``margin`` after the next tick."""
-        now = time.time()
-        k = int(now / self.period) + 1
-        await asyncio.sleep(max(0.0, k * self.period + margin - now))
+async def _next_tick(period: float = 1.0 / 15.0, margin: float = TICK_MARGIN_S) -> None:
+    """Sleep until ``margin`` after the next tick of the daemon's frame grid (k / 15 Hz of unix time)."""
+    now = time.time()
+    k = int(now / period) + 1
+    await asyncio.sleep(max(0.0, k * period + margin - now))
 
 
 async def bench_live(model_path: Path, workdir: Path, *, quick: bool) -> dict[str, Any]:
-    loop = asyncio.get_running_loop()
-    stand_in = StandInTello()
-    transport, _ = await loop.create_datagram_endpoint(lambda: stand_in, local_addr=("127.0.0.1", 0))
-    udp_port = transport.get_extra_info("sockname")[1]
-    master, slave = os.openpty()
-    tello = _tello_available()
+    from uwbposed.standins import StandInTello
+
     x, y = _choose_postures(model_path)
     lines = {p: _posture_lines(p) for p in (x, y, "standby")}
-    cmd = _daemon_config(workdir / "daemon.yaml", os.ttyname(slave), model_path, udp_port, tello)
+    master, slave = os.openpty()
+    config = workdir / "daemon.yaml"
     err_path = workdir / "daemon.stderr"
-    with err_path.open("wb") as err:  # noqa: ASYNC230 - a local file, opened once
-        proc = await asyncio.create_subprocess_exec(*cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                                                    stderr=err)
-    try:
-        return await _drive(proc, master, stand_in, lines, x, y, quick) | {
-            "live_robot": "tello" if tello else "bench-udp (no tello backend in this tree)",
-            "live_postures": f"{x}<->{y}",
-        }
-    except (TimeoutError, RuntimeError) as e:
-        raise RuntimeError(f"live benchmark failed: {e}; daemon stderr:\n{err_path.read_text()[-2000:]}") from None
-    finally:
-        with contextlib.suppress(ProcessLookupError):
-            proc.terminate()
+    async with StandInTello() as drone:
+        _daemon_config(config, os.ttyname(slave), model_path, drone.port)
+        with err_path.open("wb") as err:
+            proc = await asyncio.create_subprocess_exec(
+                sys.executable, "-m", "uwbposed", "run", "--config", str(config),
+                stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=err)
         try:
-            await asyncio.wait_for(proc.wait(), 5.0)
-        except TimeoutError:
-            proc.kill()
-            await proc.wait()
-        transport.close()
-        os.close(master)
-        os.close(slave)
+            return await _drive(proc, master, drone, lines, x, y, quick) | {"live_postures": f"{x}<->{y}"}
+        except (TimeoutError, RuntimeError) as e:
+            tail = err_path.read_text(errors="replace")[-2000:]
+            raise RuntimeError(f"live benchmark failed: {e}; daemon stderr:\n{tail}") from None
+        finally:
+            with contextlib.suppress(ProcessLookupError):
+                proc.terminate()
+            try:
+                await asyncio.wait_for(proc.wait(), 5.0)
+            except TimeoutError:
+                proc.kill()
+                await proc.wait()
+            os.close(master)
+            os.close(slave)
 
 
-async def _drive(proc: asyncio.subprocess.Process, master: int, stand_in: StandInTello, lines: dict[str, list[str]],
+async def _drive(proc: asyncio.subprocess.Process, master: int, drone: StandInTello, lines: dict[str, list[str]],
                  x: str, y: str, quick: bool) -> dict[str, Any]:
-    ticks = Ticks()
-
     def write(text: Sequence[str]) -> None:
         os.write(master, "".join(s + "\r\n" for s in text).encode("ascii"))
 
-    # Ready when the robot's first command (its safe setpoint) arrives.
+    # Ready when the robot's first datagram (``command``) arrives.
     deadline = time.monotonic() + DAEMON_START_TIMEOUT_S
-    while not stand_in.received:
+    while not drone.received:
         if proc.returncode is not None:
             raise RuntimeError(f"daemon exited with {proc.returncode}")
         if time.monotonic() > deadline:
             raise TimeoutError("daemon did not start")
-        with contextlib.suppress(TimeoutError):
-            await asyncio.wait_for(stand_in.arrived.wait(), 0.2)
+        await asyncio.sleep(0.05)
     await asyncio.sleep(0.3)  # the serial source opens concurrently with the robot
 
     async def settle_on(posture: str) -> str:
         """Feed ``posture`` until its command streams; return that command's text."""
-        before = len(stand_in.received)
-        for _ in range(30):
-            await ticks.next()
+        before = len(drone.received)
+        for _ in range(20):
+            await _next_tick()
             write(lines[posture])
-        texts = [t for _, t in stand_in.received[before:]]
-        if len(set(texts[-3:])) != 1:
+        texts = [r.text for r in drone.received[before:]]
+        if len(texts) < 3 or len(set(texts[-3:])) != 1:
             raise RuntimeError(f"no steady command for {posture}: {texts[-5:]}")
         return texts[-1]
 
@@ -637,22 +531,22 @@ async def _drive(proc: asyncio.subprocess.Process, master: int, stand_in: StandI
     if cmd[x] == cmd[y]:
         raise RuntimeError(f"{x} and {y} give the same command {cmd[x]!r}")
 
-    # One trial: at tick k write the new posture's lines (their first line completes frame k
-    # with the old values); at tick k+1 write one line of the new posture alone: it completes a
-    # frame of new values only, which enters the new posture at once (n=k=1, hold 0).
-    latencies: list[int] = []
+    # One trial: just after tick k write the new posture's lines (their first line completes
+    # frame k, of old values); just after tick k+1 write one line of the new posture alone: it
+    # completes frame k+1, of new values only, which enters the new posture at once (n=k=1,
+    # hold 0). Time from that write to the arrival of the new setpoint at the stand-in.
+    latencies: list[float] = []
     lost = 0
     current = y
     for _ in range(12 if quick else LIVE_TRIALS):
         new = x if current == y else y
-        await ticks.next()
+        await _next_tick()
         write(lines[new])
-        await ticks.next()
-        seen = len(stand_in.received)
-        stand_in.arrived.clear()
-        t0 = time.perf_counter_ns()
+        await _next_tick()
+        seen = len(drone.received)
+        t0 = time.monotonic()  # the stand-in stamps arrivals with time.monotonic()
         write(lines[new][:1])
-        got = await _wait_for_text(stand_in, seen, cmd[new], COMMAND_TIMEOUT_S)
+        got = await _arrival(drone, seen, cmd[new], COMMAND_TIMEOUT_S)
         if got is None:
             lost += 1
         else:
@@ -667,28 +561,30 @@ async def _drive(proc: asyncio.subprocess.Process, master: int, stand_in: StandI
     start_cpu, start_wall = _cpu_ns(proc.pid), time.perf_counter()
     next_t = start_wall
     rss = 0.0
-    i = 0
+    n = 0
     while next_t - start_wall < cpu_s:
-        write(cycle[i % len(cycle)])
-        i += 1
+        write(cycle[n % len(cycle)])
+        n += 1
         next_t += dt
         await asyncio.sleep(max(0.0, next_t - time.perf_counter()))
-        if i % 500 == 0:
+        if n % 500 == 0:
             rss = max(rss, _rss_mb(proc.pid))
-    cpu = (_cpu_ns(proc.pid) - start_cpu) / ((time.perf_counter() - start_wall) * 1e9) * 100.0
+    wall = time.perf_counter() - start_wall
+    cpu = (_cpu_ns(proc.pid) - start_cpu) / (wall * 1e9) * 100.0
     rss = max(rss, _rss_mb(proc.pid))
     if proc.returncode is not None:
         raise RuntimeError(f"daemon exited with {proc.returncode}")
     if not latencies:
         raise RuntimeError("no posture change reached the stand-in")
+    ms = np.asarray(latencies) * 1e3
     return {
-        "line_to_command_ms_p50": round(_pct(latencies, 50, 1e6), 3),
-        "line_to_command_ms_p99": round(_pct(latencies, 99, 1e6), 3),
-        "line_to_command_ms_max": round(max(latencies) / 1e6, 3),
+        "line_to_command_ms_p50": round(float(np.percentile(ms, 50)), 3),
+        "line_to_command_ms_p99": round(float(np.percentile(ms, 99)), 3),
+        "line_to_command_ms_max": round(float(ms.max()), 3),
         "live_trials": len(latencies),
         "live_lost": lost,
         "cpu_percent": round(cpu, 2),
-        "cpu_lines_per_s": round(i / cpu_s),
+        "cpu_lines_per_s": round(n / wall),
         "rss_mb": round(rss, 1),
     }
 
@@ -699,27 +595,16 @@ def _tiers_cycle(lines: list[str]) -> list[list[str]]:
     return [[s] for s in lines] + [[s] for s in lines if s[:3] in again]
 
 
-async def _wait_for_text(stand_in: StandInTello, start: int, text: str, within_s: float) -> int | None:
-    """Arrival time of the first datagram ``text`` received after index ``start``."""
+async def _arrival(drone: StandInTello, start: int, text: str, within_s: float) -> float | None:
+    """Arrival time of the first datagram ``text`` the stand-in received after index ``start``."""
     deadline = time.monotonic() + within_s
-    while True:
-        for t, got in stand_in.received[start:]:
-            if got == text:
-                return t
-        left = deadline - time.monotonic()
-        if left <= 0:
-            return None
-        stand_in.arrived.clear()
-        with contextlib.suppress(TimeoutError):
-            await asyncio.wait_for(stand_in.arrived.wait(), left)
-
-
-def _serve(config: Path) -> int:
-    """The daemon with the bench's UDP robot registered (while the tree has no Tello backend)."""
-    from uwbposed import cli, plugins
-
-    plugins._BUILTIN[plugins.ROBOTS]["bench-udp"] = "uwbposed.bench:BenchUdpRobot"
-    return cli.main(["run", "--config", str(config)])
+    while time.monotonic() < deadline:
+        for r in drone.received[start:]:
+            if r.text == text:
+                return r.t
+        # Polling costs no accuracy: the stand-in stamps each datagram as it arrives.
+        await asyncio.sleep(0.001)
+    return None
 
 
 # -- output ---------------------------------------------------------------------------------------
@@ -758,7 +643,7 @@ def format_table(r: dict[str, Any]) -> str:
         out.append(f"{label:<42} {shown:>12}  {unit:<9} {target}")
     out.append("")
     out.append(f"live: {r.get('live_trials')} posture changes ({r.get('live_postures')}), lost "
-               f"{r.get('live_lost')}, robot {r.get('live_robot')}; replay {r.get('replay_frames')} frames "
+               f"{r.get('live_lost')}; replay {r.get('replay_frames')} frames "
                f"in {r.get('replay_s')} s; batch == one by one: {r.get('batch_equals_single')}; "
                f"bench took {r.get('bench_s')} s")
     return "\n".join(out)
@@ -773,7 +658,3 @@ def _iter_keys() -> Iterator[str]:
 REQUIRED_KEYS: tuple[str, ...] = tuple(_iter_keys())
 
 
-if __name__ == "__main__":
-    if len(sys.argv) == 3 and sys.argv[1] == "serve":
-        raise SystemExit(_serve(Path(sys.argv[2])))
-    raise SystemExit("usage: python -m uwbposed.bench serve CONFIG (the live benchmark's daemon)")
