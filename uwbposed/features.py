@@ -6,12 +6,22 @@ training and replay) give identical features.
 
 A pipeline may use temporal context (the last ``window`` frames). The window restarts at a gap
 in the frames (more than ``gap_factor`` frame periods) and at a new recording (segment).
+
+Feature sets (``FeatureSpec.name``), each a function of the (m, window, n_pairs) windows:
+
+- ``raw``: the newest frame as it is (the paper's input).
+- ``median``: the per-pair median over the window. UWB ranges have one-sided positive outliers
+  (the body blocking the line of sight); a median over about a second removes them without the
+  lag of a longer mean.
+- ``median_min``: ``median`` followed by the per-pair minimum over the window (the least
+  blocked range seen), 2 x n_pairs features.
 """
 
 from __future__ import annotations
 
 import json
 from collections import deque
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -19,6 +29,26 @@ import numpy.typing as npt
 
 FEATURE_VERSION = 1
 Array = npt.NDArray[np.float32]
+
+
+def _raw(windows: Array) -> Array:
+    return windows[:, -1, :]
+
+
+def _median(windows: Array) -> Array:
+    return np.median(windows, axis=1)
+
+
+def _median_min(windows: Array) -> Array:
+    return np.concatenate([np.median(windows, axis=1), windows.min(axis=1)], axis=1)
+
+
+FEATURE_SETS: dict[str, Callable[[Array], Array]] = {
+    "raw": _raw,
+    "median": _median,
+    "median_min": _median_min,
+}
+"""Feature-set name -> function of (m, window, n_pairs) windows giving (m, n_features)."""
 
 
 @dataclass(frozen=True)
@@ -52,20 +82,34 @@ class FeatureStream:
         self._last_t = None
 
     def push(self, t: float, values: Array) -> Array | None:
+        """The feature row of the window ending at this frame, or None while the window fills."""
+        n_pairs = self.pipeline.spec.n_pairs
+        # A copy: the caller may reuse its buffer for the next frame.
+        row = np.array(values, dtype=np.float32).reshape(-1)
+        if row.shape != (n_pairs,):
+            raise ValueError(f"frame of {row.shape[0]} values, the feature pipeline expects {n_pairs}")
         if self._last_t is not None and t - self._last_t > self._max_step:
             self._buf.clear()
         self._last_t = t
-        self._buf.append(values)
+        self._buf.append(row)
         if len(self._buf) < self.pipeline.spec.window:
             return None
-        return self.pipeline.features(np.stack(self._buf)[None, :, :])[0]
+        features: Array = self.pipeline.features(np.stack(self._buf)[None, :, :])[0]
+        return features
 
 
 class FeaturePipeline:
     def __init__(self, spec: FeatureSpec) -> None:
         if spec.version != FEATURE_VERSION:
-            raise ValueError(f"feature pipeline version {spec.version} is not supported (this is {FEATURE_VERSION})")
+            raise ValueError(
+                f"feature pipeline version {spec.version} is not supported (this is {FEATURE_VERSION})"
+            )
+        if spec.name not in FEATURE_SETS:
+            raise ValueError(f"unknown feature set {spec.name!r}; expected one of {', '.join(FEATURE_SETS)}")
+        if spec.window < 1 or spec.n_pairs < 1:
+            raise ValueError(f"feature window ({spec.window}) and n_pairs ({spec.n_pairs}) must be >= 1")
         self.spec = spec
+        self._fn = FEATURE_SETS[spec.name]
 
     @property
     def n_features(self) -> int:
@@ -73,10 +117,43 @@ class FeaturePipeline:
 
     def features(self, windows: Array) -> Array:
         """(m, window, n_pairs) -> (m, n_features). The one place features are computed."""
-        return np.ascontiguousarray(windows[:, -1, :], dtype=np.float32)
+        if windows.ndim != 3 or windows.shape[1:] != (self.spec.window, self.spec.n_pairs):
+            raise ValueError(
+                f"windows of shape {windows.shape} do not match (m, {self.spec.window}, {self.spec.n_pairs})"
+            )
+        return np.ascontiguousarray(self._fn(np.asarray(windows, dtype=np.float32)), dtype=np.float32)
 
     def stream(self) -> FeatureStream:
         return FeatureStream(self)
+
+    def windows(
+        self,
+        X: Array,
+        t: npt.NDArray[np.float64],
+        segment: npt.NDArray[np.int64] | None = None,
+    ) -> tuple[Array, npt.NDArray[np.intp]]:
+        """The (m, window, n_pairs) window ending at every frame that has a full one; their indices.
+
+        A window never spans a gap (more than ``gap_factor`` frame periods) or two segments.
+        """
+        n, w = len(X), self.spec.window
+        if X.ndim != 2 or X.shape[1] != self.spec.n_pairs:
+            raise ValueError(f"frames of shape {X.shape} do not match (n, {self.spec.n_pairs})")
+        if len(t) != n or (segment is not None and len(segment) != n):
+            n_seg = "" if segment is None else f", {len(segment)} segments"
+            raise ValueError(f"{n} frames but {len(t)} times{n_seg}")
+        empty = np.zeros((0, w, self.spec.n_pairs), np.float32), np.zeros(0, np.intp)
+        if n == 0:
+            return empty
+        seg = np.zeros(n, np.int64) if segment is None else segment
+        brk = np.ones(n, bool)
+        brk[1:] = (np.diff(t) > self.spec.gap_factor / self.spec.rate_hz) | (np.diff(seg) != 0)
+        run_start = np.maximum.accumulate(np.where(brk, np.arange(n), 0))
+        keep = np.nonzero(np.arange(n) - run_start >= w - 1)[0]
+        if len(keep) == 0:
+            return empty
+        idx = keep[:, None] + np.arange(-w + 1, 1)[None, :]
+        return np.asarray(X, dtype=np.float32)[idx], keep
 
     def transform(
         self,
@@ -85,15 +162,7 @@ class FeaturePipeline:
         segment: npt.NDArray[np.int64] | None = None,
     ) -> tuple[Array, npt.NDArray[np.intp]]:
         """Features of every frame that has a full window; also the indices of those frames."""
-        n, w = len(X), self.spec.window
-        if n == 0:
-            return np.zeros((0, self.n_features), np.float32), np.zeros(0, np.intp)
-        seg = np.zeros(n, np.int64) if segment is None else segment
-        brk = np.ones(n, bool)
-        brk[1:] = (np.diff(t) > self.spec.gap_factor / self.spec.rate_hz) | (np.diff(seg) != 0)
-        run_start = np.maximum.accumulate(np.where(brk, np.arange(n), 0))
-        keep = np.nonzero(np.arange(n) - run_start >= w - 1)[0]
+        windows, keep = self.windows(X, t, segment)
         if len(keep) == 0:
             return np.zeros((0, self.n_features), np.float32), keep
-        idx = keep[:, None] + np.arange(-w + 1, 1)[None, :]
-        return self.features(X[idx]), keep
+        return self.features(windows), keep

@@ -1,0 +1,170 @@
+"""The feature pipeline: streaming equals batch, windows restart at gaps and recordings, our model fits."""
+
+from __future__ import annotations
+
+import numpy as np
+import numpy.typing as npt
+import pytest
+
+from uwbposed.features import FEATURE_SETS, FeaturePipeline, FeatureSpec
+from uwbposed.training.dataset import Dataset
+from uwbposed.training.ours import augment_windows, build_ours, fit_ours, ours_spec
+from uwbposed.types import POSTURES
+
+RATE_HZ = 15.0
+N_PAIRS = 10
+
+
+def frames_with_breaks(seed: int = 0) -> tuple[
+    npt.NDArray[np.float32], npt.NDArray[np.float64], npt.NDArray[np.int64]
+]:
+    """Three recordings of positive-outlier ranges, the second with a gap in the middle."""
+    rng = np.random.default_rng(seed)
+    lengths = (40, 50, 30)
+    X = (1.0 + rng.uniform(0, 0.3, size=(sum(lengths), N_PAIRS))).astype(np.float32)
+    X[rng.random(X.shape) < 0.05] += 1.5  # body-blocking jumps
+    t_parts, seg_parts = [], []
+    for i, n in enumerate(lengths):
+        t = 100.0 * i + np.arange(n) / RATE_HZ
+        if i == 1:
+            t[25:] += 1.0  # a one-second gap: the link dropped
+        t_parts.append(t)
+        seg_parts.append(np.full(n, i, np.int64))
+    return X, np.concatenate(t_parts), np.concatenate(seg_parts)
+
+
+def stream_features(
+    pipe: FeaturePipeline, X: npt.NDArray[np.float32], t: npt.NDArray[np.float64],
+    segment: npt.NDArray[np.int64],
+) -> tuple[list[npt.NDArray[np.float32]], list[int]]:
+    rows, idx = [], []
+    stream = pipe.stream()
+    for i in range(len(X)):
+        if i > 0 and segment[i] != segment[i - 1]:
+            stream.reset()  # a new recording is a new stream
+        f = stream.push(float(t[i]), X[i])
+        if f is not None:
+            rows.append(f)
+            idx.append(i)
+    return rows, idx
+
+
+@pytest.mark.parametrize("name", sorted(FEATURE_SETS))
+@pytest.mark.parametrize("window", [1, 5, 15])
+def test_streaming_equals_batch(name: str, window: int) -> None:
+    X, t, seg = frames_with_breaks()
+    pipe = FeaturePipeline(FeatureSpec(name=name, n_pairs=N_PAIRS, window=window))
+    batch, keep = pipe.transform(X, t, seg)
+    rows, idx = stream_features(pipe, X, t, seg)
+    assert idx == keep.tolist()
+    assert batch.dtype == np.float32
+    assert batch.shape == (len(keep), pipe.n_features)
+    np.testing.assert_array_equal(np.stack(rows), batch)
+
+
+def test_windows_restart_at_gaps_and_segments() -> None:
+    X, t, seg = frames_with_breaks()
+    pipe = FeaturePipeline(FeatureSpec(name="median", n_pairs=N_PAIRS, window=15))
+    windows, keep = pipe.windows(X, t, seg)
+    # Runs: [0, 40), [40, 65), [65, 90) after the gap, [90, 120): each loses its first 14 frames.
+    expected = [i for start, end in [(0, 40), (40, 65), (65, 90), (90, 120)] for i in range(start + 14, end)]
+    assert keep.tolist() == expected
+    np.testing.assert_array_equal(windows[:, -1, :], X[keep])
+    np.testing.assert_array_equal(windows[0], X[0:15])
+
+
+def test_median_removes_one_sided_outliers() -> None:
+    X = np.full((15, N_PAIRS), 1.0, np.float32)
+    X[3] += 2.0
+    X[9, 4] += 3.0
+    feats, _ = FeaturePipeline(ours_spec(N_PAIRS)).transform(X, np.arange(15) / RATE_HZ)
+    np.testing.assert_array_equal(feats, np.ones((1, N_PAIRS), np.float32))
+
+
+def test_features_are_deterministic_and_spec_round_trips() -> None:
+    X, t, seg = frames_with_breaks()
+    spec = ours_spec(N_PAIRS)
+    again = FeatureSpec.from_json(spec.to_json())
+    assert again == spec
+    a, _ = FeaturePipeline(spec).transform(X, t, seg)
+    b, _ = FeaturePipeline(again).transform(X, t, seg)
+    np.testing.assert_array_equal(a, b)
+
+
+def test_raw_is_the_newest_frame() -> None:
+    X, t, seg = frames_with_breaks()
+    feats, keep = FeaturePipeline(FeatureSpec(name="raw", n_pairs=N_PAIRS)).transform(X, t, seg)
+    np.testing.assert_array_equal(feats, X)
+    assert keep.tolist() == list(range(len(X)))
+
+
+def test_bad_input_is_refused_clearly() -> None:
+    with pytest.raises(ValueError, match="unknown feature set 'nope'"):
+        FeaturePipeline(FeatureSpec(name="nope"))
+    pipe = FeaturePipeline(ours_spec(N_PAIRS))
+    with pytest.raises(ValueError, match="expects 10"):
+        pipe.stream().push(0.0, np.ones(6, np.float32))
+    with pytest.raises(ValueError, match="do not match"):
+        pipe.transform(np.ones((20, 6), np.float32), np.arange(20) / RATE_HZ)
+    with pytest.raises(ValueError, match="20 frames but 19 times"):
+        pipe.transform(np.ones((20, N_PAIRS), np.float32), np.arange(19) / RATE_HZ)
+
+
+def test_augment_windows_keeps_originals_and_offsets_whole_windows() -> None:
+    X, t, seg = frames_with_breaks()
+    windows, keep = FeaturePipeline(ours_spec(N_PAIRS)).windows(X, t, seg)
+    y = np.arange(len(keep), dtype=np.int64) % 3
+    aug, y_aug = augment_windows(windows, y, seed=1, copies=2)
+    m = len(windows)
+    assert aug.shape == (3 * m, *windows.shape[1:])
+    np.testing.assert_array_equal(aug[:m], windows)
+    np.testing.assert_array_equal(y_aug, np.tile(y, 3))
+    # One offset per pair per window: every frame of a window moves by the same amount.
+    shift = aug[m : 2 * m] - windows
+    np.testing.assert_allclose(shift, np.broadcast_to(shift[:, :1, :], shift.shape), atol=1e-6)
+    again, _ = augment_windows(windows, y, seed=1, copies=2)
+    np.testing.assert_array_equal(aug, again)
+
+
+def synthetic_dataset(seed: int = 0) -> Dataset:
+    """Three wearers x three postures, each posture a distinct range pattern plus outliers."""
+    rng = np.random.default_rng(seed)
+    centres = rng.uniform(0.4, 2.5, size=(3, N_PAIRS))
+    xs, ys, ts, ws, segs = [], [], [], [], []
+    for w in range(3):
+        body = rng.uniform(0.9, 1.1)
+        for c in range(3):
+            n = 60
+            X = centres[c] * body + rng.normal(0, 0.03, size=(n, N_PAIRS))
+            X[rng.random(X.shape) < 0.03] += 1.0
+            xs.append(X)
+            ys.append(np.full(n, c))
+            ts.append(np.arange(n) / RATE_HZ)
+            ws.append(np.full(n, f"person{w}"))
+            segs.append(np.full(n, 3 * w + c))
+    return Dataset(
+        np.concatenate(xs).astype(np.float32), np.concatenate(ys).astype(np.int64), np.concatenate(ts),
+        np.concatenate(ws), np.concatenate(segs).astype(np.int64), POSTURES, (2, 3, 4, 5, 6), RATE_HZ,
+    )
+
+
+def test_fit_ours_learns_a_synthetic_task() -> None:
+    ds = synthetic_dataset()
+    spec, est = fit_ours(ds, seed=0)
+    assert spec == ours_spec(N_PAIRS)
+    feats, keep = FeaturePipeline(spec).transform(ds.X, ds.t, ds.segment)
+    assert (est.predict(feats) == ds.y[keep]).mean() > 0.95
+    _, est2 = fit_ours(ds, seed=0)
+    np.testing.assert_array_equal(est.predict_proba(feats), est2.predict_proba(feats))
+
+
+def test_fit_ours_refuses_too_little_data() -> None:
+    ds = synthetic_dataset()
+    with pytest.raises(ValueError, match="at least two postures"):
+        fit_ours(ds.subset(ds.y == 0))
+    with pytest.raises(ValueError, match="no run of 15"):
+        fit_ours(ds.subset(np.arange(len(ds.y)) % 20 == 0))
+
+
+def test_build_ours_is_a_fresh_estimator() -> None:
+    assert not hasattr(build_ours(0), "classes_")
