@@ -8,7 +8,7 @@ import pytest
 
 from uwbposed.features import FEATURE_SETS, FeaturePipeline, FeatureSpec
 from uwbposed.training.dataset import Dataset
-from uwbposed.training.ours import augment_windows, build_ours, fit_ours, ours_spec
+from uwbposed.training.ours import OURS_WINDOW, build_ours, fit_ours, ours_spec
 from uwbposed.types import POSTURES
 
 RATE_HZ = 15.0
@@ -74,10 +74,10 @@ def test_windows_restart_at_gaps_and_segments() -> None:
 
 
 def test_median_removes_one_sided_outliers() -> None:
-    X = np.full((15, N_PAIRS), 1.0, np.float32)
+    X = np.full((OURS_WINDOW, N_PAIRS), 1.0, np.float32)
     X[3] += 2.0
     X[9, 4] += 3.0
-    feats, _ = FeaturePipeline(ours_spec(N_PAIRS)).transform(X, np.arange(15) / RATE_HZ)
+    feats, _ = FeaturePipeline(ours_spec(N_PAIRS)).transform(X, np.arange(OURS_WINDOW) / RATE_HZ)
     np.testing.assert_array_equal(feats, np.ones((1, N_PAIRS), np.float32))
 
 
@@ -108,22 +108,6 @@ def test_bad_input_is_refused_clearly() -> None:
         pipe.transform(np.ones((20, 6), np.float32), np.arange(20) / RATE_HZ)
     with pytest.raises(ValueError, match="20 frames but 19 times"):
         pipe.transform(np.ones((20, N_PAIRS), np.float32), np.arange(19) / RATE_HZ)
-
-
-def test_augment_windows_keeps_originals_and_offsets_whole_windows() -> None:
-    X, t, seg = frames_with_breaks()
-    windows, keep = FeaturePipeline(ours_spec(N_PAIRS)).windows(X, t, seg)
-    y = np.arange(len(keep), dtype=np.int64) % 3
-    aug, y_aug = augment_windows(windows, y, seed=1, copies=2)
-    m = len(windows)
-    assert aug.shape == (3 * m, *windows.shape[1:])
-    np.testing.assert_array_equal(aug[:m], windows)
-    np.testing.assert_array_equal(y_aug, np.tile(y, 3))
-    # One offset per pair per window: every frame of a window moves by the same amount.
-    shift = aug[m : 2 * m] - windows
-    np.testing.assert_allclose(shift, np.broadcast_to(shift[:, :1, :], shift.shape), atol=1e-6)
-    again, _ = augment_windows(windows, y, seed=1, copies=2)
-    np.testing.assert_array_equal(aug, again)
 
 
 def synthetic_dataset(seed: int = 0) -> Dataset:
@@ -162,8 +146,8 @@ def test_fit_ours_refuses_too_little_data() -> None:
     ds = synthetic_dataset()
     with pytest.raises(ValueError, match="at least two postures"):
         fit_ours(ds.subset(ds.y == 0))
-    with pytest.raises(ValueError, match="no run of 15"):
-        fit_ours(ds.subset(np.arange(len(ds.y)) % 20 == 0))
+    with pytest.raises(ValueError, match=f"no run of {OURS_WINDOW}"):
+        fit_ours(ds.subset(np.arange(len(ds.y)) % 2 == 0))
 
 
 def test_build_ours_is_a_fresh_estimator() -> None:

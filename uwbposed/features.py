@@ -20,7 +20,6 @@ Feature sets (``FeatureSpec.name``), each a function of the (m, window, n_pairs)
 from __future__ import annotations
 
 import json
-from collections import deque
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 
@@ -69,32 +68,43 @@ class FeatureSpec:
 
 
 class FeatureStream:
-    """Per-stream state: the recent frames."""
+    """Per-stream state: the recent frames.
+
+    The frames live in a ring of twice the window, each written at two places, so the last
+    ``window`` frames are always one contiguous, ordered view: no copy per frame.
+    """
 
     def __init__(self, pipeline: FeaturePipeline) -> None:
         self.pipeline = pipeline
-        self._buf: deque[Array] = deque(maxlen=pipeline.spec.window)
+        spec = pipeline.spec
+        self._ring = np.zeros((2 * spec.window, spec.n_pairs), np.float32)
+        self._next = 0  # slot of the next frame, in [0, window)
+        self._count = 0  # frames in the current run, capped at window
         self._last_t: float | None = None
-        self._max_step = pipeline.spec.gap_factor / pipeline.spec.rate_hz
+        self._max_step = spec.gap_factor / spec.rate_hz
 
     def reset(self) -> None:
-        self._buf.clear()
+        self._count = 0
         self._last_t = None
 
     def push(self, t: float, values: Array) -> Array | None:
         """The feature row of the window ending at this frame, or None while the window fills."""
-        n_pairs = self.pipeline.spec.n_pairs
-        # A copy: the caller may reuse its buffer for the next frame.
-        row = np.array(values, dtype=np.float32).reshape(-1)
-        if row.shape != (n_pairs,):
-            raise ValueError(f"frame of {row.shape[0]} values, the feature pipeline expects {n_pairs}")
+        spec = self.pipeline.spec
+        row = np.asarray(values, dtype=np.float32).reshape(-1)
+        if row.shape != (spec.n_pairs,):
+            raise ValueError(f"frame of {row.shape[0]} values, the feature pipeline expects {spec.n_pairs}")
         if self._last_t is not None and t - self._last_t > self._max_step:
-            self._buf.clear()
+            self._count = 0
         self._last_t = t
-        self._buf.append(row)
-        if len(self._buf) < self.pipeline.spec.window:
+        w, i = spec.window, self._next
+        self._ring[i] = row
+        self._ring[i + w] = row
+        self._next = (i + 1) % w
+        self._count = min(self._count + 1, w)
+        if self._count < w:
             return None
-        features: Array = self.pipeline.features(np.stack(self._buf)[None, :, :])[0]
+        # Slots i+1 .. i+w hold the last w frames, oldest first.
+        features: Array = self.pipeline.features(self._ring[None, i + 1 : i + 1 + w])[0]
         return features
 
 
@@ -121,7 +131,8 @@ class FeaturePipeline:
             raise ValueError(
                 f"windows of shape {windows.shape} do not match (m, {self.spec.window}, {self.spec.n_pairs})"
             )
-        return np.ascontiguousarray(self._fn(np.asarray(windows, dtype=np.float32)), dtype=np.float32)
+        # A fresh array: a feature may be a view of the windows, which the stream reuses.
+        return np.array(self._fn(np.asarray(windows, dtype=np.float32)), dtype=np.float32, order="C")
 
     def stream(self) -> FeatureStream:
         return FeatureStream(self)
