@@ -305,6 +305,7 @@ class Session:
                             "  Enter to re-record, a + Enter to keep it anyway: "
                         )
                         if answer != "a":
+                            self.say("  again:")
                             continue
                     else:
                         answer = await self.ask(
@@ -312,6 +313,7 @@ class Session:
                             "Enter to accept, r + Enter to re-record: "
                         )
                         if answer == "r":
+                            self.say("  again:")
                             continue
                     saved.append(self.save(posture, lines))
                     break

@@ -1,0 +1,264 @@
+"""Wearer enrollment: from recordings, refusals, and the guided session through a pty.
+
+The "new wearer" is the simulator with one measured wearer's geometry, scaled: a body the tiny
+base model (pooled geometry, scales 0.95-1.05) never saw.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import dataclasses
+import io
+import json
+import os
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from uwbposed.cli import build_parser, main
+from uwbposed.enroll import EX_DATAERR, guided
+from uwbposed.features import FeaturePipeline
+from uwbposed.model import PostureModel
+from uwbposed.simulate import Segment, SimOptions, simulate
+from uwbposed.training.bags import read_uwblog_recording
+from uwbposed.training.dataset import frames_dataset
+from uwbposed.training.enrollment import EnrollError, check_recordings
+from uwbposed.types import POSTURES
+from uwbposed.uwblog import UwblogWriter, open_uwblog
+
+NEW_WEARER = SimOptions(wearer="person4", body_scale=1.12)
+# This kernel's ptys refuse the listener's 7O2 (tcsetattr: EINVAL); a pty needs no framing anyway.
+PTY_SERIAL = ("--bytesize", "8", "--parity", "N", "--stopbits", "1")
+
+
+def _record(folder: Path, seconds: float, seed: int, wearer: str = "zoe", **opts: object) -> list[Path]:
+    folder.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for i, posture in enumerate(POSTURES):
+        path = folder / f"{posture}.uwblog"
+        options = dataclasses.replace(NEW_WEARER, seed=seed * 100 + i, **opts)  # type: ignore[arg-type]
+        simulate([Segment(posture, seconds)], path, options, header={"label": posture, "wearer": wearer})
+        paths.append(path)
+    return paths
+
+
+@pytest.fixture(scope="module")
+def enroll_logs(tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
+    return _record(tmp_path_factory.mktemp("enroll"), 4.0, seed=1)
+
+
+@pytest.fixture(scope="module")
+def held_out_logs(tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
+    return _record(tmp_path_factory.mktemp("held-out"), 6.0, seed=2)
+
+
+def _accuracy(model_path: Path, logs: list[Path]) -> float:
+    model = PostureModel.load(model_path)
+    ds = frames_dataset([read_uwblog_recording(p) for p in logs], model.info.nodes, classes=model.info.classes)
+    F, keep = FeaturePipeline(model.info.spec).transform(ds.X, ds.t, ds.segment)
+    labels, _ = model.predict_features(F)
+    return float(np.mean(labels == ds.y[keep]))
+
+
+def test_enroll_from_recordings(
+    tmp_path: Path, tiny_model: Path, enroll_logs: list[Path], held_out_logs: list[Path],
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    out = tmp_path / "zoe.onnx"
+    rc = main(["enroll", "--base", str(tiny_model), "--output", str(out), *map(str, enroll_logs)])
+    assert rc == 0, capsys.readouterr().err
+    model = PostureModel.load(out)
+    meta = model.info.metadata
+    assert meta["uwbposed.wearer"] == "zoe"  # from the recordings' header
+    enrollment = json.loads(meta["uwbposed.enrollment"])
+    assert enrollment["method"] == "wearer-trees"
+    assert set(enrollment["frames"]) == set(POSTURES)
+    assert min(enrollment["frames"].values()) >= 40
+    assert enrollment["base_model"]["file"] == tiny_model.name
+    assert model.info.classes == PostureModel.load(tiny_model).info.classes
+    base_acc, enrolled_acc = _accuracy(tiny_model, held_out_logs), _accuracy(out, held_out_logs)
+    assert enrolled_acc >= base_acc
+    assert enrolled_acc > 0.95
+
+
+def test_wearer_option_overrides_the_header(tmp_path: Path, tiny_model: Path, enroll_logs: list[Path]) -> None:
+    out = tmp_path / "ann.onnx"
+    assert main(["enroll", "--base", str(tiny_model), "--output", str(out), "--wearer", "ann",
+                 *map(str, enroll_logs)]) == 0
+    assert PostureModel.load(out).info.metadata["uwbposed.wearer"] == "ann"
+
+
+def test_missing_posture_is_refused(
+    tmp_path: Path, tiny_model: Path, enroll_logs: list[Path], capsys: pytest.CaptureFixture[str]
+) -> None:
+    some = [p for p in enroll_logs if p.stem not in ("takeoff", "left")]
+    out = tmp_path / "x.onnx"
+    assert main(["enroll", "--base", str(tiny_model), "--output", str(out), *map(str, some)]) == EX_DATAERR
+    err = capsys.readouterr().err
+    assert "no recording of posture(s) takeoff, left" in err
+    assert not out.exists()
+
+
+def test_unknown_label_is_refused(
+    tmp_path: Path, tiny_model: Path, enroll_logs: list[Path], capsys: pytest.CaptureFixture[str]
+) -> None:
+    bad = tmp_path / "jump.uwblog"
+    lines = list(open_uwblog(enroll_logs[0]).lines())
+    with UwblogWriter(bad, {"label": "jump", "wearer": "zoe"}) as w:
+        for ln in lines:
+            w.write(ln.t, ln.text)
+    rc = main(["enroll", "--base", str(tiny_model), "--output", str(tmp_path / "x.onnx"),
+               *map(str, enroll_logs), str(bad)])
+    assert rc == EX_DATAERR
+    assert "unknown posture 'jump'" in capsys.readouterr().err
+
+
+def test_label_the_model_does_not_know_is_refused(tiny_model: Path, enroll_logs: list[Path]) -> None:
+    info = PostureModel.load(tiny_model).info
+    eight = dataclasses.replace(info, classes=info.classes[:-1])  # a model without "backward"
+    with pytest.raises(EnrollError, match=r"backward.uwblog: label 'backward' is not a posture of the model"):
+        check_recordings(eight, [read_uwblog_recording(p) for p in enroll_logs])
+
+
+def test_missing_node_is_refused(
+    tmp_path: Path, tiny_model: Path, enroll_logs: list[Path], capsys: pytest.CaptureFixture[str]
+) -> None:
+    # The belly node (6) was off while "up" was recorded: none of its pairs ever ranged.
+    up = next(p for p in enroll_logs if p.stem == "up")
+    no6 = tmp_path / "up.uwblog"
+    with UwblogWriter(no6, open_uwblog(up).header) as w:
+        for ln in open_uwblog(up).lines():
+            if not re.match(r"^(6;\d|\d;6);", ln.text):
+                w.write(ln.t, ln.text)
+    logs = [no6 if p.stem == "up" else p for p in enroll_logs]
+    rc = main(["enroll", "--base", str(tiny_model), "--output", str(tmp_path / "x.onnx"), *map(str, logs)])
+    assert rc == EX_DATAERR
+    err = capsys.readouterr().err
+    assert "up.uwblog: node(s) 6 never ranged; the model needs nodes 2,3,4,5,6" in err
+
+
+def test_recordings_of_two_wearers_need_a_name(
+    tmp_path: Path, tiny_model: Path, enroll_logs: list[Path], capsys: pytest.CaptureFixture[str]
+) -> None:
+    other = _record(tmp_path / "bob", 1.0, seed=5, wearer="bob")[:1]
+    rc = main(["enroll", "--base", str(tiny_model), "--output", str(tmp_path / "x.onnx"),
+               *map(str, enroll_logs[1:]), *map(str, other)])
+    assert rc == 64
+    assert "name the wearer with --wearer (the recordings name bob, zoe)" in capsys.readouterr().err
+
+
+# ---- the guided session ----------------------------------------------------------------------------
+
+
+class _Wearer:
+    """Plays the wearer on the other end of a pty: streams the TIERS lines of the posture the
+    session's screen currently asks for, in real time. While ``drop_node`` is set the lines of
+    that node are left out (a node whose battery died), until the session has said so."""
+
+    def __init__(self, master: int, screen: io.StringIO, logs: dict[str, Path], drop_node_for: str) -> None:
+        self.master = master
+        self.screen = screen
+        self.lines = {
+            name: [(ln.t, ln.text) for ln in open_uwblog(p).lines()] for name, p in logs.items()
+        }
+        self.drop_node_for = drop_node_for
+        os.set_blocking(master, False)
+
+    def posture(self) -> str:
+        found = re.findall(r"\[\d+/\d+\] (\w+)", self.screen.getvalue())
+        return found[-1] if found else "standby"
+
+    async def run(self) -> None:
+        loop = asyncio.get_running_loop()
+        start = loop.time()
+        pos = dict.fromkeys(self.lines, 0)
+        while True:
+            await asyncio.sleep(0.02)
+            name = self.posture()
+            lines = self.lines[name]
+            t0 = lines[0][0]
+            elapsed = (loop.time() - start) % (lines[-1][0] - t0)
+            i = pos[name]
+            out = []
+            if i >= len(lines) or lines[i][0] - t0 > elapsed + 0.1:
+                i = 0  # wrapped round to the start of the recording
+            while i < len(lines) and lines[i][0] - t0 <= elapsed:
+                out.append(lines[i][1])
+                i += 1
+            pos[name] = i
+            dropping = name == self.drop_node_for and "only " not in self.screen.getvalue()
+            if dropping:
+                out = [x for x in out if not re.match(r"^(6;\d|\d;6);", x)]
+            with contextlib.suppress(BlockingIOError):
+                os.read(self.master, 65536)  # the pty's echo until the port is opened raw
+            if out:
+                # A full pty buffer drops the lines, as a listener's USB link would; a blocking
+                # write would stall the event loop the session runs on.
+                with contextlib.suppress(BlockingIOError):
+                    os.write(self.master, ("\n".join(out) + "\n").encode())
+
+
+async def test_guided_session_through_a_pty(tmp_path: Path, tiny_model: Path) -> None:
+    logs = {
+        p.stem: p for p in _record(tmp_path / "feed", 8.0, seed=7, dropout_rate=0.0, banner=False)
+    }
+    master, slave = os.openpty()
+    screen = io.StringIO()
+    # standby: ready, accept. up: ready, re-record, accept. down (node 6 off the first time):
+    # ready, Enter re-records the incomplete one, accept. The rest: ready, accept.
+    answers = ["\n", "\n"] + ["\n", "r\n", "\n"] + ["\n", "\n", "\n"] + ["\n", "\n"] * 6
+    keyboard = io.StringIO("".join(answers))
+    output = tmp_path / "models" / "zoe.onnx"
+    args = build_parser().parse_args([
+        "enroll", "--port", os.ttyname(slave), "--wearer", "zoe", "--output", str(output),
+        "--seconds", "1.5", "--countdown", "0.2", "--base", str(tiny_model), *PTY_SERIAL,
+    ])
+    wearer = asyncio.create_task(_Wearer(master, screen, logs, drop_node_for="down").run())
+    try:
+        rc = await guided(args, keyboard, screen)
+    finally:
+        wearer.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await wearer
+        os.close(master)
+        os.close(slave)
+    text = screen.getvalue()
+    assert rc == 0, text
+    assert "link ok" in text
+    assert re.search(r"only \d+ of 22 expected frames \(\d+%\); weak pairs: 2-6 3-6 4-6 5-6", text), text
+    assert text.count("hold up!") == 2 and text.count("hold down!") == 2 and text.count("hold left!") == 1
+    folder = tmp_path / "models" / "zoe-recordings"
+    assert sorted(p.stem for p in folder.glob("*.uwblog")) == sorted(POSTURES)
+    for p in folder.glob("*.uwblog"):
+        header = open_uwblog(p).header
+        assert header["label"] == p.stem and header["wearer"] == "zoe"
+    model = PostureModel.load(output)
+    assert model.info.metadata["uwbposed.wearer"] == "zoe"
+    assert json.loads(model.info.metadata["uwbposed.enrollment"])["recordings"] == [
+        f"{p}.uwblog" for p in POSTURES
+    ]
+
+
+async def test_guided_session_stops_when_input_closes(tmp_path: Path, tiny_model: Path) -> None:
+    logs = {p.stem: p for p in _record(tmp_path / "feed", 3.0, seed=8, banner=False)}
+    master, slave = os.openpty()
+    screen = io.StringIO()
+    args = build_parser().parse_args([
+        "enroll", "--port", os.ttyname(slave), "--wearer", "zoe", "--output", str(tmp_path / "z.onnx"),
+        "--seconds", "1", "--countdown", "0", "--base", str(tiny_model), *PTY_SERIAL,
+    ])
+    wearer = asyncio.create_task(_Wearer(master, screen, logs, drop_node_for="").run())
+    try:
+        rc = await guided(args, io.StringIO("\nq\n"), screen)
+    finally:
+        wearer.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await wearer
+        os.close(master)
+        os.close(slave)
+    assert rc == 1
+    assert "enrollment aborted" in screen.getvalue()
+    assert not (tmp_path / "z.onnx").exists()
