@@ -106,6 +106,16 @@ def enrollment_frames(info: ModelInfo, recordings: Sequence[Recording]) -> Datas
     return ds
 
 
+def enrollment_spec(info: ModelInfo) -> FeatureSpec:
+    """The enrolled model's features: the newest frame as it is (window 1), on the base model's
+    frame rate. Measured: within one wearer raw frames classify as well as the base model's
+    windowed medians (which help across wearers), with no window lag and nothing lost at the
+    start of each short enrollment recording."""
+    return FeatureSpec(
+        name="raw", n_pairs=len(info.pairs), window=1, rate_hz=info.spec.rate_hz, gap_factor=info.spec.gap_factor
+    )
+
+
 # ---- the method --------------------------------------------------------------------------------
 
 
@@ -166,11 +176,10 @@ class Adapted:
 def adapt(info: ModelInfo, ds: Dataset, seed: int = 0, self_check: bool = True) -> Adapted:
     """Fit the wearer's model on the enrollment frames ``ds`` and export it (in memory).
 
-    The features are the base model's pipeline, so the daemon runs the enrolled model exactly as
-    it runs the base one.
+    The features are :func:`enrollment_spec`: same nodes, pairs and frame rate as the base model.
     """
     t0 = time.perf_counter()
-    spec = info.spec
+    spec = enrollment_spec(info)
     F, keep = FeaturePipeline(spec).transform(ds.X, ds.t, ds.segment)
     y = ds.y[keep]
     est = fit_wearer_trees(F, y, seed)
@@ -248,7 +257,9 @@ class EnrollResult:
     wall_s: float
 
 
-def enrollment_metadata(info: ModelInfo, wearer: str, figures: dict[str, Any], sources: list[str]) -> dict[str, str]:
+def enrollment_metadata(
+    info: ModelInfo, spec: FeatureSpec, wearer: str, figures: dict[str, Any], sources: list[str]
+) -> dict[str, str]:
     """The base model's metadata with the enrollment on top (contract keys unchanged)."""
     from uwbposed.training import export
 
@@ -256,7 +267,7 @@ def enrollment_metadata(info: ModelInfo, wearer: str, figures: dict[str, Any], s
     meta = export.contract_metadata(
         info.classes,
         info.nodes,
-        info.spec,
+        spec,
         wearers=[wearer],
         source=f"enrollment of {wearer}: {len(sources)} recording(s)",
         estimator=f"{METHOD}: {figures['estimator']}",
@@ -289,7 +300,7 @@ def enroll(
     info = PostureModel.load(base).info
     ds = enrollment_frames(info, recordings)
     adapted = adapt(info, ds, seed)
-    meta = enrollment_metadata(info, wearer, adapted.figures, [Path(r.source).name for r in recordings])
+    meta = enrollment_metadata(info, adapted.spec, wearer, adapted.figures, [Path(r.source).name for r in recordings])
     export.set_metadata(adapted.onnx, meta)
     path = export.save(adapted.onnx, output)
     PostureModel.load(path)  # what the daemon will do: refuse to report success on a bad file
@@ -340,66 +351,88 @@ def split_wearer(
     return enrol, test
 
 
-Scorer = Callable[[Dataset, Dataset, Dataset, int], Array]
-"""(base training set, enrollment set, test set, seed) -> probabilities of the test features."""
+Scorer = Callable[[Dataset, Dataset, Dataset, int], tuple[Array, npt.NDArray[np.intp]]]
+"""(base training set, enrollment set, test set, seed) -> probabilities of the test frames that
+have features, and the indices of those frames."""
 
 
 def _features(ds: Dataset, spec: FeatureSpec) -> tuple[Array, npt.NDArray[np.intp]]:
     return FeaturePipeline(spec).transform(ds.X, ds.t, ds.segment)
 
 
-def _alt_wearer(build: Callable[[], Any], power: float = 1.0) -> Callable[[FeatureSpec], Scorer]:
-    def make(spec: FeatureSpec) -> Scorer:
-        def score(_base: Dataset, enrol: Dataset, test: Dataset, seed: int) -> Array:
+def _alt_wearer(build: Callable[[], Any], power: float = 1.0, base_features: bool = False) -> Callable[..., Scorer]:
+    """A model of the wearer's frames only (``base_features``: on the base model's pipeline)."""
+
+    def make(base_spec: FeatureSpec, enrol_spec: FeatureSpec, base_model: str) -> Scorer:
+        spec = base_spec if base_features else enrol_spec
+
+        def score(_base: Dataset, enrol: Dataset, test: Dataset, seed: int) -> tuple[Array, npt.NDArray[np.intp]]:
             F, k = _features(enrol, spec)
             est = build().fit(F, enrol.y[k])
-            P = est.predict_proba(_features(test, spec)[0])
-            return sharpen(P, power) if power != 1.0 else np.asarray(P, np.float32)
+            Ft, kt = _features(test, spec)
+            return sharpen(est.predict_proba(Ft), power), kt
 
         return score
 
     return make
 
 
-def _alt_retrain(spec: FeatureSpec) -> Scorer:
-    """The base training frames plus the wearer's, the wearer's weighted to half the total
-    (replicated: MLPClassifier has no sample weights), refitted as ``ours``-like MLP."""
+def _alt_retrain(base_spec: FeatureSpec, enrol_spec: FeatureSpec, base_model: str) -> Scorer:
+    """The base model refitted on its training frames plus the wearer's, the wearer's replicated
+    to weigh as much as all the others (the registry's fits take no sample weights)."""
 
-    def score(base: Dataset, enrol: Dataset, test: Dataset, seed: int) -> Array:
-        from sklearn.neural_network import MLPClassifier
-        from sklearn.pipeline import make_pipeline
-        from sklearn.preprocessing import StandardScaler
+    def score(base: Dataset, enrol: Dataset, test: Dataset, seed: int) -> tuple[Array, npt.NDArray[np.intp]]:
+        from uwbposed.training import models
 
-        Fb, kb = _features(base, spec)
-        Fe, ke = _features(enrol, spec)
-        Fb, yb = Fb[::4], base.y[kb][::4]
-        rep = max(1, round(len(Fb) / max(len(Fe), 1)))
-        X = np.concatenate([Fb] + [Fe] * rep)
-        y = np.concatenate([yb] + [enrol.y[ke]] * rep)
-        est = make_pipeline(StandardScaler(), MLPClassifier((64,), max_iter=300, random_state=seed)).fit(X, y)
-        return np.asarray(est.predict_proba(_features(test, spec)[0]), np.float32)
+        rep = max(1, round(len(base.X) / max(len(enrol.X), 1)))
+        first = int(base.segment.max()) + 1
+        parts = [base] + [
+            Dataset(
+                enrol.X,
+                enrol.y,
+                enrol.t,
+                enrol.wearer,
+                enrol.segment + first * (i + 1),
+                enrol.classes,
+                enrol.nodes,
+                enrol.rate_hz,
+            )
+            for i in range(rep)
+        ]
+        both = Dataset(
+            np.concatenate([d.X for d in parts]),
+            np.concatenate([d.y for d in parts]),
+            np.concatenate([d.t for d in parts]),
+            np.concatenate([d.wearer for d in parts]),
+            np.concatenate([d.segment for d in parts]),
+            base.classes,
+            base.nodes,
+            base.rate_hz,
+        )
+        fitted = models.fit(base_model, both, models.FitOptions(seed=seed, probabilities=True))
+        Ft, kt = _features(test, fitted.spec)
+        return np.asarray(fitted.estimator.predict_proba(Ft), np.float32), kt
 
     return score
 
 
-def _alternatives() -> dict[str, Callable[[FeatureSpec], Scorer]]:
+def _alternatives() -> dict[str, Callable[..., Scorer]]:
     from sklearn.discriminant_analysis import LinearDiscriminantAnalysis
     from sklearn.ensemble import ExtraTreesClassifier
     from sklearn.neighbors import KNeighborsClassifier
     from sklearn.pipeline import make_pipeline
     from sklearn.preprocessing import StandardScaler
 
+    def trees() -> Any:
+        return ExtraTreesClassifier(N_TREES, min_samples_leaf=MIN_SAMPLES_LEAF, random_state=0)
+
     return {
-        "wearer-trees-unsharpened": _alt_wearer(
-            lambda: ExtraTreesClassifier(N_TREES, min_samples_leaf=MIN_SAMPLES_LEAF, random_state=0)
-        ),
+        "wearer-trees-unsharpened": _alt_wearer(trees),
+        "wearer-trees-base-features": _alt_wearer(trees, SHARPEN_POWER, base_features=True),
         "wearer-lda": _alt_wearer(LinearDiscriminantAnalysis),
         "wearer-knn5": _alt_wearer(lambda: make_pipeline(StandardScaler(), KNeighborsClassifier(5))),
-        "retrain-weighted-mlp": _alt_retrain,
+        "retrain-weighted": _alt_retrain,
     }
-
-
-ALTERNATIVES = ("wearer-trees-unsharpened", "wearer-lda", "wearer-knn5", "retrain-weighted-mlp")
 
 
 def experiment(
@@ -479,7 +512,7 @@ def experiment(
                 enrol = ds.subset(enrol_mask)
                 t0 = time.perf_counter()
                 adapted = adapt(info, enrol, seed, self_check=False)
-                export.set_metadata(adapted.onnx, enrollment_metadata(info, w, adapted.figures, []))
+                export.set_metadata(adapted.onnx, enrollment_metadata(info, adapted.spec, w, adapted.figures, []))
                 path = export.save(adapted.onnx, folder / f"{w}-{b:g}s.onnx")
                 wall = time.perf_counter() - t0
                 model = PostureModel.load(path)
@@ -499,8 +532,7 @@ def experiment(
                 for a in alternatives:
                     with warnings.catch_warnings():
                         warnings.simplefilter("ignore")
-                        Pa = alts[a](fitted.spec)(base_ds, enrol, test, seed)
-                    ka = _features(test, fitted.spec)[1]
+                        Pa, ka = alts[a](fitted.spec, adapted.spec, base_model)(base_ds, enrol, test, seed)
                     row["alternatives"][a][f"{b:g}"] = _scores(test, ka, Pa)
             results["wearers"][w] = row
     finally:
