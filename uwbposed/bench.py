@@ -398,7 +398,8 @@ def _posture_lines(posture: str) -> list[str]:
 
     g = geometry()
     med = g["postures"][posture]["median"]
-    body, node1 = [], []
+    body: list[str] = []
+    node1: list[str] = []
     for name, d in zip(g["pairs"], med, strict=True):
         a, b = name.split("-")
         # Node 1's pairs are not in the body model: the assembler ignores them without looking
