@@ -162,7 +162,7 @@ def test_model_nodes_not_worn_are_named(tmp_path: Path, tiny_model: Path) -> Non
     cfg = _write(tmp_path, _base(tmp_path, model=str(tiny_model), nodes=[2, 3, 4, 5]))
     r = _run("check-config", "--config", str(cfg))
     assert r.returncode == 78
-    assert "needs node(s) 6" in r.stderr
+    assert "node(s) 6" in r.stderr and "tiny.onnx" in r.stderr
 
 
 def test_good_config_prints_the_effective_one(tmp_path: Path, tiny_model: Path) -> None:

@@ -6,6 +6,7 @@ Relative paths resolve against the config file's folder.
 
 from __future__ import annotations
 
+import ipaddress
 from pathlib import Path
 from typing import Any, Literal
 
@@ -94,9 +95,51 @@ class ControlConfig(_Strict):
                                 "$RUNTIME_DIRECTORY, /run/uwbposed or the user's runtime dir")
 
 
+LOOPBACK_NAMES = ("localhost",)
+
+
+def parse_listen(listen: str) -> tuple[str, int]:
+    """``HOST:PORT`` (``[v6]:PORT`` for IPv6; port 0 picks a free one) -> (host, port)."""
+    host, sep, port_text = listen.rpartition(":")
+    if not sep or not host:
+        raise ValueError(f"{listen!r} is not HOST:PORT (e.g. 127.0.0.1:8080)")
+    if host.startswith("[") and host.endswith("]"):
+        host = host[1:-1]
+    try:
+        port = int(port_text)
+    except ValueError:
+        raise ValueError(f"{listen!r}: port {port_text!r} is not a number") from None
+    if not 0 <= port <= 65535:
+        raise ValueError(f"{listen!r}: port must be 0..65535")
+    return host, port
+
+
+def is_loopback(host: str) -> bool:
+    if host.lower() in LOOPBACK_NAMES:
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False  # a host name: it may resolve to anything
+
+
 class UiConfig(_Strict):
-    listen: str = "127.0.0.1:8080"
-    token: str | None = None
+    listen: str = Field("127.0.0.1:8080", description="HOST:PORT of the web UI; loopback unless a token is set")
+    token: str | None = Field(None, min_length=8, description="required to bind a non-loopback address")
+
+    @field_validator("listen")
+    @classmethod
+    def _listen(cls, v: str) -> str:
+        parse_listen(v)
+        return v
+
+    @model_validator(mode="after")
+    def _token_off_loopback(self) -> UiConfig:
+        host, _ = parse_listen(self.listen)
+        if not is_loopback(host) and not self.token:
+            # Anyone on the robot's Wi-Fi could otherwise land or resume the robots.
+            raise ValueError(f"listening on {host} (not loopback) needs a ui.token")
+        return self
 
 
 class LogConfig(_Strict):
@@ -108,9 +151,10 @@ class LogConfig(_Strict):
 class RootConfig(_Strict):
     source: SourceConfig
     model: Path | None = None
+    wearer: str | None = Field(None, description="who wears the nodes: in logs and the posture stream")
     nodes: list[int] | None = Field(
-        None, min_length=2, description="node ids the worn radios have; a model needing others is refused")
-    wearer: str | None = None
+        None, min_length=2, description="the node ids worn; a model that needs others is refused (default: the model's)"
+    )
     frames: FramesConfig = Field(default_factory=FramesConfig)
     posture: PostureConfig = Field(default_factory=PostureConfig)
     robots: list[dict[str, Any]] = Field(default_factory=list)
@@ -150,15 +194,21 @@ def _errors(e: ValidationError, prefix: str = "") -> list[str]:
 def parse_config(data: Any, base_dir: Path | None = None, path: Path | None = None) -> Config:
     if not isinstance(data, dict):
         raise ConfigError(["(top level): the config must be a mapping of keys to values"])
+    errors: list[str] = []
+    root: RootConfig | None = None
     try:
         root = RootConfig.model_validate(data)
     except ValidationError as e:
-        raise ConfigError(_errors(e)) from None
-    errors: list[str] = []
+        errors.extend(_errors(e))
+    # Robots are checked even when the root has errors, so one run reports every mistake.
+    entries = data.get("robots") or []
     robots: list[tuple[type[Robot], RobotConfig]] = []
     names: set[str] = set()
-    for i, entry in enumerate(root.robots):
+    for i, entry in enumerate(entries if isinstance(entries, list) else []):
         prefix = f"robots.{i}."
+        if not isinstance(entry, dict):
+            errors.append(f"robots.{i}: a robot is a mapping with at least 'name' and 'type'")
+            continue
         if not isinstance(entry.get("type"), str):
             errors.append(f"robots.{i}.type: a robot needs a 'type' (e.g. console, tello, turtlebot4, zenoh)")
             continue
@@ -180,6 +230,8 @@ def parse_config(data: Any, base_dir: Path | None = None, path: Path | None = No
             errors.append(f"robots.{i}.name: duplicate robot name {cfg.name!r}")
         names.add(cfg.name)
         robots.append((cls, cfg))
+    if root is None:
+        raise ConfigError(errors)
     base = base_dir or Path.cwd()
     if root.model is not None and not root.model.is_absolute():
         root.model = base / root.model

@@ -116,11 +116,11 @@ async def notify_component(service: Service) -> None:
     log.info("notify_ready", watchdog_s=None if wd is None else round(wd * 2, 3))
     unhealthy_reported: str | None = None
     try:
-        while not service.stop_event.is_set():
+        while not service.stopping.is_set():
             with contextlib.suppress(TimeoutError):
                 async with asyncio.timeout(interval):
-                    await service.stop_event.wait()
-            if service.stop_event.is_set():
+                    await service.stopping.wait()
+            if service.stopping.is_set():
                 break
             fields: dict[str, str | int] = {"STATUS": status_text(service)}
             problem = service.health()

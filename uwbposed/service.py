@@ -92,6 +92,7 @@ class Pipeline:
         self.posture: Posture | None = None
         self.last_frame_t: float | None = None
         self.postures: Counter[str] = Counter()
+        self.wearer: str | None = None
 
     def reset(self) -> None:
         """Forget everything built from earlier samples (the source reconnected): stale ranges
@@ -127,7 +128,7 @@ class Pipeline:
         if posture is not None:
             if self.posture is None or posture.state != self.posture.state:
                 changed = True
-                log.info("posture", state=posture.state, label=posture.label,
+                log.info("posture", state=posture.state, label=posture.label, wearer=self.wearer,
                          confidence=round(posture.confidence, 3), t=round(frame.t, 3))
                 if posture.state is not None:
                     self.postures[posture.state] += 1
@@ -161,12 +162,13 @@ class Service:
         self.model = model
         if model is not None and root.nodes is not None:
             check_nodes(model.info, root.nodes)  # refuse a model the worn radios cannot feed
-        nodes = model.info.nodes if model else (2, 3, 4, 5, 6)
+        nodes = model.info.nodes if model else tuple(root.nodes or (2, 3, 4, 5, 6))
         src = root.source.serial or root.source.replay
         assert src is not None
         fmt = make_format(src.format, min_m=src.min_m, max_m=src.max_m)
         self.pipeline = Pipeline(fmt, model, nodes, root.frames.rate_hz, root.frames.stale_s,
                                  Debouncer(root.posture), self.clock)
+        self.pipeline.wearer = root.wearer
         if self.jsonl is not None:
             sink, pairs = self.jsonl, self.pipeline.assembler.pairs
             self.pipeline.listeners.append(
@@ -174,9 +176,12 @@ class Service:
         self.runners: list[RobotRunner] = []
         self.failed_robots: dict[str, str] = {}
         self.commands: Counter[str] = Counter()
+        # Called for every command a robot puts on the wire: (clock time, robot name, command).
+        self.command_listeners: list[Callable[[float, str, str], None]] = []
         for cls, rcfg in config.robots:
             self._add_robot(cls, rcfg)
-        self.stop_event = asyncio.Event()
+        self.stop_event = asyncio.Event()  # a stop was asked for (signal, UI, tests)
+        self.stopping = asyncio.Event()  # the shutdown has begun, for whatever reason
         self.started = time.monotonic()
         self.components: list[Component] = []
         self.override_state: str | None = None  # the operator's hover/land, until resume
@@ -193,8 +198,11 @@ class Service:
 
         def emit(command: str, name: str = name) -> None:
             self.commands[name] += 1
+            now = self.clock.now()
             if self.jsonl is not None:
-                self.jsonl.command(self.clock.now(), name, command)
+                self.jsonl.command(now, name, command)
+            for listener in self.command_listeners:
+                listener(now, name, command)
 
         try:
             robot = cls(rcfg, emit)
@@ -232,10 +240,10 @@ class Service:
         A lost serial port is not unhealthy: the source is retrying by itself and a restart
         would not bring the radio back. A task that died is: only a restart recovers it."""
         src = self._source_task
-        if src is not None and src.done() and not self.stop_event.is_set():
+        if src is not None and src.done() and not self.stopping.is_set():
             return "the source task ended"
         dead = [t.get_name() for t in self._runner_tasks if t.done()]
-        if dead and not self.stop_event.is_set():
+        if dead and not self.stopping.is_set():
             return "robot task(s) ended: " + ", ".join(dead)
         return None
 
@@ -305,7 +313,9 @@ class Service:
         finally:
             # Stopping however we got here (signal, end of a replay, a failed source): the
             # components see it (notify sends STOPPING=1) while the robots are made safe.
-            self.stop_event.set()
+            # stop_event stays as it was: it tells whether a stop was asked for (`replay --ui`
+            # keeps serving after a recording ends by itself).
+            self.stopping.set()
             for t in (source, stopper, stats):
                 t.cancel()
             # The robots first: the source's own cleanup (closing the port, up to a second)

@@ -195,9 +195,10 @@ class RobotRunner:
             if self._stall_since is None:
                 self._stall_since = now
                 self.stats.fail_safe = True
-                reason = "no fresh posture" if not fresh else "posture unsure"
-                self._log.warning("fail_safe", reason=reason, stall_s=self.config.stall_s,
-                                  unsure_s=self.config.unsure_s)
+                if mb.posture is not None:  # before the first posture, holding still is normal
+                    reason = "no fresh posture" if not fresh else "posture unsure"
+                    self._log.warning("fail_safe", reason=reason, stall_s=self.config.stall_s,
+                                      unsure_s=self.config.unsure_s)
             if (self.config.stall_action and self._moved
                     and now - self._stall_since >= self.config.stall_action_after_s):
                 return self.config.stall_action
