@@ -171,7 +171,7 @@ class Listener(asyncio.DatagramProtocol):
         self.got.append((time.monotonic(), data.decode()))
 
 
-@pytest.mark.parametrize("shutdown_action", [None, "land"])
+@pytest.mark.parametrize("shutdown_action", ["land"])  # the default (hover): the stand-in Tello test
 async def test_udp_drone_stall_then_stop_last_datagram_is_safe(tmp_path: Path, tiny_model: Path,
                                                                shutdown_action: str | None) -> None:
     loop = asyncio.get_running_loop()
@@ -348,3 +348,55 @@ async def test_second_signal_exits_at_once(tmp_path: Path) -> None:
             await proc.wait()
     assert proc.returncode == 1, err.decode()[-2000:]  # the first signal alone would have exited 0
     assert b"second_signal_exit" in out + err  # structlog's default logger prints to stdout
+
+
+# -- the "done when": `uwbposed run`, a pty source, the stand-in Tello on 127.0.0.1 ---------
+@pytest.mark.parametrize("shutdown_action", [None])  # land at shutdown: the test-local UDP robot
+async def test_run_with_standin_tello_stall_hovers_and_sigterm_leaves_it_safe(
+        tmp_path: Path, tiny_model: Path, shutdown_action: str | None) -> None:
+    standins = pytest.importorskip("uwbposed.standins")
+    pytest.importorskip("uwbposed.robots.tello")
+    import yaml
+
+    lis = FakeListener(tmp_path / "uwb")
+    robot: dict[str, Any] = {"name": "drone", "type": "tello", "host": "127.0.0.1", "state_port": None}
+    if shutdown_action:
+        robot["shutdown_action"] = shutdown_action
+    async with standins.StandInTello() as drone:
+        robot["port"] = drone.port
+        config = tmp_path / "tello.yaml"
+        config.write_text(yaml.safe_dump({
+            "source": {"serial": {"port": str(lis.link), **PTY, "reconnect_min_s": 0.05}},
+            "model": str(tiny_model), "control": {"socket": str(tmp_path / "ctl.sock")}, "robots": [robot],
+            "posture": {"long_hold_s": 0.3},  # takeoff after 0.3 s instead of 1 s: a shorter test
+        }))
+        proc = await asyncio.create_subprocess_exec(*UWBPOSED, "run", "--config", str(config),
+                                                    stdout=asyncio.subprocess.DEVNULL, stderr=asyncio.subprocess.PIPE)
+        try:
+            async with asyncio.timeout(30):
+                while not drone.commands("command"):  # the daemon is up and in SDK mode
+                    await asyncio.sleep(0.05)
+            await feed(lis, tiers_lines("standby:0.5,takeoff:2.5,up:2.5"), speed=2.0)
+            fed = time.monotonic()
+            await asyncio.sleep(1.2)  # feeding stopped: a stall
+            sent = time.monotonic()
+            proc.send_signal(signal.SIGTERM)
+            async with asyncio.timeout(5):
+                _, err = await proc.communicate()
+            took = time.monotonic() - sent
+        finally:
+            if proc.returncode is None:
+                proc.kill()
+                await proc.wait()
+            lis.unplug()
+        got = list(drone.received)
+    assert proc.returncode == 0, err.decode()[-2000:]
+    assert took < 2.0
+    texts = [r.text for r in got]
+    assert "takeoff" in texts
+    moving = [r.t for r in got if r.text.startswith("rc ") and r.text != "rc 0 0 0 0"]
+    assert moving, texts[-20:]
+    after = [r for r in got if r.t > moving[-1]]
+    assert after[0].text == "rc 0 0 0 0" and after[0].t - fed < 1.0  # hover within 1 s of the stall
+    assert {r.text for r in after} <= {"rc 0 0 0 0", "land"}  # and no motion afterwards
+    assert texts[-1] == (shutdown_action or "rc 0 0 0 0").replace("hover", "rc 0 0 0 0")
