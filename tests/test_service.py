@@ -373,9 +373,10 @@ async def test_run_with_standin_tello_stall_hovers_and_sigterm_leaves_it_safe(
         proc = await asyncio.create_subprocess_exec(*UWBPOSED, "run", "--config", str(config),
                                                     stdout=asyncio.subprocess.DEVNULL, stderr=asyncio.subprocess.PIPE)
         try:
-            async with asyncio.timeout(30):
-                while not drone.commands("command"):  # the daemon is up and in SDK mode
-                    await asyncio.sleep(0.05)
+            for _ in range(600):  # up to 30 s: the daemon is up and has put the drone in SDK mode
+                if drone.commands("command"):
+                    break
+                await asyncio.sleep(0.05)
             await feed(lis, tiers_lines("standby:0.5,takeoff:2.5,up:2.5"), speed=2.0)
             fed = time.monotonic()
             await asyncio.sleep(1.2)  # feeding stopped: a stall
