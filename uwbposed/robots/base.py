@@ -225,7 +225,9 @@ class RobotRunner:
                 if action == self.config.stall_action:
                     # A ONCE stall action (land) is sent once: the safe setpoint streams after it.
                     self._moved = self._moved and kind is ActionKind.STREAM
-                elif action not in (type(self.robot).SAFE_ACTION, type(self.robot).LAND_ACTION):
+                elif action == type(self.robot).LAND_ACTION:
+                    self._moved = False  # landed (posture or operator): a stall need not land it again
+                elif action != type(self.robot).SAFE_ACTION:
                     self._moved = True
                 await self._perform(action, repeat=False)
                 next_tick = self.clock.now() + self._period
