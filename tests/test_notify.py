@@ -142,3 +142,14 @@ async def test_no_watchdog_ping_when_a_robot_task_died(systemd: FakeSystemd, tmp
     svc.stop_event.set()
     assert await task == 0
     assert before == after == 0
+
+
+def test_status_says_no_frames_rather_than_a_stale_posture(tmp_path: Path) -> None:
+    from uwbposed.notify import status_text
+
+    log = tmp_path / "a.uwblog"
+    simulate(parse_script("standby:1"), log, SimOptions(seed=2))
+    svc = Service(parse_config({"source": {"replay": str(log)}}), use_model=False)
+    assert status_text(svc).startswith("posture none (no frames), 0.0 frames/s, robots 0/0 connected")
+    svc.override("hover")
+    assert status_text(svc).startswith("posture OVERRIDE hover")

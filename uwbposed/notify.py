@@ -29,6 +29,7 @@ log = structlog.get_logger("uwbposed.notify")
 
 # Without a watchdog, STATUS= is still refreshed this often so `systemctl status` is current.
 STATUS_INTERVAL_S = 5.0
+NO_FRAMES_S = 1.0  # no complete frame for this long: STATUS says so instead of the last posture
 
 
 class Notifier:
@@ -94,6 +95,9 @@ def status_text(service: Service) -> str:
     """``posture up (0.93), 15.0 frames/s, robots 2/2 connected`` for ``systemctl status``."""
     s = service.status()
     posture = s["posture"] or "unsure"
+    last = service.pipeline.last_frame_t
+    if last is None or service.clock.now() - last > NO_FRAMES_S:
+        posture = "none (no frames)"  # the last posture is stale: do not show it as current
     if s["override"]:
         posture = f"OVERRIDE {s['override']}"
     robots = s["robots"]
