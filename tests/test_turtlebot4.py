@@ -44,8 +44,9 @@ def free_port() -> int:
 class Bus:
     """A listening Zenoh peer on 127.0.0.1 recording each payload that arrives on ``keys``."""
 
-    def __init__(self, port: int, keys: list[str]) -> None:
+    def __init__(self, port: int, keys: list[str], lease_ms: int | None = None) -> None:
         self.endpoint = f"tcp/127.0.0.1:{port}"
+        self.lease_ms = lease_ms  # the lease it announces: how soon the robot finds it silent
         self.keys = keys
         self.received: dict[str, list[bytes]] = {k: [] for k in keys}
         self._session: Any = None
@@ -65,6 +66,8 @@ class Bus:
             cfg.insert_json5("mode", '"peer"')
             cfg.insert_json5("scouting/multicast/enabled", "false")
             cfg.insert_json5("listen/endpoints", json.dumps([self.endpoint]))
+            if self.lease_ms:
+                cfg.insert_json5("transport/link/tx/lease", str(self.lease_ms))
             self._session = zenoh.open(cfg)
             self._subs = [self._session.declare_subscriber(k, on_sample) for k in self.keys]
 
@@ -81,6 +84,15 @@ class Bus:
             while not done():
                 self._arrived.clear()
                 await self._arrived.wait()
+
+    async def settle(self, done: Callable[[], bool], quiet_s: float = 1.0) -> None:
+        """Wait until ``done()``, or until nothing more arrives for ``quiet_s``."""
+        while not done():
+            self._arrived.clear()
+            try:
+                await asyncio.wait_for(self._arrived.wait(), quiet_s)
+            except TimeoutError:
+                return
 
     async def close(self) -> None:
         session, subs = self._session, self._subs
@@ -104,8 +116,9 @@ class Bus:
 
 
 @contextlib.asynccontextmanager
-async def bus(port: int | None = None, keys: tuple[str, ...] = (CMD_VEL,)) -> AsyncIterator[Bus]:
-    b = await Bus(port or free_port(), list(keys)).open()
+async def bus(port: int | None = None, keys: tuple[str, ...] = (CMD_VEL,),
+              lease_ms: int | None = None) -> AsyncIterator[Bus]:
+    b = await Bus(port or free_port(), list(keys), lease_ms).open()
     try:
         yield b
     finally:
@@ -232,6 +245,90 @@ async def test_late_router_is_joined_and_lost_router_gets_zero_velocity_first() 
     assert robot.link.session is None
 
 
+class BlackHoleProxy:
+    """A TCP relay on 127.0.0.1 that can go silent without closing anything: a router out of
+    Wi-Fi range, which no TCP close announces."""
+
+    def __init__(self, target_port: int) -> None:
+        self.target_port = target_port
+        self.port = free_port()
+        self.silent = asyncio.Event()
+        self.audible = asyncio.Event()
+        self.audible.set()
+        self._tasks: set[asyncio.Task[None]] = set()
+        self._writers: list[asyncio.StreamWriter] = []
+        self._server: asyncio.Server | None = None
+
+    async def __aenter__(self) -> BlackHoleProxy:
+        self._server = await asyncio.start_server(self._client, "127.0.0.1", self.port)
+        return self
+
+    async def __aexit__(self, *_: object) -> None:
+        assert self._server is not None
+        self._server.close()
+        for w in self._writers:
+            w.close()
+        for t in self._tasks:
+            t.cancel()
+        await asyncio.gather(*self._tasks, return_exceptions=True)
+        await self._server.wait_closed()
+
+    def go_silent(self, silent: bool) -> None:
+        (self.audible.clear if silent else self.audible.set)()
+
+    async def _client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        try:
+            up_r, up_w = await asyncio.open_connection("127.0.0.1", self.target_port)
+        except OSError:
+            writer.close()
+            return
+        self._writers += [writer, up_w]
+        for a, b in ((reader, up_w), (up_r, writer)):
+            task = asyncio.create_task(self._pump(a, b))
+            self._tasks.add(task)
+
+    async def _pump(self, src: asyncio.StreamReader, dst: asyncio.StreamWriter) -> None:
+        with contextlib.suppress(OSError):
+            while data := await src.read(65536):
+                await self.audible.wait()  # while silent, hold every byte: nothing gets through
+                dst.write(data)
+                await dst.drain()
+        dst.close()
+
+
+async def test_router_lost_without_a_close_is_found_by_its_lease() -> None:
+    """Zenoh expires a silent link after the *other end's* lease (its transport/link/tx/lease):
+    for the bridge, configure a short lease there (ours, ``lease_s``, is what the bridge uses)."""
+    port = free_port()
+    async with bus(port, lease_ms=1000) as b, BlackHoleProxy(port) as proxy:
+        robot = make_robot(tb4_config(f"tcp/127.0.0.1:{proxy.port}", rate_hz=20, **FAST_RECONNECT))
+        clock, mailbox, stop = WallClock(), PostureMailbox(), asyncio.Event()
+        runner = RobotRunner(robot, clock, mailbox)
+        feeder = asyncio.create_task(_feed(mailbox, clock, "forward", stop))
+        task = asyncio.create_task(runner.run())
+        try:
+            await b.wait_for(lambda: len(b.received[CMD_VEL]) >= 3)
+            proxy.go_silent(True)
+            silent_at = time.monotonic()
+            await eventually(lambda: not runner.stats.connected, within_s=10)
+            found_s = time.monotonic() - silent_at
+            assert "no router or peer" in (runner.stats.last_error or "")
+            before = len(b.received[CMD_VEL])
+            proxy.go_silent(False)
+            # The bytes held on the old link arrive late (forward); the new session starts with a
+            # stop, then the runner re-enters forward.
+            await b.wait_for(lambda: (0.0, 0.0) in b.twists()[before:])
+            after_stop = before + b.twists()[before:].index((0.0, 0.0)) + 1
+            await b.wait_for(lambda: len(b.received[CMD_VEL]) >= after_stop + 2)
+            assert set(b.twists()[after_stop:after_stop + 2]) == {(0.2, 0.0)}
+            print(f"silent router found after {found_s:.2f} s (its lease 1 s)")
+        finally:
+            stop.set()
+            mailbox.stop()
+            await asyncio.gather(feeder, task)
+            await runner.shutdown()
+
+
 @pytest.mark.parametrize(
     ("field", "value", "words"),
     [
@@ -308,24 +405,24 @@ async def test_replay_drives_robot1_cmd_vel_and_publishes_postures(demo_log: Pat
         rows = [json.loads(x) for x in out.getvalue().splitlines()]
         sent = [r for r in rows if r.get("robot") == "tb4"]
         reports = [r for r in rows if r.get("robot") == "bus"]
-        await b.wait_for(lambda: len(b.received[CMD_VEL]) >= len(sent)
-                         and len(b.received[POSTURE_KEY]) >= len(reports))
+        await b.settle(lambda: len(b.received[CMD_VEL]) >= len(sent)
+                       and len(b.received[POSTURE_KEY]) >= len(reports))
         twists = b.twists()
         postures = [json.loads(p) for p in b.received[POSTURE_KEY]]
     await asyncio.get_running_loop().shutdown_default_executor()
     assert set(threading.enumerate()) <= threads_before, "a thread was left behind"
     assert svc.runners[0].robot.link.session is None  # type: ignore[attr-defined]
 
-    # Every command sent arrived, in order, so each bus message has its log time from the jsonl.
-    assert len(twists) == len(sent)
+    # What was sent, at which log time (the jsonl has the values put on the wire).
+    commanded = [(float(r["t"]), _twist_of(r["command"])) for r in sent]
     truth = truth_from_header(open_uwblog(demo_log).header)
     span = truth[-1]["end"] - truth[0]["start"]
-    rate = (len(sent) - 1) / (float(sent[-1]["t"]) - float(sent[0]["t"]))
+    rate = (len(sent) - 1) / (commanded[-1][0] - commanded[0][0])
     assert 9.0 < rate < 11.5, f"{rate:.2f} Hz of log time"  # rate_hz 10, plus one message per change
     seen: dict[str, set[tuple[int, int]]] = {}
-    for row, (lin, ang) in zip(sent, twists, strict=True):
+    for t, (lin, ang) in commanded:
         assert abs(lin) <= MAX_LINEAR_M_S and abs(ang) <= MAX_ANGULAR_RAD_S
-        posture = _segment(truth, float(row["t"]), margin=1.5)
+        posture = _segment(truth, t, margin=1.5)
         if posture is not None:
             seen.setdefault(posture, set()).add((_sign(lin), _sign(ang)))
     assert seen["forward"] == {(1, 0)}
@@ -334,10 +431,15 @@ async def test_replay_drives_robot1_cmd_vel_and_publishes_postures(demo_log: Pat
     assert seen["right"] == {(0, -1)}
     for still in ("standby", "up", "down", "takeoff", "land"):
         assert seen[still] == {(0, 0)}, still
+    # What arrived decodes to what was sent, in order. Congestion control is "drop" (a put never
+    # stalls the loop; the next setpoint follows 1/rate_hz later), so a loaded host may lose a few.
+    assert _is_subsequence(twists, [tw for _, tw in commanded])
+    assert len(twists) >= 0.95 * len(sent), f"{len(sent) - len(twists)} of {len(sent)} lost"
     assert twists[-1] == (0.0, 0.0)  # shutdown (and the stall at the end) stop the robot
 
     # The posture stream: every change at once plus a heartbeat, the same text as the jsonl.
-    assert [json.loads(r["command"]) for r in reports] == postures
+    assert _is_subsequence(postures, [json.loads(r["command"]) for r in reports])
+    assert len(postures) >= 0.95 * len(reports)
     assert {p["wearer"] for p in postures} == {"sim"}
     states = [p["posture"] for p in postures]
     changes = [s for i, s in enumerate(states) if i == 0 or s != states[i - 1]]
@@ -348,3 +450,34 @@ async def test_replay_drives_robot1_cmd_vel_and_publishes_postures(demo_log: Pat
 
 def _sign(x: float) -> int:
     return (x > 0) - (x < 0)
+
+
+def _twist_of(command: str) -> tuple[float, float]:
+    """``robot1/cmd_vel linear.x=0.20 angular.z=0.00`` -> (0.2, 0.0)."""
+    fields = dict(part.split("=") for part in command.split()[1:])
+    return float(fields["linear.x"]), float(fields["angular.z"])
+
+
+def _is_subsequence(part: list[Any], whole: list[Any]) -> bool:
+    it = iter(whole)
+    return all(any(x == y for y in it) for x in part)
+
+
+ETC = Path(__file__).resolve().parents[1] / "etc"
+
+
+def test_example_config_turtlebot4_is_valid() -> None:
+    from uwbposed.config import load_config
+
+    config = load_config(ETC / "turtlebot4.yaml")
+    (_, tb4), (_, postures) = config.robots
+    assert tb4.type == "turtlebot4" and tb4.key == "robot1/cmd_vel"  # type: ignore[attr-defined]
+    assert postures.type == "zenoh"
+
+
+def test_example_config_tello_and_turtlebot4_is_valid() -> None:
+    pytest.importorskip("uwbposed.robots.tello")
+    from uwbposed.config import load_config
+
+    config = load_config(ETC / "tello_turtlebot4.yaml")
+    assert [cfg.type for _, cfg in config.robots] == ["tello", "turtlebot4", "zenoh"]

@@ -14,6 +14,10 @@ How "connected" is known (zenoh 1.x):
   ``put`` would be dropped silently: :meth:`ZenohLink.check` raises ``ConnectionError`` then
   and the core runner closes the session and reconnects with its backoff.
 
+A router lost without a TCP close (out of Wi-Fi range) is found when its lease expires: zenoh
+expires a link after the lease the *other end* announced (10 s by default), so a short
+``transport/link/tx/lease`` in the bridge's config is what makes that fast.
+
 Zenoh would also reconnect a client session by itself; we close it and open a fresh one
 instead, so that reconnects follow the daemon's one backoff policy and the robot's
 ``connect()`` can send its safe setpoint first.
@@ -72,6 +76,11 @@ class ZenohRobotConfig(RobotConfig):
     require_peer: bool = Field(True, description="count as connected only with a router or peer on the other end")
     connect_timeout_s: float = Field(2.0, gt=0.0, validate_default=True,
                                      description="how long one open may take, waiting for a router or peer (s)")
+    lease_s: float | None = Field(
+        None, gt=0.0, le=3600.0,
+        description="the lease we announce (zenoh's transport/link/tx/lease, default 10 s): the other end "
+                    "drops us after this long without a word. We drop a silent router after *its* lease, so "
+                    "set a short one in the bridge's config to find a router lost without a TCP close")
 
     @field_validator("listen")
     @classmethod
@@ -143,6 +152,8 @@ def zenoh_config(cfg: ZenohRobotConfig) -> Any:
         ("connect/exit_on_failure", bool(cfg.connect)),
         ("connect/timeout_ms", int(cfg.connect_timeout_s * 1000)),
     ]
+    if cfg.lease_s is not None:
+        items.append(("transport/link/tx/lease", max(1, int(cfg.lease_s * 1000))))
     for key, value in (cfg.tls or {}).items():
         items.append((f"transport/link/tls/{key}", value))
     for key, value in items:
@@ -193,7 +204,7 @@ class ZenohLink:
             session: Any = zenoh.open(zenoh_config(self.cfg))
             try:
                 listener = session.info.declare_transport_events_listener(on_event, history=True)
-                pubs = {k: session.declare_publisher(k, express=True,
+                pubs = {k: session.declare_publisher(k,
                                                      congestion_control=zenoh.CongestionControl.DROP)
                         for k in keys}
             except BaseException:
