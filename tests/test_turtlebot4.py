@@ -154,6 +154,8 @@ async def test_cmd_vel_decodes_to_the_expected_twist(message: str) -> None:
         for action in ("forward", "backward", "turn_left", "turn_right", "stop"):
             await robot.perform(action, None, repeat=False)
         await b.wait_for(lambda: len(b.received[CMD_VEL]) >= 6)
+        status = robot.status()
+        assert status["subscribed"] is True and len(status["peers"]) == 1 and status["sent"] == 6
         await robot.close()
         assert robot.link.session is None
     v, w = 0.2, 0.5  # the defaults

@@ -192,6 +192,7 @@ class ZenohLink:
         if self.session is not None:
             return
         loop = asyncio.get_running_loop()
+        deadline = loop.time() + self.cfg.connect_timeout_s  # the open and the wait for a peer share it
         self._generation += 1
         generation = self._generation
 
@@ -223,7 +224,7 @@ class ZenohLink:
         except zenoh.ZError as e:
             raise ConnectionError(f"zenoh: {_short(e)}") from None
         if self.cfg.require_peer:
-            await self._wait_for_peer()
+            await self._wait_for_peer(deadline)
         self._log.info("zenoh_open", mode=self.cfg.mode, peers=self.peers(), keys=keys)
 
     def _on_transport(self, generation: int, zid: str, opened: bool) -> None:
@@ -238,11 +239,11 @@ class ZenohLink:
             self._log.warning("zenoh_no_route", lost=zid)
         self._changed.set()
 
-    async def _wait_for_peer(self) -> None:
+    async def _wait_for_peer(self, deadline: float) -> None:
         loop = asyncio.get_running_loop()
-        end = loop.time() + self.cfg.connect_timeout_s
+        await asyncio.sleep(0)  # transport events the open already queued on the loop run first
         while not self._transports:
-            left = end - loop.time()
+            left = deadline - loop.time()
             if left <= 0:
                 raise ConnectionError(f"zenoh: no router or peer within {self.cfg.connect_timeout_s} s "
                                       f"(connect {self.cfg.connect or '-'}, listen {self.cfg.listen or '-'})")
@@ -308,6 +309,7 @@ def _close_blocking(session: Any, listener: Any, publishers: list[Any]) -> None:
 
 
 def _close_abandoned(fut: asyncio.Future[tuple[Any, Any, dict[str, Any]]]) -> None:
+    # On the loop thread, but rare (an open outlived the runner's timeout) and a close takes ~1 ms.
     if fut.cancelled() or fut.exception() is not None:
         return
     session, listener, pubs = fut.result()
