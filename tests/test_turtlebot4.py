@@ -202,6 +202,27 @@ async def test_connect_fails_fast_without_a_router() -> None:
         await peer.perform("stop", None, repeat=False)
 
 
+async def test_an_open_cut_short_by_the_runner_is_closed_when_it_completes() -> None:
+    """The runner bounds connect() by command_timeout_s; zenoh.open in its thread cannot be
+    stopped, so the session it opens after the cancel must be closed, not leaked."""
+    async with bus() as b:
+        events: list[str] = []  # appended on a Zenoh thread; list.append is atomic
+        listener = b._session.info.declare_transport_events_listener(lambda e: events.append(str(e.kind)))
+        robot = make_robot({"name": "p", "type": "turtlebot4", "mode": "peer", "connect": [b.endpoint]})
+        task = asyncio.create_task(robot.connect())
+        await asyncio.sleep(0)  # into the thread
+        task.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await task
+        assert robot.link.session is None
+        # The abandoned session did come up, and is closed once its open returns.
+        await eventually(lambda: len(events) == 2)
+        assert events == ["SampleKind.PUT", "SampleKind.DELETE"]
+        assert not b._session.info.peers_zid()
+        listener.undeclare()
+        await robot.close()
+
+
 async def _feed(mailbox: PostureMailbox, clock: WallClock, state: str, stop: asyncio.Event) -> None:
     """Fresh postures every 50 ms, as the pipeline would hand them over."""
     while not stop.is_set():
