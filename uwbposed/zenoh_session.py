@@ -5,9 +5,10 @@ thread), and callbacks run on Zenoh's own threads (so they hand results to the l
 ``loop.call_soon_threadsafe``).
 
 How "connected" is known (zenoh 1.x):
-- client mode: ``zenoh.open`` fails at once (``ZError``) when no endpoint of ``connect`` answers
-  (``connect/exit_on_failure`` is true for clients). We set it for peers too, so a peer that
-  cannot reach its ``connect`` endpoints also fails fast instead of retrying on its own.
+- client mode: ``zenoh.open`` raises ``ZError`` when no endpoint of ``connect`` answers within
+  ``connect/timeout_ms`` (our ``connect_timeout_s``; zenoh retries inside it), because
+  ``connect/exit_on_failure`` is true for clients. We set it for peers too, so a peer that cannot
+  reach its ``connect`` endpoints fails the same way instead of retrying in the background.
 - a transport events listener (``session.info.declare_transport_events_listener``, with
   ``history``) reports each transport to a router or peer opening (PUT) and closing (DELETE).
   Its callback counts them on the loop; zero transports means no route to anybody, so a
