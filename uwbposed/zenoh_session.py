@@ -5,14 +5,19 @@ thread), and callbacks run on Zenoh's own threads (so they hand results to the l
 ``loop.call_soon_threadsafe``).
 
 How "connected" is known (zenoh 1.x):
-- client mode: ``zenoh.open`` fails at once (``ZError``) when no endpoint of ``connect`` answers
-  (``connect/exit_on_failure`` is true for clients). We set it for peers too, so a peer that
-  cannot reach its ``connect`` endpoints also fails fast instead of retrying on its own.
+- client mode: ``zenoh.open`` raises ``ZError`` when no endpoint of ``connect`` answers within
+  ``connect/timeout_ms`` (our ``connect_timeout_s``; zenoh retries inside it), because
+  ``connect/exit_on_failure`` is true for clients. We set it for peers too, so a peer that cannot
+  reach its ``connect`` endpoints fails the same way instead of retrying in the background.
 - a transport events listener (``session.info.declare_transport_events_listener``, with
   ``history``) reports each transport to a router or peer opening (PUT) and closing (DELETE).
   Its callback counts them on the loop; zero transports means no route to anybody, so a
   ``put`` would be dropped silently: :meth:`ZenohLink.check` raises ``ConnectionError`` then
   and the core runner closes the session and reconnects with its backoff.
+
+A router lost without a TCP close (out of Wi-Fi range) is found when its lease expires: zenoh
+expires a link after the lease the *other end* announced (10 s by default), so a short
+``transport/link/tx/lease`` in the bridge's config is what makes that fast.
 
 Zenoh would also reconnect a client session by itself; we close it and open a fresh one
 instead, so that reconnects follow the daemon's one backoff policy and the robot's
@@ -72,6 +77,11 @@ class ZenohRobotConfig(RobotConfig):
     require_peer: bool = Field(True, description="count as connected only with a router or peer on the other end")
     connect_timeout_s: float = Field(2.0, gt=0.0, validate_default=True,
                                      description="how long one open may take, waiting for a router or peer (s)")
+    lease_s: float | None = Field(
+        None, gt=0.0, le=3600.0,
+        description="the lease we announce (zenoh's transport/link/tx/lease, default 10 s): the other end "
+                    "drops us after this long without a word. We drop a silent router after *its* lease, so "
+                    "set a short one in the bridge's config to find a router lost without a TCP close")
 
     @field_validator("listen")
     @classmethod
@@ -143,6 +153,8 @@ def zenoh_config(cfg: ZenohRobotConfig) -> Any:
         ("connect/exit_on_failure", bool(cfg.connect)),
         ("connect/timeout_ms", int(cfg.connect_timeout_s * 1000)),
     ]
+    if cfg.lease_s is not None:
+        items.append(("transport/link/tx/lease", max(1, int(cfg.lease_s * 1000))))
     for key, value in (cfg.tls or {}).items():
         items.append((f"transport/link/tls/{key}", value))
     for key, value in items:
@@ -181,6 +193,7 @@ class ZenohLink:
         if self.session is not None:
             return
         loop = asyncio.get_running_loop()
+        deadline = loop.time() + self.cfg.connect_timeout_s  # the open and the wait for a peer share it
         self._generation += 1
         generation = self._generation
 
@@ -193,7 +206,7 @@ class ZenohLink:
             session: Any = zenoh.open(zenoh_config(self.cfg))
             try:
                 listener = session.info.declare_transport_events_listener(on_event, history=True)
-                pubs = {k: session.declare_publisher(k, express=True,
+                pubs = {k: session.declare_publisher(k,
                                                      congestion_control=zenoh.CongestionControl.DROP)
                         for k in keys}
             except BaseException:
@@ -212,7 +225,7 @@ class ZenohLink:
         except zenoh.ZError as e:
             raise ConnectionError(f"zenoh: {_short(e)}") from None
         if self.cfg.require_peer:
-            await self._wait_for_peer()
+            await self._wait_for_peer(deadline)
         self._log.info("zenoh_open", mode=self.cfg.mode, peers=self.peers(), keys=keys)
 
     def _on_transport(self, generation: int, zid: str, opened: bool) -> None:
@@ -227,11 +240,11 @@ class ZenohLink:
             self._log.warning("zenoh_no_route", lost=zid)
         self._changed.set()
 
-    async def _wait_for_peer(self) -> None:
+    async def _wait_for_peer(self, deadline: float) -> None:
         loop = asyncio.get_running_loop()
-        end = loop.time() + self.cfg.connect_timeout_s
+        await asyncio.sleep(0)  # transport events the open already queued on the loop run first
         while not self._transports:
-            left = end - loop.time()
+            left = deadline - loop.time()
             if left <= 0:
                 raise ConnectionError(f"zenoh: no router or peer within {self.cfg.connect_timeout_s} s "
                                       f"(connect {self.cfg.connect or '-'}, listen {self.cfg.listen or '-'})")
@@ -297,6 +310,7 @@ def _close_blocking(session: Any, listener: Any, publishers: list[Any]) -> None:
 
 
 def _close_abandoned(fut: asyncio.Future[tuple[Any, Any, dict[str, Any]]]) -> None:
+    # On the loop thread, but rare (an open outlived the runner's timeout) and a close takes ~1 ms.
     if fut.cancelled() or fut.exception() is not None:
         return
     session, listener, pubs = fut.result()
