@@ -39,6 +39,7 @@ log = structlog.get_logger("uwbposed.service")
 SHUTDOWN_TIMEOUT_S = 1.5
 REPLAY_CHUNK_LINES = 2048
 REPLAY_TAIL_S = 1.0  # after the last line, let robots see the stall and go safe
+REPLAY_CONNECT_WAIT_S = 5.0  # a replay waits this long at most for every robot's first connect
 
 
 FrameListener = Callable[[Frame, Prediction | None, Posture | None], None]
@@ -202,6 +203,8 @@ class Service:
             for listener in self.command_listeners:
                 listener(now, name, command)
 
+        if getattr(rcfg, "wearer", "") is None and self.config.root.wearer is not None:
+            rcfg = rcfg.model_copy(update={"wearer": self.config.root.wearer})  # the posture stream names them
         try:
             robot = cls(rcfg, emit)
         except Exception as e:  # noqa: BLE001 - one bad plugin is reported, the rest run
@@ -299,6 +302,12 @@ class Service:
 
     async def _supervise(self) -> int:
         runner_tasks = [asyncio.create_task(r.run(), name=f"robot:{r.robot.name}") for r in self.runners]
+        if self.replay is not None and self.runners:
+            waits = [asyncio.create_task(r.first_attempt.wait()) for r in self.runners]
+            _, pending = await asyncio.wait(waits, timeout=REPLAY_CONNECT_WAIT_S)
+            for w in pending:
+                w.cancel()
+            await asyncio.gather(*waits, return_exceptions=True)
         source = asyncio.create_task(self._source(), name="source")
         self._source_task, self._runner_tasks = source, runner_tasks
         stats = asyncio.create_task(self._stats_loop(), name="stats")

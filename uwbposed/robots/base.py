@@ -170,6 +170,9 @@ class RobotRunner:
         self._unsure_since: float | None = None
         self._stall_action_done = False
         self._log = log.bind(robot=robot.name)
+        # Set once the first connect has succeeded or failed: a replay starts after it, so the
+        # first seconds of a flat-out replay do not pass while a robot's link is still opening.
+        self.first_attempt = asyncio.Event()
 
     def desired(self, now: float) -> str:
         """The action the robot should be doing now."""
@@ -270,6 +273,7 @@ class RobotRunner:
             report("robot_connect_failed", error=msg, retry_in_s=round(delay, 2))
             self.stats.last_error = msg
             await self.robot.close()
+            self.first_attempt.set()
             await self._sleep_or_stop(delay)
             return False
         if self._backoff.failures:
@@ -277,6 +281,7 @@ class RobotRunner:
         self._backoff.reset()
         self.stats.connected = True
         self._log.info("robot_connected")
+        self.first_attempt.set()
         return True
 
     async def _sleep_or_stop(self, delay: float) -> None:
