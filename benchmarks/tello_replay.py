@@ -233,7 +233,7 @@ async def fly(log: Path, model_path: Path, truth: list[dict[str, Any]], speed: f
 def sweep_configs() -> list[PostureConfig]:
     out = []
     for n, kf, hold, long_hold, conf in itertools.product(
-        (4, 8, 12, 16), (0.5, 0.75, 0.9), (0.0, 0.2, 0.4), (0.5, 1.0, 1.5), (0.4, 0.6, 0.8)
+        (4, 8, 12, 16), (0.5, 0.75, 0.9), (0.0, 0.2, 0.4), (0.5, 1.0, 1.5), (0.4, 0.5, 0.6, 0.8)
     ):
         k = max(1, round(n * kf))
         out.append(PostureConfig(n=n, k=k, k_exit=max(1, round(k / 2)), hold_s=hold, long_hold_s=long_hold,
@@ -351,7 +351,7 @@ async def main_async(args: argparse.Namespace, prep: Prepared) -> int:
     show("default", [(default, base)])
     one_at_a_time = []
     for field, values in (("n", (4, 12, 16)), ("hold_s", (0.0, 0.4)), ("long_hold_s", (0.5, 1.5)),
-                          ("min_confidence", (0.4, 0.8))):
+                          ("min_confidence", (0.4, 0.5, 0.8))):
         for v in values:
             upd: dict[str, Any] = {field: v}
             if field == "n":

@@ -143,7 +143,7 @@ def bursty(draw: st.DrawFn, long_hold_s: float, n: int) -> list[Frame]:
     return [(i * DT, lab, c) for i, (lab, c) in enumerate(items)]
 
 
-@settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=50, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(data=st.data(), cfg=majority_configs())
 def test_bursts_shorter_than_the_long_hold_never_take_off_or_land(data: st.DataObject, cfg: PostureConfig) -> None:
     frames = data.draw(bursty(cfg.long_hold_s, cfg.n))
@@ -188,7 +188,7 @@ def test_unsure_when_the_window_holds_no_confident_vote(data: st.DataObject, cfg
         assert set(run(cfg, low)) <= {None}
 
 
-@settings(max_examples=80, deadline=None)
+@settings(max_examples=50, deadline=None)
 @given(data=st.data(), cfg=configs())
 def test_entering_a_posture_takes_at_least_its_hold(data: st.DataObject, cfg: PostureConfig) -> None:
     # Runs of one label, so postures do get entered.

@@ -158,7 +158,7 @@ async def test_a_mute_second_tello_does_not_slow_the_first(short_log: Path, tiny
 async def test_state_stream_shows_in_the_status(short_log: Path, tiny_model: Path) -> None:
     port = free_udp_port()
     async with StandInTello(state_port=port, battery=64) as drone:
-        svc, _ = await replay(short_log, tiny_model, [tello(drone, state_port=port)], speed=8.0)
+        svc, _ = await replay(short_log, tiny_model, [tello(drone, state_port=port)], speed=16.0)
     st = svc.status()["robots"]["t"]
     assert st["battery"] == 64 and st["height_cm"] in (0, 80) and st["tof_cm"] in (10, 90)
     assert st["state_packets"] >= 5 and st["state_age_s"] is not None
