@@ -87,8 +87,8 @@ def build_log(data: Path, wearer: str, path: Path, seconds: float, skip_s: float
 
 
 # -- the model -----------------------------------------------------------------------------
-def lowo_model(cache: Path, wearer: str, path: Path, kind: str) -> Path:
-    if path.is_file():
+def lowo_model(cache: Path, wearer: str, path: Path, kind: str, reuse: bool) -> Path:
+    if reuse and path.is_file():
         return path
     from uwbposed.training.train import train
 
@@ -217,10 +217,19 @@ async def fly(log: Path, model_path: Path, truth: list[dict[str, Any]], speed: f
     def seg_of(t: float) -> str | None:
         return truth_at(truth, t)
 
+    frame_t = [r["t"] for r in frames]
+
+    def cause(t: float, command: str) -> str:
+        # Sent because the posture state was takeoff/land, or by the runner's fail-safe
+        # (stall_action after a stall or a long unsure spell).
+        i = bisect.bisect_right(frame_t, t) - 1
+        return "posture" if i >= 0 and frames[i]["posture"] == command else "fail-safe"
+
     return {
         "wall_s": round(wall_s, 1),
         "takeoff_sent": texts.count("takeoff"), "land_sent": texts.count("land"),
         "takeoff_segment": [seg_of(t) for t in take], "land_segment": [seg_of(t) for t in land],
+        "takeoff_cause": [cause(t, "takeoff") for t in take], "land_cause": [cause(t, "land") for t in land],
         "accuracy_settled": round(sc.accuracy, 4), "wrong_postures_entered": sc.wrong,
         "max_gap_s": round(max(gaps), 3) if gaps else None, "datagrams": len(texts),
         "rc_in_range": all(all(-100 <= int(v) <= 100 for v in x.split()[1:]) for x in texts if x.startswith("rc")),
@@ -280,14 +289,14 @@ def prepare(args: argparse.Namespace) -> Prepared:
     for w in wearers:
         p.logs[w] = out / f"{w}.uwblog"
         p.truths[w] = build_log(args.data, w, p.logs[w], args.seconds, args.skip)
-        p.models[w] = lowo_model(args.cache, w, out / f"lowo-{args.model}-{w}.onnx", args.model)
+        p.models[w] = lowo_model(args.cache, w, out / f"lowo-{args.model}-{w}.onnx", args.model, args.reuse_models)
     return p
 
 
 async def main_async(args: argparse.Namespace, prep: Prepared) -> int:
     out: Path = args.out
     wearers, logs, models, truths = prep.wearers, prep.logs, prep.models, prep.truths
-    default = PostureConfig()
+    default = PostureConfig(**dict(kv.split("=", 1) for kv in args.posture))
     truth = truths[wearers[0]]
     results: dict[str, Any] = {"command": " ".join(sys.argv), "seconds": args.seconds, "speed": args.speed,
                                "script": list(SCRIPT), "model": args.model, "wearers": {}}
@@ -295,7 +304,8 @@ async def main_async(args: argparse.Namespace, prep: Prepared) -> int:
     # The real-speed replays, all wearers at once (each its own Service and stand-in).
     flights = await asyncio.gather(*(fly(logs[w], models[w], truths[w], args.speed, default) for w in wearers))
     preds = {w: predictions(logs[w], PostureModel.load(models[w])) for w in wearers}
-    print(f"\n== replay at speed {args.speed:g} to the stand-in Tello, default debouncer ({label(default)})")
+    print(f"\n== replay at speed {args.speed:g} to the stand-in Tello, debouncer {label(default)}")
+    print("(a takeoff/land marked * was sent by the fail-safe's stall_action, not by the posture)")
     print(f"{'wearer':8} {'takeoff':>7} {'land':>5} {'at right segment':>17} {'accuracy':>9} {'wrong':>6} "
           f"{'max gap':>8} {'latency med/p95 (s)':>20} {'e2e med (s)':>11} {'delivery med (ms)':>17}")
     for w, f in zip(wearers, flights, strict=True):
@@ -305,8 +315,11 @@ async def main_async(args: argparse.Namespace, prep: Prepared) -> int:
         lat = [s["latency_s"] for s in segs]
         e2e = [s["end_to_end_s"] for s in segs]
         dl = [s["delivery_ms"] for s in segs]
-        right = f["takeoff_segment"] == ["takeoff"] and f["land_segment"] == ["land"]
-        print(f"{w:8} {f['takeoff_sent']:>7} {f['land_sent']:>5} {right!s:>17} {f['accuracy_settled']:>9.3f} "
+        right = (f["takeoff_segment"] == ["takeoff"] and f["land_segment"] == ["land"]
+                 and f["takeoff_cause"] == ["posture"] and f["land_cause"] == ["posture"])
+        stars = "*" * (f["takeoff_cause"].count("fail-safe") + f["land_cause"].count("fail-safe"))
+        print(f"{w:8} {f['takeoff_sent']:>7} {f['land_sent']:>4}{stars or ' ':1} {right!s:>17} "
+              f"{f['accuracy_settled']:>9.3f} "
               f"{f['wrong_postures_entered']:>6} {f['max_gap_s']:>8} "
               f"{statistics.median(lat) if lat else float('nan'):>9.3f} / {pct(lat, 95):<8.3f} "
               f"{statistics.median(e2e) if e2e else float('nan'):>11.3f} "
@@ -348,7 +361,7 @@ async def main_async(args: argparse.Namespace, prep: Prepared) -> int:
                   f"{s['costly_ok']:>6}/{len(wearers)} {s['accuracy_mean']:>13}  "
                   + " ".join(f"{v:.3f}" for v in s["accuracy"].values()))
 
-    show("default", [(default, base)])
+    show("the replay's debouncer", [(default, base)])
     one_at_a_time = []
     for field, values in (("n", (4, 12, 16)), ("hold_s", (0.0, 0.4)), ("long_hold_s", (0.5, 1.5)),
                           ("min_confidence", (0.4, 0.5, 0.8))):
@@ -359,7 +372,7 @@ async def main_async(args: argparse.Namespace, prep: Prepared) -> int:
             c = default.model_copy(update=upd)
             per = {w: score([t for t, _ in preds[w]], debounce(preds[w], c), truths[w]) for w in wearers}
             one_at_a_time.append((c, summarise(per, truth)))
-    show("one setting at a time from the default", one_at_a_time)
+    show("one setting at a time from the replay's", one_at_a_time)
     safe = [(c, s) for c, s in rows if s["wrong_costly"] == 0 and s["costly_ok"] == len(wearers)]
     safe.sort(key=lambda cs: (cs[1]["wrong"] + cs[1]["missed"], cs[1]["latency_median_s"] or 99))
     show("sweep: no wrong takeoff/land, takeoff+land exactly once for every wearer; fewest wrong+missed first",
@@ -383,6 +396,9 @@ def main() -> int:
     ap.add_argument("--out", type=Path, default=Path("reports/tello_replay"))
     ap.add_argument("--wearers", nargs="*", default=None)
     ap.add_argument("--model", default="ours", help="a model name of `uwbposed train` (default: ours)")
+    ap.add_argument("--posture", action="append", default=[], metavar="KEY=VALUE",
+                    help="debouncer setting for the replay (and the sweep's reference), e.g. min_confidence=0.5")
+    ap.add_argument("--reuse-models", action="store_true", help="keep the models of an earlier run in --out")
     ap.add_argument("--seconds", type=float, default=8.0, help="length of each posture in the log")
     ap.add_argument("--skip", type=float, default=5.0, help="skip this much of each recording's start")
     ap.add_argument("--speed", type=float, default=1.0, help="replay speed (1 = real time)")
