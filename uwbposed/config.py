@@ -178,8 +178,9 @@ class Config:
 
 
 def _fmt(loc: tuple[int | str, ...], msg: str, prefix: str = "") -> str:
-    path = ".".join(str(p) for p in loc)
-    return f"{prefix}{path}: {msg}" if path or prefix else msg
+    # A model-level error of a robot has no field of its own: name the robot entry (robots.0).
+    path = (prefix + ".".join(str(p) for p in loc)).rstrip(".")
+    return f"{path}: {msg}" if path else msg
 
 
 def _errors(e: ValidationError, prefix: str = "") -> list[str]:
