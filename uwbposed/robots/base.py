@@ -172,6 +172,9 @@ class RobotRunner:
         # (or already landed in this stall) is not sent the stall action (say, land) again.
         self._moved = False
         self._log = log.bind(robot=robot.name)
+        # Set once the first connect has succeeded or failed: a replay starts after it, so the
+        # first seconds of a flat-out replay do not pass while a robot's link is still opening.
+        self.first_attempt = asyncio.Event()
 
     def desired(self, now: float) -> str:
         """The action the robot should be doing now."""
@@ -271,6 +274,7 @@ class RobotRunner:
             report("robot_connect_failed", error=msg, retry_in_s=round(delay, 2))
             self.stats.last_error = msg
             await self.robot.close()
+            self.first_attempt.set()
             await self._sleep_or_stop(delay)
             return False
         if self._backoff.failures:
@@ -278,6 +282,7 @@ class RobotRunner:
         self._backoff.reset()
         self.stats.connected = True
         self._log.info("robot_connected")
+        self.first_attempt.set()
         return True
 
     async def _sleep_or_stop(self, delay: float) -> None:
