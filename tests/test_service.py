@@ -11,6 +11,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import io
+import itertools
 import json
 import os
 import signal
@@ -209,6 +210,7 @@ def _write_config(tmp_path: Path, link: Path, model: Path, **robot: Any) -> Path
         "model": str(model),
         "control": {"socket": str(tmp_path / "ctl.sock")},
         "robots": [{"name": "c", "type": "console", **robot}],
+        "log": {"stats_interval_s": 0.5},
     }
     path = tmp_path / "config.yaml"
     path.write_text(yaml.safe_dump(cfg))
@@ -235,7 +237,8 @@ async def test_signal_during_motion_sends_safe_state_and_exits_0(
     extra = {"shutdown_action": shutdown_action} if shutdown_action else {}
     config = _write_config(tmp_path, lis.link, tiny_model, **extra)
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    proc = await asyncio.create_subprocess_exec(*UWBPOSED, "run", "--config", str(config), env=env,
+    fmt = "json" if sig == signal.SIGTERM else "console"  # JSON as under systemd; readable lines otherwise
+    proc = await asyncio.create_subprocess_exec(*UWBPOSED, "--log-format", fmt, "run", "--config", str(config), env=env,
                                                 stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE)
     assert proc.stdout is not None
     seen: list[str] = []
@@ -263,6 +266,16 @@ async def test_signal_during_motion_sends_safe_state_and_exits_0(
     assert lines[-1].startswith(last), lines[-5:]
     assert "robot_shutdown_action" in err.decode()
     assert not (tmp_path / "ctl.sock").exists()  # the control socket is removed on exit
+    if fmt == "json":
+        events = [json.loads(x) for x in err.decode().splitlines()]  # every line is one JSON object
+        names = [e["event"] for e in events]
+        for want in ("source_open", "posture", "robot_connected", "robot_action", "stats", "stopping", "stopped"):
+            assert want in names, names
+        stopped = events[names.index("stopped")]
+        assert stopped["frames"] > 0 and stopped["lines"] > 0 and "skipped" in stopped and "robot_errors" in stopped
+        # One event per state change, not per frame: consecutive posture events differ.
+        states = [e["state"] for e in events if e["event"] == "posture"]
+        assert all(a != b for a, b in itertools.pairwise(states)), states
 
 
 async def test_bad_config_exits_78_before_opening_anything(tmp_path: Path) -> None:
