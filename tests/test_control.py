@@ -163,6 +163,9 @@ async def test_status_without_robots_and_a_stale_client(tmp_path: Path) -> None:
         silent.connect(str(sock))
         answer = await asyncio.to_thread(request, sock, "status")
         assert answer["ok"] and answer["status"]["robots"] == {}
+        flood = await asyncio.to_thread(request, sock, "x" * 5000)  # no newline within the limit
+        assert flood == {"ok": False, "error": "request too long"}
+        assert (await asyncio.to_thread(request, sock, "status"))["ok"]  # still serving
     finally:
         silent.close()
         svc.stop_event.set()

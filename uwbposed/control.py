@@ -162,14 +162,19 @@ async def control_component(service: Service) -> None:
 
     async def serve(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         try:
-            async with asyncio.timeout(REQUEST_TIMEOUT_S):
-                data = await reader.readline()
+            try:
+                async with asyncio.timeout(REQUEST_TIMEOUT_S):
+                    data = await reader.readline()
+            except ValueError:  # no newline within the reader's limit: not one of our requests
+                data = b"x" * (MAX_REQUEST_BYTES + 1)
+            text = data.decode("utf-8", errors="replace")
             if len(data) > MAX_REQUEST_BYTES:
                 reply: dict[str, Any] = {"ok": False, "error": "request too long"}
             else:
-                reply = handle_request(service, data.decode("utf-8", errors="replace"))
-            log.info("control_request", command=data.decode("utf-8", errors="replace").strip()[:40],
-                     ok=reply["ok"])
+                reply = handle_request(service, text)
+            # Overrides are state changes (INFO, and the service logs a WARNING); status polls are not.
+            report = log.debug if text.strip() == "status" else log.info
+            report("control_request", command=text.strip()[:40], ok=reply["ok"])
             writer.write(json.dumps(reply, default=str).encode("utf-8") + b"\n")
             await writer.drain()
         except (OSError, TimeoutError) as e:
@@ -179,7 +184,7 @@ async def control_component(service: Service) -> None:
             with contextlib.suppress(OSError):
                 await writer.wait_closed()
 
-    server = await asyncio.start_unix_server(serve, sock=sock)
+    server = await asyncio.start_unix_server(serve, sock=sock, limit=MAX_REQUEST_BYTES * 4)
     log.info("control_listening", path=str(path))
     try:
         await asyncio.Event().wait()  # serve until the service cancels us
@@ -200,7 +205,12 @@ def request(path: Path, command: str, timeout_s: float = REQUEST_TIMEOUT_S) -> d
         s.sendall(command.encode("ascii") + b"\n")
         chunks = []
         while True:
-            data = s.recv(65536)
+            try:
+                data = s.recv(65536)
+            except ConnectionResetError:
+                if not chunks:
+                    raise
+                break  # the server closed with some of a too-long request unread: the answer is in
             if not data:
                 break
             chunks.append(data)
