@@ -203,7 +203,7 @@ def request(path: Path, command: str, timeout_s: float = REQUEST_TIMEOUT_S) -> d
         s.settimeout(timeout_s)
         s.connect(str(path))
         s.sendall(command.encode("ascii") + b"\n")
-        chunks = []
+        chunks: list[bytes] = []
         while True:
             try:
                 data = s.recv(65536)
