@@ -103,7 +103,7 @@ def status_text(service: Service) -> str:
     robots = s["robots"]
     connected = sum(1 for r in robots.values() if r["connected"])
     failed = len(s["failed_robots"])
-    text = f"posture {posture}, {service.frame_rate():.1f} frames/s, robots {connected}/{len(robots)} connected"
+    text = f"posture {posture}, {s['frames_per_s']:.1f} frames/s, robots {connected}/{len(robots)} connected"
     if failed:
         text += f", {failed} failed to start"
     return text

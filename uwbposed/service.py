@@ -256,7 +256,7 @@ class Service:
             "posture": p.posture.state if p.posture else None,
             "override": self.override_state,
             "uptime_s": round(time.monotonic() - self.started, 1),
-            "frames_per_s": round(self._frame_rate, 2),
+            "frames_per_s": round(self.frame_rate(), 2),
             "label": p.posture.label if p.posture else None,
             "confidence": p.posture.confidence if p.posture else None,
             "lines": p.fmt.lines,
