@@ -122,30 +122,29 @@ async def test_hover_land_resume_status(tmp_path: Path, tiny_model: Path) -> Non
 
 
 async def test_override_reaches_robots_at_once_not_at_their_next_tick(tmp_path: Path, tiny_model: Path) -> None:
-    """The runner wakes on the mailbox change: with a 1 Hz robot the hover still comes at once."""
+    """The runner wakes on the mailbox change. With a robot ticking every 10 s of log time, a hold
+    that came from its tick would be 10 s after its previous command; the override's comes at once."""
     log = tmp_path / "up.uwblog"
-    simulate(parse_script("up:8"), log, SimOptions(seed=5))
+    simulate(parse_script("up:6"), log, SimOptions(seed=5))
     sock = tmp_path / "c.sock"
     cfg = parse_config({"source": {"replay": {"file": str(log), "speed": 1.0}},
                         "control": {"socket": str(sock)},
-                        "robots": [{"name": "c", "type": "console", "rate_hz": 1.0}]})
+                        "robots": [{"name": "c", "type": "console", "rate_hz": 0.1}]})
     out = io.StringIO()
     svc = Service(cfg, jsonl=out, model=PostureModel.load(tiny_model))
     svc.components.append(control_component)
     run = asyncio.create_task(svc.run())
     try:
         await eventually(lambda: "up" in _commands(out), 10)
-        await asyncio.sleep(0.05)
         before = len(_commands(out))
-        loop = asyncio.get_running_loop()
-        t0 = loop.time()
         await asyncio.to_thread(request, sock, "hover")
-        await eventually(lambda: len(_commands(out)) > before, 0.9)  # far less than this robot's 1 s tick
-        assert _commands(out)[before] == "hold"
-        assert loop.time() - t0 < 0.9
+        await eventually(lambda: len(_commands(out)) > before, 5)
     finally:
         svc.stop_event.set()
         await run
+    rows = [r for r in map(json.loads, out.getvalue().splitlines()) if "command" in r]
+    assert rows[before]["command"] == "hold" and rows[before - 1]["command"] == "up"
+    assert rows[before]["t"] - rows[before - 1]["t"] < 5.0  # not the robot's 10 s tick: the mailbox woke it
 
 
 async def test_status_without_robots_and_a_stale_client(tmp_path: Path) -> None:
