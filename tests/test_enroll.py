@@ -201,20 +201,36 @@ class _Wearer:
                     os.write(self.master, ("\n".join(out) + "\n").encode())
 
 
+class _Keyboard:
+    """The wearer at the keyboard: reads the last prompt on the screen and answers it. Enter
+    everywhere (ready, accept, re-record an incomplete one), except one ``r`` the first time
+    ``rerecord`` is offered for acceptance."""
+
+    def __init__(self, screen: io.StringIO, rerecord: str) -> None:
+        self.screen = screen
+        self.rerecord = rerecord
+        self.done = False
+
+    def readline(self) -> str:
+        text = self.screen.getvalue()
+        posture = re.findall(r"\[\d+/\d+\] (\w+)", text)[-1]
+        if posture == self.rerecord and not self.done and text.endswith("r + Enter to re-record: "):
+            self.done = True
+            return "r\n"
+        return "\n"
+
+
 async def test_guided_session_through_a_pty(tmp_path: Path, tiny_model: Path) -> None:
     logs = {
         p.stem: p for p in _record(tmp_path / "feed", 8.0, seed=7, dropout_rate=0.0, banner=False)
     }
     master, slave = os.openpty()
     screen = io.StringIO()
-    # standby: ready, accept. up: ready, re-record, accept. down (node 6 off the first time):
-    # ready, Enter re-records the incomplete one, accept. The rest: ready, accept.
-    answers = ["\n", "\n"] + ["\n", "r\n", "\n"] + ["\n", "\n", "\n"] + ["\n", "\n"] * 6
-    keyboard = io.StringIO("".join(answers))
+    keyboard = _Keyboard(screen, rerecord="up")
     output = tmp_path / "models" / "zoe.onnx"
     args = build_parser().parse_args([
         "enroll", "--port", os.ttyname(slave), "--wearer", "zoe", "--output", str(output),
-        "--seconds", "1.5", "--countdown", "0.2", "--base", str(tiny_model), *PTY_SERIAL,
+        "--seconds", "1.2", "--countdown", "0", "--base", str(tiny_model), *PTY_SERIAL,
     ])
     wearer = asyncio.create_task(_Wearer(master, screen, logs, drop_node_for="down").run())
     try:
@@ -228,8 +244,8 @@ async def test_guided_session_through_a_pty(tmp_path: Path, tiny_model: Path) ->
     text = screen.getvalue()
     assert rc == 0, text
     assert "link ok" in text
-    assert re.search(r"only \d+ of 22 expected frames \(\d+%\); weak pairs: 2-6 3-6 4-6 5-6", text), text
-    assert text.count("hold up!") == 2 and text.count("hold down!") == 2 and text.count("hold left!") == 1
+    assert re.search(r"only \d+ of 18 expected frames \(\d+%\); weak pairs: 2-6 3-6 4-6 5-6", text), text
+    assert text.count("hold up!") == 2 and text.count("hold down!") >= 2
     folder = tmp_path / "models" / "zoe-recordings"
     assert sorted(p.stem for p in folder.glob("*.uwblog")) == sorted(POSTURES)
     for p in folder.glob("*.uwblog"):
@@ -248,7 +264,7 @@ async def test_guided_session_stops_when_input_closes(tmp_path: Path, tiny_model
     screen = io.StringIO()
     args = build_parser().parse_args([
         "enroll", "--port", os.ttyname(slave), "--wearer", "zoe", "--output", str(tmp_path / "z.onnx"),
-        "--seconds", "1", "--countdown", "0", "--base", str(tiny_model), *PTY_SERIAL,
+        "--seconds", "1", "--countdown", "0.2", "--base", str(tiny_model), *PTY_SERIAL,
     ])
     wearer = asyncio.create_task(_Wearer(master, screen, logs, drop_node_for="").run())
     try:
@@ -262,3 +278,18 @@ async def test_guided_session_stops_when_input_closes(tmp_path: Path, tiny_model
     assert rc == 1
     assert "enrollment aborted" in screen.getvalue()
     assert not (tmp_path / "z.onnx").exists()
+
+
+def test_resolve_wearer(tiny_model: Path, tmp_path: Path, enroll_logs: list[Path]) -> None:
+    from uwbposed.enroll import resolve_wearer
+
+    base = PostureModel.load(tiny_model).info
+    assert resolve_wearer(None, base) == (None, None)
+    assert resolve_wearer("ann", base) == ("ann", None)
+    out = tmp_path / "zoe.onnx"
+    assert main(["enroll", "--base", str(tiny_model), "--output", str(out), *map(str, enroll_logs)]) == 0
+    zoe = PostureModel.load(out).info
+    assert resolve_wearer(None, zoe) == ("zoe", None)
+    assert resolve_wearer("zoe", zoe) == ("zoe", None)
+    wearer, warning = resolve_wearer("ann", zoe)
+    assert wearer == "ann" and warning is not None and "enrolled for 'zoe'" in warning

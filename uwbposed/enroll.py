@@ -23,7 +23,7 @@ import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, TextIO
+from typing import Any, Protocol, TextIO
 
 EX_USAGE = 64
 EX_DATAERR = 65
@@ -38,12 +38,37 @@ LINK_TIMEOUT_S = 5.0
 PROGRESS_PERIOD_S = 0.1
 
 
+class LineInput(Protocol):
+    """Where the answers come from: sys.stdin, or a test's scripted keyboard."""
+
+    def readline(self) -> str: ...
+
+
 class SessionAborted(Exception):
     """The wearer quit, or the input closed. The message says which."""
 
 
 class LinkError(Exception):
     """The port failed or delivered no usable frames. The message says why."""
+
+
+# ---- the wearer at run time ----------------------------------------------------------------------
+
+
+def resolve_wearer(configured: str | None, info: Any | None) -> tuple[str | None, str | None]:
+    """The wearer the daemon reports (config ``wearer:``, else the model's ``uwbposed.wearer``),
+    and a warning when the config names someone other than the person the model was enrolled
+    for (a per-wearer model on the wrong body is the zero-shot case again)."""
+    if info is None:
+        return configured, None
+    enrolled = info.metadata.get("uwbposed.wearer")
+    wearer = configured or enrolled
+    if configured and enrolled and configured != enrolled:
+        return wearer, (
+            f"config wearer {configured!r} but model {info.path.name} is enrolled for {enrolled!r}; "
+            f"enroll {configured} (uwbposed enroll) or point model: at their file"
+        )
+    return wearer, None
 
 
 # ---- enrolling from recordings ------------------------------------------------------------------
@@ -165,7 +190,7 @@ class Session:
     """One guided enrollment: prompts on ``out``, answers from ``inp`` (one line each)."""
 
     def __init__(
-        self, port: Any, info: Any, options: SessionOptions, inp: TextIO, out: TextIO, clock: Any, port_name: str
+        self, port: Any, info: Any, options: SessionOptions, inp: LineInput, out: TextIO, clock: Any, port_name: str
     ) -> None:
         from uwbposed.sources.tiers import TiersFormat
 
@@ -320,7 +345,7 @@ class Session:
         return saved
 
 
-async def guided(args: argparse.Namespace, inp: TextIO, out: TextIO) -> int:
+async def guided(args: argparse.Namespace, inp: LineInput, out: TextIO) -> int:
     from uwbposed.clock import WallClock
     from uwbposed.config import SerialConfig
     from uwbposed.model import ModelError, PostureModel
