@@ -17,9 +17,11 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import math
 import shlex
 import sys
+import threading
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -186,6 +188,35 @@ class _PortBuffer:
             raise LinkError(str(self.error))
 
 
+async def _readline(inp: LineInput) -> str:
+    """One line from ``inp`` without blocking the event loop (the port keeps being read).
+
+    A daemon thread per answer rather than the default executor: on Ctrl-C, ``asyncio.run``
+    waits for executor threads, and one blocked in ``stdin.readline`` would hang the exit until
+    the next Enter."""
+    loop = asyncio.get_running_loop()
+    done: asyncio.Future[str] = loop.create_future()
+
+    def deliver(line: str | None, error: BaseException | None) -> None:
+        if done.done():
+            return
+        if error is not None:
+            done.set_exception(error)
+        else:
+            done.set_result(line or "")
+
+    def work() -> None:
+        try:
+            line, error = inp.readline(), None
+        except (OSError, ValueError) as e:  # a closed or broken stdin
+            line, error = None, e
+        with contextlib.suppress(RuntimeError):  # the loop has closed meanwhile
+            loop.call_soon_threadsafe(deliver, line, error)
+
+    threading.Thread(target=work, name="enroll-stdin", daemon=True).start()
+    return await done
+
+
 class Session:
     """One guided enrollment: prompts on ``out``, answers from ``inp`` (one line each)."""
 
@@ -208,7 +239,7 @@ class Session:
 
     async def ask(self, prompt: str) -> str:
         self.say(prompt, end="")
-        answer = await asyncio.to_thread(self.inp.readline)
+        answer = await _readline(self.inp)
         if answer == "":
             raise SessionAborted("input closed; enrollment aborted")
         answer = answer.strip().lower()

@@ -591,23 +591,16 @@ def report_markdown(results: dict[str, Any], command: str = "") -> str:
     if command:
         lines += [f"Command: `{command}`", ""]
     head = (
-        "| wearer | test frames | zero-shot frame / debounced | "
+        "| wearer | test frames | zero-shot | "
         + " | ".join(f"{b} s: frame / debounced / unsure" for b in budgets)
         + " |"
     )
     lines += [head, "|---" * (3 + len(budgets)) + "|"]
     for w, r in results["wearers"].items():
         z = r["zero_shot"]
-        cells = [
-            f"{r['enrolled'][b]['frame_accuracy']:.3f} / {r['enrolled'][b]['debounced_accuracy']:.3f} / "
-            f"{r['enrolled'][b]['unsure_fraction']:.3f}"
-            for b in budgets
-        ]
-        lines.append(
-            f"| {w} | {r['test_frames']} | {z['frame_accuracy']:.3f} / {z['debounced_accuracy']:.3f} | "
-            + " | ".join(cells)
-            + " |"
-        )
+        cells = [_cell(z)] + [_cell(r["enrolled"][b]) for b in budgets]
+        lines.append(f"| {w} | {r['test_frames']} | " + " | ".join(cells) + " |")
+    lines += ["", "Each cell: frame accuracy / debounced posture accuracy / unsure fraction."]
     lines += ["", "Compute (adapt + export + write, wall time, this machine), worst over the wearers:", ""]
     lines += [
         "| s per posture | enrollment frames (mean) | adapt+export s (max) | model bytes (max) |",
@@ -628,14 +621,13 @@ def report_markdown(results: dict[str, Any], command: str = "") -> str:
         ]
         for a in alts:
             for b in budgets:
-                cells = []
-                for r in results["wearers"].values():
-                    x = r["alternatives"][a][b]
-                    cells.append(
-                        f"{x['frame_accuracy']:.3f} / {x['debounced_accuracy']:.3f} / {x['unsure_fraction']:.3f}"
-                    )
+                cells = [_cell(r["alternatives"][a][b]) for r in results["wearers"].values()]
                 lines.append(f"| {a} | {b} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
+
+
+def _cell(x: dict[str, float]) -> str:
+    return f"{x['frame_accuracy']:.3f} / {x['debounced_accuracy']:.3f} / {x['unsure_fraction']:.3f}"
 
 
 def write_report(results: dict[str, Any], out_dir: str | Path, command: str = "") -> Path:
