@@ -351,9 +351,10 @@ def split_wearer(
     return enrol, test
 
 
-Scorer = Callable[[Dataset, Dataset, Dataset, int], tuple[Array, npt.NDArray[np.intp]]]
+Scorer = Callable[[Dataset, Dataset, Dataset, int], tuple[Array, npt.NDArray[np.intp]] | None]
 """(base training set, enrollment set, test set, seed) -> probabilities of the test frames that
-have features, and the indices of those frames."""
+have features, and the indices of those frames; None if the method cannot fit on this budget
+(a feature window longer than the enrollment recordings)."""
 
 
 def _features(ds: Dataset, spec: FeatureSpec) -> tuple[Array, npt.NDArray[np.intp]]:
@@ -366,8 +367,12 @@ def _alt_wearer(build: Callable[[], Any], power: float = 1.0, base_features: boo
     def make(base_spec: FeatureSpec, enrol_spec: FeatureSpec, base_model: str) -> Scorer:
         spec = base_spec if base_features else enrol_spec
 
-        def score(_base: Dataset, enrol: Dataset, test: Dataset, seed: int) -> tuple[Array, npt.NDArray[np.intp]]:
+        def score(
+            _base: Dataset, enrol: Dataset, test: Dataset, seed: int
+        ) -> tuple[Array, npt.NDArray[np.intp]] | None:
             F, k = _features(enrol, spec)
+            if len(set(enrol.y[k].tolist())) < len(enrol.classes):
+                return None
             est = build().fit(F, enrol.y[k])
             Ft, kt = _features(test, spec)
             return sharpen(est.predict_proba(Ft), power), kt
@@ -381,7 +386,7 @@ def _alt_retrain(base_spec: FeatureSpec, enrol_spec: FeatureSpec, base_model: st
     """The base model refitted on its training frames plus the wearer's, the wearer's replicated
     to weigh as much as all the others (the registry's fits take no sample weights)."""
 
-    def score(base: Dataset, enrol: Dataset, test: Dataset, seed: int) -> tuple[Array, npt.NDArray[np.intp]]:
+    def score(base: Dataset, enrol: Dataset, test: Dataset, seed: int) -> tuple[Array, npt.NDArray[np.intp]] | None:
         from uwbposed.training import models
 
         rep = max(1, round(len(base.X) / max(len(enrol.X), 1)))
@@ -532,8 +537,8 @@ def experiment(
                 for a in alternatives:
                     with warnings.catch_warnings():
                         warnings.simplefilter("ignore")
-                        Pa, ka = alts[a](fitted.spec, adapted.spec, base_model)(base_ds, enrol, test, seed)
-                    row["alternatives"][a][f"{b:g}"] = _scores(test, ka, Pa)
+                        got = alts[a](fitted.spec, adapted.spec, base_model)(base_ds, enrol, test, seed)
+                    row["alternatives"][a][f"{b:g}"] = None if got is None else _scores(test, got[1], got[0])
             results["wearers"][w] = row
     finally:
         if tmp is not None:
@@ -626,7 +631,9 @@ def report_markdown(results: dict[str, Any], command: str = "") -> str:
     return "\n".join(lines) + "\n"
 
 
-def _cell(x: dict[str, float]) -> str:
+def _cell(x: dict[str, float] | None) -> str:
+    if x is None:
+        return "n/a"
     return f"{x['frame_accuracy']:.3f} / {x['debounced_accuracy']:.3f} / {x['unsure_fraction']:.3f}"
 
 
