@@ -293,3 +293,39 @@ def test_resolve_wearer(tiny_model: Path, tmp_path: Path, enroll_logs: list[Path
     assert resolve_wearer("zoe", zoe) == ("zoe", None)
     wearer, warning = resolve_wearer("ann", zoe)
     assert wearer == "ann" and warning is not None and "enrolled for 'zoe'" in warning
+
+
+def test_service_reports_the_enrolled_wearer(tmp_path: Path, tiny_model: Path, enroll_logs: list[Path],
+                                             demo_log: Path) -> None:
+    from uwbposed.config import parse_config
+    from uwbposed.service import Service
+
+    out = tmp_path / "zoe.onnx"
+    assert main(["enroll", "--base", str(tiny_model), "--output", str(out), *map(str, enroll_logs)]) == 0
+    model = PostureModel.load(out)
+    plain = parse_config({"source": {"replay": str(demo_log)}})
+    assert Service(plain, model=model).pipeline.wearer == "zoe"  # from the model's metadata
+    named = parse_config({"source": {"replay": str(demo_log)}, "wearer": "ann"})
+    assert Service(named, model=model).pipeline.wearer == "ann"  # the config wins (and it warns)
+    assert Service(plain, model=PostureModel.load(tiny_model)).pipeline.wearer is None
+
+
+def test_base_with_a_long_feature_window(tmp_path: Path, tiny_model: Path) -> None:
+    """The enrolled model has its own one-frame features: recordings shorter than the base
+    model's window (here 2 s) still enroll."""
+    import onnx
+
+    from uwbposed.features import FeatureSpec
+
+    base = onnx.load(str(tiny_model))
+    for prop in base.metadata_props:
+        if prop.key == "uwbposed.feature_spec":
+            prop.value = FeatureSpec(name="median", n_pairs=10, window=30).to_json()
+    windowed = tmp_path / "windowed.onnx"
+    onnx.save(base, str(windowed))
+    assert PostureModel.load(windowed).info.spec.window == 30
+    logs = _record(tmp_path / "short", 1.5, seed=3)
+    out = tmp_path / "zoe.onnx"
+    assert main(["enroll", "--base", str(windowed), "--output", str(out), *map(str, logs)]) == 0
+    spec = PostureModel.load(out).info.spec
+    assert (spec.name, spec.window) == ("raw", 1)

@@ -167,7 +167,12 @@ class Service:
         fmt = make_format(src.format, min_m=src.min_m, max_m=src.max_m)
         self.pipeline = Pipeline(fmt, model, nodes, root.frames.rate_hz, root.frames.stale_s,
                                  Debouncer(root.posture), self.clock)
-        self.pipeline.wearer = root.wearer
+        # config wearer:, else the name a per-wearer model was enrolled for (uwbposed enroll)
+        from uwbposed.enroll import resolve_wearer
+
+        self.pipeline.wearer, mismatch = resolve_wearer(root.wearer, model.info if model else None)
+        if mismatch:
+            log.warning("wearer_mismatch", detail=mismatch)
         if self.jsonl is not None:
             sink, pairs = self.jsonl, self.pipeline.assembler.pairs
             self.pipeline.listeners.append(

@@ -3,8 +3,9 @@
 The method, chosen by measurement (``uwbposed evaluate-enrollment``, docs/enrollment.md):
 
 - **A model of the wearer's own frames only**: extremely randomised trees (``ExtraTrees``) on the
-  enrollment frames, through the base model's contract (classes, nodes, pair order, feature
-  pipeline). Within one wearer the nine postures are far apart; between wearers they overlap,
+  enrollment frames, through the base model's contract (classes, nodes, pair order, frame
+  rate), on raw frames (:func:`enrollment_spec`). Within one wearer the nine postures are far
+  apart; between wearers they overlap,
   so the base model's training data does not help once the wearer's own frames are there
   (retraining on base + weighted wearer frames measured worse), and the method needs nothing
   but the recordings and the base ONNX file: it runs on a Pi with only the shipped artefacts.
@@ -95,7 +96,7 @@ def enrollment_frames(info: ModelInfo, recordings: Sequence[Recording]) -> Datas
         ds = frames_dataset(recordings, info.nodes, info.spec.rate_hz, classes=info.classes)
     except ValueError as e:
         raise EnrollError(f"cannot enroll: {e}") from None
-    _F, keep = FeaturePipeline(info.spec).transform(ds.X, ds.t, ds.segment)
+    _, keep = FeaturePipeline(enrollment_spec(info)).transform(ds.X, ds.t, ds.segment)
     counts = np.bincount(ds.y[keep], minlength=len(info.classes))
     short = [f"{c} ({int(counts[i])})" for i, c in enumerate(info.classes) if counts[i] < MIN_FRAMES_PER_POSTURE]
     if short:
