@@ -208,8 +208,8 @@ class Service:
             for listener in self.command_listeners:
                 listener(now, name, command)
 
-        if getattr(rcfg, "wearer", "") is None and self.config.root.wearer is not None:
-            rcfg = rcfg.model_copy(update={"wearer": self.config.root.wearer})  # the posture stream names them
+        if getattr(rcfg, "wearer", "") is None and self.pipeline.wearer is not None:
+            rcfg = rcfg.model_copy(update={"wearer": self.pipeline.wearer})  # the posture stream names them
         try:
             robot = cls(rcfg, emit)
         except Exception as e:  # noqa: BLE001 - one bad plugin is reported, the rest run
