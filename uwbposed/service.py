@@ -256,6 +256,7 @@ class Service:
     def status(self) -> dict[str, Any]:
         p = self.pipeline
         return {
+            "wearer": p.wearer,
             "posture": p.posture.state if p.posture else None,
             "override": self.override_state,
             "uptime_s": round(time.monotonic() - self.started, 1),
