@@ -28,7 +28,8 @@ model: $(STAMP)
 	$(BIN)/uwbposed train --data ../shared/datasets/uwb-posture --output models/default.onnx
 
 evaluate: $(STAMP)
-	$(BIN)/uwbposed evaluate --data ../shared/datasets/uwb-posture --output reports/evaluate
+	$(BIN)/uwbposed evaluate --data ../shared/datasets/uwb-posture --output reports/evaluate --paper-config
+	$(BIN)/uwbposed evaluate-enrollment --data ../shared/datasets/uwb-posture --output reports/evaluate
 
 bench: $(STAMP)
 	$(BIN)/uwbposed bench
