@@ -17,13 +17,15 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import math
 import shlex
 import sys
+import threading
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, TextIO
+from typing import Any, Protocol, TextIO
 
 EX_USAGE = 64
 EX_DATAERR = 65
@@ -38,12 +40,37 @@ LINK_TIMEOUT_S = 5.0
 PROGRESS_PERIOD_S = 0.1
 
 
+class LineInput(Protocol):
+    """Where the answers come from: sys.stdin, or a test's scripted keyboard."""
+
+    def readline(self) -> str: ...
+
+
 class SessionAborted(Exception):
     """The wearer quit, or the input closed. The message says which."""
 
 
 class LinkError(Exception):
     """The port failed or delivered no usable frames. The message says why."""
+
+
+# ---- the wearer at run time ----------------------------------------------------------------------
+
+
+def resolve_wearer(configured: str | None, info: Any | None) -> tuple[str | None, str | None]:
+    """The wearer the daemon reports (config ``wearer:``, else the model's ``uwbposed.wearer``),
+    and a warning when the config names someone other than the person the model was enrolled
+    for (a per-wearer model on the wrong body is the zero-shot case again)."""
+    if info is None:
+        return configured, None
+    enrolled = info.metadata.get("uwbposed.wearer")
+    wearer = configured or enrolled
+    if configured and enrolled and configured != enrolled:
+        return wearer, (
+            f"config wearer {configured!r} but model {info.path.name} is enrolled for {enrolled!r}; "
+            f"enroll {configured} (uwbposed enroll) or point model: at their file"
+        )
+    return wearer, None
 
 
 # ---- enrolling from recordings ------------------------------------------------------------------
@@ -161,11 +188,40 @@ class _PortBuffer:
             raise LinkError(str(self.error))
 
 
+async def _readline(inp: LineInput) -> str:
+    """One line from ``inp`` without blocking the event loop (the port keeps being read).
+
+    A daemon thread per answer rather than the default executor: on Ctrl-C, ``asyncio.run``
+    waits for executor threads, and one blocked in ``stdin.readline`` would hang the exit until
+    the next Enter."""
+    loop = asyncio.get_running_loop()
+    done: asyncio.Future[str] = loop.create_future()
+
+    def deliver(line: str | None, error: BaseException | None) -> None:
+        if done.done():
+            return
+        if error is not None:
+            done.set_exception(error)
+        else:
+            done.set_result(line or "")
+
+    def work() -> None:
+        try:
+            line, error = inp.readline(), None
+        except (OSError, ValueError) as e:  # a closed or broken stdin
+            line, error = None, e
+        with contextlib.suppress(RuntimeError):  # the loop has closed meanwhile
+            loop.call_soon_threadsafe(deliver, line, error)
+
+    threading.Thread(target=work, name="enroll-stdin", daemon=True).start()
+    return await done
+
+
 class Session:
     """One guided enrollment: prompts on ``out``, answers from ``inp`` (one line each)."""
 
     def __init__(
-        self, port: Any, info: Any, options: SessionOptions, inp: TextIO, out: TextIO, clock: Any, port_name: str
+        self, port: Any, info: Any, options: SessionOptions, inp: LineInput, out: TextIO, clock: Any, port_name: str
     ) -> None:
         from uwbposed.sources.tiers import TiersFormat
 
@@ -183,7 +239,7 @@ class Session:
 
     async def ask(self, prompt: str) -> str:
         self.say(prompt, end="")
-        answer = await asyncio.to_thread(self.inp.readline)
+        answer = await _readline(self.inp)
         if answer == "":
             raise SessionAborted("input closed; enrollment aborted")
         answer = answer.strip().lower()
@@ -320,7 +376,7 @@ class Session:
         return saved
 
 
-async def guided(args: argparse.Namespace, inp: TextIO, out: TextIO) -> int:
+async def guided(args: argparse.Namespace, inp: LineInput, out: TextIO) -> int:
     from uwbposed.clock import WallClock
     from uwbposed.config import SerialConfig
     from uwbposed.model import ModelError, PostureModel

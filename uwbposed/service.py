@@ -169,7 +169,12 @@ class Service:
         fmt = make_format(src.format, min_m=src.min_m, max_m=src.max_m)
         self.pipeline = Pipeline(fmt, model, nodes, root.frames.rate_hz, root.frames.stale_s,
                                  Debouncer(root.posture), self.clock)
-        self.pipeline.wearer = root.wearer
+        # config wearer:, else the name a per-wearer model was enrolled for (uwbposed enroll)
+        from uwbposed.enroll import resolve_wearer
+
+        self.pipeline.wearer, mismatch = resolve_wearer(root.wearer, model.info if model else None)
+        if mismatch:
+            log.warning("wearer_mismatch", detail=mismatch)
         if self.jsonl is not None:
             sink, pairs = self.jsonl, self.pipeline.assembler.pairs
             self.pipeline.listeners.append(
@@ -205,8 +210,8 @@ class Service:
             for listener in self.command_listeners:
                 listener(now, name, command)
 
-        if getattr(rcfg, "wearer", "") is None and self.config.root.wearer is not None:
-            rcfg = rcfg.model_copy(update={"wearer": self.config.root.wearer})  # the posture stream names them
+        if getattr(rcfg, "wearer", "") is None and self.pipeline.wearer is not None:
+            rcfg = rcfg.model_copy(update={"wearer": self.pipeline.wearer})  # the posture stream names them
         try:
             robot = cls(rcfg, emit)
         except Exception as e:  # noqa: BLE001 - one bad plugin is reported, the rest run
@@ -253,6 +258,7 @@ class Service:
     def status(self) -> dict[str, Any]:
         p = self.pipeline
         return {
+            "wearer": p.wearer,
             "posture": p.posture.state if p.posture else None,
             "override": self.override_state,
             "uptime_s": round(time.monotonic() - self.started, 1),
