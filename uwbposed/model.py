@@ -108,6 +108,11 @@ class PostureModel:
             raise ModelError(f"{p}: not a loadable ONNX model ({first[:200]})") from None
         info = parse_metadata(p, dict(session.get_modelmeta().custom_metadata_map))
         model = cls(session, info)
+        prob_shape = session.get_outputs()[1].shape
+        if len(prob_shape) == 2 and isinstance(prob_shape[1], int) and prob_shape[1] != len(info.classes):
+            raise ModelError(
+                f"{p}: the model outputs {prob_shape[1]} class probabilities but names {len(info.classes)} classes"
+            )
         want = model._pipeline.n_features
         shape = session.get_inputs()[0].shape
         got = shape[1] if len(shape) == 2 else None
@@ -122,22 +127,16 @@ class PostureModel:
     def stream(self) -> ModelStream:
         return ModelStream(self)
 
-    def predict_features(
-        self, F: npt.NDArray[np.float32]
-    ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float32]]:
+    def predict_features(self, F: npt.NDArray[np.float32]) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float32]]:
         """Class indices and probabilities (n, n_classes) of a batch of feature rows, in one run."""
         F = np.ascontiguousarray(F, dtype=np.float32)
         if F.ndim != 2 or F.shape[1] != self.n_features:
-            raise ModelError(
-                f"{self.info.path}: expected features of shape (n, {self.n_features}), got {F.shape}"
-            )
+            raise ModelError(f"{self.info.path}: expected features of shape (n, {self.n_features}), got {F.shape}")
         n_classes = len(self.info.classes)
         if len(F) == 0:
             return np.zeros(0, np.int64), np.zeros((0, n_classes), np.float32)
         labels, probs = self._session.run(self._outputs, {self._input: F})
-        return np.asarray(labels, np.int64).reshape(-1), np.asarray(probs, np.float32).reshape(
-            len(F), n_classes
-        )
+        return np.asarray(labels, np.int64).reshape(-1), np.asarray(probs, np.float32).reshape(len(F), n_classes)
 
     def prediction(self, t: float, label: int, probs: npt.NDArray[np.float32]) -> Prediction:
         # Confidence is the probability of the predicted class, which is the maximum class
@@ -159,8 +158,7 @@ class ModelStream:
     def _feature(self, frame: Frame) -> npt.NDArray[np.float32] | None:
         if len(frame.values) != self._n_pairs:
             raise ModelError(
-                f"{self.model.info.path}: frame has {len(frame.values)} values, "
-                f"the model expects {self._n_pairs} pairs"
+                f"{self.model.info.path}: frame has {len(frame.values)} values, the model expects {self._n_pairs} pairs"
             )
         return self._features.push(frame.t, frame.values)
 
@@ -198,8 +196,7 @@ def check_nodes(info: ModelInfo, available_nodes: Iterable[int]) -> None:
     missing = set(info.nodes) - set(available_nodes)
     if missing:
         raise ModelError(
-            f"model {info.path.name} needs nodes {_ids(info.nodes)} but node(s) {_ids(missing)} "
-            "are not configured"
+            f"model {info.path.name} needs nodes {_ids(info.nodes)} but node(s) {_ids(missing)} are not configured"
         )
 
 

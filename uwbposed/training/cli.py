@@ -106,7 +106,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
-    from uwbposed.training import evaluate, report, train
+    from uwbposed.training import evaluate, models, report, train
 
     names = tuple(m.strip() for m in args.models.split(",") if m.strip())
     cfg = evaluate.EvalConfig(
@@ -120,6 +120,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         n_jobs=args.jobs,
     )
     try:
+        for name in names:
+            models.get(name)
         ds, source = train.load_data(args.data, args.nodes, args.rate)
         results = evaluate.evaluate(ds, cfg, log=lambda s: print(s, file=sys.stderr))
     except (OSError, ValueError) as exc:
@@ -168,9 +170,7 @@ def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
     ev = sub.add_parser("evaluate", help="leave-one-wearer-out benchmark with report and plots")
     ev.add_argument("--data", required=True, help="bag dataset folder, .uwblog file/folder, or .npz")
     ev.add_argument("--output", "-o", default="reports/evaluate", help="report folder")
-    ev.add_argument(
-        "--models", default="knn,svm,mlp,ours", help="comma-separated, from: " + ", ".join(REGISTRY)
-    )
+    ev.add_argument("--models", default="knn,svm,mlp,ours", help="comma-separated, from: " + ", ".join(REGISTRY))
     ev.add_argument(
         "--paper-config",
         action="store_true",

@@ -28,10 +28,11 @@ from uwbposed.training.dataset import Dataset
 NOISE_MODES = ("train", "test", "both")
 NOISE_LEVELS_CM: tuple[int, ...] = (0, 5, 10, 20, 30)
 NOISE_LEVELS_CM_QUICK: tuple[int, ...] = (0, 10, 30)
-# The noise and ablation runs fit many models; they train on every EXP_STRIDE-th frame (15 Hz
-# frames of a held posture are near duplicates) and use the hyperparameters the main run chose.
+# The noise and ablation runs fit many models; they train on one block of frames in EXP_STRIDE
+# (15 Hz frames of a held posture are near duplicates) with the hyperparameters the main run chose.
 EXP_STRIDE = 3
 EXP_STRIDE_QUICK = 6
+EXP_BLOCK = 30  # frames (2 s at 15 Hz)
 LATENCY_FRAMES = 300
 LATENCY_FRAMES_QUICK = 100
 N_JOBS = 2
@@ -49,6 +50,17 @@ class FoldResult:
     y_pred: list[int] = field(default_factory=list)
 
 
+def present_classes(ds: Dataset) -> Dataset:
+    """The dataset with only the postures it has frames of (a model can only learn those)."""
+    present = sorted(set(ds.y.tolist()))
+    if present == list(range(len(ds.classes))):
+        return ds
+    remap = np.full(len(ds.classes), -1, np.int64)
+    remap[present] = np.arange(len(present))
+    classes = tuple(ds.classes[i] for i in present)
+    return Dataset(ds.X, remap[ds.y], ds.t, ds.wearer, ds.segment, classes, ds.nodes, ds.rate_hz)
+
+
 def add_noise(ds: Dataset, level_m: float, rng: np.random.Generator) -> Dataset:
     """The same frames with uniform noise in [-level, +level] metres on every distance."""
     if level_m <= 0:
@@ -57,17 +69,20 @@ def add_noise(ds: Dataset, level_m: float, rng: np.random.Generator) -> Dataset:
     return Dataset(noisy, ds.y, ds.t, ds.wearer, ds.segment, ds.classes, ds.nodes, ds.rate_hz)
 
 
-def stride_frames(ds: Dataset, stride: int) -> Dataset:
-    """Every stride-th frame of each recording, with the times kept.
+def block_stride(ds: Dataset, stride: int, block: int = EXP_BLOCK) -> Dataset:
+    """One block of ``block`` consecutive frames in every ``stride`` blocks of each recording.
 
-    A windowed feature pipeline sees the gaps as breaks, so it is only used for the raw-frame
-    baselines' fits; :func:`fit_fold` hands ``ours`` the full training set instead.
+    Consecutive frames stay consecutive, so windowed feature pipelines still see runs of
+    frames (the dropped blocks are gaps, where their windows restart).
     """
     if stride <= 1:
         return ds
-    mask = np.zeros(len(ds.X), bool)
-    mask[::stride] = True
-    return ds.subset(mask)
+    n = len(ds.X)
+    idx = np.arange(n)
+    new_run = np.ones(n, bool)
+    new_run[1:] = np.diff(ds.segment) != 0
+    pos = idx - np.maximum.accumulate(np.where(new_run, idx, 0))
+    return ds.subset((pos // block) % stride == 0)
 
 
 def fit_fold(
@@ -93,9 +108,7 @@ def fit_fold(
         train = add_noise(train, noise_m, rng)
     if noise_mode in ("test", "both"):
         test = add_noise(test, noise_m, rng)
-    # Windowed pipelines need consecutive frames: subsample only raw-frame models.
-    if stride > 1 and name != "ours":
-        train = stride_frames(train, stride)
+    train = block_stride(train, stride)
     t0 = time.perf_counter()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # convergence chatter would garble the progress bar
@@ -129,17 +142,14 @@ def summarise(folds: Sequence[FoldResult], classes: Sequence[str]) -> dict[str, 
         "fold_accuracy": {f.wearer: round(f.accuracy, 4) for f in folds},
         "mean_accuracy": round(float(np.mean(accs)), 4) if accs else None,
         "worst_accuracy": round(float(np.min(accs)), 4) if accs else None,
-        "mean_balanced_accuracy": round(float(np.mean([f.balanced_accuracy for f in folds])), 4)
-        if folds
-        else None,
+        "mean_balanced_accuracy": round(float(np.mean([f.balanced_accuracy for f in folds])), 4) if folds else None,
     }
     if len(y):
         f1 = f1_score(y, p, labels=labels, average=None, zero_division=0)
         rec = recall_score(y, p, labels=labels, average=None, zero_division=0)
         out["pooled_accuracy"] = round(float(np.mean(y == p)), 4)
         out["per_class"] = {
-            c: {"f1": round(float(f1[i]), 4), "recall": round(float(rec[i]), 4)}
-            for i, c in enumerate(classes)
+            c: {"f1": round(float(f1[i]), 4), "recall": round(float(rec[i]), 4)} for i, c in enumerate(classes)
         }
         out["confusion"] = confusion_matrix(y, p, labels=labels).tolist()
     return out
@@ -169,9 +179,7 @@ def _percentiles(us: Sequence[float]) -> dict[str, float]:
     }
 
 
-def measure_latency(
-    fitted: models.Fitted, F: npt.NDArray[np.float32], ds: Dataset, n_frames: int
-) -> dict[str, Any]:
+def measure_latency(fitted: models.Fitted, F: npt.NDArray[np.float32], ds: Dataset, n_frames: int) -> dict[str, Any]:
     """Per-frame latency in microseconds: scikit-learn predict of one row, onnxruntime run of one
     row, and the daemon's path (ModelStream.push: features + onnxruntime)."""
     from uwbposed.model import PostureModel
@@ -240,6 +248,12 @@ class EvalConfig:
         return NOISE_LEVELS_CM_QUICK if self.quick else NOISE_LEVELS_CM
 
     @property
+    def main_models(self) -> list[str]:
+        """The models of the main table: ours and the tuned ones, then the paper's settings."""
+        extra = [m for m in models.PAPER_MODELS if m not in self.models] if self.paper_config else []
+        return [*self.models, *extra]
+
+    @property
     def exp_stride(self) -> int:
         return EXP_STRIDE_QUICK if self.quick else EXP_STRIDE
 
@@ -248,9 +262,7 @@ def node_subsets(nodes: Sequence[int], size: int) -> list[tuple[int, ...]]:
     return [tuple(c) for c in itertools.combinations(sorted(nodes), size)]
 
 
-def _run_tasks(
-    tasks: list[tuple[Any, Callable[[], Any]]], n_jobs: int, bar: Any
-) -> Iterator[tuple[Any, Any]]:
+def _run_tasks(tasks: list[tuple[Any, Callable[[], Any]]], n_jobs: int, bar: Any) -> Iterator[tuple[Any, Any]]:
     """Run (key, thunk) tasks, in parallel processes if n_jobs > 1, updating the bar per task."""
     if n_jobs <= 1 or len(tasks) <= 1:
         for key, fn in tasks:
@@ -287,12 +299,11 @@ def evaluate(ds: Dataset, cfg: EvalConfig, log: Callable[[str], None] | None = N
 
     for name in cfg.models:
         models.get(name)
+    ds = present_classes(ds)
     wearers = ds.wearers
     if len(wearers) < 2:
         raise ValueError("leave-one-wearer-out needs recordings of at least two wearers")
-    main_models = list(cfg.models) + (
-        [m for m in models.PAPER_MODELS if m not in cfg.models] if cfg.paper_config else []
-    )
+    main_models = cfg.main_models
     exp_models = list(cfg.models)
     levels = list(cfg.noise_levels_cm)
     noise_cfgs = [("train", 0)] + [(mode, lv) for lv in levels if lv > 0 for mode in NOISE_MODES]
@@ -330,9 +341,7 @@ def evaluate(ds: Dataset, cfg: EvalConfig, log: Callable[[str], None] | None = N
 
     # 1. Leave one wearer out, every model, all frames.
     opt = models.FitOptions(seed=cfg.seed, quick=cfg.quick)
-    tasks: list[tuple[Any, Callable[[], Any]]] = [
-        ((m, w), _Fold(m, ds, w, opt)) for m in main_models for w in wearers
-    ]
+    tasks: list[tuple[Any, Callable[[], Any]]] = [((m, w), _Fold(m, ds, w, opt)) for m in main_models for w in wearers]
     folds: dict[str, dict[str, FoldResult]] = {m: {} for m in main_models}
     last_fit: dict[str, tuple[models.Fitted, npt.NDArray[np.float32]]] = {}
     for (m, w), (res, fitted, F) in _run_tasks(tasks, cfg.n_jobs, bar):
@@ -395,12 +404,15 @@ def evaluate(ds: Dataset, cfg: EvalConfig, log: Callable[[str], None] | None = N
                                 )
                             )
         exp: dict[tuple[Any, ...], dict[str, float]] = {}
+        fit_s: Counter[str] = Counter()
         for key, (res, _, _) in _run_tasks(tasks, cfg.n_jobs, bar):
             exp.setdefault(key[:4], {})[key[4]] = res.accuracy
+            fit_s[key[0]] += res.fit_s
         results["experiment_setup"] = {
             "train_stride": stride,
             "params": params,
-            "note": f"fits on every {stride}-th training frame with the main run's hyperparameters",
+            "note": f"training on one {EXP_BLOCK}-frame block in {stride} with the main run's hyperparameters",
+            "fit_s_total": {m: round(v, 1) for m, v in fit_s.items()},
         }
         full = tuple(ds.nodes)
         if cfg.noise:

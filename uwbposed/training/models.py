@@ -24,12 +24,12 @@ from uwbposed.features import FeaturePipeline, FeatureSpec
 from uwbposed.training.dataset import Dataset
 
 KNN_KS: tuple[int, ...] = (1, 2, 3, 4, 5, 7, 9, 12, 15, 20, 25, 31, 41)
-SVM_GRID: dict[str, list[float]] = {"C": [0.3, 1.0, 3.0, 10.0, 30.0], "gamma": [0.03, 0.1, 0.3, 1.0]}
+SVM_GRID: dict[str, list[float]] = {"C": [1.0, 10.0, 100.0], "gamma": [0.03, 0.1, 0.3]}
 SVM_GRID_QUICK: dict[str, list[float]] = {"C": [1.0, 10.0], "gamma": [0.1, 0.3]}
 # Consecutive frames (15 Hz) of one held posture are near duplicates: inner tuning folds train
 # on every INNER_STRIDE-th frame, which costs little accuracy and saves most of the time.
-INNER_STRIDE = 2
-INNER_STRIDE_QUICK = 4
+INNER_STRIDE = 3
+INNER_STRIDE_QUICK = 6
 
 
 @dataclass(frozen=True)
@@ -41,6 +41,8 @@ class FitOptions:
     # Calibrated probabilities for estimators that need extra work for them (SVM): only for a
     # model that ships, where the probability becomes the reported confidence.
     probabilities: bool = False
+    # Worker processes for inner tuning (1 inside evaluate, whose folds already run in parallel).
+    n_jobs: int = 1
 
 
 @dataclass
@@ -157,9 +159,7 @@ def _svc(C: float, gamma: float, probability: bool = False, seed: int = 0) -> An
     return SVC(kernel="rbf", C=C, gamma=gamma)
 
 
-def _fit_svc(
-    F: npt.NDArray[np.float32], y: npt.NDArray[np.int64], C: float, gamma: float, opt: FitOptions
-) -> Any:
+def _fit_svc(F: npt.NDArray[np.float32], y: npt.NDArray[np.int64], C: float, gamma: float, opt: FitOptions) -> Any:
     # probability=True gives the calibrated probabilities the daemon reports as confidence;
     # scikit-learn >= 1.9 warns that it will go away (1.11), which does not concern us yet.
     with warnings.catch_warnings():
@@ -195,7 +195,7 @@ def _tune_svm(
         cv=GroupKFold(n_splits=n_groups),
         scoring="accuracy",
         refit=False,
-        n_jobs=2,
+        n_jobs=opt.n_jobs,
     )
     search.fit(F[sub], y[sub], groups=groups[sub])
     best = search.best_params_

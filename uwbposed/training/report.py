@@ -48,9 +48,7 @@ def headline_table(results: dict[str, Any], models: Sequence[str] | None = None)
     return "\n".join(rows)
 
 
-def write_model_card(
-    model_path: Path, card: dict[str, Any], evaluation: dict[str, Any] | None = None
-) -> None:
+def write_model_card(model_path: Path, card: dict[str, Any], evaluation: dict[str, Any] | None = None) -> None:
     """``<model>.md`` and ``<model>.json`` beside the model."""
     if evaluation is not None:
         card = card | {"evaluation": _evaluation_summary(evaluation)}
@@ -162,9 +160,7 @@ def plot_confusion(results: dict[str, Any], out: Path) -> list[str]:
         ax.set_yticks(range(len(classes)), classes)
         ax.set_xlabel("predicted")
         ax.set_ylabel("true")
-        ax.set_title(
-            f"{m}: confusion summed over the leave-one-wearer-out folds (row-normalised)", fontsize=8
-        )
+        ax.set_title(f"{m}: confusion summed over the leave-one-wearer-out folds (row-normalised)", fontsize=8)
         fig.colorbar(im, ax=ax, fraction=0.046)
         fig.tight_layout()
         name = f"confusion_{m}.png"
@@ -335,9 +331,7 @@ def write_report(results: dict[str, Any], out_dir: str | Path) -> Path:
     for m, r in results["lowo"].items():
         if "per_class" in r:
             md.append(f"| {m} F1 | " + " | ".join(f"{r['per_class'][c]['f1']:.2f}" for c in classes) + " |")
-            md.append(
-                f"| {m} recall | " + " | ".join(f"{r['per_class'][c]['recall']:.2f}" for c in classes) + " |"
-            )
+            md.append(f"| {m} recall | " + " | ".join(f"{r['per_class'][c]['recall']:.2f}" for c in classes) + " |")
     md += [
         "",
         "![per-class F1](" + plot_per_class(results, out, "f1") + ")",
@@ -363,9 +357,7 @@ def write_report(results: dict[str, Any], out_dir: str | Path) -> Path:
         for m, per_mode in noise["results"].items():
             for mode in noise["modes"]:
                 vals = [per_mode[mode][str(lv)]["mean"] for lv in noise["levels_cm"]]
-                md.append(
-                    f"| {m} | {mode} | " + " | ".join("–" if v is None else f"{v:.3f}" for v in vals) + " |"
-                )
+                md.append(f"| {m} | {mode} | " + " | ".join("–" if v is None else f"{v:.3f}" for v in vals) + " |")
         md += ["", f"![noise]({plot_noise(results, out)})", ""]
     if "ablation" in results:
         abl = results["ablation"]

@@ -57,17 +57,6 @@ def load_data(
     return ds, f"{len(files)} labelled .uwblog recording(s) in {p.name}"
 
 
-def present_classes(ds: Dataset) -> Dataset:
-    """The dataset with only the postures it has frames of (a model can only learn those)."""
-    present = sorted(set(ds.y.tolist()))
-    if present == list(range(len(ds.classes))):
-        return ds
-    remap = np.full(len(ds.classes), -1, np.int64)
-    remap[present] = np.arange(len(present))
-    classes = tuple(ds.classes[i] for i in present)
-    return Dataset(ds.X, remap[ds.y], ds.t, ds.wearer, ds.segment, classes, ds.nodes, ds.rate_hz)
-
-
 @dataclass
 class TrainResult:
     path: Path
@@ -87,12 +76,12 @@ def train(
     log: Callable[[str], None] = print,
 ) -> TrainResult:
     """Fit ``name`` on all of ``ds``, export and verify the ONNX, write it with its model card."""
-    ds = present_classes(ds)
+    ds = evaluate.present_classes(ds)
     kind = models.get(name)
     if not kind.shippable:
         log(f"warning: {name} in ONNX keeps every training frame and takes milliseconds per frame")
     wearers = ds.wearers
-    opt = models.FitOptions(seed=seed, quick=quick, probabilities=True)
+    opt = models.FitOptions(seed=seed, quick=quick, probabilities=True, n_jobs=2)
     lowo_summary: dict[str, Any] = {}
     checks: dict[str, float] = {}
     if lowo and len(wearers) >= 2:
