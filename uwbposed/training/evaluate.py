@@ -108,7 +108,8 @@ def fit_fold(
         train = add_noise(train, noise_m, rng)
     if noise_mode in ("test", "both"):
         test = add_noise(test, noise_m, rng)
-    train = block_stride(train, stride)
+    # Blocks several windows long, so a windowed model keeps most of its training rows.
+    train = block_stride(train, stride, max(EXP_BLOCK, 4 * models.window_of(name, len(ds.pairs))))
     t0 = time.perf_counter()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # convergence chatter would garble the progress bar
@@ -411,7 +412,8 @@ def evaluate(ds: Dataset, cfg: EvalConfig, log: Callable[[str], None] | None = N
         results["experiment_setup"] = {
             "train_stride": stride,
             "params": params,
-            "note": f"training on one {EXP_BLOCK}-frame block in {stride} with the main run's hyperparameters",
+            "note": f"training on one block of consecutive frames in {stride} (blocks of {EXP_BLOCK} frames, "
+            "4 feature windows for windowed models) with the main run's hyperparameters",
             "fit_s_total": {m: round(v, 1) for m, v in fit_s.items()},
         }
         full = tuple(ds.nodes)

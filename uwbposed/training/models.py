@@ -270,6 +270,15 @@ REGISTRY: dict[str, ModelKind] = {
 PAPER_MODELS = ("knn-paper", "svm-paper", "mlp-paper")
 
 
+def window_of(name: str, n_pairs: int) -> int:
+    """Frames of temporal context the named model's features use (before fitting it)."""
+    if name == "ours":
+        from uwbposed.training import ours
+
+        return int(ours.ours_spec(n_pairs).window)
+    return 1
+
+
 def get(name: str) -> ModelKind:
     try:
         return REGISTRY[name]

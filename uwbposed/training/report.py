@@ -57,7 +57,8 @@ def write_model_card(model_path: Path, card: dict[str, Any], evaluation: dict[st
     lines = [
         f"# Model card: `{card['model']}`",
         "",
-        f"- **Estimator**: {card['estimator']} {json.dumps(card.get('params', {}))}",
+        f"- **Estimator**: {card['estimator']}"
+        + (f" (chosen: {json.dumps(card['params'])})" if card.get("params") else ""),
         f"- **Features**: `{json.dumps(card['feature_spec'], sort_keys=True)}`",
         f"- **Classes**: {', '.join(card['classes'])}",
         f"- **Nodes**: {', '.join(map(str, card['nodes']))}; pairs in this order: "
@@ -109,6 +110,12 @@ def write_model_card(model_path: Path, card: dict[str, Any], evaluation: dict[st
             "",
             ev["table"],
             "",
+            *[f"- **{m}**: {d}" for m, d in ev.get("models", {}).items()],
+            "",
+            "Frame accuracy on each left-out wearer (trained on the other three). The full report "
+            "(per-class figures, confusion matrices, noise, fewer nodes, latency) is `report.md` in the "
+            "evaluate output folder; a copy of the one for this model is in `models/evaluation/`.",
+            "",
         ]
     lines += ["## Limits", "", *[f"- {x}" for x in LIMITS], ""]
     model_path.with_suffix(".md").write_text("\n".join(lines))
@@ -118,6 +125,7 @@ def _evaluation_summary(results: dict[str, Any]) -> dict[str, Any]:
     return {
         "command": results["meta"].get("command", ""),
         "table": headline_table(results),
+        "models": results["meta"].get("models", {}),
         "mean_accuracy": {m: r["mean_accuracy"] for m, r in results["lowo"].items()},
     }
 

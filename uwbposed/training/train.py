@@ -165,11 +165,17 @@ def train(
 
 
 def _describe(estimator: Any) -> str:
+    """Step names with their main hyperparameters, e.g. ``StandardScaler -> LogisticRegression(C=0.1)``."""
     from sklearn.pipeline import Pipeline
 
-    if isinstance(estimator, Pipeline):
-        return " -> ".join(type(step).__name__ for _, step in estimator.steps)
-    return type(estimator).__name__
+    steps = [s for _, s in estimator.steps] if isinstance(estimator, Pipeline) else [estimator]
+    keys = ("C", "gamma", "n_neighbors", "metric", "hidden_layer_sizes", "kernel")
+    parts = []
+    for step in steps:
+        params = step.get_params(deep=False) if hasattr(step, "get_params") else {}
+        shown = ", ".join(f"{k}={params[k]}" for k in keys if k in params)
+        parts.append(f"{type(step).__name__}({shown})" if shown else type(step).__name__)
+    return " -> ".join(parts)
 
 
 def _latency(path: Path, F: np.ndarray[Any, np.dtype[np.float32]], n: int = 500) -> dict[str, float]:
