@@ -39,6 +39,7 @@ log = structlog.get_logger("uwbposed.service")
 SHUTDOWN_TIMEOUT_S = 1.5
 REPLAY_CHUNK_LINES = 2048
 REPLAY_TAIL_S = 1.0  # after the last line, let robots see the stall and go safe
+REPLAY_CONNECT_WAIT_S = 5.0  # a replay waits this long at most for every robot's first connect
 
 
 FrameListener = Callable[[Frame, Prediction | None, Posture | None], None]
@@ -167,7 +168,12 @@ class Service:
         fmt = make_format(src.format, min_m=src.min_m, max_m=src.max_m)
         self.pipeline = Pipeline(fmt, model, nodes, root.frames.rate_hz, root.frames.stale_s,
                                  Debouncer(root.posture), self.clock)
-        self.pipeline.wearer = root.wearer
+        # config wearer:, else the name a per-wearer model was enrolled for (uwbposed enroll)
+        from uwbposed.enroll import resolve_wearer
+
+        self.pipeline.wearer, mismatch = resolve_wearer(root.wearer, model.info if model else None)
+        if mismatch:
+            log.warning("wearer_mismatch", detail=mismatch)
         if self.jsonl is not None:
             sink, pairs = self.jsonl, self.pipeline.assembler.pairs
             self.pipeline.listeners.append(
@@ -202,6 +208,8 @@ class Service:
             for listener in self.command_listeners:
                 listener(now, name, command)
 
+        if getattr(rcfg, "wearer", "") is None and self.pipeline.wearer is not None:
+            rcfg = rcfg.model_copy(update={"wearer": self.pipeline.wearer})  # the posture stream names them
         try:
             robot = cls(rcfg, emit)
         except Exception as e:  # noqa: BLE001 - one bad plugin is reported, the rest run
@@ -248,6 +256,7 @@ class Service:
     def status(self) -> dict[str, Any]:
         p = self.pipeline
         return {
+            "wearer": p.wearer,
             "posture": p.posture.state if p.posture else None,
             "override": self.override_state,
             "uptime_s": round(time.monotonic() - self.started, 1),
@@ -299,6 +308,12 @@ class Service:
 
     async def _supervise(self) -> int:
         runner_tasks = [asyncio.create_task(r.run(), name=f"robot:{r.robot.name}") for r in self.runners]
+        if self.replay is not None and self.runners:
+            waits = [asyncio.create_task(r.first_attempt.wait()) for r in self.runners]
+            _, pending = await asyncio.wait(waits, timeout=REPLAY_CONNECT_WAIT_S)
+            for w in pending:
+                w.cancel()
+            await asyncio.gather(*waits, return_exceptions=True)
         source = asyncio.create_task(self._source(), name="source")
         self._source_task, self._runner_tasks = source, runner_tasks
         stats = asyncio.create_task(self._stats_loop(), name="stats")

@@ -3,8 +3,9 @@
 The method, chosen by measurement (``uwbposed evaluate-enrollment``, docs/enrollment.md):
 
 - **A model of the wearer's own frames only**: extremely randomised trees (``ExtraTrees``) on the
-  enrollment frames, through the base model's contract (classes, nodes, pair order, feature
-  pipeline). Within one wearer the nine postures are far apart; between wearers they overlap,
+  enrollment frames, through the base model's contract (classes, nodes, pair order, frame
+  rate), on raw frames (:func:`enrollment_spec`). Within one wearer the nine postures are far
+  apart; between wearers they overlap,
   so the base model's training data does not help once the wearer's own frames are there
   (retraining on base + weighted wearer frames measured worse), and the method needs nothing
   but the recordings and the base ONNX file: it runs on a Pi with only the shipped artefacts.
@@ -95,7 +96,7 @@ def enrollment_frames(info: ModelInfo, recordings: Sequence[Recording]) -> Datas
         ds = frames_dataset(recordings, info.nodes, info.spec.rate_hz, classes=info.classes)
     except ValueError as e:
         raise EnrollError(f"cannot enroll: {e}") from None
-    _F, keep = FeaturePipeline(info.spec).transform(ds.X, ds.t, ds.segment)
+    _, keep = FeaturePipeline(enrollment_spec(info)).transform(ds.X, ds.t, ds.segment)
     counts = np.bincount(ds.y[keep], minlength=len(info.classes))
     short = [f"{c} ({int(counts[i])})" for i, c in enumerate(info.classes) if counts[i] < MIN_FRAMES_PER_POSTURE]
     if short:
@@ -351,9 +352,10 @@ def split_wearer(
     return enrol, test
 
 
-Scorer = Callable[[Dataset, Dataset, Dataset, int], tuple[Array, npt.NDArray[np.intp]]]
+Scorer = Callable[[Dataset, Dataset, Dataset, int], tuple[Array, npt.NDArray[np.intp]] | None]
 """(base training set, enrollment set, test set, seed) -> probabilities of the test frames that
-have features, and the indices of those frames."""
+have features, and the indices of those frames; None if the method cannot fit on this budget
+(a feature window longer than the enrollment recordings)."""
 
 
 def _features(ds: Dataset, spec: FeatureSpec) -> tuple[Array, npt.NDArray[np.intp]]:
@@ -366,8 +368,12 @@ def _alt_wearer(build: Callable[[], Any], power: float = 1.0, base_features: boo
     def make(base_spec: FeatureSpec, enrol_spec: FeatureSpec, base_model: str) -> Scorer:
         spec = base_spec if base_features else enrol_spec
 
-        def score(_base: Dataset, enrol: Dataset, test: Dataset, seed: int) -> tuple[Array, npt.NDArray[np.intp]]:
+        def score(
+            _base: Dataset, enrol: Dataset, test: Dataset, seed: int
+        ) -> tuple[Array, npt.NDArray[np.intp]] | None:
             F, k = _features(enrol, spec)
+            if len(set(enrol.y[k].tolist())) < len(enrol.classes):
+                return None
             est = build().fit(F, enrol.y[k])
             Ft, kt = _features(test, spec)
             return sharpen(est.predict_proba(Ft), power), kt
@@ -381,7 +387,7 @@ def _alt_retrain(base_spec: FeatureSpec, enrol_spec: FeatureSpec, base_model: st
     """The base model refitted on its training frames plus the wearer's, the wearer's replicated
     to weigh as much as all the others (the registry's fits take no sample weights)."""
 
-    def score(base: Dataset, enrol: Dataset, test: Dataset, seed: int) -> tuple[Array, npt.NDArray[np.intp]]:
+    def score(base: Dataset, enrol: Dataset, test: Dataset, seed: int) -> tuple[Array, npt.NDArray[np.intp]] | None:
         from uwbposed.training import models
 
         rep = max(1, round(len(base.X) / max(len(enrol.X), 1)))
@@ -532,8 +538,8 @@ def experiment(
                 for a in alternatives:
                     with warnings.catch_warnings():
                         warnings.simplefilter("ignore")
-                        Pa, ka = alts[a](fitted.spec, adapted.spec, base_model)(base_ds, enrol, test, seed)
-                    row["alternatives"][a][f"{b:g}"] = _scores(test, ka, Pa)
+                        got = alts[a](fitted.spec, adapted.spec, base_model)(base_ds, enrol, test, seed)
+                    row["alternatives"][a][f"{b:g}"] = None if got is None else _scores(test, got[1], got[0])
             results["wearers"][w] = row
     finally:
         if tmp is not None:
@@ -591,23 +597,16 @@ def report_markdown(results: dict[str, Any], command: str = "") -> str:
     if command:
         lines += [f"Command: `{command}`", ""]
     head = (
-        "| wearer | test frames | zero-shot frame / debounced | "
+        "| wearer | test frames | zero-shot | "
         + " | ".join(f"{b} s: frame / debounced / unsure" for b in budgets)
         + " |"
     )
     lines += [head, "|---" * (3 + len(budgets)) + "|"]
     for w, r in results["wearers"].items():
         z = r["zero_shot"]
-        cells = [
-            f"{r['enrolled'][b]['frame_accuracy']:.3f} / {r['enrolled'][b]['debounced_accuracy']:.3f} / "
-            f"{r['enrolled'][b]['unsure_fraction']:.3f}"
-            for b in budgets
-        ]
-        lines.append(
-            f"| {w} | {r['test_frames']} | {z['frame_accuracy']:.3f} / {z['debounced_accuracy']:.3f} | "
-            + " | ".join(cells)
-            + " |"
-        )
+        cells = [_cell(z)] + [_cell(r["enrolled"][b]) for b in budgets]
+        lines.append(f"| {w} | {r['test_frames']} | " + " | ".join(cells) + " |")
+    lines += ["", "Each cell: frame accuracy / debounced posture accuracy / unsure fraction."]
     lines += ["", "Compute (adapt + export + write, wall time, this machine), worst over the wearers:", ""]
     lines += [
         "| s per posture | enrollment frames (mean) | adapt+export s (max) | model bytes (max) |",
@@ -628,14 +627,15 @@ def report_markdown(results: dict[str, Any], command: str = "") -> str:
         ]
         for a in alts:
             for b in budgets:
-                cells = []
-                for r in results["wearers"].values():
-                    x = r["alternatives"][a][b]
-                    cells.append(
-                        f"{x['frame_accuracy']:.3f} / {x['debounced_accuracy']:.3f} / {x['unsure_fraction']:.3f}"
-                    )
+                cells = [_cell(r["alternatives"][a][b]) for r in results["wearers"].values()]
                 lines.append(f"| {a} | {b} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
+
+
+def _cell(x: dict[str, float] | None) -> str:
+    if x is None:
+        return "n/a"
+    return f"{x['frame_accuracy']:.3f} / {x['debounced_accuracy']:.3f} / {x['unsure_fraction']:.3f}"
 
 
 def write_report(results: dict[str, Any], out_dir: str | Path, command: str = "") -> Path:
