@@ -65,14 +65,8 @@ class Dataset:
 
     def subset(self, mask: npt.NDArray[np.bool_]) -> Dataset:
         return Dataset(
-            self.X[mask],
-            self.y[mask],
-            self.t[mask],
-            self.wearer[mask],
-            self.segment[mask],
-            self.classes,
-            self.nodes,
-            self.rate_hz,
+            self.X[mask], self.y[mask], self.t[mask], self.wearer[mask], self.segment[mask],
+            self.classes, self.nodes, self.rate_hz,
         )
 
     def select_nodes(self, nodes: Sequence[int]) -> Dataset:
@@ -80,40 +74,22 @@ class Dataset:
         keep = pairs_of(tuple(nodes))
         cols = [self.pairs.index(p) for p in keep]
         return Dataset(
-            self.X[:, cols],
-            self.y,
-            self.t,
-            self.wearer,
-            self.segment,
-            self.classes,
-            tuple(sorted(nodes)),
-            self.rate_hz,
+            self.X[:, cols], self.y, self.t, self.wearer, self.segment,
+            self.classes, tuple(sorted(nodes)), self.rate_hz,
         )
 
     def save(self, path: str | Path) -> None:
         np.savez_compressed(
-            path,
-            X=self.X,
-            y=self.y,
-            t=self.t,
-            wearer=self.wearer,
-            segment=self.segment,
-            classes=np.array(self.classes),
-            nodes=np.array(self.nodes),
-            rate_hz=self.rate_hz,
+            path, X=self.X, y=self.y, t=self.t, wearer=self.wearer, segment=self.segment,
+            classes=np.array(self.classes), nodes=np.array(self.nodes), rate_hz=self.rate_hz,
         )
 
     @classmethod
     def load(cls, path: str | Path) -> Dataset:
         with np.load(path, allow_pickle=False) as z:
             return cls(
-                z["X"],
-                z["y"],
-                z["t"],
-                z["wearer"],
-                z["segment"],
-                tuple(str(c) for c in z["classes"]),
-                tuple(int(n) for n in z["nodes"]),
+                z["X"], z["y"], z["t"], z["wearer"], z["segment"],
+                tuple(str(c) for c in z["classes"]), tuple(int(n) for n in z["nodes"]),
                 float(z["rate_hz"]),
             )
 
@@ -141,12 +117,7 @@ def frames_dataset(
     if not xs:
         raise ValueError("no complete frames in these recordings for nodes " + ",".join(map(str, nodes)))
     return Dataset(
-        np.concatenate(xs).astype(np.float32),
-        np.concatenate(ys).astype(np.int64),
-        np.concatenate(ts),
-        np.concatenate(ws),
-        np.concatenate(segs).astype(np.int64),
-        classes,
-        tuple(sorted(nodes)),
-        rate_hz,
+        np.concatenate(xs).astype(np.float32), np.concatenate(ys).astype(np.int64),
+        np.concatenate(ts), np.concatenate(ws), np.concatenate(segs).astype(np.int64),
+        classes, tuple(sorted(nodes)), rate_hz,
     )

@@ -55,7 +55,9 @@ def build_ours(seed: int = 0) -> Any:
     # Centring only, no scaling: the penalty then acts on weights per metre, which keeps the model
     # from leaning on the pairs that barely vary (the ankle pair), whose small differences are
     # mostly one wearer's stance, not the posture. Centring changes nothing but the solver's speed.
-    return make_pipeline(StandardScaler(with_std=False), LogisticRegression(C=OURS_C, max_iter=5000, random_state=seed))
+    return make_pipeline(
+        StandardScaler(with_std=False), LogisticRegression(C=OURS_C, max_iter=5000, random_state=seed)
+    )
 
 
 def fit_ours(ds: Dataset, seed: int = 0) -> tuple[FeatureSpec, Any]:
