@@ -98,10 +98,10 @@ def cmd_train(args: argparse.Namespace) -> int:
     except (OSError, ValueError) as exc:
         _err(str(exc))
         return EX_DATAERR
-    if evaluation is not None:
-        from uwbposed.training.report import write_model_card
+    from uwbposed.training.report import write_model_card
 
-        write_model_card(result.path, result.card, evaluation)
+    # Rewritten with the command that made it (and the benchmark, if given).
+    write_model_card(result.path, result.card | {"command": _command_line()}, evaluation)
     return 0
 
 

@@ -157,7 +157,7 @@ def summarise(folds: Sequence[FoldResult], classes: Sequence[str]) -> dict[str, 
 
 
 def common_params(folds: Sequence[FoldResult]) -> dict[str, Any]:
-    """The hyperparameters most folds chose (for the noise and ablation runs)."""
+    """The hyperparameters most folds chose, ties to the earliest fold (noise and ablation runs)."""
     keyed = Counter(
         tuple(sorted((k, v) for k, v in f.params.items() if k != "tuning" and not isinstance(v, list | dict)))
         for f in folds

@@ -67,7 +67,8 @@ def write_model_card(model_path: Path, card: dict[str, Any], evaluation: dict[st
         f"- **Paper**: {card['paper']}",
         f"- **Training wearers**: {', '.join(card['training_wearers'])} "
         f"({card['frames']} frames at 15 Hz, {card['training_rows']} training rows)",
-        f"- **Created**: {card['created']} on {card['host']}; {card['size_bytes']} bytes",
+        f"- **Created**: {card['created']} on {card['host']}; {card['size_bytes']} bytes"
+        + (f", by `{card['command']}`" if card.get("command") else ""),
         "- **onnxruntime vs scikit-learn label agreement**: "
         + ", ".join(f"{k} {v:.3%}" for k, v in card["onnx_agreement"].items()),
         f"- **Latency** (onnxruntime, one frame, 1 thread): median {card['latency_us']['median']} µs, "
