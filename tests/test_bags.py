@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -9,7 +10,7 @@ import pytest
 
 from uwbposed.training.bags import iter_dataset_dir, read_bag
 from uwbposed.training.cli import cmd_dataset_import
-from uwbposed.training.dataset import Dataset, frames_dataset
+from uwbposed.training.dataset import Dataset, Recording, frames_dataset
 from uwbposed.types import POSTURES, pairs_of
 
 NODES = (2, 3, 4)
@@ -124,3 +125,19 @@ def test_import_refuses_unknown_posture_and_empty_dir(tmp_path: Path) -> None:
     (tmp_path / "empty").mkdir()
     with pytest.raises(FileNotFoundError, match=r"no <wearer>/<posture>/metadata\.yaml"):
         list(iter_dataset_dir(tmp_path / "empty"))
+
+
+# The real recordings beside the repository (../shared), or where UWBPOSED_DATASET points.
+SHARED = Path(
+    os.environ.get("UWBPOSED_DATASET", Path(__file__).resolve().parents[2] / "shared" / "datasets" / "uwb-posture")
+)
+
+
+@pytest.mark.skipif(not (SHARED / "person1" / "nothing").is_dir(), reason="../shared/datasets/uwb-posture absent")
+def test_real_dataset_bag() -> None:
+    samples = read_bag(SHARED / "person1" / "nothing")
+    assert len(samples) > 1000
+    assert {(s.a, s.b) for s in samples} <= {(a, b) for a in range(1, 7) for b in range(a + 1, 7)}
+    assert all(0.05 < s.metres < 6.0 for s in samples)
+    ds = frames_dataset([Recording("person1", "standby", samples, "nothing")])
+    assert ds.nodes == (2, 3, 4, 5, 6) and len(ds.X) > 400
