@@ -76,7 +76,15 @@ def test_evaluate_report(tmp_path: Path) -> None:
     path = report.write_report(results, tmp_path / "rep")
     text = path.read_text()
     assert "| knn-paper |" in text and "## Noise" in text and "## Fewer nodes" in text
-    for png in ("folds.png", "confusion_svm.png", "per_class_f1.png", "ablation.png", "latency.png", "noise.png"):
+    for png in (
+        "folds.png",
+        "confusion_svm.png",
+        "per_class_f1.png",
+        "ablation.png",
+        "latency.png",
+        "noise.png",
+        "knn_elbow.png",
+    ):
         assert (tmp_path / "rep" / png).stat().st_size > 1000
     assert json.loads((tmp_path / "rep" / "results.json").read_text())["meta"]["wearers"] == ["a", "b", "c"]
 

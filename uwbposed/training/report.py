@@ -221,6 +221,30 @@ def plot_folds(results: dict[str, Any], out: Path) -> str:
     return "folds.png"
 
 
+def plot_elbow(results: dict[str, Any], out: Path) -> str | None:
+    """The KNN inner-fold error against k for every outer fold, with the chosen k marked."""
+    folds = results["lowo"].get("knn", {}).get("folds", [])
+    curves = [(f["wearer"], f["params"].get("tuning", {})) for f in folds]
+    curves = [(w, t) for w, t in curves if t.get("ks")]
+    if not curves:
+        return None
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6, 3.6))
+    for w, t in curves:
+        (line,) = ax.plot(t["ks"], t["inner_error"], marker=".", label=f"outer fold: test {w}")
+        k = t["chosen_k"]
+        ax.plot([k], [t["inner_error"][t["ks"].index(k)]], "o", ms=10, mfc="none", color=line.get_color())
+    ax.set_xscale("log")
+    ax.set_xlabel("k")
+    ax.set_ylabel("inner-fold error")
+    ax.set_title("KNN (Manhattan): elbow of the inner leave-one-wearer-out error (circled: chosen k)", fontsize=8)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / "knn_elbow.png", dpi=110)
+    plt.close(fig)
+    return "knn_elbow.png"
+
+
 def plot_noise(results: dict[str, Any], out: Path) -> str:
     plt = _plt()
     noise = results["noise"]
@@ -331,6 +355,9 @@ def write_report(results: dict[str, Any], out_dir: str | Path) -> Path:
             chosen.append(f"- {m}: " + "; ".join(ps))
     if chosen:
         md += ["Hyperparameters chosen per fold (inner folds by wearer):", "", *chosen, ""]
+    elbow = plot_elbow(results, out)
+    if elbow:
+        md += [f"![KNN elbow]({elbow})", ""]
     md += [
         "## Per class (pooled over folds)",
         "",
