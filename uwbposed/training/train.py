@@ -57,17 +57,6 @@ def load_data(
     return ds, f"{len(files)} labelled .uwblog recording(s) in {p.name}"
 
 
-def present_classes(ds: Dataset) -> Dataset:
-    """The dataset with only the postures it has frames of (a model can only learn those)."""
-    present = sorted(set(ds.y.tolist()))
-    if present == list(range(len(ds.classes))):
-        return ds
-    remap = np.full(len(ds.classes), -1, np.int64)
-    remap[present] = np.arange(len(present))
-    classes = tuple(ds.classes[i] for i in present)
-    return Dataset(ds.X, remap[ds.y], ds.t, ds.wearer, ds.segment, classes, ds.nodes, ds.rate_hz)
-
-
 @dataclass
 class TrainResult:
     path: Path
@@ -87,12 +76,12 @@ def train(
     log: Callable[[str], None] = print,
 ) -> TrainResult:
     """Fit ``name`` on all of ``ds``, export and verify the ONNX, write it with its model card."""
-    ds = present_classes(ds)
+    ds = evaluate.present_classes(ds)
     kind = models.get(name)
     if not kind.shippable:
         log(f"warning: {name} in ONNX keeps every training frame and takes milliseconds per frame")
     wearers = ds.wearers
-    opt = models.FitOptions(seed=seed, quick=quick, probabilities=True)
+    opt = models.FitOptions(seed=seed, quick=quick, probabilities=True, n_jobs=2)
     lowo_summary: dict[str, Any] = {}
     checks: dict[str, float] = {}
     if lowo and len(wearers) >= 2:
@@ -176,11 +165,17 @@ def train(
 
 
 def _describe(estimator: Any) -> str:
+    """Step names with their main hyperparameters, e.g. ``StandardScaler -> LogisticRegression(C=0.1)``."""
     from sklearn.pipeline import Pipeline
 
-    if isinstance(estimator, Pipeline):
-        return " -> ".join(type(step).__name__ for _, step in estimator.steps)
-    return type(estimator).__name__
+    steps = [s for _, s in estimator.steps] if isinstance(estimator, Pipeline) else [estimator]
+    keys = ("C", "gamma", "n_neighbors", "metric", "hidden_layer_sizes", "kernel")
+    parts = []
+    for step in steps:
+        params = step.get_params(deep=False) if hasattr(step, "get_params") else {}
+        shown = ", ".join(f"{k}={params[k]}" for k in keys if k in params)
+        parts.append(f"{type(step).__name__}({shown})" if shown else type(step).__name__)
+    return " -> ".join(parts)
 
 
 def _latency(path: Path, F: np.ndarray[Any, np.dtype[np.float32]], n: int = 500) -> dict[str, float]:
