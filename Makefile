@@ -25,11 +25,11 @@ test: $(STAMP)
 
 # Rebuild the bundled default model from ../shared/datasets/uwb-posture.
 model: $(STAMP)
-	$(BIN)/uwbposed train --data ../shared/datasets/uwb-posture --output models/default.onnx
+	$(BIN)/uwbposed train --data ../shared/datasets/uwb-posture --output models/default.onnx --report models/evaluation/results.json
 
 evaluate: $(STAMP)
-	$(BIN)/uwbposed evaluate --data ../shared/datasets/uwb-posture --output reports/evaluate --paper-config
-	$(BIN)/uwbposed evaluate-enrollment --data ../shared/datasets/uwb-posture --output reports/evaluate
+	$(BIN)/uwbposed evaluate --data ../shared/datasets/uwb-posture --output models/evaluation --paper-config
+	$(BIN)/uwbposed evaluate-enrollment --data ../shared/datasets/uwb-posture --output models/evaluation
 
 bench: $(STAMP)
 	$(BIN)/uwbposed bench
