@@ -4,9 +4,10 @@
         [--cache /tmp/ds_body.npz] [--skip-baselines] [--skip-nested]
 
 Reads the dataset (never needed by the tests). Prints one Markdown table row per model with
-every fold's accuracy. "ours (nested)" picks the window, C and per-feature scaling inside each outer
-fold by an inner leave-one-wearer-out over the training wearers only, so the held-out wearer never
-influences a choice; "ours (fixed)" is the shipped design.
+every fold's accuracy. "nested" rows choose inside each outer fold by an inner leave-one-wearer-out over
+the training wearers only, so the held-out wearer never influences a choice: the first round's
+(median features; window, C, per-feature scaling) and the second round's (feature set median or
+quantile_ranks; window; C). "ours (fixed)" is the shipped design.
 """
 
 from __future__ import annotations
@@ -30,6 +31,9 @@ from uwbposed.training.ours import build_ours, fit_ours
 NESTED_WINDOWS = (15, 30)
 NESTED_SCALED = (False, True)
 NESTED_CS = (0.003, 0.03, 0.1, 0.3)
+NESTED2_SETS = ("median", "quantile_ranks")
+NESTED2_WINDOWS = (30, 45)
+NESTED2_CS = (0.03, 0.1, 0.3)
 
 
 def load(data: Path, cache: Path) -> Dataset:
@@ -40,9 +44,11 @@ def load(data: Path, cache: Path) -> Dataset:
     return ds
 
 
-def fit_median_lr(ds: Dataset, window: int, c: float, scaled: bool = False) -> tuple[FeatureSpec, Any]:
-    """Our design with other choices: window, C, and per-feature scaling (ours has none)."""
-    spec = FeatureSpec(name="median", n_pairs=ds.X.shape[1], window=window)
+def fit_median_lr(
+    ds: Dataset, window: int, c: float, scaled: bool = False, name: str = "median"
+) -> tuple[FeatureSpec, Any]:
+    """Our design with other choices: feature set, window, C, per-feature scaling (ours has none)."""
+    spec = FeatureSpec(name=name, n_pairs=ds.X.shape[1], window=window)
     feats, keep = FeaturePipeline(spec).transform(ds.X, ds.t, ds.segment)
     est = build_ours(0).set_params(logisticregression__C=c, standardscaler__with_std=scaled)
     return spec, est.fit(feats, ds.y[keep])
@@ -67,6 +73,15 @@ def fit_nested(ds: Dataset) -> tuple[FeatureSpec, Any]:
     return fit_median_lr(ds, window, c, scaled)
 
 
+def fit_nested2(ds: Dataset) -> tuple[FeatureSpec, Any]:
+    """Choose (feature set, window, C) by inner leave-one-wearer-out on ds alone, then fit on all of ds."""
+    grid = list(itertools.product(NESTED2_SETS, NESTED2_WINDOWS, NESTED2_CS))
+    scores = [lowo(ds, functools.partial(fit_median_lr, name=n, window=w, c=c)).mean() for n, w, c in grid]
+    name, window, c = grid[int(np.argmax(scores))]
+    print(f"    inner choice on {','.join(ds.wearers)}: {name}, window {window}, C {c}", flush=True)
+    return fit_median_lr(ds, window, c, name=name)
+
+
 def fit_raw(make: Callable[[], Any]) -> Callable[[Dataset], tuple[FeatureSpec, Any]]:
     def fit(ds: Dataset) -> tuple[FeatureSpec, Any]:
         spec = FeatureSpec(name="raw", n_pairs=ds.X.shape[1])
@@ -81,6 +96,7 @@ def main() -> None:
     parser.add_argument("--cache", type=Path, default=Path("/tmp/ds_body.npz"))
     parser.add_argument("--skip-baselines", action="store_true")
     parser.add_argument("--skip-nested", action="store_true")
+    parser.add_argument("--only-nested2", action="store_true", help="just the fixed and round-2 nested rows")
     args = parser.parse_args()
 
     from sklearn.neighbors import KNeighborsClassifier
@@ -89,15 +105,17 @@ def main() -> None:
 
     ds = load(args.data, args.cache)
     models: list[tuple[str, Callable[[Dataset], tuple[FeatureSpec, Any]]]] = []
-    if not args.skip_baselines:
+    if not (args.skip_baselines or args.only_nested2):
         models += [
             ("KNN k=2 Manhattan, raw", fit_raw(lambda: KNeighborsClassifier(2, metric="manhattan"))),
             ("SVM RBF C=1 gamma=0.1, raw", fit_raw(lambda: SVC(C=1, gamma=0.1))),
             ("MLP (100,), raw", fit_raw(lambda: MLPClassifier((100,), max_iter=1000, random_state=0))),
         ]
     models.append(("ours (fixed): fit_ours", lambda d: fit_ours(d, 0)))
+    if not (args.skip_nested or args.only_nested2):
+        models.append(("round 1 nested (median; window, C, scaling)", fit_nested))
     if not args.skip_nested:
-        models.append(("ours (nested choice of window, C, scaling)", fit_nested))
+        models.append(("round 2 nested (feature set, window, C)", fit_nested2))
     print(f"| model | {' | '.join(ds.wearers)} | mean | worst |\n|---|{'---|' * (len(ds.wearers) + 2)}")
     for name, fit in models:
         start = time.perf_counter()

@@ -73,12 +73,31 @@ def test_windows_restart_at_gaps_and_segments() -> None:
     np.testing.assert_array_equal(windows[0], X[0:15])
 
 
-def test_median_removes_one_sided_outliers() -> None:
+@pytest.mark.parametrize("name", ["median", "quantile_ranks"])
+def test_median_and_quantile_remove_one_sided_outliers(name: str) -> None:
     X = np.full((OURS_WINDOW, N_PAIRS), 1.0, np.float32)
     X[3] += 2.0
     X[9, 4] += 3.0
-    feats, _ = FeaturePipeline(ours_spec(N_PAIRS)).transform(X, np.arange(OURS_WINDOW) / RATE_HZ)
-    np.testing.assert_array_equal(feats, np.ones((1, N_PAIRS), np.float32))
+    spec = FeatureSpec(name=name, n_pairs=N_PAIRS, window=OURS_WINDOW)
+    feats, _ = FeaturePipeline(spec).transform(X, np.arange(OURS_WINDOW) / RATE_HZ)
+    np.testing.assert_array_equal(feats[:, :N_PAIRS], np.ones((1, N_PAIRS), np.float32))
+
+
+def test_quantile_ranks_is_a_low_quantile_and_the_pairs_order() -> None:
+    rng = np.random.default_rng(1)
+    X = rng.uniform(0.3, 3.0, size=(OURS_WINDOW, N_PAIRS)).astype(np.float32)
+    t = np.arange(OURS_WINDOW) / RATE_HZ
+    spec = ours_spec(N_PAIRS)
+    assert spec.name == "quantile_ranks"
+    feats, _ = FeaturePipeline(spec).transform(X, t)
+    assert feats.shape == (1, 2 * N_PAIRS)
+    quantile = np.quantile(X, 0.4, axis=0)
+    np.testing.assert_allclose(feats[0, :N_PAIRS], quantile, rtol=1e-6)
+    expected_ranks = np.argsort(np.argsort(quantile)) / (N_PAIRS - 1)
+    np.testing.assert_allclose(feats[0, N_PAIRS:], expected_ranks, rtol=1e-6)
+    # The ranks do not change with the body's size or a common offset of every range.
+    bigger, _ = FeaturePipeline(spec).transform(1.2 * X + 0.3, t)
+    np.testing.assert_array_equal(bigger[0, N_PAIRS:], feats[0, N_PAIRS:])
 
 
 def test_features_are_deterministic_and_spec_round_trips() -> None:

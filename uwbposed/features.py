@@ -15,6 +15,11 @@ Feature sets (``FeatureSpec.name``), each a function of the (m, window, n_pairs)
   lag of a longer mean.
 - ``median_min``: ``median`` followed by the per-pair minimum over the window (the least
   blocked range seen), 2 x n_pairs features.
+- ``quantile_ranks``: the per-pair 40th percentile over the window (like the median, but nearer
+  the unblocked range, since blocking only ever lengthens a range), followed by each pair's rank
+  among the pairs in that frame, scaled to [0, 1]. The ranks are the body's shape with its size
+  and any common offset taken out (invariant to every increasing transform of the ranges), which
+  is part of what differs between wearers. 2 x n_pairs features.
 """
 
 from __future__ import annotations
@@ -42,10 +47,43 @@ def _median_min(windows: Array) -> Array:
     return np.concatenate([np.median(windows, axis=1), windows.min(axis=1)], axis=1)
 
 
+QUANTILE = 0.4
+"""The quantile of ``quantile_ranks``: below the median, where blocked frames are rarer."""
+
+
+def _quantile(windows: Array, q: float) -> Array:
+    """Per-pair quantile over the window, numpy's default (linear) interpolation.
+
+    One sort and a weighted sum: a third of ``np.quantile``'s cost on one small window, and the
+    same arithmetic per row in batch and in streaming.
+    """
+    ordered = np.sort(windows, axis=1)
+    pos = q * (windows.shape[1] - 1)
+    lo = int(np.floor(pos))
+    hi = min(lo + 1, windows.shape[1] - 1)
+    frac = np.float32(pos - lo)
+    result: Array = ordered[:, lo, :] + frac * (ordered[:, hi, :] - ordered[:, lo, :])
+    return result
+
+
+def _ranks(rows: Array) -> Array:
+    """Each value's rank within its row, 0 (smallest) .. 1 (largest); ties by column order."""
+    order = np.argsort(rows, axis=1, kind="stable")
+    ranks = np.argsort(order, axis=1, kind="stable")
+    scaled: Array = (ranks / max(rows.shape[1] - 1, 1)).astype(np.float32)
+    return scaled
+
+
+def _quantile_ranks(windows: Array) -> Array:
+    q = _quantile(windows, QUANTILE)
+    return np.concatenate([q, _ranks(q)], axis=1)
+
+
 FEATURE_SETS: dict[str, Callable[[Array], Array]] = {
     "raw": _raw,
     "median": _median,
     "median_min": _median_min,
+    "quantile_ranks": _quantile_ranks,
 }
 """Feature-set name -> function of (m, window, n_pairs) windows giving (m, n_features)."""
 

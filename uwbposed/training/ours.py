@@ -2,14 +2,18 @@
 
 Design (chosen by leave-one-wearer-out research, see ``docs/model-research.md``):
 
-- Features (``ours_spec``): the per-pair **median over the last 30 frames** (2 s at 15 Hz).
-  UWB ranges jump up, never down, when the body blocks the line of sight; the median removes
-  those jumps. The window is causal and restarts at gaps and new recordings (``FeaturePipeline``).
+- Features (``ours_spec``, feature set ``quantile_ranks``): the per-pair **40th percentile over
+  the last 30 frames** (2 s at 15 Hz), plus each pair's **rank among the ten pairs**. UWB ranges
+  jump up, never down, when the body blocks the line of sight; a low quantile removes those jumps
+  (a little better than the median: it sits nearer the unblocked range). The ranks describe the
+  body's shape independently of its size and of any common offset. The window is causal and
+  restarts at gaps and new recordings (``FeaturePipeline``).
 - Estimator (``build_ours``): centring, then a **strongly regularised multinomial logistic
   regression on ranges in metres** (C = 0.1, no per-feature scaling). With only three or four
   training wearers a flexible model learns each wearer's body; a nearly linear, shrunk one learns
   the postures. In ONNX it is a subtraction and one small matrix product (a few us per frame).
-- No augmentation: offset and noise augmentation made unseen wearers worse (see the research notes).
+- No augmentation: offset, noise, body-size and synthetic-wearer augmentation all made unseen
+  wearers worse (see the research notes).
 
 How to train: ``spec, est = fit_ours(ds, seed)``, which is exactly::
 
@@ -37,13 +41,13 @@ if TYPE_CHECKING:
     from uwbposed.training.dataset import Dataset
 
 OURS_WINDOW = 30
-"""Frames in the median window (2 s at 15 Hz): a new posture shows after about 1 s."""
+"""Frames in the quantile window (2 s at 15 Hz): a new posture shows after about 1 s."""
 OURS_C = 0.1
 """Inverse regularisation strength of the logistic regression."""
 
 
 def ours_spec(n_pairs: int) -> FeatureSpec:
-    return FeatureSpec(name="median", n_pairs=n_pairs, window=OURS_WINDOW)
+    return FeatureSpec(name="quantile_ranks", n_pairs=n_pairs, window=OURS_WINDOW)
 
 
 def build_ours(seed: int = 0) -> Any:
