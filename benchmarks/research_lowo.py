@@ -112,6 +112,8 @@ def main() -> None:
             ("MLP (100,), raw", fit_raw(lambda: MLPClassifier((100,), max_iter=1000, random_state=0))),
         ]
     models.append(("ours (fixed): fit_ours", lambda d: fit_ours(d, 0)))
+    if not args.only_nested2:
+        models.append(("round 1 shipped: median 30, C 0.1", functools.partial(fit_median_lr, window=30, c=0.1)))
     if not (args.skip_nested or args.only_nested2):
         models.append(("round 1 nested (median; window, C, scaling)", fit_nested))
     if not args.skip_nested:

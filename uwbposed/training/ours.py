@@ -59,6 +59,8 @@ def build_ours(seed: int = 0) -> Any:
     # Centring only, no scaling: the penalty then acts on weights per metre, which keeps the model
     # from leaning on the pairs that barely vary (the ankle pair), whose small differences are
     # mostly one wearer's stance, not the posture. Centring changes nothing but the solver's speed.
+    # The rank features are unitless in [0, 1]: a step of one rank (1/9) moves its feature as much
+    # as 11 cm moves a range, so the same penalty suits both.
     return make_pipeline(
         StandardScaler(with_std=False), LogisticRegression(C=OURS_C, max_iter=5000, random_state=seed)
     )
