@@ -125,12 +125,19 @@ class DyingRobot(Robot):
         raise ZeroDivisionError("a bug")
 
 
-async def test_no_watchdog_ping_when_a_robot_task_died(systemd: FakeSystemd, tmp_path: Path) -> None:
+async def test_no_watchdog_ping_when_a_robot_task_died(
+    systemd: FakeSystemd, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     log = tmp_path / "a.uwblog"
     simulate(parse_script("standby:1"), log, SimOptions(seed=2))
     base = parse_config({"source": {"replay": {"file": str(log), "speed": 1.0}}})
     cfg = Config(base.root, [(DyingRobot, DyingConfig(name="d"))], None)
     svc = Service(cfg, use_model=False)
+
+    def bug(now: float) -> str:
+        raise ZeroDivisionError("a bug in the runner")  # a backend's own errors no longer end it
+
+    monkeypatch.setattr(svc.runners[0], "desired", bug)
     svc.components.append(notify_component)
     systemd.listen()
     task = asyncio.create_task(svc.run())

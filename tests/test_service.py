@@ -28,6 +28,7 @@ from uwbposed.config import Config, RootConfig, parse_config
 from uwbposed.model import PostureModel
 from uwbposed.robots.base import ActionKind, Robot, RobotConfig
 from uwbposed.service import Service
+from uwbposed.simulate import SimOptions, parse_script, simulate
 from uwbposed.types import Posture
 
 PTY = {"bytesize": 8, "parity": "N", "stopbits": 1}  # a pty refuses 7O2 (see test_serial)
@@ -331,6 +332,7 @@ import asyncio, sys
 from tests.test_service import StuckConfig, StuckRobot
 from uwbposed.config import Config, parse_config
 from uwbposed.service import Service
+from uwbposed.simulate import SimOptions, parse_script, simulate
 
 StuckRobot.stuck = True  # every command hangs: the first signal's shutdown takes its full time
 base = parse_config({"source": {"serial": {"port": sys.argv[1]}}})
@@ -414,3 +416,35 @@ async def test_run_with_standin_tello_stall_hovers_and_sigterm_leaves_it_safe(
     assert after[0].text == "rc 0 0 0 0" and after[0].t - fed < 1.0  # hover within 1 s of the stall
     assert {r.text for r in after} <= {"rc 0 0 0 0", "land"}  # and no motion afterwards
     assert texts[-1] == (shutdown_action or "rc 0 0 0 0").replace("hover", "rc 0 0 0 0")
+
+
+async def test_a_backend_bug_is_a_lost_link_not_a_dead_runner(tmp_path: Path) -> None:
+    """An unexpected exception from a plugin's perform() is logged and treated like a lost link:
+    the runner lives on, reconnects, and keeps trying the safe action."""
+    class BuggyConfig(RobotConfig):
+        type: Literal["buggy"] = "buggy"
+
+    class Buggy(Robot):
+        Config = BuggyConfig
+        ACTIONS: ClassVar[dict[str, ActionKind]] = {"stop": ActionKind.STREAM}
+        SAFE_ACTION = "stop"
+        calls = 0
+        connects = 0
+
+        async def connect(self) -> None:
+            Buggy.connects += 1
+
+        async def perform(self, action: str, posture: Posture | None, repeat: bool) -> None:
+            Buggy.calls += 1
+            raise ValueError("a plugin bug")
+
+    log = tmp_path / "a.uwblog"
+    simulate(parse_script("standby:2"), log, SimOptions(seed=2))
+    base = parse_config({"source": {"replay": str(log)}})
+    cfg = Config(base.root, [(Buggy, BuggyConfig(name="b", reconnect_min_s=0.01, reconnect_max_s=0.02))], None)
+    svc = Service(cfg, use_model=False, speed=4.0)
+    assert await svc.run() == 0
+    runner = svc.runners[0]
+    assert Buggy.calls >= 2 and Buggy.connects >= 2  # it kept going: reconnect, try again
+    assert "ValueError: a plugin bug" in (runner.stats.last_error or "")
+    assert svc.health() is None or "robot:b" not in (svc.health() or "")

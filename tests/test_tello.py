@@ -203,13 +203,16 @@ async def test_flight_state_guards_takeoff_and_land() -> None:
     sent: list[str] = []
     async with StandInTello() as drone:
         robot = await connected(drone, sent)
-        await robot.perform("land", None, False)  # landed: skipped
+        # At start "landed" is only assumed: a land is still sent (land is the safe manoeuvre;
+        # after a restart mid-flight the drone may be up).
+        await robot.perform("land", None, False)
         await robot.perform("takeoff", None, False)
         await robot.perform("takeoff", None, False)  # flying: skipped
         await robot.perform("forward", None, True)
         await robot.perform("land", None, False)
+        await robot.perform("land", None, False)  # seen landed (its own land's ok): skipped
         await robot.close()
-    assert sent == drone.commands() == ["command", "takeoff", "rc 0 40 0 0", "land"]
+    assert sent == drone.commands() == ["command", "land", "takeoff", "rc 0 40 0 0", "land"]
     assert robot.flight == "landed"
 
 

@@ -38,6 +38,7 @@ log = structlog.get_logger("uwbposed.service")
 
 SHUTDOWN_TIMEOUT_S = 1.4  # each robot's safe-state send and close, at shutdown
 RUNNER_STOP_S = 0.3  # a runner finishing the command it is in, before the shutdown action
+SHUTDOWN_TOTAL_S = 0.2  # what is left for other cleanups after the robots (within systemd's 2 s)
 REPLAY_CHUNK_LINES = 2048
 REPLAY_TAIL_S = 1.0  # after the last line, let robots see the stall and go safe
 REPLAY_CONNECT_WAIT_S = 5.0  # a replay waits this long at most for every robot's first connect
@@ -310,18 +311,18 @@ class Service:
 
     async def _supervise(self) -> int:
         runner_tasks = [asyncio.create_task(r.run(), name=f"robot:{r.robot.name}") for r in self.runners]
-        if self.replay is not None and self.runners:
-            waits = [asyncio.create_task(r.first_attempt.wait()) for r in self.runners]
-            _, pending = await asyncio.wait(waits, timeout=REPLAY_CONNECT_WAIT_S)
-            for w in pending:
-                w.cancel()
-            await asyncio.gather(*waits, return_exceptions=True)
-        source = asyncio.create_task(self._source(), name="source")
-        self._source_task, self._runner_tasks = source, runner_tasks
-        stats = asyncio.create_task(self._stats_loop(), name="stats")
         stopper = asyncio.create_task(self.stop_event.wait(), name="stop")
+        stats = asyncio.create_task(self._stats_loop(), name="stats")
         parts = [asyncio.create_task(c(self), name=getattr(c, "__name__", "component")) for c in self.components]
+        for t in (*runner_tasks, *parts):
+            t.add_done_callback(_report_task_death)
+        others: list[asyncio.Task[Any]] = [stopper, stats, *parts]
         try:
+            if self.replay is not None and self.runners:
+                await self._first_connects()
+            source = asyncio.create_task(self._source(), name="source")
+            others.append(source)
+            self._source_task, self._runner_tasks = source, runner_tasks
             await asyncio.wait([source, stopper], return_when=asyncio.FIRST_COMPLETED)
             if source.done() and not source.cancelled() and source.exception() is not None:
                 raise source.exception()  # type: ignore[misc]
@@ -331,16 +332,27 @@ class Service:
             # stop_event stays as it was: it tells whether a stop was asked for (`replay --ui`
             # keeps serving after a recording ends by itself).
             self.stopping.set()
-            for t in (source, stopper, stats):
+            await settle()
+            for t in others:
                 t.cancel()
-            # The robots first: the source's own cleanup (closing the port, up to a second)
-            # goes on meanwhile, and must not delay anybody's safe state.
+            # The robots' safe state, and meanwhile every other cleanup (closing the port, the
+            # control socket, the web server), all under the one shutdown deadline.
             await self._shutdown(runner_tasks)
-            await asyncio.gather(source, stopper, stats, return_exceptions=True)
-            for t in parts:
-                t.cancel()
-            await asyncio.gather(*parts, return_exceptions=True)
+            _, late = await asyncio.wait(others, timeout=SHUTDOWN_TOTAL_S)
+            for t in late:
+                log.warning("shutdown_cleanup_late", task=t.get_name())
         return 0
+
+    async def _first_connects(self) -> None:
+        """A replay starts once every robot has tried its first connect (bounded), so the first
+        seconds of a flat-out replay do not pass while a link is still opening."""
+        waits = [asyncio.create_task(r.first_attempt.wait()) for r in self.runners]
+        try:
+            await asyncio.wait(waits, timeout=REPLAY_CONNECT_WAIT_S)
+        finally:
+            for w in waits:
+                w.cancel()
+            await asyncio.gather(*waits, return_exceptions=True)
 
     async def _shutdown(self, runner_tasks: list[asyncio.Task[None]]) -> None:
         for r in self.runners:
@@ -402,6 +414,13 @@ def _first_time(path: Path) -> float:
     for line in open_uwblog(path).lines():
         return line.t
     return 0.0
+
+
+def _report_task_death(task: asyncio.Task[None]) -> None:
+    """A robot runner or a component that ended by an exception is a bug: say so loudly (the
+    watchdog stops being fed; the service's health() names the task)."""
+    if not task.cancelled() and task.exception() is not None:
+        log.error("task_died", task=task.get_name(), error=repr(task.exception()))
 
 
 async def replay_lines(path: Path, speed: float) -> AsyncIterator[list[Line]]:

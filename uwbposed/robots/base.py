@@ -28,6 +28,8 @@ from uwbposed.types import POSTURES, Posture
 
 log = structlog.get_logger("uwbposed.robot")
 
+SHUTDOWN_CONNECT_S = 0.5  # at shutdown, how long a lost robot gets to answer once more
+
 
 class ActionKind(enum.Enum):
     STREAM = "stream"
@@ -225,14 +227,15 @@ class RobotRunner:
             action = self.desired(now)
             kind = type(self.robot).ACTIONS[action]
             if action != self._action:
-                if action == self.config.stall_action:
-                    # A ONCE stall action (land) is sent once: the safe setpoint streams after it.
-                    self._moved = self._moved and kind is ActionKind.STREAM
-                elif action == type(self.robot).LAND_ACTION:
-                    self._moved = False  # landed (posture or operator): a stall need not land it again
-                elif action != type(self.robot).SAFE_ACTION:
-                    self._moved = True
-                await self._perform(action, repeat=False)
+                landing = action == type(self.robot).LAND_ACTION or (
+                    action == self.config.stall_action and kind is ActionKind.ONCE
+                )
+                if not landing and action != type(self.robot).SAFE_ACTION:
+                    self._moved = True  # before sending: a failed move may still have moved it
+                if await self._perform(action, repeat=False) and landing:
+                    # Landed (posture, operator or stall): a stall need not land it again. Only
+                    # once the land went through: a land that failed is tried again.
+                    self._moved = False
                 next_tick = self.clock.now() + self._period
             elif now >= next_tick:
                 # ONCE actions are not re-sent: stream the safe setpoint after them instead.
@@ -242,7 +245,8 @@ class RobotRunner:
             self.mailbox.changed.clear()
             await self.clock.wait_event(self.mailbox.changed, next_tick)
 
-    async def _perform(self, action: str, repeat: bool) -> None:
+    async def _perform(self, action: str, repeat: bool) -> bool:
+        """Send one action; True if it went through. Never raises (but CancelledError)."""
         if not repeat:
             self._action = action
             self.stats.last_action = action
@@ -254,26 +258,49 @@ class RobotRunner:
             self.stats.errors += 1
             self.stats.last_error = str(e)
             self._log.warning("robot_refused", action=action, error=str(e))
+            return False
         except (OSError, TimeoutError, ConnectionError) as e:
-            self.stats.errors += 1
-            self.stats.last_error = f"{type(e).__name__}: {e}"
-            self.stats.connected = False
-            self._action = None  # re-enter the action once the link is back
+            self._lost(action, f"{type(e).__name__}: {e}")
             self._log.warning("robot_lost", action=action, error=self.stats.last_error)
+            await self._close()
+            return False
+        except Exception as e:  # noqa: BLE001 - a backend bug must not end the runner: it keeps the fail-safe
+            self._lost(action, f"{type(e).__name__}: {e}")
+            self._log.exception("robot_error", action=action, error=self.stats.last_error)
+            await self._close()
+            return False
+        return True
+
+    def _lost(self, action: str, error: str) -> None:
+        self.stats.errors += 1
+        self.stats.last_error = error
+        self.stats.connected = False
+        # Once the link is back, re-enter a setpoint or a land (harmless if already landed:
+        # the robot refuses it); never re-send another ONCE action (takeoff) blindly.
+        if type(self.robot).ACTIONS[action] is ActionKind.STREAM or action == type(self.robot).LAND_ACTION:
+            self._action = None
+
+    async def _close(self) -> None:
+        try:
             await self.robot.close()
+        except Exception as e:  # noqa: BLE001 - close() must not raise; a plugin that does is logged
+            self._log.warning("robot_close_failed", error=f"{type(e).__name__}: {e}")
 
     async def _connect(self) -> bool:
         try:
             async with asyncio.timeout(self.config.command_timeout_s):
                 await self.robot.connect()
-        except (OSError, TimeoutError, ConnectionError) as e:
+        except Exception as e:  # noqa: BLE001 - whatever a backend raises, it is retried with backoff
             first = self._backoff.failures == 0
             delay = self._backoff.next_delay()
             msg = f"{type(e).__name__}: {e}"
+            expected = isinstance(e, (OSError, TimeoutError, ConnectionError))
             report = self._log.warning if first else self._log.debug
+            if not expected:
+                report = self._log.exception
             report("robot_connect_failed", error=msg, retry_in_s=round(delay, 2))
             self.stats.last_error = msg
-            await self.robot.close()
+            await self._close()
             self.first_attempt.set()
             await self._sleep_or_stop(delay)
             return False
@@ -301,11 +328,16 @@ class RobotRunner:
         action = self.config.shutdown_action or type(self.robot).SAFE_ACTION
         if self.mailbox.override == "land" and land:
             action = land
-        if self.stats.connected:
-            try:
-                async with asyncio.timeout(self.config.command_timeout_s):
-                    await self.robot.perform(action, self.mailbox.posture, False)
-                self._log.info("robot_shutdown_action", action=action)
-            except (RobotError, OSError, TimeoutError, ConnectionError) as e:
-                self._log.warning("robot_shutdown_failed", action=action, error=str(e))
-        await self.robot.close()
+        try:
+            if not self.stats.connected:
+                # "Not connected" may only mean an answer was missed: the robot may still hear
+                # us, so try once more within the shutdown budget.
+                async with asyncio.timeout(min(self.config.command_timeout_s, SHUTDOWN_CONNECT_S)):
+                    await self.robot.connect()
+                self.stats.connected = True
+            async with asyncio.timeout(self.config.command_timeout_s):
+                await self.robot.perform(action, self.mailbox.posture, False)
+            self._log.info("robot_shutdown_action", action=action)
+        except Exception as e:  # noqa: BLE001 - shutdown goes on to the next robot whatever happens
+            self._log.warning("robot_shutdown_failed", action=action, error=f"{type(e).__name__}: {e}")
+        await self._close()

@@ -168,6 +168,9 @@ class TelloRobot(Robot):
         self._log = log.bind(robot=config.name)
         # Survive reconnects: the drone's flight does not end when our socket does.
         self.flight: FlightState = "landed"
+        # Whether "landed" was seen (an answer to our own land or takeoff, or the state stream)
+        # rather than assumed at start: only a seen "landed" may skip a land.
+        self._landed_seen = False
         self.state: dict[str, Any] = {}
         self.state_at: float | None = None  # monotonic time of the last state datagram
         self.state_packets = 0
@@ -308,7 +311,10 @@ class TelloRobot(Robot):
                 return
             await self._manoeuvre("takeoff", self.config.takeoff_timeout_s, after_ok="flying")
         elif action == "land":
-            if self.flight == "landed":
+            # Land is the safe manoeuvre: skip it only when the drone's own fresh state says it
+            # is on the ground. Our belief alone (after a restart, with no state stream) is not
+            # enough: a landed drone just refuses the land, which is logged.
+            if self.flight == "landed" and (self._landed_seen or self._on_ground_per_state()):
                 self._log.info("tello_land_skipped", flight=self.flight)
                 return
             await self._manoeuvre("land", self.config.land_timeout_s, after_ok="landed")
@@ -329,10 +335,13 @@ class TelloRobot(Robot):
                 self._set_flight("unknown", f"{command}: no answer")
             raise
         if answer != "ok":
+            if command == "takeoff" and self.flight == "landed":
+                self._landed_seen = True  # a refused takeoff: it is still on the ground
             raise RobotError(f"the drone answered {answer!r} to {command!r}")
         self._set_flight(after_ok, f"{command}: ok")
 
     def _set_flight(self, flight: FlightState, why: str) -> None:
+        self._landed_seen = flight == "landed" and not why.startswith("assumed")
         if flight != self.flight:
             self._log.info("tello_flight", flight=flight, was=self.flight, why=why)
             self.flight = flight
@@ -351,6 +360,11 @@ class TelloRobot(Robot):
         h = state.get("h")
         if isinstance(h, int | float) and self._outstanding not in ("takeoff", "land"):
             self._flight_from_height(float(h), now)
+
+    def _on_ground_per_state(self) -> bool:
+        h = self.state.get("h") if self.state else None
+        fresh = self.state_at is not None and time.monotonic() - self.state_at < 1.0
+        return fresh and isinstance(h, int | float) and h <= 0
 
     def _flight_from_height(self, h: float, now: float) -> None:
         if h >= FLYING_MIN_HEIGHT_CM:
