@@ -208,7 +208,7 @@ class SimFrames:
     classes: tuple[str, ...] = POSTURES
 
 
-def simulated_frames(workdir: Path, seconds: float = 6.0) -> SimFrames:
+def simulated_frames(workdir: Path, seconds: float = 3.0) -> SimFrames:
     from uwbposed.simulate import Segment, SimOptions, simulate
     from uwbposed.sources.tiers import TiersFormat
     from uwbposed.training.dataset import BODY_NODES, Recording, frames_dataset
@@ -242,7 +242,8 @@ def fit_sklearn(family: Family, X: npt.NDArray[np.float32], y: npt.NDArray[np.in
     """The same family and architecture in scikit-learn, fitted on simulated frames' features.
 
     Its predict time does not depend on how well it converged (an MLP's cost is its layer sizes),
-    so the fit is kept short; a SVM or KNN is fitted fully (their cost grows with the data).
+    so the fit is kept short; a SVM or KNN is fitted fully (their cost grows with the data, which
+    is smaller here than the real training set: their figure is a lower bound).
     """
     from sklearn.ensemble import RandomForestClassifier
     from sklearn.exceptions import ConvergenceWarning
@@ -255,7 +256,7 @@ def fit_sklearn(family: Family, X: npt.NDArray[np.float32], y: npt.NDArray[np.in
 
     clf: Any
     if family.kind == "mlp":
-        clf = MLPClassifier(family.hidden, activation=family.activation, max_iter=200, random_state=0)
+        clf = MLPClassifier(family.hidden, activation=family.activation, max_iter=60, random_state=0)
     elif family.kind == "svm":
         clf = SVC(kernel=family.kernel, probability=False)
     elif family.kind == "knn":
@@ -293,7 +294,7 @@ def bench_inference(model_path: Path, estimator: Any, sim: SimFrames, *, quick: 
     F, _ = features_of(model_path, sim)
     rows = [np.ascontiguousarray(F[i : i + 1]) for i in range(len(F))]
     n_ort = 4000 if quick else 20000
-    n_skl = 300 if quick else 2000
+    n_skl = 300 if quick else 1000
 
     def predict(i: int) -> object:
         return model.predict_features(rows[i % len(rows)])
@@ -398,7 +399,8 @@ def _posture_lines(posture: str) -> list[str]:
 
     g = geometry()
     med = g["postures"][posture]["median"]
-    body, node1 = [], []
+    body: list[str] = []
+    node1: list[str] = []
     for name, d in zip(g["pairs"], med, strict=True):
         a, b = name.split("-")
         # Node 1's pairs are not in the body model: the assembler ignores them without looking

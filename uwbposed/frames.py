@@ -50,13 +50,14 @@ class FrameAssembler:
         self._period = 1.0 / self.rate_hz
         n = len(self.pairs)
         self._values = np.zeros(n, dtype=np.float32)
-        self._times = np.full(n, -math.inf)
+        # A list, not an array: one item read and written per sample is 3x cheaper on a list.
+        self._times = [-math.inf] * n
         self._next_k: int | None = None  # index of the next tick on the grid
 
     def reset(self) -> None:
         """Forget all values (a new recording or a reconnected source)."""
         self._values[:] = 0.0
-        self._times[:] = -math.inf
+        self._times = [-math.inf] * len(self.pairs)
         self._next_k = None
 
     def push(self, sample: RangeSample) -> list[Frame]:
@@ -69,7 +70,7 @@ class FrameAssembler:
         t = sample.t
         if self._next_k is None:
             self._next_k = math.floor(t * self.rate_hz) + 1
-        else:
+        elif t * self.rate_hz > self._next_k:  # a tick before t is due (ceil(x) - 1 >= k  <=>  x > k)
             self._ticks_until(t, out)
         self._values[idx] = sample.metres
         if t > self._times[idx]:
@@ -91,7 +92,7 @@ class FrameAssembler:
             skipped = last_k - k - _MAX_TICKS_PER_GAP
             self.stats.incomplete += skipped
             k += skipped
-        oldest_ok = self._times.min()
+        oldest_ok = min(self._times)
         while k <= last_k:
             tick = k * self._period
             if tick - oldest_ok <= self.stale_s:

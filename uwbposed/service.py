@@ -11,11 +11,12 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import itertools
 import json
 import signal
 import time
 from collections import Counter
-from collections.abc import AsyncIterator, Callable, Coroutine, Sequence
+from collections.abc import AsyncIterator, Callable, Coroutine, Iterator, Sequence
 from pathlib import Path
 from typing import IO, Any
 
@@ -93,8 +94,8 @@ class Pipeline:
     async def feed(self, lines: Sequence[Line]) -> None:
         frames: list[Frame] = []
         parse, push = self.fmt.parse, self.assembler.push
-        for line in lines:
-            s = parse(line.t, line.text)
+        for t, text in lines:
+            s = parse(t, text)
             if s is not None:
                 frames.extend(push(s))
         preds: Sequence[Prediction | None] = (
@@ -326,20 +327,35 @@ def _first_time(path: Path) -> float:
 async def replay_lines(path: Path, speed: float) -> AsyncIterator[list[Line]]:
     """The lines of a .uwblog in chunks; paced at ``speed`` x real time (0: flat out)."""
     log_file = open_uwblog(path)
+    chunks = _paced(log_file.lines(), speed) if speed > 0 else _flat_out(log_file.lines())
+    async for chunk in chunks:
+        yield chunk
+    if log_file.bad_records:
+        log.warning("replay_bad_records", file=str(path), count=log_file.bad_records)
+
+
+async def _flat_out(lines: Iterator[Line]) -> AsyncIterator[list[Line]]:
+    # Whole chunks at once, sliced in C rather than appended line by line.
+    while chunk := list(itertools.islice(lines, REPLAY_CHUNK_LINES)):
+        yield chunk
+        if len(chunk) == REPLAY_CHUNK_LINES:
+            await asyncio.sleep(0)
+
+
+async def _paced(lines: Iterator[Line], speed: float) -> AsyncIterator[list[Line]]:
     chunk: list[Line] = []
     t0_log: float | None = None
     t0_wall = time.monotonic()
-    for line in log_file.lines():
-        if speed > 0:
-            if t0_log is None:
-                t0_log = line.t
-            due = t0_wall + (line.t - t0_log) / speed
-            delay = due - time.monotonic()
-            if delay > 0.002:
-                if chunk:
-                    yield chunk
-                    chunk = []
-                await asyncio.sleep(delay)
+    for line in lines:
+        if t0_log is None:
+            t0_log = line.t
+        due = t0_wall + (line.t - t0_log) / speed
+        delay = due - time.monotonic()
+        if delay > 0.002:
+            if chunk:
+                yield chunk
+                chunk = []
+            await asyncio.sleep(delay)
         chunk.append(line)
         if len(chunk) >= REPLAY_CHUNK_LINES:
             yield chunk
@@ -347,6 +363,4 @@ async def replay_lines(path: Path, speed: float) -> AsyncIterator[list[Line]]:
             await asyncio.sleep(0)
     if chunk:
         yield chunk
-    if log_file.bad_records:
-        log.warning("replay_bad_records", file=str(path), count=log_file.bad_records)
 

@@ -83,16 +83,13 @@ class Uwblog:
 
     def _records(self, f: TextIO) -> Iterator[Line]:
         for raw in f:
-            if raw.startswith("#"):
-                continue
-            line = raw.rstrip("\r\n")
-            tab = line.find("\t")
-            ts = line[:tab] if tab > 0 else ""
+            ts, tab, text = raw.partition("\t")
             # The time is digits with one '.'; checking keeps exceptions off the common path.
-            if tab < 0 or not ts.replace(".", "", 1).isdigit():
+            if tab and ts.replace(".", "", 1).isdigit():
+                # tuple.__new__: Line's own __new__ is a Python-level function, a third of this loop.
+                yield tuple.__new__(Line, (float(ts), text.rstrip("\r\n")))
+            elif not raw.startswith("#"):
                 self.bad_records += 1
-                continue
-            yield Line(float(ts), line[tab + 1 :])
 
 
 def _read_header(f: TextIO, path: Path) -> dict[str, str]:

@@ -1,0 +1,110 @@
+"""Where the replay's time goes: each stage of the pipeline timed on its own, per line and per frame.
+
+    .venv/bin/python benchmarks/replay_stages.py [--minutes 10] [--model models/default.onnx]
+
+The stages run one after the other on the same simulated log (made here, cached in /tmp), the
+way ``Pipeline.feed`` chains them; the last row is the whole ``Service`` replay with a console
+robot writing to /dev/null, as ``uwbposed bench`` measures it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import os
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from uwbposed.bench import replay_script
+from uwbposed.config import parse_config
+from uwbposed.frames import FrameAssembler
+from uwbposed.model import DEFAULT_MODEL, PostureModel
+from uwbposed.posture import Debouncer
+from uwbposed.service import REPLAY_CHUNK_LINES, Service
+from uwbposed.simulate import SimOptions, parse_script, simulate
+from uwbposed.sources.tiers import TiersFormat
+from uwbposed.uwblog import open_uwblog
+
+
+def best_of(n: int, fn: Callable[[], Any]) -> tuple[float, Any]:
+    """The least CPU time of n runs (CPU time, not wall: the machine is shared with other work)."""
+    best, out = float("inf"), None
+    for _ in range(n):
+        t0 = time.process_time()
+        out = fn()
+        best = min(best, time.process_time() - t0)
+    return best, out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--minutes", type=float, default=10.0)
+    ap.add_argument("--model", type=Path, default=DEFAULT_MODEL)
+    ap.add_argument("--repeat", type=int, default=3)
+    args = ap.parse_args()
+    log = Path(f"/tmp/uwbposed-bench-{args.minutes:g}min.uwblog")
+    if not log.exists():
+        simulate(parse_script(replay_script(args.minutes * 60)), log, SimOptions(seed=7))
+    model = PostureModel.load(args.model)
+    r = args.repeat
+
+    t_read, lines = best_of(r, lambda: list(open_uwblog(log).lines()))
+
+    def parse() -> list[Any]:
+        fmt = TiersFormat()
+        return [s for ln in lines if (s := fmt.parse(ln.t, ln.text)) is not None]
+
+    t_parse, samples = best_of(r, parse)
+
+    def assemble() -> list[Any]:
+        asm = FrameAssembler(model.info.nodes)
+        out: list[Any] = []
+        for s in samples:
+            out.extend(asm.push(s))
+        return out
+
+    t_asm, frames = best_of(r, assemble)
+
+    def classify() -> list[Any]:
+        stream = model.stream()
+        out: list[Any] = []
+        step = REPLAY_CHUNK_LINES // 16  # about the frames of one chunk of lines
+        for i in range(0, len(frames), step):
+            out.extend(stream.push_many(frames[i : i + step]))
+        return out
+
+    t_model, preds = best_of(r, classify)
+
+    def debounce() -> None:
+        d = Debouncer()
+        for f, p in zip(frames, preds, strict=True):
+            d.push(f.t, p)
+
+    t_deb, _ = best_of(r, debounce)
+
+    async def replay() -> None:
+        cfg = parse_config({"source": {"replay": str(log)}, "robots": [{"name": "c", "type": "console"}]})
+        await Service(cfg, model=model).run()
+
+    with open(os.devnull, "w") as null, contextlib.redirect_stdout(null):
+        t_all, _ = best_of(r, lambda: asyncio.run(replay()))
+
+    n_lines, n_frames = len(lines), len(frames)
+    print(f"log: {n_lines} lines, {len(samples)} samples, {n_frames} frames ({args.minutes:g} min); "
+          f"CPU s, best of {r}; load average {os.getloadavg()[0]:.1f}")
+    print(f"{'stage':<28} {'CPU s':>7} {'µs/line':>9} {'µs/frame':>9}")
+    parts = [("read .uwblog", t_read), ("parse (TiersFormat)", t_parse), ("assemble (FrameAssembler)", t_asm),
+             ("classify (push_many)", t_model), ("debounce", t_deb)]
+    for name, t in parts:
+        print(f"{name:<28} {t:7.3f} {t / n_lines * 1e6:9.2f} {t / n_frames * 1e6:9.2f}")
+    rest = t_all - sum(t for _, t in parts)
+    print(f"{'rest (clock, robots, loop)':<28} {rest:7.3f} {rest / n_lines * 1e6:9.2f} {rest / n_frames * 1e6:9.2f}")
+    print(f"{'whole Service replay':<28} {t_all:7.3f} {t_all / n_lines * 1e6:9.2f} {t_all / n_frames * 1e6:9.2f}"
+          f"   -> {n_frames / t_all:,.0f} frames per CPU s")
+
+
+if __name__ == "__main__":
+    main()

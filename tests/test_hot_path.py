@@ -1,0 +1,258 @@
+"""The replay's hot path keeps its behaviour exactly while it is made fast.
+
+Each optimised stage is checked against the plain implementation it replaced (kept here as the
+reference, as it was in commit 5dd2ad9): the TIERS line parser, the .uwblog record reader and the
+frame assembler, on generated input (hypothesis) and on a simulated log.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from uwbposed.frames import FrameAssembler
+from uwbposed.sources import tiers
+from uwbposed.sources.tiers import TiersConfig, TiersFormat
+from uwbposed.types import Frame, Line, RangeSample, pairs_of
+from uwbposed.uwblog import Uwblog, open_uwblog
+
+# -- the references ----------------------------------------------------------------------------
+
+_RANGE = re.compile(r"\s*(\d{1,9});(\d{1,9});(-?\d{1,6}(?:\.\d*)?);(-?\d{1,6}(?:\.\d*)?);[^;]*;[^;]*\s*")
+
+
+def reference_parse(text: str, lo: float = 0.05, hi: float = 20.0) -> RangeSample | str:
+    m = _RANGE.fullmatch(text)
+    if m is None:
+        return reference_why_not(text)
+    a, b = int(m[1]), int(m[2])
+    if a == b:
+        return "self_pair"
+    d1, d2 = float(m[3]), float(m[4])
+    ok1 = lo <= d1 <= hi
+    ok2 = lo <= d2 <= hi
+    if ok1 and ok2:
+        d = (d1 + d2) * 0.5
+    elif ok1:
+        d = d1
+    elif ok2:
+        d = d2
+    else:
+        return "out_of_range"
+    if a > b:
+        a, b = b, a
+    return RangeSample(1.0, a, b, d)
+
+
+def reference_why_not(text: str) -> str:
+    s = text.strip()
+    if not s:
+        return "empty"
+    if set(s) <= {"-"}:
+        return "waiting"
+    if s.startswith("RESET"):
+        return "reset"
+    if "Ranging" in s or "Listener" in s:
+        return "banner"
+    fields = s.split(";")
+    if len(fields) == 6:
+        if any(f.strip().lower() in ("nan", "-nan", "inf", "-inf") for f in fields[2:4]):
+            return "not_a_number"
+        return "malformed"
+    return "cut_line" if 1 < len(fields) < 6 else "garbage"
+
+
+def reference_records(text: str) -> tuple[list[Line], int]:
+    out, bad = [], 0
+    for raw in io.StringIO(text, newline="\n"):
+        if raw.startswith("#"):
+            continue
+        line = raw.rstrip("\r\n")
+        tab = line.find("\t")
+        ts = line[:tab] if tab > 0 else ""
+        if tab < 0 or not ts.replace(".", "", 1).isdigit():
+            bad += 1
+            continue
+        out.append(Line(float(ts), line[tab + 1 :]))
+    return out, bad
+
+
+class ReferenceAssembler:
+    def __init__(self, nodes: tuple[int, ...], rate_hz: float = 15.0, stale_s: float = 0.3) -> None:
+        self.pairs = pairs_of(nodes)
+        self.rate_hz, self.stale_s = rate_hz, stale_s
+        self._index = {p: i for i, p in enumerate(self.pairs)}
+        self._period = 1.0 / rate_hz
+        self._values = np.zeros(len(self.pairs), dtype=np.float32)
+        self._times = np.full(len(self.pairs), -math.inf)
+        self._next_k: int | None = None
+        self.frames = self.incomplete = self.ignored = 0
+
+    def push(self, sample: RangeSample) -> list[Frame]:
+        idx = self._index.get((sample.a, sample.b))
+        if idx is None:
+            self.ignored += 1
+            return []
+        out: list[Frame] = []
+        t = sample.t
+        if self._next_k is None:
+            self._next_k = math.floor(t * self.rate_hz) + 1
+        else:
+            k = self._next_k
+            last_k = math.ceil(t * self.rate_hz) - 1
+            if last_k >= k:
+                if last_k - k > 10_000:
+                    skipped = last_k - k - 10_000
+                    self.incomplete += skipped
+                    k += skipped
+                oldest_ok = self._times.min()
+                while k <= last_k:
+                    tick = k * self._period
+                    if tick - oldest_ok <= self.stale_s:
+                        out.append(Frame(tick, self._values.copy()))
+                        self.frames += 1
+                    else:
+                        self.incomplete += 1
+                    k += 1
+                self._next_k = k
+        self._values[idx] = sample.metres
+        if t > self._times[idx]:
+            self._times[idx] = t
+        return out
+
+
+# -- generated input -----------------------------------------------------------------------------
+
+_num = st.one_of(
+    st.floats(-5, 30, allow_nan=False).map(lambda d: f"{d:.2f}"),
+    st.sampled_from(["1.", ".5", "-0.00", "0.05", "20.00", "20.01", "nan", "-inf", "1234567.1", "٣.٥", "1e2", ""]),
+    st.text("0123456789.-", max_size=9),
+)
+_id = st.one_of(st.integers(0, 12).map(str), st.sampled_from(["", "01", "1234567890", "٣", " 3", "x"]))
+_ws = st.sampled_from(["", " ", "\t", "\u2003", "\r", "  "])
+_range_line = st.builds(
+    lambda w1, a, b, d1, d2, f5, f6, w2: f"{w1}{a};{b};{d1};{d2};{f5};{f6}{w2}",
+    _ws, _id, _id, _num, _num, st.text(max_size=4).filter(lambda s: ";" not in s),
+    st.text(max_size=4).filter(lambda s: ";" not in s), _ws,
+)
+_other = st.one_of(
+    st.text(max_size=40),
+    st.sampled_from(["-", "---", "RESET 3 2, ori 3 des 2 pos 7", "Singled Sided Two Way Ranging Listener Example",
+                     "3;2;1.", "\\xff\\xfe", "3;2;1.55;1.55;0.00", "3;2;1.55;1.55;0.00;0.00;9"]),
+)
+
+
+@settings(max_examples=600, deadline=None)
+@given(st.one_of(_range_line, _other), st.sampled_from([(0.05, 20.0), (0.0, 1.5)]))
+def test_parser_matches_the_reference(text: str, limits: tuple[float, float]) -> None:
+    lo, hi = limits
+    fmt = TiersFormat(TiersConfig(min_m=lo, max_m=hi))
+    got = fmt.parse(1.0, text)
+    want = reference_parse(text, lo, hi)
+    if isinstance(want, str):
+        assert got is None and dict(fmt.skipped) == {want: 1}
+    else:
+        assert got == want and fmt.samples == 1
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.lists(st.one_of(_range_line, _other), max_size=30))
+def test_parser_memo_gives_the_same_answers_again(texts: list[str]) -> None:
+    fmt = TiersFormat()
+    for t, text in enumerate(texts * 3):  # every text comes back: the memo answers the repeats
+        want = reference_parse(text)
+        got = fmt.parse(float(t), text)
+        assert got == (want._replace(t=float(t)) if isinstance(want, RangeSample) else None)
+    assert fmt.lines == 3 * len(texts)
+    assert fmt.samples + sum(fmt.skipped.values()) == fmt.lines
+
+
+def test_parser_memo_starts_over_when_full(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(tiers, "MEMO_LINES", 4)
+    fmt = TiersFormat()
+    texts = [f"3;2;1.{i:02d};1.{i:02d};0.00;0.00" for i in range(10)] + ["RESET 1 2", "3;2;"]
+    for text in texts * 2:
+        assert len(fmt._memo) <= 4
+        want = reference_parse(text)
+        assert fmt.parse(1.0, text) == (want if isinstance(want, RangeSample) else None)
+    assert dict(fmt.skipped) == {"reset": 2, "cut_line": 2}
+
+
+_record = st.one_of(
+    st.builds(lambda t, txt, end: f"{t:.6f}\t{txt}{end}", st.floats(0, 2e9, allow_nan=False),
+              st.text(max_size=20).filter(lambda s: "\n" not in s), st.sampled_from(["", "\r"])),
+    st.sampled_from(["# note", "#", "", "\t3;2", "12\t", "1.2.3\tx", "-1.0\tx", "1e9\tx", "٣.٥\tx", "12.5 x",
+                     "\r", ".5\tx", "5.\tx"]),
+    st.text(max_size=20).filter(lambda s: "\n" not in s),
+)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(_record, max_size=12), st.booleans())
+def test_uwblog_records_match_the_reference(records: list[str], final_newline: bool) -> None:
+    text = "\n".join(records) + ("\n" if final_newline and records else "")
+    log = Uwblog(Path("<memory>"))
+    got = list(log._records(io.StringIO(text, newline="\n")))
+    want, bad = reference_records(text)
+    assert got == want
+    assert log.bad_records == bad
+
+
+_NODES = (2, 3, 4, 5, 6)
+_pair = st.sampled_from([*pairs_of(_NODES), (1, 2), (1, 6)])
+_step = st.one_of(st.floats(0, 0.05), st.floats(0, 0.4), st.sampled_from([0.0, 1 / 15, 2.0, 800.0, -0.01, -1.0]))
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.floats(1.7e9, 1.8e9), st.lists(st.tuples(_step, _pair, st.floats(0, 10)), max_size=80))
+def test_assembler_matches_the_reference(t0: float, steps: list[tuple[float, tuple[int, int], float]]) -> None:
+    new, ref = FrameAssembler(_NODES), ReferenceAssembler(_NODES)
+    t = t0
+    for dt, (a, b), d in steps:
+        t += dt
+        s = RangeSample(t, a, b, d)
+        _same_frames(new.push(s), ref.push(s))
+    assert (new.stats.frames, new.stats.incomplete, new.stats.ignored_samples) == (
+        ref.frames, ref.incomplete, ref.ignored)
+
+
+def _same_frames(got: list[Frame], want: list[Frame]) -> None:
+    assert [f.t for f in got] == [f.t for f in want]
+    for g, w in zip(got, want, strict=True):
+        assert g.values.dtype == w.values.dtype and np.array_equal(g.values, w.values)
+
+
+def test_a_simulated_log_goes_through_every_stage_as_before(demo_log: Path) -> None:
+    text = demo_log.read_text(encoding="utf-8")
+    want_lines, want_bad = reference_records(text.split("\n", 1)[1])
+    log = open_uwblog(demo_log)
+    lines = list(log.lines())
+    assert lines == [ln for ln in want_lines] and log.bad_records == want_bad
+    fmt = TiersFormat()
+    new, ref = FrameAssembler(_NODES), ReferenceAssembler(_NODES)
+    n_frames = 0
+    for ln in lines:
+        s = fmt.parse(ln.t, ln.text)
+        want = reference_parse(ln.text)
+        assert (s if s is not None else None) == (want._replace(t=ln.t) if isinstance(want, RangeSample) else None)
+        if s is not None:
+            got_frames = new.push(s)
+            _same_frames(got_frames, ref.push(s))
+            n_frames += len(got_frames)
+    assert n_frames > 500
+
+
+async def test_flat_out_replay_chunks_every_line_in_order(demo_log: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from uwbposed import service
+
+    monkeypatch.setattr(service, "REPLAY_CHUNK_LINES", 100)
+    chunks = [c async for c in service.replay_lines(demo_log, 0.0)]
+    assert [ln for c in chunks for ln in c] == list(open_uwblog(demo_log).lines())
+    assert all(len(c) == 100 for c in chunks[:-1]) and 0 < len(chunks[-1]) <= 100
