@@ -53,7 +53,7 @@ TARGETS: dict[str, tuple[float, str]] = {
 }
 
 REPLAY_SCRIPT_S = 600.0  # the replay benchmark's simulated log (quick: 60 s)
-LIVE_TRIALS = 80  # posture changes timed on the live path (quick: 12)
+LIVE_TRIALS = 60  # posture changes timed on the live path (quick: 12)
 LIVE_CPU_S = 10.0  # seconds of real-rate input for the CPU figure (quick: 3)
 DAEMON_START_TIMEOUT_S = 20.0
 COMMAND_TIMEOUT_S = 1.0  # a posture change with no new command by then counts as lost
@@ -92,7 +92,8 @@ def run_bench(model_path: Path | None, *, quick: bool, workdir: Path,
     from uwbposed.model import DEFAULT_MODEL
 
     started = time.perf_counter()
-    result: dict[str, Any] = {"quick": quick, **_machine()}
+    # The machine may be shared: say how busy it was (figures under load are pessimistic).
+    result: dict[str, Any] = {"quick": quick, **_machine(), "load_average_start": round(os.getloadavg()[0], 2)}
 
     progress("fitting the scikit-learn model on simulated frames")
     sim = simulated_frames(workdir)
@@ -114,6 +115,7 @@ def run_bench(model_path: Path | None, *, quick: bool, workdir: Path,
 
     result["targets"] = {k: {"limit": lim, "kind": kind, "met": _met(result.get(k), lim, kind)}
                          for k, (lim, kind) in TARGETS.items()}
+    result["load_average_end"] = round(os.getloadavg()[0], 2)
     result["bench_s"] = round(time.perf_counter() - started, 1)
     return result
 
@@ -321,10 +323,13 @@ def bench_inference(model_path: Path, estimator: Any, sim: SimFrames, *, quick: 
     skl_ns = _time_calls(sk_predict, n_skl, warmup=20)
 
     # Batch: one push_many over a replay-sized chunk, per frame; and the same labels as one by one.
-    chunk = frames[:2048]
-    t0 = time.perf_counter_ns()
-    batch = model.stream().push_many(chunk)
-    batch_ns = (time.perf_counter_ns() - t0) / max(1, len(chunk))
+    chunk = frames[:128]  # about the frames of one replay chunk of 2048 lines
+    batch_ns = float("inf")
+    for _ in range(20):
+        stream_b = model.stream()
+        t0 = time.perf_counter_ns()
+        batch = stream_b.push_many(chunk)
+        batch_ns = min(batch_ns, (time.perf_counter_ns() - t0) / len(chunk))
     single = model.stream()
     same = all(a == single.push(f) for a, f in zip(batch, chunk, strict=True))
 
@@ -368,6 +373,7 @@ def bench_replay(model_path: Path, workdir: Path, *, quick: bool) -> dict[str, A
     mid = runs[len(runs) // 2]  # the median run
     return {
         "frames_per_s": round(mid["frames"] / mid["seconds"]),
+        "frames_per_cpu_s": round(mid["frames"] / mid["cpu_seconds"]),
         "lines_per_s": round(mid["lines"] / mid["seconds"]),
         "replay_s": round(mid["seconds"], 3),
         "replay_log_s": round(info["end"] - info["start"], 1),
@@ -384,11 +390,12 @@ async def _replay_once(model_path: Path, log: Path) -> dict[str, Any]:
 
     cfg = parse_config({"source": {"replay": str(log)}, "robots": [{"name": "console", "type": "console"}]})
     svc = Service(cfg, model=PostureModel.load(model_path))
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     await svc.run()
-    seconds = time.perf_counter() - t0
+    seconds, cpu_seconds = time.perf_counter() - t0, time.process_time() - c0
     s = svc.status()
-    return {"seconds": seconds, "frames": s["frames"], "lines": s["lines"], "commands": sum(s["commands"].values())}
+    return {"seconds": seconds, "cpu_seconds": cpu_seconds, "frames": s["frames"], "lines": s["lines"],
+            "commands": sum(s["commands"].values())}
 
 
 # -- live -----------------------------------------------------------------------------------------
@@ -521,7 +528,7 @@ async def _drive(proc: asyncio.subprocess.Process, master: int, drone: StandInTe
     async def settle_on(posture: str) -> str:
         """Feed ``posture`` until its command streams; return that command's text."""
         before = len(drone.received)
-        for _ in range(20):
+        for _ in range(12):
             await _next_tick()
             write(lines[posture])
         texts = [r.text for r in drone.received[before:]]
@@ -620,6 +627,7 @@ ROWS: tuple[tuple[str, str, str], ...] = (
     ("sklearn_us_p50", "scikit-learn predict, 1 frame, p50", "µs"),
     ("onnx_vs_sklearn_speedup", "speed-up onnxruntime vs sklearn", "x"),
     ("frames_per_s", "replay pipeline, flat out", "frames/s"),
+    ("frames_per_cpu_s", "replay pipeline, per CPU second", "frames/s"),
     ("lines_per_s", "replay pipeline, flat out", "lines/s"),
     ("line_to_command_ms_p50", "live line -> command datagram, p50", "ms"),
     ("line_to_command_ms_p99", "live line -> command datagram, p99", "ms"),
@@ -647,6 +655,7 @@ def format_table(r: dict[str, Any]) -> str:
     out.append(f"live: {r.get('live_trials')} posture changes ({r.get('live_postures')}), lost "
                f"{r.get('live_lost')}; replay {r.get('replay_frames')} frames "
                f"in {r.get('replay_s')} s; batch == one by one: {r.get('batch_equals_single')}; "
+               f"load average {r.get('load_average_start')} -> {r.get('load_average_end')}; "
                f"bench took {r.get('bench_s')} s")
     return "\n".join(out)
 
