@@ -2,7 +2,9 @@
 
 Each optimised stage is checked against the plain implementation it replaced (kept here as the
 reference, as it was in commit 5dd2ad9): the TIERS line parser, the .uwblog record reader and the
-frame assembler, on generated input (hypothesis) and on a simulated log.
+frame assembler, on generated input (hypothesis) and on a simulated log. One difference is on
+purpose: a .uwblog time such as '²' (a digit to str.isdigit, not to float) used to raise; it is
+now a bad record like any other.
 """
 
 from __future__ import annotations
@@ -77,7 +79,8 @@ def reference_records(text: str) -> tuple[list[Line], int]:
         line = raw.rstrip("\r\n")
         tab = line.find("\t")
         ts = line[:tab] if tab > 0 else ""
-        if tab < 0 or not ts.replace(".", "", 1).isdigit():
+        # isdigit() here let '²' through to float(), which raised: the one change, on purpose.
+        if tab < 0 or not ts.replace(".", "", 1).isdecimal():
             bad += 1
             continue
         out.append(Line(float(ts), line[tab + 1 :]))
@@ -189,7 +192,7 @@ _record = st.one_of(
     st.builds(lambda t, txt, end: f"{t:.6f}\t{txt}{end}", st.floats(0, 2e9, allow_nan=False),
               st.text(max_size=20).filter(lambda s: "\n" not in s), st.sampled_from(["", "\r"])),
     st.sampled_from(["# note", "#", "", "\t3;2", "12\t", "1.2.3\tx", "-1.0\tx", "1e9\tx", "٣.٥\tx", "12.5 x",
-                     "\r", ".5\tx", "5.\tx"]),
+                     "\r", ".5\tx", "5.\tx", "²\tx", "1²\t3;2"]),
     st.text(max_size=20).filter(lambda s: "\n" not in s),
 )
 

@@ -84,8 +84,9 @@ class Uwblog:
     def _records(self, f: TextIO) -> Iterator[Line]:
         for raw in f:
             ts, tab, text = raw.partition("\t")
-            # The time is digits with one '.'; checking keeps exceptions off the common path.
-            if tab and ts.replace(".", "", 1).isdigit():
+            # The time is decimal digits with one '.'; checking keeps exceptions off the common
+            # path. (isdecimal, not isdigit: float() refuses digits such as '²'.)
+            if tab and ts.replace(".", "", 1).isdecimal():
                 # tuple.__new__: Line's own __new__ is a Python-level function, a third of this loop.
                 yield tuple.__new__(Line, (float(ts), text.rstrip("\r\n")))
             elif not raw.startswith("#"):

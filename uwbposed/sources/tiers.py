@@ -45,16 +45,25 @@ class TiersFormat(LineFormat):
         # body holds still, so the same lines recur: most lines are parsed by one dict lookup.
         self._memo: dict[str, tuple[int, int, float] | str] = {}
 
-    def _parse(self, t: float, text: str) -> RangeSample | str:
+    def parse(self, t: float, text: str) -> RangeSample | None:
+        """:meth:`LineFormat.parse` (same counts, same answers) with the memo in front: the hot
+        path of a replay, one call per line."""
+        self.lines += 1
         hit = self._memo.get(text)
         if hit is None:
             if len(self._memo) >= MEMO_LINES:
                 self._memo.clear()
             hit = self._memo[text] = self._parse_text(text)
         if isinstance(hit, str):
-            return hit
+            self.skipped[hit] += 1
+            return None
+        self.samples += 1
         # tuple.__new__: RangeSample's own __new__ is a Python-level function, slower than the rest.
         return tuple.__new__(RangeSample, (t, *hit))
+
+    def _parse(self, t: float, text: str) -> RangeSample | str:
+        found = self._parse_text(text)
+        return found if isinstance(found, str) else RangeSample(t, *found)
 
     def _parse_text(self, text: str) -> tuple[int, int, float] | str:
         m = _RANGE.fullmatch(text)
