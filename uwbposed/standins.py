@@ -5,7 +5,7 @@
     async with StandInTello() as drone:            # listens on 127.0.0.1, ephemeral port
         cfg = {"type": "tello", "name": "t", "host": drone.host, "port": drone.port}
         ...
-        drone.texts("takeoff")                     # every "takeoff" datagram received
+        drone.commands("takeoff")                  # every "takeoff" datagram received
         drone.received                             # [Received(t, text, addr)], t = time.monotonic()
 
 It answers ``ok`` to ``command``, ``takeoff``, ``land``, ``emergency``, ``stop``, ``speed x`` and
@@ -14,7 +14,8 @@ drone. ``answers={"takeoff": "error"}`` overrides the answer of one command word
 answer at all), ``respond=False`` makes it mute, ``delay_s`` delays every answer.
 ``state_port=P`` streams state datagrams (SDK 1.3, or 2.0 EDU with ``edu=True``) at
 ``state_rate_hz`` to the sender's address on port ``P`` once it has seen ``command``, as the drone
-does; the height follows the flight (0 cm landed, ``flying_height_cm`` in the air).
+does; the height follows the flight (0 cm landed, ``flying_height_cm`` in the air);
+``send_state = False`` pauses it (a drone gone from the Wi-Fi).
 """
 
 from __future__ import annotations
@@ -71,6 +72,7 @@ class StandInTello(asyncio.DatagramProtocol):
         self.state_rate_hz = state_rate_hz
         self.edu = edu
         self.flying_height_cm = flying_height_cm
+        self.send_state = True
         self.received: list[Received] = []
         self._flight = _Flight()
         self._transport: asyncio.DatagramTransport | None = None
@@ -109,7 +111,7 @@ class StandInTello(asyncio.DatagramProtocol):
     def flying(self) -> bool:
         return self._flight.flying
 
-    def texts(self, word: str | None = None) -> list[str]:
+    def commands(self, word: str | None = None) -> list[str]:
         """Every datagram text received, or those whose first word is ``word``."""
         return [r.text for r in self.received if word is None or r.text.split(" ", 1)[0] == word]
 
@@ -176,7 +178,7 @@ class StandInTello(asyncio.DatagramProtocol):
         period = 1.0 / self.state_rate_hz
         while True:
             await asyncio.sleep(period)
-            if self._state_to is not None and self._state_transport is not None:
+            if self.send_state and self._state_to is not None and self._state_transport is not None:
                 with contextlib.suppress(OSError):
                     self._state_transport.sendto(self.state_text().encode(), self._state_to)
 
