@@ -6,9 +6,11 @@ No timing assertions: the figures are the benchmark's output, not something a te
 from __future__ import annotations
 
 import json
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+import structlog
 
 from uwbposed import bench, cli
 from uwbposed.frames import FrameAssembler
@@ -44,6 +46,15 @@ def test_family_is_read_off_the_graph(tiny_model: Path) -> None:
     assert (family.kind, family.hidden, family.activation, family.scaled) == ("mlp", (32,), "relu", True)
 
 
+@pytest.fixture
+def _keep_logging() -> Iterator[None]:
+    """The command sets up logging for the process, as every command does; undo it after."""
+    saved = structlog.get_config()
+    yield
+    structlog.configure(**saved)
+
+
+@pytest.mark.usefixtures("_keep_logging")
 def test_bench_quick_reports_every_key(tiny_model: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert cli.main(["bench", "--quick", "--json", "--model", str(tiny_model)]) == 0
     out = capsys.readouterr().out.strip().splitlines()

@@ -224,6 +224,9 @@ def test_assembler_matches_the_reference(t0: float, steps: list[tuple[float, tup
         _same_frames(new.push(s), ref.push(s))
     assert (new.stats.frames, new.stats.incomplete, new.stats.ignored_samples) == (
         ref.frames, ref.incomplete, ref.ignored)
+    values, times = new.last_samples()
+    assert values.dtype == np.float32 and np.array_equal(values, ref._values)
+    assert times.dtype == np.float64 and np.array_equal(times, ref._times)
 
 
 def _same_frames(got: list[Frame], want: list[Frame]) -> None:

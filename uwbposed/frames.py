@@ -64,7 +64,7 @@ class FrameAssembler:
     def last_samples(self) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float64]]:
         """Copies of every pair's latest distance and its sample time (-inf: none yet), in
         ``pairs`` order: what a live view shows, including pairs gone stale between frames."""
-        return self._values.copy(), self._times.copy()
+        return self._values.copy(), np.array(self._times, dtype=np.float64)
 
     def push(self, sample: RangeSample) -> list[Frame]:
         """Add one sample; return the frames whose ticks fall before it (usually 0 or 1)."""
