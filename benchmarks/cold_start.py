@@ -1,0 +1,55 @@
+"""What one call costs after the process slept, as the daemon does between two lines.
+
+    .venv/bin/python benchmarks/cold_start.py
+
+The live path runs once per line, with 4 to 66 ms of sleep in between; on a busy or virtual
+machine the caches are cold by then. This times the same calls hot and after a gap: one
+onnxruntime run of the default model, one small numpy matmul, a short pure-Python loop.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from uwbposed.model import DEFAULT_MODEL, PostureModel
+
+
+def timed(fn: Callable[[], object], gap_s: float, n: int = 40) -> tuple[float, float]:
+    out = []
+    for _ in range(n):
+        if gap_s:
+            time.sleep(gap_s)
+        t0 = time.perf_counter()
+        fn()
+        out.append(time.perf_counter() - t0)
+    p50, p90 = np.percentile(np.array(out) * 1e6, [50, 90])
+    return float(p50), float(p90)
+
+
+def main() -> None:
+    model = PostureModel.load(DEFAULT_MODEL)
+    x = (1.0 + np.random.default_rng(0).random((1, len(model.info.pairs)))).astype(np.float32)
+    w = np.ones((x.shape[1], 64), np.float32)
+
+    def python_loop() -> None:
+        s = 0
+        for i in range(200):
+            s += i
+
+    calls: list[tuple[str, Callable[[], object]]] = [
+        ("onnxruntime predict, 1 frame", lambda: model.predict_features(x)),
+        ("numpy (1,10)@(10,64)", lambda: x @ w),
+        ("python loop of 200", python_loop),
+    ]
+    print(f"{'call':<30}" + "".join(f"{f'after {g * 1e3:g} ms':>22}" for g in (0, 0.001, 0.01, 0.066)))
+    for name, fn in calls:
+        cells = [timed(fn, g) for g in (0.0, 0.001, 0.01, 0.066)]
+        print(f"{name:<30}" + "".join(f"{f'{a:.1f} / {b:.1f} µs':>22}" for a, b in cells))
+    print("(p50 / p90; 'after 0 ms' is back to back)")
+
+
+if __name__ == "__main__":
+    main()

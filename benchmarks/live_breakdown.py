@@ -1,0 +1,118 @@
+"""Where the live path's time goes, in one process: pty write -> ... -> stand-in Tello.
+
+    .venv/bin/python benchmarks/live_breakdown.py [--level info] [--trials 60]
+
+The daemon's Service (pty source, tello robot, n=k=1 and no hold as in ``uwbposed bench``) runs
+in this process with a few stages wrapped to stamp the first time they see the change:
+the pipeline's feed, the model stream, the onnxruntime call, the mailbox, the Tello send, the
+stand-in's arrival. Prints the time from the write of the completing line to each, p50 and p90.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import os
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from uwbposed import bench
+from uwbposed.config import parse_config
+from uwbposed.logs import setup_logging
+from uwbposed.model import DEFAULT_MODEL, ModelStream, PostureModel
+from uwbposed.robots import tello
+from uwbposed.robots.base import PostureMailbox
+from uwbposed.service import Pipeline, Service
+from uwbposed.standins import StandInTello
+
+marks: dict[str, float] = {}
+
+
+def stamp(name: str, fn: Callable[..., Any], when: Callable[..., bool] = lambda *a: True) -> Callable[..., Any]:
+    def wrapped(*args: Any) -> Any:
+        if when(*args):
+            marks.setdefault(name, time.monotonic())
+        return fn(*args)
+    return wrapped
+
+
+def install() -> None:
+    feed = Pipeline.feed
+
+    async def stamped_feed(self: Pipeline, lines: Any) -> None:
+        marks.setdefault("feed", time.monotonic())
+        await feed(self, lines)
+
+    Pipeline.feed = stamped_feed  # type: ignore[method-assign]
+    ModelStream.push_many = stamp("model stream", ModelStream.push_many, lambda s, f: bool(f))  # type: ignore[method-assign]
+    PostureModel.predict_features = stamp("onnxruntime", PostureModel.predict_features)  # type: ignore[method-assign]
+    PostureMailbox.put = stamp("mailbox", PostureMailbox.put,  # type: ignore[method-assign]
+                               lambda mb, p, now: mb.posture is None or mb.posture.state != p.state)
+    tello.TelloRobot._send = stamp("tello send", tello.TelloRobot._send)  # type: ignore[method-assign]
+
+
+async def run(trials: int) -> None:
+    x, y = "left", "right"
+    lines = {p: bench._posture_lines(p) for p in (x, y)}
+    master, slave = os.openpty()
+    async with StandInTello() as drone:
+        cfg = parse_config({
+            "source": {"serial": {"port": os.ttyname(slave), "bytesize": 8, "parity": "N", "stopbits": 1}},
+            "posture": {"n": 1, "k": 1, "k_exit": 1, "min_confidence": 0.0, "hold_s": 0.0, "long_hold_s": 0.0},
+            "robots": [{"name": "drone", "type": "tello", "host": "127.0.0.1", "port": drone.port, "state_port": None}],
+        })
+        svc = Service(cfg, model=PostureModel.load(DEFAULT_MODEL))
+        task = asyncio.create_task(svc.run())
+        for _ in range(400):  # the robot's first datagram: the daemon is up
+            if drone.received:
+                break
+            await asyncio.sleep(0.05)
+        cmd: dict[str, str] = {}
+        for p in (x, y):
+            for _ in range(10):
+                await bench._next_tick()
+                os.write(master, "".join(s + "\r\n" for s in lines[p]).encode())
+            cmd[p] = drone.received[-1].text
+        rows = []
+        current = x
+        await bench._next_tick()
+        os.write(master, "".join(s + "\r\n" for s in lines[current]).encode())
+        for _ in range(trials):
+            await bench._next_tick()
+            marks.clear()
+            seen = len(drone.received)
+            t0 = time.monotonic()
+            os.write(master, (lines[current][0] + "\r\n").encode())
+            got = await bench._arrival(drone, seen, cmd[current], 1.0)
+            if got is not None and len(marks) == 5:
+                rows.append([marks[k] - t0 for k in ("feed", "model stream", "onnxruntime", "mailbox", "tello send")]
+                            + [got - t0])
+            current = y if current == x else x
+            os.write(master, "".join(s + "\r\n" for s in lines[current]).encode())
+        svc.stop_event.set()
+        await task
+    os.close(master)
+    os.close(slave)
+    a = np.array(rows) * 1e6
+    print(f"{len(rows)} changes; load average {os.getloadavg()[0]:.1f}; µs from the write of the completing line")
+    names = ("-> Pipeline.feed", "-> ModelStream.push_many", "-> onnxruntime run", "-> mailbox.put",
+             "-> TelloRobot._send", "-> arrival at stand-in")
+    for name, col in zip(names, a.T, strict=True):
+        print(f"{name:28s} p50 {np.percentile(col, 50):7.0f}   p90 {np.percentile(col, 90):7.0f}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--level", default="info", choices=("debug", "info", "warning", "error"))
+    ap.add_argument("--trials", type=int, default=60)
+    args = ap.parse_args()
+    setup_logging("json", args.level)
+    install()
+    asyncio.run(run(args.trials))
+
+
+if __name__ == "__main__":
+    main()
