@@ -331,7 +331,13 @@ def bench_inference(model_path: Path, estimator: Any, sim: SimFrames, *, quick: 
         batch = stream_b.push_many(chunk)
         batch_ns = min(batch_ns, (time.perf_counter_ns() - t0) / len(chunk))
     single = model.stream()
-    same = all(a == single.push(f) for a, f in zip(batch, chunk, strict=True))
+    one_by_one = [single.push(f) for f in chunk]
+    # Exact equality holds for the MLP; a linear model's batched GEMM can differ in the last bits
+    # of the confidence (labels equal), which the second figure shows.
+    same = batch == one_by_one
+    same_labels = [p.label if p else None for p in batch] == [p.label if p else None for p in one_by_one]
+    conf_diff = max((abs(a.confidence - b.confidence) for a, b in zip(batch, one_by_one, strict=True) if a and b),
+                    default=0.0)
 
     inf_p50 = _pct(ort_ns, 50, 1e3)
     skl_p50 = _pct(skl_ns, 50, 1e3)
@@ -344,6 +350,8 @@ def bench_inference(model_path: Path, estimator: Any, sim: SimFrames, *, quick: 
         "stream_push_us_p99": round(_pct(push_ns, 99, 1e3), 2),
         "batch_us_per_frame": round(batch_ns / 1e3, 3),
         "batch_equals_single": same,
+        "batch_labels_equal_single": same_labels,
+        "batch_max_confidence_diff": conf_diff,
         "sklearn_us_p50": round(skl_p50, 2),
         "sklearn_us_p99": round(_pct(skl_ns, 99, 1e3), 2),
         "onnx_vs_sklearn_speedup": round(skl_p50 / inf_p50, 1),
