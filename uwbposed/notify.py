@@ -29,6 +29,7 @@ log = structlog.get_logger("uwbposed.notify")
 
 # Without a watchdog, STATUS= is still refreshed this often so `systemctl status` is current.
 STATUS_INTERVAL_S = 5.0
+NO_FRAMES_S = 1.0  # no complete frame for this long: STATUS says so instead of the last posture
 
 
 class Notifier:
@@ -94,12 +95,15 @@ def status_text(service: Service) -> str:
     """``posture up (0.93), 15.0 frames/s, robots 2/2 connected`` for ``systemctl status``."""
     s = service.status()
     posture = s["posture"] or "unsure"
+    last = service.pipeline.last_frame_t
+    if last is None or service.clock.now() - last > NO_FRAMES_S:
+        posture = "none (no frames)"  # the last posture is stale: do not show it as current
     if s["override"]:
         posture = f"OVERRIDE {s['override']}"
     robots = s["robots"]
     connected = sum(1 for r in robots.values() if r["connected"])
     failed = len(s["failed_robots"])
-    text = f"posture {posture}, {service.frame_rate():.1f} frames/s, robots {connected}/{len(robots)} connected"
+    text = f"posture {posture}, {s['frames_per_s']:.1f} frames/s, robots {connected}/{len(robots)} connected"
     if failed:
         text += f", {failed} failed to start"
     return text
@@ -116,11 +120,11 @@ async def notify_component(service: Service) -> None:
     log.info("notify_ready", watchdog_s=None if wd is None else round(wd * 2, 3))
     unhealthy_reported: str | None = None
     try:
-        while not service.stop_event.is_set():
+        while not service.stopping.is_set():
             with contextlib.suppress(TimeoutError):
                 async with asyncio.timeout(interval):
-                    await service.stop_event.wait()
-            if service.stop_event.is_set():
+                    await service.stopping.wait()
+            if service.stopping.is_set():
                 break
             fields: dict[str, str | int] = {"STATUS": status_text(service)}
             problem = service.health()

@@ -37,9 +37,11 @@ from uwbposed.uwblog import open_uwblog
 
 log = structlog.get_logger("uwbposed.service")
 
-SHUTDOWN_TIMEOUT_S = 1.5
+SHUTDOWN_TIMEOUT_S = 1.4  # each robot's safe-state send and close, at shutdown
+RUNNER_STOP_S = 0.3  # a runner finishing the command it is in, before the shutdown action
 REPLAY_CHUNK_LINES = 2048
 REPLAY_TAIL_S = 1.0  # after the last line, let robots see the stall and go safe
+REPLAY_CONNECT_WAIT_S = 5.0  # a replay waits this long at most for every robot's first connect
 
 
 FrameListener = Callable[[Frame, Prediction | None, Posture | None], None]
@@ -168,7 +170,12 @@ class Service:
         fmt = make_format(src.format, min_m=src.min_m, max_m=src.max_m)
         self.pipeline = Pipeline(fmt, model, nodes, root.frames.rate_hz, root.frames.stale_s,
                                  Debouncer(root.posture), self.clock)
-        self.pipeline.wearer = root.wearer
+        # config wearer:, else the name a per-wearer model was enrolled for (uwbposed enroll)
+        from uwbposed.enroll import resolve_wearer
+
+        self.pipeline.wearer, mismatch = resolve_wearer(root.wearer, model.info if model else None)
+        if mismatch:
+            log.warning("wearer_mismatch", detail=mismatch)
         if self.jsonl is not None:
             sink, pairs = self.jsonl, self.pipeline.assembler.pairs
             self.pipeline.listeners.append(
@@ -180,7 +187,8 @@ class Service:
         self.command_listeners: list[Callable[[float, str, str], None]] = []
         for cls, rcfg in config.robots:
             self._add_robot(cls, rcfg)
-        self.stop_event = asyncio.Event()
+        self.stop_event = asyncio.Event()  # a stop was asked for (signal, UI, tests)
+        self.stopping = asyncio.Event()  # the shutdown has begun, for whatever reason
         self.started = time.monotonic()
         self.components: list[Component] = []
         self.override_state: str | None = None  # the operator's hover/land, until resume
@@ -203,6 +211,8 @@ class Service:
             for listener in self.command_listeners:
                 listener(now, name, command)
 
+        if getattr(rcfg, "wearer", "") is None and self.pipeline.wearer is not None:
+            rcfg = rcfg.model_copy(update={"wearer": self.pipeline.wearer})  # the posture stream names them
         try:
             robot = cls(rcfg, emit)
         except Exception as e:  # noqa: BLE001 - one bad plugin is reported, the rest run
@@ -239,20 +249,21 @@ class Service:
         A lost serial port is not unhealthy: the source is retrying by itself and a restart
         would not bring the radio back. A task that died is: only a restart recovers it."""
         src = self._source_task
-        if src is not None and src.done() and not self.stop_event.is_set():
+        if src is not None and src.done() and not self.stopping.is_set():
             return "the source task ended"
         dead = [t.get_name() for t in self._runner_tasks if t.done()]
-        if dead and not self.stop_event.is_set():
+        if dead and not self.stopping.is_set():
             return "robot task(s) ended: " + ", ".join(dead)
         return None
 
     def status(self) -> dict[str, Any]:
         p = self.pipeline
         return {
+            "wearer": p.wearer,
             "posture": p.posture.state if p.posture else None,
             "override": self.override_state,
             "uptime_s": round(time.monotonic() - self.started, 1),
-            "frames_per_s": round(self._frame_rate, 2),
+            "frames_per_s": round(self.frame_rate(), 2),
             "label": p.posture.label if p.posture else None,
             "confidence": p.posture.confidence if p.posture else None,
             "lines": p.fmt.lines,
@@ -300,6 +311,12 @@ class Service:
 
     async def _supervise(self) -> int:
         runner_tasks = [asyncio.create_task(r.run(), name=f"robot:{r.robot.name}") for r in self.runners]
+        if self.replay is not None and self.runners:
+            waits = [asyncio.create_task(r.first_attempt.wait()) for r in self.runners]
+            _, pending = await asyncio.wait(waits, timeout=REPLAY_CONNECT_WAIT_S)
+            for w in pending:
+                w.cancel()
+            await asyncio.gather(*waits, return_exceptions=True)
         source = asyncio.create_task(self._source(), name="source")
         self._source_task, self._runner_tasks = source, runner_tasks
         stats = asyncio.create_task(self._stats_loop(), name="stats")
@@ -310,10 +327,17 @@ class Service:
             if source.done() and not source.cancelled() and source.exception() is not None:
                 raise source.exception()  # type: ignore[misc]
         finally:
+            # Stopping however we got here (signal, end of a replay, a failed source): the
+            # components see it (notify sends STOPPING=1) while the robots are made safe.
+            # stop_event stays as it was: it tells whether a stop was asked for (`replay --ui`
+            # keeps serving after a recording ends by itself).
+            self.stopping.set()
             for t in (source, stopper, stats):
                 t.cancel()
-            await asyncio.gather(source, stopper, stats, return_exceptions=True)
+            # The robots first: the source's own cleanup (closing the port, up to a second)
+            # goes on meanwhile, and must not delay anybody's safe state.
             await self._shutdown(runner_tasks)
+            await asyncio.gather(source, stopper, stats, return_exceptions=True)
             for t in parts:
                 t.cancel()
             await asyncio.gather(*parts, return_exceptions=True)
@@ -322,12 +346,19 @@ class Service:
     async def _shutdown(self, runner_tasks: list[asyncio.Task[None]]) -> None:
         for r in self.runners:
             r.mailbox.stop()
-        _, pending = await asyncio.wait(runner_tasks, timeout=0.3) if runner_tasks else (set(), set())
+        _, pending = await asyncio.wait(runner_tasks, timeout=RUNNER_STOP_S) if runner_tasks else (set(), set())
         for t in pending:
             t.cancel()
         await asyncio.gather(*runner_tasks, return_exceptions=True)
         if self.runners:
-            await asyncio.wait([asyncio.create_task(r.shutdown()) for r in self.runners], timeout=SHUTDOWN_TIMEOUT_S)
+            # All robots at once, each bounded: a dead link must not keep the others waiting,
+            # and the whole shutdown stays inside systemd's (and the issue's) 2 s.
+            tasks = [asyncio.create_task(r.shutdown(), name=f"shutdown:{r.robot.name}") for r in self.runners]
+            _, late = await asyncio.wait(tasks, timeout=SHUTDOWN_TIMEOUT_S)
+            for t in late:
+                log.warning("robot_shutdown_timeout", task=t.get_name(), timeout_s=SHUTDOWN_TIMEOUT_S)
+                t.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)
         log.info("stopped", **self.counters())
 
     def counters(self) -> dict[str, Any]:

@@ -168,8 +168,13 @@ class RobotRunner:
         self._action: str | None = None  # the action last entered
         self._stall_since: float | None = None
         self._unsure_since: float | None = None
-        self._stall_action_done = False
+        # Whether the robot moved since the last stall action: a robot that never took off
+        # (or already landed in this stall) is not sent the stall action (say, land) again.
+        self._moved = False
         self._log = log.bind(robot=robot.name)
+        # Set once the first connect has succeeded or failed: a replay starts after it, so the
+        # first seconds of a flat-out replay do not pass while a robot's link is still opening.
+        self.first_attempt = asyncio.Event()
 
     def desired(self, now: float) -> str:
         """The action the robot should be doing now."""
@@ -188,7 +193,8 @@ class RobotRunner:
         elif self._unsure_since is None:
             self._unsure_since = now
         unsure_too_long = self._unsure_since is not None and now - self._unsure_since >= self.config.unsure_s
-        if not fresh or unsure_too_long:
+        # Once in fail-safe, only a fresh *confident* posture ends it: unsure frames do not.
+        if not fresh or unsure_too_long or (unsure and self._stall_since is not None):
             if self._stall_since is None:
                 self._stall_since = now
                 self.stats.fail_safe = True
@@ -196,7 +202,8 @@ class RobotRunner:
                     reason = "no fresh posture" if not fresh else "posture unsure"
                     self._log.warning("fail_safe", reason=reason, stall_s=self.config.stall_s,
                                       unsure_s=self.config.unsure_s)
-            if self.config.stall_action and now - self._stall_since >= self.config.stall_action_after_s:
+            if (self.config.stall_action and self._moved
+                    and now - self._stall_since >= self.config.stall_action_after_s):
                 return self.config.stall_action
             return robot.SAFE_ACTION
         if self._stall_since is not None:
@@ -217,15 +224,14 @@ class RobotRunner:
             now = self.clock.now()
             action = self.desired(now)
             kind = type(self.robot).ACTIONS[action]
-            if kind is ActionKind.ONCE and action == self.config.stall_action and action != self._action:
-                # A ONCE stall action (say, land) is sent once per stall; after it (or when the
-                # link came back mid-stall) the safe setpoint streams instead.
-                if self._stall_action_done:
-                    action = type(self.robot).SAFE_ACTION
-                    kind = type(self.robot).ACTIONS[action]
-                else:
-                    self._stall_action_done = True
             if action != self._action:
+                if action == self.config.stall_action:
+                    # A ONCE stall action (land) is sent once: the safe setpoint streams after it.
+                    self._moved = self._moved and kind is ActionKind.STREAM
+                elif action == type(self.robot).LAND_ACTION:
+                    self._moved = False  # landed (posture or operator): a stall need not land it again
+                elif action != type(self.robot).SAFE_ACTION:
+                    self._moved = True
                 await self._perform(action, repeat=False)
                 next_tick = self.clock.now() + self._period
             elif now >= next_tick:
@@ -233,8 +239,6 @@ class RobotRunner:
                 stream = action if kind is ActionKind.STREAM else type(self.robot).SAFE_ACTION
                 await self._perform(stream, repeat=True)
                 next_tick = max(next_tick + self._period, self.clock.now())
-            if self._stall_since is None:
-                self._stall_action_done = False
             self.mailbox.changed.clear()
             await self.clock.wait_event(self.mailbox.changed, next_tick)
 
@@ -270,6 +274,7 @@ class RobotRunner:
             report("robot_connect_failed", error=msg, retry_in_s=round(delay, 2))
             self.stats.last_error = msg
             await self.robot.close()
+            self.first_attempt.set()
             await self._sleep_or_stop(delay)
             return False
         if self._backoff.failures:
@@ -277,6 +282,7 @@ class RobotRunner:
         self._backoff.reset()
         self.stats.connected = True
         self._log.info("robot_connected")
+        self.first_attempt.set()
         return True
 
     async def _sleep_or_stop(self, delay: float) -> None:

@@ -48,9 +48,7 @@ def headline_table(results: dict[str, Any], models: Sequence[str] | None = None)
     return "\n".join(rows)
 
 
-def write_model_card(
-    model_path: Path, card: dict[str, Any], evaluation: dict[str, Any] | None = None
-) -> None:
+def write_model_card(model_path: Path, card: dict[str, Any], evaluation: dict[str, Any] | None = None) -> None:
     """``<model>.md`` and ``<model>.json`` beside the model."""
     if evaluation is not None:
         card = card | {"evaluation": _evaluation_summary(evaluation)}
@@ -59,7 +57,8 @@ def write_model_card(
     lines = [
         f"# Model card: `{card['model']}`",
         "",
-        f"- **Estimator**: {card['estimator']} {json.dumps(card.get('params', {}))}",
+        f"- **Estimator**: {card['estimator']}"
+        + (f" (chosen: {json.dumps(card['params'])})" if card.get("params") else ""),
         f"- **Features**: `{json.dumps(card['feature_spec'], sort_keys=True)}`",
         f"- **Classes**: {', '.join(card['classes'])}",
         f"- **Nodes**: {', '.join(map(str, card['nodes']))}; pairs in this order: "
@@ -68,7 +67,8 @@ def write_model_card(
         f"- **Paper**: {card['paper']}",
         f"- **Training wearers**: {', '.join(card['training_wearers'])} "
         f"({card['frames']} frames at 15 Hz, {card['training_rows']} training rows)",
-        f"- **Created**: {card['created']} on {card['host']}; {card['size_bytes']} bytes",
+        f"- **Created**: {card['created']} on {card['host']}; {card['size_bytes']} bytes"
+        + (f", by `{card['command']}`" if card.get("command") else ""),
         "- **onnxruntime vs scikit-learn label agreement**: "
         + ", ".join(f"{k} {v:.3%}" for k, v in card["onnx_agreement"].items()),
         f"- **Latency** (onnxruntime, one frame, 1 thread): median {card['latency_us']['median']} µs, "
@@ -111,6 +111,12 @@ def write_model_card(
             "",
             ev["table"],
             "",
+            *[f"- **{m}**: {d}" for m, d in ev.get("models", {}).items()],
+            "",
+            "Frame accuracy on each left-out wearer (trained on the other three). The full report "
+            "(per-class figures, confusion matrices, noise, fewer nodes, latency) is `report.md` in the "
+            "evaluate output folder; a copy of the one for this model is in `models/evaluation/`.",
+            "",
         ]
     lines += ["## Limits", "", *[f"- {x}" for x in LIMITS], ""]
     model_path.with_suffix(".md").write_text("\n".join(lines))
@@ -120,6 +126,7 @@ def _evaluation_summary(results: dict[str, Any]) -> dict[str, Any]:
     return {
         "command": results["meta"].get("command", ""),
         "table": headline_table(results),
+        "models": results["meta"].get("models", {}),
         "mean_accuracy": {m: r["mean_accuracy"] for m, r in results["lowo"].items()},
     }
 
@@ -162,9 +169,7 @@ def plot_confusion(results: dict[str, Any], out: Path) -> list[str]:
         ax.set_yticks(range(len(classes)), classes)
         ax.set_xlabel("predicted")
         ax.set_ylabel("true")
-        ax.set_title(
-            f"{m}: confusion summed over the leave-one-wearer-out folds (row-normalised)", fontsize=8
-        )
+        ax.set_title(f"{m}: confusion summed over the leave-one-wearer-out folds (row-normalised)", fontsize=8)
         fig.colorbar(im, ax=ax, fraction=0.046)
         fig.tight_layout()
         name = f"confusion_{m}.png"
@@ -214,6 +219,30 @@ def plot_folds(results: dict[str, Any], out: Path) -> str:
     fig.savefig(out / "folds.png", dpi=110)
     plt.close(fig)
     return "folds.png"
+
+
+def plot_elbow(results: dict[str, Any], out: Path) -> str | None:
+    """The KNN inner-fold error against k for every outer fold, with the chosen k marked."""
+    folds = results["lowo"].get("knn", {}).get("folds", [])
+    curves = [(f["wearer"], f["params"].get("tuning", {})) for f in folds]
+    curves = [(w, t) for w, t in curves if t.get("ks")]
+    if not curves:
+        return None
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6, 3.6))
+    for w, t in curves:
+        (line,) = ax.plot(t["ks"], t["inner_error"], marker=".", label=f"outer fold: test {w}")
+        k = t["chosen_k"]
+        ax.plot([k], [t["inner_error"][t["ks"].index(k)]], "o", ms=10, mfc="none", color=line.get_color())
+    ax.set_xscale("log")
+    ax.set_xlabel("k")
+    ax.set_ylabel("inner-fold error")
+    ax.set_title("KNN (Manhattan): elbow of the inner leave-one-wearer-out error (circled: chosen k)", fontsize=8)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / "knn_elbow.png", dpi=110)
+    plt.close(fig)
+    return "knn_elbow.png"
 
 
 def plot_noise(results: dict[str, Any], out: Path) -> str:
@@ -326,6 +355,9 @@ def write_report(results: dict[str, Any], out_dir: str | Path) -> Path:
             chosen.append(f"- {m}: " + "; ".join(ps))
     if chosen:
         md += ["Hyperparameters chosen per fold (inner folds by wearer):", "", *chosen, ""]
+    elbow = plot_elbow(results, out)
+    if elbow:
+        md += [f"![KNN elbow]({elbow})", ""]
     md += [
         "## Per class (pooled over folds)",
         "",
@@ -335,9 +367,7 @@ def write_report(results: dict[str, Any], out_dir: str | Path) -> Path:
     for m, r in results["lowo"].items():
         if "per_class" in r:
             md.append(f"| {m} F1 | " + " | ".join(f"{r['per_class'][c]['f1']:.2f}" for c in classes) + " |")
-            md.append(
-                f"| {m} recall | " + " | ".join(f"{r['per_class'][c]['recall']:.2f}" for c in classes) + " |"
-            )
+            md.append(f"| {m} recall | " + " | ".join(f"{r['per_class'][c]['recall']:.2f}" for c in classes) + " |")
     md += [
         "",
         "![per-class F1](" + plot_per_class(results, out, "f1") + ")",
@@ -363,9 +393,7 @@ def write_report(results: dict[str, Any], out_dir: str | Path) -> Path:
         for m, per_mode in noise["results"].items():
             for mode in noise["modes"]:
                 vals = [per_mode[mode][str(lv)]["mean"] for lv in noise["levels_cm"]]
-                md.append(
-                    f"| {m} | {mode} | " + " | ".join("–" if v is None else f"{v:.3f}" for v in vals) + " |"
-                )
+                md.append(f"| {m} | {mode} | " + " | ".join("–" if v is None else f"{v:.3f}" for v in vals) + " |")
         md += ["", f"![noise]({plot_noise(results, out)})", ""]
     if "ablation" in results:
         abl = results["ablation"]
