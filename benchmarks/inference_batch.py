@@ -52,8 +52,9 @@ def main() -> None:
         got, want = push_many(), floor()
         assert [(p.t, p.label) for p in got if p] == [(p.t, p.label) for p in want]
     n = len(frames)
+    floor_name = "floor: stack + 1 run + Predictions" if window == 1 else "model part only (1 run + Predictions)"
     for name, fn in [("ModelStream.push_many", push_many), ("  of which the feature stream", features_only),
-                     ("floor: stack + 1 run + Predictions", floor)]:
+                     (floor_name, floor)]:
         dt = min(timeit.repeat(fn, number=20, repeat=7, timer=time.process_time)) / 20
         print(f"{name:38s} {dt / n * 1e6:6.2f} µs/frame")
 

@@ -53,10 +53,11 @@ TARGETS: dict[str, tuple[float, str]] = {
 }
 
 REPLAY_SCRIPT_S = 600.0  # the replay benchmark's simulated log (quick: 60 s)
-LIVE_TRIALS = 120  # posture changes timed on the live path, one per frame (quick: 24)
+LIVE_TRIALS = 120  # at most this many posture changes timed on the live path
+LIVE_TRIALS_S = 8.0  # within about this long (quick: 3 s); a feature window longer than a frame means fewer
+CHANGE_WAIT_S = 0.02  # after a completing line, wait this long for a command before the next lines
 LIVE_CPU_S = 10.0  # seconds of real-rate input for the CPU figure (quick: 3)
 DAEMON_START_TIMEOUT_S = 20.0
-COMMAND_TIMEOUT_S = 1.0  # a posture change with no new command by then counts as lost
 TICK_MARGIN_S = 0.010  # write this long after a frame tick, well clear of the boundary
 
 
@@ -97,7 +98,7 @@ def run_bench(model_path: Path | None, *, quick: bool, workdir: Path,
 
     progress("fitting the scikit-learn model on simulated frames")
     sim = simulated_frames(workdir)
-    model_path = model_path or DEFAULT_MODEL
+    model_path = (model_path or DEFAULT_MODEL).resolve()  # the daemon resolves paths from its config
     family = family_of(model_path)
     F, y = features_of(model_path, sim)
     estimator = fit_sklearn(family, F, y)
@@ -503,7 +504,8 @@ async def bench_live(model_path: Path, workdir: Path, *, quick: bool) -> dict[st
                 sys.executable, "-m", "uwbposed", "run", "--config", str(config),
                 stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=err)
         try:
-            return await _drive(proc, master, drone, lines, x, y, quick) | {"live_postures": f"{x}<->{y}"}
+            result = await _drive(proc, master, drone, lines, x, y, quick, _feature_window(model_path))
+            return result | {"live_postures": f"{x}<->{y}"}
         except (TimeoutError, RuntimeError) as e:
             tail = err_path.read_text(errors="replace")[-2000:]
             raise RuntimeError(f"live benchmark failed: {e}; daemon stderr:\n{tail}") from None
@@ -519,8 +521,14 @@ async def bench_live(model_path: Path, workdir: Path, *, quick: bool) -> dict[st
             os.close(slave)
 
 
+def _feature_window(model_path: Path) -> int:
+    from uwbposed.model import PostureModel
+
+    return PostureModel.load(model_path).info.spec.window
+
+
 async def _drive(proc: asyncio.subprocess.Process, master: int, drone: StandInTello, lines: dict[str, list[str]],
-                 x: str, y: str, quick: bool) -> dict[str, Any]:
+                 x: str, y: str, quick: bool, window: int) -> dict[str, Any]:
     def write(text: Sequence[str]) -> None:
         os.write(master, "".join(s + "\r\n" for s in text).encode("ascii"))
 
@@ -537,7 +545,7 @@ async def _drive(proc: asyncio.subprocess.Process, master: int, drone: StandInTe
     async def settle_on(posture: str) -> str:
         """Feed ``posture`` until its command streams; return that command's text."""
         before = len(drone.received)
-        for _ in range(12):
+        for _ in range(window + 6):  # a full feature window of it, then a few setpoints
             await _next_tick()
             write(lines[posture])
         texts = [r.text for r in drone.received[before:]]
@@ -549,28 +557,39 @@ async def _drive(proc: asyncio.subprocess.Process, master: int, drone: StandInTe
     if cmd[x] == cmd[y]:
         raise RuntimeError(f"{x} and {y} give the same command {cmd[x]!r}")
 
-    # One trial per frame tick, the posture alternating every frame. Just after tick k, one line
-    # alone (a body pair, the value it already has) completes frame k, whose values are the lines
-    # written after tick k-1: the other posture than frame k-1's, so frame k enters it at once
-    # (n=k=1, hold 0). Time from that write to the arrival of the new setpoint at the stand-in;
-    # then the lines of the next posture, for frame k+1.
+    # Just after each frame tick, one line alone (a body pair, the value it already has)
+    # completes the frame of the lines written since the tick before. The lines written are one
+    # posture until its command arrives, then the other: with a 1-frame feature window every frame
+    # is a change; with a window of w frames the change comes when the window feature flips
+    # (about w/2 frames for a median). n=k=1 and hold 0, so the frame that flips the model's
+    # answer changes the posture. Latency: from the write of the line that completed that frame
+    # (the last one written before the command arrived) to the new setpoint's arrival.
     latencies: list[float] = []
     lost = 0
+    budget_s = 3.0 if quick else LIVE_TRIALS_S
+    max_ticks = (window + 4) * 3  # no change within this many frames: the trial is lost
     await _next_tick()
-    write(lines[x])
-    current = x  # the posture of the lines written since the last tick
-    for _ in range(24 if quick else LIVE_TRIALS):
+    writing = x  # the posture of the lines written since the last tick
+    write(lines[writing])
+    want, seen, ticks = cmd[writing], len(drone.received), 0
+    triggers: list[float] = []
+    start = time.monotonic()
+    while len(latencies) < LIVE_TRIALS and time.monotonic() - start < budget_s:
         await _next_tick()
-        seen = len(drone.received)
-        t0 = time.monotonic()  # the stand-in stamps arrivals with time.monotonic()
-        write(lines[current][:1])
-        got = await _arrival(drone, seen, cmd[current], COMMAND_TIMEOUT_S)
-        if got is None:
-            lost += 1
+        triggers.append(time.monotonic())  # the stand-in stamps arrivals with time.monotonic()
+        write(lines[writing][:1])
+        got = await _arrival(drone, seen, want, CHANGE_WAIT_S)
+        ticks += 1
+        if got is not None:
+            latencies.append(got - max((t for t in triggers if t <= got), default=triggers[-1]))
+        elif ticks < max_ticks:
+            write(lines[writing])
+            continue
         else:
-            latencies.append(got - t0)
-        current = y if current == x else x
-        write(lines[current])
+            lost += 1
+        writing = y if writing == x else x
+        want, seen, ticks, triggers = cmd[writing], len(drone.received), 0, []
+        write(lines[writing])
 
     # CPU and RSS at the real rate: each pair at ~13 Hz, one line per exchange (18 per 76 ms).
     cpu_s = 3.0 if quick else LIVE_CPU_S
