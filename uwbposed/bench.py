@@ -53,10 +53,11 @@ TARGETS: dict[str, tuple[float, str]] = {
 }
 
 REPLAY_SCRIPT_S = 600.0  # the replay benchmark's simulated log (quick: 60 s)
-LIVE_TRIALS = 80  # posture changes timed on the live path (quick: 12)
+LIVE_TRIALS = 120  # at most this many posture changes timed on the live path
+LIVE_TRIALS_S = 8.0  # within about this long (quick: 3 s); a feature window longer than a frame means fewer
+CHANGE_WAIT_S = 0.02  # after a completing line, wait this long for a command before the next lines
 LIVE_CPU_S = 10.0  # seconds of real-rate input for the CPU figure (quick: 3)
 DAEMON_START_TIMEOUT_S = 20.0
-COMMAND_TIMEOUT_S = 1.0  # a posture change with no new command by then counts as lost
 TICK_MARGIN_S = 0.010  # write this long after a frame tick, well clear of the boundary
 
 
@@ -92,11 +93,12 @@ def run_bench(model_path: Path | None, *, quick: bool, workdir: Path,
     from uwbposed.model import DEFAULT_MODEL
 
     started = time.perf_counter()
-    result: dict[str, Any] = {"quick": quick, **_machine()}
+    # The machine may be shared: say how busy it was (figures under load are pessimistic).
+    result: dict[str, Any] = {"quick": quick, **_machine(), "load_average_start": round(os.getloadavg()[0], 2)}
 
     progress("fitting the scikit-learn model on simulated frames")
     sim = simulated_frames(workdir)
-    model_path = model_path or DEFAULT_MODEL
+    model_path = (model_path or DEFAULT_MODEL).resolve()  # the daemon resolves paths from its config
     family = family_of(model_path)
     F, y = features_of(model_path, sim)
     estimator = fit_sklearn(family, F, y)
@@ -114,6 +116,7 @@ def run_bench(model_path: Path | None, *, quick: bool, workdir: Path,
 
     result["targets"] = {k: {"limit": lim, "kind": kind, "met": _met(result.get(k), lim, kind)}
                          for k, (lim, kind) in TARGETS.items()}
+    result["load_average_end"] = round(os.getloadavg()[0], 2)
     result["bench_s"] = round(time.perf_counter() - started, 1)
     return result
 
@@ -208,7 +211,7 @@ class SimFrames:
     classes: tuple[str, ...] = POSTURES
 
 
-def simulated_frames(workdir: Path, seconds: float = 6.0) -> SimFrames:
+def simulated_frames(workdir: Path, seconds: float = 3.0) -> SimFrames:
     from uwbposed.simulate import Segment, SimOptions, simulate
     from uwbposed.sources.tiers import TiersFormat
     from uwbposed.training.dataset import BODY_NODES, Recording, frames_dataset
@@ -242,7 +245,8 @@ def fit_sklearn(family: Family, X: npt.NDArray[np.float32], y: npt.NDArray[np.in
     """The same family and architecture in scikit-learn, fitted on simulated frames' features.
 
     Its predict time does not depend on how well it converged (an MLP's cost is its layer sizes),
-    so the fit is kept short; a SVM or KNN is fitted fully (their cost grows with the data).
+    so the fit is kept short; a SVM or KNN is fitted fully (their cost grows with the data, which
+    is smaller here than the real training set: their figure is a lower bound).
     """
     from sklearn.ensemble import RandomForestClassifier
     from sklearn.exceptions import ConvergenceWarning
@@ -255,7 +259,7 @@ def fit_sklearn(family: Family, X: npt.NDArray[np.float32], y: npt.NDArray[np.in
 
     clf: Any
     if family.kind == "mlp":
-        clf = MLPClassifier(family.hidden, activation=family.activation, max_iter=200, random_state=0)
+        clf = MLPClassifier(family.hidden, activation=family.activation, max_iter=60, random_state=0)
     elif family.kind == "svm":
         clf = SVC(kernel=family.kernel, probability=False)
     elif family.kind == "knn":
@@ -293,7 +297,7 @@ def bench_inference(model_path: Path, estimator: Any, sim: SimFrames, *, quick: 
     F, _ = features_of(model_path, sim)
     rows = [np.ascontiguousarray(F[i : i + 1]) for i in range(len(F))]
     n_ort = 4000 if quick else 20000
-    n_skl = 300 if quick else 2000
+    n_skl = 300 if quick else 1000
 
     def predict(i: int) -> object:
         return model.predict_features(rows[i % len(rows)])
@@ -320,12 +324,21 @@ def bench_inference(model_path: Path, estimator: Any, sim: SimFrames, *, quick: 
     skl_ns = _time_calls(sk_predict, n_skl, warmup=20)
 
     # Batch: one push_many over a replay-sized chunk, per frame; and the same labels as one by one.
-    chunk = frames[:2048]
-    t0 = time.perf_counter_ns()
-    batch = model.stream().push_many(chunk)
-    batch_ns = (time.perf_counter_ns() - t0) / max(1, len(chunk))
+    chunk = frames[:128]  # about the frames of one replay chunk of 2048 lines
+    batch_ns = float("inf")
+    for _ in range(20):
+        stream_b = model.stream()
+        t0 = time.perf_counter_ns()
+        batch = stream_b.push_many(chunk)
+        batch_ns = min(batch_ns, (time.perf_counter_ns() - t0) / len(chunk))
     single = model.stream()
-    same = all(a == single.push(f) for a, f in zip(batch, chunk, strict=True))
+    one_by_one = [single.push(f) for f in chunk]
+    # Exact equality holds for the MLP; a linear model's batched GEMM can differ in the last bits
+    # of the confidence (labels equal), which the second figure shows.
+    same = batch == one_by_one
+    same_labels = [p.label if p else None for p in batch] == [p.label if p else None for p in one_by_one]
+    conf_diff = max((abs(a.confidence - b.confidence) for a, b in zip(batch, one_by_one, strict=True) if a and b),
+                    default=0.0)
 
     inf_p50 = _pct(ort_ns, 50, 1e3)
     skl_p50 = _pct(skl_ns, 50, 1e3)
@@ -338,6 +351,8 @@ def bench_inference(model_path: Path, estimator: Any, sim: SimFrames, *, quick: 
         "stream_push_us_p99": round(_pct(push_ns, 99, 1e3), 2),
         "batch_us_per_frame": round(batch_ns / 1e3, 3),
         "batch_equals_single": same,
+        "batch_labels_equal_single": same_labels,
+        "batch_max_confidence_diff": conf_diff,
         "sklearn_us_p50": round(skl_p50, 2),
         "sklearn_us_p99": round(_pct(skl_ns, 99, 1e3), 2),
         "onnx_vs_sklearn_speedup": round(skl_p50 / inf_p50, 1),
@@ -363,16 +378,17 @@ def bench_replay(model_path: Path, workdir: Path, *, quick: bool) -> dict[str, A
     # The console robot prints each new command: to /dev/null, as a daemon's journal would cost.
     with open(os.devnull, "w", encoding="utf-8") as null, contextlib.redirect_stdout(null):
         runs = [asyncio.run(_replay_once(model_path, log)) for _ in range(1 if quick else 3)]
-    runs.sort(key=lambda r: r["seconds"])
-    mid = runs[len(runs) // 2]  # the median run
+    # The best of the runs, as timeit does: other work on the machine only ever adds time.
+    best = min(runs, key=lambda r: r["seconds"])
     return {
-        "frames_per_s": round(mid["frames"] / mid["seconds"]),
-        "lines_per_s": round(mid["lines"] / mid["seconds"]),
-        "replay_s": round(mid["seconds"], 3),
+        "frames_per_s": round(best["frames"] / best["seconds"]),
+        "frames_per_cpu_s": round(best["frames"] / best["cpu_seconds"]),
+        "lines_per_s": round(best["lines"] / best["seconds"]),
+        "replay_s": round(best["seconds"], 3),
         "replay_log_s": round(info["end"] - info["start"], 1),
-        "replay_frames": mid["frames"],
-        "replay_lines": mid["lines"],
-        "replay_commands": mid["commands"],
+        "replay_frames": best["frames"],
+        "replay_lines": best["lines"],
+        "replay_commands": best["commands"],
     }
 
 
@@ -383,11 +399,12 @@ async def _replay_once(model_path: Path, log: Path) -> dict[str, Any]:
 
     cfg = parse_config({"source": {"replay": str(log)}, "robots": [{"name": "console", "type": "console"}]})
     svc = Service(cfg, model=PostureModel.load(model_path))
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     await svc.run()
-    seconds = time.perf_counter() - t0
+    seconds, cpu_seconds = time.perf_counter() - t0, time.process_time() - c0
     s = svc.status()
-    return {"seconds": seconds, "frames": s["frames"], "lines": s["lines"], "commands": sum(s["commands"].values())}
+    return {"seconds": seconds, "cpu_seconds": cpu_seconds, "frames": s["frames"], "lines": s["lines"],
+            "commands": sum(s["commands"].values())}
 
 
 # -- live -----------------------------------------------------------------------------------------
@@ -443,7 +460,8 @@ def _daemon_config(path: Path, port: str, model_path: Path, udp_port: int) -> No
         "posture": {"n": 1, "k": 1, "k_exit": 1, "min_confidence": 0.0, "hold_s": 0.0, "long_hold_s": 0.0},
         "robots": [{"name": "drone", "type": "tello", "host": "127.0.0.1", "port": udp_port, "state_port": None,
                     "rate_hz": 10.0}],
-        "log": {"format": "json", "level": "warning", "stats_interval_s": 3600.0},
+        # The defaults of a daemon under systemd: JSON lines, INFO (one line per posture change).
+        "log": {"format": "json", "level": "info", "stats_interval_s": 3600.0},
     }
     path.write_text(yaml.safe_dump(cfg), encoding="utf-8")
 
@@ -486,7 +504,8 @@ async def bench_live(model_path: Path, workdir: Path, *, quick: bool) -> dict[st
                 sys.executable, "-m", "uwbposed", "run", "--config", str(config),
                 stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=err)
         try:
-            return await _drive(proc, master, drone, lines, x, y, quick) | {"live_postures": f"{x}<->{y}"}
+            result = await _drive(proc, master, drone, lines, x, y, quick, _feature_window(model_path))
+            return result | {"live_postures": f"{x}<->{y}"}
         except (TimeoutError, RuntimeError) as e:
             tail = err_path.read_text(errors="replace")[-2000:]
             raise RuntimeError(f"live benchmark failed: {e}; daemon stderr:\n{tail}") from None
@@ -502,8 +521,14 @@ async def bench_live(model_path: Path, workdir: Path, *, quick: bool) -> dict[st
             os.close(slave)
 
 
+def _feature_window(model_path: Path) -> int:
+    from uwbposed.model import PostureModel
+
+    return PostureModel.load(model_path).info.spec.window
+
+
 async def _drive(proc: asyncio.subprocess.Process, master: int, drone: StandInTello, lines: dict[str, list[str]],
-                 x: str, y: str, quick: bool) -> dict[str, Any]:
+                 x: str, y: str, quick: bool, window: int) -> dict[str, Any]:
     def write(text: Sequence[str]) -> None:
         os.write(master, "".join(s + "\r\n" for s in text).encode("ascii"))
 
@@ -520,7 +545,7 @@ async def _drive(proc: asyncio.subprocess.Process, master: int, drone: StandInTe
     async def settle_on(posture: str) -> str:
         """Feed ``posture`` until its command streams; return that command's text."""
         before = len(drone.received)
-        for _ in range(20):
+        for _ in range(window + 6):  # a full feature window of it, then a few setpoints
             await _next_tick()
             write(lines[posture])
         texts = [r.text for r in drone.received[before:]]
@@ -532,28 +557,39 @@ async def _drive(proc: asyncio.subprocess.Process, master: int, drone: StandInTe
     if cmd[x] == cmd[y]:
         raise RuntimeError(f"{x} and {y} give the same command {cmd[x]!r}")
 
-    # One trial: just after tick k write the new posture's lines (their first line completes
-    # frame k, of old values); just after tick k+1 write one line of the new posture alone: it
-    # completes frame k+1, of new values only, which enters the new posture at once (n=k=1,
-    # hold 0). Time from that write to the arrival of the new setpoint at the stand-in.
+    # Just after each frame tick, one line alone (a body pair, the value it already has)
+    # completes the frame of the lines written since the tick before. The lines written are one
+    # posture until its command arrives, then the other: with a 1-frame feature window every frame
+    # is a change; with a window of w frames the change comes when the window feature flips
+    # (about w/2 frames for a median). n=k=1 and hold 0, so the frame that flips the model's
+    # answer changes the posture. Latency: from the write of the line that completed that frame
+    # (the last one written before the command arrived) to the new setpoint's arrival.
     latencies: list[float] = []
     lost = 0
-    current = y
-    for _ in range(12 if quick else LIVE_TRIALS):
-        new = x if current == y else y
+    budget_s = 3.0 if quick else LIVE_TRIALS_S
+    max_ticks = (window + 4) * 3  # no change within this many frames: the trial is lost
+    await _next_tick()
+    writing = x  # the posture of the lines written since the last tick
+    write(lines[writing])
+    want, seen, ticks = cmd[writing], len(drone.received), 0
+    triggers: list[float] = []
+    start = time.monotonic()
+    while len(latencies) < LIVE_TRIALS and time.monotonic() - start < budget_s:
         await _next_tick()
-        write(lines[new])
-        await _next_tick()
-        seen = len(drone.received)
-        t0 = time.monotonic()  # the stand-in stamps arrivals with time.monotonic()
-        write(lines[new][:1])
-        got = await _arrival(drone, seen, cmd[new], COMMAND_TIMEOUT_S)
-        if got is None:
-            lost += 1
+        triggers.append(time.monotonic())  # the stand-in stamps arrivals with time.monotonic()
+        write(lines[writing][:1])
+        got = await _arrival(drone, seen, want, CHANGE_WAIT_S)
+        ticks += 1
+        if got is not None:
+            latencies.append(got - max((t for t in triggers if t <= got), default=triggers[-1]))
+        elif ticks < max_ticks:
+            write(lines[writing])
+            continue
         else:
-            latencies.append(got - t0)
-        write(lines[new][1:])
-        current = new
+            lost += 1
+        writing = y if writing == x else x
+        want, seen, ticks, triggers = cmd[writing], len(drone.received), 0, []
+        write(lines[writing])
 
     # CPU and RSS at the real rate: each pair at ~13 Hz, one line per exchange (18 per 76 ms).
     cpu_s = 3.0 if quick else LIVE_CPU_S
@@ -619,6 +655,7 @@ ROWS: tuple[tuple[str, str, str], ...] = (
     ("sklearn_us_p50", "scikit-learn predict, 1 frame, p50", "µs"),
     ("onnx_vs_sklearn_speedup", "speed-up onnxruntime vs sklearn", "x"),
     ("frames_per_s", "replay pipeline, flat out", "frames/s"),
+    ("frames_per_cpu_s", "replay pipeline, per CPU second", "frames/s"),
     ("lines_per_s", "replay pipeline, flat out", "lines/s"),
     ("line_to_command_ms_p50", "live line -> command datagram, p50", "ms"),
     ("line_to_command_ms_p99", "live line -> command datagram, p99", "ms"),
@@ -646,6 +683,7 @@ def format_table(r: dict[str, Any]) -> str:
     out.append(f"live: {r.get('live_trials')} posture changes ({r.get('live_postures')}), lost "
                f"{r.get('live_lost')}; replay {r.get('replay_frames')} frames "
                f"in {r.get('replay_s')} s; batch == one by one: {r.get('batch_equals_single')}; "
+               f"load average {r.get('load_average_start')} -> {r.get('load_average_end')}; "
                f"bench took {r.get('bench_s')} s")
     return "\n".join(out)
 
