@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import numpy.typing as npt
 import pytest
@@ -171,3 +173,28 @@ def test_fit_ours_refuses_too_little_data() -> None:
 
 def test_build_ours_is_a_fresh_estimator() -> None:
     assert not hasattr(build_ours(0), "classes_")
+
+
+@pytest.mark.parametrize("name", ["raw", "median", "quantile_ranks"])
+def test_stream_push_many_equals_push_one_by_one(name: str) -> None:
+    """Chunks of any size, across gaps and chunk boundaries, give push()'s features exactly."""
+    rng = np.random.default_rng(5)
+    n = 200
+    X = rng.uniform(0.3, 3.0, (n, 10)).astype(np.float32)
+    t = np.arange(n) / 15.0
+    t[80:] += 1.0  # a gap: the window starts over
+    spec = FeatureSpec(name=name, n_pairs=10, window=1 if name == "raw" else 7)
+    one = FeaturePipeline(spec).stream()
+    expected = [(i, f) for i in range(n) if (f := one.push(float(t[i]), X[i])) is not None]
+    many = FeaturePipeline(spec).stream()
+    got: list[tuple[int, np.ndarray]] = []
+    i = 0
+    for size in itertools.cycle([1, 3, 0, 17, 2, 50]):
+        if i >= n:
+            break
+        F, keep = many.push_many(list(t[i : i + size]), X[i : i + size])
+        got.extend((i + k, F[j]) for j, k in enumerate(keep))
+        i += size
+    assert [k for k, _ in got] == [k for k, _ in expected]
+    for (_, a), (_, b) in zip(got, expected, strict=True):
+        assert np.array_equal(a, b)

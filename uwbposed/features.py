@@ -25,7 +25,7 @@ Feature sets (``FeatureSpec.name``), each a function of the (m, window, n_pairs)
 from __future__ import annotations
 
 import json
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -145,6 +145,38 @@ class FeatureStream:
         features: Array = self.pipeline.features(self._ring[None, i + 1 : i + 1 + w])[0]
         return features
 
+    def push_many(self, ts: Sequence[float], rows: Array) -> tuple[Array, list[int]]:
+        """``push`` for a chunk of frames at once, with one feature computation for all their
+        windows (replay): the feature rows, and the indices of the frames that have one."""
+        spec = self.pipeline.spec
+        w, n = spec.window, len(ts)
+        if n == 0:
+            return np.zeros((0, self.pipeline.n_features), np.float32), []
+        rows = np.asarray(rows, dtype=np.float32).reshape(n, spec.n_pairs)
+        # The current run's last w-1 frames, oldest first, then the new ones.
+        h = min(self._count, w - 1)
+        start = (self._next - h) % w
+        X = np.concatenate([self._ring[start : start + h], rows]) if h else rows
+        count, last_t, keep = self._count, self._last_t, []
+        for j, t in enumerate(ts):
+            if last_t is not None and t - last_t > self._max_step:
+                count = 0
+            last_t = t
+            count = min(count + 1, w)
+            if count == w:
+                keep.append(j)
+        if keep:
+            idx = (np.asarray(keep) + h)[:, None] + np.arange(-w + 1, 1)[None, :]
+            features = self.pipeline.features(X[idx])
+        else:
+            features = np.zeros((0, self.pipeline.n_features), np.float32)
+        # Leave the ring as push() would have: the run's last `count` frames end at slot w-1.
+        tail = X[len(X) - min(count, len(X)) :]
+        self._ring[w - len(tail) : w] = tail
+        self._ring[2 * w - len(tail) :] = tail
+        self._next, self._count, self._last_t = 0, count, last_t
+        return features, keep
+
 
 class FeaturePipeline:
     def __init__(self, spec: FeatureSpec) -> None:
@@ -158,10 +190,11 @@ class FeaturePipeline:
             raise ValueError(f"feature window ({spec.window}) and n_pairs ({spec.n_pairs}) must be >= 1")
         self.spec = spec
         self._fn = FEATURE_SETS[spec.name]
+        self._n_features = int(self.features(np.ones((1, spec.window, spec.n_pairs), np.float32)).shape[1])
 
     @property
     def n_features(self) -> int:
-        return int(self.features(np.ones((1, self.spec.window, self.spec.n_pairs), np.float32)).shape[1])
+        return self._n_features
 
     def features(self, windows: Array) -> Array:
         """(m, window, n_pairs) -> (m, n_features). The one place features are computed."""

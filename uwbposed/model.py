@@ -171,17 +171,19 @@ class ModelStream:
         return self.model.prediction(frame.t, int(labels[0]), probs[0])
 
     def push_many(self, frames: Sequence[Frame]) -> list[Prediction | None]:
-        """Same results as push() one by one, with one onnxruntime call for the whole chunk."""
-        rows: list[npt.NDArray[np.float32]] = []
-        where: list[int] = []
-        for i, frame in enumerate(frames):
-            f = self._feature(frame)
-            if f is not None:
-                rows.append(f)
-                where.append(i)
+        """Same results as push() one by one, with one feature computation and one onnxruntime
+        call for the whole chunk."""
         out: list[Prediction | None] = [None] * len(frames)
-        if rows:
-            labels, probs = self.model.predict_features(np.stack(rows))
+        if not frames:
+            return out
+        rows = np.stack([f.values for f in frames])
+        if rows.shape[1] != self._n_pairs:
+            raise ModelError(
+                f"{self.model.info.path}: frame has {rows.shape[1]} values, the model expects {self._n_pairs} pairs"
+            )
+        features, where = self._features.push_many([f.t for f in frames], rows)
+        if where:
+            labels, probs = self.model.predict_features(features)
             for j, i in enumerate(where):
                 out[i] = self.model.prediction(frames[i].t, int(labels[j]), probs[j])
         return out
