@@ -41,9 +41,9 @@ async def test_replay_is_deterministic_across_speeds(tmp_path: Path, tiny_model:
     from uwbposed.simulate import SimOptions, parse_script, simulate
 
     log = tmp_path / "short.uwblog"
-    simulate(parse_script("standby:1,up:1"), log, SimOptions(seed=3))
+    simulate(parse_script("standby:1,up:1.5,left:1.5"), log, SimOptions(seed=3, garbage_rate=0.05))
     fast = await _replay(log, tiny_model, speed=0.0)
-    slow = await _replay(log, tiny_model, speed=8.0)
+    slow = await _replay(log, tiny_model, speed=10.0)
     assert fast == slow
 
 

@@ -55,6 +55,11 @@ class FrameAssembler:
         self._times = [-math.inf] * n
         self._next_k: int | None = None  # index of the next tick on the grid
 
+    @property
+    def next_tick(self) -> float:
+        """The time of the next frame not yet emitted (inf before the first sample)."""
+        return math.inf if self._next_k is None else self._next_k / self.rate_hz
+
     def reset(self) -> None:
         """Forget all values (a new recording or a reconnected source)."""
         self._values[:] = 0.0

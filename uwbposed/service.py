@@ -122,7 +122,9 @@ class Pipeline:
             if self._publish(frame, pred) and virtual:
                 await settle()  # let the robots act on the new posture at this frame's time
         if virtual and lines:
-            await self.clock.advance(lines[-1].t)  # type: ignore[attr-defined]
+            # Not past the next frame's tick: that frame comes with a later line, and robots
+            # must see it before any deadline after it, however the lines were chunked.
+            await self.clock.advance(min(lines[-1].t, self.assembler.next_tick))  # type: ignore[attr-defined]
 
     def _publish(self, frame: Frame, pred: Prediction | None) -> bool:
         """Hand the frame's posture to every robot; True if the posture state changed."""
