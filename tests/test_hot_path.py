@@ -83,7 +83,12 @@ def reference_records(text: str) -> tuple[list[Line], int]:
         if tab < 0 or not ts.replace(".", "", 1).isdecimal():
             bad += 1
             continue
-        out.append(Line(float(ts), line[tab + 1 :]))
+        t = float(ts)
+        # Damage by time (on purpose): a record that goes back or jumps over an hour ahead.
+        if out and (t < out[-1].t or t - out[-1].t > 3600.0):
+            bad += 1
+            continue
+        out.append(Line(t, line[tab + 1 :]))
     return out, bad
 
 
@@ -125,8 +130,8 @@ class ReferenceAssembler:
                         self.incomplete += 1
                     k += 1
                 self._next_k = k
-        self._values[idx] = sample.metres
-        if t > self._times[idx]:
+        if t >= self._times[idx]:  # on purpose: an older sample never replaces a newer one
+            self._values[idx] = sample.metres
             self._times[idx] = t
         return out
 

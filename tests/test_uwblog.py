@@ -121,3 +121,16 @@ def test_replay_of_a_non_log_exits_66(tmp_path: Path) -> None:
     p.write_bytes(b"\x89PNG\r\n")
     rc, err = _replay(str(p), "--no-model")
     assert rc == 66 and "not a .uwblog" in err
+
+
+def test_times_going_back_or_jumping_far_ahead_are_damage() -> None:
+    from uwbposed.uwblog import Uwblog
+
+    text = "# uwbposed-log 1\n10.0\ta\n11.0\tb\n5.0\tback\n99999999999.0\tfuture\n12.0\tc\n²\tnot-a-time\n"
+    import io
+
+    f = io.StringIO(text)
+    f.readline()
+    log = Uwblog(Path("<memory>"))
+    assert [ln.text for ln in log._records(f)] == ["a", "b", "c"]
+    assert log.bad_records == 3

@@ -83,8 +83,8 @@ class FrameAssembler:
             self._next_k = math.floor(t * self.rate_hz) + 1
         elif t * self.rate_hz > self._next_k:  # a tick before t is due (ceil(x) - 1 >= k  <=>  x > k)
             self._ticks_until(t, out)
-        self._values[idx] = sample.metres
-        if t > self._times[idx]:
+        if t >= self._times[idx]:  # an older sample never replaces a newer one
+            self._values[idx] = sample.metres
             self._times[idx] = t
         return out
 

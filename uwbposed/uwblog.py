@@ -18,6 +18,7 @@ loses only its damaged lines.
 from __future__ import annotations
 
 import io
+import math
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,6 +27,7 @@ from typing import TextIO
 from uwbposed.types import Line
 
 MAGIC = "# uwbposed-log 1"
+MAX_JUMP_S = 3600.0  # a record this far ahead of the one before is damaged, not a pause
 
 
 class UwblogError(ValueError):
@@ -82,13 +84,21 @@ class Uwblog:
             yield from self._records(f)
 
     def _records(self, f: TextIO) -> Iterator[Line]:
+        last = -math.inf
         for raw in f:
             ts, tab, text = raw.partition("\t")
             # The time is decimal digits with one '.'; checking keeps exceptions off the common
             # path. (isdecimal, not isdigit: float() refuses digits such as '²'.)
             if tab and ts.replace(".", "", 1).isdecimal():
+                t = float(ts)
+                # Records are written in time order: one that goes back, or jumps more than
+                # MAX_JUMP_S ahead, is damage (it would drag the replay's clock with it).
+                if t < last or (t - last > MAX_JUMP_S and last != -math.inf):
+                    self.bad_records += 1
+                    continue
+                last = t
                 # tuple.__new__: Line's own __new__ is a Python-level function, a third of this loop.
-                yield tuple.__new__(Line, (float(ts), text.rstrip("\r\n")))
+                yield tuple.__new__(Line, (t, text.rstrip("\r\n")))
             elif not raw.startswith("#"):
                 self.bad_records += 1
 
