@@ -230,6 +230,9 @@ def parse_config(data: Any, base_dir: Path | None = None, path: Path | None = No
         if cfg.name in names:
             errors.append(f"robots.{i}.name: duplicate robot name {cfg.name!r}")
         names.add(cfg.name)
+        if root is not None and cfg.stall_s < root.posture.gap_s:
+            # Else a gap between the two would end the fail-safe on the debouncer's old votes.
+            errors.append(f"robots.{i}.stall_s: must be at least posture.gap_s ({root.posture.gap_s} s)")
         robots.append((cls, cfg))
     if root is None:
         raise ConfigError(errors)
