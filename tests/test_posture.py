@@ -231,3 +231,12 @@ def test_deterministic(data: st.DataObject, cfg: PostureConfig) -> None:
         pred = Prediction(t, label, conf) if label is not None else None
         assert d1.push(t, pred) == d2.push(t, pred)
     assert d1.changes == d2.changes
+
+
+def test_two_short_bursts_with_the_state_winning_between_them_never_add_up() -> None:
+    """Found by hypothesis: a takeoff burst, the old state winning again, a second burst; the
+    candidate's hold must start over instead of counting from the first burst."""
+    cfg = PostureConfig(n=7, k=4, k_exit=0, min_confidence=0.0, hold_s=0.0, long_hold_s=0.5)
+    labels = ["standby"] * 12 + ["takeoff"] * 4 + ["standby"] * 7 + ["takeoff"] * 4
+    frames = [(i * DT, lab, 1.0 if lab == "takeoff" else 0.0) for i, lab in enumerate(labels)]
+    assert "takeoff" not in run(cfg, frames)

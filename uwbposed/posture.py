@@ -74,7 +74,9 @@ class Debouncer:
             hold = c.long_hold_s if leader in self._long else c.hold_s
             if t - self._candidate_since >= hold - 1e-9:
                 self._enter(leader)
-        elif leader is None or votes < c.k:
+        else:
+            # No new posture is winning k of n (nobody, or the current state again): a holding
+            # candidate starts over, so two short bursts never add up to one long hold.
             self._candidate = None
         if self.state is not None and self._counts[self.state] < max(c.k_exit, 1):
             self._enter(None)
