@@ -9,9 +9,11 @@ same log times, and tests need no sleeps.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import heapq
 import itertools
 import time
+from collections.abc import Iterator
 from typing import Protocol
 
 
@@ -63,6 +65,11 @@ class Clock(Protocol):
         """Wait for ``event`` or until ``deadline``; True if the event was set."""
         ...
 
+    def working(self) -> contextlib.AbstractContextManager[None]:
+        """Around wall-clock work on the samples' time (a robot's command on the wire): a
+        replay's clock does not move on meanwhile."""
+        ...
+
 
 class WallClock:
     """Unix time that never goes backwards (monotonic, offset to the epoch once)."""
@@ -79,6 +86,9 @@ class WallClock:
     async def wait_event(self, event: Wakeup, deadline: float) -> bool:
         return await event.wait(max(0.0, deadline - self.now()))
 
+    def working(self) -> contextlib.AbstractContextManager[None]:
+        return contextlib.nullcontext()
+
 
 class VirtualClock:
     """Time set by the replay; sleepers wake in deadline order as it advances."""
@@ -87,6 +97,23 @@ class VirtualClock:
         self._now = start
         self._heap: list[tuple[float, int, asyncio.Future[None]]] = []
         self._seq = itertools.count()
+        # Robots in the middle of a command (awaiting a drone's "ok" on the wall clock): time
+        # waits for them, so a flat-out replay stamps each command at the log time a real-time
+        # one would. Their commands are bounded by their own timeouts.
+        self._busy = 0
+        self._quiet = asyncio.Event()
+        self._quiet.set()
+
+    @contextlib.contextmanager
+    def working(self) -> Iterator[None]:
+        self._busy += 1
+        self._quiet.clear()
+        try:
+            yield
+        finally:
+            self._busy -= 1
+            if self._busy == 0:
+                self._quiet.set()
 
     def now(self) -> float:
         return self._now
@@ -118,6 +145,8 @@ class VirtualClock:
 
     async def advance(self, t: float) -> None:
         """Move time to ``t``, waking every sleeper due by then at its own deadline."""
+        if self._busy:
+            await self._quiet.wait()
         while self._heap and self._heap[0][0] <= t:
             deadline, _, fut = heapq.heappop(self._heap)
             if fut.done():  # woken by its event already, or cancelled
@@ -126,6 +155,8 @@ class VirtualClock:
             fut.set_result(None)
             # Let the woken task run up to its next await at this time.
             await settle()
+            if self._busy:
+                await self._quiet.wait()
         self._now = max(self._now, t)
 
     def pending(self) -> int:

@@ -252,8 +252,9 @@ class RobotRunner:
             self.stats.last_action = action
             self._log.info("robot_action", action=action)
         try:
-            async with asyncio.timeout(self.config.command_timeout_s):
-                await self.robot.perform(action, self.mailbox.posture, repeat)
+            with self.clock.working():
+                async with asyncio.timeout(self.config.command_timeout_s):
+                    await self.robot.perform(action, self.mailbox.posture, repeat)
         except RobotError as e:
             self.stats.errors += 1
             self.stats.last_error = str(e)
@@ -288,8 +289,9 @@ class RobotRunner:
 
     async def _connect(self) -> bool:
         try:
-            async with asyncio.timeout(self.config.command_timeout_s):
-                await self.robot.connect()
+            with self.clock.working():
+                async with asyncio.timeout(self.config.command_timeout_s):
+                    await self.robot.connect()
         except Exception as e:  # noqa: BLE001 - whatever a backend raises, it is retried with backoff
             first = self._backoff.failures == 0
             delay = self._backoff.next_delay()

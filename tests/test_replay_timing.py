@@ -1,0 +1,37 @@
+"""A flat-out replay stamps a robot's commands at the log times a real-time one would, even when
+the robot takes wall time to answer (a Tello's takeoff): the replay's clock waits for it."""
+
+from __future__ import annotations
+
+import io
+import json
+from pathlib import Path
+
+from uwbposed.config import parse_config
+from uwbposed.model import PostureModel
+from uwbposed.service import Service
+from uwbposed.simulate import SimOptions, parse_script, simulate
+from uwbposed.standins import StandInTello
+
+
+async def _commands(log: Path, model: Path, speed: float) -> list[tuple[float, str]]:
+    async with StandInTello(delay_s=0.15) as drone:  # every answer takes 150 ms of wall time
+        cfg = parse_config({
+            "source": {"replay": str(log)},
+            "robots": [{"name": "t", "type": "tello", "host": "127.0.0.1", "port": drone.port, "state_port": None}],
+        })
+        out = io.StringIO()
+        svc = Service(cfg, jsonl=out, model=PostureModel.load(model), speed=speed)
+        assert await svc.run() == 0
+    rows = [json.loads(x) for x in out.getvalue().splitlines()]
+    return [(r["t"], r["command"]) for r in rows if "robot" in r]
+
+
+async def test_a_slow_answer_does_not_shift_later_commands_in_log_time(tmp_path: Path, tiny_model: Path) -> None:
+    log = tmp_path / "flight.uwblog"
+    simulate(parse_script("standby:2,takeoff:3,up:2,land:3,standby:1"), log, SimOptions(seed=4))
+    flat = await _commands(log, tiny_model, speed=0.0)
+    kinds = [c for _, c in flat]
+    assert kinds.count("takeoff") == 1 and kinds.count("land") == 1
+    real = await _commands(log, tiny_model, speed=4.0)
+    assert flat == real
