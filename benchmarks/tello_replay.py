@@ -8,8 +8,20 @@ a replay of it through the daemon's ``Service`` at ``--speed`` (1 = real time) t
 on the very frame the posture state changes, so this gives the same command times), a sweep of
 debouncer settings: latency from a posture change to its command vs wrong commands.
 
+With ``--enroll-seconds N`` each held-out wearer is also enrolled on top of that model, the way
+``uwbposed enroll`` does it (``enroll_from_files``: labelled .uwblog recordings in, an exported
+ONNX file out, loaded back with ``PostureModel.load``). The enrollment recordings are the first
+N s of each of the wearer's posture recordings. The replay log then starts each recording at
+least ``--enroll-gap`` s after that slice (``--skip`` must be >= N + gap), so no frame is in both.
+The same log is replayed to the zero-shot and to the enrolled model; the tables compare them.
+
+Replays run one after the other (one wearer, one variant at a time), so each has the machine
+to itself.
+
     .venv/bin/python benchmarks/tello_replay.py --data ../shared/datasets/uwb-posture \
         --cache /tmp/ds_body.npz --out reports/tello_replay
+    .venv/bin/python benchmarks/tello_replay.py --data ../shared/datasets/uwb-posture \
+        --cache /tmp/ds_body.npz --out reports/tello_replay_enrolled --seconds 6 --enroll-seconds 3
 
 Reads the dataset, so it is a benchmark, never a test. Prints tables; writes ``results.json``.
 """
@@ -84,6 +96,40 @@ def build_log(data: Path, wearer: str, path: Path, seconds: float, skip_s: float
             truth.append({"posture": posture, "start": t, "end": t + seconds})
             t += seconds
     return truth
+
+
+def write_enrollment(data: Path, wearer: str, folder: Path, seconds: float) -> list[Path]:
+    """The first ``seconds`` of each of the wearer's recordings as labelled .uwblog files, as
+    ``uwbposed record --label`` writes them (the input of ``uwbposed enroll``)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for f in sorted((data / wearer).iterdir()):
+        if not (f / "metadata.yaml").is_file():
+            continue
+        posture = normalise_label(f.name)
+        rec = read_bag(f)
+        path = folder / f"{posture}.uwblog"
+        header = {"label": posture, "wearer": wearer, "start": f"{rec[0].t:.6f}",
+                  "made": f"benchmarks/tello_replay.py: first {seconds:g} s of {wearer}/{f.name}"}
+        with UwblogWriter(path, header) as w:
+            for s in rec:
+                if s.t < rec[0].t + seconds:
+                    w.write(s.t, f"{s.b};{s.a};{s.metres:.2f};{s.metres:.2f};0.00;0.00")
+        paths.append(path)
+    return paths
+
+
+def enrolled_model(base: Path, recordings: list[Path], wearer: str, path: Path) -> Path:
+    """Exactly ``uwbposed enroll --base BASE --output PATH --wearer WEARER RECORDING...``."""
+    from uwbposed.enroll import enroll_from_files
+
+    out = io.StringIO()
+    rc = enroll_from_files(base, recordings, path, wearer, out)
+    for line in out.getvalue().splitlines():
+        print(f"  [{wearer}] enroll: {line}", file=sys.stderr)
+    if rc != 0:
+        raise SystemExit(f"enrolling {wearer} failed (exit {rc})")
+    return path
 
 
 # -- the model -----------------------------------------------------------------------------
@@ -173,7 +219,11 @@ async def fly(log: Path, model_path: Path, truth: list[dict[str, Any]], speed: f
         out = io.StringIO()
         svc = Service(cfg, jsonl=out, model=PostureModel.load(model_path), speed=speed)
         frame_wall: dict[float, float] = {}
-        svc.pipeline.listeners.append(lambda f, p, s: frame_wall.setdefault(round(f.t, 6), time.monotonic()))
+
+        def note_wall(f: Any, p: Any, s: Any) -> None:
+            frame_wall.setdefault(round(f.t, 6), time.monotonic())
+
+        svc.pipeline.listeners.append(note_wall)
         t0 = time.monotonic()
         await svc.run()
         wall_s = time.monotonic() - t0
@@ -231,6 +281,7 @@ async def fly(log: Path, model_path: Path, truth: list[dict[str, Any]], speed: f
         "takeoff_segment": [seg_of(t) for t in take], "land_segment": [seg_of(t) for t in land],
         "takeoff_cause": [cause(t, "takeoff") for t in take], "land_cause": [cause(t, "land") for t in land],
         "accuracy_settled": round(sc.accuracy, 4), "wrong_postures_entered": sc.wrong,
+        "wrong_costly": sc.wrong_costly,
         "max_gap_s": round(max(gaps), 3) if gaps else None, "datagrams": len(texts),
         "rc_in_range": all(all(-100 <= int(v) <= 100 for v in x.split()[1:]) for x in texts if x.startswith("rc")),
         "errors": status["errors"], "battery": status.get("battery"), "state_packets": status.get("state_packets"),
@@ -276,70 +327,89 @@ def summarise(per_wearer: dict[str, Score], truth: list[dict[str, Any]]) -> dict
 class Prepared:
     wearers: list[str]
     logs: dict[str, Path]
-    models: dict[str, Path]
     truths: dict[str, list[dict[str, Any]]]
+    variants: dict[str, dict[str, Path]]  # "zero-shot" / "enrolled N s" -> wearer -> model file
 
 
 def prepare(args: argparse.Namespace) -> Prepared:
-    """Logs and leave-one-wearer-out models (cached in --out)."""
+    """Logs, leave-one-wearer-out models (cached in --out) and, with --enroll-seconds, the
+    wearers' enrolled models."""
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
     wearers = args.wearers or sorted(p.name for p in args.data.iterdir() if p.is_dir())
-    p = Prepared(wearers, {}, {}, {})
+    p = Prepared(wearers, {}, {}, {"zero-shot": {}})
+    enrolled = f"enrolled {args.enroll_seconds:g} s" if args.enroll_seconds else None
+    if enrolled:
+        p.variants[enrolled] = {}
     for w in wearers:
         p.logs[w] = out / f"{w}.uwblog"
         p.truths[w] = build_log(args.data, w, p.logs[w], args.seconds, args.skip)
-        p.models[w] = lowo_model(args.cache, w, out / f"lowo-{args.model}-{w}.onnx", args.model, args.reuse_models)
+        base = lowo_model(args.cache, w, out / f"lowo-{args.model}-{w}.onnx", args.model, args.reuse_models)
+        p.variants["zero-shot"][w] = base
+        if enrolled:
+            recs = write_enrollment(args.data, w, out / f"enroll-{w}", args.enroll_seconds)
+            p.variants[enrolled][w] = enrolled_model(
+                base, recs, w, out / f"enrolled-{args.model}-{w}-{args.enroll_seconds:g}s.onnx")
     return p
 
 
-async def main_async(args: argparse.Namespace, prep: Prepared) -> int:
-    out: Path = args.out
-    wearers, logs, models, truths = prep.wearers, prep.logs, prep.models, prep.truths
-    default = PostureConfig(**dict(kv.split("=", 1) for kv in args.posture))
-    truth = truths[wearers[0]]
-    results: dict[str, Any] = {"command": " ".join(sys.argv), "seconds": args.seconds, "speed": args.speed,
-                               "script": list(SCRIPT), "model": args.model, "wearers": {}}
+def flight_row(f: dict[str, Any]) -> dict[str, Any]:
+    """One wearer's replay in the terms of the issue's "done when"."""
+    segs = [s for s in f["segments"] if not s["missed"]]
+    lat = [s["latency_s"] for s in segs]
+    e2e = [s["end_to_end_s"] for s in segs]
+    dl = [s["delivery_ms"] for s in segs]
+    right = (f["takeoff_segment"] == ["takeoff"] and f["land_segment"] == ["land"]
+             and f["takeoff_cause"] == ["posture"] and f["land_cause"] == ["posture"])
+    return {
+        "right": right, "takeoff_sent": f["takeoff_sent"], "land_sent": f["land_sent"],
+        "fail_safe": f["takeoff_cause"].count("fail-safe") + f["land_cause"].count("fail-safe"),
+        "accuracy": f["accuracy_settled"], "wrong": f["wrong_postures_entered"],
+        "wrong_costly": f["wrong_costly"],
+        "latency_median_s": statistics.median(lat) if lat else float("nan"), "latency_p95_s": pct(lat, 95),
+        "end_to_end_median_s": statistics.median(e2e) if e2e else float("nan"), "end_to_end_p95_s": pct(e2e, 95),
+        "delivery_median_ms": statistics.median(dl) if dl else float("nan"),
+        "missed": len(f["segments"]) - len(segs), "max_gap_s": f["max_gap_s"],
+    }
 
-    # The real-speed replays, all wearers at once (each its own Service and stand-in).
-    flights = await asyncio.gather(*(fly(logs[w], models[w], truths[w], args.speed, default) for w in wearers))
-    preds = {w: predictions(logs[w], PostureModel.load(models[w])) for w in wearers}
-    print(f"\n== replay at speed {args.speed:g} to the stand-in Tello, debouncer {label(default)}")
+
+def report_variant(name: str, wearers: list[str], flights: dict[str, dict[str, Any]],
+                   preds: dict[str, list[tuple[float, Prediction | None]]],
+                   truths: dict[str, list[dict[str, Any]]], default: PostureConfig, speed: float) -> dict[str, Any]:
+    """Print the replay table and the offline sweep of one variant; return its results."""
+    results: dict[str, Any] = {"wearers": {}}
+    truth = truths[wearers[0]]
+    print(f"\n== {name}: replay at speed {speed:g} to the stand-in Tello, debouncer {label(default)}")
     print("(a takeoff/land marked * was sent by the fail-safe's stall_action, not by the posture)")
     print(f"{'wearer':8} {'takeoff':>7} {'land':>5} {'at right segment':>17} {'accuracy':>9} {'wrong':>6} "
           f"{'max gap':>8} {'latency med/p95 (s)':>20} {'e2e med (s)':>11} {'delivery med (ms)':>17}")
-    for w, f in zip(wearers, flights, strict=True):
+    for w in wearers:
+        f = flights[w]
         offline = debounce(preds[w], default)
         f["offline_matches_service"] = offline == f.pop("jsonl_postures")
-        segs = [s for s in f["segments"] if not s["missed"]]
-        lat = [s["latency_s"] for s in segs]
-        e2e = [s["end_to_end_s"] for s in segs]
-        dl = [s["delivery_ms"] for s in segs]
-        right = (f["takeoff_segment"] == ["takeoff"] and f["land_segment"] == ["land"]
-                 and f["takeoff_cause"] == ["posture"] and f["land_cause"] == ["posture"])
-        stars = "*" * (f["takeoff_cause"].count("fail-safe") + f["land_cause"].count("fail-safe"))
-        print(f"{w:8} {f['takeoff_sent']:>7} {f['land_sent']:>4}{stars or ' ':1} {right!s:>17} "
-              f"{f['accuracy_settled']:>9.3f} "
-              f"{f['wrong_postures_entered']:>6} {f['max_gap_s']:>8} "
-              f"{statistics.median(lat) if lat else float('nan'):>9.3f} / {pct(lat, 95):<8.3f} "
-              f"{statistics.median(e2e) if e2e else float('nan'):>11.3f} "
-              f"{statistics.median(dl) if dl else float('nan'):>17.3f}")
-        results["wearers"][w] = f
-    all_lat = [s["latency_s"] for f in flights for s in f["segments"] if not s["missed"]]
-    all_e2e = [s["end_to_end_s"] for f in flights for s in f["segments"] if not s["missed"]]
-    all_dl = [s["delivery_ms"] for f in flights for s in f["segments"] if not s["missed"]]
-    missed = sum(s["missed"] for f in flights for s in f["segments"])
+        r = flight_row(f)
+        print(f"{w:8} {f['takeoff_sent']:>7} {f['land_sent']:>4}{'*' * r['fail_safe'] or ' ':1} {r['right']!s:>17} "
+              f"{r['accuracy']:>9.3f} {r['wrong']:>6} {f['max_gap_s']:>8} "
+              f"{r['latency_median_s']:>9.3f} / {r['latency_p95_s']:<8.3f} "
+              f"{r['end_to_end_median_s']:>11.3f} {r['delivery_median_ms']:>17.3f}")
+        results["wearers"][w] = f | {"row": r}
+    segs = [s for w in wearers for s in flights[w]["segments"] if not s["missed"]]
+    all_lat = [s["latency_s"] for s in segs]
+    all_e2e = [s["end_to_end_s"] for s in segs]
+    all_dl = [s["delivery_ms"] for s in segs]
+    n_segments = sum(len(flights[w]["segments"]) for w in wearers)
     results["flight_summary"] = {
-        "latency_median_s": statistics.median(all_lat), "latency_p95_s": pct(all_lat, 95),
-        "end_to_end_median_s": statistics.median(all_e2e), "end_to_end_p95_s": pct(all_e2e, 95),
-        "delivery_median_ms": statistics.median(all_dl), "delivery_p95_ms": pct(all_dl, 95),
-        "missed_segments": missed, "segments": sum(len(f["segments"]) for f in flights),
+        "latency_median_s": statistics.median(all_lat) if all_lat else None, "latency_p95_s": pct(all_lat, 95),
+        "end_to_end_median_s": statistics.median(all_e2e) if all_e2e else None,
+        "end_to_end_p95_s": pct(all_e2e, 95),
+        "delivery_median_ms": statistics.median(all_dl) if all_dl else None, "delivery_p95_ms": pct(all_dl, 95),
+        "missed_segments": n_segments - len(segs), "segments": n_segments,
     }
     fs = results["flight_summary"]
-    print(f"all: posture change -> command (log time) median {fs['latency_median_s']:.3f} s, p95 "
-          f"{fs['latency_p95_s']:.3f} s; end to end at the drone median {fs['end_to_end_median_s']:.3f} s, "
-          f"p95 {fs['end_to_end_p95_s']:.3f} s; frame -> datagram median {fs['delivery_median_ms']:.2f} ms, "
-          f"p95 {fs['delivery_p95_ms']:.2f} ms; {missed} of {fs['segments']} move segments got no command")
+    print(f"all: posture change -> command (log time) median {fs['latency_median_s']} s, p95 "
+          f"{fs['latency_p95_s']:.3f} s; end to end at the drone median {fs['end_to_end_median_s']} s, "
+          f"p95 {fs['end_to_end_p95_s']:.3f} s; frame -> datagram median {fs['delivery_median_ms']} ms, "
+          f"p95 {fs['delivery_p95_ms']:.2f} ms; {fs['missed_segments']} of {n_segments} move segments got no command")
 
     # The sweep, offline on the same predictions.
     rows = []
@@ -352,7 +422,7 @@ async def main_async(args: argparse.Namespace, prep: Prepared) -> int:
     results["default_offline"] = base
 
     def show(title: str, items: list[tuple[PostureConfig, dict[str, Any]]]) -> None:
-        print(f"\n== {title}")
+        print(f"\n== {name}: {title}")
         print(f"{'config':52} {'lat med':>7} {'lat p95':>7} {'to/land':>7} {'missed':>6} {'wrong':>5} "
               f"{'wrong to/land':>13} {'exact once':>10} {'accuracy mean':>13}  per wearer")
         for c, s in items:
@@ -373,19 +443,71 @@ async def main_async(args: argparse.Namespace, prep: Prepared) -> int:
             per = {w: score([t for t, _ in preds[w]], debounce(preds[w], c), truths[w]) for w in wearers}
             one_at_a_time.append((c, summarise(per, truth)))
     show("one setting at a time from the replay's", one_at_a_time)
+    results["one_at_a_time"] = [{"config": c.model_dump(), **s} for c, s in one_at_a_time]
     safe = [(c, s) for c, s in rows if s["wrong_costly"] == 0 and s["costly_ok"] == len(wearers)]
     safe.sort(key=lambda cs: (cs[1]["wrong"] + cs[1]["missed"], cs[1]["latency_median_s"] or 99))
     show("sweep: no wrong takeoff/land, takeoff+land exactly once for every wearer; fewest wrong+missed first",
          safe[:12])
-    pareto = []
+    pareto: list[tuple[PostureConfig, dict[str, Any]]] = []
     for c, s in sorted(rows, key=lambda cs: cs[1]["latency_median_s"] or 99):
         if s["missed"] > base["missed"] + 2:
             continue
         if not pareto or s["wrong"] < pareto[-1][1]["wrong"]:
             pareto.append((c, s))
     show("sweep: latency vs wrong commands (Pareto front; missed segments at most default + 2)", pareto)
+    return results
+
+
+def comparison_markdown(variants: dict[str, dict[str, Any]], wearers: list[str]) -> str:
+    """The per-wearer table of every variant, as docs/tello.md shows it."""
+    lines = ["| model | wearer | takeoff / land sent | right | state == truth ≥1.5 s in | "
+             "change → command median / p95 (s) | "
+             "at the drone median / p95 (s) | wrong postures entered (takeoff/land) | no command |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for name, v in variants.items():
+        for i, w in enumerate(wearers):
+            r = v["wearers"][w]["row"]
+            stars = "*" * r["fail_safe"]
+            lines.append(
+                f"| {name if i == 0 else ''} | {w} | {r['takeoff_sent']} / {r['land_sent']}{stars} | "
+                f"{'**yes**' if r['right'] else 'no'} | {r['accuracy']:.3f} | "
+                f"{r['latency_median_s']:.3f} / {r['latency_p95_s']:.3f} | "
+                f"{r['end_to_end_median_s']:.3f} / {r['end_to_end_p95_s']:.3f} | {r['wrong']} ({r['wrong_costly']}) | "
+                f"{r['missed']} |")
+        fs = v["flight_summary"]
+        lines.append(f"| | all | | {sum(v['wearers'][w]['row']['right'] for w in wearers)} of {len(wearers)} | "
+                     f"{min(v['wearers'][w]['row']['accuracy'] for w in wearers):.3f} (worst) | "
+                     f"{fs['latency_median_s']:.3f} / {fs['latency_p95_s']:.3f} | "
+                     f"{fs['end_to_end_median_s']:.3f} / {fs['end_to_end_p95_s']:.3f} | "
+                     f"{sum(v['wearers'][w]['row']['wrong'] for w in wearers)} | "
+                     f"{fs['missed_segments']} of {fs['segments']} |")
+    return "\n".join(lines) + "\n"
+
+
+async def main_async(args: argparse.Namespace, prep: Prepared) -> int:
+    out: Path = args.out
+    wearers, logs, truths = prep.wearers, prep.logs, prep.truths
+    default = PostureConfig(**dict(kv.split("=", 1) for kv in args.posture))
+    results: dict[str, Any] = {"command": " ".join(sys.argv), "seconds": args.seconds, "skip": args.skip,
+                               "enroll_seconds": args.enroll_seconds, "enroll_gap": args.enroll_gap,
+                               "speed": args.speed, "script": list(SCRIPT), "model": args.model,
+                               "posture": default.model_dump(), "variants": {}}
+
+    # The real-speed replays, one at a time (each its own Service and stand-in).
+    flights: dict[str, dict[str, dict[str, Any]]] = {v: {} for v in prep.variants}
+    for w in wearers:
+        for v, models in prep.variants.items():
+            print(f"replaying {w} to the {v} model at speed {args.speed:g} ...", file=sys.stderr, flush=True)
+            flights[v][w] = await fly(logs[w], models[w], truths[w], args.speed, default)
+    for v, models in prep.variants.items():
+        preds = {w: predictions(logs[w], PostureModel.load(models[w])) for w in wearers}
+        results["variants"][v] = report_variant(v, wearers, flights[v], preds, truths, default, args.speed)
+        results["variants"][v]["models"] = {w: str(p) for w, p in models.items()}
+    table = comparison_markdown(results["variants"], wearers)
+    print(f"\n== per wearer, debouncer {label(default)}\n{table}")
+    (out / "table.md").write_text(table)
     (out / "results.json").write_text(json.dumps(results, indent=1, default=str))
-    print(f"\nwrote {out / 'results.json'}")
+    print(f"wrote {out / 'results.json'} and {out / 'table.md'}")
     return 0
 
 
@@ -398,14 +520,27 @@ def main() -> int:
     ap.add_argument("--model", default="ours", help="a model name of `uwbposed train` (default: ours)")
     ap.add_argument("--posture", action="append", default=[], metavar="KEY=VALUE",
                     help="debouncer setting for the replay (and the sweep's reference), e.g. min_confidence=0.5")
-    ap.add_argument("--reuse-models", action="store_true", help="keep the models of an earlier run in --out")
+    ap.add_argument("--reuse-models", action="store_true", help="keep the base models of an earlier run in --out")
     ap.add_argument("--seconds", type=float, default=8.0, help="length of each posture in the log")
     ap.add_argument("--skip", type=float, default=5.0, help="skip this much of each recording's start")
+    ap.add_argument("--enroll-seconds", type=float, default=None, metavar="N",
+                    help="also enroll each wearer with the first N s of each posture recording and replay to that")
+    ap.add_argument("--enroll-gap", type=float, default=1.0,
+                    help="least time between the enrollment slice and the replayed part (default 1 s)")
     ap.add_argument("--speed", type=float, default=1.0, help="replay speed (1 = real time)")
     args = ap.parse_args()
     if not args.data.is_dir():
         print(f"{args.data}: no dataset here", file=sys.stderr)
         return 2
+    if args.enroll_seconds is not None:
+        if args.enroll_seconds <= 0:
+            print("--enroll-seconds must be > 0", file=sys.stderr)
+            return 2
+        if args.skip < args.enroll_seconds + args.enroll_gap:
+            # The log must not hold a frame the wearer's model was enrolled on.
+            print(f"--skip {args.skip:g} must be at least --enroll-seconds + --enroll-gap "
+                  f"({args.enroll_seconds + args.enroll_gap:g})", file=sys.stderr)
+            return 2
     setup_logging("console", "warning")
     prep = prepare(args)
     return asyncio.run(main_async(args, prep))
