@@ -190,7 +190,8 @@ async def control_component(service: Service) -> None:
         await asyncio.Event().wait()  # serve until the service cancels us
     finally:
         server.close()
-        with contextlib.suppress(OSError, asyncio.CancelledError):
+        # Never swallow a cancel here; a client still connected only costs the wait.
+        with contextlib.suppress(OSError, TimeoutError):
             await asyncio.wait_for(server.wait_closed(), 0.5)
         with contextlib.suppress(OSError):
             path.unlink()

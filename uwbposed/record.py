@@ -62,9 +62,11 @@ async def record(args: argparse.Namespace, out: TextIO = sys.stderr) -> int:
         for t in (task, stopper):
             t.cancel()
         results = await asyncio.gather(task, stopper, return_exceptions=True)
-        if isinstance(results[0], SourceLost):
+        if isinstance(results[0], SourceLost | OSError):
+            # The port went away, or writing the file failed (disk full): say so, exit non-zero;
+            # what was written so far is kept.
             print(f"\nerror: {results[0]}", file=out)
-            rc = 74  # EX_IOERR: what was received is kept
+            rc = 74  # EX_IOERR
         await port.close()
         print(f"\nwrote {args.output}: {w.lines} lines, pairs {sorted(pairs)}", file=out)
     return rc

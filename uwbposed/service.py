@@ -143,7 +143,11 @@ class Pipeline:
                 mb.put(posture, now)
         self.last_frame_t = frame.t
         for listener in self.listeners:
-            listener(frame, pred, posture)
+            try:
+                listener(frame, pred, posture)
+            except Exception:  # a view or sink must never stop the robots' pipeline
+                log.exception("frame_listener_failed", listener=getattr(listener, "__qualname__", repr(listener)))
+                self.listeners = [x for x in self.listeners if x is not listener]
         return changed
 
 

@@ -59,6 +59,12 @@ class RobotConfig(BaseModel):
     reconnect_min_s: float = Field(0.5, gt=0.0)
     reconnect_max_s: float = Field(10.0, gt=0.0)
 
+    @model_validator(mode="after")
+    def _backoff_order(self) -> RobotConfig:
+        if self.reconnect_min_s > self.reconnect_max_s:
+            raise ValueError(f"reconnect_min_s ({self.reconnect_min_s}) must not exceed reconnect_max_s")
+        return self
+
 
 class Robot(ABC):
     Config: ClassVar[type[RobotConfig]] = RobotConfig

@@ -23,6 +23,7 @@ from uwbposed.uwblog import decode_line
 log = structlog.get_logger("uwbposed.serial")
 
 READ_CHUNK = 4096
+START_BYTE_TIMEOUT_S = 1.0
 MAX_LINE_BYTES = 512  # a longer run without a newline is garbage: cut it into a line of its own
 
 
@@ -70,7 +71,11 @@ class SerialLines:
         if c.start_byte:
             # The gate node (node 1) starts the ranging cycle when it reads this byte.
             self._writer.write(c.start_byte.encode("ascii"))
-            await self._writer.drain()
+            try:
+                async with asyncio.timeout(START_BYTE_TIMEOUT_S):
+                    await self._writer.drain()
+            except TimeoutError:
+                raise SourceLost(f"{c.port}: the start byte could not be written in {START_BYTE_TIMEOUT_S} s") from None
 
     async def close(self) -> None:
         if self._writer is not None:
