@@ -76,6 +76,12 @@ def test_client_queue_drops_the_oldest() -> None:
         c.put(_Lazy.ready(str(i).encode()))
     assert [x.encode() for x in c.queue] == [b"2", b"3", b"4"]
     assert c.dropped == 2
+    assert c.dropped_frames == 0  # none of them was a frame
+    c.put(_Lazy(lambda: b"f", is_frame=True))
+    c.put(_Lazy.ready(b"5"))
+    c.put(_Lazy.ready(b"6"))
+    c.put(_Lazy.ready(b"7"))  # this one pushes the frame out
+    assert c.dropped == 6 and c.dropped_frames == 1
 
 
 # -- HTTP ------------------------------------------------------------------------------------------

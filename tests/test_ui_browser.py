@@ -1,8 +1,8 @@
 """The live view in a real browser: headless Debian Chromium driven by Selenium, during a replay.
 
-Chromium (``/usr/bin/chromium`` and ``/usr/bin/chromedriver``) is installed with apt where it is
-missing and we are root (``scripts/install-test-deps.sh`` does the same up front); otherwise the
-test is skipped. No browser is ever downloaded. Set ``UWBPOSED_UI_SCREENSHOT=docs/ui.png`` to keep
+Chromium (``/usr/bin/chromium`` and ``/usr/bin/chromedriver``) comes from Debian via
+``scripts/install-test-deps.sh`` (``.ci/run`` runs it first); where it is absent the test is
+skipped. No browser is ever downloaded. Set ``UWBPOSED_UI_SCREENSHOT=docs/ui.png`` to keep
 the screenshot.
 """
 
@@ -13,7 +13,6 @@ import io
 import json
 import os
 import shutil
-import subprocess
 import tempfile
 import threading
 import time
@@ -41,16 +40,12 @@ WAIT_S = 15.0  # bound on each wait for the page or the drone; they take well un
 
 
 def _ensure_chromium() -> None:
-    if CHROMIUM.exists() and CHROMEDRIVER.exists():
-        return
-    if os.geteuid() != 0 or shutil.which("apt-get") is None:
-        pytest.skip("needs Debian's chromium and chromium-driver (apt-get install chromium chromium-driver; "
-                    "scripts/install-test-deps.sh) and installing them needs root")
-    env = {**os.environ, "DEBIAN_FRONTEND": "noninteractive"}
-    for cmd in (["apt-get", "update"], ["apt-get", "install", "-y", "chromium", "chromium-driver"]):
-        r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=900, check=False)
-        if r.returncode != 0:
-            pytest.skip(f"could not install chromium ({' '.join(cmd)}): {r.stderr.strip()[-400:]}")
+    # Installing is not the test's job (it would need the network and outlast pytest-timeout):
+    # .ci/run runs scripts/install-test-deps.sh before `make test`.
+    missing = [str(p) for p in (CHROMIUM, CHROMEDRIVER) if not p.exists()]
+    if missing:
+        pytest.skip(f"needs Debian's chromium and chromium-driver ({', '.join(missing)} absent); "
+                    "run scripts/install-test-deps.sh (as root) or apt-get install chromium chromium-driver")
 
 
 @pytest.fixture(scope="module")
@@ -190,6 +185,9 @@ def test_page_follows_the_replay_and_hover_reaches_the_drone(browser: Any, tmp_p
         _wait("the page to see the end", lambda: "finished" in page_text("#source"))
         page_changes = browser.execute_script("return window.uwbposedUi.postureChanges")
         page_frames = browser.execute_script("return window.uwbposedUi.frames")
+        # The server drops the oldest frames for a lagging client (bounded queue): count them too.
+        dropped = browser.execute_script(
+            "return fetch('/api/status').then(r => r.json()).then(s => s.ui.dropped_frames)")
         final_shown = posture_shown()
         errors = [e for e in browser.get_log("browser") if e["level"] == "SEVERE"]
         assert not errors, errors  # no script error, no failed request
@@ -200,8 +198,11 @@ def test_page_follows_the_replay_and_hover_reaches_the_drone(browser: Any, tmp_p
     frames = [json.loads(x) for x in live.jsonl.getvalue().splitlines() if '"label"' in x]
     changes = [[round(f["t"], 3), f["posture"]] for i, f in enumerate(frames)
                if i == 0 or f["posture"] != frames[i - 1]["posture"]]
-    assert page_frames == len(frames)
-    assert page_changes == changes  # every posture change the daemon made, at the same frame
+    assert page_frames + dropped == len(frames)  # every frame reached the page or was counted dropped
+    if dropped == 0:
+        assert page_changes == changes  # every posture change the daemon made, at the same frame
+    else:  # a dropped frame may hide a change; those shown are still the daemon's, in order
+        assert all(c in changes for c in page_changes) and page_changes == sorted(page_changes)
     assert "up" in shown and final_shown == (changes[-1][1] or "")
     sent = live.received()
     assert sent[0].text == "command" and [x.text for x in sent].count("takeoff") == 1

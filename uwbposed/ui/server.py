@@ -69,11 +69,12 @@ def _sse(event: str, data: Any) -> bytes:
 class _Lazy:
     """An event encoded the first time a client writes it, then shared by every client."""
 
-    __slots__ = ("_data", "_encode")
+    __slots__ = ("_data", "_encode", "is_frame")
 
-    def __init__(self, encode: Callable[[], bytes]) -> None:
+    def __init__(self, encode: Callable[[], bytes], *, is_frame: bool = False) -> None:
         self._encode: Callable[[], bytes] | None = encode
         self._data = b""
+        self.is_frame = is_frame  # so drops of frames can be counted apart from status events
 
     @classmethod
     def ready(cls, data: bytes) -> _Lazy:
@@ -92,10 +93,12 @@ class _Client:
         self.queue: deque[_Lazy] = deque(maxlen=maxlen)
         self.wakeup = asyncio.Event()
         self.dropped = 0
+        self.dropped_frames = 0
 
     def put(self, item: _Lazy) -> None:
         if len(self.queue) == self.queue.maxlen:
             self.dropped += 1  # deque(maxlen) drops the oldest itself
+            self.dropped_frames += self.queue[0].is_frame
         self.queue.append(item)
         self.wakeup.set()
 
@@ -121,7 +124,8 @@ class UiServer:
         self._recent: dict[str, deque[list[Any]]] = {}
         self._clients: set[_Client] = set()
         self.viewer_connected = asyncio.Event()  # set when the first event stream opens
-        self._dropped_gone = 0  # frames dropped for clients that have since left
+        self._dropped_gone = 0  # events dropped for clients that have since left
+        self._dropped_frames_gone = 0  # of which frames
         self._closing = False
         self._frame_error_logged = False
         self._runner: web.AppRunner | None = None
@@ -209,7 +213,7 @@ class UiServer:
                 "label": label, "confidence": _num(conf) if conf is not None else None, "posture": state,
             })
 
-        item = _Lazy(encode)
+        item = _Lazy(encode, is_frame=True)
         for c in self._clients:
             c.put(item)
 
@@ -232,10 +236,11 @@ class UiServer:
                                                                                     strict=True)],
                        "age": _ages(now, times)}
         s["recent_commands"] = {name: [list(r) for r in rows] for name, rows in self._recent.items()}
-        s["override"] = next((r.mailbox.override for r in svc.runners), None)
+        s["override"] = svc.override_state  # the service's own, not one runner's mailbox
         s["source"] = {"replay": svc.replay.name if svc.replay else None, "speed": svc.speed,
                        "finished": self.finished}
-        s["ui"] = {"clients": len(self._clients), "dropped": self._dropped_gone + sum(c.dropped for c in self._clients)}
+        s["ui"] = {"clients": len(self._clients), "dropped": self._dropped_gone + sum(c.dropped for c in self._clients),
+                   "dropped_frames": self._dropped_frames_gone + sum(c.dropped_frames for c in self._clients)}
         return s
 
     def hello(self) -> dict[str, Any]:
@@ -321,6 +326,7 @@ class UiServer:
         finally:
             self._clients.discard(client)
             self._dropped_gone += client.dropped
+            self._dropped_frames_gone += client.dropped_frames
         return resp
 
 
