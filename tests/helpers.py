@@ -1,11 +1,66 @@
-"""Test helpers: a tiny real model made from simulated data."""
+"""Test helpers: a tiny real model made from simulated data, and misbehaving robot backends."""
 
 from __future__ import annotations
 
+import asyncio
 import json
+from collections.abc import Callable
 from pathlib import Path
+from typing import ClassVar, Literal
 
 import numpy as np
+
+from uwbposed.robots.base import ActionKind, Robot, RobotConfig
+from uwbposed.types import Posture
+
+
+async def eventually(cond: Callable[[], bool], timeout_s: float = 10.0, step_s: float = 0.02) -> None:
+    """Poll ``cond`` until true; fail after ``timeout_s`` (a generous bound for a loaded CI machine,
+    not a measurement)."""
+    for _ in range(int(timeout_s / step_s) + 1):
+        if cond():
+            return
+        await asyncio.sleep(step_s)
+    raise AssertionError(f"not true after {timeout_s} s")
+
+
+class DyingConfig(RobotConfig):
+    type: Literal["dying"] = "dying"
+
+
+class DyingRobot(Robot):
+    """A backend with a bug: its runner task dies, which only a restart can cure."""
+
+    Config = DyingConfig
+    ACTIONS: ClassVar[dict[str, ActionKind]] = {"stop": ActionKind.STREAM}
+    SAFE_ACTION = "stop"
+
+    async def connect(self) -> None:
+        return None
+
+    async def perform(self, action: str, posture: Posture | None, repeat: bool) -> None:
+        raise ZeroDivisionError("a bug")
+
+
+class StuckConfig(RobotConfig):
+    type: Literal["stuck"] = "stuck"
+
+
+class StuckRobot(Robot):
+    """A link that stops answering (every command hangs) once ``stuck`` is set: the service must
+    still exit in time."""
+
+    Config = StuckConfig
+    ACTIONS: ClassVar[dict[str, ActionKind]] = {"stop": ActionKind.STREAM}
+    SAFE_ACTION = "stop"
+    stuck = False
+
+    async def connect(self) -> None:
+        return None
+
+    async def perform(self, action: str, posture: Posture | None, repeat: bool) -> None:
+        if self.stuck:
+            await asyncio.sleep(3600)
 
 
 def train_tiny_model(path: Path, seed: int = 0) -> Path:

@@ -80,9 +80,11 @@ def _commands(out: io.StringIO) -> list[str]:
 
 async def test_hover_land_resume_status(tmp_path: Path, tiny_model: Path) -> None:
     log = tmp_path / "up.uwblog"
-    simulate(parse_script("up:12"), log, SimOptions(seed=4))
+    # A replay far longer than the test (which stops it): three `uwbposed ctl` start-ups on a loaded
+    # machine must never outlast the wearer's "up".
+    simulate(parse_script("up:120"), log, SimOptions(seed=4))
     sock = tmp_path / "ctl" / "control.sock"
-    cfg = parse_config({"source": {"replay": {"file": str(log), "speed": 2.0}},
+    cfg = parse_config({"source": {"replay": {"file": str(log), "speed": 1.0}},
                         "control": {"socket": str(sock)}, "robots": [{"name": "c", "type": "console"}]})
     out = io.StringIO()
     svc = Service(cfg, jsonl=out, model=PostureModel.load(tiny_model))
@@ -102,10 +104,12 @@ async def test_hover_land_resume_status(tmp_path: Path, tiny_model: Path) -> Non
         n_land = len(_commands(out))
         rc, text, _ = await _ctl("land", "--socket", str(sock))
         assert rc == 0
-        await asyncio.sleep(0.4)
+        await eventually(lambda: "land" in _commands(out)[n_land:], 10)
+        await asyncio.sleep(0.4)  # some holds after the land
+        n_resume = len(_commands(out))
         answer = await asyncio.to_thread(request, sock, "resume")
         assert answer == {"ok": True, "override": None}
-        await asyncio.sleep(0.4)
+        await eventually(lambda: "up" in _commands(out)[n_resume:], 10)
         bad = await asyncio.to_thread(request, sock, "fly")
         assert bad["ok"] is False and "unknown command" in bad["error"]
     finally:
@@ -125,7 +129,7 @@ async def test_override_reaches_robots_at_once_not_at_their_next_tick(tmp_path: 
     """The runner wakes on the mailbox change. With a robot ticking every 10 s of log time, a hold
     that came from its tick would be 10 s after its previous command; the override's comes at once."""
     log = tmp_path / "up.uwblog"
-    simulate(parse_script("up:6"), log, SimOptions(seed=5))
+    simulate(parse_script("up:60"), log, SimOptions(seed=5))  # outlasts the test, which stops it
     sock = tmp_path / "c.sock"
     cfg = parse_config({"source": {"replay": {"file": str(log), "speed": 1.0}},
                         "control": {"socket": str(sock)},

@@ -9,17 +9,15 @@ import socket
 import uuid
 from collections.abc import Iterator
 from pathlib import Path
-from typing import ClassVar, Literal
 
 import pytest
 
+from tests.helpers import DyingConfig, DyingRobot, eventually
 from uwbposed.config import Config, parse_config
 from uwbposed.model import PostureModel
 from uwbposed.notify import Notifier, notify_component, watchdog_interval
-from uwbposed.robots.base import ActionKind, Robot, RobotConfig
 from uwbposed.service import Service
 from uwbposed.simulate import SimOptions, parse_script, simulate
-from uwbposed.types import Posture
 
 
 class FakeSystemd:
@@ -107,41 +105,22 @@ async def test_ready_watchdog_status_stopping(systemd: FakeSystemd, tmp_path: Pa
     assert any(s.startswith("posture up,") and "frames/s" in s and "robots 1/1 connected" in s for s in statuses)
 
 
-class DyingConfig(RobotConfig):
-    type: Literal["dying"] = "dying"
-
-
-class DyingRobot(Robot):
-    """A backend with a bug: its runner task dies, which only a restart can cure."""
-
-    Config = DyingConfig
-    ACTIONS: ClassVar[dict[str, ActionKind]] = {"stop": ActionKind.STREAM}
-    SAFE_ACTION = "stop"
-
-    async def connect(self) -> None:
-        return None
-
-    async def perform(self, action: str, posture: Posture | None, repeat: bool) -> None:
-        raise ZeroDivisionError("a bug")
-
-
 async def test_no_watchdog_ping_when_a_robot_task_died(systemd: FakeSystemd, tmp_path: Path) -> None:
     log = tmp_path / "a.uwblog"
-    simulate(parse_script("standby:1"), log, SimOptions(seed=2))
+    simulate(parse_script("standby:4"), log, SimOptions(seed=2))
     base = parse_config({"source": {"replay": {"file": str(log), "speed": 1.0}}})
     cfg = Config(base.root, [(DyingRobot, DyingConfig(name="d"))], None)
     svc = Service(cfg, use_model=False)
     svc.components.append(notify_component)
     systemd.listen()
     task = asyncio.create_task(svc.run())
+    await eventually(lambda: "robot:d" in (svc.health() or ""))  # the runner dies at its first command
+    systemd.drain()  # any ping from before the death was noticed
     await asyncio.sleep(0.5)
-    assert svc.health() is not None and "robot:d" in svc.health()  # type: ignore[operator]
-    before = len([m for m in systemd.drain() if "WATCHDOG" in m])
-    await asyncio.sleep(0.3)
-    after = len([m for m in systemd.drain() if "WATCHDOG" in m])
+    pings = len([m for m in systemd.drain() if "WATCHDOG" in m])
     svc.stop_event.set()
     assert await task == 0
-    assert before == after == 0
+    assert pings == 0
 
 
 def test_status_says_no_frames_rather_than_a_stale_posture(tmp_path: Path) -> None:
