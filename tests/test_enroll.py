@@ -9,6 +9,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import dataclasses
+import functools
 import io
 import json
 import os
@@ -155,8 +156,9 @@ def test_recordings_of_two_wearers_need_a_name(
 
 class _Wearer:
     """Plays the wearer on the other end of a pty: streams the TIERS lines of the posture the
-    session's screen currently asks for, in real time. While ``drop_node`` is set the lines of
-    that node are left out (a node whose battery died), until the session has said so."""
+    session's screen currently asks for, in real time. In the first attempt at ``drop_node_for``
+    the lines of node 6 are all left out (a node whose battery died), so that recording is
+    incomplete however fast or slow the feeding is; it is back for the second attempt."""
 
     def __init__(self, master: int, screen: io.StringIO, logs: dict[str, Path], drop_node_for: str) -> None:
         self.master = master
@@ -189,7 +191,7 @@ class _Wearer:
                 out.append(lines[i][1])
                 i += 1
             pos[name] = i
-            dropping = name == self.drop_node_for and "only " not in self.screen.getvalue()
+            dropping = name == self.drop_node_for and self.screen.getvalue().count(f"hold {name}!") <= 1
             if dropping:
                 out = [x for x in out if not re.match(r"^(6;\d|\d;6);", x)]
             with contextlib.suppress(BlockingIOError):
@@ -220,10 +222,17 @@ class _Keyboard:
         return "\n"
 
 
-async def test_guided_session_through_a_pty(tmp_path: Path, tiny_model: Path) -> None:
+async def test_guided_session_through_a_pty(tmp_path: Path, tiny_model: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import uwbposed.enroll
+
     logs = {
         p.stem: p for p in _record(tmp_path / "feed", 8.0, seed=7, dropout_rate=0.0, banner=False)
     }
+    # The feeder shares the session's event loop: on a loaded machine it falls behind and a
+    # complete recording can come out at well under the 80 % the session asks for. A low bar keeps
+    # re-records to the one recording made incomplete on purpose (node 6 gone: 0 frames).
+    monkeypatch.setattr(uwbposed.enroll, "SessionOptions",
+                        functools.partial(uwbposed.enroll.SessionOptions, min_fraction=0.3))
     master, slave = os.openpty()
     screen = io.StringIO()
     keyboard = _Keyboard(screen, rerecord="up")
@@ -244,8 +253,19 @@ async def test_guided_session_through_a_pty(tmp_path: Path, tiny_model: Path) ->
     text = screen.getvalue()
     assert rc == 0, text
     assert "link ok" in text
-    assert re.search(r"only \d+ of 18 expected frames \(\d+%\); weak pairs: 2-6 3-6 4-6 5-6", text), text
-    assert text.count("hold up!") == 2 and text.count("hold down!") >= 2
+    # Each posture's part of the screen: one "hold" per attempt, and each attempt but the last
+    # was either incomplete (re-recorded on Enter) or re-recorded on request.
+    parts = dict(re.findall(r"\[\d+/\d+\] (\w+)\n(.*?)(?=\n\[\d+/\d+\] |\Z)", text, re.S))
+    assert sorted(parts) == sorted(POSTURES), text
+    for posture, part in parts.items():
+        incomplete = part.count("  only ")
+        holds = part.count(f"hold {posture}!")
+        assert holds == incomplete + (2 if posture == "up" else 1), (posture, part)
+    assert parts["up"].count("r + Enter to re-record") == 2  # re-recorded once on request, then accepted
+    # The dead node: nothing complete, and the hint names its pairs.
+    m = re.search(r"only 0 of 18 expected frames \(0%\); weak pairs: ([\d\- ]+)\.", parts["down"])
+    assert m and {"2-6", "3-6", "4-6", "5-6"} <= set(m.group(1).split()), parts["down"]
+    assert text.count("hold up!") >= 2 and text.count("hold down!") >= 2
     folder = tmp_path / "models" / "zoe-recordings"
     assert sorted(p.stem for p in folder.glob("*.uwblog")) == sorted(POSTURES)
     for p in folder.glob("*.uwblog"):
