@@ -49,6 +49,11 @@ def _errors(data: Any, base: Path) -> list[str]:
     ({"source": {"serial": {"port": "/dev/ttyACM0", "parity": "X"}}}, "source.serial.parity: "),
     ({"source": {"serial": {"port": "/dev/ttyACM0", "format": "nmea"}}}, "source.serial.format: "),
     ({"source": {"serial": {"port": "/dev/ttyACM0", "colour": "red"}}}, "source.serial.colour: "),
+    ({"source": {"serial": {"port": "/dev/ttyACM0", "min_m": 3, "max_m": 2}}},
+     "source.serial: min_m (3) must be below max_m (2)"),
+    ({"source": {"serial": {"port": "/dev/ttyACM0", "reconnect_min_s": 9}}},
+     "source.serial: reconnect_min_s (9) must not exceed reconnect_max_s (5)"),
+    ({"source": {"replay": {"file": "x.uwblog", "min_m": 1, "max_m": 1}}}, "source.replay: min_m (1) must be below"),
     ({"source": {}}, "source: "),
     ({"frames": {"rate_hz": -1}}, "frames.rate_hz: "),
     ({"posture": {"k": 9, "n": 8}}, "posture: "),
@@ -172,3 +177,16 @@ def test_good_config_prints_the_effective_one(tmp_path: Path, tiny_model: Path) 
     eff = yaml.safe_load(r.stdout)
     assert eff["robots"][0]["stall_s"] == 0.5 and eff["robots"][0]["unsure_s"] == 2.0
     assert eff["control"]["enabled"] is True
+
+
+def test_serial_command_line_defaults_are_the_configs() -> None:
+    from uwbposed.cli import build_parser
+    from uwbposed.config import SerialConfig
+
+    want = SerialConfig(port="/dev/ttyACM0")
+    for argv in (["record", "--port", "/dev/ttyACM0", "--output", "o.uwblog"],
+                 ["enroll", "--port", "/dev/ttyACM0", "--output", "o.onnx"]):
+        a = build_parser().parse_args(argv)
+        got = SerialConfig(port=a.port, baudrate=a.baudrate, bytesize=a.bytesize, parity=a.parity,
+                           stopbits=a.stopbits, start_byte=a.start_byte)
+        assert got == want, argv

@@ -20,13 +20,21 @@ COMMAND_MODULES = (
 )
 
 
-def _serial_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--port", required=True, help="serial device (e.g. /dev/ttyACM0)")
-    p.add_argument("--baudrate", type=int, default=115200)
-    p.add_argument("--bytesize", type=int, default=7, choices=(5, 6, 7, 8))
-    p.add_argument("--parity", default="O", choices=("N", "E", "O", "M", "S"))
-    p.add_argument("--stopbits", type=float, default=2, choices=(1, 1.5, 2))
-    p.add_argument("--start-byte", default=None, help="byte written on open for a gate node, e.g. s")
+def add_serial_args(p: argparse.ArgumentParser, required: bool,
+                    port_help: str = "serial device (e.g. /dev/ttyACM0)") -> None:
+    """The serial port options of ``record`` and ``enroll``, with the config's defaults and choices
+    (``SerialConfig``), so a command line and a config file mean the same port settings."""
+    from typing import get_args
+
+    from uwbposed.config import STOPBITS, SerialConfig
+
+    f = SerialConfig.model_fields
+    p.add_argument("--port", required=required, default=None, help=port_help)
+    p.add_argument("--baudrate", type=int, default=f["baudrate"].default)
+    p.add_argument("--bytesize", type=int, default=f["bytesize"].default, choices=get_args(f["bytesize"].annotation))
+    p.add_argument("--parity", default=f["parity"].default, choices=get_args(f["parity"].annotation))
+    p.add_argument("--stopbits", type=float, default=f["stopbits"].default, choices=STOPBITS)
+    p.add_argument("--start-byte", default=f["start_byte"].default, help=f["start_byte"].description)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -57,7 +65,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_replay)
 
     p = sub.add_parser("record", help="record the serial stream to a .uwblog")
-    _serial_args(p)
+    add_serial_args(p, required=True)
     p.add_argument("--label", default=None, help="the posture held while recording")
     p.add_argument("--wearer", default=None)
     p.add_argument("--duration", type=float, default=None, help="seconds (default: until Ctrl-C)")

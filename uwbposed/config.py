@@ -31,16 +31,30 @@ class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
 
-class SerialConfig(_Strict):
+STOPBITS = (1, 1.5, 2)
+
+
+class _RangeSourceConfig(_Strict):
+    """What every source of ranging lines shares: the line format and the plausible distances."""
+
+    format: str = "tiers"
+    max_m: float = Field(20.0, gt=0)
+    min_m: float = Field(0.05, ge=0)
+
+    @model_validator(mode="after")
+    def _range_order(self) -> _RangeSourceConfig:
+        if self.min_m >= self.max_m:
+            raise ValueError(f"min_m ({self.min_m:g}) must be below max_m ({self.max_m:g})")
+        return self
+
+
+class SerialConfig(_RangeSourceConfig):
     port: str = Field(min_length=1, description="device path, ideally a udev symlink")
     baudrate: int = Field(115200, gt=0)
     bytesize: Literal[5, 6, 7, 8] = 7
     parity: Literal["N", "E", "O", "M", "S"] = "O"
     stopbits: float = Field(2, description="1, 1.5 or 2")
     start_byte: str | None = Field(None, max_length=1, description="written on open for a gate node, e.g. 's'")
-    format: str = "tiers"
-    max_m: float = Field(20.0, gt=0)
-    min_m: float = Field(0.05, ge=0)
     stall_timeout_s: float = Field(2.0, gt=0, description="no byte for this long: reopen the port (s)")
     reconnect_min_s: float = Field(0.5, gt=0)
     reconnect_max_s: float = Field(5.0, gt=0)
@@ -48,9 +62,16 @@ class SerialConfig(_Strict):
     @field_validator("stopbits")
     @classmethod
     def _stopbits(cls, v: float) -> float:
-        if v not in (1, 1.5, 2):
+        if v not in STOPBITS:
             raise ValueError("stopbits must be 1, 1.5 or 2")
         return v
+
+    @model_validator(mode="after")
+    def _backoff_order(self) -> SerialConfig:
+        if self.reconnect_min_s > self.reconnect_max_s:
+            raise ValueError(f"reconnect_min_s ({self.reconnect_min_s:g}) must not exceed "
+                             f"reconnect_max_s ({self.reconnect_max_s:g})")
+        return self
 
     @field_validator("port")
     @classmethod
@@ -60,12 +81,9 @@ class SerialConfig(_Strict):
         return v
 
 
-class ReplaySourceConfig(_Strict):
+class ReplaySourceConfig(_RangeSourceConfig):
     file: Path
     speed: float = Field(0.0, ge=0.0, description="1 = real time, 0 = as fast as possible")
-    format: str = "tiers"
-    max_m: float = Field(20.0, gt=0)
-    min_m: float = Field(0.05, ge=0)
 
 
 class SourceConfig(_Strict):

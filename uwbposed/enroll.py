@@ -485,6 +485,8 @@ def cmd_evaluate_enrollment(args: argparse.Namespace) -> int:
 
 
 def add_commands(sub: Any) -> None:
+    from uwbposed.cli import add_serial_args
+
     p = sub.add_parser("enroll", help="adapt a model to a new wearer (from recordings, or a guided session)")
     p.add_argument(
         "recordings",
@@ -498,12 +500,7 @@ def add_commands(sub: Any) -> None:
     p.add_argument("--wearer", default=None, help="the wearer's name (default: the recordings' wearer header)")
     p.add_argument("--seconds", type=float, default=3.0, help="guided session: seconds per posture")
     p.add_argument("--countdown", type=float, default=3.0, help="guided session: countdown before each (s)")
-    p.add_argument("--port", default=None, help="guided session on this serial device (e.g. /dev/ttyACM0)")
-    p.add_argument("--baudrate", type=int, default=115200)
-    p.add_argument("--bytesize", type=int, default=7, choices=(5, 6, 7, 8))
-    p.add_argument("--parity", default="O", choices=("N", "E", "O", "M", "S"))
-    p.add_argument("--stopbits", type=float, default=2, choices=(1, 1.5, 2))
-    p.add_argument("--start-byte", default=None, help="byte written on open for a gate node, e.g. s")
+    add_serial_args(p, required=False, port_help="guided session on this serial device (e.g. /dev/ttyACM0)")
     p.set_defaults(func=cmd_enroll)
 
     p = sub.add_parser("evaluate-enrollment", help="measure enrollment: zero-shot vs enrolled, per wearer")
