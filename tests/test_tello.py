@@ -12,6 +12,7 @@ from typing import Any
 import pytest
 from structlog.testing import capture_logs
 
+from tests.helpers import eventually
 from uwbposed.config import ConfigError, load_config, parse_config
 from uwbposed.model import PostureModel
 from uwbposed.robots.base import RobotError
@@ -170,8 +171,7 @@ async def test_silent_state_stream_means_the_link_is_lost() -> None:
         cfg = TelloConfig(name="t", host=drone.host, port=drone.port, state_port=port, state_timeout_s=0.1)
         robot = TelloRobot(cfg, lambda _: None)
         await robot.connect()
-        await asyncio.sleep(0.15)  # wall time: the stand-in streams at 50 Hz
-        assert robot.state_packets >= 2
+        await eventually(lambda: robot.state_packets >= 2)  # the stand-in streams at 50 Hz
         await robot.perform("hover", None, True)
         drone.send_state = False
         await asyncio.sleep(0.2)

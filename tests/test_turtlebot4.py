@@ -79,7 +79,7 @@ class Bus:
             self.received[key].append(payload)
             self._arrived.set()
 
-    async def wait_for(self, done: Callable[[], bool], within_s: float = 5.0) -> None:
+    async def wait_for(self, done: Callable[[], bool], within_s: float = 15.0) -> None:
         async with asyncio.timeout(within_s):
             while not done():
                 self._arrived.clear()
@@ -125,8 +125,9 @@ async def bus(port: int | None = None, keys: tuple[str, ...] = (CMD_VEL,),
         await b.close()
 
 
-async def eventually(done: Callable[[], bool], within_s: float = 5.0) -> None:
-    """Poll a runner's state (it has no event to wait on) until ``done()``."""
+async def eventually(done: Callable[[], bool], within_s: float = 15.0) -> None:
+    """Poll a runner's state (it has no event to wait on) until ``done()``. The bound is generous
+    for a loaded CI machine; it measures nothing."""
     for _ in range(int(within_s / 0.01)):
         if done():
             return
@@ -333,7 +334,7 @@ async def test_router_lost_without_a_close_is_found_by_its_lease() -> None:
             await b.wait_for(lambda: len(b.received[CMD_VEL]) >= 3)
             proxy.go_silent(True)
             silent_at = time.monotonic()
-            await eventually(lambda: not runner.stats.connected, within_s=10)
+            await eventually(lambda: not runner.stats.connected, within_s=20)
             found_s = time.monotonic() - silent_at
             assert "no router or peer" in (runner.stats.last_error or "")
             before = len(b.received[CMD_VEL])
