@@ -40,3 +40,27 @@ def demo_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
     path = tmp_path_factory.mktemp("logs") / "demo.uwblog"
     simulate(parse_script(DEMO_SCRIPT), path, SimOptions(seed=1), header={"wearer": "sim"})
     return path
+
+
+# A Zenoh session that a failed test left open keeps non-daemon Rust/Python threads alive, and
+# the interpreter then waits for them at exit forever, after every result is in: CI would hang
+# instead of failing. Once pytest has reported, leave without waiting for such threads.
+_exit_status = 0
+
+
+def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
+    global _exit_status
+    _exit_status = int(exitstatus)
+
+
+@pytest.hookimpl(trylast=True)
+def pytest_unconfigure(config: pytest.Config) -> None:
+    import os
+    import sys
+    import threading
+
+    stuck = any(t.is_alive() and not t.daemon for t in threading.enumerate() if t is not threading.main_thread())
+    if stuck or "zenoh" in sys.modules:  # zenoh's runtime can also block in interpreter finalisation
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(_exit_status)
