@@ -55,3 +55,19 @@ def test_a_model_needing_nodes_the_config_lacks_is_refused(demo_log: Path, tiny_
     cfg = parse_config({"source": {"replay": str(demo_log)}, "nodes": [2, 3, 4, 5]})
     with pytest.raises(ModelError, match="6"):
         Service(cfg, model=PostureModel.load(tiny_model))
+
+
+async def test_lines_at_13_hz_per_pair_give_15_frames_per_second_of_log_time(tmp_path: Path) -> None:
+    """The issue's measure: a log at the firmware's ~13 Hz per pair, garbage mixed in."""
+    from uwbposed.simulate import SimOptions, parse_script, simulate
+
+    log = tmp_path / "rate.uwblog"
+    info = simulate(parse_script("standby:30"), log, SimOptions(seed=9, garbage_rate=0.02, banner=False))
+    cfg = parse_config({"source": {"replay": str(log)}})
+    out = io.StringIO()
+    svc = Service(cfg, jsonl=out, use_model=False)
+    assert await svc.run() == 0
+    frames = [json.loads(x)["t"] for x in out.getvalue().splitlines()]
+    rate = (len(frames) - 1) / (frames[-1] - frames[0])
+    assert 14.5 <= rate <= 15.5
+    assert sum(svc.pipeline.fmt.skipped.values()) > 0.01 * info["lines"]  # garbage was there, and skipped
