@@ -86,7 +86,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--speed", type=float, default=0.0, help="1 = real time, 0 = as fast as possible")
     ap.add_argument("--log", type=Path, default=None)
     args = ap.parse_args(argv)
-    setup_logging("console", "error")  # the demo prints its own lines; warnings (the end of the log is a stall) would only confuse
+    setup_logging("console", "error")  # the demo prints its own lines; the log's end is a stall warning
     if not DEFAULT_MODEL.is_file():
         print(f"no default model at {DEFAULT_MODEL}; run `make model` first", file=sys.stderr)
         return 1
