@@ -3,12 +3,22 @@
 Opened through pyserial-asyncio-fast (the maintained drop-in fork of pyserial-asyncio: same API,
 fixes to its write path and close handling, and releases since 2021). A pseudo-terminal is a
 real tty, so tests open one through exactly this code.
+
+Reading does not go through the transport, though: its read path (pyserial's ``read`` does two
+``select`` calls and a ``read`` per wake-up, then the StreamReader hand-off, plus an
+``asyncio.timeout`` per read here) cost 2.2-2.8 % of a core at 237 lines/s, more than the daemon's
+whole 2 % budget (issue 8, ``benchmarks/serial_read_cpu.py``). The port is opened, configured,
+written to and closed by pyserial-asyncio-fast exactly as before; once open, the transport's reader
+is paused and the port's fd is read with ``loop.add_reader`` + ``os.read`` (0.8-1.1 %).
+Only a local tty has such an fd: ``socket://`` and ``rfc2217://`` ports (and Windows) still read
+through the transport's StreamReader, as before.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import os
 from collections.abc import AsyncIterator, Callable
 from typing import Any
 
@@ -37,9 +47,17 @@ class SerialLines:
     def __init__(self, config: SerialConfig, clock: Clock) -> None:
         self.config = config
         self.clock = clock
-        self._reader: asyncio.StreamReader | None = None
+        self._reader: asyncio.StreamReader | None = None  # used only when the fd is not read directly
         self._writer: asyncio.StreamWriter | None = None
         self._buf = b""
+        # The direct read path (see the module docstring), set up at the end of open().
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._fd: int | None = None  # registered with loop.add_reader while not None
+        self._pending = bytearray()  # bytes read by _on_readable, not yet taken by chunks()
+        self._lost: SourceLost | None = None  # why reading stopped; raised once _pending is drained
+        self._waiter: asyncio.Future[None] | None = None  # chunks() waiting for _on_readable
+        self._last_data = 0.0  # loop.time() of the last read that returned bytes
+        self._stall_timer: asyncio.TimerHandle | None = None
 
     async def open(self) -> None:
         import termios
@@ -76,8 +94,79 @@ class SerialLines:
                     await self._writer.drain()
             except TimeoutError:
                 raise SourceLost(f"{c.port}: the start byte could not be written in {START_BYTE_TIMEOUT_S} s") from None
+        transport = self._writer.transport
+        if os.name == "posix" and isinstance(transport.get_extra_info("serial"), serial.Serial):
+            await self._read_fd_directly(transport)
+
+    async def _read_fd_directly(self, transport: Any) -> None:
+        """Stop the transport reading the port, and read its fd from the loop ourselves."""
+        # The transport schedules its own add_reader with call_soon when it is made (after
+        # connection_made); one turn of the loop lets that run, so pausing now really removes it
+        # and nothing re-adds it later (it re-adds only on resume_reading, which is never called).
+        await asyncio.sleep(0)
+        transport.pause_reading()
+        fd: int = transport.serial.fileno()  # pyserial opened it O_NONBLOCK and leaves it so
+        loop = asyncio.get_running_loop()
+        self._loop, self._fd = loop, fd
+        self._last_data = loop.time()
+        loop.add_reader(fd, self._on_readable)
+        # The stall check: one timer per stall_timeout_s, not one per read (see _check_stall).
+        self._stall_timer = loop.call_later(self.config.stall_timeout_s, self._check_stall)
+
+    def _on_readable(self) -> None:
+        """The loop's callback when the fd is readable: read what is there, wake chunks()."""
+        assert self._fd is not None and self._loop is not None
+        try:
+            data = os.read(self._fd, READ_CHUNK)
+        except BlockingIOError:
+            return  # a spurious wake-up: nothing to read after all
+        except OSError as e:
+            # EIO: the pty master is closed, or the USB device is unplugged.
+            self._stop_reading(SourceLost(f"{self.config.port}: {e}"))
+            return
+        if not data:
+            self._stop_reading(SourceLost(f"{self.config.port} closed"))
+            return
+        self._last_data = self._loop.time()
+        self._pending += data
+        self._wake()
+
+    def _check_stall(self) -> None:
+        """Raise the stall if no byte came for stall_timeout_s, else look again when it would be.
+
+        Runs about once per stall_timeout_s while data flows: far cheaper than an
+        ``asyncio.timeout`` (a timer armed and cancelled) around every read, with the same
+        meaning (no data for stall_timeout_s s, measured on the loop's clock).
+        """
+        assert self._loop is not None
+        timeout = self.config.stall_timeout_s
+        silent = self._loop.time() - self._last_data
+        if silent >= timeout:
+            self._stall_timer = None
+            self._stop_reading(SourceLost(f"no data from {self.config.port} for {timeout} s"))
+        else:
+            self._stall_timer = self._loop.call_later(timeout - silent, self._check_stall)
+
+    def _stop_reading(self, lost: SourceLost) -> None:
+        """Unregister the fd (a closed pty stays readable: it would spin the loop), keep why."""
+        if self._lost is None:
+            self._lost = lost
+        if self._fd is not None and self._loop is not None:
+            self._loop.remove_reader(self._fd)
+            self._fd = None
+        if self._stall_timer is not None:
+            self._stall_timer.cancel()
+            self._stall_timer = None
+        self._wake()
+
+    def _wake(self) -> None:
+        if self._waiter is not None and not self._waiter.done():
+            self._waiter.set_result(None)
 
     async def close(self) -> None:
+        # Our reader off the fd before the transport closes the port (a closed fd must not stay
+        # registered with the loop's selector).
+        self._stop_reading(SourceLost(f"{self.config.port} closed"))
         if self._writer is not None:
             self._writer.close()
             try:
@@ -89,7 +178,28 @@ class SerialLines:
 
     async def chunks(self) -> AsyncIterator[list[Line]]:
         """Lines as they arrive, grouped by read. Raises SourceLost when the port goes away."""
-        assert self._reader is not None
+        if self._loop is None:
+            async for lines in self._stream_chunks():
+                yield lines
+            return
+        while True:
+            if self._pending:
+                data, self._pending = self._pending, bytearray()  # a swap, not a copy
+                lines = self._split(self.clock.now(), data)
+                if lines:
+                    yield lines
+            elif self._lost is not None:
+                raise self._lost  # after the bytes read before it, which were just yielded
+            else:
+                self._waiter = self._loop.create_future()
+                try:
+                    await self._waiter
+                finally:
+                    self._waiter = None
+
+    async def _stream_chunks(self) -> AsyncIterator[list[Line]]:
+        """chunks() for a port without a tty fd (socket://, rfc2217://): the transport reads."""
+        assert self._reader is not None, "open() first"
         while True:
             try:
                 async with asyncio.timeout(self.config.stall_timeout_s):
@@ -105,8 +215,8 @@ class SerialLines:
             if lines:
                 yield lines
 
-    def _split(self, t: float, data: bytes) -> list[Line]:
-        buf = self._buf + data
+    def _split(self, t: float, data: bytes | bytearray) -> list[Line]:
+        buf = self._buf + data  # bytes, even when data is a bytearray
         parts = buf.split(b"\n")
         self._buf = parts.pop()
         if len(self._buf) > MAX_LINE_BYTES:
