@@ -108,6 +108,7 @@ class SerialLines:
         fd: int = transport.serial.fileno()  # pyserial opened it O_NONBLOCK and leaves it so
         loop = asyncio.get_running_loop()
         self._loop, self._fd = loop, fd
+        self._pending, self._lost = bytearray(), None  # a fresh start if this object is reopened
         self._last_data = loop.time()
         loop.add_reader(fd, self._on_readable)
         # The stall check: one timer per stall_timeout_s, not one per read (see _check_stall).
