@@ -84,7 +84,7 @@ class Uwblog:
             yield from self._records(f)
 
     def _records(self, f: TextIO) -> Iterator[Line]:
-        last = -math.inf
+        lo, hi = -math.inf, math.inf  # where the next record's time may fall
         for raw in f:
             ts, tab, text = raw.partition("\t")
             # The time is decimal digits with one '.'; checking keeps exceptions off the common
@@ -93,10 +93,10 @@ class Uwblog:
                 t = float(ts)
                 # Records are written in time order: one that goes back, or jumps more than
                 # MAX_JUMP_S ahead, is damage (it would drag the replay's clock with it).
-                if t < last or (t - last > MAX_JUMP_S and last != -math.inf):
+                if not lo <= t <= hi:
                     self.bad_records += 1
                     continue
-                last = t
+                lo, hi = t, t + MAX_JUMP_S
                 # tuple.__new__: Line's own __new__ is a Python-level function, a third of this loop.
                 yield tuple.__new__(Line, (t, text.rstrip("\r\n")))
             elif not raw.startswith("#"):
