@@ -143,6 +143,16 @@ def _plt() -> Any:
     return plt
 
 
+def _save(fig: Any, out: Path, name: str) -> str:
+    """Lay out, write as PNG, close; the file name is what the report links."""
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    fig.savefig(out / name, dpi=110)
+    plt.close(fig)
+    return name
+
+
 def plot_confusion(results: dict[str, Any], out: Path) -> list[str]:
     plt = _plt()
     classes = results["meta"]["classes"]
@@ -215,10 +225,7 @@ def plot_folds(results: dict[str, Any], out: Path) -> str:
     ax.set_ylabel("accuracy")
     ax.set_title("accuracy on each left-out wearer")
     ax.legend(fontsize=7, ncol=4)
-    fig.tight_layout()
-    fig.savefig(out / "folds.png", dpi=110)
-    plt.close(fig)
-    return "folds.png"
+    return _save(fig, out, "folds.png")
 
 
 def plot_elbow(results: dict[str, Any], out: Path) -> str | None:
@@ -239,10 +246,7 @@ def plot_elbow(results: dict[str, Any], out: Path) -> str | None:
     ax.set_ylabel("inner-fold error")
     ax.set_title("KNN (Manhattan): elbow of the inner leave-one-wearer-out error (circled: chosen k)", fontsize=8)
     ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(out / "knn_elbow.png", dpi=110)
-    plt.close(fig)
-    return "knn_elbow.png"
+    return _save(fig, out, "knn_elbow.png")
 
 
 def plot_noise(results: dict[str, Any], out: Path) -> str:
@@ -260,10 +264,7 @@ def plot_noise(results: dict[str, Any], out: Path) -> str:
         ax.grid(alpha=0.3)
     np.atleast_1d(axes)[0].set_ylabel("mean LOWO accuracy")
     np.atleast_1d(axes)[0].legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(out / "noise.png", dpi=110)
-    plt.close(fig)
-    return "noise.png"
+    return _save(fig, out, "noise.png")
 
 
 def plot_ablation(results: dict[str, Any], out: Path) -> str:
@@ -288,10 +289,7 @@ def plot_ablation(results: dict[str, Any], out: Path) -> str:
     ax.set_yticks(range(len(names)), names)
     ax.set_title("mean LOWO accuracy, averaged over node subsets", fontsize=9)
     fig.colorbar(im, ax=ax, fraction=0.046)
-    fig.tight_layout()
-    fig.savefig(out / "ablation.png", dpi=110)
-    plt.close(fig)
-    return "ablation.png"
+    return _save(fig, out, "ablation.png")
 
 
 def plot_latency(results: dict[str, Any], out: Path) -> str:
@@ -308,10 +306,7 @@ def plot_latency(results: dict[str, Any], out: Path) -> str:
     ax.set_ylabel("µs per frame (one frame per call)")
     ax.axhline(50, color="grey", lw=0.8, ls="--")
     ax.set_title("prediction latency per frame: scikit-learn predict vs onnxruntime")
-    fig.tight_layout()
-    fig.savefig(out / "latency.png", dpi=110)
-    plt.close(fig)
-    return "latency.png"
+    return _save(fig, out, "latency.png")
 
 
 def write_report(results: dict[str, Any], out_dir: str | Path) -> Path:
