@@ -7,8 +7,10 @@ import itertools
 import numpy as np
 import numpy.typing as npt
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from uwbposed.features import FEATURE_SETS, FeaturePipeline, FeatureSpec
+from uwbposed.features import FEATURE_SETS, ONE_WINDOW, FeaturePipeline, FeatureSpec
 from uwbposed.training.dataset import Dataset
 from uwbposed.training.ours import OURS_WINDOW, build_ours, fit_ours, ours_spec
 from uwbposed.types import POSTURES
@@ -198,3 +200,19 @@ def test_stream_push_many_equals_push_one_by_one(name: str) -> None:
     assert [k for k, _ in got] == [k for k, _ in expected]
     for (_, a), (_, b) in zip(got, expected, strict=True):
         assert np.array_equal(a, b)
+
+
+@pytest.mark.parametrize("name", sorted(ONE_WINDOW))
+@given(window=st.integers(1, 40), n_pairs=st.integers(1, 12), data=st.data())
+@settings(max_examples=150, deadline=None)
+def test_one_window_path_gives_the_batch_bits(name: str, window: int, n_pairs: int, data: st.DataObject) -> None:
+    """The daemon's one-window features (one frame per tick) equal the batch function's bit for
+    bit, ties (equal ranges, common in whole-cm data) included."""
+    values = data.draw(st.lists(st.sampled_from([0.5, 1.0, 1.01, 2.25, 3.0]) | st.floats(0.25, 20.0, width=32),
+                                min_size=window * n_pairs, max_size=window * n_pairs))
+    w = np.asarray(values, np.float32).reshape(window, n_pairs)
+    pipe = FeaturePipeline(FeatureSpec(name=name, n_pairs=n_pairs, window=window))
+    one = pipe.features_one(w)
+    batch = FEATURE_SETS[name](w[None])[0]
+    assert one.dtype == np.float32 and one.shape == batch.shape
+    assert one.tobytes() == batch.astype(np.float32).tobytes()

@@ -79,6 +79,37 @@ def _quantile_ranks(windows: Array) -> Array:
     return np.concatenate([q, _ranks(q)], axis=1)
 
 
+def _quantile_ranks_one(window: int, n_pairs: int) -> Callable[[Array], Array]:
+    """``_quantile_ranks`` of one (window, n_pairs) window, with the same float32 arithmetic
+    (so the same bits) in a third of the numpy calls: the live daemon's one frame per tick, where
+    each numpy call is paid cold (issue 8, docs/performance.md)."""
+    pos = QUANTILE * (window - 1)
+    lo = int(np.floor(pos))
+    hi = min(lo + 1, window - 1)
+    frac = np.float32(pos - lo)
+    # _ranks' values, rank r -> r / (n - 1) computed in float64 then cast, as there
+    rank_value = (np.arange(n_pairs) / max(n_pairs - 1, 1)).astype(np.float32)
+
+    def one(w: Array) -> Array:
+        ordered = np.sort(w, axis=0)
+        out = np.empty(2 * n_pairs, np.float32)
+        q = out[:n_pairs]
+        np.subtract(ordered[hi], ordered[lo], out=q)
+        np.multiply(q, frac, out=q)
+        np.add(q, ordered[lo], out=q)  # ordered[lo] + frac * (ordered[hi] - ordered[lo])
+        out[n_pairs:][np.argsort(q, kind="stable")] = rank_value
+        return out
+
+    return one
+
+
+ONE_WINDOW: dict[str, Callable[[int, int], Callable[[Array], Array]]] = {
+    "quantile_ranks": _quantile_ranks_one,
+}
+"""Feature-set name -> a maker of a faster function of one (window, n_pairs) window giving the
+same (n_features,) row as the set's own function (tested bit for bit)."""
+
+
 FEATURE_SETS: dict[str, Callable[[Array], Array]] = {
     "raw": _raw,
     "median": _median,
@@ -142,8 +173,7 @@ class FeatureStream:
         if self._count < w:
             return None
         # Slots i+1 .. i+w hold the last w frames, oldest first.
-        features: Array = self.pipeline.features(self._ring[None, i + 1 : i + 1 + w])[0]
-        return features
+        return self.pipeline.features_one(self._ring[i + 1 : i + 1 + w])
 
     def push_many(self, ts: Sequence[float], rows: Array) -> tuple[Array, list[int]]:
         """``push`` for a chunk of frames at once, with one feature computation for all their
@@ -190,6 +220,8 @@ class FeaturePipeline:
             raise ValueError(f"feature window ({spec.window}) and n_pairs ({spec.n_pairs}) must be >= 1")
         self.spec = spec
         self._fn = FEATURE_SETS[spec.name]
+        maker = ONE_WINDOW.get(spec.name)
+        self._one = maker(spec.window, spec.n_pairs) if maker is not None else None
         self._n_features = int(self.features(np.ones((1, spec.window, spec.n_pairs), np.float32)).shape[1])
 
     @property
@@ -204,6 +236,16 @@ class FeaturePipeline:
             )
         # A fresh array: a feature may be a view of the windows, which the stream reuses.
         return np.array(self._fn(np.asarray(windows, dtype=np.float32)), dtype=np.float32, order="C")
+
+    def features_one(self, window: Array) -> Array:
+        """One (window, n_pairs) window -> its (n_features,) row: ``features`` of one window."""
+        if self._one is None:
+            row: Array = self.features(window[None])[0]
+            return row
+        if window.shape != (self.spec.window, self.spec.n_pairs):
+            raise ValueError(f"a window of shape {window.shape} does not match "
+                             f"({self.spec.window}, {self.spec.n_pairs})")
+        return self._one(np.asarray(window, dtype=np.float32))
 
     def stream(self) -> FeatureStream:
         return FeatureStream(self)

@@ -173,6 +173,8 @@ class ModelStream:
     def push_many(self, frames: Sequence[Frame]) -> list[Prediction | None]:
         """Same results as push() one by one, with one feature computation and one onnxruntime
         call for the whole chunk."""
+        if len(frames) == 1:
+            return [self.push(frames[0])]  # live: one frame per tick, the leaner path
         out: list[Prediction | None] = [None] * len(frames)
         if not frames:
             return out
