@@ -44,16 +44,27 @@ class Wakeup:
         self._waiters.append(fut)
 
     async def wait(self, seconds: float) -> bool:
-        """Wall-clock wait, for what is not on the samples' time (reconnect delays)."""
+        """Wall-clock wait, for what is not on the samples' time (reconnect delays); True if set.
+
+        One future, resolved by whichever comes first, the timer or ``set()``: a robot's 10 Hz
+        stream wakes once per setpoint (``asyncio.wait_for`` took three more turns of the loop
+        to cancel and reap its inner wait, issue 8)."""
         if self._flag:
             return True
-        fut: asyncio.Future[None] = asyncio.get_running_loop().create_future()
+        loop = asyncio.get_running_loop()
+        fut: asyncio.Future[None] = loop.create_future()
         self.add_waiter(fut)
+        timer = loop.call_later(seconds, _resolve, fut)
         try:
-            await asyncio.wait_for(fut, seconds)
-        except TimeoutError:
-            return False
-        return True
+            await fut
+        finally:
+            timer.cancel()
+        return self._flag
+
+
+def _resolve(fut: asyncio.Future[None]) -> None:
+    if not fut.done():
+        fut.set_result(None)
 
 
 class Clock(Protocol):
