@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import asyncio
 import enum
+import functools
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -256,7 +257,8 @@ class RobotRunner:
         if not repeat:
             self._action = action
             self.stats.last_action = action
-            self._log.info("robot_action", action=action)
+            # At the loop's next turn: the command goes on the wire first (issue 8).
+            asyncio.get_running_loop().call_soon(functools.partial(self._log.info, "robot_action", action=action))
         try:
             with self.clock.working():
                 async with asyncio.timeout(self.config.command_timeout_s):
