@@ -234,6 +234,30 @@ def test_assembler_matches_the_reference(t0: float, steps: list[tuple[float, tup
     assert times.dtype == np.float64 and np.array_equal(times, ref._times)
 
 
+@settings(max_examples=200, deadline=None)
+@given(st.floats(1.7e9, 1.8e9), st.lists(st.tuples(_step, _pair, st.floats(0, 10)), max_size=60), _step)
+def test_advance_emits_at_once_what_the_next_sample_would(
+    t0: float, steps: list[tuple[float, tuple[int, int], float]], last: float
+) -> None:
+    """A live source that has read everything up to t may close the frames before t without
+    waiting for a line after them: the same frames (and counts) as that next line would give."""
+    early, late = FrameAssembler(_NODES), FrameAssembler(_NODES)
+    t = t0
+    got: list[Frame] = []
+    want: list[Frame] = []
+    for dt, (a, b), d in steps:
+        t += dt
+        s = RangeSample(t, a, b, d)
+        got += early.push(s)
+        want += late.push(s)
+    t_end = t + abs(last)
+    got += early.advance(t_end)
+    want += late.push(RangeSample(t_end, *_NODES[:2], 1.0))
+    _same_frames(got, want)
+    assert (early.stats.frames, early.stats.incomplete) == (late.stats.frames, late.stats.incomplete)
+    assert early.advance(t_end) == []  # nothing twice
+
+
 def _same_frames(got: list[Frame], want: list[Frame]) -> None:
     assert [f.t for f in got] == [f.t for f in want]
     for g, w in zip(got, want, strict=True):

@@ -17,7 +17,9 @@ from structlog.testing import capture_logs
 from tests.pty_helpers import FakeListener
 from uwbposed.clock import WallClock
 from uwbposed.config import SerialConfig
-from uwbposed.sources.serial import SerialLines, SourceLost, serial_forever
+from uwbposed.frames import FrameAssembler
+from uwbposed.sources.serial import PACE_STAMP_LEAD_S, SerialLines, SourceLost, serial_forever
+from uwbposed.sources.tiers import TiersFormat
 from uwbposed.types import Line
 
 # Linux ptys refuse 7 data bits on the second tcsetattr (see test_pty_refuses_7o2): tests use 8N1.
@@ -35,8 +37,9 @@ def _cfg(link: Path, **kw: object) -> SerialConfig:
 class Collector:
     """Runs serial_forever in a task and collects its lines."""
 
-    def __init__(self, cfg: SerialConfig) -> None:
+    def __init__(self, cfg: SerialConfig, pace_hz: float | None = None) -> None:
         self.cfg = cfg
+        self.pace_hz = pace_hz
         self.stop = asyncio.Event()
         self.lines: list[Line] = []
         self.opens = 0
@@ -48,7 +51,8 @@ class Collector:
         self._new.set()
 
     async def _run(self) -> None:
-        async for chunk in serial_forever(self.cfg, WallClock(), self.stop, on_open=self._on_open):
+        async for chunk in serial_forever(self.cfg, WallClock(), self.stop, on_open=self._on_open,
+                                          pace_hz=self.pace_hz):
             self.lines.extend(chunk)
             self._new.set()
 
@@ -111,10 +115,11 @@ async def test_pty_refuses_7o2_with_a_clear_error(tmp_path: Path) -> None:
         lis.unplug()
 
 
-async def test_unplug_and_replug_resumes_by_itself(tmp_path: Path) -> None:
+@pytest.mark.parametrize("pace_hz", [None, 15.0], ids=["at-arrival", "paced"])
+async def test_unplug_and_replug_resumes_by_itself(tmp_path: Path, pace_hz: float | None) -> None:
     lis = FakeListener(tmp_path / "uwb")
     with capture_logs() as logs:
-        async with Collector(_cfg(lis.link)).running() as c:
+        async with Collector(_cfg(lis.link), pace_hz).running() as c:
             await c.wait_opens(1)
             lis.write(b"3;2;1.55;1.55;0.00;0.00\r\n")
             await c.wait_for("3;2;1.55;1.55;0.00;0.00")
@@ -132,11 +137,12 @@ async def test_unplug_and_replug_resumes_by_itself(tmp_path: Path) -> None:
     assert events.index(("warning", "source_lost")) < events.index(("info", "source_back"))
 
 
-async def test_port_absent_at_start_then_plugged(tmp_path: Path) -> None:
+@pytest.mark.parametrize("pace_hz", [None, 15.0], ids=["at-arrival", "paced"])
+async def test_port_absent_at_start_then_plugged(tmp_path: Path, pace_hz: float | None) -> None:
     link = tmp_path / "uwb"
     link.symlink_to(tmp_path / "nothing-here")  # udev has not made the device yet
     with capture_logs() as logs:
-        async with Collector(_cfg(link)).running() as c:
+        async with Collector(_cfg(link), pace_hz).running() as c:
             await asyncio.sleep(0.2)
             assert c.opens == 0
             lis = FakeListener(link)
@@ -149,10 +155,11 @@ async def test_port_absent_at_start_then_plugged(tmp_path: Path) -> None:
     assert levels.count(("info", "source_back")) == 1
 
 
-async def test_silent_port_is_reopened_and_logs_back_only_on_data(tmp_path: Path) -> None:
+@pytest.mark.parametrize("pace_hz", [None, 15.0], ids=["at-arrival", "paced"])
+async def test_silent_port_is_reopened_and_logs_back_only_on_data(tmp_path: Path, pace_hz: float | None) -> None:
     lis = FakeListener(tmp_path / "uwb")
     with capture_logs() as logs:
-        async with Collector(_cfg(lis.link, stall_timeout_s=0.1)).running() as c:
+        async with Collector(_cfg(lis.link, stall_timeout_s=0.1), pace_hz).running() as c:
             await c.wait_opens(3)  # no byte for stall_timeout_s: the port is reopened, repeatedly
             lis.write(b"3;2;1.55;1.55;0.00;0.00\r\n")
             await c.wait_for("3;2;1.55;1.55;0.00;0.00")
@@ -160,3 +167,56 @@ async def test_silent_port_is_reopened_and_logs_back_only_on_data(tmp_path: Path
     events = [(e["log_level"], e["event"]) for e in logs]
     assert events.count(("warning", "source_lost")) == 1
     assert events.count(("info", "source_back")) == 1
+
+
+async def test_paced_read_puts_lines_in_the_frame_of_the_next_tick_and_emits_it_then(tmp_path: Path) -> None:
+    """Paced at 15 Hz: lines written between two ticks are read at the second, stamped just
+    before it; with every line up to the read in hand, that frame goes out at once (no later
+    line needed), holding exactly those values."""
+    lis = FakeListener(tmp_path / "uwb")
+    clock = WallClock()
+    port = SerialLines(_cfg(lis.link), clock, pace_hz=15.0)
+    await port.open()
+    fmt, asm = TiersFormat(), FrameAssembler((2, 3, 4, 5, 6))
+    lines = [f"{a};{b};{1 + a / 10:.2f};{1 + a / 10:.2f};0.00;0.00" for a, b in asm.pairs]
+    try:
+        written = clock.now()
+        lis.write("".join(s + "\r\n" for s in lines).encode())
+        async with asyncio.timeout(WAIT_S):
+            chunk = await anext(aiter(port.chunks()))
+        read_by = clock.now()
+    finally:
+        await port.close()
+        lis.unplug()
+    assert [ln.text for ln in chunk] == lines
+    stamps = {ln.t for ln in chunk}
+    assert len(stamps) == 1
+    tick = stamps.pop() + PACE_STAMP_LEAD_S
+    assert abs(tick * 15.0 - round(tick * 15.0)) < 1e-4  # on the 15 Hz grid
+    assert written < tick <= read_by  # the first tick after the write (or a later one, if slow)
+    frames = []
+    for ln in chunk:
+        s = fmt.parse(ln.t, ln.text)
+        assert s is not None
+        frames += asm.push(s)
+    assert frames == []  # no line after the tick has come: push alone cannot know it is over
+    frames = asm.advance(read_by)
+    assert len(frames) == 1 and abs(frames[0].t - tick) < 1e-6
+    assert frames[0].values.tolist() == pytest.approx([1 + a / 10 for a, _ in asm.pairs])
+
+
+async def test_paced_read_gives_the_bytes_before_a_hangup_then_raises(tmp_path: Path) -> None:
+    lis = FakeListener(tmp_path / "uwb")
+    port = SerialLines(_cfg(lis.link), WallClock(), pace_hz=15.0)
+    await port.open()
+    got: list[str] = []
+    try:
+        lis.write(b"3;2;1.55;1.55;0.00;0.00\r\n")
+        with pytest.raises(SourceLost):
+            async with asyncio.timeout(WAIT_S):
+                async for chunk in port.chunks():
+                    got.extend(ln.text for ln in chunk)
+                    lis.unplug()  # the device goes after its line was read
+    finally:
+        await port.close()
+    assert got == ["3;2;1.55;1.55;0.00;0.00"]

@@ -88,6 +88,14 @@ class FrameAssembler:
             self._times[idx] = t
         return out
 
+    def advance(self, t: float) -> list[Frame]:
+        """No sample before ``t`` is still to come (a live source read up to ``t``): return the
+        frames whose ticks fall before ``t``, without waiting for a later sample to show them."""
+        out: list[Frame] = []
+        if self._next_k is not None and t * self.rate_hz > self._next_k:
+            self._ticks_until(t, out)
+        return out
+
     def push_many(self, samples: Iterable[RangeSample]) -> Iterator[Frame]:
         for s in samples:
             yield from self.push(s)

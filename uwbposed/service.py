@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 import itertools
 import json
 import os
@@ -105,13 +106,17 @@ class Pipeline:
             self.stream.reset()
         self.debouncer.reset()
 
-    async def feed(self, lines: Sequence[Line]) -> None:
+    async def feed(self, lines: Sequence[Line], read_until: float | None = None) -> None:
+        """``read_until``: a live source read every line up to this time, so the frames before
+        it are final and go out now (a replay's next line may still belong to them: None)."""
         frames: list[Frame] = []
         parse, push = self.fmt.parse, self.assembler.push
         for t, text in lines:
             s = parse(t, text)
             if s is not None:
                 frames.extend(push(s))
+        if read_until is not None:
+            frames.extend(self.assembler.advance(read_until))
         preds: Sequence[Prediction | None] = (
             self.stream.push_many(frames) if self.stream is not None else [None] * len(frames)
         )
@@ -131,16 +136,19 @@ class Pipeline:
         posture = self.debouncer.push(frame.t, pred) if self.model is not None else None
         changed = False
         if posture is not None:
-            if self.posture is None or posture.state != self.posture.state:
-                changed = True
-                log.info("posture", state=posture.state, label=posture.label, wearer=self.wearer,
-                         confidence=round(posture.confidence, 3), t=round(frame.t, 3))
-                if posture.state is not None:
-                    self.postures[posture.state] += 1
+            changed = self.posture is None or posture.state != self.posture.state
             self.posture = posture
             now = self.clock.now()
             for mb in self.mailboxes:
                 mb.put(posture, now)
+            if changed:
+                # Logged at the loop's next turn, after the robots woken by the put have sent:
+                # rendering a log line cold costs ~0.1 ms, not to be spent on the command's path.
+                asyncio.get_running_loop().call_soon(functools.partial(
+                    log.info, "posture", state=posture.state, label=posture.label, wearer=self.wearer,
+                    confidence=round(posture.confidence, 3), t=round(frame.t, 3)))
+                if posture.state is not None:
+                    self.postures[posture.state] += 1
         self.last_frame_t = frame.t
         for listener in self.listeners:
             try:
@@ -392,8 +400,10 @@ class Service:
             log.info("stats", **self.counters())
 
     async def _source(self) -> None:
+        live = not isinstance(self.clock, VirtualClock)
         async for lines in self._lines():
-            await self.pipeline.feed(lines)
+            # Live, every line up to now has been read: the frames before now are final.
+            await self.pipeline.feed(lines, self.clock.now() if live else None)
         if isinstance(self.clock, VirtualClock):
             # The recording ended: let time run on a little so robots see the stall and go safe.
             end = self.clock.now() + REPLAY_TAIL_S
@@ -412,7 +422,9 @@ class Service:
 
         serial = self.config.root.source.serial
         assert serial is not None
-        async for chunk in serial_forever(serial, self.clock, self.stop_event, on_open=self.pipeline.reset):
+        # Paced at the frame rate: one read per frame, just after its tick (sources/serial.py).
+        async for chunk in serial_forever(serial, self.clock, self.stop_event, on_open=self.pipeline.reset,
+                                          pace_hz=self.config.root.frames.rate_hz):
             yield chunk
 
 

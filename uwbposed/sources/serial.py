@@ -12,13 +12,25 @@ written to and closed by pyserial-asyncio-fast exactly as before; once open, the
 is paused and the port's fd is read with ``loop.add_reader`` + ``os.read`` (0.8-1.1 %).
 Only a local tty has such an fd: ``socket://`` and ``rfc2217://`` ports (and Windows) still read
 through the transport's StreamReader, as before.
+
+The daemon reads **paced** (``pace_hz`` = the frame rate): not at every line, but once just after
+each tick of the frame grid, everything the port holds. A frame at tick T holds each pair's latest
+sample up to T, so nothing before T is needed sooner, and everything up to T is there at T: the
+lines read then are stamped just before T, and the frame goes out at once (it no longer waits for
+the first line after T, ~2 ms at the real rate). One wake-up per frame instead of one per line
+(237/s): on this machine a bare asyncio process woken per line costs 2.3-2.8 % of a core before it
+does anything, one woken per frame 0.4 % (issue 8, ``benchmarks/serial_read_cpu.py``). The port
+cannot overflow meanwhile: at 115200 baud a frame period brings at most 768 bytes, and the tty
+layer keeps 4 KB. ``record`` and ``enroll`` read at every arrival, for the lines' own times.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import math
 import os
+import select
 from collections.abc import AsyncIterator, Callable
 from typing import Any
 
@@ -27,6 +39,7 @@ import structlog
 from uwbposed.backoff import Backoff
 from uwbposed.clock import Clock
 from uwbposed.config import SerialConfig
+from uwbposed.ticker import Ticker
 from uwbposed.types import Line
 from uwbposed.uwblog import decode_line
 
@@ -35,6 +48,10 @@ log = structlog.get_logger("uwbposed.serial")
 READ_CHUNK = 4096
 START_BYTE_TIMEOUT_S = 1.0
 MAX_LINE_BYTES = 512  # a longer run without a newline is garbage: cut it into a line of its own
+PACE_LAG_S = 0.0002  # a paced read this long after its tick (never before it, whatever the timer's rounding)
+# Lines of a paced read are stamped this long before their tick: far more than the float error of
+# t * rate at unix times (~4e-6 of a tick), so they surely fall in that tick's frame.
+PACE_STAMP_LEAD_S = 1e-5
 
 
 class SourceLost(ConnectionError):
@@ -44,9 +61,14 @@ class SourceLost(ConnectionError):
 class SerialLines:
     """Reads lines from one open port. ``chunks()`` ends by raising SourceLost."""
 
-    def __init__(self, config: SerialConfig, clock: Clock) -> None:
+    def __init__(self, config: SerialConfig, clock: Clock, pace_hz: float | None = None) -> None:
+        """``pace_hz``: read once per tick of the grid k / pace_hz of ``clock`` (see the module
+        docstring), lines stamped just before the tick; None: at every arrival, stamped then."""
+        if pace_hz is not None and pace_hz <= 0:
+            raise ValueError("pace_hz must be positive")
         self.config = config
         self.clock = clock
+        self.pace_hz = pace_hz
         self._reader: asyncio.StreamReader | None = None  # used only when the fd is not read directly
         self._writer: asyncio.StreamWriter | None = None
         self._buf = b""
@@ -110,6 +132,8 @@ class SerialLines:
         self._loop, self._fd = loop, fd
         self._pending, self._lost = bytearray(), None  # a fresh start if this object is reopened
         self._last_data = loop.time()
+        if self.pace_hz is not None:
+            return  # chunks() reads at each tick itself, and checks for the stall there
         loop.add_reader(fd, self._on_readable)
         # The stall check: one timer per stall_timeout_s, not one per read (see _check_stall).
         self._stall_timer = loop.call_later(self.config.stall_timeout_s, self._check_stall)
@@ -183,6 +207,10 @@ class SerialLines:
             async for lines in self._stream_chunks():
                 yield lines
             return
+        if self.pace_hz is not None:
+            async for lines in self._paced_chunks(self.pace_hz):
+                yield lines
+            return
         while True:
             if self._pending:
                 data, self._pending = self._pending, bytearray()  # a swap, not a copy
@@ -197,6 +225,56 @@ class SerialLines:
                     await self._waiter
                 finally:
                     self._waiter = None
+
+    async def _paced_chunks(self, rate_hz: float) -> AsyncIterator[list[Line]]:
+        """chunks() when paced: sleep to just after the next tick, read all there is, stamp it
+        just before the latest tick passed (a late timer still puts lines in a passed frame)."""
+        assert self._loop is not None
+        loop, period, stall_s = self._loop, 1.0 / rate_hz, self.config.stall_timeout_s
+        ticker = Ticker()  # a timerfd: asyncio.sleep would wake ~1 ms late (ticker.py)
+        try:
+            while True:
+                now = self.clock.now()
+                await ticker.sleep((math.floor(now * rate_hz) + 1) * period - now + PACE_LAG_S)
+                data = self._read_available()  # raises SourceLost once the bytes before it are out
+                if data:
+                    self._last_data = loop.time()
+                    stamp = math.floor(self.clock.now() * rate_hz) * period - PACE_STAMP_LEAD_S
+                    lines = self._split(stamp, data)
+                    if lines:
+                        yield lines
+                elif loop.time() - self._last_data >= stall_s:
+                    raise SourceLost(f"no data from {self.config.port} for {stall_s} s")
+        finally:
+            ticker.close()
+
+    def _read_available(self) -> bytes:
+        """Every byte the port holds now, without blocking; SourceLost when it is gone (after
+        the bytes read before that were returned)."""
+        if self._lost is not None:
+            raise self._lost
+        assert self._fd is not None
+        parts: list[bytes] = []
+        while True:
+            try:
+                data = os.read(self._fd, READ_CHUNK)
+            except BlockingIOError:
+                break
+            except OSError as e:  # EIO: the pty master is closed, or the USB device is unplugged
+                self._lost = SourceLost(f"{self.config.port}: {e}")
+                break
+            if not data:
+                # pyserial sets VMIN=0 VTIME=0, so an empty read is also "nothing yet"; a port
+                # gone (hung up, unplugged) polls readable or hung up and still reads nothing.
+                if _hung_up(self._fd):
+                    self._lost = SourceLost(f"{self.config.port} closed")
+                break
+            parts.append(data)
+            if len(data) < READ_CHUNK:
+                break
+        if not parts and self._lost is not None:
+            raise self._lost
+        return b"".join(parts)
 
     async def _stream_chunks(self) -> AsyncIterator[list[Line]]:
         """chunks() for a port without a tty fd (socket://, rfc2217://): the transport reads."""
@@ -226,10 +304,19 @@ class SerialLines:
         return [Line(t, decode_line(p)) for p in parts]
 
 
+def _hung_up(fd: int) -> bool:
+    """After an empty read: is the tty gone rather than just quiet?"""
+    poller = select.poll()
+    poller.register(fd, select.POLLIN)
+    return any(ev & (select.POLLIN | select.POLLHUP | select.POLLERR | select.POLLNVAL) for _, ev in poller.poll(0))
+
+
 async def serial_forever(
-    config: SerialConfig, clock: Clock, stop: asyncio.Event, on_open: Callable[[], None] | None = None
+    config: SerialConfig, clock: Clock, stop: asyncio.Event, on_open: Callable[[], None] | None = None,
+    pace_hz: float | None = None,
 ) -> AsyncIterator[list[Line]]:
-    """Lines from the port, reopening it with backoff whenever it fails or vanishes.
+    """Lines from the port, reopening it with backoff whenever it fails or vanishes; ``pace_hz``
+    as for SerialLines.
 
     One WARNING when the source is lost, DEBUG while retrying, one INFO when it is back.
     ``on_open`` runs each time the port is (re)opened, before its first line: the pipeline
@@ -239,7 +326,7 @@ async def serial_forever(
     lost_since: float | None = None
     first = True
     while not stop.is_set():
-        port = SerialLines(config, clock)
+        port = SerialLines(config, clock, pace_hz)
         try:
             await port.open()
             if on_open is not None:

@@ -1,0 +1,48 @@
+"""The paced read's timer: a Linux timerfd read by the event loop (a fallback elsewhere)."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import time
+
+import pytest
+
+from uwbposed.ticker import Ticker
+
+
+async def test_sleeps_at_least_the_delay_again_and_again() -> None:
+    ticker = Ticker()
+    assert ticker.precise  # Linux: the timerfd is there
+    try:
+        for delay in (0.005, 0.0002, 0.02, 0.0, -1.0):
+            t0 = time.monotonic()
+            await ticker.sleep(delay)
+            assert time.monotonic() - t0 >= max(delay, 0.0)
+    finally:
+        ticker.close()
+
+
+async def test_a_cancelled_sleep_does_not_end_the_next_one_early() -> None:
+    ticker = Ticker()
+    try:
+        task = asyncio.create_task(ticker.sleep(0.01))
+        await asyncio.sleep(0)
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
+        t0 = time.monotonic()
+        await ticker.sleep(0.05)  # re-arming resets the timer: the old expiry does not count
+        assert time.monotonic() - t0 >= 0.05
+    finally:
+        ticker.close()
+
+
+async def test_without_a_timerfd_it_falls_back_to_asyncio_sleep(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr("uwbposed.ticker._libc", lambda: None)
+    ticker = Ticker()
+    assert not ticker.precise
+    t0 = time.monotonic()
+    await ticker.sleep(0.01)
+    assert time.monotonic() - t0 >= 0.01
+    ticker.close()
