@@ -21,6 +21,7 @@ import argparse
 import asyncio
 import contextlib
 import json
+import math
 import os
 import platform
 import subprocess
@@ -59,6 +60,7 @@ CHANGE_WAIT_S = 0.02  # after a completing line, wait this long for a command be
 LIVE_CPU_S = 10.0  # seconds of real-rate input for the CPU figure (quick: 3)
 DAEMON_START_TIMEOUT_S = 20.0
 TICK_MARGIN_S = 0.010  # write this long after a frame tick, well clear of the boundary
+WRITE_LEAD_S = 0.003  # a timed trial writes its frame's lines this long before the tick
 
 
 # -- the command -------------------------------------------------------------------------------
@@ -557,39 +559,43 @@ async def _drive(proc: asyncio.subprocess.Process, master: int, drone: StandInTe
     if cmd[x] == cmd[y]:
         raise RuntimeError(f"{x} and {y} give the same command {cmd[x]!r}")
 
-    # Just after each frame tick, one line alone (a body pair, the value it already has)
-    # completes the frame of the lines written since the tick before. The lines written are one
-    # posture until its command arrives, then the other: with a 1-frame feature window every frame
-    # is a change; with a window of w frames the change comes when the window feature flips
-    # (about w/2 frames for a median). n=k=1 and hold 0, so the frame that flips the model's
-    # answer changes the posture. Latency: from the write of the line that completed that frame
-    # (the last one written before the command arrived) to the new setpoint's arrival.
+    # The daemon reads the port once per frame, just after the frame's tick T (paced reading,
+    # sources/serial.py), and a frame holds each pair's latest line up to T. So a trial writes a
+    # whole frame of lines of one posture WRITE_LEAD_S before a tick, then waits; once that
+    # posture's command arrives, the next trial writes the other posture. With a window of w
+    # frames the command comes when the window feature flips (about w/2 frames for a median);
+    # n=k=1 and hold 0, so the frame that flips the model's answer changes the posture.
+    # line_to_command: from the frame's completion (its tick T: its last line was written
+    # before T, and nothing later is in it) to the setpoint's arrival -- the daemon's own delay.
+    # write_to_command adds the lead: from the write of the frame's last line.
     latencies: list[float] = []
+    from_write: list[float] = []
     lost = 0
     budget_s = 3.0 if quick else LIVE_TRIALS_S
     max_ticks = (window + 4) * 3  # no change within this many frames: the trial is lost
-    await _next_tick()
-    writing = x  # the posture of the lines written since the last tick
-    write(lines[writing])
+    offset = time.time() - time.monotonic()  # tick times (unix) to the stand-in's stamps (monotonic)
+    period = 1.0 / 15.0
+    writing = x  # the posture of the lines written
     want, seen, ticks = cmd[writing], len(drone.received), 0
-    triggers: list[float] = []
     start = time.monotonic()
     while len(latencies) < LIVE_TRIALS and time.monotonic() - start < budget_s:
-        await _next_tick()
-        triggers.append(time.monotonic())  # the stand-in stamps arrivals with time.monotonic()
-        write(lines[writing][:1])
-        got = await _arrival(drone, seen, want, CHANGE_WAIT_S)
+        await _next_tick(margin=-WRITE_LEAD_S)
+        wrote = time.monotonic()
+        write(lines[writing])
+        tick = (math.floor((wrote + offset) / period) + 1) * period - offset  # the tick after the write
+        got = await _arrival(drone, seen, want, period - WRITE_LEAD_S + CHANGE_WAIT_S)
         ticks += 1
         if got is not None:
-            latencies.append(got - max((t for t in triggers if t <= got), default=triggers[-1]))
+            # The frame that changed is the one of the tick after the write: the only frame
+            # these lines are in (no line is written until the command arrives).
+            latencies.append(got - tick)
+            from_write.append(got - wrote)
         elif ticks < max_ticks:
-            write(lines[writing])
             continue
         else:
             lost += 1
         writing = y if writing == x else x
-        want, seen, ticks, triggers = cmd[writing], len(drone.received), 0, []
-        write(lines[writing])
+        want, seen, ticks = cmd[writing], len(drone.received), 0
 
     # CPU and RSS at the real rate: each pair at ~13 Hz, one line per exchange (18 per 76 ms).
     cpu_s = 3.0 if quick else LIVE_CPU_S
@@ -613,11 +619,13 @@ async def _drive(proc: asyncio.subprocess.Process, master: int, drone: StandInTe
         raise RuntimeError(f"daemon exited with {proc.returncode}")
     if not latencies:
         raise RuntimeError("no posture change reached the stand-in")
-    ms = np.asarray(latencies) * 1e3
+    ms, wms = np.asarray(latencies) * 1e3, np.asarray(from_write) * 1e3
     return {
         "line_to_command_ms_p50": round(float(np.percentile(ms, 50)), 3),
         "line_to_command_ms_p99": round(float(np.percentile(ms, 99)), 3),
         "line_to_command_ms_max": round(float(ms.max()), 3),
+        "write_to_command_ms_p50": round(float(np.percentile(wms, 50)), 3),
+        "write_to_command_ms_p99": round(float(np.percentile(wms, 99)), 3),
         "live_trials": len(latencies),
         "live_lost": lost,
         "cpu_percent": round(cpu, 2),
@@ -657,8 +665,9 @@ ROWS: tuple[tuple[str, str, str], ...] = (
     ("frames_per_s", "replay pipeline, flat out", "frames/s"),
     ("frames_per_cpu_s", "replay pipeline, per CPU second", "frames/s"),
     ("lines_per_s", "replay pipeline, flat out", "lines/s"),
-    ("line_to_command_ms_p50", "live line -> command datagram, p50", "ms"),
-    ("line_to_command_ms_p99", "live line -> command datagram, p99", "ms"),
+    ("line_to_command_ms_p50", "live frame complete -> datagram, p50", "ms"),
+    ("line_to_command_ms_p99", "live frame complete -> datagram, p99", "ms"),
+    ("write_to_command_ms_p50", "  the same from the last line's write, p50", "ms"),
     ("cpu_percent", "daemon CPU at the live rate", "% core"),
     ("rss_mb", "daemon RSS while running", "MB"),
 )
