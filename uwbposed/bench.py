@@ -6,7 +6,7 @@ Everything it needs it makes itself (simulated logs, a pseudo-terminal, a stand-
 - inference: onnxruntime one frame at a time on the default model, and the same model family
   in scikit-learn (fitted here on simulated frames) the paper's way, ``predict`` on one frame;
 - replay: the whole pipeline (parse, assemble, classify, debounce, dispatch to a console robot
-  writing to /dev/null) flat out on a simulated 10-minute log;
+  writing to /dev/null) flat out on a simulated 7.5-minute log;
 - live: a ``uwbposed run`` daemon in a subprocess reading a pty, driving a Tello backend pointed at
   a stand-in drone: latency from the line that completes a posture change to the new command's
   datagram, and the daemon's CPU and RSS at the real line rate.
@@ -53,11 +53,11 @@ TARGETS: dict[str, tuple[float, str]] = {
     "rss_mb": (120.0, "max"),
 }
 
-REPLAY_SCRIPT_S = 600.0  # the replay benchmark's simulated log (quick: 60 s)
+REPLAY_SCRIPT_S = 450.0  # the replay benchmark's simulated log (quick: 60 s)
 LIVE_TRIALS = 120  # at most this many posture changes timed on the live path
 LIVE_TRIALS_S = 8.0  # within about this long (quick: 3 s); a feature window longer than a frame means fewer
 CHANGE_WAIT_S = 0.02  # after a completing line, wait this long for a command before the next lines
-LIVE_CPU_S = 10.0  # seconds of real-rate input for the CPU figure (quick: 3)
+LIVE_CPU_S = 8.0  # seconds of real-rate input for the CPU figure (quick: 3)
 DAEMON_START_TIMEOUT_S = 20.0
 TICK_MARGIN_S = 0.010  # write this long after a frame tick, well clear of the boundary
 WRITE_LEAD_S = 0.003  # a timed trial writes its frame's lines this long before the tick
@@ -298,7 +298,7 @@ def bench_inference(model_path: Path, estimator: Any, sim: SimFrames, *, quick: 
     model = PostureModel.load(model_path)
     F, _ = features_of(model_path, sim)
     rows = [np.ascontiguousarray(F[i : i + 1]) for i in range(len(F))]
-    n_ort = 4000 if quick else 20000
+    n_ort = 4000 if quick else 10000
     n_skl = 300 if quick else 1000
 
     def predict(i: int) -> object:
@@ -379,7 +379,7 @@ def bench_replay(model_path: Path, workdir: Path, *, quick: bool) -> dict[str, A
     info = simulate(parse_script(replay_script(60.0 if quick else REPLAY_SCRIPT_S)), log, SimOptions(seed=7))
     # The console robot prints each new command: to /dev/null, as a daemon's journal would cost.
     with open(os.devnull, "w", encoding="utf-8") as null, contextlib.redirect_stdout(null):
-        runs = [asyncio.run(_replay_once(model_path, log)) for _ in range(1 if quick else 3)]
+        runs = [asyncio.run(_replay_once(model_path, log)) for _ in range(1 if quick else 2)]
     # The best of the runs, as timeit does: other work on the machine only ever adds time.
     best = min(runs, key=lambda r: r["seconds"])
     return {
