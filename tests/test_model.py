@@ -165,3 +165,25 @@ def test_bundled_default_model() -> None:
     stream = model.stream()
     preds = [stream.push(Frame(i / RATE, np.full(10, 1.0, np.float32))) for i in range(info.spec.window + 2)]
     assert preds[-1] is not None and preds[-1].label in POSTURES
+
+
+def test_ours_exports_as_one_folded_linear_node_with_sklearns_answers(tmp_path: Path) -> None:
+    """StandardScaler + LogisticRegression goes to ONNX as one LinearClassifier (scaling folded
+    in, the softmax's L1 renormalisation dropped): scikit-learn's labels and probabilities."""
+    ds = synthetic_dataset(seed=4)
+    fitted = models.fit("ours", ds)
+    F, _y = models.features(ds, fitted.spec)
+    onx = export.to_onnx(fitted.estimator, F.shape[1])
+    assert [n.op_type for n in onx.graph.node] == ["LinearClassifier"]
+    sess = export.session(onx)
+    noisy = (F + np.random.default_rng(1).normal(0, 0.05, F.shape)).astype(np.float32)
+    labels, probs = sess.run(None, {export.INPUT_NAME: noisy})
+    assert np.mean(labels == fitted.estimator.predict(noisy)) >= 0.999
+    np.testing.assert_allclose(probs, fitted.estimator.predict_proba(noisy), atol=1e-5)
+
+
+def test_other_graphs_are_not_folded() -> None:
+    ds = synthetic_dataset(seed=4)
+    fitted = models.fit("svm-paper", ds)
+    onx = export.to_onnx(fitted.estimator, 10)
+    assert export.fold_scaler_into_linear(onx) is onx

@@ -35,12 +35,55 @@ def to_onnx(estimator: Any, n_features: int) -> Any:
     with warnings.catch_warnings():
         # skl2onnx reads SVC.probA_/probB_, which scikit-learn >= 1.9 flags as deprecated.
         warnings.simplefilter("ignore", FutureWarning)
-        return skl_to_onnx(
+        onx = skl_to_onnx(
             estimator,
             initial_types=[(INPUT_NAME, FloatTensorType([None, n_features]))],
             options={"zipmap": False},
             target_opset=TARGET_OPSET,
         )
+    return fold_scaler_into_linear(onx)
+
+
+def fold_scaler_into_linear(onx: Any) -> Any:
+    """Scaler -> LinearClassifier(SOFTMAX) -> Normalizer(L1), as skl2onnx writes a standard-scaled
+    logistic regression, as one LinearClassifier: the scaling folded into its coefficients
+    (W' = W diag(s), b' = b - W' o) and the L1 normalisation of a softmax (a no-op up to
+    rounding) dropped. The same labels; one onnxruntime node instead of three, 20 % off every
+    call (issue 8). Any other graph is returned as it is."""
+    import copy
+
+    nodes = list(onx.graph.node)
+    if [n.op_type for n in nodes] != ["Scaler", "LinearClassifier", "Normalizer"]:
+        return onx
+    scaler, linear, norm = nodes
+    a_s = {a.name: a for a in scaler.attribute}
+    a_l = {a.name: a for a in linear.attribute}
+    a_n = {a.name: a for a in norm.attribute}
+    if (a_l.get("post_transform") is None or a_l["post_transform"].s != b"SOFTMAX" or a_n["norm"].s != b"L1"
+            or linear.input[0] != scaler.output[0] or norm.input[0] != linear.output[1]
+            or set(a_s) != {"offset", "scale"}):
+        return onx
+    intercepts = np.asarray(a_l["intercepts"].floats, np.float64)
+    coef = np.asarray(a_l["coefficients"].floats, np.float64).reshape(len(intercepts), -1)
+    # A Scaler's offset and scale may be one value for every column.
+    offset = np.broadcast_to(np.asarray(a_s["offset"].floats, np.float64), coef.shape[1:])
+    scale = np.broadcast_to(np.asarray(a_s["scale"].floats, np.float64), coef.shape[1:])
+    folded = coef * scale[None, :]
+    intercepts = intercepts - folded @ offset
+    out = copy.deepcopy(onx)
+    one = copy.deepcopy(linear)
+    one.input[0] = scaler.input[0]
+    one.output[1] = norm.output[0]
+    for a in one.attribute:
+        if a.name == "coefficients":
+            del a.floats[:]
+            a.floats.extend(folded.ravel().tolist())
+        elif a.name == "intercepts":
+            del a.floats[:]
+            a.floats.extend(intercepts.tolist())
+    del out.graph.node[:]
+    out.graph.node.append(one)
+    return out
 
 
 def contract_metadata(
