@@ -182,6 +182,19 @@ def test_parser_memo_gives_the_same_answers_again(texts: list[str]) -> None:
     assert fmt.samples + sum(fmt.skipped.values()) == fmt.lines
 
 
+@settings(max_examples=100, deadline=None)
+@given(st.lists(st.one_of(_range_line, _other), max_size=30), st.integers(1, 7))
+def test_parse_many_gives_parse_s_samples_and_counts(texts: list[str], cut: int) -> None:
+    """The chunk parser (replay, paced reads) against parse() line by line, repeats included
+    (memo hits), over chunks of several sizes."""
+    lines = [Line(float(t), text) for t, text in enumerate(texts * 2)]
+    one, many = TiersFormat(), TiersFormat()
+    want = [s for t, text in lines if (s := one.parse(t, text)) is not None]
+    got = [s for i in range(0, len(lines), cut) for s in many.parse_many(lines[i : i + cut])]
+    assert got == want and all(type(s) is RangeSample for s in got)
+    assert (many.lines, many.samples, many.skipped) == (one.lines, one.samples, one.skipped)
+
+
 def test_parser_memo_starts_over_when_full(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(tiers, "MEMO_LINES", 4)
     fmt = TiersFormat()
@@ -291,3 +304,18 @@ async def test_flat_out_replay_chunks_every_line_in_order(demo_log: Path, monkey
     chunks = [c async for c in service.replay_lines(demo_log, 0.0)]
     assert [ln for c in chunks for ln in c] == list(open_uwblog(demo_log).lines())
     assert all(len(c) == 100 for c in chunks[:-1]) and 0 < len(chunks[-1]) <= 100
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.floats(1.7e9, 1.8e9), st.lists(st.tuples(_step, _pair, st.floats(0, 10)), max_size=80), st.integers(1, 9))
+def test_push_all_gives_push_s_frames(t0: float, steps: list[tuple[float, tuple[int, int], float]], cut: int) -> None:
+    samples, t = [], t0
+    for dt, (a, b), d in steps:
+        t += dt
+        samples.append(RangeSample(t, a, b, d))
+    one, many = FrameAssembler(_NODES), FrameAssembler(_NODES)
+    want = [f for s in samples for f in one.push(s)]
+    got = [f for i in range(0, len(samples), cut) for f in many.push_all(samples[i : i + cut])]
+    _same_frames(got, want)
+    assert many.stats == one.stats
+    assert np.array_equal(many.last_samples()[1], one.last_samples()[1])

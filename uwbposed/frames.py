@@ -12,7 +12,7 @@ than ``stale_s``; otherwise it is counted as incomplete.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -94,6 +94,26 @@ class FrameAssembler:
         out: list[Frame] = []
         if self._next_k is not None and t * self.rate_hz > self._next_k:
             self._ticks_until(t, out)
+        return out
+
+    def push_all(self, samples: Sequence[RangeSample]) -> list[Frame]:
+        """``push`` over a chunk in one loop (a replay's, a paced read's): the same frames."""
+        out: list[Frame] = []
+        index, times, values = self._index.get, self._times, self._values
+        rate, ignored = self.rate_hz, 0
+        for t, a, b, metres in samples:
+            idx = index((a, b))
+            if idx is None:
+                ignored += 1
+                continue
+            if self._next_k is None:
+                self._next_k = math.floor(t * rate) + 1
+            elif t * rate > self._next_k:
+                self._ticks_until(t, out)
+            if t >= times[idx]:
+                values[idx] = metres
+                times[idx] = t
+        self.stats.ignored_samples += ignored
         return out
 
     def push_many(self, samples: Iterable[RangeSample]) -> Iterator[Frame]:

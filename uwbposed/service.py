@@ -109,12 +109,7 @@ class Pipeline:
     async def feed(self, lines: Sequence[Line], read_until: float | None = None) -> None:
         """``read_until``: a live source read every line up to this time, so the frames before
         it are final and go out now (a replay's next line may still belong to them: None)."""
-        frames: list[Frame] = []
-        parse, push = self.fmt.parse, self.assembler.push
-        for t, text in lines:
-            s = parse(t, text)
-            if s is not None:
-                frames.extend(push(s))
+        frames = self.assembler.push_all(self.fmt.parse_many(lines))
         if read_until is not None:
             frames.extend(self.assembler.advance(read_until))
         preds: Sequence[Prediction | None] = (

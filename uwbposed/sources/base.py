@@ -9,11 +9,12 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from collections import Counter
+from collections.abc import Sequence
 from typing import ClassVar
 
 from pydantic import BaseModel, ConfigDict
 
-from uwbposed.types import RangeSample
+from uwbposed.types import Line, RangeSample
 
 
 class LineFormatConfig(BaseModel):
@@ -39,6 +40,12 @@ class LineFormat(ABC):
             return None
         self.samples += 1
         return result
+
+    def parse_many(self, lines: Sequence[Line]) -> list[RangeSample]:
+        """The samples of a chunk of lines, in order (bad ones counted and left out): ``parse``
+        line by line; a format may do it faster, with the same answers and counts."""
+        parse = self.parse
+        return [s for t, text in lines if (s := parse(t, text)) is not None]
 
     @abstractmethod
     def _parse(self, t: float, text: str) -> RangeSample | str:

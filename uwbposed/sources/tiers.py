@@ -12,11 +12,12 @@ cut lines, garbage bytes) is counted by reason and skipped.
 from __future__ import annotations
 
 import re
+from collections.abc import Sequence
 
 from pydantic import Field
 
 from uwbposed.sources.base import LineFormat, LineFormatConfig
-from uwbposed.types import RangeSample
+from uwbposed.types import Line, RangeSample
 
 # Two integer ids, two decimal distances (signed: a negative SS-TWR result is a bad value, not
 # a bad line), then two more fields. Matching first keeps exceptions off the common path.
@@ -51,15 +52,37 @@ class TiersFormat(LineFormat):
         self.lines += 1
         hit = self._memo.get(text)
         if hit is None:
-            if len(self._memo) >= MEMO_LINES:
-                self._memo.clear()
-            hit = self._memo[text] = self._parse_text(text)
+            hit = self._learn(text)
         if isinstance(hit, str):
             self.skipped[hit] += 1
             return None
         self.samples += 1
         # tuple.__new__: RangeSample's own __new__ is a Python-level function, slower than the rest.
         return tuple.__new__(RangeSample, (t, *hit))
+
+    def parse_many(self, lines: Sequence[Line]) -> list[RangeSample]:
+        """``parse`` over a chunk in one loop: no call per line, the counters added once."""
+        memo, learn, skipped = self._memo, self._learn, self.skipped
+        get, new = memo.get, tuple.__new__
+        out: list[RangeSample] = []
+        append = out.append
+        for t, text in lines:
+            hit = get(text)
+            if hit is None:
+                hit = learn(text)
+            if hit.__class__ is str:
+                skipped[hit] += 1
+            else:
+                append(new(RangeSample, (t, *hit)))
+        self.lines += len(lines)
+        self.samples += len(out)
+        return out
+
+    def _learn(self, text: str) -> tuple[int, int, float] | str:
+        if len(self._memo) >= MEMO_LINES:
+            self._memo.clear()
+        hit = self._memo[text] = self._parse_text(text)
+        return hit
 
     def _parse(self, t: float, text: str) -> RangeSample | str:
         found = self._parse_text(text)
