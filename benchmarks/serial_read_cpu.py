@@ -2,10 +2,11 @@
 
     .venv/bin/python benchmarks/serial_read_cpu.py [--seconds 8]
 
-A child process reads the pty (mode ``serial``: ``SerialLines.chunks()`` as the daemon does, over
-pyserial-asyncio-fast; mode ``bare``: ``loop.add_reader`` + ``os.read``, split into lines) while this
-process writes one TIERS line every 4.2 ms (18 per 76 ms cycle, each pair at ~13 Hz). Prints the
-child's CPU as % of one core. The difference is what the transport costs before any parsing.
+A child process reads the pty (mode ``paced``: ``SerialLines.chunks()`` paced at 15 Hz, as the
+daemon does; ``serial``: the same at every arrival, as ``record`` does; ``bare``: ``loop.add_reader``
++ ``os.read``, split into lines) while this process writes one TIERS line every 4.2 ms (18 per
+76 ms cycle, each pair at ~13 Hz). Prints the child's CPU as % of one core: what reading costs
+before any parsing.
 """
 
 from __future__ import annotations
@@ -23,12 +24,13 @@ LINE = b"3;2;1.55;1.55;0.00;0.00\r\n"
 
 
 async def child(mode: str, port: str) -> None:
-    if mode == "serial":
+    if mode in ("serial", "paced"):
         from uwbposed.clock import WallClock
         from uwbposed.config import SerialConfig
         from uwbposed.sources.serial import SerialLines
 
-        src = SerialLines(SerialConfig(port=port, bytesize=8, parity="N", stopbits=1, stall_timeout_s=30), WallClock())
+        src = SerialLines(SerialConfig(port=port, bytesize=8, parity="N", stopbits=1, stall_timeout_s=30), WallClock(),
+                          pace_hz=15.0 if mode == "paced" else None)
         await src.open()
         print("ready", flush=True)
         async for _lines in src.chunks():
@@ -61,7 +63,7 @@ def main() -> None:
     if args.child:
         asyncio.run(child(*args.child))
         return
-    for mode in ("serial", "bare", "serial", "bare"):
+    for mode in ("paced", "serial", "bare", "paced", "serial", "bare"):
         master, slave = os.openpty()
         proc = subprocess.Popen([sys.executable, __file__, "--child", mode, os.ttyname(slave)], stdout=subprocess.PIPE)
         assert proc.stdout is not None
