@@ -46,6 +46,15 @@ def test_family_is_read_off_the_graph(tiny_model: Path) -> None:
     assert (family.kind, family.hidden, family.activation, family.scaled) == ("mlp", (32,), "relu", True)
 
 
+def test_the_bundled_models_folded_scaler_still_counts_for_sklearn() -> None:
+    """The default model's StandardScaler is folded into its one LinearClassifier node; the
+    scikit-learn side of the comparison is still the trained pipeline, scaler included."""
+    from uwbposed.model import DEFAULT_MODEL
+
+    family = bench.family_of(DEFAULT_MODEL)
+    assert (family.kind, family.scaled) == ("linear", True)
+
+
 @pytest.fixture
 def _keep_logging() -> Iterator[None]:
     """The command sets up logging for the process, as every command does; undo it after."""

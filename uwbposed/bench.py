@@ -173,9 +173,13 @@ def family_of(path: Path) -> Family:
     import onnx
     from onnx import numpy_helper
 
-    g = onnx.load(str(path)).graph
+    proto = onnx.load(str(path))
+    g = proto.graph
     ops = [n.op_type for n in g.node]
-    scaled = "Scaler" in ops
+    # A scaler folded into the classifier at export (training/export.py) is still the trained
+    # pipeline's first step: its estimator, in the metadata, says so.
+    estimator = next((p.value for p in proto.metadata_props if p.key == "uwbposed.estimator"), "")
+    scaled = "Scaler" in ops or "StandardScaler" in estimator
     if "SVMClassifier" in ops:
         node = g.node[ops.index("SVMClassifier")]
         kernel = next((a.s.decode().lower() for a in node.attribute if a.name == "kernel_type"), "rbf")
