@@ -15,6 +15,7 @@ from __future__ import annotations
 import asyncio
 import enum
 import functools
+import math
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -30,6 +31,7 @@ from uwbposed.types import POSTURES, Posture
 log = structlog.get_logger("uwbposed.robot")
 
 SHUTDOWN_CONNECT_S = 0.5  # at shutdown, how long a lost robot gets to answer once more
+STALL_MARGIN_S = 0.001  # a posture is stale once older than stall_s: wake just past it
 
 
 class ActionKind(enum.Enum):
@@ -250,7 +252,15 @@ class RobotRunner:
                 await self._perform(stream, repeat=True)
                 next_tick = max(next_tick + self._period, self.clock.now())
             self.mailbox.changed.clear()
-            await self.clock.wait_event(self.mailbox.changed, next_tick)
+            await self.clock.wait_event(self.mailbox.changed, min(next_tick, self._stall_deadline()))
+
+    def _stall_deadline(self) -> float:
+        """When the posture in hand goes stale: the runner wakes then, so the safe action goes
+        out at stall_s after the last frame, not at the next streaming tick after it."""
+        mb = self.mailbox
+        if self._stall_since is not None or mb.posture is None:
+            return math.inf
+        return mb.received + self.config.stall_s + STALL_MARGIN_S
 
     async def _perform(self, action: str, repeat: bool) -> bool:
         """Send one action; True if it went through. Never raises (but CancelledError)."""
