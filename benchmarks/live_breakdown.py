@@ -2,16 +2,19 @@
 
     .venv/bin/python benchmarks/live_breakdown.py [--level info] [--trials 60]
 
-The daemon's Service (pty source, tello robot, n=k=1 and no hold as in ``uwbposed bench``) runs
-in this process with a few stages wrapped to stamp the first time they see the change:
-the pipeline's feed, the model stream, the onnxruntime call, the mailbox, the Tello send, the
-stand-in's arrival. Prints the time from the write of the completing line to each, p50 and p90.
+The daemon's Service (pty source read paced at 15 Hz, tello robot, n=k=1 and no hold as in
+``uwbposed bench``) runs in this process with a few stages wrapped to stamp the first time they
+see the frame that changes the posture: the paced read, the pipeline's feed, the model stream, the
+onnxruntime call, the mailbox, the Tello send, the stand-in's arrival. As in the bench, each frame's
+lines are written just before its tick; prints the time from that tick (the frame complete) to
+each stage, p50 and p90.
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import math
 import os
 import time
 from collections.abc import Callable
@@ -26,6 +29,7 @@ from uwbposed.model import DEFAULT_MODEL, ModelStream, PostureModel
 from uwbposed.robots import tello
 from uwbposed.robots.base import PostureMailbox
 from uwbposed.service import Pipeline, Service
+from uwbposed.sources.serial import SerialLines
 from uwbposed.standins import StandInTello
 
 marks: dict[str, float] = {}
@@ -42,11 +46,12 @@ def stamp(name: str, fn: Callable[..., Any], when: Callable[..., bool] = lambda 
 def install() -> None:
     feed = Pipeline.feed
 
-    async def stamped_feed(self: Pipeline, lines: Any) -> None:
+    async def stamped_feed(self: Pipeline, lines: Any, read_until: float | None = None) -> None:
         marks.setdefault("feed", time.monotonic())
-        await feed(self, lines)
+        await feed(self, lines, read_until)
 
     Pipeline.feed = stamped_feed  # type: ignore[method-assign]
+    SerialLines._read_available = stamp("read", SerialLines._read_available)  # type: ignore[method-assign]
     ModelStream.push_many = stamp("model stream", ModelStream.push_many, lambda s, f: bool(f))  # type: ignore[method-assign]
     PostureModel.predict_features = stamp("onnxruntime", PostureModel.predict_features)  # type: ignore[method-assign]
     PostureMailbox.put = stamp("mailbox", PostureMailbox.put,  # type: ignore[method-assign]
@@ -71,34 +76,40 @@ async def run(trials: int) -> None:
                 break
             await asyncio.sleep(0.05)
         cmd: dict[str, str] = {}
+        window = bench._feature_window(DEFAULT_MODEL)
         for p in (x, y):
-            for _ in range(10):
+            for _ in range(window + 6):  # a full feature window of it, then a few setpoints
                 await bench._next_tick()
                 os.write(master, "".join(s + "\r\n" for s in lines[p]).encode())
             cmd[p] = drone.received[-1].text
         rows = []
         current = x
-        await bench._next_tick()
-        os.write(master, "".join(s + "\r\n" for s in lines[current]).encode())
+        period, offset = 1.0 / 15.0, time.time() - time.monotonic()
+        stages = ("read", "feed", "model stream", "onnxruntime", "mailbox", "tello send")
         for _ in range(trials):
-            await bench._next_tick()
-            marks.clear()
-            seen = len(drone.received)
-            t0 = time.monotonic()
-            os.write(master, (lines[current][0] + "\r\n").encode())
-            got = await bench._arrival(drone, seen, cmd[current], 1.0)
-            if got is not None and len(marks) == 5:
-                rows.append([marks[k] - t0 for k in ("feed", "model stream", "onnxruntime", "mailbox", "tello send")]
-                            + [got - t0])
+            seen, got, tick = len(drone.received), None, 0.0
+            for _ in range(60):  # frames of the new posture until its command (a 2 s window: ~1 s)
+                await bench._next_tick(margin=-bench.WRITE_LEAD_S)
+                marks.clear()
+                wrote = time.monotonic()
+                os.write(master, "".join(s + "\r\n" for s in lines[current]).encode())
+                tick = (math.floor((wrote + offset) / period) + 1) * period - offset
+                got = await bench._arrival(drone, seen, cmd[current], period - bench.WRITE_LEAD_S + 0.02)
+                if got is not None:
+                    break
+            if got is not None and all(k in marks for k in stages):
+                rows.append([marks[k] - tick for k in stages] + [got - tick])
             current = y if current == x else x
-            os.write(master, "".join(s + "\r\n" for s in lines[current]).encode())
         svc.stop_event.set()
         await task
     os.close(master)
     os.close(slave)
+    if not rows:
+        raise SystemExit("no posture change was timed")
     a = np.array(rows) * 1e6
-    print(f"{len(rows)} changes; load average {os.getloadavg()[0]:.1f}; µs from the write of the completing line")
-    names = ("-> Pipeline.feed", "-> ModelStream.push_many", "-> onnxruntime run", "-> mailbox.put",
+    print(f"{len(rows)} changes; load average {os.getloadavg()[0]:.1f}; µs from the frame's tick (its lines "
+          f"written {bench.WRITE_LEAD_S * 1e3:g} ms before)")
+    names = ("-> paced read", "-> Pipeline.feed", "-> ModelStream.push_many", "-> onnxruntime run", "-> mailbox.put",
              "-> TelloRobot._send", "-> arrival at stand-in")
     for name, col in zip(names, a.T, strict=True):
         print(f"{name:28s} p50 {np.percentile(col, 50):7.0f}   p90 {np.percentile(col, 90):7.0f}")
@@ -107,7 +118,7 @@ async def run(trials: int) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--level", default="info", choices=("debug", "info", "warning", "error"))
-    ap.add_argument("--trials", type=int, default=60)
+    ap.add_argument("--trials", type=int, default=20)
     args = ap.parse_args()
     setup_logging("json", args.level)
     install()

@@ -48,7 +48,7 @@ log = structlog.get_logger("uwbposed.serial")
 READ_CHUNK = 4096
 START_BYTE_TIMEOUT_S = 1.0
 MAX_LINE_BYTES = 512  # a longer run without a newline is garbage: cut it into a line of its own
-PACE_LAG_S = 0.0002  # a paced read this long after its tick (never before it, whatever the timer's rounding)
+PACE_LAG_S = 0.00005  # a paced read this long after its tick: the timerfd never fires early
 # Lines of a paced read are stamped this long before their tick: far more than the float error of
 # t * rate at unix times (~4e-6 of a tick), so they surely fall in that tick's frame.
 PACE_STAMP_LEAD_S = 1e-5
