@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import itertools
 
 from uwbposed.clock import VirtualClock, settle
 from uwbposed.robots.base import PostureMailbox, RobotRunner
@@ -39,3 +40,29 @@ async def test_the_safe_action_goes_out_at_stall_s_after_the_last_posture() -> N
     assert moving and hold
     assert abs(hold[0][0] - (last + 0.5)) < 0.005, (hold[0][0] - last)
     assert all(c == "hold" for tt, c in sent if tt > hold[0][0])
+
+
+async def test_on_a_frame_grid_re_sends_fall_on_its_ticks_at_the_same_average_rate() -> None:
+    clock = VirtualClock(1000.0)
+    sent: list[tuple[float, str]] = []
+    robot = ConsoleRobot(ConsoleConfig(name="c", rate_hz=10.0, stall_s=0.5), lambda c: sent.append((clock.now(), c)))
+    mailbox = PostureMailbox()
+    runner = RobotRunner(robot, clock, mailbox)
+    runner.grid_hz = 15.0
+    task = asyncio.create_task(runner.run())
+    try:
+        t = 1000.0
+        for _ in range(150):  # 10 s of frames at 15 Hz, one posture all along
+            t += 1 / 15
+            await clock.advance(t)
+            mailbox.put(Posture(t, "up", "up", 0.95), t)
+            await settle()
+    finally:
+        mailbox.stop()
+        await asyncio.wait_for(task, 1.0)
+    ups = [tt for tt, c in sent if c == "up"]
+    repeats = ups[1:]  # the first is the change itself, sent at once
+    assert all(abs(tt * 15 - round(tt * 15)) < 1e-6 for tt in repeats)  # each on a frame tick
+    rate = (len(ups) - 1) / (ups[-1] - ups[0])
+    assert 9.5 < rate < 10.5
+    assert max(b - a for a, b in itertools.pairwise(ups)) < 0.14  # never more than a frame late

@@ -231,7 +231,10 @@ class Service:
             return
         mb = PostureMailbox()
         self.pipeline.mailboxes.append(mb)
-        self.runners.append(RobotRunner(robot, self.clock, mb))
+        runner = RobotRunner(robot, self.clock, mb)
+        if self.replay is None:
+            runner.grid_hz = self.config.root.frames.rate_hz  # re-sends ride the paced read's wakes
+        self.runners.append(runner)
 
     # -- operator override ------------------------------------------------------------------
     def override(self, command: str) -> None:

@@ -186,6 +186,11 @@ class RobotRunner:
         # Set once the first connect has succeeded or failed: a replay starts after it, so the
         # first seconds of a flat-out replay do not pass while a robot's link is still opening.
         self.first_attempt = asyncio.Event()
+        # Live, the daemon wakes at every frame tick (the paced serial read). Re-sends of a
+        # streamed setpoint are put on those ticks too, the first tick at or after when each is
+        # due: the same rate on average (10 Hz as 67/133 ms steps on a 15 Hz grid), and no
+        # wake-up of its own (issue 8). None: re-send exactly at rate_hz (replay, tests).
+        self.grid_hz: float | None = None
 
     def desired(self, now: float) -> str:
         """The action the robot should be doing now."""
@@ -246,13 +251,19 @@ class RobotRunner:
                     # once the land went through: a land that failed is tried again.
                     self._moved = False
                 next_tick = self.clock.now() + self._period
-            elif now >= next_tick:
+            elif now >= self._on_grid(next_tick):
                 # ONCE actions are not re-sent: stream the safe setpoint after them instead.
                 stream = action if kind is ActionKind.STREAM else type(self.robot).SAFE_ACTION
                 await self._perform(stream, repeat=True)
                 next_tick = max(next_tick + self._period, self.clock.now())
             self.mailbox.changed.clear()
-            await self.clock.wait_event(self.mailbox.changed, min(next_tick, self._stall_deadline()))
+            await self.clock.wait_event(self.mailbox.changed, min(self._on_grid(next_tick), self._stall_deadline()))
+
+    def _on_grid(self, t: float) -> float:
+        """The first frame tick at or after ``t`` (see grid_hz); ``t`` itself without a grid."""
+        if self.grid_hz is None:
+            return t
+        return math.ceil(t * self.grid_hz - 1e-9) / self.grid_hz
 
     def _stall_deadline(self) -> float:
         """When the posture in hand goes stale: the runner wakes then, so the safe action goes
