@@ -303,7 +303,7 @@ def bench_inference(model_path: Path, estimator: Any, sim: SimFrames, *, quick: 
     F, _ = features_of(model_path, sim)
     rows = [np.ascontiguousarray(F[i : i + 1]) for i in range(len(F))]
     n_ort = 4000 if quick else 10000
-    n_skl = 300 if quick else 1000
+    n_skl = 300 if quick else 500
 
     def predict(i: int) -> object:
         return model.predict_features(rows[i % len(rows)])
