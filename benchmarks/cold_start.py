@@ -4,7 +4,8 @@
 
 The live path runs once per line, with 4 to 66 ms of sleep in between; on a busy or virtual
 machine the caches are cold by then. This times the same calls hot and after a gap: one
-onnxruntime run of the default model, one small numpy matmul, a short pure-Python loop.
+onnxruntime run of the default model, the live frame's features and the whole one-frame model
+stream step (features + run + Prediction), one small numpy matmul, a short pure-Python loop.
 """
 
 from __future__ import annotations
@@ -14,7 +15,9 @@ from collections.abc import Callable
 
 import numpy as np
 
+from uwbposed.features import FeaturePipeline
 from uwbposed.model import DEFAULT_MODEL, PostureModel
+from uwbposed.types import Frame
 
 
 def timed(fn: Callable[[], object], gap_s: float, n: int = 40) -> tuple[float, float]:
@@ -31,16 +34,26 @@ def timed(fn: Callable[[], object], gap_s: float, n: int = 40) -> tuple[float, f
 
 def main() -> None:
     model = PostureModel.load(DEFAULT_MODEL)
-    x = (1.0 + np.random.default_rng(0).random((1, len(model.info.pairs)))).astype(np.float32)
+    x = (1.0 + np.random.default_rng(0).random((1, model.n_features))).astype(np.float32)  # one feature row
     w = np.ones((x.shape[1], 64), np.float32)
+    n_pairs = len(model.info.pairs)
 
     def python_loop() -> None:
         s = 0
         for i in range(200):
             s += i
 
+    stream = model.stream()
+    window = (1.0 + np.random.default_rng(1).random((model.info.spec.window, n_pairs))).astype(np.float32)
+    pipeline = FeaturePipeline(model.info.spec)
+    frames = [Frame(1000.0 + i / 15.0, window[i % len(window)]) for i in range(100_000)]
+    stream.push_many(frames[: model.info.spec.window])  # a full window: every push classifies
+    counter = iter(range(model.info.spec.window, len(frames)))
+
     calls: list[tuple[str, Callable[[], object]]] = [
         ("onnxruntime predict, 1 frame", lambda: model.predict_features(x)),
+        ("features of 1 window", lambda: pipeline.features_one(window)),
+        ("model stream, 1 frame", lambda: stream.push_many([frames[next(counter)]])),
         ("numpy (1,10)@(10,64)", lambda: x @ w),
         ("python loop of 200", python_loop),
     ]
