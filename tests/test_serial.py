@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import os
 from collections.abc import AsyncIterator
 from pathlib import Path
 
@@ -18,7 +19,7 @@ from tests.pty_helpers import FakeListener
 from uwbposed.clock import WallClock
 from uwbposed.config import SerialConfig
 from uwbposed.frames import FrameAssembler
-from uwbposed.sources.serial import PACE_STAMP_LEAD_S, SerialLines, SourceLost, serial_forever
+from uwbposed.sources.serial import PACE_STAMP_LEAD_S, SerialLines, SourceLost, _hung_up, serial_forever
 from uwbposed.sources.tiers import TiersFormat
 from uwbposed.types import Line
 
@@ -200,8 +201,8 @@ async def test_paced_read_puts_lines_in_the_frame_of_the_next_tick_and_emits_it_
         assert s is not None
         frames += asm.push(s)
     assert frames == []  # no line after the tick has come: push alone cannot know it is over
-    frames = asm.advance(read_by)
-    assert len(frames) == 1 and abs(frames[0].t - tick) < 1e-6
+    frames = asm.advance(read_by)  # (more than one if this test was slow past the next tick)
+    assert frames and abs(frames[0].t - tick) < 1e-6
     assert frames[0].values.tolist() == pytest.approx([1 + a / 10 for a, _ in asm.pairs])
 
 
@@ -220,3 +221,20 @@ async def test_paced_read_gives_the_bytes_before_a_hangup_then_raises(tmp_path: 
     finally:
         await port.close()
     assert got == ["3;2;1.55;1.55;0.00;0.00"]
+
+
+def test_a_quiet_port_with_a_byte_just_in_is_not_hung_up() -> None:
+    """After an empty read (VMIN=0), readable alone is data arriving, not a lost port; the
+    other end gone is."""
+    master, slave = os.openpty()
+    try:
+        assert not _hung_up(slave)
+        os.write(master, b"3")  # a byte arrives between the empty read and the check
+        assert not _hung_up(slave)
+        os.close(master)
+        master = -1
+        assert _hung_up(slave)
+    finally:
+        for fd in (master, slave):
+            if fd >= 0:
+                os.close(fd)

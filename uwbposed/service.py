@@ -44,6 +44,7 @@ SHUTDOWN_TOTAL_S = 0.2  # what is left for other cleanups after the robots (with
 REPLAY_CHUNK_LINES = 2048
 REPLAY_TAIL_S = 1.0  # after the last line, let robots see the stall and go safe
 REPLAY_CONNECT_WAIT_S = 5.0  # a replay waits this long at most for every robot's first connect
+LIVE_FINAL_PAST_STAMP_S = 2e-5  # past a live chunk's last stamp (> the paced read's 1e-5 s lead)
 
 
 FrameListener = Callable[[Frame, Prediction | None, Posture | None], None]
@@ -400,8 +401,9 @@ class Service:
     async def _source(self) -> None:
         live = not isinstance(self.clock, VirtualClock)
         async for lines in self._lines():
-            # Live, every line up to now has been read: the frames before now are final.
-            await self.pipeline.feed(lines, self.clock.now() if live else None)
+            # Live, every line up to the read that stamped these was read: the frames up to their
+            # stamp are final (a paced read stamps just before its tick, see sources/serial.py).
+            await self.pipeline.feed(lines, lines[-1].t + LIVE_FINAL_PAST_STAMP_S if live and lines else None)
         if isinstance(self.clock, VirtualClock):
             # The recording ended: let time run on a little so robots see the stall and go safe.
             end = self.clock.now() + REPLAY_TAIL_S

@@ -10,9 +10,8 @@ long (issue 8). A timerfd is the kernel's own high-resolution timer, as an fd th
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import ctypes
-import ctypes.util
+import functools
 import os
 import sys
 
@@ -29,11 +28,13 @@ class _Itimerspec(ctypes.Structure):
     _fields_ = [("it_interval", _Timespec), ("it_value", _Timespec)]
 
 
+@functools.cache
 def _libc() -> ctypes.CDLL | None:
+    """libc's timerfd calls, loaded once (the process's own symbols: no ldconfig lookup)."""
     if not sys.platform.startswith("linux"):
         return None
     try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or None, use_errno=True)
+        libc = ctypes.CDLL(None, use_errno=True)
         libc.timerfd_create.argtypes = [ctypes.c_int, ctypes.c_int]
         libc.timerfd_settime.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.POINTER(_Itimerspec), ctypes.c_void_p]
     except (OSError, AttributeError):
@@ -88,8 +89,10 @@ class Ticker:
 
     def _fired(self) -> None:
         assert self._fd is not None
-        with contextlib.suppress(BlockingIOError):
+        try:
             os.read(self._fd, 8)  # the expiry count; reading it re-arms readiness
+        except BlockingIOError:
+            return  # a stale readiness (the timer was re-armed since): not this sleep's expiry
         if self._waiter is not None and not self._waiter.done():
             self._waiter.set_result(None)
 

@@ -260,10 +260,13 @@ class RobotRunner:
             await self.clock.wait_event(self.mailbox.changed, min(self._on_grid(next_tick), self._stall_deadline()))
 
     def _on_grid(self, t: float) -> float:
-        """The first frame tick at or after ``t`` (see grid_hz); ``t`` itself without a grid."""
-        if self.grid_hz is None:
+        """The first frame tick at or after ``t`` (see grid_hz); ``t`` itself without a grid, or
+        for a stream faster than the frames (one send per tick would cap its rate)."""
+        if self.grid_hz is None or self.config.rate_hz > self.grid_hz:
             return t
-        return math.ceil(t * self.grid_hz - 1e-9) / self.grid_hz
+        # The tolerance (in ticks) is above the float error of t * 15 at unix times (~4e-6): a
+        # due time on a tick stays on it.
+        return math.ceil(t * self.grid_hz - 1e-4) / self.grid_hz
 
     def _stall_deadline(self) -> float:
         """When the posture in hand goes stale: the runner wakes then, so the safe action goes

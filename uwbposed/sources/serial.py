@@ -265,7 +265,7 @@ class SerialLines:
                 break
             if not data:
                 # pyserial sets VMIN=0 VTIME=0, so an empty read is also "nothing yet"; a port
-                # gone (hung up, unplugged) polls readable or hung up and still reads nothing.
+                # gone (hung up, unplugged) polls hung up and still reads nothing.
                 if _hung_up(self._fd):
                     self._lost = SourceLost(f"{self.config.port} closed")
                 break
@@ -305,10 +305,11 @@ class SerialLines:
 
 
 def _hung_up(fd: int) -> bool:
-    """After an empty read: is the tty gone rather than just quiet?"""
+    """After an empty read: is the tty gone rather than just quiet? A hung-up tty (USB
+    unplugged) polls HUP/ERR; readable alone is a byte that came just after the read."""
     poller = select.poll()
     poller.register(fd, select.POLLIN)
-    return any(ev & (select.POLLIN | select.POLLHUP | select.POLLERR | select.POLLNVAL) for _, ev in poller.poll(0))
+    return any(ev & (select.POLLHUP | select.POLLERR | select.POLLNVAL) for _, ev in poller.poll(0))
 
 
 async def serial_forever(
