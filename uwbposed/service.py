@@ -120,8 +120,10 @@ class Pipeline:
         for frame, pred in zip(frames, preds, strict=True):
             if virtual:
                 await self.clock.advance(frame.t)  # type: ignore[attr-defined]
-            if self._publish(frame, pred) and virtual:
-                await settle()  # let the robots act on the new posture at this frame's time
+            if self._publish(frame, pred):
+                # Let the robots act on the new posture now: at this frame's time in a replay;
+                # live, before the rest of this read's work (the woken runners go first).
+                await (settle() if virtual else asyncio.sleep(0))
         if virtual and lines:
             # Not past the next frame's tick: that frame comes with a later line, and robots
             # must see it before any deadline after it, however the lines were chunked.
