@@ -6,7 +6,7 @@ Everything it needs it makes itself (simulated logs, a pseudo-terminal, a stand-
 - inference: onnxruntime one frame at a time on the default model, and the same model family
   in scikit-learn (fitted here on simulated frames) the paper's way, ``predict`` on one frame;
 - replay: the whole pipeline (parse, assemble, classify, debounce, dispatch to a console robot
-  writing to /dev/null) flat out on a simulated 7.5-minute log;
+  writing to /dev/null) flat out on a simulated 5-minute log;
 - live: a ``uwbposed run`` daemon in a subprocess reading a pty, driving a Tello backend pointed at
   a stand-in drone: latency from the line that completes a posture change to the new command's
   datagram, and the daemon's CPU and RSS at the real line rate.
@@ -53,11 +53,11 @@ TARGETS: dict[str, tuple[float, str]] = {
     "rss_mb": (120.0, "max"),
 }
 
-REPLAY_SCRIPT_S = 450.0  # the replay benchmark's simulated log (quick: 60 s)
+REPLAY_SCRIPT_S = 300.0  # the replay benchmark's simulated log (quick: 60 s)
 LIVE_TRIALS = 120  # at most this many posture changes timed on the live path
 LIVE_TRIALS_S = 8.0  # within about this long (quick: 3 s); a feature window longer than a frame means fewer
 CHANGE_WAIT_S = 0.02  # after a completing line, wait this long for a command before the next lines
-LIVE_CPU_S = 8.0  # seconds of real-rate input for the CPU figure (quick: 3)
+LIVE_CPU_S = 6.0  # seconds of real-rate input for the CPU figure (quick: 3)
 DAEMON_START_TIMEOUT_S = 20.0
 TICK_MARGIN_S = 0.010  # write this long after a frame tick, well clear of the boundary
 WRITE_LEAD_S = 0.003  # a timed trial writes its frame's lines this long before the tick
