@@ -66,6 +66,18 @@ def main() -> int:
     session.close()
     print("zenoh ok")
 
+    from uwbposed.ticker import Ticker  # the paced serial read's timerfd, through ctypes
+
+    async def tick() -> bool:
+        ticker = Ticker()
+        try:
+            await ticker.sleep(0.005)
+            return ticker.precise
+        finally:
+            ticker.close()
+
+    print(f"timerfd ticker ok (precise: {asyncio.run(tick())})")
+
     import aiohttp  # noqa: F401 - the web UI
     import rosbags.typesys  # noqa: F401 - the TurtleBot's CDR
     import serial_asyncio_fast  # noqa: F401
