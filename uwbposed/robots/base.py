@@ -5,9 +5,11 @@ A backend (entry-point group ``uwbposed.robots``) only turns an action into its 
 shared: the posture-to-action mapping, streaming at a fixed rate, fail-safe on stale or unsure
 input, the operator override, timeouts, reconnects with backoff, and the safe state on shutdown.
 
-Actions are of two kinds: ``STREAM`` actions are setpoints re-sent at ``rate_hz`` (a velocity),
-``ONCE`` actions are sent once when entered and never re-sent blindly (takeoff, land); after a
-``ONCE`` action the runner streams the safe action, which also keeps the link alive.
+Actions are of two kinds: ``STREAM`` actions are setpoints re-sent at ``rate_hz`` (a velocity;
+live, each re-send waits for the next frame tick, so the daemon wakes once per frame: the same
+rate on average), ``ONCE`` actions are sent once when entered and never re-sent blindly (takeoff,
+land); after a ``ONCE`` action the runner streams the safe action, which also keeps the link alive.
+A new action is sent at once, and the safe action exactly ``stall_s`` after the last posture.
 """
 
 from __future__ import annotations
