@@ -295,6 +295,21 @@ def _time_calls(fn: Callable[[int], object], n: int, warmup: int = 200) -> npt.N
     return out
 
 
+def _identity_session(n: int) -> Any:
+    """An onnxruntime session of one Identity node, set up as the daemon's: what a run costs on
+    this machine before any model arithmetic (a yardstick between machines)."""
+    import onnxruntime as ort
+    from onnx import TensorProto, helper
+
+    from uwbposed.model import _session_options
+
+    graph = helper.make_graph([helper.make_node("Identity", ["x"], ["y"])], "floor",
+                              [helper.make_tensor_value_info("x", TensorProto.FLOAT, [None, n])],
+                              [helper.make_tensor_value_info("y", TensorProto.FLOAT, [None, n])])
+    proto = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    return ort.InferenceSession(proto.SerializeToString(), _session_options(), providers=["CPUExecutionProvider"])
+
+
 def bench_inference(model_path: Path, estimator: Any, sim: SimFrames, *, quick: bool) -> dict[str, Any]:
     """One frame at a time, as the daemon classifies: onnxruntime vs scikit-learn ``predict``."""
     from uwbposed.model import PostureModel
@@ -324,8 +339,14 @@ def bench_inference(model_path: Path, estimator: Any, sim: SimFrames, *, quick: 
     def sk_predict(i: int) -> object:
         return estimator.predict(rows[i % len(rows)])
 
+    floor = _identity_session(rows[0].shape[1])  # the machine's floor for any one-frame run
+
+    def floor_run(i: int) -> object:
+        return floor.run(["y"], {"x": rows[i % len(rows)]})
+
     ort_ns = _time_calls(predict, n_ort)
     run_ns = _time_calls(session_run, n_ort)
+    floor_ns = _time_calls(floor_run, n_ort // 2)
     push_ns = _time_calls(push, n_ort)
     skl_ns = _time_calls(sk_predict, n_skl, warmup=20)
 
@@ -353,6 +374,7 @@ def bench_inference(model_path: Path, estimator: Any, sim: SimFrames, *, quick: 
         "inference_us_p99": round(_pct(ort_ns, 99, 1e3), 2),
         "inference_what": "PostureModel.predict_features on one row of features (model only, features excluded)",
         "session_run_us_p50": round(_pct(run_ns, 50, 1e3), 2),
+        "ort_floor_us_p50": round(_pct(floor_ns, 50, 1e3), 2),
         "stream_push_us_p50": round(_pct(push_ns, 50, 1e3), 2),
         "stream_push_us_p99": round(_pct(push_ns, 99, 1e3), 2),
         "batch_us_per_frame": round(batch_ns / 1e3, 3),
@@ -662,6 +684,7 @@ ROWS: tuple[tuple[str, str, str], ...] = (
     ("inference_us_p50", "onnxruntime predict, 1 frame, p50", "µs"),
     ("inference_us_p99", "onnxruntime predict, 1 frame, p99", "µs"),
     ("session_run_us_p50", "bare session.run, 1 frame, p50", "µs"),
+    ("ort_floor_us_p50", "  an Identity graph's run (this machine's floor)", "µs"),
     ("stream_push_us_p50", "ModelStream.push (features+model), p50", "µs"),
     ("batch_us_per_frame", "ModelStream.push_many, per frame", "µs"),
     ("sklearn_us_p50", "scikit-learn predict, 1 frame, p50", "µs"),
