@@ -17,7 +17,6 @@ import argparse
 import asyncio
 import contextlib
 import json
-import os
 import subprocess
 import sys
 import tempfile
@@ -29,35 +28,7 @@ import yaml
 
 from uwbposed import bench
 from uwbposed.model import DEFAULT_MODEL
-from uwbposed.standins import StandInTello
-
-
-class Pty:
-    """A pty whose slave the daemon opens by a stable symlink; unplug closes both ends."""
-
-    def __init__(self, link: Path) -> None:
-        self.link = link
-        self.master: int | None = None
-        self.slave: int | None = None
-
-    def plug(self) -> None:
-        self.master, self.slave = os.openpty()
-        os.set_blocking(self.master, False)
-        tmp = self.link.with_name(self.link.name + ".new")
-        tmp.unlink(missing_ok=True)
-        tmp.symlink_to(os.ttyname(self.slave))
-        os.replace(tmp, self.link)
-
-    def unplug(self) -> None:
-        for fd in (self.master, self.slave):
-            if fd is not None:
-                os.close(fd)
-        self.master = self.slave = None
-
-    def write(self, data: bytes) -> None:
-        if self.master is not None:
-            with contextlib.suppress(BlockingIOError):  # nobody reading (reconnecting): dropped
-                os.write(self.master, data)
+from uwbposed.standins import StandInListener, StandInTello
 
 
 def sample(pid: int) -> dict[str, Any]:
@@ -69,8 +40,7 @@ def sample(pid: int) -> dict[str, Any]:
 async def run(minutes: float, replug_every: float) -> dict[str, Any]:
     work = Path(tempfile.mkdtemp(prefix="uwbposed-live-soak-"))
     link = work / "uwb-listener"
-    pty = Pty(link)
-    pty.plug()
+    pty = StandInListener(link)
     cycle = bench._tiers_cycle(bench._posture_lines("standby"))
     async with StandInTello() as drone:
         cfg = work / "daemon.yaml"
@@ -111,7 +81,8 @@ async def run(minutes: float, replug_every: float) -> dict[str, Any]:
                                  "cpu_percent": round(cpu, 2) if rows else None})
                     last, last_t = s, now
                     next_sample += 60.0
-                pty.write("".join(x + "\r\n" for x in cycle[n % len(cycle)]).encode())
+                if pty.master is not None:
+                    pty.write("".join(x + "\r\n" for x in cycle[n % len(cycle)]).encode())
                 n += 1
                 fed_s += 0.076 / len(cycle)
                 next_t += 0.076 / len(cycle)

@@ -1,9 +1,8 @@
-"""A stand-in DWM1001 listener on a pseudo-terminal, for tests through the real serial stack.
-
-The daemon opens the pty's slave side by a stable symlink (what a udev rule gives a real
-listener); the test writes TIERS lines into the master side, one byte at a time or in bursts,
-with garbage and cut lines. ``unplug()`` makes the device vanish (the reader sees EIO, the
-path dangles); ``plug()`` makes a new pty and re-points the symlink, like re-plugging the USB.
+"""Helpers for tests through the real serial stack: the stand-in DWM1001 listener on a
+pseudo-terminal (``uwbposed.standins.StandInListener``: the daemon opens the pty's slave by a
+stable symlink, as a udev rule gives a real listener; the test writes TIERS lines into the master,
+one byte at a time or in bursts, with garbage and cut lines; ``unplug()``/``plug()``), and
+simulated TIERS lines.
 
 Fact found out here: Linux ptys accept 7O2 from tcsetattr without an error but keep CS8 and no
 parity (only CSTOPB/PARODD stick), so the TIERS default settings open fine on a pty and the
@@ -13,58 +12,15 @@ bytes pass through 8-bit clean.
 from __future__ import annotations
 
 import asyncio
-import os
 import random
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
 from uwbposed.simulate import SimOptions, parse_script, simulate
+from uwbposed.standins import StandInListener
 from uwbposed.uwblog import open_uwblog
 
-
-class FakeListener:
-    def __init__(self, link: Path) -> None:
-        self.link = link
-        self.master: int | None = None
-        self._slave: int | None = None
-        self.dropped = 0
-        self.plug()
-
-    def plug(self) -> None:
-        """A new pty; the symlink now points at it (atomically, like udev re-creating it)."""
-        self.unplug()
-        self.master, self._slave = os.openpty()
-        # Never block the test's loop: with nobody reading (the daemon reconnecting), a full
-        # pty buffer drops bytes, as a real USB CDC port with no reader does.
-        os.set_blocking(self.master, False)
-        tmp = self.link.with_name(self.link.name + ".new")
-        tmp.unlink(missing_ok=True)
-        tmp.symlink_to(os.ttyname(self._slave))
-        os.replace(tmp, self.link)
-
-    def unplug(self) -> None:
-        """Close both sides: the daemon's reads fail and the symlink dangles."""
-        for fd in (self.master, self._slave):
-            if fd is not None:
-                os.close(fd)
-        self.master = self._slave = None
-
-    def write(self, data: bytes) -> None:
-        assert self.master is not None, "unplugged"
-        view = memoryview(data)
-        while view:
-            try:
-                n = os.write(self.master, view)
-            except BlockingIOError:
-                self.dropped += len(view)
-                return
-            view = view[n:]
-
-    async def write_bytewise(self, data: bytes) -> None:
-        """One byte per write, yielding between them: lines arrive cut across reads."""
-        for i in range(len(data)):
-            self.write(data[i : i + 1])
-            await asyncio.sleep(0)
+FakeListener = StandInListener  # the tests' name for it
 
 
 def tiers_lines(script: str, seed: int = 0) -> list[tuple[float, str]]:

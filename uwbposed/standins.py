@@ -16,18 +16,70 @@ answer at all), ``respond=False`` makes it mute, ``delay_s`` delays every answer
 ``state_rate_hz`` to the sender's address on port ``P`` once it has seen ``command``, as the drone
 does; the height follows the flight (0 cm landed, ``flying_height_cm`` in the air);
 ``send_state = False`` pauses it (a drone gone from the Wi-Fi).
+
+:class:`StandInListener` is a DWM1001 listener on a pseudo-terminal: the daemon opens the pty's
+slave by a stable symlink (what a udev rule gives a real listener), the caller writes TIERS lines
+into the master; ``unplug()`` makes the device vanish (reads fail, the path dangles), ``plug()``
+makes a new pty and re-points the symlink, like re-plugging the USB.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import os
 import socket
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, NamedTuple
 
-__all__ = ["Received", "StandInTello", "free_udp_port"]
+__all__ = ["Received", "StandInListener", "StandInTello", "free_udp_port"]
+
+
+class StandInListener:
+    def __init__(self, link: Path) -> None:
+        self.link = link
+        self.master: int | None = None
+        self._slave: int | None = None
+        self.dropped = 0
+        self.plug()
+
+    def plug(self) -> None:
+        """A new pty; the symlink now points at it (atomically, like udev re-creating it)."""
+        self.unplug()
+        self.master, self._slave = os.openpty()
+        # Never block the writer's loop: with nobody reading (the daemon reconnecting), a full
+        # pty buffer drops bytes, as a real USB CDC port with no reader does.
+        os.set_blocking(self.master, False)
+        tmp = self.link.with_name(self.link.name + ".new")
+        tmp.unlink(missing_ok=True)
+        tmp.symlink_to(os.ttyname(self._slave))
+        os.replace(tmp, self.link)
+
+    def unplug(self) -> None:
+        """Close both sides: the daemon's reads fail and the symlink dangles."""
+        for fd in (self.master, self._slave):
+            if fd is not None:
+                os.close(fd)
+        self.master = self._slave = None
+
+    def write(self, data: bytes) -> None:
+        assert self.master is not None, "unplugged"
+        view = memoryview(data)
+        while view:
+            try:
+                n = os.write(self.master, view)
+            except BlockingIOError:
+                self.dropped += len(view)
+                return
+            view = view[n:]
+
+    async def write_bytewise(self, data: bytes) -> None:
+        """One byte per write, yielding between them: lines arrive cut across reads."""
+        for i in range(len(data)):
+            self.write(data[i : i + 1])
+            await asyncio.sleep(0)
 
 
 class Received(NamedTuple):
