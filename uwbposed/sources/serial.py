@@ -18,8 +18,8 @@ each tick of the frame grid, everything the port holds. A frame at tick T holds 
 sample up to T, so nothing before T is needed sooner, and everything up to T is there at T: the
 lines read then are stamped just before T, and the frame goes out at once (it no longer waits for
 the first line after T, ~2 ms at the real rate). One wake-up per frame instead of one per line
-(237/s): on this machine a bare asyncio process woken per line costs 2.3-2.8 % of a core before it
-does anything, one woken per frame 0.4 % (issue 8, ``benchmarks/serial_read_cpu.py``). The port
+(237/s): on session 2's machine reading alone cost 4.3-5.8 % of a core per arrival (a bare
+``add_reader`` + ``os.read`` 2.6-3.5 %) and 0.50-0.55 % paced (issue 8, ``benchmarks/serial_read_cpu.py``). The port
 cannot overflow meanwhile: at 115200 baud a frame period brings at most 768 bytes, and the tty
 layer keeps 4 KB. ``record`` and ``enroll`` read at every arrival, for the lines' own times.
 """
