@@ -73,20 +73,7 @@ class FrameAssembler:
 
     def push(self, sample: RangeSample) -> list[Frame]:
         """Add one sample; return the frames whose ticks fall before it (usually 0 or 1)."""
-        idx = self._index.get((sample.a, sample.b))
-        if idx is None:
-            self.stats.ignored_samples += 1
-            return []
-        out: list[Frame] = []
-        t = sample.t
-        if self._next_k is None:
-            self._next_k = math.floor(t * self.rate_hz) + 1
-        elif t * self.rate_hz > self._next_k:  # a tick before t is due (ceil(x) - 1 >= k  <=>  x > k)
-            self._ticks_until(t, out)
-        if t >= self._times[idx]:  # an older sample never replaces a newer one
-            self._values[idx] = sample.metres
-            self._times[idx] = t
-        return out
+        return self.push_all((sample,))
 
     def advance(self, t: float) -> list[Frame]:
         """No sample before ``t`` is still to come (a live source read up to ``t``): return the
@@ -97,7 +84,8 @@ class FrameAssembler:
         return out
 
     def push_all(self, samples: Sequence[RangeSample]) -> list[Frame]:
-        """``push`` over a chunk in one loop (a replay's, a paced read's): the same frames."""
+        """Add samples in order; return the frames whose ticks fall before each (a chunk of a
+        replay or a paced read in one loop, no call per sample)."""
         out: list[Frame] = []
         index, times, values = self._index.get, self._times, self._values
         rate, ignored = self.rate_hz, 0
@@ -108,9 +96,9 @@ class FrameAssembler:
                 continue
             if self._next_k is None:
                 self._next_k = math.floor(t * rate) + 1
-            elif t * rate > self._next_k:
+            elif t * rate > self._next_k:  # a tick before t is due (ceil(x) - 1 >= k  <=>  x > k)
                 self._ticks_until(t, out)
-            if t >= times[idx]:
+            if t >= times[idx]:  # an older sample never replaces a newer one
                 values[idx] = metres
                 times[idx] = t
         self.stats.ignored_samples += ignored

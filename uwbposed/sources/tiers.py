@@ -47,21 +47,14 @@ class TiersFormat(LineFormat):
         self._memo: dict[str, tuple[int, int, float] | str] = {}
 
     def parse(self, t: float, text: str) -> RangeSample | None:
-        """:meth:`LineFormat.parse` (same counts, same answers) with the memo in front: the hot
-        path of a replay, one call per line."""
-        self.lines += 1
-        hit = self._memo.get(text)
-        if hit is None:
-            hit = self._learn(text)
-        if isinstance(hit, str):
-            self.skipped[hit] += 1
-            return None
-        self.samples += 1
-        # tuple.__new__: RangeSample's own __new__ is a Python-level function, slower than the rest.
-        return tuple.__new__(RangeSample, (t, *hit))
+        """:meth:`LineFormat.parse` (same counts, same answers), through the memo of parse_many."""
+        samples = self.parse_many((tuple.__new__(Line, (t, text)),))
+        return samples[0] if samples else None
 
     def parse_many(self, lines: Sequence[Line]) -> list[RangeSample]:
-        """``parse`` over a chunk in one loop: no call per line, the counters added once."""
+        """The chunk's samples, the memo in front of the regex: the hot path of a replay and of
+        a paced read, one loop, no call per line, the counters added once. Samples are built
+        with tuple.__new__ (RangeSample's own __new__ is a Python-level function)."""
         memo, learn, skipped = self._memo, self._learn, self.skipped
         get, new = memo.get, tuple.__new__
         out: list[RangeSample] = []
