@@ -98,7 +98,8 @@ async def run(trials: int) -> None:
                 if got is not None:
                     break
             if got is not None and all(k in marks for k in stages):
-                rows.append([marks[k] - tick for k in stages] + [got - tick])
+                arrived = bench._arrived_unix(got, offset) - offset  # the kernel's receive stamp
+                rows.append([marks[k] - tick for k in stages] + [arrived - tick, got.t - tick])
             current = y if current == x else x
         svc.stop_event.set()
         await task
@@ -110,7 +111,7 @@ async def run(trials: int) -> None:
     print(f"{len(rows)} changes; load average {os.getloadavg()[0]:.1f}; µs from the frame's tick (its lines "
           f"written {bench.WRITE_LEAD_S * 1e3:g} ms before)")
     names = ("-> paced read", "-> Pipeline.feed", "-> ModelStream.push_many", "-> onnxruntime run", "-> mailbox.put",
-             "-> TelloRobot._send", "-> arrival at stand-in")
+             "-> TelloRobot._send", "-> arrival at stand-in", "-> stand-in handles it")
     for name, col in zip(names, a.T, strict=True):
         print(f"{name:28s} p50 {np.percentile(col, 50):7.0f}   p90 {np.percentile(col, 90):7.0f}")
 

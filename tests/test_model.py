@@ -187,3 +187,29 @@ def test_other_graphs_are_not_folded() -> None:
     fitted = models.fit("svm-paper", ds)
     onx = export.to_onnx(fitted.estimator, 10)
     assert export.fold_scaler_into_linear(onx) is onx
+
+
+@pytest.mark.parametrize("which", ["trained", "default"])
+def test_predict_features_gives_the_public_runs_answers(which: str, trained: tuple[Path, Dataset]) -> None:
+    """predict_features calls the binding's run with a kept RunOptions (issue 8): the same labels
+    and the same probability bits as onnxruntime's public run, one row or many, any input layout."""
+    model = PostureModel.load(trained[0] if which == "trained" else DEFAULT_MODEL)
+    assert model._outputs_as_returned  # skl2onnx's outputs come back as they are
+    rng = np.random.default_rng(3)
+    F = rng.normal(size=(40, model.n_features)).astype(np.float32)
+    sess = model._session
+    names = [o.name for o in sess.get_outputs()][:2]
+    want_labels, want_probs = sess.run(names, {sess.get_inputs()[0].name: F})
+    labels, probs = model.predict_features(F)
+    assert labels.dtype == np.int64 and probs.dtype == np.float32 and probs.shape == (40, len(model.info.classes))
+    np.testing.assert_array_equal(labels, want_labels)
+    np.testing.assert_array_equal(probs, want_probs)
+    for i in (0, 17):
+        one_labels, one_probs = model.predict_features(F[i : i + 1])
+        np.testing.assert_array_equal(one_labels, want_labels[i : i + 1])
+        np.testing.assert_allclose(one_probs, want_probs[i : i + 1], rtol=0, atol=1e-6)
+    # Not float32, not contiguous: converted, same answers.
+    np.testing.assert_array_equal(model.predict_features(F.astype(np.float64)[::1])[0], want_labels)
+    np.testing.assert_array_equal(model.predict_features(np.asfortranarray(F))[0], want_labels)
+    with pytest.raises(ModelError, match="expected features of shape"):
+        model.predict_features(F[:, :3])

@@ -6,6 +6,9 @@ import asyncio
 import io
 import itertools
 import json
+import socket
+import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -278,3 +281,23 @@ def test_config_defaults_and_errors() -> None:
             parse_config({"source": {"serial": {"port": "/dev/uwb"}},
                           "robots": [{"name": "t", "type": "tello", **bad}]})
         assert msg in str(e.value)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="SIOCGSTAMPNS is Linux's")
+async def test_stand_in_stamps_each_datagram_with_the_kernels_arrival_time() -> None:
+    """The bench's latency ends at the datagram's arrival: the kernel's receive stamp of each
+    datagram, not when the stand-in's loop got round to it (issue 8)."""
+    async with StandInTello() as drone:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            sent = []
+            for i in range(3):
+                sent.append(time.time())
+                s.sendto(f"rc 0 0 0 {i}".encode(), (drone.host, drone.port))
+                time.sleep(0.01)  # noqa: ASYNC251 - the loop is held on purpose: none is handled yet
+            time.sleep(0.05)  # noqa: ASYNC251
+            held_until = time.time()
+        await eventually(lambda: len(drone.received) == 3)
+    for t_sent, r in zip(sent, drone.received, strict=True):
+        assert r.t_kernel is not None
+        assert 0.0 <= r.t_kernel - t_sent < 0.01  # stamped at arrival ...
+        assert r.t_kernel < held_until - 0.04  # ... not when the held loop handled it

@@ -41,7 +41,7 @@ from uwbposed.features import FeaturePipeline
 from uwbposed.types import POSTURES, Frame
 
 if TYPE_CHECKING:
-    from uwbposed.standins import StandInTello
+    from uwbposed.standins import Received, StandInTello
 
 # What the issue asks of this machine (2 cores): figure -> (limit, "max" | "min").
 TARGETS: dict[str, tuple[float, str]] = {
@@ -596,10 +596,12 @@ async def _drive(proc: asyncio.subprocess.Process, master: int, drone: StandInTe
     # write_to_command adds the lead: from the write of the frame's last line.
     latencies: list[float] = []
     from_write: list[float] = []
+    handled: list[float] = []  # to when the stand-in's loop handled the datagram (its wake-up included)
+    kernel_stamps = 0
     lost = 0
     budget_s = 3.0 if quick else LIVE_TRIALS_S
     max_ticks = (window + 4) * 3  # no change within this many frames: the trial is lost
-    offset = time.time() - time.monotonic()  # tick times (unix) to the stand-in's stamps (monotonic)
+    offset = time.time() - time.monotonic()  # unix time (the frame grid, kernel stamps) to monotonic
     period = 1.0 / 15.0
     writing = x  # the posture of the lines written
     want, seen, ticks = cmd[writing], len(drone.received), 0
@@ -614,8 +616,11 @@ async def _drive(proc: asyncio.subprocess.Process, master: int, drone: StandInTe
         if got is not None:
             # The frame that changed is the one of the tick after the write: the only frame
             # these lines are in (no line is written until the command arrives).
-            latencies.append(got - tick)
-            from_write.append(got - wrote)
+            arrived = _arrived_unix(got, offset) - offset  # on the monotonic clock, as tick and wrote
+            latencies.append(arrived - tick)
+            from_write.append(arrived - wrote)
+            handled.append(got.t - tick)
+            kernel_stamps += got.t_kernel is not None
         elif ticks < max_ticks:
             continue
         else:
@@ -645,13 +650,16 @@ async def _drive(proc: asyncio.subprocess.Process, master: int, drone: StandInTe
         raise RuntimeError(f"daemon exited with {proc.returncode}")
     if not latencies:
         raise RuntimeError("no posture change reached the stand-in")
-    ms, wms = np.asarray(latencies) * 1e3, np.asarray(from_write) * 1e3
+    ms, wms, hms = (np.asarray(v) * 1e3 for v in (latencies, from_write, handled))
     return {
         "line_to_command_ms_p50": round(float(np.percentile(ms, 50)), 3),
         "line_to_command_ms_p99": round(float(np.percentile(ms, 99)), 3),
         "line_to_command_ms_max": round(float(ms.max()), 3),
         "write_to_command_ms_p50": round(float(np.percentile(wms, 50)), 3),
         "write_to_command_ms_p99": round(float(np.percentile(wms, 99)), 3),
+        "line_to_handled_ms_p50": round(float(np.percentile(hms, 50)), 3),
+        "line_to_handled_ms_p99": round(float(np.percentile(hms, 99)), 3),
+        "arrival_stamp": "kernel" if kernel_stamps == len(latencies) else "stand-in",
         "live_trials": len(latencies),
         "live_lost": lost,
         "cpu_percent": round(cpu, 2),
@@ -666,16 +674,22 @@ def _tiers_cycle(lines: list[str]) -> list[list[str]]:
     return [[s] for s in lines] + [[s] for s in lines if s[:3] in again]
 
 
-async def _arrival(drone: StandInTello, start: int, text: str, within_s: float) -> float | None:
-    """Arrival time of the first datagram ``text`` the stand-in received after index ``start``."""
+async def _arrival(drone: StandInTello, start: int, text: str, within_s: float) -> Received | None:
+    """The first datagram ``text`` the stand-in received after index ``start``."""
     deadline = time.monotonic() + within_s
     while time.monotonic() < deadline:
         for r in drone.received[start:]:
             if r.text == text:
-                return r.t
-        # Polling costs no accuracy: the stand-in stamps each datagram as it arrives.
+                return r
+        # Polling costs no accuracy: each datagram carries its own arrival stamps.
         await asyncio.sleep(0.001)
     return None
+
+
+def _arrived_unix(r: Received, offset: float) -> float:
+    """When the datagram arrived, in unix time: the kernel's receive stamp where there is one
+    (Linux), else when the stand-in handled it (which adds its own wake-up)."""
+    return r.t_kernel if r.t_kernel is not None else r.t + offset
 
 
 # -- output ---------------------------------------------------------------------------------------
@@ -695,6 +709,7 @@ ROWS: tuple[tuple[str, str, str], ...] = (
     ("line_to_command_ms_p50", "live frame complete -> datagram, p50", "ms"),
     ("line_to_command_ms_p99", "live frame complete -> datagram, p99", "ms"),
     ("write_to_command_ms_p50", "  the same from the last line's write, p50", "ms"),
+    ("line_to_handled_ms_p99", "  to the stand-in's handling (its wake-up), p99", "ms"),
     ("cpu_percent", "daemon CPU at the live rate", "% core"),
     ("rss_mb", "daemon RSS while running", "MB"),
 )

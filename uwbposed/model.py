@@ -19,6 +19,9 @@ import numpy.typing as npt
 from uwbposed.features import FeaturePipeline, FeatureSpec
 from uwbposed.types import Frame, Prediction, pairs_of
 
+_F32 = np.dtype(np.float32)
+_I64 = np.dtype(np.int64)
+
 DEFAULT_MODEL: Path = Path(__file__).resolve().parent.parent / "models" / "default.onnx"
 
 META_PREFIX = "uwbposed."
@@ -80,10 +83,26 @@ def _session_options() -> Any:
     return so
 
 
+def _binding_run(session: Any) -> Any:
+    """The session's run without its Python wrapper: ``run(outputs, feed, run_options)``.
+
+    The public ``InferenceSession.run`` checks the input names in Python and, given no
+    RunOptions, has the binding make one per call: 20.1 µs for one frame of the default model,
+    where the binding's own ``run`` with one RunOptions kept for every call takes 13.0 µs (median
+    of 30 x 1000 interleaved calls on session 3's machine; issue 8). Our input name is read off
+    the session at load. ``_sess`` is onnxruntime's binding object (so named since 1.0); without
+    it, the public run, which takes the same arguments.
+    """
+    run = getattr(getattr(session, "_sess", None), "run", None)
+    return run if callable(run) else session.run
+
+
 class PostureModel:
     """A loaded ONNX posture classifier. Use :meth:`load`."""
 
     def __init__(self, session: Any, info: ModelInfo) -> None:
+        import onnxruntime as ort
+
         self._session = session
         self.info = info
         self._pipeline = FeaturePipeline(info.spec)
@@ -93,6 +112,11 @@ class PostureModel:
             raise ModelError(f"{info.path}: the model has no probabilities output (outputs: {outputs})")
         # skl2onnx classifiers: first output the label, second the probabilities.
         self._outputs = outputs[:2]
+        self._n_classes = len(info.classes)
+        self._n_features = self._pipeline.n_features
+        self._run = _binding_run(session)
+        self._run_options = ort.RunOptions()
+        self._outputs_as_returned = self._check_outputs()
 
     @classmethod
     def load(cls, path: str | Path | None = None) -> PostureModel:
@@ -129,14 +153,30 @@ class PostureModel:
 
     def predict_features(self, F: npt.NDArray[np.float32]) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float32]]:
         """Class indices and probabilities (n, n_classes) of a batch of feature rows, in one run."""
-        F = np.ascontiguousarray(F, dtype=np.float32)
-        if F.ndim != 2 or F.shape[1] != self.n_features:
-            raise ModelError(f"{self.info.path}: expected features of shape (n, {self.n_features}), got {F.shape}")
-        n_classes = len(self.info.classes)
-        if len(F) == 0:
-            return np.zeros(0, np.int64), np.zeros((0, n_classes), np.float32)
-        labels, probs = self._session.run(self._outputs, {self._input: F})
-        return np.asarray(labels, np.int64).reshape(-1), np.asarray(probs, np.float32).reshape(len(F), n_classes)
+        if type(F) is not np.ndarray or F.dtype is not _F32 or not F.flags.c_contiguous:
+            F = np.ascontiguousarray(F, dtype=np.float32)
+        shape = F.shape
+        if len(shape) != 2 or shape[1] != self._n_features:
+            raise ModelError(f"{self.info.path}: expected features of shape (n, {self.n_features}), got {shape}")
+        n = shape[0]
+        if n == 0:
+            return np.zeros(0, np.int64), np.zeros((0, self._n_classes), np.float32)
+        labels, probs = self._run(self._outputs, {self._input: F}, self._run_options)
+        if not self._outputs_as_returned:
+            labels = np.asarray(labels, np.int64).reshape(-1)
+            probs = np.asarray(probs, np.float32).reshape(n, self._n_classes)
+        return labels, probs
+
+    def _check_outputs(self) -> bool:
+        """Whether the session's outputs already are int64 (n,) labels and float32 (n, classes)
+        probabilities (skl2onnx's, zipmap off): then predict_features returns them as they come."""
+        zeros = np.zeros((2, self._n_features), np.float32)
+        try:
+            labels, probs = self._run(self._outputs, {self._input: zeros}, self._run_options)
+        except Exception:  # noqa: BLE001 - a model that cannot run is reported by its first real call
+            return False
+        return bool(isinstance(labels, np.ndarray) and labels.dtype == _I64 and labels.shape == (2,)
+                    and isinstance(probs, np.ndarray) and probs.dtype == _F32 and probs.shape == (2, self._n_classes))
 
     def prediction(self, t: float, label: int, probs: npt.NDArray[np.float32]) -> Prediction:
         # Confidence is the probability of the predicted class, which is the maximum class

@@ -6,7 +6,7 @@
         cfg = {"type": "tello", "name": "t", "host": drone.host, "port": drone.port}
         ...
         drone.commands("takeoff")                  # every "takeoff" datagram received
-        drone.received                             # [Received(t, text, addr)], t = time.monotonic()
+        drone.received                             # [Received(t, text, addr, t_kernel)]
 
 It answers ``ok`` to ``command``, ``takeoff``, ``land``, ``emergency``, ``stop``, ``speed x`` and
 the moves, a value to the read commands (``battery?`` -> ``87``), and nothing to ``rc``, like the
@@ -27,8 +27,10 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import fcntl
 import os
 import socket
+import struct
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -83,9 +85,25 @@ class StandInListener:
 
 
 class Received(NamedTuple):
-    t: float  # time.monotonic() at arrival
+    t: float  # time.monotonic() when the stand-in handled it
     text: str
     addr: tuple[str, int]
+    # Unix time the kernel queued the datagram on the stand-in's socket (SIOCGSTAMPNS, Linux),
+    # None elsewhere: the arrival itself, without the stand-in's own wake-up and loop delay.
+    t_kernel: float | None = None
+
+
+SIOCGSTAMPNS = 0x8907  # linux/sockios.h: the receive time of the last datagram read, as a timespec
+
+
+def _kernel_stamp(fd: int) -> float | None:
+    """The kernel's receive time of the last datagram read on ``fd`` (unix time), or None."""
+    try:
+        raw = fcntl.ioctl(fd, SIOCGSTAMPNS, bytes(16))
+    except OSError:  # not Linux, or nothing received yet
+        return None
+    sec, nsec = struct.unpack("qq", raw)
+    return float(sec) + float(nsec) * 1e-9
 
 
 _OK_WORDS = frozenset(
@@ -128,6 +146,7 @@ class StandInTello(asyncio.DatagramProtocol):
         self.received: list[Received] = []
         self._flight = _Flight()
         self._transport: asyncio.DatagramTransport | None = None
+        self._fd: int | None = None
         self._state_transport: asyncio.DatagramTransport | None = None
         self._state_to: tuple[str, int] | None = None
         self._tasks: set[asyncio.Task[None]] = set()
@@ -137,6 +156,10 @@ class StandInTello(asyncio.DatagramProtocol):
         loop = asyncio.get_running_loop()
         self._transport, _ = await loop.create_datagram_endpoint(lambda: self, local_addr=(self.host, self.port))
         self.port = self._transport.get_extra_info("sockname")[1]
+        # The first SIOCGSTAMPNS turns the kernel's receive stamps on: every datagram from now on
+        # carries its own (this call itself finds none and returns None).
+        self._fd = self._transport.get_extra_info("socket").fileno()
+        _kernel_stamp(self._fd)
         if self.state_port is not None:
             self._state_transport, _ = await loop.create_datagram_endpoint(
                 asyncio.DatagramProtocol, local_addr=(self.host, 0))
@@ -151,6 +174,7 @@ class StandInTello(asyncio.DatagramProtocol):
             if t is not None:
                 t.close()
         self._transport = self._state_transport = None
+        self._fd = None
 
     async def __aenter__(self) -> StandInTello:
         return await self.start()
@@ -170,7 +194,10 @@ class StandInTello(asyncio.DatagramProtocol):
     # -- the drone's side --------------------------------------------------------------------
     def datagram_received(self, data: bytes, addr: tuple[str | Any, int]) -> None:
         text = data.decode("utf-8", errors="replace")
-        self.received.append(Received(time.monotonic(), text, (str(addr[0]), int(addr[1]))))
+        # asyncio's transport hands each datagram over as soon as it has read it, so the last
+        # datagram read on the socket is this one.
+        stamp = _kernel_stamp(self._fd) if self._fd is not None else None
+        self.received.append(Received(time.monotonic(), text, (str(addr[0]), int(addr[1])), stamp))
         word = text.split(" ", 1)[0]
         if word == "command" and self.state_port is not None:
             self._state_to = (str(addr[0]), self.state_port)
