@@ -13,7 +13,6 @@ import contextlib
 import heapq
 import itertools
 import time
-from collections.abc import Iterator
 from typing import Protocol
 
 
@@ -82,6 +81,9 @@ class Clock(Protocol):
         ...
 
 
+_NOTHING: contextlib.AbstractContextManager[None] = contextlib.nullcontext()
+
+
 class WallClock:
     """Unix time that never goes backwards (monotonic, offset to the epoch once)."""
 
@@ -98,7 +100,7 @@ class WallClock:
         return await event.wait(max(0.0, deadline - self.now()))
 
     def working(self) -> contextlib.AbstractContextManager[None]:
-        return contextlib.nullcontext()
+        return _NOTHING  # live, time does not wait for anyone
 
 
 class VirtualClock:
@@ -106,6 +108,7 @@ class VirtualClock:
 
     def __init__(self, start: float = 0.0) -> None:
         self._now = start
+        self._working = _Working(self)
         self._heap: list[tuple[float, int, asyncio.Future[None]]] = []
         self._seq = itertools.count()
         # Robots in the middle of a command (awaiting a drone's "ok" on the wall clock): time
@@ -115,16 +118,8 @@ class VirtualClock:
         self._quiet = asyncio.Event()
         self._quiet.set()
 
-    @contextlib.contextmanager
-    def working(self) -> Iterator[None]:
-        self._busy += 1
-        self._quiet.clear()
-        try:
-            yield
-        finally:
-            self._busy -= 1
-            if self._busy == 0:
-                self._quiet.set()
+    def working(self) -> contextlib.AbstractContextManager[None]:
+        return self._working
 
     def now(self) -> float:
         return self._now
@@ -138,10 +133,10 @@ class VirtualClock:
         await fut
 
     async def wait_event(self, event: Wakeup, deadline: float) -> bool:
-        if event.is_set():
-            return True
-        if deadline <= self._now:
-            await asyncio.sleep(0)
+        # Due already: no turn of the loop. A task woken by advance() then runs on to a real
+        # wait within the one turn that settle() gives it (commands on the wire are covered by
+        # working()), which is what keeps that turn enough.
+        if event.is_set() or deadline <= self._now:
             return event.is_set()
         # One future, resolved by whichever comes first: the deadline or the event.
         fut: asyncio.Future[None] = asyncio.get_running_loop().create_future()
@@ -174,7 +169,28 @@ class VirtualClock:
         return sum(1 for _, _, f in self._heap if not f.done())
 
 
-async def settle(rounds: int = 2) -> None:
-    """Yield to the loop a few times so woken tasks run before time moves on."""
+class _Working(contextlib.AbstractContextManager[None]):
+    """VirtualClock.working(): one object reused (a generator context manager costs ~3 µs per
+    command of a flat-out replay, issue 8)."""
+
+    def __init__(self, clock: VirtualClock) -> None:
+        self._clock = clock
+
+    def __enter__(self) -> None:
+        c = self._clock
+        c._busy += 1
+        c._quiet.clear()
+
+    def __exit__(self, *exc: object) -> None:
+        c = self._clock
+        c._busy -= 1
+        if c._busy == 0:
+            c._quiet.set()
+
+
+async def settle(rounds: int = 1) -> None:
+    """Yield to the loop so woken tasks run before time moves on: a task woken by a resolved
+    future runs at the next turn, up to its next wait (one turn each costs ~8 µs of a flat-out
+    replay's time, issue 8)."""
     for _ in range(rounds):
         await asyncio.sleep(0)
