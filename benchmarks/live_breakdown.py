@@ -107,13 +107,14 @@ async def run(trials: int) -> None:
     os.close(slave)
     if not rows:
         raise SystemExit("no posture change was timed")
-    a = np.array(rows) * 1e6
-    print(f"{len(rows)} changes; load average {os.getloadavg()[0]:.1f}; µs from the frame's tick (its lines "
-          f"written {bench.WRITE_LEAD_S * 1e3:g} ms before)")
     names = ("-> paced read", "-> Pipeline.feed", "-> ModelStream.push_many", "-> onnxruntime run", "-> mailbox.put",
              "-> TelloRobot._send", "-> arrival at stand-in", "-> stand-in handles it")
+    a = np.array(rows) * 1e6
+    print(f"{len(a)} changes; load average {os.getloadavg()[0]:.1f}; µs from the frame's tick (its lines "
+          f"written {bench.WRITE_LEAD_S * 1e3:g} ms before)")
     for name, col in zip(names, a.T, strict=True):
-        print(f"{name:28s} p50 {np.percentile(col, 50):7.0f}   p90 {np.percentile(col, 90):7.0f}")
+        print(f"{name:28s} p50 {np.percentile(col, 50):7.0f}   p90 {np.percentile(col, 90):7.0f}"
+              f"   max {col.max():7.0f}")
 
 
 def main() -> None:

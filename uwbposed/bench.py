@@ -55,7 +55,7 @@ TARGETS: dict[str, tuple[float, str]] = {
 
 REPLAY_SCRIPT_S = 300.0  # the replay benchmark's simulated log (quick: 60 s)
 LIVE_TRIALS = 120  # at most this many posture changes timed on the live path
-LIVE_TRIALS_S = 8.0  # within about this long (quick: 3 s); a feature window longer than a frame means fewer
+LIVE_TRIALS_S = 12.0  # within about this long (quick: 3 s); the default model's 2 s window flips in ~1.2 s
 CHANGE_WAIT_S = 0.02  # after a completing line, wait this long for a command before the next lines
 LIVE_CPU_S = 6.0  # seconds of real-rate input for the CPU figure (quick: 3)
 DAEMON_START_TIMEOUT_S = 20.0
@@ -312,7 +312,9 @@ def _identity_session(n: int) -> Any:
 
 def bench_inference(model_path: Path, estimator: Any, sim: SimFrames, *, quick: bool) -> dict[str, Any]:
     """One frame at a time, as the daemon classifies: onnxruntime vs scikit-learn ``predict``."""
-    from uwbposed.model import PostureModel
+    import onnxruntime as ort
+
+    from uwbposed.model import PostureModel, binding_run
 
     model = PostureModel.load(model_path)
     F, _ = features_of(model_path, sim)
@@ -323,7 +325,7 @@ def bench_inference(model_path: Path, estimator: Any, sim: SimFrames, *, quick: 
     def predict(i: int) -> object:
         return model.predict_features(rows[i % len(rows)])
 
-    sess: Any = model._session  # the floor: one bare session.run, no wrapper at all
+    sess: Any = model._session  # onnxruntime's public run, for comparison
     inp = sess.get_inputs()[0].name
     outs = [o.name for o in sess.get_outputs()]
 
@@ -340,9 +342,10 @@ def bench_inference(model_path: Path, estimator: Any, sim: SimFrames, *, quick: 
         return estimator.predict(rows[i % len(rows)])
 
     floor = _identity_session(rows[0].shape[1])  # the machine's floor for any one-frame run
+    floor_call, floor_options = binding_run(floor), ort.RunOptions()  # called as predict_features calls
 
     def floor_run(i: int) -> object:
-        return floor.run(["y"], {"x": rows[i % len(rows)]})
+        return floor_call(["y"], {"x": rows[i % len(rows)]}, floor_options)
 
     ort_ns = _time_calls(predict, n_ort)
     run_ns = _time_calls(session_run, n_ort)
@@ -570,18 +573,23 @@ async def _drive(proc: asyncio.subprocess.Process, master: int, drone: StandInTe
         await asyncio.sleep(0.05)
     await asyncio.sleep(0.3)  # the serial source opens concurrently with the robot
 
-    async def settle_on(posture: str) -> str:
-        """Feed ``posture`` until its command streams; return that command's text."""
+    async def settle_on(posture: str, other: str | None = None) -> str:
+        """Feed ``posture`` until its command streams (a full feature window of it, then a few
+        setpoints; after ``other``'s command, as soon as a new one streams): that command's text."""
         before = len(drone.received)
-        for _ in range(window + 6):  # a full feature window of it, then a few setpoints
+        texts: list[str] = []
+        for _ in range(window + 6):
             await _next_tick()
             write(lines[posture])
-        texts = [r.text for r in drone.received[before:]]
+            texts = [r.text for r in drone.received[before:]]
+            if other is not None and len(texts) >= 3 and len(set(texts[-3:])) == 1 and texts[-1] != other:
+                break
         if len(texts) < 3 or len(set(texts[-3:])) != 1:
             raise RuntimeError(f"no steady command for {posture}: {texts[-5:]}")
         return texts[-1]
 
-    cmd = {x: await settle_on(x), y: await settle_on(y)}
+    first = await settle_on(x)
+    cmd = {x: first, y: await settle_on(y, other=first)}
     if cmd[x] == cmd[y]:
         raise RuntimeError(f"{x} and {y} give the same command {cmd[x]!r}")
 
@@ -697,7 +705,7 @@ def _arrived_unix(r: Received, offset: float) -> float:
 ROWS: tuple[tuple[str, str, str], ...] = (
     ("inference_us_p50", "onnxruntime predict, 1 frame, p50", "µs"),
     ("inference_us_p99", "onnxruntime predict, 1 frame, p99", "µs"),
-    ("session_run_us_p50", "bare session.run, 1 frame, p50", "µs"),
+    ("session_run_us_p50", "onnxruntime's public session.run, p50", "µs"),
     ("ort_floor_us_p50", "  an Identity graph's run (this machine's floor)", "µs"),
     ("stream_push_us_p50", "ModelStream.push (features+model), p50", "µs"),
     ("batch_us_per_frame", "ModelStream.push_many, per frame", "µs"),

@@ -83,7 +83,7 @@ def _session_options() -> Any:
     return so
 
 
-def _binding_run(session: Any) -> Any:
+def binding_run(session: Any) -> Any:
     """The session's run without its Python wrapper: ``run(outputs, feed, run_options)``.
 
     The public ``InferenceSession.run`` checks the input names in Python and, given no
@@ -114,7 +114,7 @@ class PostureModel:
         self._outputs = outputs[:2]
         self._n_classes = len(info.classes)
         self._n_features = self._pipeline.n_features
-        self._run = _binding_run(session)
+        self._run = binding_run(session)
         self._run_options = ort.RunOptions()
         self._outputs_as_returned = self._check_outputs()
 
