@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import math
 import os
 from collections.abc import AsyncIterator
 from pathlib import Path
@@ -19,7 +20,7 @@ from tests.pty_helpers import FakeListener
 from uwbposed.clock import WallClock
 from uwbposed.config import SerialConfig
 from uwbposed.frames import FrameAssembler
-from uwbposed.sources.serial import PACE_STAMP_LEAD_S, SerialLines, SourceLost, _hung_up, serial_forever
+from uwbposed.sources.serial import PACE_LAG_S, PACE_STAMP_LEAD_S, SerialLines, SourceLost, _hung_up, serial_forever
 from uwbposed.sources.tiers import TiersFormat
 from uwbposed.types import Line
 
@@ -204,6 +205,43 @@ async def test_paced_read_puts_lines_in_the_frame_of_the_next_tick_and_emits_it_
     frames = asm.advance(read_by)  # (more than one if this test was slow past the next tick)
     assert frames and abs(frames[0].t - tick) < 1e-6
     assert frames[0].values.tolist() == pytest.approx([1 + a / 10 for a, _ in asm.pairs])
+
+
+async def test_paced_reads_never_come_before_their_tick(tmp_path: Path) -> None:
+    """The paced read wakes a little before each tick and spins to it (issue 8): however early
+    the timer fires, no read happens before its tick, so no line written after a tick ever
+    lands in that tick's frame; and each read's lines carry the tick just passed."""
+    lis = FakeListener(tmp_path / "uwb")
+    clock = WallClock()
+    port = SerialLines(_cfg(lis.link), clock, pace_hz=15.0)
+    await port.open()
+    reads: list[float] = []
+    read = port._read_available
+
+    def stamped_read() -> bytes:
+        reads.append(clock.now())
+        return read()
+
+    port._read_available = stamped_read  # type: ignore[method-assign]
+    chunks = []
+    line = b"3;2;1.55;1.55;0.00;0.00\r\n"
+    try:
+        lis.write(line)
+        async with asyncio.timeout(WAIT_S):
+            async for chunk in port.chunks():
+                chunks.append((reads[-1], chunk))
+                if len(chunks) == 12:
+                    break
+                lis.write(line)
+    finally:
+        await port.close()
+        lis.unplug()
+    assert len(reads) >= 12
+    for t in reads:
+        assert t * 15.0 - math.floor(t * 15.0) >= PACE_LAG_S * 15.0 * 0.999  # at or after a tick
+    for t, chunk in chunks:
+        tick = math.floor(t * 15.0) / 15.0
+        assert all(abs(ln.t - (tick - PACE_STAMP_LEAD_S)) < 1e-6 for ln in chunk)
 
 
 async def test_paced_read_gives_the_bytes_before_a_hangup_then_raises(tmp_path: Path) -> None:
