@@ -10,7 +10,7 @@ import math
 import pytest
 
 from uwbposed.clock import VirtualClock, settle
-from uwbposed.robots.base import PostureMailbox, RobotRunner
+from uwbposed.robots.base import PostureMailbox, RobotRunner, bounded
 from uwbposed.robots.console import ConsoleConfig, ConsoleRobot
 from uwbposed.types import Posture
 
@@ -76,3 +76,85 @@ async def test_on_a_frame_grid_re_sends_keep_their_average_rate(rate_hz: float, 
         # the paced read wakes the loop then), never more than a frame late
         assert all(-1e-6 <= tt - math.floor(tt * 15 + 1e-4) / 15 <= late_s + 1e-6 for tt in ups[1:])
         assert max(b - a for a, b in itertools.pairwise(ups)) < 1 / rate_hz + 1 / 15 + 1e-6
+
+
+# -- bounded(): a command's timeout, armed only if the command waits (issue 8) ------------------
+
+async def test_bounded_runs_a_command_that_never_waits_without_a_timer(monkeypatch: pytest.MonkeyPatch) -> None:
+    done: list[str] = []
+
+    async def send() -> None:
+        done.append("sent")
+
+    def no_timer(_seconds: float) -> None:
+        raise AssertionError("a timer was armed for a command that never waits")
+
+    monkeypatch.setattr(asyncio, "timeout", no_timer)
+    await bounded(send(), 1.0)
+    assert done == ["sent"]
+
+
+async def test_bounded_goes_on_with_a_command_that_waits_step_by_step() -> None:
+    loop = asyncio.get_running_loop()
+    steps: list[str] = []
+    answer: asyncio.Future[str] = loop.create_future()
+    failing: asyncio.Future[str] = loop.create_future()
+    loop.call_later(0.01, answer.set_result, "ok")
+    loop.call_later(0.02, failing.set_exception, ConnectionError("link down"))
+
+    async def command() -> None:
+        steps.append("sent")
+        steps.append(await answer)
+        await asyncio.sleep(0)  # a bare yield to the loop
+        try:
+            await failing  # an exception thrown back into the command, caught there
+        except ConnectionError as e:
+            steps.append(str(e))
+        await asyncio.sleep(0.01)
+        steps.append("done")
+
+    await bounded(command(), 1.0)
+    assert steps == ["sent", "ok", "link down", "done"]
+
+
+async def test_bounded_times_out_a_command_that_hangs_and_lets_it_clean_up() -> None:
+    cleaned: list[bool] = []
+
+    async def hangs() -> None:
+        try:
+            await asyncio.sleep(30)
+        finally:
+            cleaned.append(True)
+
+    with pytest.raises(TimeoutError):
+        await bounded(hangs(), 0.05)
+    assert cleaned == [True]
+
+
+async def test_bounded_passes_a_commands_errors_and_a_cancellation_through() -> None:
+    async def refused_at_once() -> None:
+        raise ValueError("refused")
+
+    async def refused_later() -> None:
+        await asyncio.sleep(0.01)
+        raise ValueError("refused later")
+
+    with pytest.raises(ValueError, match="refused"):
+        await bounded(refused_at_once(), 1.0)
+    with pytest.raises(ValueError, match="refused later"):
+        await bounded(refused_later(), 1.0)
+
+    cleaned: list[bool] = []
+
+    async def waits() -> None:
+        try:
+            await asyncio.sleep(30)
+        finally:
+            cleaned.append(True)
+
+    task = asyncio.create_task(bounded(waits(), 10.0))
+    await asyncio.sleep(0.01)
+    task.cancel()
+    with pytest.raises(asyncio.CancelledError):
+        await task
+    assert cleaned == [True]

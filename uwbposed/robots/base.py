@@ -19,7 +19,7 @@ import enum
 import functools
 import math
 from abc import ABC, abstractmethod
-from collections.abc import Callable
+from collections.abc import Callable, Coroutine, Generator
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
@@ -34,6 +34,53 @@ log = structlog.get_logger("uwbposed.robot")
 
 SHUTDOWN_CONNECT_S = 0.5  # at shutdown, how long a lost robot gets to answer once more
 STALL_MARGIN_S = 0.001  # a posture is stale once older than stall_s: wake just past it
+
+
+async def bounded(coro: Coroutine[Any, Any, None], seconds: float) -> None:
+    """``await coro`` within ``seconds`` (TimeoutError after), arming the timer only if ``coro``
+    has to wait.
+
+    Most commands never wait (a UDP setpoint, a print): they finish at the first step, and no
+    timer is made. ``asyncio.timeout`` around them cost ~15 µs a command, a quarter of a
+    flat-out replay's robot wake-up and part of the live path to the wire (issue 8). A command
+    that waits (a Tello ``takeoff`` awaiting its ``ok``) goes on under ``asyncio.timeout`` as
+    before, from where it stopped.
+    """
+    try:
+        waiting_on = coro.send(None)
+    except StopIteration:
+        return
+    async with asyncio.timeout(seconds):
+        await _Resumed(coro, waiting_on)
+
+
+class _Resumed:
+    """Awaiting it goes on with a coroutine already started, which waits on ``waiting_on``:
+    what that coroutine yields goes to the task, what the task sends or throws (its wake-up,
+    a cancellation) goes back into it; ``yield from`` for a coroutine stepped by hand."""
+
+    def __init__(self, coro: Coroutine[Any, Any, None], waiting_on: Any) -> None:
+        self._coro = coro
+        self._waiting_on = waiting_on
+
+    def __await__(self) -> Generator[Any, Any, None]:
+        coro, value = self._coro, self._waiting_on
+        while True:
+            try:
+                sent = yield value
+            except GeneratorExit:
+                coro.close()
+                raise
+            except BaseException as e:  # noqa: BLE001 - every throw (CancelledError above all) goes on in
+                try:
+                    value = coro.throw(e)
+                except StopIteration:
+                    return
+            else:
+                try:
+                    value = coro.send(sent)
+                except StopIteration:
+                    return
 
 
 class ActionKind(enum.Enum):
@@ -287,8 +334,7 @@ class RobotRunner:
             asyncio.get_running_loop().call_soon(functools.partial(self._log.info, "robot_action", action=action))
         try:
             with self.clock.working():
-                async with asyncio.timeout(self.config.command_timeout_s):
-                    await self.robot.perform(action, self.mailbox.posture, repeat)
+                await bounded(self.robot.perform(action, self.mailbox.posture, repeat), self.config.command_timeout_s)
         except RobotError as e:
             self.stats.errors += 1
             self.stats.last_error = str(e)
