@@ -46,3 +46,23 @@ async def test_without_a_timerfd_it_falls_back_to_asyncio_sleep(monkeypatch: pyt
     await ticker.sleep(0.01)
     assert time.monotonic() - t0 >= 0.01
     ticker.close()
+
+
+@pytest.mark.parametrize("precise", [True, False], ids=["timerfd", "fallback"])
+async def test_sleep_until_never_returns_before_its_deadline(precise: bool, monkeypatch: pytest.MonkeyPatch) -> None:
+    """It wakes early on purpose and spins the rest (issue 8): however early the timer fired,
+    it is never back before the deadline; a deadline passed already returns at once."""
+    if not precise:
+        monkeypatch.setattr("uwbposed.ticker._libc", lambda: None)
+    ticker = Ticker()
+    assert ticker.precise is precise
+    try:
+        for i in range(30):
+            t = time.monotonic() + (0.0005, 0.003, 0.0001)[i % 3]
+            await ticker.sleep_until(time.monotonic, t)
+            assert time.monotonic() >= t
+        t0 = time.monotonic()
+        await ticker.sleep_until(time.monotonic, t0 - 1.0)
+        assert time.monotonic() - t0 < 0.5
+    finally:
+        ticker.close()

@@ -5,6 +5,9 @@ wakes 1.0 ms late at the median and 2.4 ms at p90, and every frame of a paced re
 long (issue 8). A timerfd is the kernel's own high-resolution timer, as an fd the loop reads:
 0.28 ms late at the median, 0.31 ms at most, on the same machine. Where there is no timerfd
 (not Linux, or libc without it) this falls back to ``asyncio.sleep``.
+
+Even so the timerfd wakes the loop late, ~0.28 ms on session 3's machine, and a paced read
+waited that long every frame: ``sleep_until`` wakes a little early and spins to the deadline.
 """
 
 from __future__ import annotations
@@ -14,6 +17,7 @@ import ctypes
 import functools
 import os
 import sys
+from collections.abc import Callable
 
 _CLOCK_MONOTONIC = 1
 _TFD_NONBLOCK = os.O_NONBLOCK
@@ -42,9 +46,17 @@ def _libc() -> ctypes.CDLL | None:
     return libc
 
 
+# sleep_until: wake this long before the deadline at first, then as early as the timer has
+# lately been late: a running estimate of its 80th percentile lateness, up 0.8 step after a wake
+# past the deadline, down 0.2 step after one before it, so a rare long delay moves it by one step.
+EARLY_START_S = 0.0003
+EARLY_STEP_S = 0.00002
+EARLY_MAX_S = 0.001
+
+
 class Ticker:
-    """``await ticker.sleep(delay)``, precise to a fraction of a millisecond. One sleeper at a
-    time; ``close()`` when done."""
+    """``await ticker.sleep(delay)``, precise to a fraction of a millisecond; ``sleep_until``,
+    to a few µs. One sleeper at a time; ``close()`` when done."""
 
     def __init__(self) -> None:
         self._libc = _libc()
@@ -52,6 +64,7 @@ class Ticker:
         self._loop: asyncio.AbstractEventLoop | None = None
         self._waiter: asyncio.Future[None] | None = None
         self._spec = _Itimerspec()
+        self._early = EARLY_START_S
         if self._libc is not None:
             fd = self._libc.timerfd_create(_CLOCK_MONOTONIC, _TFD_NONBLOCK | _TFD_CLOEXEC)
             if fd >= 0:
@@ -86,6 +99,24 @@ class Ticker:
             await self._waiter
         finally:
             self._waiter = None
+
+    async def sleep_until(self, now: Callable[[], float], t: float) -> None:
+        """Until ``t`` on the clock ``now``: a sleep to a little before it, then a spin on the
+        clock, never past ``t`` by more than the clock's read. The timerfd wakes the loop
+        ~0.28 ms late here; waking that much earlier and spinning costs ~0.05 ms of CPU a call
+        (benchmarks/tick_lag.py). Without a timerfd: asyncio.sleep, no spin."""
+        if not self.precise:
+            await asyncio.sleep(max(0.0, t - now()))
+            return
+        early = self._early
+        delay = t - now() - early
+        await self.sleep(delay)
+        woke = now()
+        if delay > 0:
+            step = EARLY_STEP_S * (0.8 if woke > t else -0.2)
+            self._early = min(EARLY_MAX_S, max(0.0, early + step))
+        while woke < t:
+            woke = now()
 
     def _fired(self) -> None:
         assert self._fd is not None

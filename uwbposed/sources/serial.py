@@ -48,17 +48,7 @@ log = structlog.get_logger("uwbposed.serial")
 READ_CHUNK = 4096
 START_BYTE_TIMEOUT_S = 1.0
 MAX_LINE_BYTES = 512  # a longer run without a newline is garbage: cut it into a line of its own
-PACE_LAG_S = 0.00002  # a paced read this long after its tick (float error at unix times: < 1 µs)
-# The timerfd wakes the loop ~0.28 ms late on session 3's machine (benchmarks/tick_lag.py), and
-# every frame's read waited that long. So the read sleeps until a little before its tick and
-# spins on the clock to the tick from there. How early: a running estimate of the timer's 80th
-# percentile lateness (up 0.8 step when it woke after the tick, down 0.2 step when before), so
-# one late wake-up in a thousand moves it by a step, not to its own lateness. Measured: the read
-# 20 µs after the tick at p90 (was ~0.28 ms), for 52 µs of spinning a frame on average
-# (0.08 % of a core).
-PACE_EARLY_START_S = 0.0003
-PACE_EARLY_STEP_S = 0.00002
-PACE_EARLY_MAX_S = 0.001
+PACE_LAG_S = 0.00002  # a paced read this long after its tick (the float error at unix times: < 1 µs)
 # Lines of a paced read are stamped this long before their tick: far more than the float error of
 # t * rate at unix times (~4e-6 of a tick), so they surely fall in that tick's frame.
 PACE_STAMP_LEAD_S = 1e-5
@@ -242,24 +232,15 @@ class SerialLines:
         assert self._loop is not None
         loop, period, stall_s = self._loop, 1.0 / rate_hz, self.config.stall_timeout_s
         ticker = Ticker()  # a timerfd: asyncio.sleep would wake ~1 ms late (ticker.py)
-        clock = self.clock
-        early = PACE_EARLY_START_S  # how long before the tick to wake (see PACE_EARLY_STEP_S)
+        now = self.clock.now
         try:
             while True:
-                now = clock.now()
-                tick = (math.floor(now * rate_hz) + 1) * period
-                delay = tick - now - early
-                await ticker.sleep(delay)
-                woke = clock.now()
-                if delay > 0:
-                    step = PACE_EARLY_STEP_S * (0.8 if woke > tick else -0.2)
-                    early = min(PACE_EARLY_MAX_S, max(0.0, early + step))
-                while woke < tick + PACE_LAG_S:  # to the tick without a sleep: ~0.05 ms
-                    woke = clock.now()
+                tick = (math.floor(now() * rate_hz) + 1) * period
+                await ticker.sleep_until(now, tick + PACE_LAG_S)  # within µs of it (ticker.py)
                 data = self._read_available()  # raises SourceLost once the bytes before it are out
                 if data:
                     self._last_data = loop.time()
-                    stamp = math.floor(self.clock.now() * rate_hz) * period - PACE_STAMP_LEAD_S
+                    stamp = math.floor(now() * rate_hz) * period - PACE_STAMP_LEAD_S
                     lines = self._split(stamp, data)
                     if lines:
                         yield lines
