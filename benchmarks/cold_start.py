@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/cold_start.py
 
-The live path runs once per line, with 4 to 66 ms of sleep in between; on a busy or virtual
+The live path runs once per frame, with 66 ms of sleep in between; on a busy or virtual
 machine the caches are cold by then. This times the same calls hot and after a gap: one
 onnxruntime run of the default model, the live frame's features and the whole one-frame model
 stream step (features + run + Prediction), one small numpy matmul, a short pure-Python loop.
@@ -20,11 +20,20 @@ from uwbposed.model import DEFAULT_MODEL, PostureModel
 from uwbposed.types import Frame
 
 
-def timed(fn: Callable[[], object], gap_s: float, n: int = 40) -> tuple[float, float]:
+def spin(seconds: float) -> None:
+    end = time.perf_counter() + seconds
+    while time.perf_counter() < end:
+        pass
+
+
+def timed(fn: Callable[[], object], gap_s: float, n: int = 40,
+          before: Callable[[], object] | None = None) -> tuple[float, float]:
     out = []
     for _ in range(n):
         if gap_s:
             time.sleep(gap_s)
+        if before is not None:
+            before()
         t0 = time.perf_counter()
         fn()
         out.append(time.perf_counter() - t0)
@@ -62,6 +71,14 @@ def main() -> None:
         cells = [timed(fn, g) for g in (0.0, 0.001, 0.01, 0.066)]
         print(f"{name:<30}" + "".join(f"{f'{a:.1f} / {b:.1f} µs':>22}" for a, b in cells))
     print("(p50 / p90; 'after 0 ms' is back to back)")
+    # Does anything short of running the same code warm it? (Why the paced read spins but does
+    # not warm up: issue 8, docs/performance.md.)
+    predict = calls[0][1]
+    print("onnxruntime predict after 66 ms of sleep, then:")
+    for name, before in (("nothing", None), ("1 ms of spinning", lambda: spin(0.001)),
+                         ("3 ms of spinning", lambda: spin(0.003)), ("one call of it (a warm-up)", predict)):
+        a, b = timed(predict, 0.066, before=before)
+        print(f"  {name:<28}{f'{a:.1f} / {b:.1f} µs':>22}")
 
 
 if __name__ == "__main__":
