@@ -226,8 +226,12 @@ class ModelStream:
         features, where = self._features.push_many([f.t for f in frames], rows)
         if where:
             labels, probs = self.model.predict_features(features)
-            for j, i in enumerate(where):
-                out[i] = self.model.prediction(frames[i].t, int(labels[j]), probs[j])
+            # prediction() for each, in whole-array steps: the same floats (float32 -> Python
+            # float either way), no numpy scalar per frame.
+            confidence = probs[np.arange(len(where)), labels].tolist()
+            classes, new = self.model.info.classes, tuple.__new__
+            for i, label, c in zip(where, labels.tolist(), confidence, strict=True):
+                out[i] = new(Prediction, (frames[i].t, classes[label], c))
         return out
 
 
