@@ -11,6 +11,7 @@ than ``stale_s``; otherwise it is counted as incomplete.
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
@@ -18,12 +19,13 @@ from dataclasses import dataclass, field
 import numpy as np
 import numpy.typing as npt
 
-from uwbposed.types import Frame, RangeSample, pairs_of
+from uwbposed.types import Frame, RangeSample, SampleBlock, pairs_of
 
 DEFAULT_RATE_HZ = 15.0
 DEFAULT_STALE_S = 0.3
 # A gap in the samples longer than this is skipped in one step instead of tick by tick.
 _MAX_TICKS_PER_GAP = 10_000
+_EXACT = 2.0**52  # push_block: tick numbers below this are exact in a float64
 
 
 @dataclass
@@ -48,6 +50,10 @@ class FrameAssembler:
         self.nodes = tuple(sorted(set(self.nodes)))
         self.pairs = pairs_of(self.nodes)
         self._index = {p: i for i, p in enumerate(self.pairs)}
+        self._nodes_array = np.array(self.nodes, dtype=np.int64)
+        self._pair_table = np.full((len(self.nodes), len(self.nodes)), -1, dtype=np.intp)  # by node positions
+        for i, (a, b) in enumerate(self.pairs):
+            self._pair_table[self.nodes.index(a), self.nodes.index(b)] = i
         self._period = 1.0 / self.rate_hz
         n = len(self.pairs)
         self._values = np.zeros(n, dtype=np.float32)
@@ -103,6 +109,70 @@ class FrameAssembler:
                 times[idx] = t
         self.stats.ignored_samples += ignored
         return out
+
+    def push_block(self, block: SampleBlock) -> list[Frame]:
+        """push_all(block.samples()): the same frames, stats and state, by whole-array operations
+        when the block's times are in order (a replay's always are), else by push_all itself.
+
+        In order, the rules of push_all come out as columns. Sample i closes the ticks from the
+        next one (the grid start, or the tick after the last closed) up to ceil(t_i * rate) - 1,
+        after _MAX_TICKS_PER_GAP leading ones of a long gap are skipped, each tick's frame made of
+        the state before sample i: every pair's latest sample among the earlier ones of the block
+        that were not older than the pair's time at the block's start (t >= times[idx]), or that
+        time and value. Ticks, their oldest-pair test and the float32 values are computed as
+        push_all computes them, so frames are bit for bit the same."""
+        n_pairs = len(self.pairs)
+        pair = self._pair_of(block.a, block.b)
+        known = pair >= 0
+        t, pair, metres = block.t[known], pair[known], block.metres[known].astype(np.float32)
+        if not len(t):
+            self.stats.ignored_samples += len(block.t)
+            return []
+        x = t * self.rate_hz
+        start = self._next_k if self._next_k is not None else math.floor(x[0]) + 1  # the grid starts
+        if not (np.all(t[1:] >= t[:-1]) and x[0] > -_EXACT and x[-1] < _EXACT and abs(start) < _EXACT):
+            return self.push_all(block.samples())
+        self.stats.ignored_samples += len(block.t) - len(t)
+        # Ticks: sample i closes [first[i], ceil[i] - 1] (none if ceil[i] <= first[i]).
+        ceil = np.ceil(x).astype(np.int64)
+        first = np.maximum.accumulate(np.concatenate(([start], ceil[:-1])))
+        closers = np.flatnonzero(ceil > first)
+        count = ceil[closers] - first[closers]
+        skip = np.maximum(count - 1 - _MAX_TICKS_PER_GAP, 0)
+        count -= skip
+        self.stats.incomplete += int(skip.sum())
+        which = np.repeat(np.arange(len(closers)), count)  # the closing sample of each tick (its row)
+        k = np.arange(len(which)) + np.repeat(first[closers] + skip - np.cumsum(count) + count, count)
+        # State before each sample: every pair's latest accepted sample (its index), -1 for none.
+        accepted = np.flatnonzero(t >= np.array(self._times)[pair])
+        latest = np.full((len(t) + 1, n_pairs), -1, dtype=np.intp)
+        latest[accepted + 1, pair[accepted]] = accepted
+        np.maximum.accumulate(latest, axis=0, out=latest)
+        before = latest[closers]
+        times = np.where(before >= 0, t[before], np.array(self._times))
+        values = np.where(before >= 0, metres[before], self._values)
+        tick = k * self._period
+        complete = tick - times.min(axis=1)[which] <= self.stale_s
+        rows = values[which[complete]]
+        frames = list(map(tuple.__new__, itertools.repeat(Frame), zip(tick[complete].tolist(), rows, strict=True)))
+        self.stats.frames += len(frames)
+        self.stats.incomplete += len(tick) - len(frames)
+        # The state after the block.
+        end = latest[-1]
+        for i in np.flatnonzero(end >= 0).tolist():
+            self._times[i] = float(t[end[i]])
+            self._values[i] = metres[end[i]]
+        self._next_k = max(int(first[-1]), int(ceil[-1]))
+        return frames
+
+    def _pair_of(self, a: npt.NDArray[np.int64], b: npt.NDArray[np.int64]) -> npt.NDArray[np.intp]:
+        """Each (a, b)'s index in ``pairs``, -1 for a pair not there."""
+        nodes = self._nodes_array
+        ia = np.minimum(np.searchsorted(nodes, a), len(nodes) - 1)
+        ib = np.minimum(np.searchsorted(nodes, b), len(nodes) - 1)
+        pair = self._pair_table[ia, ib]
+        pair[(nodes[ia] != a) | (nodes[ib] != b)] = -1
+        return pair
 
     def push_many(self, samples: Iterable[RangeSample]) -> Iterator[Frame]:
         for s in samples:

@@ -33,7 +33,7 @@ from uwbposed.model import PostureModel, check_classes, check_nodes
 from uwbposed.posture import Debouncer
 from uwbposed.robots.base import PostureMailbox, Robot, RobotConfig, RobotRunner
 from uwbposed.sources.base import LineFormat, LineFormatConfig
-from uwbposed.types import Frame, Line, Posture, Prediction
+from uwbposed.types import Frame, Line, LineBlock, Posture, Prediction
 from uwbposed.uwblog import open_uwblog
 
 log = structlog.get_logger("uwbposed.service")
@@ -113,6 +113,17 @@ class Pipeline:
         frames = self.assembler.push_all(self.fmt.parse_many(lines))
         if read_until is not None:
             frames.extend(self.assembler.advance(read_until))
+        await self._dispatch(frames, lines[-1].t if lines else None)
+
+    async def feed_block(self, block: LineBlock) -> None:
+        """feed(lines) for the same lines as a LineBlock (a flat-out replay): the same frames,
+        counts and clock steps, parsed and assembled by whole-array operations."""
+        frames = self.assembler.push_block(self.fmt.parse_block(block))
+        await self._dispatch(frames, float(block.t[-1]) if len(block.t) else None)
+
+    async def _dispatch(self, frames: list[Frame], last_t: float | None) -> None:
+        """Classify the frames and publish each on the samples' clock; ``last_t``: the time of
+        the last line they came from."""
         preds: Sequence[Prediction | None] = (
             self.stream.push_many(frames) if self.stream is not None else [None] * len(frames)
         )
@@ -124,10 +135,10 @@ class Pipeline:
                 # Let the robots act on the new posture now: at this frame's time in a replay;
                 # live, before the rest of this read's work (the woken runners go first).
                 await (settle() if virtual else asyncio.sleep(0))
-        if virtual and lines:
+        if virtual and last_t is not None:
             # Not past the next frame's tick: that frame comes with a later line, and robots
             # must see it before any deadline after it, however the lines were chunked.
-            await self.clock.advance(min(lines[-1].t, self.assembler.next_tick))  # type: ignore[attr-defined]
+            await self.clock.advance(min(last_t, self.assembler.next_tick))  # type: ignore[attr-defined]
 
     def _publish(self, frame: Frame, pred: Prediction | None) -> bool:
         """Hand the frame's posture to every robot; True if the posture state changed."""
@@ -402,10 +413,14 @@ class Service:
 
     async def _source(self) -> None:
         live = not isinstance(self.clock, VirtualClock)
-        async for lines in self._lines():
-            # Live, every line up to the read that stamped these was read: the frames up to their
-            # stamp are final (a paced read stamps just before its tick, see sources/serial.py).
-            await self.pipeline.feed(lines, lines[-1].t + LIVE_FINAL_PAST_STAMP_S if live and lines else None)
+        if self.replay is not None and self.speed <= 0:
+            async for block in replay_blocks(self.replay):
+                await self.pipeline.feed_block(block)
+        else:
+            async for lines in self._lines():
+                # Live, every line up to the read that stamped these was read: the frames up to
+                # their stamp are final (a paced read stamps just before its tick, sources/serial.py).
+                await self.pipeline.feed(lines, lines[-1].t + LIVE_FINAL_PAST_STAMP_S if live and lines else None)
         if isinstance(self.clock, VirtualClock):
             # The recording ended: let time run on a little so robots see the stall and go safe.
             end = self.clock.now() + REPLAY_TAIL_S
@@ -450,6 +465,18 @@ async def replay_lines(path: Path, speed: float) -> AsyncIterator[list[Line]]:
     chunks = _paced(log_file.lines(), speed) if speed > 0 else _flat_out(log_file.lines())
     async for chunk in chunks:
         yield chunk
+    if log_file.bad_records:
+        log.warning("replay_bad_records", file=str(path), count=log_file.bad_records)
+
+
+async def replay_blocks(path: Path) -> AsyncIterator[LineBlock]:
+    """replay_lines(path, 0) as LineBlocks: the same lines in the same chunks (so the replay's
+    clock takes the same steps), without an object per line."""
+    log_file = open_uwblog(path)
+    for block in log_file.blocks(REPLAY_CHUNK_LINES):
+        yield block
+        if len(block.texts) == REPLAY_CHUNK_LINES:
+            await asyncio.sleep(0)
     if log_file.bad_records:
         log.warning("replay_bad_records", file=str(path), count=log_file.bad_records)
 

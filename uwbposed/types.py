@@ -5,6 +5,8 @@ serial bytes -> lines -> RangeSample -> Frame -> Prediction -> Posture -> comman
 
 from __future__ import annotations
 
+import itertools
+from collections.abc import Sequence
 from typing import NamedTuple
 
 import numpy as np
@@ -38,6 +40,35 @@ class RangeSample(NamedTuple):
     a: int
     b: int
     metres: float
+
+
+class LineBlock(NamedTuple):
+    """Lines as two columns, ``Line(t[i], texts[i])`` for each i: a flat-out replay's chunk
+    without one object per line."""
+
+    t: npt.NDArray[np.float64]
+    texts: list[str]
+
+
+class SampleBlock(NamedTuple):
+    """Range samples as columns, ``RangeSample(t[i], a[i], b[i], metres[i])`` for each i."""
+
+    t: npt.NDArray[np.float64]
+    a: npt.NDArray[np.int64]
+    b: npt.NDArray[np.int64]
+    metres: npt.NDArray[np.float64]
+
+    @classmethod
+    def of(cls, samples: Sequence[RangeSample]) -> SampleBlock:
+        """The columns of a list of samples (node ids must fit in an int64)."""
+        t, a, b, metres = zip(*samples, strict=True) if samples else ((), (), (), ())
+        return cls(np.array(t, dtype=np.float64), np.array(a, dtype=np.int64), np.array(b, dtype=np.int64),
+                   np.array(metres, dtype=np.float64))
+
+    def samples(self) -> list[RangeSample]:
+        """The samples one by one (Python floats and ints, as a line format makes them)."""
+        cols = (self.t.tolist(), self.a.tolist(), self.b.tolist(), self.metres.tolist())
+        return list(map(tuple.__new__, itertools.repeat(RangeSample), zip(*cols, strict=True)))
 
 
 class Frame(NamedTuple):

@@ -17,17 +17,24 @@ loses only its damaged lines.
 
 from __future__ import annotations
 
+import contextlib
 import io
+import itertools
 import math
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TextIO
 
-from uwbposed.types import Line
+import numpy as np
+import numpy.typing as npt
+from numpy.lib.stride_tricks import as_strided
+
+from uwbposed.types import Line, LineBlock
 
 MAGIC = "# uwbposed-log 1"
 MAX_JUMP_S = 3600.0  # a record this far ahead of the one before is damaged, not a pause
+READ_CHARS = 1 << 18  # a reader's read: some 6000 lines, checked and split at once
 
 
 class UwblogError(ValueError):
@@ -79,14 +86,58 @@ class Uwblog:
     bad_records: int = 0
 
     def lines(self) -> Iterator[Line]:
-        with self.path.open("r", encoding="utf-8", errors="backslashreplace", newline="\n") as f:
-            _read_header(f, self.path)
+        with self._open() as f:
             yield from self._records(f)
 
+    def blocks(self, size: int) -> Iterator[LineBlock]:
+        """The records of :meth:`lines` as LineBlocks of ``size`` lines (the last one shorter):
+        the same records, the same bad_records."""
+        with self._open() as f:
+            yield from _rechunk(self._blocks(f), size)
+
+    @contextlib.contextmanager
+    def _open(self) -> Iterator[TextIO]:
+        with self.path.open("r", encoding="utf-8", errors="backslashreplace", newline="\n") as f:
+            _read_header(f, self.path)
+            yield f
+
     def _records(self, f: TextIO) -> Iterator[Line]:
-        lo, hi = -math.inf, math.inf  # where the next record's time may fall
-        for raw in f:
-            ts, tab, text = raw.partition("\t")
+        for block in self._blocks(f):
+            # tuple.__new__: Line's own __new__ is a Python-level function.
+            yield from map(tuple.__new__, itertools.repeat(Line), zip(block.t.tolist(), block.texts, strict=True))
+
+    def _blocks(self, f: TextIO) -> Iterator[LineBlock]:
+        """The records after the header, read READ_CHARS at a time: each read's whole lines are
+        checked at once and, in the common case (every record good, see _fast_records), turned
+        into columns by whole-array operations; a read with any other line goes record by record
+        (_slow_records), the one definition of what a good record is."""
+        last: float | None = None  # the time of the last record accepted (bounds the next one)
+        rest = ""
+        while data := f.read(READ_CHARS):
+            data = rest + data
+            cut = data.rfind("\n") + 1
+            rest = data[cut:]
+            if cut:
+                block = self._records_of(data[:cut], last)
+                if block.texts:
+                    last = float(block.t[-1])
+                    yield block
+        if rest:  # the file's last line, without its newline
+            block = self._records_of(rest + "\n", last)
+            if block.texts:
+                yield block
+
+    def _records_of(self, text: str, last: float | None) -> LineBlock:
+        fast = _fast_records(text, last)
+        return fast if fast is not None else self._slow_records(text, last)
+
+    def _slow_records(self, text: str, last: float | None) -> LineBlock:
+        """The good records of whole lines, one by one; the others counted in bad_records."""
+        lo, hi = (-math.inf, math.inf) if last is None else (last, last + MAX_JUMP_S)  # where the next time may fall
+        times: list[float] = []
+        texts: list[str] = []
+        for raw in text.split("\n")[:-1]:
+            ts, tab, line = raw.partition("\t")
             # The time is decimal digits with one '.'; checking keeps exceptions off the common
             # path. (isdecimal, not isdigit: float() refuses digits such as '²'.)
             if tab and ts.replace(".", "", 1).isdecimal():
@@ -97,10 +148,73 @@ class Uwblog:
                     self.bad_records += 1
                     continue
                 lo, hi = t, t + MAX_JUMP_S
-                # tuple.__new__: Line's own __new__ is a Python-level function, a third of this loop.
-                yield tuple.__new__(Line, (t, text.rstrip("\r\n")))
+                times.append(t)
+                texts.append(line.rstrip("\r\n"))
             elif not raw.startswith("#"):
                 self.bad_records += 1
+        return LineBlock(np.array(times, dtype=np.float64), texts)
+
+
+def _fast_records(text: str, last: float | None) -> LineBlock | None:
+    """The records of whole lines by whole-array operations, if every line is a good record of
+    the usual shape: exactly one tab, before it a time of the same width on every line (digits
+    and one '.' in the same place), no '\\r', times in order and no jump over MAX_JUMP_S, the
+    first one after ``last``. Then the answer is _slow_records' (with no bad record); else None.
+
+    Each time is read as N / 10**decimals with N the integer of its digits: N below 2**53 is
+    exact in a float64 (every partial sum of digit * 10**k is an integer below N), and so the
+    one rounding of the division gives float(time) exactly (float() rounds correctly too)."""
+    if "\r" in text:
+        return None
+    raw = text.encode("utf-8", "surrogatepass")
+    buf = np.frombuffer(raw, dtype=np.uint8)
+    ends = np.flatnonzero(buf == 10)  # '\n' and '\t' are never inside a UTF-8 character
+    tabs = np.flatnonzero(buf == 9)
+    n = len(ends)
+    if len(tabs) != n:
+        return None
+    starts = np.empty(n, dtype=np.intp)
+    starts[0] = 0
+    starts[1:] = ends[:-1] + 1
+    width = int(tabs[0])  # of the time: the first line's
+    dot = raw.find(b".", 0, width)
+    # One tab on every line, at `width` (n tabs, each in its own line).
+    if dot < 0 or not (np.all(tabs - starts == width) and np.all(tabs < ends)):
+        return None
+    fields = as_strided(buf, (len(buf) - width + 1, width), (1, 1), writeable=False)[starts]  # (n, width)
+    decimals = width - 1 - dot
+    if width < 2 or decimals > 22 or not np.all(fields[:, dot] == ord(".")):
+        return None
+    digits = fields - np.uint8(ord("0"))  # anything below '0' wraps round to > 9
+    digits[:, dot] = 0
+    if digits.max() > 9:
+        return None
+    scale = np.zeros(width, dtype=np.float64)  # 10**k for the digit k places from the right, 0 at the '.'
+    scale[np.arange(width) != dot] = [float(10**k) for k in range(width - 2, -1, -1)]
+    whole = digits.astype(np.float64) @ scale
+    if not np.all(whole < 2.0**53):
+        return None
+    t = whole / float(10**decimals)
+    if last is not None and not last <= t[0] <= last + MAX_JUMP_S:
+        return None
+    if not (np.all(t[1:] >= t[:-1]) and np.all(t[1:] <= t[:-1] + MAX_JUMP_S)):
+        return None
+    # One tab a line: the texts are every other piece (the last piece is after the last '\n').
+    return LineBlock(t, text.replace("\n", "\t").split("\t")[1::2])
+
+
+def _rechunk(blocks: Iterable[LineBlock], size: int) -> Iterator[LineBlock]:
+    """The same lines in blocks of ``size`` lines (the last one shorter, none empty)."""
+    t: npt.NDArray[np.float64] = np.empty(0, dtype=np.float64)
+    texts: list[str] = []
+    for block in blocks:
+        t, texts = np.concatenate((t, block.t)), texts + block.texts
+        whole = len(texts) - len(texts) % size
+        for i in range(0, whole, size):
+            yield LineBlock(t[i : i + size], texts[i : i + size])
+        t, texts = t[whole:], texts[whole:]
+    if texts:
+        yield LineBlock(t, texts)
 
 
 def _read_header(f: TextIO, path: Path) -> dict[str, str]:

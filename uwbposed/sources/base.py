@@ -7,6 +7,7 @@ core's; a plugin only knows its line format.
 
 from __future__ import annotations
 
+import itertools
 from abc import ABC, abstractmethod
 from collections import Counter
 from collections.abc import Sequence
@@ -14,7 +15,7 @@ from typing import ClassVar
 
 from pydantic import BaseModel, ConfigDict
 
-from uwbposed.types import Line, RangeSample
+from uwbposed.types import Line, LineBlock, RangeSample, SampleBlock
 
 
 class LineFormatConfig(BaseModel):
@@ -46,6 +47,12 @@ class LineFormat(ABC):
         line by line; a format may do it faster, with the same answers and counts."""
         parse = self.parse
         return [s for t, text in lines if (s := parse(t, text)) is not None]
+
+    def parse_block(self, block: LineBlock) -> SampleBlock:
+        """parse_many over a block of lines as columns (a flat-out replay), with its samples as
+        columns: the same samples, the same counts. A format may do it faster."""
+        lines = list(map(tuple.__new__, itertools.repeat(Line), zip(block.t.tolist(), block.texts, strict=True)))
+        return SampleBlock.of(self.parse_many(lines))
 
     @abstractmethod
     def _parse(self, t: float, text: str) -> RangeSample | str:
