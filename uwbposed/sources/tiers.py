@@ -94,7 +94,7 @@ class TiersFormat(LineFormat):
             for text in set(new):
                 self._add(text)
             codes[missing] = list(map(memo.__getitem__, new))
-            self._update_columns()
+        self._update_columns()  # these, and any parse_many learnt since the last block
         reason = self._reason[codes]
         is_sample = reason < 0
         skips = reason[~is_sample]
@@ -128,6 +128,8 @@ class TiersFormat(LineFormat):
     def _update_columns(self) -> None:
         """Write the codes added since the last call into the memo's columns."""
         start, stop = self._columns, len(self._hits)
+        if start == stop:
+            return
         if stop > len(self._reason):
             size = max(1024, 2 * stop)
             self._reason = np.resize(self._reason, size)
