@@ -44,15 +44,14 @@ class TiersFormat(LineFormat):
         super().__init__(config)
         self._min = self.config.min_m
         self._max = self.config.max_m
-        # The memo. Distances come in whole cm and a body holds still, so the same lines recur:
-        # most lines are parsed by one dict lookup. Text -> a code; code -> (a, b, metres) or the
-        # reason the line is skipped, as a list (parse_many) and as columns (parse_block).
-        self._memo: dict[str, int] = {}
-        self._hits: list[tuple[int, int, float] | str] = []
-        self._reason_number: dict[str, int] = {}
-        self._reasons: list[str] = []  # by number
-        self._columns = 0  # codes below this are in the columns
-        self._reason = np.empty(0, dtype=np.intp)  # code -> reason number, -1 for a sample
+        # Text -> (a, b, metres) or the reason it is skipped. Distances come in whole cm and a
+        # body holds still, so the same lines recur: most lines are parsed by one dict lookup.
+        self._memo: dict[str, tuple[int, int, float] | str] = {}
+        # parse_block's memo: text -> a code; by code, the answer as columns: the reason's number
+        # in _reasons (-1: a sample), the sample's a, b and metres. Grown as needed.
+        self._codes: dict[str, int] = {}
+        self._reasons: list[str] = []
+        self._reason = np.empty(0, dtype=np.intp)
         self._a = np.empty(0, dtype=np.int64)
         self._b = np.empty(0, dtype=np.int64)
         self._metres = np.empty(0, dtype=np.float64)
@@ -64,15 +63,16 @@ class TiersFormat(LineFormat):
 
     def parse_many(self, lines: Sequence[Line]) -> list[RangeSample]:
         """The chunk's samples, the memo in front of the regex: the hot path of a paced read, one
-        loop, no call per line, the counters added once. Samples are built with tuple.__new__
-        (RangeSample's own __new__ is a Python-level function)."""
-        get, hits, learn, skipped = self._memo.get, self._hits, self._learn, self.skipped
-        new = tuple.__new__
+        loop, no call per line, the counters added once. Samples are built
+        with tuple.__new__ (RangeSample's own __new__ is a Python-level function)."""
+        memo, learn, skipped = self._memo, self._learn, self.skipped
+        get, new = memo.get, tuple.__new__
         out: list[RangeSample] = []
         append = out.append
         for t, text in lines:
-            code = get(text)
-            hit = hits[learn(text) if code is None else code]
+            hit = get(text)
+            if hit is None:
+                hit = learn(text)
             if hit.__class__ is str:
                 skipped[hit] += 1
             else:
@@ -82,19 +82,17 @@ class TiersFormat(LineFormat):
         return out
 
     def parse_block(self, block: LineBlock) -> SampleBlock:
-        """parse_many's samples and counts, as columns, by the memo's codes: one dict lookup a
-        line in C (map), then whole-array operations; the regex only for lines not seen yet."""
-        texts, memo = block.texts, self._memo
-        if len(memo) >= MEMO_LINES:
-            self._forget()  # here only: the codes below must stay valid for the whole block
-        codes = np.fromiter(map(memo.get, texts, itertools.repeat(-1)), dtype=np.intp, count=len(texts))
+        """parse_many's samples and counts, as columns, through a memo of codes: one dict lookup
+        a line in C (map), then whole-array operations; new lines parsed all at once (_learn_block)."""
+        texts, codes_of = block.texts, self._codes
+        if len(codes_of) >= MEMO_LINES:
+            codes_of.clear()  # here only, so that a block's codes stay valid (it may go past, by a block)
+        codes = np.fromiter(map(codes_of.get, texts, itertools.repeat(-1)), dtype=np.intp, count=len(texts))
         missing = np.flatnonzero(codes < 0)
         if len(missing):
             new = [texts[i] for i in missing.tolist()]
-            for text in set(new):
-                self._add(text)
-            codes[missing] = list(map(memo.__getitem__, new))
-        self._update_columns()  # these, and any parse_many learnt since the last block
+            self._learn_block(list(dict.fromkeys(new)))
+            codes[missing] = list(map(codes_of.__getitem__, new))
         reason = self._reason[codes]
         is_sample = reason < 0
         skips = reason[~is_sample]
@@ -108,43 +106,48 @@ class TiersFormat(LineFormat):
         self.samples += len(kept)
         return SampleBlock(block.t[is_sample], self._a[kept], self._b[kept], self._metres[kept])
 
-    def _learn(self, text: str) -> int:
-        if len(self._memo) >= MEMO_LINES:
-            self._forget()
-        return self._add(text)
-
-    def _add(self, text: str) -> int:
-        """Parse a line not in the memo, and give it the next code."""
-        code = self._memo[text] = len(self._hits)
-        self._hits.append(self._parse_text(text))
-        return code
-
-    def _forget(self) -> None:
-        """Start the memo over (in place: parse_many holds on to the list)."""
-        self._memo.clear()
-        self._hits.clear()
-        self._columns = 0
-
-    def _update_columns(self) -> None:
-        """Write the codes added since the last call into the memo's columns."""
-        start, stop = self._columns, len(self._hits)
-        if start == stop:
-            return
+    def _learn_block(self, texts: list[str]) -> None:
+        """Give each of these texts (new, distinct) the next code, with _parse_text's answer in
+        the columns: the regex by map, its numbers converted by int() and float() by map, and
+        _parse_text's tests (self pair, range, the mean of the two, a < b) on whole arrays;
+        _why_not for a text that does not match, as in _parse_text."""
+        start = len(self._codes)
+        stop = start + len(texts)
         if stop > len(self._reason):
-            size = max(1024, 2 * stop)
-            self._reason = np.resize(self._reason, size)
-            self._a = np.resize(self._a, size)
-            self._b = np.resize(self._b, size)
-            self._metres = np.resize(self._metres, size)
-        new = self._hits[start:]
+            size = max(4096, 2 * stop)
+            self._reason, self._a = np.resize(self._reason, size), np.resize(self._a, size)
+            self._b, self._metres = np.resize(self._b, size), np.resize(self._metres, size)
+        self._codes.update(zip(texts, range(start, stop), strict=True))
+        found = list(map(_RANGE.fullmatch, texts))
         number = self._reason_number
-        self._reason[start:stop] = [number.setdefault(h, len(number)) if h.__class__ is str else -1 for h in new]
-        samples = [(code, *h) for code, h in enumerate(new, start) if h.__class__ is not str]
-        if samples:
-            code, a, b, metres = zip(*samples, strict=True)
-            self._a[list(code)], self._b[list(code)], self._metres[list(code)] = a, b, metres
-        self._reasons = list(number)
-        self._columns = stop
+        matched = [i for i, m in enumerate(found) if m is not None]
+        groups = [m.groups() for m in found if m is not None]
+        for i, m in enumerate(found):
+            if m is None:
+                self._reason[start + i] = number(_why_not(texts[i]))
+        if not matched:
+            return
+        sa, sb, s1, s2 = zip(*groups, strict=True)
+        a, b = np.array(list(map(int, sa)), dtype=np.int64), np.array(list(map(int, sb)), dtype=np.int64)
+        d1, d2 = np.array(list(map(float, s1))), np.array(list(map(float, s2)))
+        lo, hi = self._min, self._max
+        ok1 = (lo <= d1) & (d1 <= hi)
+        ok2 = (lo <= d2) & (d2 <= hi)
+        at = np.array(matched) + start
+        self._reason[at] = np.where(a == b, number("self_pair"), np.where(ok1 | ok2, -1, number("out_of_range")))
+        self._a[at], self._b[at] = np.minimum(a, b), np.maximum(a, b)
+        self._metres[at] = np.where(ok1 & ok2, (d1 + d2) * 0.5, np.where(ok1, d1, d2))
+
+    def _reason_number(self, reason: str) -> int:
+        if reason not in self._reasons:
+            self._reasons.append(reason)
+        return self._reasons.index(reason)
+
+    def _learn(self, text: str) -> tuple[int, int, float] | str:
+        if len(self._memo) >= MEMO_LINES:
+            self._memo.clear()
+        hit = self._memo[text] = self._parse_text(text)
+        return hit
 
     def _parse(self, t: float, text: str) -> RangeSample | str:
         found = self._parse_text(text)
