@@ -212,6 +212,45 @@ def test_parse_block_gives_parse_many_s_samples_and_counts(texts: list[str], cut
     assert list(blk.skipped.items()) == list(one.skipped.items())
 
 
+_TEMPLATES = ["3;2;1.55;1.55;0.00;0.00", "12;3;10.5;9.99;x;y", "1;6;1.;2.;;", "3;2;0.05;20.00;0.00;0.00",
+              "4;4;1.00;1.00;0;0", "2;3;25.00;0.01;0;0", "2;3;1.555555555555555;1.5;0;0", "2;3;5;6;0;0 ",
+              "123456789;3;123456.75;0.5;-1;-2", "2;3;1.5555555555555555;1.5;0;0"]
+
+
+@st.composite
+def _shaped_texts(draw: st.DrawFn) -> list[str]:
+    """Lines of one shape with other digits, some changed in one or two places."""
+    template = draw(st.sampled_from(_TEMPLATES))
+    out = []
+    for _ in range(draw(st.integers(16, 60))):
+        chars = [str(draw(st.integers(0, 9))) if c.isdigit() else c for c in template]
+        for _ in range(draw(st.sampled_from([0, 0, 0, 1, 2]))):
+            chars[draw(st.integers(0, len(chars) - 1))] = draw(st.sampled_from(list("0123456789;.- a٣\t")))
+        out.append("".join(chars))
+    return out
+
+
+@settings(max_examples=300, deadline=None)
+@given(_shaped_texts(), st.sampled_from([(0.05, 20.0), (0.0, 1.5)]))
+def test_new_lines_of_one_shape_parse_as_the_regex_parses_them(texts: list[str], limits: tuple[float, float]) -> None:
+    """A block's new lines learnt at once (the usual shape's columns, the regex for the rest)."""
+    lines = [Line(float(i), text) for i, text in enumerate(texts)]
+    lo, hi = limits
+    one, blk = TiersFormat(tiers.TiersConfig(min_m=lo, max_m=hi)), TiersFormat(tiers.TiersConfig(min_m=lo, max_m=hi))
+    want = SampleBlock.of(one.parse_many(lines))
+    _same_samples(blk.parse_block(LineBlock(np.arange(len(texts), dtype=np.float64), texts)), want)
+    assert list(blk.skipped.items()) == list(one.skipped.items()) and blk.samples == one.samples
+
+
+def test_the_usual_shape_is_found() -> None:
+    texts = [f"{i % 5 + 2};{i % 3 + 1};{i % 7}.{i % 100:02d};1.55;0.00;0.00" for i in range(100)]
+    texts[7] = "3;2;1.55;1.5x;0.00;0.00"
+    at, a, b, d1, d2 = tiers._usual_shape(texts)
+    assert len(at) == 99 and 7 not in at.tolist()
+    assert (a[:3].tolist(), b[:3].tolist(), d1[:3].tolist()) == ([2, 3, 4], [1, 2, 3], [0.0, 1.01, 2.02])
+    assert d2.tolist() == [1.55] * 99
+
+
 class _Plain(LineFormat):
     """A plugin format with only _parse: the default parse_block."""
 

@@ -16,6 +16,7 @@ import re
 from collections.abc import Sequence
 
 import numpy as np
+import numpy.typing as npt
 from pydantic import Field
 
 from uwbposed.sources.base import LineFormat, LineFormatConfig
@@ -108,9 +109,9 @@ class TiersFormat(LineFormat):
 
     def _learn_block(self, texts: list[str]) -> None:
         """Give each of these texts (new, distinct) the next code, with _parse_text's answer in
-        the columns: the regex by map, its numbers converted by int() and float() by map, and
-        _parse_text's tests (self pair, range, the mean of the two, a < b) on whole arrays;
-        _why_not for a text that does not match, as in _parse_text."""
+        the columns: _parse_text's tests (self pair, range, the mean of the two, a < b) on whole
+        arrays, over the four numbers the regex would capture, found by _usual_shape or else by
+        the regex itself (map); _why_not for a text that does not match, as in _parse_text."""
         start = len(self._codes)
         stop = start + len(texts)
         if stop > len(self._reason):
@@ -118,22 +119,27 @@ class TiersFormat(LineFormat):
             self._reason, self._a = np.resize(self._reason, size), np.resize(self._a, size)
             self._b, self._metres = np.resize(self._b, size), np.resize(self._metres, size)
         self._codes.update(zip(texts, range(start, stop), strict=True))
-        found = list(map(_RANGE.fullmatch, texts))
+        at, a, b, d1, d2 = _usual_shape(texts)
+        rest = np.ones(len(texts), dtype=bool)
+        rest[at] = False
+        others = np.flatnonzero(rest).tolist()
+        found = list(map(_RANGE.fullmatch, [texts[i] for i in others]))
         number = self._reason_number
-        matched = [i for i, m in enumerate(found) if m is not None]
-        groups = [m.groups() for m in found if m is not None]
-        for i, m in enumerate(found):
+        for i, m in zip(others, found, strict=True):
             if m is None:
                 self._reason[start + i] = number(_why_not(texts[i]))
-        if not matched:
-            return
-        sa, sb, s1, s2 = zip(*groups, strict=True)
-        a, b = np.array(list(map(int, sa)), dtype=np.int64), np.array(list(map(int, sb)), dtype=np.int64)
-        d1, d2 = np.array(list(map(float, s1))), np.array(list(map(float, s2)))
+        matched = [i for i, m in zip(others, found, strict=True) if m is not None]
+        if matched:
+            sa, sb, s1, s2 = zip(*(m.groups() for m in found if m is not None), strict=True)
+            at = np.concatenate((at, matched))
+            a = np.concatenate((a, list(map(int, sa)))).astype(np.int64)
+            b = np.concatenate((b, list(map(int, sb)))).astype(np.int64)
+            d1 = np.concatenate((d1, list(map(float, s1))))
+            d2 = np.concatenate((d2, list(map(float, s2))))
         lo, hi = self._min, self._max
         ok1 = (lo <= d1) & (d1 <= hi)
         ok2 = (lo <= d2) & (d2 <= hi)
-        at = np.array(matched) + start
+        at += start
         self._reason[at] = np.where(a == b, number("self_pair"), np.where(ok1 | ok2, -1, number("out_of_range")))
         self._a[at], self._b[at] = np.minimum(a, b), np.maximum(a, b)
         self._metres[at] = np.where(ok1 & ok2, (d1 + d2) * 0.5, np.where(ok1, d1, d2))
@@ -174,6 +180,55 @@ class TiersFormat(LineFormat):
         else:
             return "out_of_range"
         return (b, a, d) if a > b else (a, b, d)
+
+
+_Ints = npt.NDArray[np.int64]
+_Floats = npt.NDArray[np.float64]
+_DIGIT, _SEMI, _DOT = ord("0"), ord(";"), ord(".")
+
+
+def _usual_shape(texts: list[str]) -> tuple[npt.NDArray[np.intp], _Ints, _Ints, _Floats, _Floats]:
+    """The lines of the most common length that have the shape of its first one, when that one
+    is the usual ``3;2;1.55;1.56;…;…`` (ASCII digits, no sign, no space): their positions in
+    ``texts``, and the four numbers the regex would capture in them, as int() and float() give
+    them. A line of that shape (digits where it has digits, its '.' and the first four ';' where
+    it has them, no other ';' but the fifth) matches the regex with the same four groups; each
+    distance is N / 10**decimals with N its digits' integer, exact (N < 2**53), so the one
+    rounding of the division is float()'s. Lines of any other shape: not here (the regex)."""
+    empty = np.empty(0, dtype=np.intp)
+    none = (empty, empty.astype(np.int64), empty.astype(np.int64), empty.astype(np.float64), empty.astype(np.float64))
+    if len(texts) < 16:
+        return none
+    lengths = np.fromiter(map(len, texts), dtype=np.intp, count=len(texts))
+    width = int(np.bincount(lengths).argmax())
+    rows = np.flatnonzero(lengths == width)
+    same = [texts[i] for i in rows.tolist()]
+    joined = "".join(same)
+    first = same[0]
+    semis = [i for i, c in enumerate(first) if c == ";"]
+    if not (joined.isascii() and len(semis) == 5 and _RANGE.fullmatch(first) and first[0].isdigit()
+            and "-" not in first[: semis[3]] and semis[2] - semis[1] <= 16 and semis[3] - semis[2] <= 16):
+        return none  # (at most 15 digits in a distance: N < 10**15)
+    m = np.frombuffer(joined.encode("ascii"), dtype=np.uint8).reshape(len(same), width)
+    template = m[0]
+    digits = m - np.uint8(_DIGIT)  # anything but a digit wraps round to > 9
+    column = np.arange(width)
+    head = column <= semis[3]  # the four numbers and the four ';' after them
+    is_digit = head & (digits[0] <= 9)
+    literal = (head & ~is_digit) | (column == semis[4])  # its '.' and ';' where it has them
+    ok = np.all(np.where(is_digit, digits <= 9, np.where(literal, m == template, m != _SEMI)), axis=1)
+    digits, rows = digits[ok], rows[ok]
+
+    def number(lo: int, hi: int) -> tuple[_Floats, int]:
+        """The digits in [lo, hi) as an integer (float64, exact), and how many follow the '.'."""
+        cols = [c for c in range(lo, hi) if is_digit[c]]
+        dot = first.find(".", lo, hi)
+        scale = np.array([float(10**k) for k in range(len(cols) - 1, -1, -1)])
+        return digits[:, cols].astype(np.float64) @ scale, 0 if dot < 0 else hi - dot - 1
+
+    (a, _), (b, _) = number(0, semis[0]), number(semis[0] + 1, semis[1])
+    (n1, e1), (n2, e2) = number(semis[1] + 1, semis[2]), number(semis[2] + 1, semis[3])
+    return rows, a.astype(np.int64), b.astype(np.int64), n1 / float(10**e1), n2 / float(10**e2)
 
 
 def _why_not(text: str) -> str:
