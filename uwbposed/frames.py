@@ -144,12 +144,13 @@ class FrameAssembler:
         which = np.repeat(np.arange(len(closers)), count)  # the closing sample of each tick (its row)
         k = np.arange(len(which)) + np.repeat(first[closers] + skip - np.cumsum(count) + count, count)
         # State before each sample: every pair's latest accepted sample (its index), -1 for none.
-        accepted = np.flatnonzero(t >= np.array(self._times)[pair])
+        times_before = np.array(self._times)
+        accepted = np.flatnonzero(t >= times_before[pair])
         latest = np.full((len(t) + 1, n_pairs), -1, dtype=np.intp)
         latest[accepted + 1, pair[accepted]] = accepted
         np.maximum.accumulate(latest, axis=0, out=latest)
         before = latest[closers]
-        times = np.where(before >= 0, t[before], np.array(self._times))
+        times = np.where(before >= 0, t[before], times_before)
         values = np.where(before >= 0, metres[before], self._values)
         tick = k * self._period
         complete = tick - times.min(axis=1)[which] <= self.stale_s
@@ -159,9 +160,10 @@ class FrameAssembler:
         self.stats.incomplete += len(tick) - len(frames)
         # The state after the block.
         end = latest[-1]
-        for i in np.flatnonzero(end >= 0).tolist():
-            self._times[i] = float(t[end[i]])
-            self._values[i] = metres[end[i]]
+        changed = np.flatnonzero(end >= 0)
+        self._values[changed] = metres[end[changed]]
+        for i, last in zip(changed.tolist(), t[end[changed]].tolist(), strict=True):
+            self._times[i] = last
         self._next_k = max(int(first[-1]), int(ceil[-1]))
         return frames
 
