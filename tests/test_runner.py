@@ -6,10 +6,11 @@ import asyncio
 import contextlib
 import itertools
 import math
+from typing import Any
 
 import pytest
 
-from uwbposed.clock import VirtualClock, settle
+from uwbposed.clock import VirtualClock, WallClock, settle
 from uwbposed.robots.base import PostureMailbox, RobotRunner, bounded
 from uwbposed.robots.console import ConsoleConfig, ConsoleRobot
 from uwbposed.types import Posture
@@ -158,3 +159,43 @@ async def test_bounded_passes_a_commands_errors_and_a_cancellation_through() -> 
     with pytest.raises(asyncio.CancelledError):
         await task
     assert cleaned == [True]
+
+
+@pytest.mark.parametrize("live", [False, True], ids=["virtual", "wall"])
+async def test_an_override_over_stale_input_holds_without_spinning(live: bool) -> None:
+    """The operator's hover, then the input stops: the robot keeps getting the safe setpoint at
+    its rate, and the runner sleeps between them (a passed stall deadline once made it wake at
+    every turn of the loop: 100 % of a core live, a hang in a virtual-time replay)."""
+    clock: Any = WallClock() if live else VirtualClock(1000.0)
+    sent: list[str] = []
+    robot = ConsoleRobot(ConsoleConfig(name="c", rate_hz=10.0, stall_s=0.2), lambda c: sent.append(c))
+    mailbox = PostureMailbox()
+    runner = RobotRunner(robot, clock, mailbox)
+    waits = 0
+    wait_event = clock.wait_event
+
+    async def counted(event: Any, deadline: float) -> bool:
+        nonlocal waits
+        waits += 1
+        return bool(await wait_event(event, deadline))
+
+    clock.wait_event = counted
+    task = asyncio.create_task(runner.run())
+    try:
+        async with asyncio.timeout(5.0):
+            t = clock.now()
+            mailbox.put(Posture(t, "up", "up", 0.95), t)
+            await settle()
+            mailbox.set_override("hover")
+            await settle()
+            # 0.6 s with no posture at all: the stall deadline (0.2 s) passes under the override.
+            for _ in range(6):
+                if live:
+                    await asyncio.sleep(0.1)
+                else:
+                    await clock.advance(clock.now() + 0.1)
+    finally:
+        mailbox.stop()
+        await asyncio.wait_for(task, 1.0)
+    assert sent[-1] == "hold" and sent.count("hold") >= 3
+    assert waits < 30, waits  # one wake-up per setpoint (10 Hz) and a few, not one per loop turn

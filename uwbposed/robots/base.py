@@ -321,7 +321,10 @@ class RobotRunner:
         """When the posture in hand goes stale: the runner wakes then, so the safe action goes
         out at stall_s after the last frame, not at the next streaming tick after it."""
         mb = self.mailbox
-        if self._stall_since is not None or mb.posture is None:
+        # Under an operator override the robot is held whatever the posture, and desired() does
+        # not look at staleness (no stall is entered): once passed, this deadline would spin the
+        # loop. The override's end wakes the runner (set_override), which looks again.
+        if self._stall_since is not None or mb.posture is None or mb.override is not None:
             return math.inf
         return mb.received + self.config.stall_s + STALL_MARGIN_S
 
