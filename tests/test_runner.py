@@ -199,3 +199,27 @@ async def test_an_override_over_stale_input_holds_without_spinning(live: bool) -
         await asyncio.wait_for(task, 1.0)
     assert sent[-1] == "hold" and sent.count("hold") >= 3
     assert waits < 30, waits  # one wake-up per setpoint (10 Hz) and a few, not one per loop turn
+
+
+async def test_advance_nowait_moves_time_only_when_no_one_is_due_or_busy() -> None:
+    """A replay's frames step the clock without a coroutine when nothing is due (issue 8); a
+    sleeper due by then, or a robot mid-command, sends it through advance() instead."""
+    clock = VirtualClock(10.0)
+    assert clock.advance_nowait(11.0) and clock.now() == 11.0
+    assert clock.advance_nowait(10.5) and clock.now() == 11.0  # never backwards
+    woke: list[float] = []
+
+    async def sleeper() -> None:
+        await clock.sleep_until(12.0)
+        woke.append(clock.now())
+
+    task = asyncio.create_task(sleeper())
+    await settle()
+    assert clock.advance_nowait(11.9) and not woke
+    assert not clock.advance_nowait(12.5) and clock.now() == 11.9  # someone is due: not here
+    await clock.advance(12.5)
+    await task
+    assert woke == [12.0] and clock.now() == 12.5
+    with clock.working():
+        assert not clock.advance_nowait(13.0)  # a command on the wire: time waits for it
+    assert clock.advance_nowait(13.0) and clock.now() == 13.0

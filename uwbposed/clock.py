@@ -39,7 +39,8 @@ class Wakeup:
         self._flag = False
 
     def add_waiter(self, fut: asyncio.Future[None]) -> None:
-        self._waiters = [f for f in self._waiters if not f.done()]
+        if self._waiters:
+            self._waiters = [f for f in self._waiters if not f.done()]
         self._waiters.append(fut)
 
     async def wait(self, seconds: float) -> bool:
@@ -148,6 +149,15 @@ class VirtualClock:
             if not fut.done():
                 fut.cancel()
         return event.is_set()
+
+    def advance_nowait(self, t: float) -> bool:
+        """``advance(t)`` when it has no one to wake and no one to wait for, as for most frames
+        of a replay (no coroutine made); False: it has, ``await advance(t)`` instead."""
+        if self._busy or (self._heap and self._heap[0][0] <= t):
+            return False
+        if t > self._now:
+            self._now = t
+        return True
 
     async def advance(self, t: float) -> None:
         """Move time to ``t``, waking every sleeper due by then at its own deadline."""

@@ -127,18 +127,18 @@ class Pipeline:
         preds: Sequence[Prediction | None] = (
             self.stream.push_many(frames) if self.stream is not None else [None] * len(frames)
         )
-        virtual = isinstance(self.clock, VirtualClock)
+        clock = self.clock if isinstance(self.clock, VirtualClock) else None  # a replay's
         for frame, pred in zip(frames, preds, strict=True):
-            if virtual:
-                await self.clock.advance(frame.t)  # type: ignore[attr-defined]
+            if clock is not None and not clock.advance_nowait(frame.t):
+                await clock.advance(frame.t)
             if self._publish(frame, pred):
                 # Let the robots act on the new posture now: at this frame's time in a replay;
                 # live, before the rest of this read's work (the woken runners go first).
-                await (settle() if virtual else asyncio.sleep(0))
-        if virtual and last_t is not None:
+                await (settle() if clock is not None else asyncio.sleep(0))
+        if clock is not None and last_t is not None:
             # Not past the next frame's tick: that frame comes with a later line, and robots
             # must see it before any deadline after it, however the lines were chunked.
-            await self.clock.advance(min(last_t, self.assembler.next_tick))  # type: ignore[attr-defined]
+            await clock.advance(min(last_t, self.assembler.next_tick))
 
     def _publish(self, frame: Frame, pred: Prediction | None) -> bool:
         """Hand the frame's posture to every robot; True if the posture state changed."""
