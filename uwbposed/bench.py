@@ -283,6 +283,22 @@ def fit_sklearn(family: Family, X: npt.NDArray[np.float32], y: npt.NDArray[np.in
 
 # -- inference -------------------------------------------------------------------------------
 
+def _time_interleaved(fns: dict[str, tuple[Callable[[int], object], int]], rounds: int = 10,
+                      warmup: int = 200) -> dict[str, npt.NDArray[np.int64]]:
+    """``{name: (fn, n)}`` -> each fn's n call times, taken in ``rounds`` interleaved slices: this
+    machine's speed drifts by up to 2x within minutes, and figures that are compared (onnxruntime
+    vs scikit-learn, predict vs the floor) must see the same drift."""
+    for fn, n in fns.values():
+        for i in range(min(warmup, max(1, n // 20))):
+            fn(i)
+    parts: dict[str, list[npt.NDArray[np.int64]]] = {name: [] for name in fns}
+    for r in range(rounds):
+        for name, (fn, n) in fns.items():
+            k = n // rounds + (1 if r < n % rounds else 0)
+            parts[name].append(_time_calls(fn, k, warmup=0))
+    return {name: np.concatenate(p) for name, p in parts.items()}
+
+
 def _time_calls(fn: Callable[[int], object], n: int, warmup: int = 200) -> npt.NDArray[np.int64]:
     for i in range(warmup):
         fn(i)
@@ -347,11 +363,9 @@ def bench_inference(model_path: Path, estimator: Any, sim: SimFrames, *, quick: 
     def floor_run(i: int) -> object:
         return floor_call(["y"], {"x": rows[i % len(rows)]}, floor_options)
 
-    ort_ns = _time_calls(predict, n_ort)
-    run_ns = _time_calls(session_run, n_ort)
-    floor_ns = _time_calls(floor_run, n_ort // 2)
-    push_ns = _time_calls(push, n_ort)
-    skl_ns = _time_calls(sk_predict, n_skl, warmup=20)
+    timed = _time_interleaved({"ort": (predict, n_ort), "run": (session_run, n_ort), "floor": (floor_run, n_ort // 2),
+                               "push": (push, n_ort), "skl": (sk_predict, n_skl)})
+    ort_ns, run_ns, floor_ns, push_ns, skl_ns = (timed[k] for k in ("ort", "run", "floor", "push", "skl"))
 
     # Batch: one push_many over a replay-sized chunk, per frame; and the same labels as one by one.
     chunk = frames[:128]  # about the frames of one replay chunk of 2048 lines
