@@ -8,7 +8,7 @@ and robots hold still. A gap in the frames starts over from unsure. All on frame
 
 from __future__ import annotations
 
-from collections import Counter, deque
+from collections import deque
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
@@ -40,7 +40,9 @@ class Debouncer:
     def __init__(self, config: PostureConfig | None = None) -> None:
         self.config = config or PostureConfig()
         self._votes: deque[str | None] = deque(maxlen=self.config.n)
-        self._counts: Counter[str | None] = Counter()
+        # Votes per label among the last n, labels with none left out (a plain dict: a Counter's
+        # item access is a Python call, and this runs once per frame).
+        self._counts: dict[str | None, int] = {}
         self._long = frozenset(self.config.long_hold)
         self.state: str | None = None
         self._candidate: str | None = None
@@ -61,13 +63,23 @@ class Debouncer:
         if self._last_t is not None and t - self._last_t > c.gap_s:
             self.reset()
         self._last_t = t
-        vote = pred.label if pred is not None and pred.confidence >= c.min_confidence else None
-        if len(self._votes) == self._votes.maxlen:
-            self._counts[self._votes[0]] -= 1
-        self._votes.append(vote)
-        self._counts[vote] += 1
+        if pred is not None:
+            label, conf = pred.label, pred.confidence
+            vote = label if conf >= c.min_confidence else None
+        else:
+            label, conf, vote = None, 0.0, None
+        ballots, counts = self._votes, self._counts
+        if len(ballots) == c.n:
+            oldest = ballots[0]
+            left = counts[oldest] - 1
+            if left:
+                counts[oldest] = left
+            else:
+                del counts[oldest]
+        ballots.append(vote)
+        counts[vote] = counts.get(vote, 0) + 1
 
-        leader, votes = _leader(self._counts)
+        leader, votes = _leader(counts)
         if leader is not None and votes >= c.k and leader != self.state:
             if leader != self._candidate:
                 self._candidate, self._candidate_since = leader, t
@@ -78,11 +90,9 @@ class Debouncer:
             # No new posture is winning k of n (nobody, or the current state again): a holding
             # candidate starts over, so two short bursts never add up to one long hold.
             self._candidate = None
-        if self.state is not None and self._counts[self.state] < max(c.k_exit, 1):
+        if self.state is not None and counts.get(self.state, 0) < max(c.k_exit, 1):
             self._enter(None)
-        label = pred.label if pred is not None else None
-        conf = pred.confidence if pred is not None else 0.0
-        return Posture(t, self.state, label, conf)
+        return tuple.__new__(Posture, (t, self.state, label, conf))  # Posture's own __new__ is Python code
 
     def _enter(self, state: str | None) -> None:
         if state != self.state:
@@ -94,7 +104,7 @@ class Debouncer:
             self._candidate = None
 
 
-def _leader(counts: Counter[str | None]) -> tuple[str | None, int]:
+def _leader(counts: dict[str | None, int]) -> tuple[str | None, int]:
     best: str | None = None
     best_n = 0
     for label, n in counts.items():
