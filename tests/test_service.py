@@ -76,8 +76,9 @@ async def test_stall_goes_safe_within_a_second_and_stays_safe(tmp_path: Path, ti
     svc = Service(_config(lis.link, tiny_model), jsonl=out, model=PostureModel.load(tiny_model))
     async with running(svc):
         await feed(lis, with_noise(tiers_lines("standby:0.5,up:2.5")), speed=3.0, bytewise_every=50)
-        # No line at all: a stall. Wait for the safe setpoint, then watch it keep coming.
-        await eventually(lambda: bool(_commands(out)) and _commands(out)[-1][1] == "hold")
+        # No line at all: a stall. Wait for the safe setpoint after the last frame (a frame that
+        # is unsure also gets it, at once, before the input ends), then watch it keep coming.
+        await eventually(lambda: any(c == "hold" and t > _frame_times(out)[-1] + 0.2 for t, c in _commands(out)))
         await asyncio.sleep(0.8)
     lis.unplug()
     cmds = _commands(out)
