@@ -223,3 +223,14 @@ async def test_advance_nowait_moves_time_only_when_no_one_is_due_or_busy() -> No
     with clock.working():
         assert not clock.advance_nowait(13.0)  # a command on the wire: time waits for it
     assert clock.advance_nowait(13.0) and clock.now() == 13.0
+
+
+async def test_bounded_takes_a_plugins_awaitable_of_another_kind() -> None:
+    """A backend whose perform returns a future (not a coroutine) is awaited under the timeout."""
+    loop = asyncio.get_running_loop()
+    answered: asyncio.Future[None] = loop.create_future()
+    loop.call_later(0.01, answered.set_result, None)
+    await bounded(answered, 1.0)  # type: ignore[arg-type]
+    assert answered.done()
+    with pytest.raises(TimeoutError):
+        await bounded(loop.create_future(), 0.05)  # type: ignore[arg-type]

@@ -18,6 +18,7 @@ import asyncio
 import enum
 import functools
 import math
+import types
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Coroutine, Generator
 from dataclasses import dataclass, field
@@ -46,6 +47,10 @@ async def bounded(coro: Coroutine[Any, Any, None], seconds: float) -> None:
     that waits (a Tello ``takeoff`` awaiting its ``ok``) goes on under ``asyncio.timeout`` as
     before, from where it stopped.
     """
+    if not isinstance(coro, types.CoroutineType):  # a plugin's awaitable of another kind
+        async with asyncio.timeout(seconds):
+            await coro
+        return
     try:
         waiting_on = coro.send(None)
     except StopIteration:
