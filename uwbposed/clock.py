@@ -198,9 +198,8 @@ class _Working(contextlib.AbstractContextManager[None]):
             c._quiet.set()
 
 
-async def settle(rounds: int = 1) -> None:
+async def settle() -> None:
     """Yield to the loop so woken tasks run before time moves on: a task woken by a resolved
-    future runs at the next turn, up to its next wait (one turn each costs ~8 µs of a flat-out
-    replay's time, issue 8)."""
-    for _ in range(rounds):
-        await asyncio.sleep(0)
+    future runs at the next turn, up to its next wait (one turn costs ~8 µs of a flat-out
+    replay's time, so one is given, issue 8)."""
+    await asyncio.sleep(0)

@@ -102,7 +102,7 @@ class Ticker:
 
     async def sleep_until(self, now: Callable[[], float], t: float) -> None:
         """Until ``t`` on the clock ``now``: a sleep to a little before it, then a spin on the
-        clock, never past ``t`` by more than the clock's read. The timerfd wakes the loop
+        clock; never back before ``t`` (late only when the timer itself is). The timerfd wakes the loop
         ~0.28 ms late here; waking that much earlier and spinning costs ~0.05 ms of CPU a call
         (benchmarks/tick_lag.py). Without a timerfd: asyncio.sleep, no spin."""
         if not self.precise:
