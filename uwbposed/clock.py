@@ -139,16 +139,13 @@ class VirtualClock:
         # working()), which is what keeps that turn enough.
         if event.is_set() or deadline <= self._now:
             return event.is_set()
-        # One future, resolved by whichever comes first: the deadline or the event.
+        # One future, resolved by whichever comes first: the deadline or the event. A task
+        # cancelled meanwhile cancels it (Task.cancel), and both then skip it as done.
         fut: asyncio.Future[None] = asyncio.get_running_loop().create_future()
         heapq.heappush(self._heap, (deadline, next(self._seq), fut))
         event.add_waiter(fut)
-        try:
-            await fut
-        finally:
-            if not fut.done():
-                fut.cancel()
-        return event.is_set()
+        await fut
+        return event._flag
 
     def advance_nowait(self, t: float) -> bool:
         """``advance(t)`` when it has no one to wake and no one to wait for, as for most frames
@@ -169,8 +166,8 @@ class VirtualClock:
                 continue
             self._now = max(self._now, deadline)
             fut.set_result(None)
-            # Let the woken task run up to its next await at this time.
-            await settle()
+            # Let the woken task run up to its next await at this time (settle(), inlined).
+            await asyncio.sleep(0)
             if self._busy:
                 await self._quiet.wait()
         self._now = max(self._now, t)

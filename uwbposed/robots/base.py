@@ -15,6 +15,7 @@ A new action is sent at once, and the safe action exactly ``stall_s`` after the 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import enum
 import functools
 import math
@@ -35,11 +36,14 @@ log = structlog.get_logger("uwbposed.robot")
 
 SHUTDOWN_CONNECT_S = 0.5  # at shutdown, how long a lost robot gets to answer once more
 STALL_MARGIN_S = 0.001  # a posture is stale once older than stall_s: wake just past it
+_NOTHING: contextlib.AbstractContextManager[None] = contextlib.nullcontext()
 
 
-async def bounded(coro: Coroutine[Any, Any, None], seconds: float) -> None:
+async def bounded(coro: Coroutine[Any, Any, None], seconds: float,
+                  waiting: contextlib.AbstractContextManager[None] = _NOTHING) -> None:
     """``await coro`` within ``seconds`` (TimeoutError after), arming the timer only if ``coro``
-    has to wait.
+    has to wait, and only then entering ``waiting`` (a replay clock's ``working()``: time stops
+    while a command waits on the wire; a command that never waits is over before time can move).
 
     Most commands never wait (a UDP setpoint, a print): they finish at the first step, and no
     timer is made. ``asyncio.timeout`` around them cost ~15 µs a command, a quarter of a
@@ -48,15 +52,17 @@ async def bounded(coro: Coroutine[Any, Any, None], seconds: float) -> None:
     before, from where it stopped.
     """
     if not isinstance(coro, types.CoroutineType):  # a plugin's awaitable of another kind
-        async with asyncio.timeout(seconds):
-            await coro
+        with waiting:
+            async with asyncio.timeout(seconds):
+                await coro
         return
     try:
         waiting_on = coro.send(None)
     except StopIteration:
         return
-    async with asyncio.timeout(seconds):
-        await _Resumed(coro, waiting_on)
+    with waiting:
+        async with asyncio.timeout(seconds):
+            await _Resumed(coro, waiting_on)
 
 
 class _Resumed:
@@ -341,8 +347,8 @@ class RobotRunner:
             # At the loop's next turn: the command goes on the wire first (issue 8).
             asyncio.get_running_loop().call_soon(functools.partial(self._log.info, "robot_action", action=action))
         try:
-            with self.clock.working():
-                await bounded(self.robot.perform(action, self.mailbox.posture, repeat), self.config.command_timeout_s)
+            await bounded(self.robot.perform(action, self.mailbox.posture, repeat), self.config.command_timeout_s,
+                          self.clock.working())
         except RobotError as e:
             self.stats.errors += 1
             self.stats.last_error = str(e)
