@@ -9,6 +9,8 @@ import math
 from typing import Any
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from uwbposed.clock import VirtualClock, WallClock, settle
 from uwbposed.robots.base import PostureMailbox, RobotRunner, bounded
@@ -234,3 +236,38 @@ async def test_bounded_takes_a_plugins_awaitable_of_another_kind() -> None:
     assert answered.done()
     with pytest.raises(TimeoutError):
         await bounded(loop.create_future(), 0.05)  # type: ignore[arg-type]
+
+
+# -- desired(): its common-case shortcut answers as the whole rule does (issue 8) ---------------
+
+_STATES = st.sampled_from([None, "standby", "up", "land", "takeoff"])
+_STEP = st.tuples(
+    st.floats(0.0, 3.0),  # time since the last step
+    st.one_of(st.none(), _STATES),  # a new frame's state (None: unsure), or no frame
+    st.booleans(),  # whether this step brings a frame at all
+    st.sampled_from([None, None, None, "hover", "land"]),  # the operator override
+)
+
+
+@given(steps=st.lists(_STEP, min_size=1, max_size=60))
+@settings(max_examples=300, deadline=None)
+def test_desired_shortcut_answers_as_the_whole_rule(steps: list[tuple[float, str | None, bool, str | None]]) -> None:
+    """Two runners see the same mailboxes and times; one asks desired(), the other the full rule
+    (_desired): the same action at every step, and the same fail-safe state after it."""
+    cfg = ConsoleConfig(name="c", stall_s=0.5, unsure_s=1.0, stall_action="land", stall_action_after_s=2.0)
+    runners = []
+    for _ in range(2):
+        mailbox = PostureMailbox()
+        runners.append(RobotRunner(ConsoleRobot(cfg, lambda c: None), VirtualClock(0.0), mailbox))
+    fast, full = runners
+    fast._moved = full._moved = True
+    t = 0.0
+    for dt, state, frame, override in steps:
+        t += dt
+        for r in runners:
+            r.mailbox.override = override
+            if frame:
+                r.mailbox.put(Posture(t, state, state, 0.9), t)
+        assert fast.desired(t) == full._desired(t)
+        assert (fast._stall_since, fast._unsure_since, fast.stats.fail_safe) == (
+            full._stall_since, full._unsure_since, full.stats.fail_safe)

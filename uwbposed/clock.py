@@ -39,9 +39,14 @@ class Wakeup:
         self._flag = False
 
     def add_waiter(self, fut: asyncio.Future[None]) -> None:
-        if self._waiters:
-            self._waiters = [f for f in self._waiters if not f.done()]
-        self._waiters.append(fut)
+        waiters = self._waiters
+        if waiters:  # drop the ones already resolved by their deadline (usually the one before)
+            if len(waiters) == 1:
+                if waiters[0].done():
+                    waiters.clear()
+            else:
+                waiters[:] = [f for f in waiters if not f.done()]
+        waiters.append(fut)
 
     async def wait(self, seconds: float) -> bool:
         """Wall-clock wait, for what is not on the samples' time (reconnect delays); True if set.
@@ -137,8 +142,8 @@ class VirtualClock:
         # Due already: no turn of the loop. A task woken by advance() then runs on to a real
         # wait within the one turn that settle() gives it (commands on the wire are covered by
         # working()), which is what keeps that turn enough.
-        if event.is_set() or deadline <= self._now:
-            return event.is_set()
+        if event._flag or deadline <= self._now:
+            return event._flag
         # One future, resolved by whichever comes first: the deadline or the event. A task
         # cancelled meanwhile cancels it (Task.cancel), and both then skip it as done.
         fut: asyncio.Future[None] = asyncio.get_running_loop().create_future()

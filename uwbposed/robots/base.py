@@ -36,13 +36,12 @@ log = structlog.get_logger("uwbposed.robot")
 
 SHUTDOWN_CONNECT_S = 0.5  # at shutdown, how long a lost robot gets to answer once more
 STALL_MARGIN_S = 0.001  # a posture is stale once older than stall_s: wake just past it
-_NOTHING: contextlib.AbstractContextManager[None] = contextlib.nullcontext()
 
 
 async def bounded(coro: Coroutine[Any, Any, None], seconds: float,
-                  waiting: contextlib.AbstractContextManager[None] = _NOTHING) -> None:
+                  waiting: Callable[[], contextlib.AbstractContextManager[None]] = contextlib.nullcontext) -> None:
     """``await coro`` within ``seconds`` (TimeoutError after), arming the timer only if ``coro``
-    has to wait, and only then entering ``waiting`` (a replay clock's ``working()``: time stops
+    has to wait, and only then entering ``waiting()`` (a replay clock's ``working``: time stops
     while a command waits on the wire; a command that never waits is over before time can move).
 
     Most commands never wait (a UDP setpoint, a print): they finish at the first step, and no
@@ -52,7 +51,7 @@ async def bounded(coro: Coroutine[Any, Any, None], seconds: float,
     before, from where it stopped.
     """
     if not isinstance(coro, types.CoroutineType):  # a plugin's awaitable of another kind
-        with waiting:
+        with waiting():
             async with asyncio.timeout(seconds):
                 await coro
         return
@@ -60,7 +59,7 @@ async def bounded(coro: Coroutine[Any, Any, None], seconds: float,
         waiting_on = coro.send(None)
     except StopIteration:
         return
-    with waiting:
+    with waiting():
         async with asyncio.timeout(seconds):
             await _Resumed(coro, waiting_on)
 
@@ -97,6 +96,9 @@ class _Resumed:
 class ActionKind(enum.Enum):
     STREAM = "stream"
     ONCE = "once"
+
+
+_STREAM = ActionKind.STREAM
 
 
 class RobotError(Exception):
@@ -233,6 +235,9 @@ class RobotRunner:
         self.mailbox = mailbox
         self.config = robot.config
         self.mapping = type(robot).validate_mapping(robot.config)
+        self._kinds = type(robot).ACTIONS
+        self._safe = type(robot).SAFE_ACTION
+        self._working = clock.working  # what a command that waits is under (bounded)
         self.stats = RunnerStats()
         self._backoff = Backoff(self.config.reconnect_min_s, self.config.reconnect_max_s)
         self._period = 1.0 / self.config.rate_hz
@@ -254,6 +259,18 @@ class RobotRunner:
 
     def desired(self, now: float) -> str:
         """The action the robot should be doing now."""
+        mb = self.mailbox
+        posture = mb.posture
+        # The common case first (and what the rest gives for it): no override, a fresh, sure
+        # posture, not in fail-safe.
+        if (mb.override is None and posture is not None and posture.state is not None
+                and self._stall_since is None and now - mb.received <= self.config.stall_s):
+            self._unsure_since = None
+            return self.mapping.get(posture.state, self._safe)
+        return self._desired(now)
+
+    def _desired(self, now: float) -> str:
+        """desired(), every case (tested against it on the common one)."""
         robot = type(self.robot)
         mb = self.mailbox
         if mb.override == "land" and robot.LAND_ACTION:
@@ -293,13 +310,14 @@ class RobotRunner:
         return self.mapping.get(state, robot.SAFE_ACTION)
 
     async def run(self) -> None:
-        next_tick = self.clock.now()
-        while not self.mailbox.stopping:
-            if not self.stats.connected and not await self._connect():
+        clock, mb, stats, kinds = self.clock, self.mailbox, self.stats, self._kinds
+        next_tick = clock.now()
+        while not mb.stopping:
+            if not stats.connected and not await self._connect():
                 continue
-            now = self.clock.now()
+            now = clock.now()
             action = self.desired(now)
-            kind = type(self.robot).ACTIONS[action]
+            kind = kinds[action]
             if action != self._action:
                 landing = action == type(self.robot).LAND_ACTION or (
                     action == self.config.stall_action and kind is ActionKind.ONCE
@@ -311,13 +329,13 @@ class RobotRunner:
                     # once the land went through: a land that failed is tried again.
                     self._moved = False
                 next_tick = self.clock.now() + self._period
-            elif now >= self._on_grid(next_tick):
+            elif now >= (next_tick if self.grid_hz is None else self._on_grid(next_tick)):
                 # ONCE actions are not re-sent: stream the safe setpoint after them instead.
-                stream = action if kind is ActionKind.STREAM else type(self.robot).SAFE_ACTION
-                await self._perform(stream, repeat=True)
-                next_tick = max(next_tick + self._period, self.clock.now())
-            self.mailbox.changed.clear()
-            await self.clock.wait_event(self.mailbox.changed, min(self._on_grid(next_tick), self._stall_deadline()))
+                await self._perform(action if kind is _STREAM else self._safe, repeat=True)
+                next_tick = max(next_tick + self._period, clock.now())
+            mb.changed.clear()
+            wake = next_tick if self.grid_hz is None else self._on_grid(next_tick)
+            await clock.wait_event(mb.changed, min(wake, self._stall_deadline()))
 
     def _on_grid(self, t: float) -> float:
         """The first frame tick at or after ``t`` (see grid_hz); ``t`` itself without a grid, or
@@ -348,7 +366,7 @@ class RobotRunner:
             asyncio.get_running_loop().call_soon(functools.partial(self._log.info, "robot_action", action=action))
         try:
             await bounded(self.robot.perform(action, self.mailbox.posture, repeat), self.config.command_timeout_s,
-                          self.clock.working())
+                          self._working)
         except RobotError as e:
             self.stats.errors += 1
             self.stats.last_error = str(e)
