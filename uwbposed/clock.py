@@ -13,6 +13,7 @@ import contextlib
 import heapq
 import itertools
 import time
+from collections.abc import Generator
 from typing import Protocol
 
 
@@ -172,7 +173,7 @@ class VirtualClock:
             self._now = max(self._now, deadline)
             fut.set_result(None)
             # Let the woken task run up to its next await at this time (settle(), inlined).
-            await asyncio.sleep(0)
+            await _TURN
             if self._busy:
                 await self._quiet.wait()
         self._now = max(self._now, t)
@@ -200,8 +201,19 @@ class _Working(contextlib.AbstractContextManager[None]):
             c._quiet.set()
 
 
+class _Turn:
+    """``await _TURN``: ``await asyncio.sleep(0)`` (one bare yield to the loop) without its two
+    coroutine frames."""
+
+    def __await__(self) -> Generator[None, None, None]:
+        yield
+
+
+_TURN = _Turn()
+
+
 async def settle() -> None:
     """Yield to the loop so woken tasks run before time moves on: a task woken by a resolved
     future runs at the next turn, up to its next wait (one turn costs ~8 µs of a flat-out
     replay's time, so one is given, issue 8)."""
-    await asyncio.sleep(0)
+    await _TURN

@@ -55,14 +55,16 @@ def _quantile(windows: Array, q: float) -> Array:
     """Per-pair quantile over the window, numpy's default (linear) interpolation.
 
     One sort and a weighted sum: a third of ``np.quantile``'s cost on one small window, and the
-    same arithmetic per row in batch and in streaming.
+    same arithmetic per row in batch and in streaming. The sort runs on a copy with the window
+    axis last (contiguous): a fifth faster than sorting along the strided axis 1.
     """
-    ordered = np.sort(windows, axis=1)
+    ordered = np.array(windows.transpose(0, 2, 1), order="C")  # always a copy: sorted in place
+    ordered.sort(axis=-1)
     pos = q * (windows.shape[1] - 1)
     lo = int(np.floor(pos))
     hi = min(lo + 1, windows.shape[1] - 1)
     frac = np.float32(pos - lo)
-    result: Array = ordered[:, lo, :] + frac * (ordered[:, hi, :] - ordered[:, lo, :])
+    result: Array = ordered[:, :, lo] + frac * (ordered[:, :, hi] - ordered[:, :, lo])
     return result
 
 
