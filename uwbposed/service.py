@@ -475,7 +475,7 @@ async def replay_blocks(path: Path) -> AsyncIterator[LineBlock]:
     log_file = open_uwblog(path)
     for block in log_file.blocks(REPLAY_CHUNK_LINES):
         yield block
-        if len(block.texts) == REPLAY_CHUNK_LINES:
+        if len(block) == REPLAY_CHUNK_LINES:
             await asyncio.sleep(0)
     if log_file.bad_records:
         log.warning("replay_bad_records", file=str(path), count=log_file.bad_records)

@@ -42,12 +42,82 @@ class RangeSample(NamedTuple):
     metres: float
 
 
-class LineBlock(NamedTuple):
-    """Lines as two columns, ``Line(t[i], texts[i])`` for each i: a flat-out replay's chunk
-    without one object per line."""
+_Offsets = npt.NDArray[np.intp]
 
-    t: npt.NDArray[np.float64]
-    texts: list[str]
+
+class LineBlock:
+    """Lines as columns, ``Line(t[i], texts[i])`` for each i: a flat-out replay's chunk without
+    one object per line.
+
+    Made from its texts, ``LineBlock(t, texts)``; or, as the .uwblog reader makes it, from ASCII
+    bytes, ``LineBlock(t, raw=(data, starts, ends))``: the text of line i is
+    ``data[starts[i]:ends[i]]``, the lines in order in ``data`` (none ends after the next
+    starts), and ``texts`` are made from them only if asked for (a format that reads ``raw``
+    needs no object per line)."""
+
+    __slots__ = ("_texts", "raw", "t")
+
+    def __init__(self, t: npt.NDArray[np.float64], texts: list[str] | None = None, *,
+                 raw: tuple[bytes, _Offsets, _Offsets] | None = None) -> None:
+        if (texts is None) == (raw is None):
+            raise ValueError("a LineBlock is made from its texts or from raw bytes, one of the two")
+        self.t = t
+        self._texts = texts
+        self.raw = raw
+
+    @property
+    def texts(self) -> list[str]:
+        if self._texts is None:
+            assert self.raw is not None
+            data, starts, ends = self.raw
+            text = data.decode("ascii")  # ASCII: a character a byte, the same offsets
+            self._texts = list(map(text.__getitem__, map(slice, starts.tolist(), ends.tolist())))
+        return self._texts
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+    def part(self, start: int, stop: int) -> LineBlock:
+        """Lines [start, stop) (raw ones share the bytes)."""
+        if self.raw is None:
+            return LineBlock(self.t[start:stop], self.texts[start:stop])
+        data, starts, ends = self.raw
+        return LineBlock(self.t[start:stop], raw=(data, starts[start:stop], ends[start:stop]))
+
+    @staticmethod
+    def join(blocks: Sequence[LineBlock]) -> LineBlock:
+        """The lines of these blocks, one after the other: raw if they all are, else as texts."""
+        if len(blocks) == 1:
+            return blocks[0]
+        t = np.concatenate([b.t for b in blocks]) if blocks else np.empty(0, dtype=np.float64)
+        if not blocks or any(b.raw is None for b in blocks):
+            return LineBlock(t, list(itertools.chain.from_iterable(b.texts for b in blocks)))
+        pieces: list[bytes] = []
+        firsts: list[_Offsets] = []
+        lasts: list[_Offsets] = []
+        at = 0
+        for b in blocks:
+            assert b.raw is not None
+            data, starts, ends = b.raw
+            if not len(starts):
+                continue
+            lo, hi = int(starts[0]), int(ends[-1])  # a block's lines lie in order in its bytes
+            pieces.append(data[lo:hi] if (lo, hi) != (0, len(data)) else data)
+            firsts.append(starts + (at - lo))
+            lasts.append(ends + (at - lo))
+            at += hi - lo
+        empty = np.empty(0, dtype=np.intp)
+        return LineBlock(t, raw=(b"".join(pieces), np.concatenate(firsts) if firsts else empty,
+                                 np.concatenate(lasts) if lasts else empty))
+
+
+def byte_rows(data: bytes, starts: _Offsets, width: int) -> npt.NDArray[np.uint8]:
+    """The ``width`` bytes of ``data`` from each of ``starts`` (each at most len(data) - width),
+    as a (len(starts), width) matrix: one copy, a row an item of a ``width``-byte type."""
+    if width <= 0:
+        return np.zeros((len(starts), 0), dtype=np.uint8)
+    items = np.ndarray((len(data) - width + 1,), dtype=np.dtype((np.void, width)), buffer=data, strides=(1,))
+    return items[starts].view(np.uint8).reshape(len(starts), width)
 
 
 class SampleBlock(NamedTuple):

@@ -24,17 +24,19 @@ import math
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TextIO
+from typing import BinaryIO, TextIO
 
 import numpy as np
 import numpy.typing as npt
-from numpy.lib.stride_tricks import as_strided
 
-from uwbposed.types import Line, LineBlock
+from uwbposed.types import Line, LineBlock, byte_rows
+
+_Offsets = npt.NDArray[np.intp]
 
 MAGIC = "# uwbposed-log 1"
 MAX_JUMP_S = 3600.0  # a record this far ahead of the one before is damaged, not a pause
 READ_CHARS = 1 << 18  # a reader's read: some 6000 lines, checked and split at once
+READ_BYTES = 1 << 18  # the same for blocks(), which reads bytes
 
 
 class UwblogError(ValueError):
@@ -91,9 +93,11 @@ class Uwblog:
 
     def blocks(self, size: int) -> Iterator[LineBlock]:
         """The records of :meth:`lines` as LineBlocks of ``size`` lines (the last one shorter):
-        the same records, the same bad_records."""
-        with self._open() as f:
-            yield from _rechunk(self._blocks(f), size)
+        the same records, the same bad_records. Read as bytes: most blocks are raw (ASCII bytes
+        and offsets, no object per line; see _byte_blocks)."""
+        with self.path.open("rb") as f:
+            _skip_header(f, self.path)
+            yield from _rechunk(self._byte_blocks(f), size)
 
     @contextlib.contextmanager
     def _open(self) -> Iterator[TextIO]:
@@ -127,6 +131,37 @@ class Uwblog:
             if block.texts:
                 yield block
 
+    def _byte_blocks(self, f: BinaryIO) -> Iterator[LineBlock]:
+        """_blocks over the file's bytes, READ_BYTES at a time: a read of ASCII bytes whose every
+        record is good and of the usual shape (_fast_columns, as for _fast_records) is a raw
+        block, its texts left in the bytes; any other read is decoded as the text reader decodes
+        it and goes _blocks' way. (A read is whole lines: a '\n' ends any UTF-8 sequence, so
+        decoding each read on its own gives the text of the whole file.)"""
+        last: float | None = None
+        rest = b""
+        while data := f.read(READ_BYTES):
+            data = rest + data
+            cut = data.rfind(b"\n") + 1
+            rest = data[cut:]
+            if cut:
+                block = self._byte_records_of(data[:cut], last)
+                if len(block):
+                    last = float(block.t[-1])
+                    yield block
+        if rest:
+            block = self._byte_records_of(rest + b"\n", last)
+            if len(block):
+                yield block
+
+    def _byte_records_of(self, raw: bytes, last: float | None) -> LineBlock:
+        if not raw.isascii():
+            return self._records_of(raw.decode("utf-8", errors="backslashreplace"), last)
+        fast = None if b"\r" in raw else _fast_columns(raw, last)
+        if fast is None:
+            return self._slow_records(raw.decode("ascii"), last)
+        t, tabs, ends = fast
+        return LineBlock(t, raw=(raw, tabs + 1, ends))
+
     def _records_of(self, text: str, last: float | None) -> LineBlock:
         fast = _fast_records(text, last)
         return fast if fast is not None else self._slow_records(text, last)
@@ -157,16 +192,26 @@ class Uwblog:
 
 def _fast_records(text: str, last: float | None) -> LineBlock | None:
     """The records of whole lines by whole-array operations, if every line is a good record of
-    the usual shape: exactly one tab, before it a time of the same width on every line (digits
-    and one '.' in the same place), no '\\r', times in order and no jump over MAX_JUMP_S, the
-    first one after ``last``. Then the answer is _slow_records' (with no bad record); else None.
+    the usual shape (see _fast_columns) and there is no '\r'. Then the answer is _slow_records'
+    (with no bad record); else None."""
+    if "\r" in text:
+        return None
+    fast = _fast_columns(text.encode("utf-8", "surrogatepass"), last)
+    if fast is None:
+        return None
+    # One tab a line: the texts are every other piece (the last piece is after the last '\n').
+    return LineBlock(fast[0], text.replace("\n", "\t").split("\t")[1::2])
+
+
+def _fast_columns(raw: bytes, last: float | None) -> tuple[npt.NDArray[np.float64], _Offsets, _Offsets] | None:
+    """The times of whole lines of UTF-8 (ending in '\n', none with a '\r') and where each
+    line's tab and '\n' are, if every line is a good record of the usual shape: exactly one
+    tab, before it a time of the same width on every line (digits and one '.' in the same
+    place), times in order and no jump over MAX_JUMP_S, the first one after ``last``; else None.
 
     Each time is read as N / 10**decimals with N the integer of its digits: N below 2**53 is
     exact in a float64 (every partial sum of digit * 10**k is an integer below N), and so the
     one rounding of the division gives float(time) exactly (float() rounds correctly too)."""
-    if "\r" in text:
-        return None
-    raw = text.encode("utf-8", "surrogatepass")
     buf = np.frombuffer(raw, dtype=np.uint8)
     ends = np.flatnonzero(buf == 10)  # '\n' and '\t' are never inside a UTF-8 character
     tabs = np.flatnonzero(buf == 9)
@@ -181,7 +226,7 @@ def _fast_records(text: str, last: float | None) -> LineBlock | None:
     # One tab on every line, at `width` (n tabs, each in its own line).
     if dot < 0 or not (np.all(tabs - starts == width) and np.all(tabs < ends)):
         return None
-    fields = as_strided(buf, (len(buf) - width + 1, width), (1, 1), writeable=False)[starts]  # (n, width)
+    fields = byte_rows(raw, starts, width)  # (n, width)
     decimals = width - 1 - dot
     if width < 2 or decimals > 22 or not np.all(fields[:, dot] == ord(".")):
         return None
@@ -199,22 +244,32 @@ def _fast_records(text: str, last: float | None) -> LineBlock | None:
         return None
     if not (np.all(t[1:] >= t[:-1]) and np.all(t[1:] <= t[:-1] + MAX_JUMP_S)):
         return None
-    # One tab a line: the texts are every other piece (the last piece is after the last '\n').
-    return LineBlock(t, text.replace("\n", "\t").split("\t")[1::2])
+    return t, tabs, ends
 
 
 def _rechunk(blocks: Iterable[LineBlock], size: int) -> Iterator[LineBlock]:
-    """The same lines in blocks of ``size`` lines (the last one shorter, none empty)."""
-    t: npt.NDArray[np.float64] = np.empty(0, dtype=np.float64)
-    texts: list[str] = []
+    """The same lines in blocks of ``size`` lines (the last one shorter, none empty). Each is a
+    part of one block when it can be (a raw block's parts are raw: they share its bytes); only
+    one that straddles two or more is joined."""
+    pending: list[LineBlock] = []  # the lines of the next block, fewer than size
+    count = 0
     for block in blocks:
-        t, texts = np.concatenate((t, block.t)), texts + block.texts
-        whole = len(texts) - len(texts) % size
-        for i in range(0, whole, size):
-            yield LineBlock(t[i : i + size], texts[i : i + size])
-        t, texts = t[whole:], texts[whole:]
-    if texts:
-        yield LineBlock(t, texts)
+        start = 0
+        if count:
+            need = size - count
+            if len(block) < need:
+                pending.append(block)
+                count += len(block)
+                continue
+            yield LineBlock.join([*pending, block.part(0, need)])
+            pending, count, start = [], 0, need
+        whole = start + (len(block) - start) // size * size
+        for i in range(start, whole, size):
+            yield block.part(i, i + size)
+        if whole < len(block):
+            pending, count = [block.part(whole, len(block))], len(block) - whole
+    if count:
+        yield LineBlock.join(pending)
 
 
 def _read_header(f: TextIO, path: Path) -> dict[str, str]:
@@ -231,6 +286,19 @@ def _read_header(f: TextIO, path: Path) -> dict[str, str]:
         key, sep, value = raw[2:].rstrip("\r\n").partition(":")
         if sep:
             header[key.strip()] = value.strip()
+
+
+def _skip_header(f: BinaryIO, path: Path) -> None:
+    """_read_header for a file read as bytes: the same test of the first line, the same lines
+    skipped."""
+    first = f.readline().decode("utf-8", errors="backslashreplace").rstrip("\r\n")
+    if first != MAGIC:
+        raise UwblogError(f"{path}: not a .uwblog file (first line is {first[:40]!r}, want {MAGIC!r})")
+    while True:
+        pos = f.tell()
+        if not f.readline().startswith(b"# "):
+            f.seek(pos)
+            return
 
 
 def open_uwblog(path: str | Path) -> Uwblog:
