@@ -20,12 +20,13 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from tests.test_replay_blocks import _log_text, _records, _replay, _same_samples, original_records
+from tests.test_replay_blocks import _log_text, _records, _replay, _same_frames, _same_samples, original_records
 from uwbposed import uwblog
+from uwbposed.frames import FrameAssembler
 from uwbposed.simulate import SimOptions, parse_script, simulate
 from uwbposed.sources import tiers
 from uwbposed.sources.tiers import TiersConfig, TiersFormat
-from uwbposed.types import Line, LineBlock, SampleBlock, byte_rows
+from uwbposed.types import Line, LineBlock, RangeSample, SampleBlock, byte_rows
 from uwbposed.uwblog import MAGIC, UwblogError, open_uwblog
 
 # -- the reader ------------------------------------------------------------------------------
@@ -289,3 +290,22 @@ async def test_a_damaged_log_replays_the_same_by_both_paths(tmp_path: Path, tiny
     got = await _replay(log, tiny_model, False, monkeypatch)
     assert got[0] == want[0] and json.dumps(got[1]) == json.dumps(want[1])  # (the skip reasons' order too)
     assert {"out_of_range", "cut_line", "garbage"} <= set(want[1]["skipped"]) and want[1]["frames"] > 100
+
+
+# -- push_block's pair lookup ------------------------------------------------------------------
+
+@settings(max_examples=100, deadline=None)
+@given(st.sampled_from([(2, 3, 4, 5, 6), (0, 1, 255), (3, 300, 7), (-2, 4, 9), (1, 2)]),
+       st.integers(0, 2**32))
+def test_push_block_finds_pairs_of_any_ids(nodes: tuple[int, ...], seed: int) -> None:
+    """Pairs by a table of small ids, or by search when an id is not small: push_all's frames."""
+    rnd = random.Random(seed)
+    ids = [*nodes, *nodes, *nodes, 1, 6, 256, -1, 10**12]
+    t = 1e9 + np.cumsum([rnd.choice([0.0, 0.001, 0.005, 0.3]) for _ in range(300)])
+    samples = [RangeSample(x, rnd.choice(ids), rnd.choice(ids), rnd.uniform(0, 5)) for x in t.tolist()]
+    ref, new = FrameAssembler(nodes), FrameAssembler(nodes)
+    want = [f for i in range(0, 300, 50) for f in ref.push_all(samples[i : i + 50])]
+    got = [f for i in range(0, 300, 50) for f in new.push_block(SampleBlock.of(samples[i : i + 50]))]
+    _same_frames(got, want)
+    assert new.stats == ref.stats and new.last_samples()[0].tobytes() == ref.last_samples()[0].tobytes()
+    assert np.array_equal(new.last_samples()[1], ref.last_samples()[1])

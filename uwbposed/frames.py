@@ -54,6 +54,12 @@ class FrameAssembler:
         self._pair_table = np.full((len(self.nodes), len(self.nodes)), -1, dtype=np.intp)  # by node positions
         for i, (a, b) in enumerate(self.pairs):
             self._pair_table[self.nodes.index(a), self.nodes.index(b)] = i
+        # The same by node ids, while they are small (they are: TIERS firmware numbers its nodes).
+        side = self.nodes[-1] + 1 if self.nodes[0] >= 0 and self.nodes[-1] < 256 else 0
+        self._pair_by_ids = np.full((side, side), -1, dtype=np.intp)
+        if side:
+            for i, (a, b) in enumerate(self.pairs):
+                self._pair_by_ids[a, b] = i
         self._period = 1.0 / self.rate_hz
         n = len(self.pairs)
         self._values = np.zeros(n, dtype=np.float32)
@@ -124,7 +130,10 @@ class FrameAssembler:
         n_pairs = len(self.pairs)
         pair = self._pair_of(block.a, block.b)
         known = pair >= 0
-        t, pair, metres = block.t[known], pair[known], block.metres[known].astype(np.float32)
+        if known.all():
+            t, metres = block.t, block.metres.astype(np.float32)
+        else:
+            t, pair, metres = block.t[known], pair[known], block.metres[known].astype(np.float32)
         if not len(t):
             self.stats.ignored_samples += len(block.t)
             return []
@@ -146,7 +155,7 @@ class FrameAssembler:
         # State before each sample: every pair's latest accepted sample (its index), -1 for none.
         times_before = np.array(self._times)
         accepted = np.flatnonzero(t >= times_before[pair])
-        latest = np.full((len(t) + 1, n_pairs), -1, dtype=np.intp)
+        latest = np.full((len(t) + 1, n_pairs), -1, dtype=np.int32 if len(t) < 2**31 else np.intp)
         latest[accepted + 1, pair[accepted]] = accepted
         np.maximum.accumulate(latest, axis=0, out=latest)
         before = latest[closers]
@@ -169,6 +178,9 @@ class FrameAssembler:
 
     def _pair_of(self, a: npt.NDArray[np.int64], b: npt.NDArray[np.int64]) -> npt.NDArray[np.intp]:
         """Each (a, b)'s index in ``pairs``, -1 for a pair not there."""
+        side = len(self._pair_by_ids)
+        if len(a) and side and min(a.min(), b.min()) >= 0 and max(a.max(), b.max()) < side:
+            return self._pair_by_ids[a, b]
         nodes = self._nodes_array
         ia = np.minimum(np.searchsorted(nodes, a), len(nodes) - 1)
         ib = np.minimum(np.searchsorted(nodes, b), len(nodes) - 1)
