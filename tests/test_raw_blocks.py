@@ -201,9 +201,11 @@ def _block_texts(draw: st.DrawFn) -> list[str]:
 
 @settings(max_examples=300, deadline=None)
 @given(_block_texts(), st.randoms(use_true_random=False), st.sampled_from([(0.05, 20.0), (0.0, 1.5), (1.0, 1e9)]),
-       st.sampled_from([8, 1, 3]), st.sampled_from([2048, 3]), st.sampled_from([tiers.MEMO_LINES, 5]))
+       st.sampled_from([8, 1, 3]), st.sampled_from([2048, 3]), st.sampled_from([tiers.MEMO_LINES, 5]),
+       st.sampled_from([64, 0, 3]))
 def test_parse_block_of_raw_blocks_gives_parse_many_s_samples_and_counts(
-    texts: list[str], rnd: random.Random, limits: tuple[float, float], min_rows: int, tile: int, memo: int
+    texts: list[str], rnd: random.Random, limits: tuple[float, float], min_rows: int, tile: int, memo: int,
+    few: int
 ) -> None:
     """Cut into blocks of any size, each raw, of texts, or through parse_many (one format, one
     memo): the samples bit for bit and the counts, in their order, of parse_many alone."""
@@ -212,6 +214,7 @@ def test_parse_block_of_raw_blocks_gives_parse_many_s_samples_and_counts(
         mp.setattr(tiers, "_MIN_ROWS", min_rows)
         mp.setattr(tiers, "_TILE_ROWS", tile)
         mp.setattr(tiers, "MEMO_LINES", memo)
+        mp.setattr(tiers, "_FEW_OTHERS", few)
         one, blk = TiersFormat(TiersConfig(min_m=lo, max_m=hi)), TiersFormat(TiersConfig(min_m=lo, max_m=hi))
         i = 0
         while i < len(texts) or i == 0:

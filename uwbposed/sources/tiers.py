@@ -107,8 +107,9 @@ class TiersFormat(LineFormat):
     def _parse_raw(self, t: _Floats, data: bytes, starts: npt.NDArray[np.intp],
                    ends: npt.NDArray[np.intp]) -> SampleBlock:
         """parse_block of a raw block: the lines of a usual shape by columns (_raw_columns), then
-        _parse_text's tests on whole arrays (_judge); the few others through parse_many's memo,
-        one by one. Then the samples and the skip reasons back in the lines' order."""
+        _parse_text's tests on whole arrays (_judge); the others through parse_many's memo one
+        by one if they are few, else through the memo of codes. Then the samples and the skip
+        reasons back in the lines' order."""
         n = len(starts)
         at, ca, cb, d1, d2, rest = _raw_columns(data, starts, ends, self._shapes)
         if len(self._shapes) > 256:
@@ -119,7 +120,18 @@ class TiersFormat(LineFormat):
             is_sample = creason < 0
             skip_at, skip_reason = at[~is_sample], creason[~is_sample]
             at, ca, cb, cmetres = at[is_sample], ca[is_sample], cb[is_sample], cmetres[is_sample]
-        if len(rest):
+        if len(rest) > _FEW_OTHERS:  # many: the memo of codes, as for a block of texts
+            text = data.decode("ascii")  # (ASCII: a character a byte, the same offsets)
+            codes = self._codes_of(list(map(text.__getitem__, map(slice, starts[rest].tolist(), ends[rest].tolist()))))
+            reason = self._reason[codes]
+            is_sample = reason < 0
+            skip_at = np.concatenate((skip_at, rest[~is_sample]))
+            skip_reason = np.concatenate((skip_reason, reason[~is_sample]))
+            kept = codes[is_sample]
+            at = np.concatenate((at, rest[is_sample]))
+            ca, cb = np.concatenate((ca, self._a[kept])), np.concatenate((cb, self._b[kept]))
+            cmetres = np.concatenate((cmetres, self._metres[kept]))
+        elif len(rest):  # a few: one by one, through parse_many's memo
             memo, learn, number = self._memo, self._learn, self._reason_number
             rest_at: list[int] = []
             found: list[tuple[int, int, float]] = []
@@ -356,6 +368,7 @@ def _fit(shape: _Shape, m: npt.NDArray[np.uint8]) -> tuple[npt.NDArray[np.bool_]
 
 _LAYOUT = bytes.maketrans(b"0123456789", b"0000000000")
 _MIN_ROWS = 8  # fewer lines of a length than this: the memo is cheaper than the columns
+_FEW_OTHERS = 64  # a raw block's other lines up to this many go one by one, more through the codes
 _MAX_LAYOUTS = 16  # tried in a block's lines of one length (ids and distances of several widths)
 
 
@@ -391,8 +404,9 @@ def _raw_columns(data: bytes, starts: npt.NDArray[np.intp], ends: npt.NDArray[np
             if layout not in shapes:
                 shapes[layout] = _shape_of(layout.decode("ascii"))
             shape = shapes[layout]
-            if shape is None:  # the same line again is not usual either
-                bad = _bad_rows((m != m[0]).reshape(-1), width)
+            if shape is None:  # nor is any line of the same layout
+                layouts = np.where(m - np.uint8(_DIGIT) <= 9, np.uint8(_DIGIT), m)
+                bad = _bad_rows((layouts != np.frombuffer(layout, dtype=np.uint8)).reshape(-1), width)
                 others.append(rows if bad is None else rows[~bad])
             else:
                 bad, a, b, d1, d2 = _fit(shape, m)
