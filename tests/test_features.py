@@ -202,6 +202,31 @@ def test_stream_push_many_equals_push_one_by_one(name: str) -> None:
         assert np.array_equal(a, b)
 
 
+@given(steps=st.lists(st.sampled_from([1 / 15, 0.1, 0.1 + 1e-12, 0.0999999, 0.3, 2.0]), min_size=1, max_size=120),
+       sizes=st.lists(st.integers(0, 40), min_size=1, max_size=8).filter(any), window=st.integers(1, 9))
+@settings(max_examples=200, deadline=None)
+def test_stream_push_many_windows_restart_at_gaps_as_push_does(steps: list[float], sizes: list[int],
+                                                              window: int) -> None:
+    """Frame steps at and around the gap limit (1.5 frame periods: 0.1 s), chunked any way: the
+    same frames get features, with the same values, as push() one by one."""
+    t = 1750000000.0 + np.cumsum(steps)
+    X = np.random.default_rng(len(steps)).uniform(0.3, 3.0, (len(t), 4)).astype(np.float32)
+    spec = FeatureSpec(name="quantile_ranks", n_pairs=4, window=window)
+    one = FeaturePipeline(spec).stream()
+    expected = [(i, f) for i in range(len(t)) if (f := one.push(float(t[i]), X[i])) is not None]
+    many = FeaturePipeline(spec).stream()
+    got: list[tuple[int, np.ndarray]] = []
+    i = 0
+    for size in itertools.cycle(sizes):
+        if i >= len(t):
+            break
+        F, keep = many.push_many([float(x) for x in t[i : i + size]], X[i : i + size])
+        got.extend((i + k, F[j]) for j, k in enumerate(keep))
+        i += size
+    assert [k for k, _ in got] == [k for k, _ in expected]
+    assert all(np.array_equal(a, b) for (_, a), (_, b) in zip(got, expected, strict=True))
+
+
 @pytest.mark.parametrize("name", sorted(ONE_WINDOW))
 @given(window=st.integers(1, 40), n_pairs=st.integers(1, 12), data=st.data())
 @settings(max_examples=150, deadline=None)
