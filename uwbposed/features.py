@@ -30,6 +30,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 import numpy.typing as npt
+from numpy.lib.stride_tricks import sliding_window_view
 
 FEATURE_VERSION = 1
 Array = npt.NDArray[np.float32]
@@ -198,8 +199,14 @@ class FeatureStream:
             if count == w:
                 keep.append(j)
         if keep:
-            idx = (np.asarray(keep) + h)[:, None] + np.arange(-w + 1, 1)[None, :]
-            features = self.pipeline.features(X[idx])
+            first = keep[0] + h - w + 1  # where the first kept frame's window starts in X
+            if keep[-1] - keep[0] + 1 == len(keep):
+                # One run (no gap in the chunk): the windows are consecutive slices of X, taken
+                # as a view (no gather): half the features' time on a replay's chunk.
+                windows = sliding_window_view(X, w, axis=0)[first : first + len(keep)].transpose(0, 2, 1)
+            else:
+                windows = X[(np.asarray(keep) + h)[:, None] + np.arange(-w + 1, 1)[None, :]]
+            features = self.pipeline.features(windows)
         else:
             features = np.zeros((0, self.pipeline.n_features), np.float32)
         # Leave the ring as push() would have: the run's last `count` frames end at slot w-1.
