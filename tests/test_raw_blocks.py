@@ -22,7 +22,9 @@ from hypothesis import strategies as st
 
 from tests.test_replay_blocks import _log_text, _records, _replay, _same_frames, _same_samples, original_records
 from uwbposed import uwblog
+from uwbposed.config import parse_config
 from uwbposed.frames import FrameAssembler
+from uwbposed.service import Service
 from uwbposed.simulate import SimOptions, parse_script, simulate
 from uwbposed.sources import tiers
 from uwbposed.sources.tiers import TiersConfig, TiersFormat
@@ -201,18 +203,15 @@ def _block_texts(draw: st.DrawFn) -> list[str]:
 
 @settings(max_examples=300, deadline=None)
 @given(_block_texts(), st.randoms(use_true_random=False), st.sampled_from([(0.05, 20.0), (0.0, 1.5), (1.0, 1e9)]),
-       st.sampled_from([8, 1, 3]), st.sampled_from([2048, 3]), st.sampled_from([tiers.MEMO_LINES, 5]),
-       st.sampled_from([64, 0, 3]))
+       st.sampled_from([8, 1, 3]), st.sampled_from([tiers.MEMO_LINES, 5]), st.sampled_from([64, 0, 3]))
 def test_parse_block_of_raw_blocks_gives_parse_many_s_samples_and_counts(
-    texts: list[str], rnd: random.Random, limits: tuple[float, float], min_rows: int, tile: int, memo: int,
-    few: int
+    texts: list[str], rnd: random.Random, limits: tuple[float, float], min_rows: int, memo: int, few: int
 ) -> None:
     """Cut into blocks of any size, each raw, of texts, or through parse_many (one format, one
     memo): the samples bit for bit and the counts, in their order, of parse_many alone."""
     lo, hi = limits
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(tiers, "_MIN_ROWS", min_rows)
-        mp.setattr(tiers, "_TILE_ROWS", tile)
         mp.setattr(tiers, "MEMO_LINES", memo)
         mp.setattr(tiers, "_FEW_OTHERS", few)
         one, blk = TiersFormat(TiersConfig(min_m=lo, max_m=hi)), TiersFormat(TiersConfig(min_m=lo, max_m=hi))
@@ -312,3 +311,70 @@ def test_push_block_finds_pairs_of_any_ids(nodes: tuple[int, ...], seed: int) ->
     _same_frames(got, want)
     assert new.stats == ref.stats and new.last_samples()[0].tobytes() == ref.last_samples()[0].tobytes()
     assert np.array_equal(new.last_samples()[1], ref.last_samples()[1])
+
+
+# -- found by a differential fuzzer (a review): crashes and blow-ups the two paths must not have ---
+
+def _both_paths(path: Path) -> tuple[list[Line], list[Line], int, int]:
+    by_lines, by_blocks = open_uwblog(path), open_uwblog(path)
+    lines = list(by_lines.lines())
+    blocks = _lines_of(list(by_blocks.blocks(4096)))
+    return lines, blocks, by_lines.bad_records, by_blocks.bad_records
+
+
+def test_a_time_of_hundreds_of_digits_is_read_or_skipped_not_a_crash(tmp_path: Path) -> None:
+    """float(10**k) of a 400-digit time overflowed in the columns reader: such a read goes the
+    record-by-record way, which reads it as the number it is."""
+    records = "".join("0" * 400 + f"{1750000000 + i / 15:.6f}\t3;2;1.55;1.55;0.00;0.00\n" for i in range(40))
+    path = tmp_path / "long.uwblog"
+    path.write_text(f"{MAGIC}\n{records}")
+    lines, blocks, bad_l, bad_b = _both_paths(path)
+    assert lines == blocks and bad_l == bad_b == 0 and len(lines) == 40 and lines[0].t == 1750000000.0
+
+
+async def test_a_first_time_past_the_year_5138_is_damage(tmp_path: Path) -> None:
+    """A first record at 1e308 (or past MAX_TIME_S) was accepted, and then every frame's tick
+    overflowed: it is a bad record now, and the replay runs on the rest."""
+    good = "".join(f"{1750000000 + i / 15:.6f}\t3;2;1.55;1.55;0.00;0.00\n" for i in range(40))
+    for first in ("1" + "0" * 308 + ".5", "200000000000.000000"):
+        path = tmp_path / "huge.uwblog"
+        path.write_text(f"{MAGIC}\n{first}\t3;2;1.55;1.55;0.00;0.00\n" + good)
+        lines, blocks, bad_l, bad_b = _both_paths(path)
+        assert lines == blocks and len(lines) == 40 and bad_l == bad_b == 1
+        service = Service(parse_config({"source": {"replay": str(path)}}))
+        assert await service.run() == 0  # (the tick of 1e308 * 15 overflowed here)
+        assert service.status()["lines"] == 40
+
+
+def test_a_long_run_without_a_newline_costs_its_length(tmp_path: Path) -> None:
+    """A NUL-filled tail after a power cut, 3 MiB with no newline, between good records: one
+    bad record, the records after it kept, by both readers (each read of it was copied again
+    with the rest before: quadratic in its length)."""
+    good = "".join(f"{1750000000 + i / 15:.6f}\t3;2;1.55;1.55;0.00;0.00\n" for i in range(40))
+    path = tmp_path / "nul.uwblog"
+    path.write_bytes(f"{MAGIC}\n{good}".encode() + b"\x00" * (3 << 20) + b"\n" + good.replace("17500000", "17500001").encode())
+    lines, blocks, bad_l, bad_b = _both_paths(path)
+    assert lines == blocks and len(lines) == 80 and bad_l == bad_b == 1
+
+
+def test_many_layouts_of_one_length_keep_their_shapes_small() -> None:
+    """Lines of one length in many layouts (ids and decimals of several widths) each give the
+    parser a layout to remember: a layout costs its own width of bytes (it cost 2 x 2048 widths,
+    and a block of such lines 1.8 GB), and the answers stay parse_many's."""
+    texts = []
+    for i in range(16):
+        a, b = "1" * (1 + i % 4), "2" * (1 + i // 4)
+        head = f"{a};{b};1.55;1.56;"
+        texts += [head + "x" * (120 - len(head) - 2) + ";x"] * 9
+    assert len({len(t) for t in texts}) == 1
+    t = np.arange(len(texts)) / 15.0 + 1750000000.0
+    data = "".join(x + "\n" for x in texts).encode()
+    ends = np.flatnonzero(np.frombuffer(data, np.uint8) == 10)
+    starts = np.concatenate(([0], ends[:-1] + 1))
+    fast, slow = TiersFormat(), TiersFormat()
+    got = fast.parse_block(LineBlock(t, raw=(data, starts, ends)))
+    want = SampleBlock.of(slow.parse_many([Line(float(x), s) for x, s in zip(t, texts, strict=True)]))
+    _same_samples(got, want)
+    assert fast.stats() == slow.stats()
+    shapes = [s for s in fast._shapes.values() if s is not None]
+    assert len(shapes) >= 8 and all(s.lo.nbytes + s.span.nbytes <= 2 * 120 for s in shapes)

@@ -39,9 +39,10 @@ _NODES = (2, 3, 4, 5, 6)
 def original_records(text: str) -> tuple[list[Line], int]:
     """Uwblog._records as it was before the block reader (bf8c0a5), line by line. (Not
     test_hot_path's reference_records: that one tests a jump as `t - last > 3600`, which a
-    float rounding can tell apart from the reader's `t <= last + 3600` by one record.)"""
+    float rounding can tell apart from the reader's `t <= last + 3600` by one record.) With one
+    rule added since: a first time past MAX_TIME_S (1e11) is damage."""
     out, bad = [], 0
-    lo, hi = -math.inf, math.inf
+    lo, hi = -math.inf, 1e11
     for raw in io.StringIO(text, newline="\n"):
         ts, tab, rest = raw.partition("\t")
         if tab and ts.replace(".", "", 1).isdecimal():

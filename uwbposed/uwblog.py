@@ -21,10 +21,10 @@ import contextlib
 import io
 import itertools
 import math
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import BinaryIO, TextIO
+from typing import AnyStr, BinaryIO, TextIO
 
 import numpy as np
 import numpy.typing as npt
@@ -35,6 +35,7 @@ _Offsets = npt.NDArray[np.intp]
 
 MAGIC = "# uwbposed-log 1"
 MAX_JUMP_S = 3600.0  # a record this far ahead of the one before is damaged, not a pause
+MAX_TIME_S = 1e11  # a record time past this (the year 5138) is damaged (and keeps time * rate finite)
 READ_CHARS = 1 << 18  # a reader's read: some 6000 lines, checked and split at once
 READ_BYTES = 1 << 18  # the same for blocks(), which reads bytes
 
@@ -116,19 +117,10 @@ class Uwblog:
         into columns by whole-array operations; a read with any other line goes record by record
         (_slow_records), the one definition of what a good record is."""
         last: float | None = None  # the time of the last record accepted (bounds the next one)
-        rest = ""
-        while data := f.read(READ_CHARS):
-            data = rest + data
-            cut = data.rfind("\n") + 1
-            rest = data[cut:]
-            if cut:
-                block = self._records_of(data[:cut], last)
-                if block.texts:
-                    last = float(block.t[-1])
-                    yield block
-        if rest:  # the file's last line, without its newline
-            block = self._records_of(rest + "\n", last)
+        for lines in _whole_lines(f.read, READ_CHARS, "\n"):
+            block = self._records_of(lines, last)
             if block.texts:
+                last = float(block.t[-1])
                 yield block
 
     def _byte_blocks(self, f: BinaryIO) -> Iterator[LineBlock]:
@@ -138,19 +130,10 @@ class Uwblog:
         it and goes _blocks' way. (A read is whole lines: a '\n' ends any UTF-8 sequence, so
         decoding each read on its own gives the text of the whole file.)"""
         last: float | None = None
-        rest = b""
-        while data := f.read(READ_BYTES):
-            data = rest + data
-            cut = data.rfind(b"\n") + 1
-            rest = data[cut:]
-            if cut:
-                block = self._byte_records_of(data[:cut], last)
-                if len(block):
-                    last = float(block.t[-1])
-                    yield block
-        if rest:
-            block = self._byte_records_of(rest + b"\n", last)
+        for lines in _whole_lines(f.read, READ_BYTES, b"\n"):
+            block = self._byte_records_of(lines, last)
             if len(block):
+                last = float(block.t[-1])
                 yield block
 
     def _byte_records_of(self, raw: bytes, last: float | None) -> LineBlock:
@@ -168,7 +151,7 @@ class Uwblog:
 
     def _slow_records(self, text: str, last: float | None) -> LineBlock:
         """The good records of whole lines, one by one; the others counted in bad_records."""
-        lo, hi = (-math.inf, math.inf) if last is None else (last, last + MAX_JUMP_S)  # where the next time may fall
+        lo, hi = (-math.inf, MAX_TIME_S) if last is None else (last, last + MAX_JUMP_S)  # where the next time may fall
         times: list[float] = []
         texts: list[str] = []
         for raw in text.split("\n")[:-1]:
@@ -188,6 +171,25 @@ class Uwblog:
             elif not raw.startswith("#"):
                 self.bad_records += 1
         return LineBlock(np.array(times, dtype=np.float64), texts)
+
+
+def _whole_lines(read: Callable[[int], AnyStr], size: int, newline: AnyStr) -> Iterator[AnyStr]:
+    """A file's contents in reads of ``size``, each cut after its last newline, the rest carried
+    to the next; the last line is given its newline if it lacks one. A read with no newline is
+    held and joined once with what follows (a line longer than a read, a run of NUL bytes after
+    a power cut, costs its length, not its length times the reads it spans)."""
+    held: list[AnyStr] = []  # the start of a line that has not ended yet
+    while data := read(size):
+        cut = data.rfind(newline) + 1
+        if not cut:
+            held.append(data)
+            continue
+        held.append(data[:cut])
+        yield newline[:0].join(held)
+        held = [data[cut:]] if cut < len(data) else []
+    if held:  # the file's last line, without its newline
+        held.append(newline)
+        yield newline[:0].join(held)
 
 
 def _fast_records(text: str, last: float | None) -> LineBlock | None:
@@ -228,7 +230,8 @@ def _fast_columns(raw: bytes, last: float | None) -> tuple[npt.NDArray[np.float6
         return None
     fields = byte_rows(raw, starts, width)  # (n, width)
     decimals = width - 1 - dot
-    if width < 2 or decimals > 22 or not np.all(fields[:, dot] == ord(".")):
+    # (Over 24 characters, N < 2**53 only with leading zeros: left to _slow_records.)
+    if width < 2 or width > 24 or decimals > 22 or not np.all(fields[:, dot] == ord(".")):
         return None
     digits = fields - np.uint8(ord("0"))  # anything below '0' wraps round to > 9
     digits[:, dot] = 0
@@ -240,7 +243,7 @@ def _fast_columns(raw: bytes, last: float | None) -> tuple[npt.NDArray[np.float6
     if not np.all(whole < 2.0**53):
         return None
     t = whole / float(10**decimals)
-    if last is not None and not last <= t[0] <= last + MAX_JUMP_S:
+    if not (t[0] <= MAX_TIME_S if last is None else last <= t[0] <= last + MAX_JUMP_S):
         return None
     if not (np.all(t[1:] >= t[:-1]) and np.all(t[1:] <= t[:-1] + MAX_JUMP_S)):
         return None

@@ -284,7 +284,7 @@ class _Shape(NamedTuple):
     """The columns of one usual line's layout (its digits as '0'), for lines of its length: a
     line fits if each byte minus ``lo`` is at most ``span`` (a digit where it has a digit, its
     '.' and first five ';' where it has them, anything but a ';' elsewhere: uint8 arithmetic
-    wraps round), ``lo`` and ``span`` repeated for _TILE_ROWS lines; the digits of the four
+    wraps round), ``lo`` and ``span`` one line's worth; the digits of the four
     numbers are in columns ``digits``, their integers ``(line[digits] - '0') @ scale`` (float32
     when no number has more than 7 digits: below 2**24, exact too), and ``tens`` the
     10**decimals of the two distances."""
@@ -296,9 +296,6 @@ class _Shape(NamedTuple):
     scale: _Floats  # (len(digits), 4)
     scale32: npt.NDArray[np.float32] | None  # the same, if small enough
     tens: tuple[float, float]
-
-
-_TILE_ROWS = 2048
 
 
 def _shape_of(layout: str) -> _Shape | None:
@@ -329,16 +326,18 @@ def _shape_of(layout: str) -> _Shape | None:
         if j >= 2 and dot >= 0:
             tens[j - 2] = float(10 ** (stop - dot - 1))
     small = scale.max() < 1e7  # every number below 10**7 < 2**24
-    return _Shape(len(layout), np.tile(lo, _TILE_ROWS), np.tile(span, _TILE_ROWS), digits, scale,
-                  scale.astype(np.float32) if small else None, (tens[0], tens[1]))
+    return _Shape(len(layout), lo, span, digits, scale, scale.astype(np.float32) if small else None,
+                  (tens[0], tens[1]))
 
 
-def _bad_rows(bad: npt.NDArray[np.bool_], width: int) -> npt.NDArray[np.bool_] | None:
-    """Which rows of a (rows, width) matrix, flat, have a True: None if none has."""
-    if not bad.any():
+def _bad_rows(bad: npt.NDArray[np.bool_]) -> npt.NDArray[np.bool_] | None:
+    """Which rows of a (rows, width) matrix have a True: None if none has (one pass over the
+    whole matrix for the usual answer, not one reduction a row)."""
+    flat = bad.reshape(-1)
+    if not flat.any():
         return None
-    rows = np.zeros(len(bad) // width, dtype=bool)
-    rows[np.flatnonzero(bad) // width] = True
+    rows = np.zeros(len(bad), dtype=bool)
+    rows[np.flatnonzero(flat) // bad.shape[1]] = True
     return rows
 
 
@@ -347,13 +346,7 @@ def _fit(shape: _Shape, m: npt.NDArray[np.uint8]) -> tuple[npt.NDArray[np.bool_]
     """Which rows of ``m`` (lines of the shape's width as bytes, C-contiguous) do not fit the
     shape (None: they all fit), and the four numbers of those that do, as int() and float() give
     them."""
-    flat = m.reshape(-1)
-    n = len(flat)
-    if n <= len(shape.lo):
-        bad = _bad_rows(np.subtract(flat, shape.lo[:n]) > shape.span[:n], shape.width)
-    else:
-        reps = len(m) // _TILE_ROWS + 1
-        bad = _bad_rows(np.subtract(flat, np.tile(shape.lo, reps)[:n]) > np.tile(shape.span, reps)[:n], shape.width)
+    bad = _bad_rows(np.subtract(m, shape.lo) > shape.span)  # (lo and span one line's, broadcast)
     fits = m[:, shape.digits] if bad is None else m[:, shape.digits][~bad]
     ones = fits - np.uint8(_DIGIT)
     numbers: npt.NDArray[np.floating[Any]] = (
@@ -406,7 +399,7 @@ def _raw_columns(data: bytes, starts: npt.NDArray[np.intp], ends: npt.NDArray[np
             shape = shapes[layout]
             if shape is None:  # nor is any line of the same layout
                 layouts = np.where(m - np.uint8(_DIGIT) <= 9, np.uint8(_DIGIT), m)
-                bad = _bad_rows((layouts != np.frombuffer(layout, dtype=np.uint8)).reshape(-1), width)
+                bad = _bad_rows(layouts != np.frombuffer(layout, dtype=np.uint8))
                 others.append(rows if bad is None else rows[~bad])
             else:
                 bad, a, b, d1, d2 = _fit(shape, m)
