@@ -352,7 +352,8 @@ def test_a_long_run_without_a_newline_costs_its_length(tmp_path: Path) -> None:
     with the rest before: quadratic in its length)."""
     good = "".join(f"{1750000000 + i / 15:.6f}\t3;2;1.55;1.55;0.00;0.00\n" for i in range(40))
     path = tmp_path / "nul.uwblog"
-    path.write_bytes(f"{MAGIC}\n{good}".encode() + b"\x00" * (3 << 20) + b"\n" + good.replace("17500000", "17500001").encode())
+    later = good.replace("17500000", "17500001")  # (after the run: within MAX_JUMP_S of the records before)
+    path.write_bytes(f"{MAGIC}\n{good}".encode() + b"\x00" * (3 << 20) + b"\n" + later.encode())
     lines, blocks, bad_l, bad_b = _both_paths(path)
     assert lines == blocks and len(lines) == 80 and bad_l == bad_b == 1
 
