@@ -160,19 +160,13 @@ class TiersFormat(LineFormat):
             order = np.argsort(skip_at, kind="stable")
             for r, count in Counter(skip_reason[order].tolist()).items():  # in the order they come
                 self.skipped[self._reasons[r]] += count
-        if len(at) == n:  # every line a sample: at is 0..n-1, maybe in another order
-            if np.any(at[1:] < at[:-1]):
-                order = np.argsort(at, kind="stable")
-                ca, cb, cmetres = ca[order], cb[order], cmetres[order]
-            self.lines += n
-            self.samples += n
-            return SampleBlock(t, ca, cb, cmetres)
-        if np.any(at[1:] < at[:-1]):
+        if np.any(at[1:] < at[:-1]):  # back in the lines' order
             order = np.argsort(at, kind="stable")
             at, ca, cb, cmetres = at[order], ca[order], cb[order], cmetres[order]
         self.lines += n
         self.samples += len(at)
-        return SampleBlock(t[at], ca, cb, cmetres)
+        # Every line a sample (at is 0..n-1): the block's own times, no copy.
+        return SampleBlock(t if len(at) == n else t[at], ca, cb, cmetres)
 
     def _codes_of(self, texts: list[str]) -> npt.NDArray[np.intp]:
         """The memo's code of each text (new ones learnt)."""
