@@ -16,7 +16,7 @@ $(STAMP): pyproject.toml
 venv: $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/python -m uwbposed.demo
+	$(BIN)/uwbposed demo
 
 test: $(STAMP)
 	$(BIN)/ruff check uwbposed tests benchmarks plugins

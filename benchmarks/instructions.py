@@ -87,12 +87,12 @@ def _floor(n: int) -> None:
 
 
 def _replay(seconds: int) -> None:
-    from uwbposed.bench import replay_script
     from uwbposed.config import parse_config
+    from uwbposed.devtools.bench import replay_script
+    from uwbposed.devtools.simulate import SimOptions, parse_script, simulate
     from uwbposed.logs import setup_logging
     from uwbposed.model import DEFAULT_MODEL, PostureModel
     from uwbposed.service import Service
-    from uwbposed.simulate import SimOptions, parse_script, simulate
 
     setup_logging("console", "error")
     model = PostureModel.load(DEFAULT_MODEL)

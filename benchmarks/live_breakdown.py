@@ -22,15 +22,15 @@ from typing import Any
 
 import numpy as np
 
-from uwbposed import bench
 from uwbposed.config import parse_config
+from uwbposed.devtools import bench
+from uwbposed.devtools.standins import StandInTello
 from uwbposed.logs import setup_logging
 from uwbposed.model import DEFAULT_MODEL, ModelStream, PostureModel
 from uwbposed.robots import tello
 from uwbposed.robots.base import PostureMailbox
 from uwbposed.service import Pipeline, Service
 from uwbposed.sources.serial import SerialLines
-from uwbposed.standins import StandInTello
 
 marks: dict[str, float] = {}
 

@@ -26,9 +26,9 @@ from typing import Any
 
 import yaml
 
-from uwbposed import bench
+from uwbposed.devtools import bench
+from uwbposed.devtools.standins import StandInListener, StandInTello
 from uwbposed.model import DEFAULT_MODEL
-from uwbposed.standins import StandInListener, StandInTello
 
 
 def sample(pid: int) -> dict[str, Any]:

@@ -40,9 +40,9 @@ def main() -> int:
         return 2
 
     from uwbposed.config import parse_config
+    from uwbposed.devtools.simulate import SimOptions, parse_script, simulate
     from uwbposed.model import PostureModel
     from uwbposed.service import Service
-    from uwbposed.simulate import SimOptions, parse_script, simulate
 
     model = PostureModel.load(sys.argv[1] if len(sys.argv) > 1 else None)
     with tempfile.TemporaryDirectory() as d:

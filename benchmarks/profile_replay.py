@@ -16,12 +16,12 @@ import sys
 import time
 from pathlib import Path
 
-from uwbposed.bench import replay_script
 from uwbposed.config import parse_config
+from uwbposed.devtools.bench import replay_script
+from uwbposed.devtools.simulate import SimOptions, parse_script, simulate
 from uwbposed.logs import setup_logging
 from uwbposed.model import DEFAULT_MODEL, PostureModel
 from uwbposed.service import Service
-from uwbposed.simulate import SimOptions, parse_script, simulate
 
 
 async def replay(log: Path, model: PostureModel) -> None:

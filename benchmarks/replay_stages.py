@@ -20,13 +20,13 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from uwbposed.bench import replay_script
 from uwbposed.config import parse_config
+from uwbposed.devtools.bench import replay_script
+from uwbposed.devtools.simulate import SimOptions, parse_script, simulate
 from uwbposed.frames import FrameAssembler
 from uwbposed.model import DEFAULT_MODEL, PostureModel
 from uwbposed.posture import Debouncer
 from uwbposed.service import REPLAY_CHUNK_LINES, Service
-from uwbposed.simulate import SimOptions, parse_script, simulate
 from uwbposed.sources.tiers import TiersFormat
 from uwbposed.uwblog import open_uwblog
 

@@ -18,7 +18,7 @@ import subprocess
 import sys
 import time
 
-from uwbposed.bench import _cpu_ns
+from uwbposed.devtools.bench import _cpu_ns
 
 LINE = b"3;2;1.55;1.55;0.00;0.00\r\n"
 

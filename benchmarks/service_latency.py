@@ -1,7 +1,7 @@
 """The service's safety figures, end to end: override latency, stall-to-hover, SIGTERM-to-exit.
 
 A real ``uwbposed run`` subprocess reads a pseudo-terminal fed with simulated TIERS lines in
-real time and flies the project's stand-in Tello on 127.0.0.1 (``uwbposed.standins``). Measured
+real time and flies the project's stand-in Tello on 127.0.0.1 (``uwbposed.devtools.standins``). Measured
 at the stand-in, on its arrival times:
 
 - override: the operator's ``hover`` over the control socket (the same request ``uwbposed ctl``
@@ -33,9 +33,9 @@ from typing import Any
 
 import yaml
 
-from uwbposed.control import request
-from uwbposed.simulate import SimOptions, parse_script, simulate
-from uwbposed.standins import StandInTello
+from uwbposed.components.control import request
+from uwbposed.devtools.simulate import SimOptions, parse_script, simulate
+from uwbposed.devtools.standins import StandInTello
 from uwbposed.uwblog import open_uwblog
 
 HOVER = "rc 0 0 0 0"

@@ -5,7 +5,7 @@ posture, with garbage, dropouts, outliers and link drop-outs, repeated with shif
 ``--speed 0`` through the bundled model to
 
 - a console robot (printing to /dev/null),
-- a Tello backend driving the project's stand-in drone on 127.0.0.1 (``uwbposed.standins``),
+- a Tello backend driving the project's stand-in drone on 127.0.0.1 (``uwbposed.devtools.standins``),
 - a ``zenoh`` posture publisher (a Zenoh peer listening on 127.0.0.1) and a ``turtlebot4``
   backend connected to it (real Zenoh sessions, scouting off),
 
@@ -34,10 +34,10 @@ from pathlib import Path
 from typing import Any
 
 from uwbposed.config import parse_config
+from uwbposed.devtools.simulate import SimOptions, parse_script, simulate
 from uwbposed.logs import setup_logging
 from uwbposed.model import PostureModel
 from uwbposed.service import Service
-from uwbposed.simulate import SimOptions, parse_script, simulate
 from uwbposed.uwblog import UwblogWriter, open_uwblog
 
 SCRIPT = ("standby:30,takeoff:10,standby:20,up:30,forward:40,left:30,right:30,backward:40,down:30,"
@@ -111,7 +111,7 @@ def robots_available(zenoh_port: int) -> list[dict[str, Any]]:
 
 
 async def soak(log: Path, sample_min: float, model: Path | None) -> tuple[list[Sample], dict[str, Any]]:
-    from uwbposed.standins import StandInTello, free_udp_port
+    from uwbposed.devtools.standins import StandInTello, free_udp_port
 
     robots = robots_available(free_udp_port())
     drone: StandInTello | None = None

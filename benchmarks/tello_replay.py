@@ -45,14 +45,14 @@ from typing import Any
 import numpy as np
 
 from uwbposed.config import parse_config
+from uwbposed.devtools.simulate import truth_at
+from uwbposed.devtools.standins import StandInTello, free_udp_port
 from uwbposed.frames import DEFAULT_RATE_HZ, DEFAULT_STALE_S, FrameAssembler
 from uwbposed.logs import setup_logging
 from uwbposed.model import PostureModel
 from uwbposed.posture import Debouncer, PostureConfig
 from uwbposed.service import Service
-from uwbposed.simulate import truth_at
 from uwbposed.sources.tiers import TiersFormat
-from uwbposed.standins import StandInTello, free_udp_port
 from uwbposed.training.bags import read_bag
 from uwbposed.training.dataset import Dataset, normalise_label
 from uwbposed.types import Prediction
@@ -121,7 +121,7 @@ def write_enrollment(data: Path, wearer: str, folder: Path, seconds: float) -> l
 
 def enrolled_model(base: Path, recordings: list[Path], wearer: str, path: Path) -> Path:
     """Exactly ``uwbposed enroll --base BASE --output PATH --wearer WEARER RECORDING...``."""
-    from uwbposed.enroll import enroll_from_files
+    from uwbposed.commands.enroll import enroll_from_files
 
     out = io.StringIO()
     rc = enroll_from_files(base, recordings, path, wearer, out)

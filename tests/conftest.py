@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from tests.helpers import train_tiny_model
-from uwbposed.simulate import SimOptions, parse_script, simulate
+from uwbposed.devtools.simulate import SimOptions, parse_script, simulate
 
 DEMO_SCRIPT = "standby:4,takeoff:3,standby:2,up:3,forward:3,left:3,right:3,backward:3,down:3,standby:2,land:3,standby:2"
 

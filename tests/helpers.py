@@ -72,8 +72,8 @@ def train_tiny_model(path: Path, seed: int = 0) -> Path:
     from sklearn.pipeline import make_pipeline
     from sklearn.preprocessing import StandardScaler
 
+    from uwbposed.devtools.simulate import Segment, SimOptions, simulate
     from uwbposed.features import FeatureSpec
-    from uwbposed.simulate import Segment, SimOptions, simulate
     from uwbposed.sources.tiers import TiersFormat
     from uwbposed.training.dataset import BODY_NODES, Recording, frames_dataset
     from uwbposed.types import POSTURES

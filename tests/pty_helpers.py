@@ -1,5 +1,5 @@
 """Helpers for tests through the real serial stack: the stand-in DWM1001 listener on a
-pseudo-terminal (``uwbposed.standins.StandInListener``: the daemon opens the pty's slave by a
+pseudo-terminal (``uwbposed.devtools.standins.StandInListener``: the daemon opens the pty's slave by a
 stable symlink, as a udev rule gives a real listener; the test writes TIERS lines into the master,
 one byte at a time or in bursts, with garbage and cut lines; ``unplug()``/``plug()``), and
 simulated TIERS lines.
@@ -16,8 +16,8 @@ import random
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
-from uwbposed.simulate import SimOptions, parse_script, simulate
-from uwbposed.standins import StandInListener
+from uwbposed.devtools.simulate import SimOptions, parse_script, simulate
+from uwbposed.devtools.standins import StandInListener
 from uwbposed.uwblog import open_uwblog
 
 FakeListener = StandInListener  # the tests' name for it

@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from uwbposed.cli.train import cmd_dataset_import
 from uwbposed.training.bags import iter_dataset_dir, read_bag
-from uwbposed.training.cli import cmd_dataset_import
 from uwbposed.training.dataset import Dataset, Recording, frames_dataset
 from uwbposed.types import POSTURES, pairs_of
 

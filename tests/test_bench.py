@@ -12,7 +12,8 @@ from pathlib import Path
 import pytest
 import structlog
 
-from uwbposed import bench, cli
+from uwbposed import cli
+from uwbposed.devtools import bench
 from uwbposed.frames import FrameAssembler
 from uwbposed.model import PostureModel
 from uwbposed.sources.tiers import TiersFormat

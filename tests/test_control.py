@@ -13,11 +13,11 @@ from pathlib import Path
 
 import pytest
 
+from uwbposed.components.control import ControlError, bind_socket, client_path, control_component, request
 from uwbposed.config import parse_config
-from uwbposed.control import ControlError, bind_socket, client_path, control_component, request
+from uwbposed.devtools.simulate import SimOptions, parse_script, simulate
 from uwbposed.model import PostureModel
 from uwbposed.service import Service
-from uwbposed.simulate import SimOptions, parse_script, simulate
 
 UWBPOSED = [sys.executable, "-m", "uwbposed"]
 

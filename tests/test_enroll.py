@@ -20,10 +20,10 @@ import numpy as np
 import pytest
 
 from uwbposed.cli import build_parser, main
-from uwbposed.enroll import EX_DATAERR, guided
+from uwbposed.commands.enroll import EX_DATAERR, guided
+from uwbposed.devtools.simulate import Segment, SimOptions, simulate
 from uwbposed.features import FeaturePipeline
 from uwbposed.model import PostureModel
-from uwbposed.simulate import Segment, SimOptions, simulate
 from uwbposed.training.bags import read_uwblog_recording
 from uwbposed.training.dataset import frames_dataset
 from uwbposed.training.enrollment import EnrollError, check_recordings
@@ -223,7 +223,7 @@ class _Keyboard:
 
 
 async def test_guided_session_through_a_pty(tmp_path: Path, tiny_model: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    import uwbposed.enroll
+    import uwbposed.commands.enroll
 
     logs = {
         p.stem: p for p in _record(tmp_path / "feed", 8.0, seed=7, dropout_rate=0.0, banner=False)
@@ -231,8 +231,8 @@ async def test_guided_session_through_a_pty(tmp_path: Path, tiny_model: Path, mo
     # The feeder shares the session's event loop: on a loaded machine it falls behind and a
     # complete recording can come out at well under the 80 % the session asks for. A low bar keeps
     # re-records to the one recording made incomplete on purpose (node 6 gone: 0 frames).
-    monkeypatch.setattr(uwbposed.enroll, "SessionOptions",
-                        functools.partial(uwbposed.enroll.SessionOptions, min_fraction=0.3))
+    monkeypatch.setattr(uwbposed.commands.enroll, "SessionOptions",
+                        functools.partial(uwbposed.commands.enroll.SessionOptions, min_fraction=0.3))
     master, slave = os.openpty()
     screen = io.StringIO()
     keyboard = _Keyboard(screen, rerecord="up")
@@ -301,7 +301,7 @@ async def test_guided_session_stops_when_input_closes(tmp_path: Path, tiny_model
 
 
 def test_resolve_wearer(tiny_model: Path, tmp_path: Path, enroll_logs: list[Path]) -> None:
-    from uwbposed.enroll import resolve_wearer
+    from uwbposed.model import resolve_wearer
 
     base = PostureModel.load(tiny_model).info
     assert resolve_wearer(None, base) == (None, None)

@@ -13,11 +13,11 @@ from pathlib import Path
 import pytest
 
 from tests.helpers import DyingConfig, DyingRobot, eventually
+from uwbposed.components.notify import Notifier, notify_component, watchdog_interval
 from uwbposed.config import Config, parse_config
+from uwbposed.devtools.simulate import SimOptions, parse_script, simulate
 from uwbposed.model import PostureModel
-from uwbposed.notify import Notifier, notify_component, watchdog_interval
 from uwbposed.service import Service
-from uwbposed.simulate import SimOptions, parse_script, simulate
 
 
 class FakeSystemd:
@@ -131,7 +131,7 @@ async def test_no_watchdog_ping_when_a_robot_task_died(
 
 
 def test_status_says_no_frames_rather_than_a_stale_posture(tmp_path: Path) -> None:
-    from uwbposed.notify import status_text
+    from uwbposed.components.notify import status_text
 
     log = tmp_path / "a.uwblog"
     simulate(parse_script("standby:1"), log, SimOptions(seed=2))

@@ -7,9 +7,9 @@ import json
 from pathlib import Path
 
 from uwbposed.config import parse_config
+from uwbposed.devtools.simulate import truth_at, truth_from_header
 from uwbposed.model import PostureModel
 from uwbposed.service import Service
-from uwbposed.simulate import truth_at, truth_from_header
 from uwbposed.uwblog import open_uwblog
 
 
@@ -38,7 +38,7 @@ def _settled(truth: list[dict[str, object]], t: float) -> bool:
 
 
 async def test_replay_is_deterministic_across_speeds(tmp_path: Path, tiny_model: Path) -> None:
-    from uwbposed.simulate import SimOptions, parse_script, simulate
+    from uwbposed.devtools.simulate import SimOptions, parse_script, simulate
 
     log = tmp_path / "short.uwblog"
     simulate(parse_script("standby:1,up:1.5,left:1.5"), log, SimOptions(seed=3, garbage_rate=0.05))
@@ -59,7 +59,7 @@ def test_a_model_needing_nodes_the_config_lacks_is_refused(demo_log: Path, tiny_
 
 async def test_lines_at_13_hz_per_pair_give_15_frames_per_second_of_log_time(tmp_path: Path) -> None:
     """The issue's measure: a log at the firmware's ~13 Hz per pair, garbage mixed in."""
-    from uwbposed.simulate import SimOptions, parse_script, simulate
+    from uwbposed.devtools.simulate import SimOptions, parse_script, simulate
 
     log = tmp_path / "rate.uwblog"
     info = simulate(parse_script("standby:30"), log, SimOptions(seed=9, garbage_rate=0.02, banner=False))

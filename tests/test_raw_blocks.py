@@ -23,9 +23,9 @@ from hypothesis import strategies as st
 from tests.test_replay_blocks import _log_text, _records, _replay, _same_frames, _same_samples, original_records
 from uwbposed import uwblog
 from uwbposed.config import parse_config
+from uwbposed.devtools.simulate import SimOptions, parse_script, simulate
 from uwbposed.frames import FrameAssembler
 from uwbposed.service import Service
-from uwbposed.simulate import SimOptions, parse_script, simulate
 from uwbposed.sources import tiers
 from uwbposed.sources.tiers import TiersConfig, TiersFormat
 from uwbposed.types import Line, LineBlock, RangeSample, SampleBlock, byte_rows

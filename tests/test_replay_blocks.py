@@ -23,10 +23,10 @@ from hypothesis import strategies as st
 from tests.test_hot_path import _other, _range_line
 from uwbposed import service, uwblog
 from uwbposed.config import parse_config
+from uwbposed.devtools.simulate import SimOptions, parse_script, simulate
 from uwbposed.frames import FrameAssembler
 from uwbposed.model import PostureModel
 from uwbposed.service import Pipeline, Service
-from uwbposed.simulate import SimOptions, parse_script, simulate
 from uwbposed.sources import tiers
 from uwbposed.sources.base import LineFormat
 from uwbposed.sources.tiers import TiersFormat

@@ -8,10 +8,10 @@ import json
 from pathlib import Path
 
 from uwbposed.config import parse_config
+from uwbposed.devtools.simulate import SimOptions, parse_script, simulate
+from uwbposed.devtools.standins import StandInTello
 from uwbposed.model import PostureModel
 from uwbposed.service import Service
-from uwbposed.simulate import SimOptions, parse_script, simulate
-from uwbposed.standins import StandInTello
 
 
 async def _commands(log: Path, model: Path, speed: float) -> list[tuple[float, str]]:

@@ -30,10 +30,10 @@ import pytest
 from tests.helpers import StuckConfig, StuckRobot, eventually
 from tests.pty_helpers import FakeListener, feed, tiers_lines, with_noise
 from uwbposed.config import Config, RootConfig, parse_config
+from uwbposed.devtools.simulate import SimOptions, parse_script, simulate
 from uwbposed.model import PostureModel
 from uwbposed.robots.base import ActionKind, Robot, RobotConfig
 from uwbposed.service import Service
-from uwbposed.simulate import SimOptions, parse_script, simulate
 from uwbposed.types import Posture
 
 PTY = {"bytesize": 8, "parity": "N", "stopbits": 1}  # a pty refuses 7O2 (see test_serial)
@@ -339,7 +339,7 @@ import asyncio, sys
 from tests.helpers import StuckConfig, StuckRobot
 from uwbposed.config import Config, parse_config
 from uwbposed.service import Service
-from uwbposed.simulate import SimOptions, parse_script, simulate
+from uwbposed.devtools.simulate import SimOptions, parse_script, simulate
 
 StuckRobot.stuck = True  # every command hangs: the first signal's shutdown takes its full time
 base = parse_config({"source": {"serial": {"port": sys.argv[1]}}})
@@ -381,7 +381,7 @@ def _hovered_after_moving(texts: list[str]) -> bool:
 @pytest.mark.parametrize("shutdown_action", [None])  # land at shutdown: the test-local UDP robot
 async def test_run_with_standin_tello_stall_hovers_and_sigterm_leaves_it_safe(
         tmp_path: Path, tiny_model: Path, shutdown_action: str | None) -> None:
-    standins = pytest.importorskip("uwbposed.standins")
+    standins = pytest.importorskip("uwbposed.devtools.standins")
     pytest.importorskip("uwbposed.robots.tello")
     import yaml
 

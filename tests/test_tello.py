@@ -17,12 +17,12 @@ from structlog.testing import capture_logs
 
 from tests.helpers import eventually
 from uwbposed.config import ConfigError, load_config, parse_config
+from uwbposed.devtools.simulate import SimOptions, parse_script, simulate, truth_from_header
+from uwbposed.devtools.standins import StandInTello, free_udp_port
 from uwbposed.model import PostureModel
 from uwbposed.robots.base import RobotError
 from uwbposed.robots.tello import TelloConfig, TelloRobot, parse_state, rc_command
 from uwbposed.service import Service
-from uwbposed.simulate import SimOptions, parse_script, simulate, truth_from_header
-from uwbposed.standins import StandInTello, free_udp_port
 from uwbposed.uwblog import open_uwblog
 
 SPEED = 20.0  # replay at 20x: robots run on the log's clock, the UDP link on the wall clock

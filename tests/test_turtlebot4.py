@@ -21,11 +21,11 @@ import pytest
 
 from uwbposed.clock import WallClock
 from uwbposed.config import ConfigError, parse_config
+from uwbposed.devtools.simulate import truth_from_header
 from uwbposed.model import PostureModel
 from uwbposed.robots.base import PostureMailbox, RobotRunner
 from uwbposed.robots.turtlebot4 import MAX_ANGULAR_RAD_S, MAX_LINEAR_M_S, TurtleBot4Robot, decode_twist
 from uwbposed.service import Service
-from uwbposed.simulate import truth_from_header
 from uwbposed.types import Posture
 from uwbposed.uwblog import open_uwblog
 

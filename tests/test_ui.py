@@ -16,10 +16,10 @@ from typing import Any
 import aiohttp
 import pytest
 
+from uwbposed.components.ui.server import UiServer, _Client, _Lazy, ui_component
 from uwbposed.config import ConfigError, parse_config
 from uwbposed.model import PostureModel
 from uwbposed.service import Service
-from uwbposed.ui.server import UiServer, _Client, _Lazy, ui_component
 
 TOKEN = "s3cret-token-for-tests"
 

@@ -22,12 +22,12 @@ from typing import Any
 
 import pytest
 
+from uwbposed.components.ui.server import UiServer
 from uwbposed.config import parse_config
+from uwbposed.devtools.simulate import SimOptions, parse_script, simulate
+from uwbposed.devtools.standins import Received, StandInTello, free_udp_port
 from uwbposed.model import PostureModel
 from uwbposed.service import Service
-from uwbposed.simulate import SimOptions, parse_script, simulate
-from uwbposed.standins import Received, StandInTello, free_udp_port
-from uwbposed.ui.server import UiServer
 
 CHROMIUM = Path("/usr/bin/chromium")
 CHROMEDRIVER = Path("/usr/bin/chromedriver")

@@ -13,7 +13,7 @@ import pytest
 import structlog
 
 from uwbposed.cli import main
-from uwbposed.simulate import SimOptions, parse_script, simulate
+from uwbposed.devtools.simulate import SimOptions, parse_script, simulate
 from uwbposed.sources.tiers import TiersFormat
 from uwbposed.uwblog import MAGIC, UwblogError, UwblogWriter, open_uwblog, read_text
 

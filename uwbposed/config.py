@@ -18,8 +18,6 @@ from uwbposed.frames import DEFAULT_RATE_HZ, DEFAULT_STALE_S
 from uwbposed.posture import PostureConfig
 from uwbposed.robots.base import Robot, RobotConfig
 
-EX_CONFIG = 78
-
 
 class ConfigError(Exception):
     def __init__(self, errors: list[str]) -> None:

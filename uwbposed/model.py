@@ -258,3 +258,19 @@ def check_classes(info: ModelInfo, mapped_postures: Iterable[str]) -> None:
             f"model {info.path.name} cannot recognise posture(s) {', '.join(unknown)} "
             f"(it knows {', '.join(info.classes)})"
         )
+
+
+def resolve_wearer(configured: str | None, info: ModelInfo | None) -> tuple[str | None, str | None]:
+    """The wearer the daemon reports (config ``wearer:``, else the model's ``uwbposed.wearer``),
+    and a warning when the config names someone other than the person the model was enrolled
+    for (a per-wearer model on the wrong body is the zero-shot case again)."""
+    if info is None:
+        return configured, None
+    enrolled = info.metadata.get("uwbposed.wearer")
+    wearer = configured or enrolled
+    if configured and enrolled and configured != enrolled:
+        return wearer, (
+            f"config wearer {configured!r} but model {info.path.name} is enrolled for {enrolled!r}; "
+            f"enroll {configured} (uwbposed enroll) or point model: at their file"
+        )
+    return wearer, None

@@ -29,7 +29,7 @@ from uwbposed import plugins
 from uwbposed.clock import Clock, VirtualClock, WallClock, settle
 from uwbposed.config import Config
 from uwbposed.frames import FrameAssembler
-from uwbposed.model import PostureModel, check_classes, check_nodes
+from uwbposed.model import PostureModel, check_classes, check_nodes, resolve_wearer
 from uwbposed.posture import Debouncer
 from uwbposed.robots.base import PostureMailbox, Robot, RobotConfig, RobotRunner
 from uwbposed.sources.base import LineFormat, LineFormatConfig
@@ -195,8 +195,6 @@ class Service:
         self.pipeline = Pipeline(fmt, model, nodes, root.frames.rate_hz, root.frames.stale_s,
                                  Debouncer(root.posture), self.clock)
         # config wearer:, else the name a per-wearer model was enrolled for (uwbposed enroll)
-        from uwbposed.enroll import resolve_wearer
-
         self.pipeline.wearer, mismatch = resolve_wearer(root.wearer, model.info if model else None)
         if mismatch:
             log.warning("wearer_mismatch", detail=mismatch)

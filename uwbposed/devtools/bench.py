@@ -17,16 +17,13 @@ figure means and how the live latency is designed.
 
 from __future__ import annotations
 
-import argparse
 import asyncio
 import contextlib
-import json
 import math
 import os
 import platform
 import subprocess
 import sys
-import tempfile
 import time
 import warnings
 from collections.abc import Callable, Iterator, Sequence
@@ -41,7 +38,7 @@ from uwbposed.features import FeaturePipeline
 from uwbposed.types import POSTURES, Frame
 
 if TYPE_CHECKING:
-    from uwbposed.standins import Received, StandInTello
+    from uwbposed.devtools.standins import Received, StandInTello
 
 # What the issue asks of this machine (2 cores): figure -> (limit, "max" | "min").
 TARGETS: dict[str, tuple[float, str]] = {
@@ -61,32 +58,6 @@ LIVE_CPU_S = 6.0  # seconds of real-rate input for the CPU figure (quick: 3)
 DAEMON_START_TIMEOUT_S = 20.0
 TICK_MARGIN_S = 0.010  # write this long after a frame tick, well clear of the boundary
 WRITE_LEAD_S = 0.003  # a timed trial writes its frame's lines this long before the tick
-
-
-# -- the command -------------------------------------------------------------------------------
-
-def add_commands(sub: Any) -> None:
-    p = sub.add_parser("bench", help="measure inference, replay throughput and live latency on this machine")
-    p.add_argument("--json", action="store_true", help="print the figures as one JSON object on the last line")
-    p.add_argument("--model", type=Path, default=None, help="ONNX model (default: the bundled one)")
-    p.add_argument("--quick", action="store_true", help="fewer repetitions (a smoke test; figures are noisier)")
-    p.set_defaults(func=cmd_bench)
-
-
-def cmd_bench(args: argparse.Namespace) -> int:
-    from uwbposed.logs import setup_logging
-
-    # The pipeline logs every posture change at INFO; the benchmark is not about the logger.
-    setup_logging(args.log_format or "console", args.log_level or "error")
-    with tempfile.TemporaryDirectory(prefix="uwbposed-bench-") as tmp:
-        t0 = time.perf_counter()
-        result = run_bench(args.model, quick=args.quick, workdir=Path(tmp),
-                           progress=lambda msg: print(f"bench [{time.perf_counter() - t0:4.1f} s]: {msg}",
-                                                      file=sys.stderr, flush=True))
-    print(format_table(result))
-    if args.json:
-        print(json.dumps(result, sort_keys=True))
-    return 0
 
 
 def run_bench(model_path: Path | None, *, quick: bool, workdir: Path,
@@ -218,7 +189,7 @@ class SimFrames:
 
 
 def simulated_frames(workdir: Path, seconds: float = 3.0) -> SimFrames:
-    from uwbposed.simulate import Segment, SimOptions, simulate
+    from uwbposed.devtools.simulate import Segment, SimOptions, simulate
     from uwbposed.sources.tiers import TiersFormat
     from uwbposed.training.dataset import BODY_NODES, Recording, frames_dataset
     from uwbposed.uwblog import open_uwblog
@@ -416,7 +387,7 @@ def replay_script(seconds: float) -> str:
 
 
 def bench_replay(model_path: Path, workdir: Path, *, quick: bool) -> dict[str, Any]:
-    from uwbposed.simulate import SimOptions, parse_script, simulate
+    from uwbposed.devtools.simulate import SimOptions, parse_script, simulate
 
     log = workdir / "replay.uwblog"
     info = simulate(parse_script(replay_script(60.0 if quick else REPLAY_SCRIPT_S)), log, SimOptions(seed=7))
@@ -456,7 +427,7 @@ async def _replay_once(model_path: Path, log: Path) -> dict[str, Any]:
 
 def _posture_lines(posture: str) -> list[str]:
     """One line per pair at the posture's median geometry (the simulator's numbers, no noise)."""
-    from uwbposed.simulate import geometry
+    from uwbposed.devtools.simulate import geometry
 
     g = geometry()
     med = g["postures"][posture]["median"]
@@ -476,7 +447,7 @@ def _choose_postures(model_path: Path) -> tuple[str, str]:
 
     model = PostureModel.load(model_path)
     pairs = model.info.pairs
-    from uwbposed.simulate import geometry
+    from uwbposed.devtools.simulate import geometry
 
     g = geometry()
     index = {tuple(int(x) for x in p.split("-")): i for i, p in enumerate(g["pairs"])}
@@ -535,7 +506,7 @@ async def _next_tick(period: float = 1.0 / 15.0, margin: float = TICK_MARGIN_S) 
 
 
 async def bench_live(model_path: Path, workdir: Path, *, quick: bool) -> dict[str, Any]:
-    from uwbposed.standins import StandInTello
+    from uwbposed.devtools.standins import StandInTello
 
     x, y = _choose_postures(model_path)
     lines = {p: _posture_lines(p) for p in (x, y, "standby")}

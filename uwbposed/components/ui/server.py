@@ -40,7 +40,7 @@ from uwbposed.types import POSTURES, Frame, Posture, Prediction
 if TYPE_CHECKING:
     from uwbposed.service import Service
 
-log = structlog.get_logger("uwbposed.ui")
+log = structlog.get_logger("uwbposed.components.ui")
 
 STATIC_DIR = Path(__file__).with_name("static")
 STATUS_INTERVAL_S = 0.5  # the robots' and counters' refresh on the page

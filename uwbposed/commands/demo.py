@@ -1,4 +1,4 @@
-"""``make demo``: the bundled simulated recording, through the bundled model, to robots.
+"""``uwbposed demo`` (``make demo``): the bundled simulated recording, through the bundled model, to robots.
 
 It replays ``uwbposed/data/demo.uwblog`` (made by ``uwbposed simulate``) through the same
 pipeline the daemon runs, to the console robot and to a stand-in Tello on 127.0.0.1 that this
@@ -7,20 +7,16 @@ demo starts, and prints a line per posture change and per new command, then a su
 
 from __future__ import annotations
 
-import argparse
-import asyncio
 import contextlib
-import sys
 from collections import Counter
 from importlib import resources
 from pathlib import Path
 from typing import Any
 
 from uwbposed.config import parse_config
-from uwbposed.logs import setup_logging
+from uwbposed.devtools.simulate import truth_at, truth_from_header
 from uwbposed.model import DEFAULT_MODEL, PostureModel
 from uwbposed.service import Service
-from uwbposed.simulate import truth_at, truth_from_header
 from uwbposed.uwblog import open_uwblog
 
 
@@ -35,7 +31,7 @@ async def run_demo(speed: float, log: Path) -> int:
     robots: list[dict[str, Any]] = [{"name": "console", "type": "console"}]
     tello_cm: Any = contextlib.nullcontext(None)
     try:
-        from uwbposed.standins import StandInTello
+        from uwbposed.devtools.standins import StandInTello
 
         tello_cm = StandInTello()
     except ImportError:
@@ -79,19 +75,3 @@ async def run_demo(speed: float, log: Path) -> int:
             kinds = Counter(d.split(" ")[0] for d in drone.commands())
             print(f"  stand-in Tello received: {dict(kinds)}")
     return rc
-
-
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m uwbposed.demo")
-    ap.add_argument("--speed", type=float, default=0.0, help="1 = real time, 0 = as fast as possible")
-    ap.add_argument("--log", type=Path, default=None)
-    args = ap.parse_args(argv)
-    setup_logging("console", "error")  # the demo prints its own lines; the log's end is a stall warning
-    if not DEFAULT_MODEL.is_file():
-        print(f"no default model at {DEFAULT_MODEL}; run `make model` first", file=sys.stderr)
-        return 1
-    return asyncio.run(run_demo(args.speed, args.log or demo_log()))
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -25,7 +25,7 @@ import structlog
 if TYPE_CHECKING:
     from uwbposed.service import Service
 
-log = structlog.get_logger("uwbposed.notify")
+log = structlog.get_logger("uwbposed.components.notify")
 
 # Without a watchdog, STATUS= is still refreshed this often so `systemctl status` is current.
 STATUS_INTERVAL_S = 5.0

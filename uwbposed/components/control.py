@@ -1,4 +1,5 @@
-"""The operator override: a local Unix socket, and ``uwbposed ctl hover|land|resume|status``.
+"""The operator override: a local Unix socket (the daemon's side, and the client's ``request``
+that ``uwbposed ctl hover|land|resume|status`` uses).
 
 Someone standing by can stop every robot without the wearer. ``hover`` and ``land`` hold every
 robot (in its safe state, or landed) until ``resume``; the runners wake on the mailbox change,
@@ -15,14 +16,12 @@ the daemon makes it), so only the service user (and root) can drive the robots.
 
 from __future__ import annotations
 
-import argparse
 import asyncio
 import contextlib
 import json
 import os
 import socket
 import stat
-import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -31,14 +30,13 @@ import structlog
 if TYPE_CHECKING:
     from uwbposed.service import Service
 
-log = structlog.get_logger("uwbposed.control")
+log = structlog.get_logger("uwbposed.components.control")
 
 SOCKET_NAME = "control.sock"
 SYSTEM_DIR = Path("/run/uwbposed")  # systemd's RuntimeDirectory=uwbposed
 REQUEST_TIMEOUT_S = 2.0  # a client that sends nothing for this long is dropped
 MAX_REQUEST_BYTES = 256
 COMMANDS = ("hover", "land", "resume", "status")
-EX_UNAVAILABLE = 69
 
 
 class ControlError(Exception):
@@ -197,7 +195,7 @@ async def control_component(service: Service) -> None:
             path.unlink()
 
 
-# -- the `ctl` command --------------------------------------------------------------------------
+# -- the client -----------------------------------------------------------------------------------
 def request(path: Path, command: str, timeout_s: float = REQUEST_TIMEOUT_S) -> dict[str, Any]:
     """Send one command to the daemon and return its JSON answer (blocking; for the CLI)."""
     with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
@@ -217,40 +215,3 @@ def request(path: Path, command: str, timeout_s: float = REQUEST_TIMEOUT_S) -> d
             chunks.append(data)
     answer: dict[str, Any] = json.loads(b"".join(chunks))
     return answer
-
-
-def cmd_ctl(args: argparse.Namespace) -> int:
-    socket_path = args.socket
-    if socket_path is None and args.config is not None:
-        from uwbposed.cli import _load_config
-
-        socket_path = _load_config(args.config).root.control.socket
-    try:
-        path = client_path(socket_path)
-        answer = request(path, args.action)
-    except ControlError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return EX_UNAVAILABLE
-    except PermissionError:
-        print(f"error: no permission to use {path}: run as the service user (sudo -u uwbposed) or root",
-              file=sys.stderr)
-        return 77  # EX_NOPERM
-    except (OSError, ValueError) as e:
-        print(f"error: cannot talk to the daemon on {path}: {e}", file=sys.stderr)
-        return EX_UNAVAILABLE
-    if not answer.get("ok"):
-        print(f"error: {answer.get('error')}", file=sys.stderr)
-        return 1
-    if args.action == "status":
-        print(json.dumps(answer["status"], indent=2))
-    else:
-        print(f"override: {answer['override'] or 'none (robots follow the wearer)'}")
-    return 0
-
-
-def add_commands(sub: Any) -> None:
-    p = sub.add_parser("ctl", help="operator override: hover, land or resume every robot; status")
-    p.add_argument("action", choices=COMMANDS)
-    p.add_argument("--socket", type=Path, default=None, help="the daemon's control socket (default: found)")
-    p.add_argument("--config", type=Path, default=None, help="read control.socket from this config")
-    p.set_defaults(func=cmd_ctl)

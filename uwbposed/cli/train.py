@@ -8,11 +8,8 @@ import shlex
 import sys
 from pathlib import Path
 
+from uwbposed.exits import EX_DATAERR, EX_SOFTWARE
 from uwbposed.frames import DEFAULT_RATE_HZ
-
-EX_USAGE = 64
-EX_DATAERR = 65
-EX_SOFTWARE = 70
 
 
 def _nodes(text: str) -> tuple[int, ...]:

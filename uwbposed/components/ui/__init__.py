@@ -1,5 +1,5 @@
 """The operator's live view: a small web page served by the daemon itself (``ui:`` in the config)."""
 
-from uwbposed.ui.server import UiServer, ui_component
+from uwbposed.components.ui.server import UiServer, ui_component
 
 __all__ = ["UiServer", "ui_component"]

@@ -19,20 +19,13 @@ import argparse
 import asyncio
 import contextlib
 import math
-import shlex
-import sys
 import threading
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol, TextIO
 
-EX_USAGE = 64
-EX_DATAERR = 65
-EX_NOINPUT = 66
-EX_UNAVAILABLE = 69
-EX_IOERR = 74
-EX_ABORTED = 1
+from uwbposed.exits import EX_ABORTED, EX_DATAERR, EX_IOERR, EX_NOINPUT, EX_UNAVAILABLE, EX_USAGE
 
 BAR_WIDTH = 30
 MIN_COMPLETE_FRACTION = 0.8
@@ -52,25 +45,6 @@ class SessionAborted(Exception):
 
 class LinkError(Exception):
     """The port failed or delivered no usable frames. The message says why."""
-
-
-# ---- the wearer at run time ----------------------------------------------------------------------
-
-
-def resolve_wearer(configured: str | None, info: Any | None) -> tuple[str | None, str | None]:
-    """The wearer the daemon reports (config ``wearer:``, else the model's ``uwbposed.wearer``),
-    and a warning when the config names someone other than the person the model was enrolled
-    for (a per-wearer model on the wrong body is the zero-shot case again)."""
-    if info is None:
-        return configured, None
-    enrolled = info.metadata.get("uwbposed.wearer")
-    wearer = configured or enrolled
-    if configured and enrolled and configured != enrolled:
-        return wearer, (
-            f"config wearer {configured!r} but model {info.path.name} is enrolled for {enrolled!r}; "
-            f"enroll {configured} (uwbposed enroll) or point model: at their file"
-        )
-    return wearer, None
 
 
 # ---- enrolling from recordings ------------------------------------------------------------------
@@ -413,105 +387,6 @@ async def guided(args: argparse.Namespace, inp: LineInput, out: TextIO) -> int:
         return EX_IOERR
     print(f"\nsaved {len(saved)} recordings in {opts.recordings_dir}/", file=out)
     return enroll_from_files(args.base, saved, args.output, args.wearer, out)
-
-
-# ---- the commands -------------------------------------------------------------------------------------
-
-
-def cmd_enroll(args: argparse.Namespace) -> int:
-    if args.port is not None:
-        if args.recordings:
-            print("error: give either --port (guided session) or recordings, not both", file=sys.stderr)
-            return EX_USAGE
-        if not args.wearer:
-            print("error: the guided session needs --wearer NAME", file=sys.stderr)
-            return EX_USAGE
-        if not 0.5 <= args.seconds <= 60:
-            print("error: --seconds must be between 0.5 and 60", file=sys.stderr)
-            return EX_USAGE
-        try:
-            return asyncio.run(guided(args, sys.stdin, sys.stdout))
-        except KeyboardInterrupt:
-            print("\ninterrupted; enrollment aborted", file=sys.stderr)
-            return 130
-    if not args.recordings:
-        print(
-            "error: give the wearer's recordings (one .uwblog per posture), or --port for a guided session",
-            file=sys.stderr,
-        )
-        return EX_USAGE
-    return enroll_from_files(args.base, args.recordings, args.output, args.wearer, sys.stderr)
-
-
-def cmd_evaluate_enrollment(args: argparse.Namespace) -> int:
-    from uwbposed.training.enrollment import experiment, write_report
-    from uwbposed.training.train import load_data
-
-    try:
-        budgets = [float(x) for x in args.budgets.split(",") if x.strip()]
-    except ValueError:
-        print(f"error: --budgets wants seconds like 1,2,3,5, not {args.budgets!r}", file=sys.stderr)
-        return EX_USAGE
-    if not budgets or min(budgets) <= 0:
-        print("error: --budgets must be positive seconds", file=sys.stderr)
-        return EX_USAGE
-    try:
-        ds, _ = load_data(args.data)
-    except (OSError, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return EX_NOINPUT
-    if len(ds.wearers) < 2:
-        print(f"error: the experiment needs at least two wearers; {args.data} has {len(ds.wearers)}", file=sys.stderr)
-        return EX_DATAERR
-    alts = [a for a in args.alternatives.split(",") if a] if args.alternatives else []
-    try:
-        res = experiment(
-            ds,
-            budgets=budgets,
-            gap_s=args.gap,
-            base_model=args.base_model,
-            alternatives=alts,
-            seed=args.seed,
-            log=lambda s: print(s, file=sys.stderr),
-        )
-    except ValueError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return EX_USAGE
-    command = "uwbposed " + " ".join(shlex.quote(a) for a in sys.argv[1:])
-    md = write_report(res, args.output, command)
-    print(md.read_text(), end="")
-    print(f"wrote {md} and {md.with_suffix('.json')}", file=sys.stderr)
-    return 0
-
-
-def add_commands(sub: Any) -> None:
-    from uwbposed.cli import add_serial_args
-
-    p = sub.add_parser("enroll", help="adapt a model to a new wearer (from recordings, or a guided session)")
-    p.add_argument(
-        "recordings",
-        nargs="*",
-        type=Path,
-        metavar="RECORDING",
-        help="labelled .uwblog files of the wearer, one per posture",
-    )
-    p.add_argument("--base", type=Path, default=None, help="the model to adapt (default: the bundled one)")
-    p.add_argument("--output", required=True, type=Path, help="the wearer's model (.onnx)")
-    p.add_argument("--wearer", default=None, help="the wearer's name (default: the recordings' wearer header)")
-    p.add_argument("--seconds", type=float, default=3.0, help="guided session: seconds per posture")
-    p.add_argument("--countdown", type=float, default=3.0, help="guided session: countdown before each (s)")
-    add_serial_args(p, required=False, port_help="guided session on this serial device (e.g. /dev/ttyACM0)")
-    p.set_defaults(func=cmd_enroll)
-
-    p = sub.add_parser("evaluate-enrollment", help="measure enrollment: zero-shot vs enrolled, per wearer")
-    p.add_argument("--data", required=True, type=Path, help="dataset folder, .npz cache or .uwblog files")
-    p.add_argument("--output", required=True, type=Path, help="report folder (enrollment.md, enrollment.json)")
-    p.add_argument("--budgets", default="1,2,3,5", help="enrollment seconds per posture")
-    p.add_argument("--gap", type=float, default=1.0, help="seconds between enrollment and test frames")
-    p.add_argument("--base-model", default="ours", help="registry name of the zero-shot base model")
-    p.add_argument("--alternatives", default="", help="also measure these methods (comma-separated)")
-    p.add_argument("--seed", type=int, default=0)
-    p.set_defaults(func=cmd_evaluate_enrollment)
 
 
 def _ids(xs: Sequence[int]) -> str:

@@ -1,0 +1,49 @@
+"""``uwbposed ctl hover|land|resume|status``: the operator override, through the daemon's control
+socket (:mod:`uwbposed.components.control`)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+from uwbposed.cli.common import load_config
+from uwbposed.components.control import COMMANDS, ControlError, client_path, request
+from uwbposed.exits import EX_NOPERM, EX_UNAVAILABLE
+
+
+def cmd_ctl(args: argparse.Namespace) -> int:
+    socket_path = args.socket
+    if socket_path is None and args.config is not None:
+        socket_path = load_config(args.config).root.control.socket
+    try:
+        path = client_path(socket_path)
+        answer = request(path, args.action)
+    except ControlError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EX_UNAVAILABLE
+    except PermissionError:
+        print(f"error: no permission to use {path}: run as the service user (sudo -u uwbposed) or root",
+              file=sys.stderr)
+        return EX_NOPERM
+    except (OSError, ValueError) as e:
+        print(f"error: cannot talk to the daemon on {path}: {e}", file=sys.stderr)
+        return EX_UNAVAILABLE
+    if not answer.get("ok"):
+        print(f"error: {answer.get('error')}", file=sys.stderr)
+        return 1
+    if args.action == "status":
+        print(json.dumps(answer["status"], indent=2))
+    else:
+        print(f"override: {answer['override'] or 'none (robots follow the wearer)'}")
+    return 0
+
+
+def add_commands(sub: Any) -> None:
+    p = sub.add_parser("ctl", help="operator override: hover, land or resume every robot; status")
+    p.add_argument("action", choices=COMMANDS)
+    p.add_argument("--socket", type=Path, default=None, help="the daemon's control socket (default: found)")
+    p.add_argument("--config", type=Path, default=None, help="read control.socket from this config")
+    p.set_defaults(func=cmd_ctl)

@@ -1,0 +1,112 @@
+"""``uwbposed enroll``: adapt a posture model to a new wearer, from recordings or a guided session
+(:mod:`uwbposed.commands.enroll`); ``uwbposed evaluate-enrollment``: zero-shot against enrolled."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import shlex
+import sys
+from pathlib import Path
+from typing import Any
+
+from uwbposed.cli.common import add_serial_args
+from uwbposed.exits import EX_DATAERR, EX_NOINPUT, EX_USAGE
+
+
+def cmd_enroll(args: argparse.Namespace) -> int:
+    if args.port is not None:
+        if args.recordings:
+            print("error: give either --port (guided session) or recordings, not both", file=sys.stderr)
+            return EX_USAGE
+        if not args.wearer:
+            print("error: the guided session needs --wearer NAME", file=sys.stderr)
+            return EX_USAGE
+        if not 0.5 <= args.seconds <= 60:
+            print("error: --seconds must be between 0.5 and 60", file=sys.stderr)
+            return EX_USAGE
+        try:
+            from uwbposed.commands.enroll import guided
+
+            return asyncio.run(guided(args, sys.stdin, sys.stdout))
+        except KeyboardInterrupt:
+            print("\ninterrupted; enrollment aborted", file=sys.stderr)
+            return 130
+    if not args.recordings:
+        print(
+            "error: give the wearer's recordings (one .uwblog per posture), or --port for a guided session",
+            file=sys.stderr,
+        )
+        return EX_USAGE
+    from uwbposed.commands.enroll import enroll_from_files
+
+    return enroll_from_files(args.base, args.recordings, args.output, args.wearer, sys.stderr)
+
+
+def cmd_evaluate_enrollment(args: argparse.Namespace) -> int:
+    from uwbposed.training.enrollment import experiment, write_report
+    from uwbposed.training.train import load_data
+
+    try:
+        budgets = [float(x) for x in args.budgets.split(",") if x.strip()]
+    except ValueError:
+        print(f"error: --budgets wants seconds like 1,2,3,5, not {args.budgets!r}", file=sys.stderr)
+        return EX_USAGE
+    if not budgets or min(budgets) <= 0:
+        print("error: --budgets must be positive seconds", file=sys.stderr)
+        return EX_USAGE
+    try:
+        ds, _ = load_data(args.data)
+    except (OSError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EX_NOINPUT
+    if len(ds.wearers) < 2:
+        print(f"error: the experiment needs at least two wearers; {args.data} has {len(ds.wearers)}", file=sys.stderr)
+        return EX_DATAERR
+    alts = [a for a in args.alternatives.split(",") if a] if args.alternatives else []
+    try:
+        res = experiment(
+            ds,
+            budgets=budgets,
+            gap_s=args.gap,
+            base_model=args.base_model,
+            alternatives=alts,
+            seed=args.seed,
+            log=lambda s: print(s, file=sys.stderr),
+        )
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EX_USAGE
+    command = "uwbposed " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    md = write_report(res, args.output, command)
+    print(md.read_text(), end="")
+    print(f"wrote {md} and {md.with_suffix('.json')}", file=sys.stderr)
+    return 0
+
+
+def add_commands(sub: Any) -> None:
+    p = sub.add_parser("enroll", help="adapt a model to a new wearer (from recordings, or a guided session)")
+    p.add_argument(
+        "recordings",
+        nargs="*",
+        type=Path,
+        metavar="RECORDING",
+        help="labelled .uwblog files of the wearer, one per posture",
+    )
+    p.add_argument("--base", type=Path, default=None, help="the model to adapt (default: the bundled one)")
+    p.add_argument("--output", required=True, type=Path, help="the wearer's model (.onnx)")
+    p.add_argument("--wearer", default=None, help="the wearer's name (default: the recordings' wearer header)")
+    p.add_argument("--seconds", type=float, default=3.0, help="guided session: seconds per posture")
+    p.add_argument("--countdown", type=float, default=3.0, help="guided session: countdown before each (s)")
+    add_serial_args(p, required=False, port_help="guided session on this serial device (e.g. /dev/ttyACM0)")
+    p.set_defaults(func=cmd_enroll)
+
+    p = sub.add_parser("evaluate-enrollment", help="measure enrollment: zero-shot vs enrolled, per wearer")
+    p.add_argument("--data", required=True, type=Path, help="dataset folder, .npz cache or .uwblog files")
+    p.add_argument("--output", required=True, type=Path, help="report folder (enrollment.md, enrollment.json)")
+    p.add_argument("--budgets", default="1,2,3,5", help="enrollment seconds per posture")
+    p.add_argument("--gap", type=float, default=1.0, help="seconds between enrollment and test frames")
+    p.add_argument("--base-model", default="ours", help="registry name of the zero-shot base model")
+    p.add_argument("--alternatives", default="", help="also measure these methods (comma-separated)")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=cmd_evaluate_enrollment)

@@ -1,0 +1,27 @@
+"""``uwbposed record``: the serial stream to a ``.uwblog``."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+from pathlib import Path
+from typing import Any
+
+from uwbposed.cli.common import add_serial_args, setup_logs
+
+
+def add_commands(sub: Any) -> None:
+    p = sub.add_parser("record", help="record the serial stream to a .uwblog")
+    add_serial_args(p, required=True)
+    p.add_argument("--label", default=None, help="the posture held while recording")
+    p.add_argument("--wearer", default=None)
+    p.add_argument("--duration", type=float, default=None, help="seconds (default: until Ctrl-C)")
+    p.add_argument("--output", required=True, type=Path)
+    p.set_defaults(func=cmd_record)
+
+
+def cmd_record(args: argparse.Namespace) -> int:
+    from uwbposed.commands.record import record
+
+    setup_logs(args, "console", "warning")
+    return asyncio.run(record(args))

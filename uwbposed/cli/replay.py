@@ -1,0 +1,80 @@
+"""``uwbposed replay``: a ``.uwblog`` through the daemon's pipeline, at any speed."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+from uwbposed.cli.common import load_config, setup_logs
+from uwbposed.exits import EX_CONFIG, EX_NOINPUT, EX_USAGE
+
+
+def add_commands(sub: Any) -> None:
+    p = sub.add_parser("replay", help="run a .uwblog through the daemon's pipeline")
+    p.add_argument("log", type=Path)
+    p.add_argument("--config", type=Path, default=None)
+    p.add_argument("--model", type=Path, default=None, help="ONNX model (default: the config's, else the bundled one)")
+    p.add_argument("--no-model", action="store_true", help="frames only, no classifier")
+    p.add_argument("--speed", type=float, default=None,
+                   help="1 = real time, 0 = as fast as possible (default 0; 1 with --ui)")
+    p.add_argument("--jsonl", default=None, help="write frames and commands as JSON lines to FILE or -")
+    p.add_argument("--ui", nargs="?", const="", default=None, metavar="HOST:PORT",
+                   help="serve the live view while replaying (default: --config's ui.listen, else 127.0.0.1:8080; "
+                        "a non-loopback address needs ui.token in --config); it stays up after the end until Ctrl-C")
+    p.set_defaults(func=cmd_replay)
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    from uwbposed.config import parse_config
+    from uwbposed.model import ModelError, PostureModel
+    from uwbposed.service import Service
+    from uwbposed.uwblog import UwblogError, open_uwblog
+
+    try:
+        open_uwblog(args.log)
+    except (OSError, UwblogError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EX_NOINPUT
+    cfg = load_config(args.config) if args.config else parse_config({"source": {"replay": str(args.log.resolve())}})
+    ui_cfg = None
+    if args.ui is not None:
+        from pydantic import ValidationError
+
+        from uwbposed.config import UiConfig
+
+        configured = cfg.root.ui or UiConfig()
+        try:
+            ui_cfg = UiConfig(listen=args.ui or configured.listen, token=configured.token)
+        except ValidationError as e:
+            for err in e.errors():
+                print(f"error: --ui: {err['msg'].removeprefix('Value error, ')}", file=sys.stderr)
+            return EX_USAGE
+    speed = args.speed if args.speed is not None else (1.0 if ui_cfg is not None else 0.0)
+    setup_logs(args, cfg.root.log.format, "warning")
+    out = sys.stdout if args.jsonl == "-" else (open(args.jsonl, "w", encoding="utf-8") if args.jsonl else None)  # noqa: SIM115
+    try:
+        model = None if args.no_model else PostureModel.load(args.model or cfg.root.model)
+        service = Service(cfg, replay=args.log, speed=speed, jsonl=out, model=model, use_model=not args.no_model)
+    except ModelError as e:
+        print(f"error: model: {e}", file=sys.stderr)
+        return EX_CONFIG
+    try:
+        if ui_cfg is not None:
+            from uwbposed.components.ui.server import replay_with_ui
+
+            rc = asyncio.run(replay_with_ui(service, ui_cfg))
+        else:
+            rc = asyncio.run(service.run())
+    finally:
+        if out is not None and out is not sys.stdout:
+            out.close()
+    s = service.status()
+    summary = {k: s[k] for k in ("lines", "samples", "frames", "incomplete_frames", "skipped", "commands")}
+    if service.model is not None:
+        summary["postures_entered"] = dict(service.pipeline.postures)
+    print(json.dumps({"summary": summary}), file=sys.stderr)
+    return rc

@@ -1,0 +1,1 @@
+"""What the commands do beyond parsing: recording, guided enrollment, the demo."""
