@@ -72,7 +72,7 @@ def main() -> None:
         print(f"{name:<30}" + "".join(f"{f'{a:.1f} / {b:.1f} µs':>22}" for a, b in cells))
     print("(p50 / p90; 'after 0 ms' is back to back)")
     # Does anything short of running the same code warm it? (Why the paced read spins but does
-    # not warm up: issue 8, docs/performance.md.)
+    # not warm up: docs/performance.md.)
     predict = calls[0][1]
     print("onnxruntime predict after 66 ms of sleep, then:")
     for name, before in (("nothing", None), ("1 ms of spinning", lambda: spin(0.001)),

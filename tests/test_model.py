@@ -191,7 +191,7 @@ def test_other_graphs_are_not_folded() -> None:
 
 @pytest.mark.parametrize("which", ["trained", "default"])
 def test_predict_features_gives_the_public_runs_answers(which: str, trained: tuple[Path, Dataset]) -> None:
-    """predict_features calls the binding's run with a kept RunOptions (issue 8): the same labels
+    """predict_features calls the binding's run with a kept RunOptions: the same labels
     and the same probability bits as onnxruntime's public run, one row or many, any input layout."""
     model = PostureModel.load(trained[0] if which == "trained" else DEFAULT_MODEL)
     assert model._outputs_as_returned  # skl2onnx's outputs come back as they are

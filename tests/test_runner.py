@@ -81,7 +81,7 @@ async def test_on_a_frame_grid_re_sends_keep_their_average_rate(rate_hz: float, 
         assert max(b - a for a, b in itertools.pairwise(ups)) < 1 / rate_hz + 1 / 15 + 1e-6
 
 
-# -- bounded(): a command's timeout, armed only if the command waits (issue 8) ------------------
+# -- bounded(): a command's timeout, armed only if the command waits ------------------
 
 async def test_bounded_runs_a_command_that_never_waits_without_a_timer(monkeypatch: pytest.MonkeyPatch) -> None:
     done: list[str] = []
@@ -204,7 +204,7 @@ async def test_an_override_over_stale_input_holds_without_spinning(live: bool) -
 
 
 async def test_advance_nowait_moves_time_only_when_no_one_is_due_or_busy() -> None:
-    """A replay's frames step the clock without a coroutine when nothing is due (issue 8); a
+    """A replay's frames step the clock without a coroutine when nothing is due; a
     sleeper due by then, or a robot mid-command, sends it through advance() instead."""
     clock = VirtualClock(10.0)
     assert clock.advance_nowait(11.0) and clock.now() == 11.0
@@ -238,7 +238,7 @@ async def test_bounded_takes_a_plugins_awaitable_of_another_kind() -> None:
         await bounded(loop.create_future(), 0.05)  # type: ignore[arg-type]
 
 
-# -- desired(): its common-case shortcut answers as the whole rule does (issue 8) ---------------
+# -- desired(): its common-case shortcut answers as the whole rule does ---------------
 
 _STATES = st.sampled_from([None, "standby", "up", "land", "takeoff"])
 _STEP = st.tuples(

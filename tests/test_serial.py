@@ -208,7 +208,7 @@ async def test_paced_read_puts_lines_in_the_frame_of_the_next_tick_and_emits_it_
 
 
 async def test_paced_reads_never_come_before_their_tick(tmp_path: Path) -> None:
-    """The paced read wakes a little before each tick and spins to it (issue 8): however early
+    """The paced read wakes a little before each tick and spins to it: however early
     the timer fires, no read happens before its tick, so no line written after a tick ever
     lands in that tick's frame; and each read's lines carry the tick just passed."""
     lis = FakeListener(tmp_path / "uwb")

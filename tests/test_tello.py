@@ -286,7 +286,7 @@ def test_config_defaults_and_errors() -> None:
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="SIOCGSTAMPNS is Linux's")
 async def test_stand_in_stamps_each_datagram_with_the_kernels_arrival_time() -> None:
     """The bench's latency ends at the datagram's arrival: the kernel's receive stamp of each
-    datagram, not when the stand-in's loop got round to it (issue 8)."""
+    datagram, not when the stand-in's loop got round to it."""
     async with StandInTello() as drone:
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
             sent = []

@@ -50,7 +50,7 @@ async def test_without_a_timerfd_it_falls_back_to_asyncio_sleep(monkeypatch: pyt
 
 @pytest.mark.parametrize("precise", [True, False], ids=["timerfd", "fallback"])
 async def test_sleep_until_never_returns_before_its_deadline(precise: bool, monkeypatch: pytest.MonkeyPatch) -> None:
-    """It wakes early on purpose and spins the rest (issue 8): however early the timer fired,
+    """It wakes early on purpose and spins the rest: however early the timer fired,
     it is never back before the deadline; a deadline passed already returns at once."""
     if not precise:
         monkeypatch.setattr("uwbposed.ticker._libc", lambda: None)

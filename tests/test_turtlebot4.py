@@ -414,7 +414,7 @@ def _segment(truth: list[dict[str, Any]], t: float, margin: float) -> str | None
 
 
 async def test_replay_drives_robot1_cmd_vel_and_publishes_postures(demo_log: Path, tiny_model: Path) -> None:
-    """The done-when of issue 5, on a simulated log: a replay with a turtlebot4 and a zenoh robot."""
+    """On a simulated log: a replay with a turtlebot4 and a zenoh robot."""
     threads_before = set(threading.enumerate())
     async with bus(keys=(CMD_VEL, POSTURE_KEY)) as b:
         cfg = parse_config({"source": {"replay": str(demo_log)}, "wearer": "sim", "robots": [

@@ -54,7 +54,7 @@ class Wakeup:
 
         One future, resolved by whichever comes first, the timer or ``set()``: a robot's 10 Hz
         stream wakes once per setpoint (``asyncio.wait_for`` took three more turns of the loop
-        to cancel and reap its inner wait, issue 8)."""
+        to cancel and reap its inner wait)."""
         if self._flag:
             return True
         loop = asyncio.get_running_loop()
@@ -184,7 +184,7 @@ class VirtualClock:
 
 class _Working(contextlib.AbstractContextManager[None]):
     """VirtualClock.working(): one object reused (a generator context manager costs ~3 µs per
-    command of a flat-out replay, issue 8)."""
+    command of a flat-out replay)."""
 
     def __init__(self, clock: VirtualClock) -> None:
         self._clock = clock
@@ -215,5 +215,5 @@ _TURN = _Turn()
 async def settle() -> None:
     """Yield to the loop so woken tasks run before time moves on: a task woken by a resolved
     future runs at the next turn, up to its next wait (one turn costs ~8 µs of a flat-out
-    replay's time, so one is given, issue 8)."""
+    replay's time, so one is given)."""
     await _TURN

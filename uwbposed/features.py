@@ -85,7 +85,7 @@ def _quantile_ranks(windows: Array) -> Array:
 def _quantile_ranks_one(window: int, n_pairs: int) -> Callable[[Array], Array]:
     """``_quantile_ranks`` of one (window, n_pairs) window, with the same float32 arithmetic
     (so the same bits) in a third of the numpy calls: the live daemon's one frame per tick, where
-    each numpy call is paid cold (issue 8, docs/performance.md)."""
+    each numpy call is paid cold (docs/performance.md)."""
     pos = QUANTILE * (window - 1)
     lo = int(np.floor(pos))
     hi = min(lo + 1, window - 1)

@@ -89,7 +89,7 @@ def binding_run(session: Any) -> Any:
     The public ``InferenceSession.run`` checks the input names in Python and, given no
     RunOptions, has the binding make one per call: 20.1 µs for one frame of the default model,
     where the binding's own ``run`` with one RunOptions kept for every call takes 13.0 µs (median
-    of 30 x 1000 interleaved calls on session 3's machine; issue 8). Our input name is read off
+    of 30 x 1000 interleaved calls on a 2-vCPU Xeon VM). Our input name is read off
     the session at load. ``_sess`` is onnxruntime's binding object (so named since 1.0); without
     it, the public run, which takes the same arguments.
     """

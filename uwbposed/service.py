@@ -388,7 +388,7 @@ class Service:
         await asyncio.gather(*runner_tasks, return_exceptions=True)
         if self.runners:
             # All robots at once, each bounded: a dead link must not keep the others waiting,
-            # and the whole shutdown stays inside systemd's (and the issue's) 2 s.
+            # and the whole shutdown stays inside the 2 s promised (README).
             tasks = [asyncio.create_task(r.shutdown(), name=f"shutdown:{r.robot.name}") for r in self.runners]
             _, late = await asyncio.wait(tasks, timeout=SHUTDOWN_TIMEOUT_S)
             for t in late:

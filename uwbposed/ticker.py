@@ -2,11 +2,11 @@
 
 ``asyncio.sleep`` wakes through ``epoll_wait``'s whole-millisecond timeout: measured here it
 wakes 1.0 ms late at the median and 2.4 ms at p90, and every frame of a paced read waits that
-long (issue 8). A timerfd is the kernel's own high-resolution timer, as an fd the loop reads:
+long. A timerfd is the kernel's own high-resolution timer, as an fd the loop reads:
 0.28 ms late at the median, 0.31 ms at most, on the same machine. Where there is no timerfd
 (not Linux, or libc without it) this falls back to ``asyncio.sleep``.
 
-Even so the timerfd wakes the loop late, ~0.28 ms on session 3's machine, and a paced read
+Even so the timerfd wakes the loop late, ~0.28 ms on a 2-vCPU Xeon VM, and a paced read
 waited that long every frame: ``sleep_until`` wakes a little early and spins to the deadline.
 """
 

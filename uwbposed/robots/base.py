@@ -46,7 +46,7 @@ async def bounded(coro: Coroutine[Any, Any, None], seconds: float,
 
     Most commands never wait (a UDP setpoint, a print): they finish at the first step, and no
     timer is made. ``asyncio.timeout`` around them cost ~15 µs a command, a quarter of a
-    flat-out replay's robot wake-up and part of the live path to the wire (issue 8). A command
+    flat-out replay's robot wake-up and part of the live path to the wire. A command
     that waits (a Tello ``takeoff`` awaiting its ``ok``) goes on under ``asyncio.timeout`` as
     before, from where it stopped.
     """
@@ -254,7 +254,7 @@ class RobotRunner:
         # Live, the daemon wakes at every frame tick (the paced serial read). Re-sends of a
         # streamed setpoint are put on those ticks too, the first tick at or after when each is
         # due: the same rate on average (10 Hz as 67/133 ms steps on a 15 Hz grid), and no
-        # wake-up of its own (issue 8). None: re-send exactly at rate_hz (replay, tests).
+        # wake-up of its own. None: re-send exactly at rate_hz (replay, tests).
         self.grid_hz: float | None = None
 
     def desired(self, now: float) -> str:
@@ -362,7 +362,7 @@ class RobotRunner:
         if not repeat:
             self._action = action
             self.stats.last_action = action
-            # At the loop's next turn: the command goes on the wire first (issue 8).
+            # At the loop's next turn: the command goes on the wire first.
             asyncio.get_running_loop().call_soon(functools.partial(self._log.info, "robot_action", action=action))
         try:
             await bounded(self.robot.perform(action, self.mailbox.posture, repeat), self.config.command_timeout_s,

@@ -7,7 +7,7 @@ real tty, so tests open one through exactly this code.
 Reading does not go through the transport, though: its read path (pyserial's ``read`` does two
 ``select`` calls and a ``read`` per wake-up, then the StreamReader hand-off, plus an
 ``asyncio.timeout`` per read here) cost 2.2-2.8 % of a core at 237 lines/s, more than the daemon's
-whole 2 % budget (issue 8, ``benchmarks/serial_read_cpu.py``). The port is opened, configured,
+whole 2 % budget (``benchmarks/serial_read_cpu.py``). The port is opened, configured,
 written to and closed by pyserial-asyncio-fast exactly as before; once open, the transport's reader
 is paused and the port's fd is read with ``loop.add_reader`` + ``os.read`` (0.8-1.1 %).
 Only a local tty has such an fd: ``socket://`` and ``rfc2217://`` ports (and Windows) still read
@@ -18,8 +18,8 @@ each tick of the frame grid, everything the port holds. A frame at tick T holds 
 sample up to T, so nothing before T is needed sooner, and everything up to T is there at T: the
 lines read then are stamped just before T, and the frame goes out at once (it no longer waits for
 the first line after T, ~2 ms at the real rate). One wake-up per frame instead of one per line
-(237/s): on session 2's machine reading alone cost 4.3-5.8 % of a core per arrival (a bare
-``add_reader`` + ``os.read`` 2.6-3.5 %) and 0.50-0.55 % paced (issue 8, ``benchmarks/serial_read_cpu.py``). The port
+(237/s): on a 2-vCPU Xeon VM reading alone cost 4.3-5.8 % of a core per arrival (a bare
+``add_reader`` + ``os.read`` 2.6-3.5 %) and 0.50-0.55 % paced (``benchmarks/serial_read_cpu.py``). The port
 cannot overflow meanwhile: at 115200 baud a frame period brings at most 768 bytes, and the tty
 layer keeps 4 KB. ``record`` and ``enroll`` read at every arrival, for the lines' own times.
 """

@@ -49,7 +49,7 @@ def fold_scaler_into_linear(onx: Any) -> Any:
     logistic regression, as one LinearClassifier: the scaling folded into its coefficients
     (W' = W diag(s), b' = b - W' o) and the L1 normalisation of a softmax (a no-op up to
     rounding) dropped. The same labels; one onnxruntime node instead of three, 20 % off every
-    call (issue 8). Any other graph is returned as it is."""
+    call. Any other graph is returned as it is."""
     import copy
 
     nodes = list(onx.graph.node)

@@ -1,0 +1,154 @@
+"""Run ``uwbposed bench --json`` a few times and write the figures, with the machine they ran on.
+
+    .venv/bin/python benchmarks/figures.py --runs 3            # writes docs/figures.md and README's table
+    .venv/bin/python benchmarks/figures.py --from runs.jsonl   # the same from saved runs (one JSON a line)
+
+Runs are sequential, each a fresh ``uwbposed bench`` process. The table gives each figure's range
+over the runs and in how many runs it met its target; the README's table (between its
+``<!-- bench:begin -->`` and ``<!-- bench:end -->`` markers) gives the medians.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parent.parent
+
+# (key, what it is, unit): the figures that have a target first, as the README shows them.
+FIGURES = (
+    ("cpu_percent", "daemon CPU at the live rate (237 lines/s, Tello streaming)", "% of a core"),
+    ("line_to_command_ms_p50", "frame complete → setpoint datagram at a stand-in Tello, p50", "ms"),
+    ("line_to_command_ms_p99", "the same, p99", "ms"),
+    ("inference_us_p50", "onnxruntime, one frame, p50", "µs"),
+    ("ort_floor_us_p50", "onnxruntime's own floor (an Identity graph), p50", "µs"),
+    ("sklearn_us_p50", "scikit-learn `predict`, one frame, same model, p50", "µs"),
+    ("onnx_vs_sklearn_speedup", "onnxruntime's speed-up over scikit-learn", "×"),
+    ("frames_per_s", "whole replay pipeline flat out, console robot", "frames/s"),
+    ("rss_mb", "daemon RSS while running", "MB"),
+)
+
+
+def machine() -> dict[str, Any]:
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {"cpu": cpu, "cpus": os.cpu_count(), "arch": platform.machine(), "kernel": platform.release(),
+            "python": platform.python_version(), "date": time.strftime("%Y-%m-%d")}
+
+
+def run_bench(extra: list[str]) -> dict[str, Any]:
+    exe = Path(sys.executable).with_name("uwbposed")
+    out = subprocess.run([str(exe), "bench", "--json", *extra], check=True, capture_output=True, text=True).stdout
+    result: dict[str, Any] = json.loads(out.strip().splitlines()[-1])
+    return result
+
+
+def fmt(x: float) -> str:
+    if abs(x) >= 1000:
+        return f"{x:,.0f}"
+    return f"{x:.2f}" if abs(x) < 10 else f"{x:.1f}"
+
+
+def span(values: list[float]) -> str:
+    lo, hi = min(values), max(values)
+    return fmt(lo) if fmt(lo) == fmt(hi) else f"{fmt(lo)}–{fmt(hi)}"
+
+
+def target_text(runs: list[dict[str, Any]], key: str) -> tuple[str, str]:
+    target = runs[0].get("targets", {}).get(key)
+    if not target:
+        return "", ""
+    limit, kind = target if isinstance(target, list | tuple) else (target["limit"], target["kind"])
+    met = sum(1 for r in runs if (r[key] <= limit if kind == "max" else r[key] >= limit))
+    return f"{'≤' if kind == 'max' else '≥'} {fmt(limit)}", f"{met} of {len(runs)}"
+
+
+def figures_md(runs: list[dict[str, Any]], host: dict[str, Any]) -> str:
+    lines = [
+        "# Figures",
+        "",
+        f"Written by `.venv/bin/python benchmarks/figures.py --runs {len(runs)}`: {len(runs)} "
+        f"run{'s' if len(runs) != 1 else ''} of `uwbposed bench --json`, one after the other.",
+        "What each figure is: [`performance.md`](performance.md).",
+        "",
+        f"Machine: {host['cpu']}, {host['cpus']} CPUs ({host['arch']}), Linux {host['kernel']}, "
+        f"Python {host['python']}, onnxruntime {runs[0].get('onnxruntime')}; {host['date']}; "
+        f"load average {min(r.get('load_average_start', 0) or 0 for r in runs):.1f}–"
+        f"{max(r.get('load_average_end', 0) or 0 for r in runs):.1f}.",
+        "",
+        "| figure | unit | runs | median | target | met |",
+        "|---|---|---:|---:|---:|---:|",
+    ]
+    for key, what, unit in FIGURES:
+        values = [float(r[key]) for r in runs if r.get(key) is not None]
+        if not values:
+            continue
+        target, met = target_text(runs, key)
+        lines.append(f"| {what} | {unit} | {span(values)} | {fmt(statistics.median(values))} | {target} | {met} |")
+    return "\n".join(lines) + "\n"
+
+
+def readme_table(runs: list[dict[str, Any]], host: dict[str, Any]) -> str:
+    rows = ["| figure | median of runs | target |", "|---|---:|---:|"]
+    for key, what, unit in FIGURES:
+        values = [float(r[key]) for r in runs if r.get(key) is not None]
+        if not values or not runs[0].get("targets", {}).get(key):
+            continue
+        target, _ = target_text(runs, key)
+        rows.append(f"| {what} | {fmt(statistics.median(values))} {unit} | {target} |")
+    rows.append("")
+    rows.append(f"`uwbposed bench --json`, median of {len(runs)} runs on {host['cpu']} ({host['cpus']} CPUs), "
+                f"Python {host['python']}, {host['date']}; ranges in [`docs/figures.md`](docs/figures.md).")
+    return "\n".join(rows)
+
+
+def replace_between(text: str, begin: str, end: str, body: str) -> str:
+    i, j = text.index(begin) + len(begin), text.index(end)
+    return text[:i] + "\n" + body + "\n" + text[j:]
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--runs", type=int, default=3, help="bench runs (default 3)")
+    ap.add_argument("--from", dest="source", type=Path, default=None, help="saved runs, one JSON object a line")
+    ap.add_argument("--save", type=Path, default=None, help="also save the runs here (one JSON a line)")
+    ap.add_argument("--quick", action="store_true", help="bench --quick (a smoke run; do not publish)")
+    ap.add_argument("--output", type=Path, default=ROOT / "docs" / "figures.md")
+    ap.add_argument("--readme", type=Path, default=ROOT / "README.md")
+    args = ap.parse_args()
+    if args.source:
+        runs = [json.loads(line) for line in args.source.read_text().splitlines() if line.strip()]
+    else:
+        runs = []
+        for i in range(args.runs):
+            print(f"figures: bench run {i + 1} of {args.runs}", file=sys.stderr, flush=True)
+            runs.append(run_bench(["--quick"] if args.quick else []))
+    if args.save:
+        args.save.write_text("".join(json.dumps(r, sort_keys=True) + "\n" for r in runs))
+    host = machine()
+    args.output.write_text(figures_md(runs, host))
+    print(f"wrote {args.output}", file=sys.stderr)
+    if args.readme.is_file() and "<!-- bench:begin -->" in args.readme.read_text():
+        args.readme.write_text(replace_between(args.readme.read_text(), "<!-- bench:begin -->", "<!-- bench:end -->",
+                                               readme_table(runs, host)))
+        print(f"updated {args.readme}", file=sys.stderr)
+    print(figures_md(runs, host))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
