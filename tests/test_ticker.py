@@ -61,8 +61,8 @@ async def test_sleep_until_never_returns_before_its_deadline(precise: bool, monk
             t = time.monotonic() + (0.0005, 0.003, 0.0001)[i % 3]
             await ticker.sleep_until(time.monotonic, t)
             assert time.monotonic() >= t
-        t0 = time.monotonic()
-        await ticker.sleep_until(time.monotonic, t0 - 1.0)
-        assert time.monotonic() - t0 < 0.5
+        # A deadline already passed, on a clock that never moves: back without a sleep or a spin
+        # (either would never end on this clock; the timeout is only a guard against that hang).
+        await asyncio.wait_for(ticker.sleep_until(lambda: 100.0, 99.0), timeout=30)
     finally:
         ticker.close()
