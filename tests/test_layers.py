@@ -17,7 +17,7 @@ LAYERS: list[tuple[str, tuple[str, ...]]] = [
     ("base", ("uwbposed", "uwbposed.types", "uwbposed.clock", "uwbposed.ticker", "uwbposed.backoff",
               "uwbposed.logs", "uwbposed.plugins", "uwbposed.exits")),
     ("core", ("uwbposed.config", "uwbposed.uwblog", "uwbposed.frames", "uwbposed.features", "uwbposed.model",
-              "uwbposed.posture", "uwbposed.zenoh_session", "uwbposed.sources", "uwbposed.robots")),
+              "uwbposed.posture", "uwbposed.zenoh_session", "uwbposed.bus", "uwbposed.sources", "uwbposed.robots")),
     ("service", ("uwbposed.service",)),
     ("components", ("uwbposed.components",)),
     ("commands", ("uwbposed.commands", "uwbposed.training", "uwbposed.devtools")),

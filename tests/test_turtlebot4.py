@@ -30,7 +30,7 @@ from uwbposed.types import Posture
 from uwbposed.uwblog import open_uwblog
 
 CMD_VEL = "robot1/cmd_vel"
-POSTURE_KEY = "uwbposed/posture"
+POSTURE_KEY = "uwbposed/sim/posture"  # the zenoh robot of wearer "sim"
 FAST_RECONNECT = {"reconnect_min_s": 0.05, "reconnect_max_s": 0.2, "connect_timeout_s": 0.2}
 
 
@@ -419,7 +419,8 @@ async def test_replay_drives_robot1_cmd_vel_and_publishes_postures(demo_log: Pat
     async with bus(keys=(CMD_VEL, POSTURE_KEY)) as b:
         cfg = parse_config({"source": {"replay": str(demo_log)}, "wearer": "sim", "robots": [
             tb4_config(b.endpoint, **FAST_RECONNECT),
-            {"name": "bus", "type": "zenoh", "connect": [b.endpoint], "wearer": "sim", **FAST_RECONNECT},
+            {"name": "bus", "type": "zenoh", "connect": [b.endpoint], "wearer": "sim", "rate_hz": 1.0,
+             **FAST_RECONNECT},
         ]})
         out = io.StringIO()
         # Speed 10 (3.5 s): the replay does not wait for robots to connect, and at speed 0 the

@@ -25,22 +25,36 @@ def make_robot(**cfg: Any) -> tuple[ZenohPostureRobot, list[str]]:
     return ZenohPostureRobot(config.robots[0][1], emitted.append), emitted  # type: ignore[arg-type]
 
 
-async def test_posture_json_arrives_with_wearer() -> None:
-    async with bus(keys=(KEY,)) as b:
+async def test_posture_json_arrives_on_the_wearers_key_with_t_always_set() -> None:
+    key = "uwbposed/w2/posture"
+    async with bus(keys=(key,)) as b:
         robot, emitted = make_robot(connect=[b.endpoint], wearer="w2")
+        robot.clock = VirtualClock(10.0)  # what its runner gives it
         await robot.connect()
+        await robot.perform("unsure", None, repeat=False)  # before the first posture: the clock's time
         await robot.perform("forward", Posture(12.5, "forward", "forward", 0.97123), repeat=False)
         await robot.perform("unsure", Posture(13.0, None, "left", 0.41), repeat=False)
-        await robot.perform("unsure", None, repeat=True)
-        await b.wait_for(lambda: len(b.received[KEY]) >= 3)
+        await robot.perform("unsure", Posture(12.9, None, None, 0.0), repeat=True)  # never back in time
+        await b.wait_for(lambda: len(b.received[key]) >= 4)
         await robot.close()
-    got = [json.loads(p) for p in b.received[KEY]]
+    got = [json.loads(p) for p in b.received[key]]
     assert got == [
+        {"t": 10.0, "posture": None, "confidence": None, "wearer": "w2"},
         {"t": 12.5, "posture": "forward", "confidence": 0.9712, "wearer": "w2"},
         {"t": 13.0, "posture": None, "confidence": 0.41, "wearer": "w2"},
-        {"t": None, "posture": None, "confidence": None, "wearer": "w2"},
+        {"t": 13.0, "posture": None, "confidence": 0.0, "wearer": "w2"},
     ]
     assert [json.loads(e) for e in emitted] == got  # the jsonl shows the exact text sent
+    assert robot.status()["key"] == key
+
+
+def test_the_key_defaults_to_the_wearers_and_key_overrides_it() -> None:
+    assert make_robot(connect=["tcp/127.0.0.1:7447"])[0].key == "uwbposed/posture"  # no wearer
+    robot, _ = make_robot(connect=["tcp/127.0.0.1:7447"], wearer="ann")
+    assert (robot.key, robot.ranges_key, robot.alive_key) == ("uwbposed/ann/posture", "uwbposed/ann/ranges",
+                                                              "uwbposed/ann/alive")
+    robot, _ = make_robot(connect=["tcp/127.0.0.1:7447"], wearer="ann", key="team/postures", ranges=False)
+    assert (robot.key, robot.ranges_key, robot.alive_key) == ("team/postures", None, "uwbposed/ann/alive")
 
 
 async def test_changes_at_once_and_heartbeat_at_rate_on_log_time() -> None:
@@ -76,13 +90,16 @@ def test_actions_report_every_posture_and_unsure_is_safe() -> None:
     robot, _ = make_robot(connect=["tcp/127.0.0.1:7447"])
     assert ZenohPostureRobot.validate_mapping(robot.config) == {p: p for p in POSTURES}
     assert ZenohPostureRobot.SAFE_ACTION == "unsure"
-    assert robot.config.rate_hz == 1.0 and robot.config.key == KEY
+    # 10 Hz: a daemon driving robots from the stream is safe stall_s (0.5 s) after its last message.
+    assert robot.config.rate_hz == 10.0 and robot.key == KEY
 
 
 @pytest.mark.parametrize(("cfg", "field", "words"), [
     ({"key": "/uwbposed/posture"}, "key", "may not start or end with '/'"),
     ({"key": "uwbposed/**"}, "key", "may not contain"),
     ({"mode": "router"}, "mode", "'client' or 'peer'"),
+    ({"wearer": "a/b"}, "wearer", "may not contain '/'"),
+    ({"wearer": "a b"}, "wearer", "may not contain spaces"),
     ({"connect": [], "mode": "peer"}, "connect", "a peer needs endpoints"),
 ])
 def test_bad_settings_name_the_field(cfg: dict[str, Any], field: str, words: str) -> None:

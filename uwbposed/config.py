@@ -14,9 +14,11 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from uwbposed import plugins
+from uwbposed.bus import wearer_key
 from uwbposed.frames import DEFAULT_RATE_HZ, DEFAULT_STALE_S
 from uwbposed.posture import PostureConfig
 from uwbposed.robots.base import Robot, RobotConfig
+from uwbposed.zenoh_session import ZenohConfig, check_chunk
 
 
 class ConfigError(Exception):
@@ -84,9 +86,33 @@ class ReplaySourceConfig(_RangeSourceConfig):
     speed: float = Field(0.0, ge=0.0, description="1 = real time, 0 = as fast as possible")
 
 
+class ZenohSourceConfig(ZenohConfig):
+    """Another daemon's wearer, over Zenoh: its postures, or its ranges for our own model."""
+
+    wearer: str | None = Field(None, description="the wearer to follow (default: the config's wearer)")
+    take: Literal["posture", "ranges"] = Field("posture", description="their postures, or their ranges "
+                                                "classified by this daemon's model")
+    max_ahead_s: float = Field(5.0, gt=0.0, description="a message this far ahead of our clock is refused (s)")
+    reconnect_min_s: float = Field(0.5, gt=0)
+    reconnect_max_s: float = Field(10.0, gt=0)
+
+    @field_validator("wearer")
+    @classmethod
+    def _wearer(cls, v: str | None) -> str | None:
+        return check_chunk(v, "wearer") if v is not None else None
+
+    @model_validator(mode="after")
+    def _backoff_order(self) -> ZenohSourceConfig:
+        if self.reconnect_min_s > self.reconnect_max_s:
+            raise ValueError(f"reconnect_min_s ({self.reconnect_min_s:g}) must not exceed "
+                             f"reconnect_max_s ({self.reconnect_max_s:g})")
+        return self
+
+
 class SourceConfig(_Strict):
     serial: SerialConfig | None = None
     replay: ReplaySourceConfig | None = None
+    zenoh: ZenohSourceConfig | None = None
 
     @field_validator("replay", mode="before")
     @classmethod
@@ -95,8 +121,8 @@ class SourceConfig(_Strict):
 
     @model_validator(mode="after")
     def _one(self) -> SourceConfig:
-        if (self.serial is None) == (self.replay is None):
-            raise ValueError("give exactly one of 'serial' or 'replay'")
+        if sum(s is not None for s in (self.serial, self.replay, self.zenoh)) != 1:
+            raise ValueError("give exactly one of 'serial', 'replay' or 'zenoh'")
         return self
 
 
@@ -167,7 +193,8 @@ class LogConfig(_Strict):
 class RootConfig(_Strict):
     source: SourceConfig
     model: Path | None = None
-    wearer: str | None = Field(None, description="who wears the nodes: in logs and the posture stream")
+    wearer: str | None = Field(None, description="who wears the nodes: in logs and the Zenoh keys "
+                               "uwbposed/<wearer>/...")
     nodes: list[int] | None = Field(
         None, min_length=2, description="the node ids worn; a model that needs others is refused (default: the model's)"
     )
@@ -177,6 +204,28 @@ class RootConfig(_Strict):
     control: ControlConfig = Field(default_factory=ControlConfig)
     ui: UiConfig | None = None
     log: LogConfig = Field(default_factory=LogConfig)
+
+    @field_validator("wearer")
+    @classmethod
+    def _wearer(cls, v: str | None) -> str | None:
+        return check_chunk(v, "wearer") if v is not None else None
+
+    @model_validator(mode="after")
+    def _followed_wearer(self) -> RootConfig:
+        """With a Zenoh source, the daemon's wearer is the one it follows: name them once."""
+        remote = self.source.zenoh
+        if remote is None:
+            return self
+        if remote.wearer is None:
+            if self.wearer is None:
+                raise ValueError("source.zenoh.wearer: name the wearer to follow (or set the top-level wearer)")
+            remote.wearer = self.wearer
+        elif self.wearer is None:
+            self.wearer = remote.wearer
+        elif self.wearer != remote.wearer:
+            raise ValueError(f"source.zenoh.wearer: {remote.wearer!r} differs from the top-level wearer "
+                             f"{self.wearer!r}; a daemon follows one wearer")
+        return self
 
 
 class Config:
@@ -249,6 +298,9 @@ def parse_config(data: Any, base_dir: Path | None = None, path: Path | None = No
         if root is not None and cfg.stall_s < root.posture.gap_s:
             # Else a gap between the two would end the fail-safe on the debouncer's old votes.
             errors.append(f"robots.{i}.stall_s: must be at least posture.gap_s ({root.posture.gap_s} s)")
+        if root is not None and root.source.zenoh is not None and _republishes(cfg, root.source.zenoh):
+            errors.append(f"robots.{i}: would publish as {root.source.zenoh.wearer!r}, whom source.zenoh "
+                          "follows (a loop); give it a wearer: of its own")
         robots.append((cls, cfg))
     if root is None:
         raise ConfigError(errors)
@@ -273,6 +325,14 @@ def parse_config(data: Any, base_dir: Path | None = None, path: Path | None = No
     if errors:
         raise ConfigError(errors)
     return Config(root, robots, path)
+
+
+def _republishes(cfg: RobotConfig, remote: ZenohSourceConfig) -> bool:
+    """Whether a ``zenoh`` robot would publish as the wearer the source follows, or on its key."""
+    if cfg.type != "zenoh" or remote.wearer is None:
+        return False
+    wearer = getattr(cfg, "wearer", None) or remote.wearer  # a robot's wearer defaults to the root's
+    return wearer == remote.wearer or getattr(cfg, "key", None) == wearer_key(remote.wearer, "posture")
 
 
 def load_config(path: str | Path) -> Config:

@@ -4,7 +4,8 @@
 
 The pipeline is synchronous and runs on the samples' time; each robot's runner is its own task
 that reads the latest posture from its mailbox, so a slow or dead robot never delays the
-classifier or another robot.
+classifier or another robot. A Zenoh source (another daemon's wearer) brings range samples in
+place of lines, or postures straight to the mailboxes.
 """
 
 from __future__ import annotations
@@ -33,7 +34,8 @@ from uwbposed.model import PostureModel, check_classes, check_nodes, resolve_wea
 from uwbposed.posture import Debouncer
 from uwbposed.robots.base import PostureMailbox, Robot, RobotConfig, RobotRunner
 from uwbposed.sources.base import LineFormat, LineFormatConfig
-from uwbposed.types import Frame, Line, LineBlock, Posture, Prediction
+from uwbposed.sources.zenoh import Lost, ZenohSource
+from uwbposed.types import Frame, Line, LineBlock, Posture, Prediction, RangeSample
 from uwbposed.uwblog import open_uwblog
 
 log = structlog.get_logger("uwbposed.service")
@@ -115,6 +117,13 @@ class Pipeline:
             frames.extend(self.assembler.advance(read_until))
         await self._dispatch(frames, lines[-1].t if lines else None)
 
+    async def feed_samples(self, samples: Sequence[RangeSample], read_until: float) -> None:
+        """Live samples that are not lines (a remote wearer's ranges); every sample before
+        ``read_until`` is in, so the frames before it go out now."""
+        frames = self.assembler.push_all(samples)
+        frames.extend(self.assembler.advance(read_until))
+        await self._dispatch(frames, None)
+
     async def feed_block(self, block: LineBlock) -> None:
         """feed(lines) for the same lines as a LineBlock (a flat-out replay): the same frames,
         counts and clock steps, parsed and assembled by whole-array operations."""
@@ -143,21 +152,7 @@ class Pipeline:
     def _publish(self, frame: Frame, pred: Prediction | None) -> bool:
         """Hand the frame's posture to every robot; True if the posture state changed."""
         posture = self.debouncer.push(frame.t, pred) if self.model is not None else None
-        changed = False
-        if posture is not None:
-            changed = self.posture is None or posture.state != self.posture.state
-            self.posture = posture
-            now = self.clock.now()
-            for mb in self.mailboxes:
-                mb.put(posture, now)
-            if changed:
-                # Logged at the loop's next turn, after the robots woken by the put have sent:
-                # rendering a log line cold costs ~0.1 ms, not to be spent on the command's path.
-                asyncio.get_running_loop().call_soon(functools.partial(
-                    log.info, "posture", state=posture.state, label=posture.label, wearer=self.wearer,
-                    confidence=round(posture.confidence, 3), t=round(frame.t, 3)))
-                if posture.state is not None:
-                    self.postures[posture.state] += 1
+        changed = self.take(posture) if posture is not None else False
         self.last_frame_t = frame.t
         for listener in self.listeners:
             try:
@@ -165,6 +160,24 @@ class Pipeline:
             except Exception:  # a view or sink must never stop the robots' pipeline
                 log.exception("frame_listener_failed", listener=getattr(listener, "__qualname__", repr(listener)))
                 self.listeners = [x for x in self.listeners if x is not listener]
+        return changed
+
+    def take(self, posture: Posture) -> bool:
+        """Hand a posture (the debouncer's, or a remote wearer's) to every robot; True if its
+        state changed."""
+        changed = self.posture is None or posture.state != self.posture.state
+        self.posture = posture
+        now = self.clock.now()
+        for mb in self.mailboxes:
+            mb.put(posture, now)
+        if changed:
+            # Logged at the loop's next turn, after the robots woken by the put have sent:
+            # rendering a log line cold costs ~0.1 ms, not to be spent on the command's path.
+            asyncio.get_running_loop().call_soon(functools.partial(
+                log.info, "posture", state=posture.state, label=posture.label, wearer=self.wearer,
+                confidence=round(posture.confidence, 3), t=round(posture.t, 3)))
+            if posture.state is not None:
+                self.postures[posture.state] += 1
         return changed
 
 
@@ -183,15 +196,18 @@ class Service:
         self.speed = speed or 0.0
         self.clock: Clock = VirtualClock(_first_time(replay)) if replay is not None else WallClock()
         self.jsonl = JsonlSink(jsonl) if jsonl is not None else None
-        if model is None and use_model:
+        remote = root.source.zenoh
+        # A remote wearer's postures need no model here; their ranges are classified by ours.
+        self.remote = ZenohSource(remote, self.clock) if remote is not None else None
+        if model is None and use_model and (remote is None or remote.take == "ranges"):
             model = PostureModel.load(root.model)
         self.model = model
         if model is not None and root.nodes is not None:
             check_nodes(model.info, root.nodes)  # refuse a model the worn radios cannot feed
         nodes = model.info.nodes if model else tuple(root.nodes or (2, 3, 4, 5, 6))
         src = root.source.serial or root.source.replay
-        assert src is not None
-        fmt = make_format(src.format, min_m=src.min_m, max_m=src.max_m)
+        # A Zenoh source brings no lines: the default format stands in, its counters left at 0.
+        fmt = make_format(src.format, min_m=src.min_m, max_m=src.max_m) if src is not None else make_format("tiers")
         self.pipeline = Pipeline(fmt, model, nodes, root.frames.rate_hz, root.frames.stale_s,
                                  Debouncer(root.posture), self.clock)
         # config wearer:, else the name a per-wearer model was enrolled for (uwbposed enroll)
@@ -244,9 +260,16 @@ class Service:
         mb = PostureMailbox()
         self.pipeline.mailboxes.append(mb)
         runner = RobotRunner(robot, self.clock, mb)
-        if self.replay is None:
+        if self.config.root.source.serial is not None:
             runner.grid_hz = self.config.root.frames.rate_hz  # re-sends ride the paced read's wakes
         self.runners.append(runner)
+        try:
+            on_frame = robot.frame_listener(self.pipeline.assembler.pairs)
+        except Exception as e:  # noqa: BLE001 - a plugin's bug costs its frames, not the robot
+            log.error("robot_frame_listener_failed", robot=name, error=f"{type(e).__name__}: {e}")
+        else:
+            if on_frame is not None:
+                self.pipeline.listeners.append(lambda frame, _pred, _posture: on_frame(frame))
 
     # -- operator override ------------------------------------------------------------------
     def override(self, command: str) -> None:
@@ -283,6 +306,17 @@ class Service:
 
     def status(self) -> dict[str, Any]:
         p = self.pipeline
+        robots = {
+            r.robot.name: {
+                "connected": r.stats.connected, "action": r.stats.last_action, "errors": r.stats.errors,
+                "fail_safe": r.stats.fail_safe, "last_error": r.stats.last_error, **r.robot.status(),
+            }
+            for r in self.runners
+        }
+        # Every wearer whose liveliness token a Zenoh session of this daemon sees.
+        seen = {w for r in robots.values() for w in r.get("wearers_seen", ())}
+        if self.remote is not None:
+            seen |= self.remote.wearers_seen
         return {
             "wearer": p.wearer,
             "posture": p.posture.state if p.posture else None,
@@ -297,14 +331,10 @@ class Service:
             "frames": p.assembler.stats.frames,
             "incomplete_frames": p.assembler.stats.incomplete,
             "commands": dict(self.commands),
-            "robots": {
-                r.robot.name: {
-                    "connected": r.stats.connected, "action": r.stats.last_action, "errors": r.stats.errors,
-                    "fail_safe": r.stats.fail_safe, "last_error": r.stats.last_error, **r.robot.status(),
-                }
-                for r in self.runners
-            },
+            "robots": robots,
             "failed_robots": dict(self.failed_robots),
+            "remote": self.remote.status() if self.remote is not None else None,
+            "wearers_seen": sorted(seen),
         }
 
     # -- the supervisor -------------------------------------------------------------------
@@ -411,7 +441,9 @@ class Service:
 
     async def _source(self) -> None:
         live = not isinstance(self.clock, VirtualClock)
-        if self.replay is not None and self.speed <= 0:
+        if self.remote is not None:
+            await self._follow(self.remote)
+        elif self.replay is not None and self.speed <= 0:
             async for block in replay_blocks(self.replay):
                 await self.pipeline.feed_block(block)
         else:
@@ -427,6 +459,18 @@ class Service:
             while t < end:
                 t = min(end, t + step)
                 await self.clock.advance(t)
+
+    async def _follow(self, remote: ZenohSource) -> None:
+        """A remote wearer's postures, or their ranges for our model, in place of lines."""
+        async for event in remote.events(self.stop_event):
+            if isinstance(event, Posture):
+                self.pipeline.take(event)
+            elif isinstance(event, Lost):
+                self.pipeline.reset()  # no frame mixes ranges from before and after the gap
+                for r in self.runners:
+                    r.mailbox.expire()
+            else:  # one frame's ranges, stamped at its tick: that frame is final now
+                await self.pipeline.feed_samples(event, event[0].t + LIVE_FINAL_PAST_STAMP_S)
 
     async def _lines(self) -> AsyncIterator[Sequence[Line]]:
         if self.replay is not None:

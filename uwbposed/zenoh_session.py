@@ -1,14 +1,16 @@
-"""One Zenoh session per robot backend, with the asyncio side of it done once.
+"""One Zenoh session per robot backend or Zenoh source, with the asyncio side of it done once.
 
 eclipse-zenoh 1.x for Python has no asyncio API: ``zenoh.open`` blocks (so it runs in a
 thread), and callbacks run on Zenoh's own threads (so they hand results to the loop with
 ``loop.call_soon_threadsafe``).
 
 How "connected" is known (zenoh 1.x):
-- client mode: ``zenoh.open`` raises ``ZError`` when no endpoint of ``connect`` answers within
-  ``connect/timeout_ms`` (our ``connect_timeout_s``; zenoh retries inside it), because
-  ``connect/exit_on_failure`` is true for clients. We set it for peers too, so a peer that cannot
-  reach its ``connect`` endpoints fails the same way instead of retrying in the background.
+- client mode: ``zenoh.open`` raises ``ZError`` when its ``connect`` endpoints do not answer
+  within ``connect/timeout_ms`` (our ``connect_timeout_s``; zenoh retries inside it), because
+  ``connect/exit_on_failure`` is true for clients. With it, zenoh 1.10 fails the open when *any*
+  endpoint is dead, even if another answers; so a peer keeps it off: it joins whichever of its
+  endpoints answer within the timeout (a robot host connected to two operators' Pis, one of them
+  off), keeps trying the others in the background, and counts as connected once one is there.
 - a transport events listener (``session.info.declare_transport_events_listener``, with
   ``history``) reports each transport to a router or peer opening (PUT) and closing (DELETE).
   Its callback counts them on the loop; zero transports means no route to anybody, so a
@@ -22,6 +24,11 @@ expires a link after the lease the *other end* announced (10 s by default), so a
 Zenoh would also reconnect a client session by itself; we close it and open a fresh one
 instead, so that reconnects follow the daemon's one backoff policy and the robot's
 ``connect()`` can send its safe setpoint first.
+
+Received samples are untrusted input: a subscriber's callback drops a payload over its
+``max_bytes`` on the Zenoh thread, and hands the rest to the loop through a bounded inbox
+(one ``call_soon_threadsafe`` per batch, the oldest dropped when the loop lags), so a flood
+on the network costs bounded memory and never queues the loop without limit.
 """
 
 from __future__ import annotations
@@ -30,11 +37,14 @@ import asyncio
 import contextlib
 import json
 import re
+import threading
+from collections import deque
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, Literal
 
 import structlog
-from pydantic import Field, ValidationInfo, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator
 
 from uwbposed.robots.base import RobotConfig
 
@@ -44,6 +54,7 @@ log = structlog.get_logger("uwbposed.zenoh")
 _TLS_FILE_KEYS = ("root_ca_certificate", "listen_private_key", "listen_certificate",
                   "connect_private_key", "connect_certificate")
 _KEY_FORBIDDEN = ("*", "$", "?", "#")  # wildcard and selector characters: not a publishable key
+INBOX_SAMPLES = 256  # samples of one subscriber waiting for the loop; older ones are dropped
 
 
 def check_key(key: str, what: str = "key") -> str:
@@ -61,11 +72,21 @@ def check_key(key: str, what: str = "key") -> str:
     return key
 
 
-class ZenohRobotConfig(RobotConfig):
-    """The Zenoh part of a robot's config, shared by the ``turtlebot4`` and ``zenoh`` backends.
+def check_chunk(name: str, what: str) -> str:
+    """A name that is one chunk of a Zenoh key (a wearer's, in ``uwbposed/<wearer>/posture``)."""
+    check_key(name, what)
+    if "/" in name:
+        raise ValueError(f"{what} {name!r}: names a Zenoh key, so it may not contain '/'")
+    return name
+
+
+class ZenohConfig(BaseModel):
+    """A Zenoh session's settings: the ``turtlebot4`` and ``zenoh`` backends' and the Zenoh source's.
 
     Cross-field checks are field validators (fields are validated in this order) so that each
     error names its field."""
+
+    model_config = ConfigDict(extra="forbid")
 
     mode: Literal["client", "peer"] = Field("client", description="client of a router (the bridge), or a peer")
     scouting: bool = Field(False, description="multicast scouting (off: only the endpoints given)")
@@ -138,7 +159,12 @@ def _short(e: BaseException) -> str:
     return m.group(1) if m else text.split(" at /", 1)[0]
 
 
-def zenoh_config(cfg: ZenohRobotConfig) -> Any:
+class ZenohRobotConfig(ZenohConfig, RobotConfig):
+    """The config of a robot backend on Zenoh: the robot's fields first, then the session's (so
+    ``connect_timeout_s`` is checked against ``command_timeout_s``)."""
+
+
+def zenoh_config(cfg: ZenohConfig) -> Any:
     """The ``zenoh.Config`` for these settings; ValueError naming the setting zenoh refused."""
     import zenoh
 
@@ -148,9 +174,10 @@ def zenoh_config(cfg: ZenohRobotConfig) -> Any:
         ("scouting/multicast/enabled", cfg.scouting),
         ("connect/endpoints", cfg.connect),
         ("listen/endpoints", cfg.listen),
-        # Fail the open at once when the endpoints do not answer (the default for clients only):
-        # the runner retries with its backoff, and the daemon keeps running meanwhile.
-        ("connect/exit_on_failure", bool(cfg.connect)),
+        # A client's open fails when its endpoints do not answer: the runner retries with its
+        # backoff, and the daemon keeps running meanwhile. A peer's does not (see the module's
+        # docstring); require_peer then decides.
+        ("connect/exit_on_failure", cfg.mode == "client" and bool(cfg.connect)),
         ("connect/timeout_ms", int(cfg.connect_timeout_s * 1000)),
     ]
     if cfg.lease_s is not None:
@@ -165,19 +192,72 @@ def zenoh_config(cfg: ZenohRobotConfig) -> Any:
     return zc
 
 
-class ZenohLink:
-    """A Zenoh session with its publishers, opened and closed from asyncio."""
+SampleHandler = Callable[[str, bytes], None]
+"""Called on the loop thread with each received sample's key and payload."""
+AliveHandler = Callable[[str, bool], None]
+"""Called on the loop thread when a liveliness token appears (True) or goes (False)."""
 
-    def __init__(self, cfg: ZenohRobotConfig, name: str) -> None:
+
+class _Inbox:
+    """One subscriber's samples, from Zenoh's threads to its handler on the loop."""
+
+    def __init__(self, loop: asyncio.AbstractEventLoop, handler: SampleHandler, max_bytes: int,
+                 current: Callable[[], bool]) -> None:
+        self._loop = loop
+        self._handler = handler
+        self._max_bytes = max_bytes
+        self._current = current  # False once the session it belongs to is closed
+        self._queue: deque[tuple[str, bytes]] = deque(maxlen=INBOX_SAMPLES)
+        self._scheduled = False
+        self._lock = threading.Lock()  # only for the counters (Zenoh may call from several threads)
+        self.too_large = 0
+        self.overflow = 0
+
+    def on_sample(self, sample: Any) -> None:  # on a Zenoh thread
+        payload = sample.payload
+        if len(payload) > self._max_bytes:
+            with self._lock:
+                self.too_large += 1
+            return
+        if len(self._queue) == INBOX_SAMPLES:
+            with self._lock:
+                self.overflow += 1
+        self._queue.append((str(sample.key_expr), payload.to_bytes()))
+        if not self._scheduled:
+            self._scheduled = True
+            with contextlib.suppress(RuntimeError):  # the loop closed: nobody left to tell
+                self._loop.call_soon_threadsafe(self._drain)
+
+    def _drain(self) -> None:  # on the loop
+        self._scheduled = False  # before draining: a sample appended meanwhile schedules another
+        queue = self._queue
+        if not self._current():
+            queue.clear()
+            return
+        while queue:
+            key, payload = queue.popleft()
+            try:
+                self._handler(key, payload)
+            except Exception:  # a handler bug must not leave the rest of the inbox behind
+                log.exception("zenoh_sample_handler_failed", key=key)
+
+
+class ZenohLink:
+    """A Zenoh session with its publishers, subscribers and liveliness tokens, opened and closed
+    from asyncio."""
+
+    def __init__(self, cfg: ZenohConfig, name: str) -> None:
         self.cfg = cfg
         self.name = name
         self.session: Any = None
         self.publishers: dict[str, Any] = {}
-        self._listener: Any = None
+        self._declared: list[Any] = []  # everything to undeclare before the close
+        self._inboxes: list[_Inbox] = []
+        self._dropped = {"too_large": 0, "overflow": 0}  # of closed sessions' inboxes
         self._transports: dict[str, int] = {}  # zid -> open transports, kept on the loop thread
         self._generation = 0  # events of an older session, still queued on the loop, are ignored
         self._changed = asyncio.Event()
-        self._log = log.bind(robot=name)
+        self._log = log.bind(link=name)
 
     @property
     def connected(self) -> bool:
@@ -186,8 +266,18 @@ class ZenohLink:
     def peers(self) -> list[str]:
         return sorted(self._transports)
 
-    async def open(self, keys: list[str]) -> None:
-        """Open the session and declare a publisher per key; ConnectionError if nobody is there."""
+    def dropped(self) -> dict[str, int]:
+        """Received samples dropped before their handler: over max_bytes, or the inbox full."""
+        return {"too_large": self._dropped["too_large"] + sum(i.too_large for i in self._inboxes),
+                "overflow": self._dropped["overflow"] + sum(i.overflow for i in self._inboxes)}
+
+    async def open(self, publish: Sequence[str] = (), *, subscribe: Mapping[str, SampleHandler] | None = None,
+                   max_bytes: int = 65536, tokens: Sequence[str] = (),
+                   watch: Mapping[str, AliveHandler] | None = None) -> None:
+        """Open the session; declare a publisher per key of ``publish``, a subscriber per key
+        expression of ``subscribe`` (payloads over ``max_bytes`` dropped), a liveliness token per
+        key of ``tokens`` and a liveliness subscriber (with history: the tokens already there
+        are reported too) per key expression of ``watch``. ConnectionError if nobody is there."""
         import zenoh
 
         if self.session is not None:
@@ -197,36 +287,54 @@ class ZenohLink:
         self._generation += 1
         generation = self._generation
 
+        def current() -> bool:
+            return generation == self._generation
+
         def on_event(event: Any) -> None:  # on a Zenoh thread
             zid, opened = str(event.transport.zid), event.kind == zenoh.SampleKind.PUT
             with contextlib.suppress(RuntimeError):  # the loop closed: nobody left to tell
                 loop.call_soon_threadsafe(self._on_transport, generation, zid, opened)
 
-        def open_blocking() -> tuple[Any, Any, dict[str, Any]]:
+        def on_alive(handler: AliveHandler) -> Callable[[Any], None]:
+            def on_sample(sample: Any) -> None:  # on a Zenoh thread
+                key, alive = str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT
+                with contextlib.suppress(RuntimeError):
+                    loop.call_soon_threadsafe(lambda: handler(key, alive) if current() else None)
+            return on_sample
+
+        inboxes = [(key, _Inbox(loop, handler, max_bytes, current)) for key, handler in (subscribe or {}).items()]
+
+        def open_blocking() -> tuple[Any, list[Any], dict[str, Any]]:
             session: Any = zenoh.open(zenoh_config(self.cfg))
             try:
-                listener = session.info.declare_transport_events_listener(on_event, history=True)
-                pubs = {k: session.declare_publisher(k,
-                                                     congestion_control=zenoh.CongestionControl.DROP)
-                        for k in keys}
+                declared = [session.info.declare_transport_events_listener(on_event, history=True)]
+                pubs = {k: session.declare_publisher(k, congestion_control=zenoh.CongestionControl.DROP)
+                        for k in publish}
+                declared += pubs.values()
+                declared += [session.declare_subscriber(k, inbox.on_sample) for k, inbox in inboxes]
+                declared += [session.liveliness().declare_token(k) for k in tokens]
+                declared += [session.liveliness().declare_subscriber(k, on_alive(h), history=True)
+                             for k, h in (watch or {}).items()]
             except BaseException:
                 session.close()
                 raise
-            return session, listener, pubs
+            return session, declared, pubs
 
         self._transports.clear()
         fut = asyncio.ensure_future(asyncio.to_thread(open_blocking))
         try:
-            self.session, self._listener, self.publishers = await asyncio.shield(fut)
+            self.session, self._declared, self.publishers = await asyncio.shield(fut)
         except asyncio.CancelledError:
             # The thread cannot be stopped: close whatever it opens once it is done.
             fut.add_done_callback(_close_abandoned)
             raise
         except zenoh.ZError as e:
             raise ConnectionError(f"zenoh: {_short(e)}") from None
+        self._inboxes = [inbox for _, inbox in inboxes]
         if self.cfg.require_peer:
             await self._wait_for_peer(deadline)
-        self._log.info("zenoh_open", mode=self.cfg.mode, peers=self.peers(), keys=keys)
+        self._log.info("zenoh_open", mode=self.cfg.mode, peers=self.peers(), keys=[*publish, *(subscribe or {})],
+                       tokens=list(tokens))
 
     def _on_transport(self, generation: int, zid: str, opened: bool) -> None:
         if generation != self._generation:
@@ -251,6 +359,12 @@ class ZenohLink:
             self._changed.clear()
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(self._changed.wait(), left)
+
+    async def wait_lost(self) -> None:
+        """Return once the session has no route to anybody (what :meth:`check` raises on)."""
+        while self.connected:
+            self._changed.clear()
+            await self._changed.wait()
 
     def check(self) -> None:
         """Raise ConnectionError when a put would reach nobody."""
@@ -280,14 +394,18 @@ class ZenohLink:
             return None
 
     async def close(self) -> None:
-        """Undeclare the publishers and the listener, then close the session. Never raises."""
-        session, listener, pubs = self.session, self._listener, list(self.publishers.values())
-        self.session, self._listener, self.publishers = None, None, {}
+        """Undeclare everything declared, then close the session. Never raises."""
+        session, declared = self.session, self._declared
+        self.session, self._declared, self.publishers = None, [], {}
+        for key, value in self.dropped().items():
+            self._dropped[key] = value
+        self._inboxes = []
         self._transports.clear()
         self._generation += 1
+        self._changed.set()  # wait_lost() returns: the session is gone
         if session is None:
             return
-        fut = asyncio.ensure_future(asyncio.to_thread(_close_blocking, session, listener, pubs))
+        fut = asyncio.ensure_future(asyncio.to_thread(_close_blocking, session, declared))
         try:
             await asyncio.shield(fut)
         except asyncio.CancelledError:
@@ -298,20 +416,17 @@ class ZenohLink:
             self._log.info("zenoh_closed")
 
 
-def _close_blocking(session: Any, listener: Any, publishers: list[Any]) -> None:
+def _close_blocking(session: Any, declared: list[Any]) -> None:
     # Undeclare before closing (a closed session makes undeclare a no-op, but say what we mean).
-    for pub in publishers:
+    for entity in reversed(declared):
         with contextlib.suppress(Exception):
-            pub.undeclare()
-    if listener is not None:
-        with contextlib.suppress(Exception):
-            listener.undeclare()
+            entity.undeclare()
     session.close()
 
 
-def _close_abandoned(fut: asyncio.Future[tuple[Any, Any, dict[str, Any]]]) -> None:
+def _close_abandoned(fut: asyncio.Future[tuple[Any, list[Any], dict[str, Any]]]) -> None:
     # On the loop thread, but rare (an open outlived the runner's timeout) and a close takes ~1 ms.
     if fut.cancelled() or fut.exception() is not None:
         return
-    session, listener, pubs = fut.result()
-    _close_blocking(session, listener, list(pubs.values()))
+    session, declared, _ = fut.result()
+    _close_blocking(session, declared)

@@ -30,7 +30,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from uwbposed.backoff import Backoff
 from uwbposed.clock import Clock, Wakeup
-from uwbposed.types import POSTURES, Posture
+from uwbposed.types import POSTURES, Frame, Posture
 
 log = structlog.get_logger("uwbposed.robot")
 
@@ -137,6 +137,7 @@ class Robot(ABC):
     DEFAULT_MAPPING: ClassVar[dict[str, str]] = {}
     SAFE_ACTION: ClassVar[str] = "stop"
     LAND_ACTION: ClassVar[str | None] = None  # what `ctl land` sends, if the robot can land
+    clock: Clock | None = None  # the daemon's clock (log time in a replay), set by the robot's runner
 
     def __init__(self, config: RobotConfig, emit: Callable[[str], None]) -> None:
         self.config = config
@@ -160,6 +161,12 @@ class Robot(ABC):
 
     def status(self) -> dict[str, Any]:
         return {}
+
+    def frame_listener(self, pairs: tuple[tuple[int, int], ...]) -> Callable[[Frame], None] | None:
+        """For a backend that reports every frame (the ``zenoh`` stream's ranges): a callable the
+        pipeline hands each frame to, on the loop and synchronously, so it must be cheap and
+        never raise; ``pairs`` is the order of a frame's values. None (the default): no frames."""
+        return None
 
     @classmethod
     def validate_mapping(cls, config: RobotConfig) -> dict[str, str]:
@@ -209,6 +216,12 @@ class PostureMailbox:
         self.override = override
         self.changed.set()
 
+    def expire(self) -> None:
+        """The input is gone (a remote wearer lost): the posture in hand is stale from now, and
+        the runner goes to the safe state at once rather than stall_s after it arrived."""
+        self.received = float("-inf")
+        self.changed.set()
+
     def stop(self) -> None:
         self.stopping = True
         self.changed.set()
@@ -232,6 +245,7 @@ class RobotRunner:
     def __init__(self, robot: Robot, clock: Clock, mailbox: PostureMailbox) -> None:
         self.robot = robot
         self.clock = clock
+        robot.clock = clock
         self.mailbox = mailbox
         self.config = robot.config
         self.mapping = type(robot).validate_mapping(robot.config)

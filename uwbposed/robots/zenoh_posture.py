@@ -1,41 +1,63 @@
-"""The posture stream on Zenoh: a robot backend that reports rather than commands.
+"""The wearer on Zenoh: a robot backend that reports rather than commands.
 
-Each posture change is published at once, and the current one again at ``rate_hz`` (a
-heartbeat, default 1 Hz), as JSON on ``key`` (default ``uwbposed/posture``)::
+One session publishes, for the wearer (``wearer``, else the config's top-level one):
 
-    {"t": 1765689600.12, "posture": "forward", "confidence": 0.97, "wearer": "w1"}
+- the posture JSON on ``uwbposed/<wearer>/posture`` (``key`` overrides; ``uwbposed/posture``
+  with no wearer), at once on each change and again at ``rate_hz`` (a heartbeat, 10 Hz: a
+  daemon driving robots from it goes safe ``stall_s`` after the last message);
+- every frame's ranges on ``uwbposed/<wearer>/ranges`` (``ranges: false`` turns them off);
+- the liveliness token ``uwbposed/<wearer>/alive`` while the session is up: a daemon that
+  takes this wearer sees it go when this one dies or loses the network.
 
-``t`` is the time of the latest posture (log time in a replay), ``posture`` is null while the
-daemon is unsure, the input is stale, or the operator holds the robots (the safe action
-``unsure``); ``t`` is null before the first posture. Any process, anywhere on the Zenoh network,
-can subscribe without a serial port of its own.
+The formats are in :mod:`uwbposed.bus`. ``posture`` is null while the daemon is unsure, the
+input is stale, or the operator holds the robots (the safe action ``unsure``). The same session
+watches every wearer's token (``wearers_seen`` in the status). Any process, anywhere on the Zenoh
+network, can subscribe without a serial port of its own.
 """
 
 from __future__ import annotations
 
-import json
+import math
+import time
 from collections.abc import Callable
 from typing import Any, ClassVar, Literal
 
+import structlog
 from pydantic import Field, field_validator
 
+from uwbposed.bus import ALIVE_ANY, RangesEncoder, alive_wearer, encode_posture, wearer_key
 from uwbposed.robots.base import ActionKind, Robot
-from uwbposed.types import POSTURES, Posture
-from uwbposed.zenoh_session import ZenohLink, ZenohRobotConfig, check_key
+from uwbposed.types import POSTURES, Frame, Posture
+from uwbposed.zenoh_session import ZenohLink, ZenohRobotConfig, check_chunk, check_key
+
+log = structlog.get_logger("uwbposed.robot")
 
 UNSURE = "unsure"
+LEGACY_KEY = "uwbposed/posture"  # the key without a wearer
 
 
 class ZenohPostureConfig(ZenohRobotConfig):
     type: Literal["zenoh"] = "zenoh"
-    key: str = Field("uwbposed/posture", description="the Zenoh key the posture JSON is published on")
-    wearer: str | None = Field(None, description="who wears the nodes; goes into every message")
-    rate_hz: float = Field(1.0, gt=0.0, le=100.0, description="heartbeat rate (Hz); changes go out at once")
+    key: str | None = Field(None, description="the posture JSON's key (default uwbposed/<wearer>/posture)")
+    wearer: str | None = Field(None, description="who wears the nodes (default: the config's wearer)")
+    ranges: bool = Field(True, description="publish every frame's ranges on uwbposed/<wearer>/ranges")
+    rate_hz: float = Field(10.0, gt=0.0, le=100.0, description="heartbeat rate (Hz); changes go out at once")
 
     @field_validator("key")
     @classmethod
-    def _key(cls, v: str) -> str:
-        return check_key(v, "key")
+    def _key(cls, v: str | None) -> str | None:
+        return check_key(v, "key") if v is not None else None
+
+    @field_validator("wearer")
+    @classmethod
+    def _wearer(cls, v: str | None) -> str | None:
+        return check_chunk(v, "wearer") if v is not None else None
+
+    @property
+    def posture_key(self) -> str:
+        if self.key is not None:
+            return self.key
+        return wearer_key(self.wearer, "posture") if self.wearer else LEGACY_KEY
 
 
 class ZenohPostureRobot(Robot):
@@ -50,28 +72,65 @@ class ZenohPostureRobot(Robot):
     def __init__(self, config: ZenohPostureConfig, emit: Callable[[str], None]) -> None:
         super().__init__(config, emit)
         self.link = ZenohLink(config, config.name)
+        self.key = config.posture_key
+        wearer = config.wearer
+        self.ranges_key = wearer_key(wearer, "ranges") if wearer and config.ranges else None
+        self.alive_key = wearer_key(wearer, "alive") if wearer else None
         self.sent = 0
+        self.ranges_sent = 0
+        self.ranges_dropped = 0  # frames while the session was down
+        self.wearers_seen: set[str] = set()
+        self._t = -math.inf  # the last t sent: t never goes backwards within a session
 
     def message(self, action: str, posture: Posture | None) -> str:
-        return json.dumps({
-            "t": round(posture.t, 6) if posture is not None else None,
-            "posture": None if action == UNSURE else action,
-            "confidence": round(posture.confidence, 4) if posture is not None else None,
-            "wearer": self.config.wearer,
-        })
+        clock = self.clock.now if self.clock is not None else time.time
+        t = posture.t if posture is not None else clock()  # before the first posture: the time now
+        self._t = max(self._t, t)
+        return encode_posture(self._t, None if action == UNSURE else action,
+                              posture.confidence if posture is not None else None, self.config.wearer)
 
     async def connect(self) -> None:
-        await self.link.open([self.config.key])
+        self.wearers_seen.clear()
+        self._t = -math.inf
+        await self.link.open([self.key, *([self.ranges_key] if self.ranges_key else [])],
+                             tokens=[self.alive_key] if self.alive_key else [], watch={ALIVE_ANY: self._on_alive})
+
+    def _on_alive(self, key: str, alive: bool) -> None:
+        wearer = alive_wearer(key)
+        if wearer is not None:
+            (self.wearers_seen.add if alive else self.wearers_seen.discard)(wearer)
 
     async def perform(self, action: str, posture: Posture | None, repeat: bool) -> None:
         text = self.message(action, posture)
-        self.link.put(self.config.key, text.encode())
+        self.link.put(self.key, text.encode())
         self.sent += 1
         self.emit(text)
+
+    def frame_listener(self, pairs: tuple[tuple[int, int], ...]) -> Callable[[Frame], None] | None:
+        key = self.ranges_key
+        if key is None:
+            return None
+        try:
+            encoder = RangesEncoder(pairs)
+        except ValueError as e:
+            log.warning("zenoh_ranges_off", robot=self.name, error=str(e))
+            return None
+        link = self.link
+
+        def publish(frame: Frame) -> None:
+            try:
+                link.put(key, encoder.encode(frame.t, frame.values))
+            except ConnectionError:  # the runner finds the link down at its next send and reconnects
+                self.ranges_dropped += 1
+            else:
+                self.ranges_sent += 1
+
+        return publish
 
     async def close(self) -> None:
         await self.link.close()
 
     def status(self) -> dict[str, Any]:
-        return {"key": self.config.key, "sent": self.sent, "peers": self.link.peers(),
-                "subscribed": self.link.matching(self.config.key)}
+        return {"key": self.key, "sent": self.sent, "ranges_sent": self.ranges_sent,
+                "ranges_dropped": self.ranges_dropped, "peers": self.link.peers(),
+                "subscribed": self.link.matching(self.key), "wearers_seen": sorted(self.wearers_seen)}
