@@ -330,3 +330,28 @@ async def test_two_wearers_on_one_bus_drive_two_robots_without_crosstalk(tmp_pat
     assert (0, 0, 40, 0) in climbs and (0, 0, -40, 0) not in climbs  # alice's up, never bob's down
     assert (0, 0, -40, 0) in sinks and (0, 0, 40, 0) not in sinks
 
+
+
+async def test_the_live_view_lists_the_wearers_on_the_bus() -> None:
+    import aiohttp
+
+    from uwbposed.components.ui.server import UiServer
+
+    async with hub() as h:
+        svc = Service(parse_config(follower(h.endpoint, "ann", [{"name": "c", "type": "console"}])))
+        task = asyncio.create_task(svc.run())
+        for wearer in ("ann", "bob"):
+            h.token(f"uwbposed/{wearer}/alive")
+        async with UiServer(svc, "127.0.0.1:0") as ui, aiohttp.ClientSession() as http:
+            assert ui.url is not None
+            await eventually(lambda: svc.status()["wearers_seen"] == ["ann", "bob"])
+            async with http.get(ui.url + "api/status") as r:
+                s = await r.json()
+            async with http.get(ui.url + "static/app.js") as r:
+                page = await r.text()
+        assert s["wearers_seen"] == ["ann", "bob"] and s["wearer"] == "ann"
+        assert s["remote"]["wearer"] == "ann" and s["remote"]["alive"] is True and s["remote"]["take"] == "posture"
+        assert "wearers_seen" in page  # the page shows them
+        h.token("uwbposed/bob/alive", alive=False)
+        await eventually(lambda: svc.status()["wearers_seen"] == ["ann"])
+        await stop(svc, task)

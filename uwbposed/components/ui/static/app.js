@@ -164,6 +164,7 @@ function showStatus(s) {
   const src = s.source || {};
   let where = src.replay ? `replay ${src.replay}${src.speed ? ` ×${src.speed}` : " (flat out)"}` : "live";
   if (src.finished) where += " — finished";
+  if (s.remote) where = `following ${s.remote.wearer}'s ${s.remote.take}${s.remote.alive ? "" : " — not there"}`;
   text($("source"), where);
 
   const ov = $("override");
@@ -177,8 +178,9 @@ function showStatus(s) {
     ["garbage lines", Object.values(s.skipped || {}).reduce((a, b) => a + b, 0)],
   ];
   if (s.ui && s.ui.dropped) counters.push(["events dropped (slow viewer)", s.ui.dropped]);
+  if (s.remote) counters.unshift(["remote messages taken", s.remote.received]);
   $("counters").innerHTML = counters.map(([k, v]) => `<tr><td>${k}</td><td>${v ?? "—"}</td></tr>`).join("");
-  const garbage = Object.entries(s.skipped || {}).sort((a, b) => b[1] - a[1]);
+  const garbage = Object.entries({...(s.skipped || {}), ...(s.remote ? s.remote.refused : {})}).sort((a, b) => b[1] - a[1]);
   $("garbage").innerHTML = garbage.length
     ? garbage.map(([k, v]) => `<tr><td>${escapeHtml(k)}</td><td>${v}</td></tr>`).join("")
     : `<tr><td class="muted">none</td></tr>`;
@@ -186,6 +188,16 @@ function showStatus(s) {
   // Between frames (or when they stop) the pair ages still move: show them from here.
   if (s.ranges && (!ui.frame || s.t > ui.frame.t)) showRanges(s.ranges.d, s.ranges.age);
   showRobots(s);
+  showWearers(s);
+}
+
+// Every wearer whose liveliness token this daemon's Zenoh sessions see.
+function showWearers(s) {
+  const seen = s.wearers_seen || [];
+  const mine = s.remote ? "followed" : "here";
+  $("wearers").innerHTML = seen.length
+    ? seen.map((w) => `<li>${escapeHtml(w)}${w === s.wearer ? ` <span class="muted">(${mine})</span>` : ""}</li>`).join("")
+    : `<li class="muted">none seen</li>`;
 }
 
 function escapeHtml(v) {
