@@ -9,7 +9,9 @@ Everything it needs it makes itself (simulated logs, a pseudo-terminal, a stand-
   writing to /dev/null) flat out on a simulated 5-minute log;
 - live: a ``uwbposed run`` daemon in a subprocess reading a pty, driving a Tello backend pointed at
   a stand-in drone: latency from the line that completes a posture change to the new command's
-  datagram, and the daemon's CPU and RSS at the real line rate.
+  datagram, and the daemon's CPU and RSS at the real line rate;
+- over Zenoh: the same posture changes, read by daemon A (a pty, the ``zenoh`` stream), taken over
+  Zenoh on 127.0.0.1 by daemon B (``source: zenoh``), which drives the stand-in drone.
 
 ``--json`` prints one JSON object as the last line. See docs/performance.md for what each
 figure means and how the live latency is designed.
@@ -55,6 +57,7 @@ LIVE_TRIALS = 120  # at most this many posture changes timed on the live path
 LIVE_TRIALS_S = 12.0  # within about this long (quick: 3 s); the default model's 2 s window flips in ~1.2 s
 CHANGE_WAIT_S = 0.02  # after a completing line, wait this long for a command before the next lines
 LIVE_CPU_S = 6.0  # seconds of real-rate input for the CPU figure (quick: 3)
+ZENOH_TRIALS_S = 10.0  # the Zenoh path's trials (quick: 2 s), about as many as the live path's
 DAEMON_START_TIMEOUT_S = 20.0
 TICK_MARGIN_S = 0.010  # write this long after a frame tick, well clear of the boundary
 WRITE_LEAD_S = 0.003  # a timed trial writes its frame's lines this long before the tick
@@ -86,6 +89,9 @@ def run_bench(model_path: Path | None, *, quick: bool, workdir: Path,
 
     progress("live path: pty -> daemon -> stand-in Tello")
     result |= asyncio.run(bench_live(model_path, workdir, quick=quick))
+
+    progress("over Zenoh: pty -> daemon A -> Zenoh -> daemon B -> stand-in Tello")
+    result |= asyncio.run(bench_zenoh(model_path, workdir, quick=quick))
 
     result["targets"] = {k: {"limit": lim, "kind": kind, "met": _met(result.get(k), lim, kind)}
                          for k, (lim, kind) in TARGETS.items()}
@@ -464,7 +470,12 @@ def _choose_postures(model_path: Path) -> tuple[str, str]:
     raise RuntimeError("the model confuses left/right, up/down and forward/backward on clean frames")
 
 
-def _daemon_config(path: Path, port: str, model_path: Path, udp_port: int) -> None:
+def _tello(udp_port: int) -> dict[str, Any]:
+    return {"name": "drone", "type": "tello", "host": "127.0.0.1", "port": udp_port, "state_port": None,
+            "rate_hz": 10.0}
+
+
+def _daemon_config(path: Path, port: str, model_path: Path, robot: dict[str, Any], **root: Any) -> None:
     import yaml
 
     cfg = {
@@ -474,10 +485,10 @@ def _daemon_config(path: Path, port: str, model_path: Path, udp_port: int) -> No
         # One frame is enough to enter a posture: the latency measured is the pipeline's, not the
         # debouncer's hold (which adds about k/15 s + hold_s by design).
         "posture": {"n": 1, "k": 1, "k_exit": 1, "min_confidence": 0.0, "hold_s": 0.0, "long_hold_s": 0.0},
-        "robots": [{"name": "drone", "type": "tello", "host": "127.0.0.1", "port": udp_port, "state_port": None,
-                    "rate_hz": 10.0}],
+        "robots": [robot],
         # The defaults of a daemon under systemd: JSON lines, INFO (one line per posture change).
         "log": {"format": "json", "level": "info", "stats_interval_s": 3600.0},
+        **root,
     }
     path.write_text(yaml.safe_dump(cfg), encoding="utf-8")
 
@@ -514,27 +525,106 @@ async def bench_live(model_path: Path, workdir: Path, *, quick: bool) -> dict[st
     config = workdir / "daemon.yaml"
     err_path = workdir / "daemon.stderr"
     async with StandInTello() as drone:
-        _daemon_config(config, os.ttyname(slave), model_path, drone.port)
-        with err_path.open("wb") as err:
-            proc = await asyncio.create_subprocess_exec(
-                sys.executable, "-m", "uwbposed", "run", "--config", str(config),
-                stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=err)
+        _daemon_config(config, os.ttyname(slave), model_path, _tello(drone.port))
+        proc = await _daemon(config, err_path)
         try:
-            result = await _drive(proc, master, drone, lines, x, y, quick, _feature_window(model_path))
+            result = await _drive(proc, master, drone, lines, x, y, LIVE_TRIALS_S if not quick else 3.0,
+                                  _feature_window(model_path))
+            result |= await _cpu_at_rate(proc, master, lines["standby"], 3.0 if quick else LIVE_CPU_S)
             return result | {"live_postures": f"{x}<->{y}"}
         except (TimeoutError, RuntimeError) as e:
             tail = err_path.read_text(errors="replace")[-2000:]
             raise RuntimeError(f"live benchmark failed: {e}; daemon stderr:\n{tail}") from None
         finally:
-            with contextlib.suppress(ProcessLookupError):
-                proc.terminate()
-            try:
-                await asyncio.wait_for(proc.wait(), 5.0)
-            except TimeoutError:
-                proc.kill()
-                await proc.wait()
+            await _end(proc)
             os.close(master)
             os.close(slave)
+
+
+async def bench_zenoh(model_path: Path, workdir: Path, *, quick: bool) -> dict[str, Any]:
+    """bench_live's trials with two daemons: A reads the pty and publishes its wearer on Zenoh (a
+    listening peer), B takes A's postures (a client of A) and drives the stand-in drone."""
+    from uwbposed.devtools.standins import StandInTello
+
+    x, y = _choose_postures(model_path)
+    lines = {p: _posture_lines(p) for p in (x, y, "standby")}
+    master, slave = os.openpty()
+    endpoint = f"tcp/127.0.0.1:{_free_tcp_port()}"
+    a_cfg, b_cfg = workdir / "zenoh-a.yaml", workdir / "zenoh-b.yaml"
+    a_err, b_err = workdir / "zenoh-a.stderr", workdir / "zenoh-b.stderr"
+    # Two daemons of one user: the default control socket is one path, so neither serves one.
+    no_control = {"control": {"enabled": False}}
+    _daemon_config(a_cfg, os.ttyname(slave), model_path, {"name": "bus", "type": "zenoh", "mode": "peer",
+                                                           "listen": [endpoint], "require_peer": False},
+                   wearer="bench", **no_control)
+    procs: list[asyncio.subprocess.Process] = []
+    async with StandInTello() as drone:
+        b = {"source": {"zenoh": {"connect": [endpoint], "wearer": "bench", "take": "posture",
+                                  "reconnect_min_s": 0.1, "reconnect_max_s": 0.5}},
+             "robots": [_tello(drone.port)], "log": {"format": "json", "level": "info"}, **no_control}
+        import yaml
+
+        b_cfg.write_text(yaml.safe_dump(b), encoding="utf-8")
+        try:
+            procs.append(await _daemon(a_cfg, a_err))
+            await _logged(procs[0], a_err, "zenoh_open")
+            procs.append(await _daemon(b_cfg, b_err))
+            await _logged(procs[1], b_err, "remote_wearer_alive")
+            result = await _drive(procs[0], master, drone, lines, x, y, 2.0 if quick else ZENOH_TRIALS_S,
+                                  _feature_window(model_path))
+            for proc in procs:
+                if proc.returncode is not None:
+                    raise RuntimeError(f"a daemon exited with {proc.returncode}")
+        except (TimeoutError, RuntimeError) as e:
+            tails = "\n".join(f"{p.name}:\n" + p.read_text(errors="replace")[-1500:] for p in (a_err, b_err)
+                              if p.exists())
+            raise RuntimeError(f"zenoh benchmark failed: {e}; daemons' stderr:\n{tails}") from None
+        finally:
+            for proc in procs:
+                await _end(proc)
+            os.close(master)
+            os.close(slave)
+    keep = ("line_to_command_ms_p50", "line_to_command_ms_p99", "line_to_command_ms_max", "live_trials", "live_lost")
+    return {f"zenoh_{k}": result[k] for k in keep}
+
+
+def _free_tcp_port() -> int:
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port: int = sock.getsockname()[1]
+        return port
+
+
+async def _daemon(config: Path, err_path: Path) -> asyncio.subprocess.Process:
+    """``uwbposed run`` on a config, its stderr (the JSON log) into ``err_path``."""
+    with err_path.open("wb") as err:
+        return await asyncio.create_subprocess_exec(
+            sys.executable, "-m", "uwbposed", "run", "--config", str(config),
+            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=err)
+
+
+async def _logged(proc: asyncio.subprocess.Process, err_path: Path, event: str) -> None:
+    """Until the daemon has logged ``event`` (its JSON log)."""
+    deadline = time.monotonic() + DAEMON_START_TIMEOUT_S
+    needle = f'"event": "{event}"'
+    while needle not in await asyncio.to_thread(err_path.read_text, errors="replace"):
+        if proc.returncode is not None:
+            raise RuntimeError(f"daemon exited with {proc.returncode}")
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"the daemon did not log {event}")
+        await asyncio.sleep(0.05)
+
+
+async def _end(proc: asyncio.subprocess.Process) -> None:
+    with contextlib.suppress(ProcessLookupError):
+        proc.terminate()
+    try:
+        await asyncio.wait_for(proc.wait(), 5.0)
+    except TimeoutError:
+        proc.kill()
+        await proc.wait()
 
 
 def _feature_window(model_path: Path) -> int:
@@ -543,10 +633,14 @@ def _feature_window(model_path: Path) -> int:
     return PostureModel.load(model_path).info.spec.window
 
 
+def _write(master: int, text: Sequence[str]) -> None:
+    os.write(master, "".join(s + "\r\n" for s in text).encode("ascii"))
+
+
 async def _drive(proc: asyncio.subprocess.Process, master: int, drone: StandInTello, lines: dict[str, list[str]],
-                 x: str, y: str, quick: bool, window: int) -> dict[str, Any]:
+                 x: str, y: str, budget_s: float, window: int) -> dict[str, Any]:
     def write(text: Sequence[str]) -> None:
-        os.write(master, "".join(s + "\r\n" for s in text).encode("ascii"))
+        _write(master, text)
 
     # Ready when the robot's first datagram (``command``) arrives.
     deadline = time.monotonic() + DAEMON_START_TIMEOUT_S
@@ -592,7 +686,6 @@ async def _drive(proc: asyncio.subprocess.Process, master: int, drone: StandInTe
     handled: list[float] = []  # to when the stand-in's loop handled the datagram (its wake-up included)
     kernel_stamps = 0
     lost = 0
-    budget_s = 3.0 if quick else LIVE_TRIALS_S
     max_ticks = (window + 4) * 3  # no change within this many frames: the trial is lost
     offset = time.time() - time.monotonic()  # unix time (the frame grid, kernel stamps) to monotonic
     period = 1.0 / 15.0
@@ -621,26 +714,6 @@ async def _drive(proc: asyncio.subprocess.Process, master: int, drone: StandInTe
         writing = y if writing == x else x
         want, seen, ticks = cmd[writing], len(drone.received), 0
 
-    # CPU and RSS at the real rate: each pair at ~13 Hz, one line per exchange (18 per 76 ms).
-    cpu_s = 3.0 if quick else LIVE_CPU_S
-    cycle = _tiers_cycle(lines["standby"])
-    dt = 0.076 / len(cycle)
-    start_cpu, start_wall = _cpu_ns(proc.pid), time.perf_counter()
-    next_t = start_wall
-    rss = 0.0
-    n = 0
-    while next_t - start_wall < cpu_s:
-        write(cycle[n % len(cycle)])
-        n += 1
-        next_t += dt
-        await asyncio.sleep(max(0.0, next_t - time.perf_counter()))
-        if n % 500 == 0:
-            rss = max(rss, _rss_mb(proc.pid))
-    wall = time.perf_counter() - start_wall
-    cpu = (_cpu_ns(proc.pid) - start_cpu) / (wall * 1e9) * 100.0
-    rss = max(rss, _rss_mb(proc.pid))
-    if proc.returncode is not None:
-        raise RuntimeError(f"daemon exited with {proc.returncode}")
     if not latencies:
         raise RuntimeError("no posture change reached the stand-in")
     ms, wms, hms = (np.asarray(v) * 1e3 for v in (latencies, from_write, handled))
@@ -655,10 +728,31 @@ async def _drive(proc: asyncio.subprocess.Process, master: int, drone: StandInTe
         "arrival_stamp": "kernel" if kernel_stamps == len(latencies) else "stand-in",
         "live_trials": len(latencies),
         "live_lost": lost,
-        "cpu_percent": round(cpu, 2),
-        "cpu_lines_per_s": round(n / wall),
-        "rss_mb": round(rss, 1),
     }
+
+
+async def _cpu_at_rate(proc: asyncio.subprocess.Process, master: int, lines: list[str],
+                       seconds: float) -> dict[str, Any]:
+    """CPU and RSS at the real rate: each pair at ~13 Hz, one line per exchange (18 per 76 ms)."""
+    cycle = _tiers_cycle(lines)
+    dt = 0.076 / len(cycle)
+    start_cpu, start_wall = _cpu_ns(proc.pid), time.perf_counter()
+    next_t = start_wall
+    rss = 0.0
+    n = 0
+    while next_t - start_wall < seconds:
+        _write(master, cycle[n % len(cycle)])
+        n += 1
+        next_t += dt
+        await asyncio.sleep(max(0.0, next_t - time.perf_counter()))
+        if n % 500 == 0:
+            rss = max(rss, _rss_mb(proc.pid))
+    wall = time.perf_counter() - start_wall
+    cpu = (_cpu_ns(proc.pid) - start_cpu) / (wall * 1e9) * 100.0
+    rss = max(rss, _rss_mb(proc.pid))
+    if proc.returncode is not None:
+        raise RuntimeError(f"daemon exited with {proc.returncode}")
+    return {"cpu_percent": round(cpu, 2), "cpu_lines_per_s": round(n / wall), "rss_mb": round(rss, 1)}
 
 
 def _tiers_cycle(lines: list[str]) -> list[list[str]]:
@@ -703,6 +797,8 @@ ROWS: tuple[tuple[str, str, str], ...] = (
     ("line_to_command_ms_p99", "live frame complete -> datagram, p99", "ms"),
     ("write_to_command_ms_p50", "  the same from the last line's write, p50", "ms"),
     ("line_to_handled_ms_p99", "  to the stand-in's handling (its wake-up), p99", "ms"),
+    ("zenoh_line_to_command_ms_p50", "A's frame complete -> B's datagram, p50", "ms"),
+    ("zenoh_line_to_command_ms_p99", "A's frame complete -> B's datagram, p99", "ms"),
     ("cpu_percent", "daemon CPU at the live rate", "% core"),
     ("rss_mb", "daemon RSS while running", "MB"),
 )
@@ -725,7 +821,8 @@ def format_table(r: dict[str, Any]) -> str:
         out.append(f"{label:<42} {shown:>12}  {unit:<9} {target}")
     out.append("")
     out.append(f"live: {r.get('live_trials')} posture changes ({r.get('live_postures')}), lost "
-               f"{r.get('live_lost')}; replay {r.get('replay_frames')} frames "
+               f"{r.get('live_lost')}; over Zenoh (A and B on 127.0.0.1): {r.get('zenoh_live_trials')}, lost "
+               f"{r.get('zenoh_live_lost')}; replay {r.get('replay_frames')} frames "
                f"in {r.get('replay_s')} s; batch == one by one: {r.get('batch_equals_single')}; "
                f"load average {r.get('load_average_start')} -> {r.get('load_average_end')}; "
                f"bench took {r.get('bench_s')} s")
@@ -735,7 +832,8 @@ def format_table(r: dict[str, Any]) -> str:
 def _iter_keys() -> Iterator[str]:
     """Every key the ``--json`` object always has (the test checks them)."""
     yield from (k for k, _, _ in ROWS)
-    yield from ("model", "model_family", "inference_what", "live_trials", "live_lost", "targets", "bench_s")
+    yield from ("model", "model_family", "inference_what", "live_trials", "live_lost", "zenoh_live_trials",
+                "zenoh_live_lost", "targets", "bench_s")
 
 
 REQUIRED_KEYS: tuple[str, ...] = tuple(_iter_keys())
