@@ -43,8 +43,6 @@ robots:
       right: turn_right
       # up, down, takeoff, land: the drone's alone; the ground robot stops on them
 
-  - name: postures                # optional: the posture stream on the same Zenoh router
+  - name: postures                # optional: the wearer on the same Zenoh router (uwbposed/w1/...)
     type: zenoh
     connect: [tcp/192.168.1.20:7447]
-    key: uwbposed/posture
-    wearer: w1

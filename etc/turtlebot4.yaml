@@ -53,11 +53,13 @@ robots:
       right: turn_right           # angular.z = -angular_speed
       # up, down, takeoff, land are not mapped: the ground robot stops on them
 
-  # The recognised postures for anyone on the Zenoh network (another robot, a logger, a UI):
-  # JSON {"t", "posture", "confidence", "wearer"} on each change and once a second.
+  # The wearer for anyone on the Zenoh network (another daemon, a logger, a UI): the posture JSON
+  # {"t", "posture", "confidence", "wearer"} on uwbposed/w1/posture at each change and at rate_hz,
+  # every frame's ranges on uwbposed/w1/ranges, and the liveliness token uwbposed/w1/alive
+  # (docs/zenoh.md, "Across machines").
   - name: postures
     type: zenoh
     connect: [tcp/192.168.1.20:7447]   # the same router
-    key: uwbposed/posture
-    wearer: w1                    # the root `wearer` is not passed to robots yet: repeat it here
-    rate_hz: 1.0                  # heartbeat
+    # key: uwbposed/posture       # the posture JSON's key (default uwbposed/<wearer>/posture)
+    # wearer: w1                  # default: the top-level wearer
+    rate_hz: 10                   # heartbeat: a daemon driving robots from it needs one within stall_s
