@@ -48,8 +48,8 @@ FAST_SOURCE = {"reconnect_min_s": 0.05, "reconnect_max_s": 0.2, "connect_timeout
 class Hub:
     """A listening Zenoh peer on 127.0.0.1 that can put raw payloads and declare tokens."""
 
-    def __init__(self) -> None:
-        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+    def __init__(self, port: int | None = None) -> None:
+        self.endpoint = f"tcp/127.0.0.1:{port or free_port()}"
         self.session: Any = None
         self.tokens: dict[str, Any] = {}
 
@@ -85,8 +85,8 @@ class Hub:
 
 
 @contextlib.asynccontextmanager
-async def hub() -> AsyncIterator[Hub]:
-    h = await Hub().open()
+async def hub(port: int | None = None) -> AsyncIterator[Hub]:
+    h = await Hub(port).open()
     try:
         yield h
     finally:
@@ -227,8 +227,10 @@ async def test_untrusted_postures_are_refused_and_counted_and_liveliness_decides
             h.put(key, payload)
         h.put(key, msg(now + 1, "forward"))  # in order after all that
         await eventually(lambda: svc.runners[0].stats.last_action == "forward")
+        h.put(key, msg(now + 1, None))  # their daemon unsure, or its operator holding: hold here too
+        await eventually(lambda: svc.runners[0].stats.last_action == "hold")
         status = svc.status()["remote"]
-        assert status["received"] == 2
+        assert status["received"] == 3
         assert status["refused"] == {"not_alive": 1, "not_json": 1, "unknown_posture": 1, "time_backwards": 1,
                                      "time_ahead": 1, "wrong_wearer": 1, "too_large": 1}
         assert [c for r in map(json.loads, out.getvalue().splitlines()) if (c := r.get("command")) != "hold"] \
@@ -245,6 +247,24 @@ async def test_untrusted_postures_are_refused_and_counted_and_liveliness_decides
         await eventually(lambda: svc.runners[0].stats.last_action == "left")
         assert svc.status()["wearers_seen"] == ["ann"]
         await stop(svc, task)
+
+
+async def test_a_lost_bus_is_safe_at_once_and_reconnected_with_backoff() -> None:
+    port = free_port()
+    svc = Service(parse_config(follower(f"tcp/127.0.0.1:{port}", "ann", [{"name": "c", "type": "console"}])))
+    task = asyncio.create_task(svc.run())
+    remote, runner = svc.remote, svc.runners[0]
+    assert remote is not None
+    await eventually(lambda: remote.refused == {} and not remote.link.connected)  # nobody there yet: retrying
+    for _ in range(2):  # the bus comes, goes, and comes back on the same endpoint
+        async with hub(port) as h:
+            h.token("uwbposed/ann/alive")
+            await eventually(lambda: remote.alive)
+            h.put("uwbposed/ann/posture", encode_posture(time.time(), "up", 0.9, "ann"))
+            await eventually(lambda: runner.stats.last_action == "up" and not runner.stats.fail_safe)
+        await eventually(lambda: not remote.link.connected and runner.stats.fail_safe)
+        assert runner.stats.last_action == "hold" and not remote.alive
+    await stop(svc, task)
 
 
 # -- daemon A replays, daemon B flies; A dies -----------------------------------------------------------
