@@ -267,6 +267,22 @@ async def test_a_lost_bus_is_safe_at_once_and_reconnected_with_backoff() -> None
     await stop(svc, task)
 
 
+async def test_a_wearer_gone_quiet_is_a_stall() -> None:
+    async with hub() as h:
+        svc = Service(parse_config(follower(h.endpoint, "ann", [{"name": "c", "type": "console", "stall_s": 0.5}])))
+        task = asyncio.create_task(svc.run())
+        remote, runner = svc.remote, svc.runners[0]
+        assert remote is not None
+        h.token("uwbposed/ann/alive")
+        await eventually(lambda: remote.alive)
+        h.put("uwbposed/ann/posture", encode_posture(time.time(), "up", 0.9, "ann"))
+        await eventually(lambda: runner.stats.last_action == "up")
+        # Nothing more: the token is still there, but the posture goes stale after stall_s.
+        await eventually(lambda: runner.stats.fail_safe)
+        assert runner.stats.last_action == "hold" and remote.alive and remote.status()["silent_s"] >= 0.5
+        await stop(svc, task)
+
+
 # -- daemon A replays, daemon B flies; A dies -----------------------------------------------------------
 def _publisher_file(tmp_path: Path, log: Path, model: Path, port: int) -> Path:
     cfg = {"source": {"replay": {"file": str(log), "speed": 1.0}}, "model": str(model), "wearer": "alice",
@@ -375,3 +391,9 @@ async def test_the_live_view_lists_the_wearers_on_the_bus() -> None:
         h.token("uwbposed/bob/alive", alive=False)
         await eventually(lambda: svc.status()["wearers_seen"] == ["ann"])
         await stop(svc, task)
+
+
+def test_replaying_a_recording_with_a_followers_config_replays_it(demo_log: Path, tiny_model: Path) -> None:
+    svc = Service(parse_config(follower("tcp/127.0.0.1:7447", "ann", [{"name": "c", "type": "console"}])),
+                  replay=demo_log, model=PostureModel.load(tiny_model))
+    assert svc.remote is None and svc.replay == demo_log and svc.runners[0].grid_hz is None

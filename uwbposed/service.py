@@ -196,7 +196,7 @@ class Service:
         self.speed = speed or 0.0
         self.clock: Clock = VirtualClock(_first_time(replay)) if replay is not None else WallClock()
         self.jsonl = JsonlSink(jsonl) if jsonl is not None else None
-        remote = root.source.zenoh
+        remote = root.source.zenoh if replay is None else None  # `replay LOG --config` replays LOG
         # A remote wearer's postures need no model here; their ranges are classified by ours.
         self.remote = ZenohSource(remote, self.clock) if remote is not None else None
         if model is None and use_model and (remote is None or remote.take == "ranges"):
@@ -260,7 +260,7 @@ class Service:
         mb = PostureMailbox()
         self.pipeline.mailboxes.append(mb)
         runner = RobotRunner(robot, self.clock, mb)
-        if self.config.root.source.serial is not None:
+        if self.replay is None and self.remote is None:
             runner.grid_hz = self.config.root.frames.rate_hz  # re-sends ride the paced read's wakes
         self.runners.append(runner)
         try:
