@@ -28,6 +28,8 @@ FIGURES = (
     ("cpu_percent", "daemon CPU at the live rate (237 lines/s, Tello streaming)", "% of a core"),
     ("line_to_command_ms_p50", "frame complete → setpoint datagram at a stand-in Tello, p50", "ms"),
     ("line_to_command_ms_p99", "the same, p99", "ms"),
+    ("zenoh_line_to_command_ms_p50", "over Zenoh: daemon A's frame complete → daemon B's datagram, p50", "ms"),
+    ("zenoh_line_to_command_ms_p99", "the same, p99", "ms"),
     ("inference_us_p50", "onnxruntime, one frame, p50", "µs"),
     ("ort_floor_us_p50", "onnxruntime's own floor (an Identity graph), p50", "µs"),
     ("sklearn_us_p50", "scikit-learn `predict`, one frame, same model, p50", "µs"),
