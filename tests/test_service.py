@@ -17,6 +17,7 @@ import io
 import itertools
 import json
 import os
+import re
 import signal
 import sys
 import time
@@ -26,6 +27,7 @@ from pathlib import Path
 from typing import Any, ClassVar, Literal
 
 import pytest
+from structlog.testing import capture_logs
 
 from tests.helpers import StuckConfig, StuckRobot, eventually
 from tests.pty_helpers import FakeListener, feed, tiers_lines, with_noise
@@ -324,14 +326,19 @@ async def test_a_stuck_robot_does_not_hold_up_shutdown(tmp_path: Path) -> None:
     await eventually(lambda: svc.commands["d"] >= 1)  # both runners are up and sending
     StuckRobot.stuck = True
     t0 = time.monotonic()
-    svc.stop_event.set()
-    try:
-        assert await task == 0
-    finally:
-        StuckRobot.stuck = False
-        lis.unplug()
+    with capture_logs() as logs:
+        svc.stop_event.set()
+        try:
+            assert await task == 0
+        finally:
+            StuckRobot.stuck = False
+            lis.unplug()
     # Far below the stuck robot's 30 s command timeout: 3x the issue's 2 s for a loaded machine.
     assert time.monotonic() - t0 < 6.0
+    # What timed out is named: the robot, the action, the bound it ran past (not "TimeoutError: ").
+    failed = [e for e in logs if e["event"] == "robot_shutdown_failed"]
+    assert [e["robot"] for e in failed] == ["s"], logs
+    assert re.fullmatch(r"TimeoutError: s: stop took longer than [0-9.]+ s", failed[0]["error"]), failed
 
 
 SECOND_SIGNAL_SCRIPT = """

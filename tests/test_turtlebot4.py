@@ -265,7 +265,7 @@ async def test_late_router_is_joined_and_lost_router_gets_zero_velocity_first() 
         stop.set()
         mailbox.stop()
         await asyncio.gather(feeder, task)
-        await runner.shutdown()
+        await runner.shutdown(asyncio.get_running_loop().time() + 30)
     assert robot.link.session is None
 
 
@@ -350,7 +350,7 @@ async def test_router_lost_without_a_close_is_found_by_its_lease() -> None:
             stop.set()
             mailbox.stop()
             await asyncio.gather(feeder, task)
-            await runner.shutdown()
+            await runner.shutdown(asyncio.get_running_loop().time() + 30)
 
 
 @pytest.mark.parametrize(

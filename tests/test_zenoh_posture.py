@@ -60,7 +60,7 @@ async def test_changes_at_once_and_heartbeat_at_rate_on_log_time() -> None:
                 await asyncio.sleep(0)
         mailbox.stop()
         await task
-        await runner.shutdown()
+        await runner.shutdown(asyncio.get_running_loop().time() + 30)
         await b.wait_for(lambda: len(b.received["team/postures"]) >= len(emitted))
     got = [json.loads(p) for p in b.received["team/postures"]]
     # "unsure" before the first posture, "up" at once at its frame's time, then heartbeats, "down"

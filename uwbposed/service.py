@@ -38,9 +38,12 @@ from uwbposed.uwblog import open_uwblog
 
 log = structlog.get_logger("uwbposed.service")
 
-SHUTDOWN_TIMEOUT_S = 1.4  # each robot's safe-state send and close, at shutdown
+# The whole shutdown, from the stop to the last cleanup: the runners finishing, every robot's
+# safe state and close, the other tasks' cleanups (port, control socket, web server). One deadline
+# that all of them share, so the exit (the interpreter's own teardown after it) stays within
+# systemd's and the daemon's promised 2 s of the signal however the robots fail.
+SHUTDOWN_BUDGET_S = 1.6
 RUNNER_STOP_S = 0.3  # a runner finishing the command it is in, before the shutdown action
-SHUTDOWN_TOTAL_S = 0.2  # what is left for other cleanups after the robots (within systemd's 2 s)
 REPLAY_CHUNK_LINES = 4096  # a flat-out replay's chunk: ~17 s of log, ~10 ms of work between turns of the loop
 REPLAY_TAIL_S = 1.0  # after the last line, let robots see the stall and go safe
 REPLAY_CONNECT_WAIT_S = 5.0  # a replay waits this long at most for every robot's first connect
@@ -356,16 +359,18 @@ class Service:
             # components see it (notify sends STOPPING=1) while the robots are made safe.
             # stop_event stays as it was: it tells whether a stop was asked for (`replay --ui`
             # keeps serving after a recording ends by itself).
+            loop = asyncio.get_running_loop()
+            deadline = loop.time() + SHUTDOWN_BUDGET_S
             self.stopping.set()
             await settle()
             for t in others:
                 t.cancel()
             # The robots' safe state, and meanwhile every other cleanup (closing the port, the
             # control socket, the web server), all under the one shutdown deadline.
-            await self._shutdown(runner_tasks)
-            _, late = await asyncio.wait(others, timeout=SHUTDOWN_TOTAL_S)
+            await self._shutdown(runner_tasks, deadline)
+            _, late = await asyncio.wait(others, timeout=max(0.0, deadline - loop.time()))
             for t in late:
-                log.warning("shutdown_cleanup_late", task=t.get_name())
+                log.warning("shutdown_cleanup_late", task=t.get_name(), budget_s=SHUTDOWN_BUDGET_S)
         return 0
 
     async def _first_connects(self) -> None:
@@ -379,20 +384,23 @@ class Service:
                 w.cancel()
             await asyncio.gather(*waits, return_exceptions=True)
 
-    async def _shutdown(self, runner_tasks: list[asyncio.Task[None]]) -> None:
+    async def _shutdown(self, runner_tasks: list[asyncio.Task[None]], deadline: float) -> None:
+        loop = asyncio.get_running_loop()
         for r in self.runners:
             r.mailbox.stop()
-        _, pending = await asyncio.wait(runner_tasks, timeout=RUNNER_STOP_S) if runner_tasks else (set(), set())
-        for t in pending:
-            t.cancel()
-        await asyncio.gather(*runner_tasks, return_exceptions=True)
+        if runner_tasks:
+            _, pending = await asyncio.wait(runner_tasks, timeout=min(RUNNER_STOP_S, deadline - loop.time()))
+            for t in pending:
+                t.cancel()
+            await asyncio.gather(*runner_tasks, return_exceptions=True)
         if self.runners:
-            # All robots at once, each bounded: a dead link must not keep the others waiting,
-            # and the whole shutdown stays inside systemd's (and the issue's) 2 s.
-            tasks = [asyncio.create_task(r.shutdown(), name=f"shutdown:{r.robot.name}") for r in self.runners]
-            _, late = await asyncio.wait(tasks, timeout=SHUTDOWN_TIMEOUT_S)
+            # All robots at once, each within the one deadline: a dead link must not keep the
+            # others waiting. A runner keeps to the deadline itself; this wait is the backstop.
+            tasks = {asyncio.create_task(r.shutdown(deadline), name=f"shutdown:{r.robot.name}"): r
+                     for r in self.runners}
+            _, late = await asyncio.wait(tasks, timeout=max(0.0, deadline - loop.time()))
             for t in late:
-                log.warning("robot_shutdown_timeout", task=t.get_name(), timeout_s=SHUTDOWN_TIMEOUT_S)
+                log.warning("robot_shutdown_timeout", robot=tasks[t].robot.name, budget_s=SHUTDOWN_BUDGET_S)
                 t.cancel()
             await asyncio.gather(*tasks, return_exceptions=True)
         log.info("stopped", **self.counters())

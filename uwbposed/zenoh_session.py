@@ -1,8 +1,8 @@
 """One Zenoh session per robot backend, with the asyncio side of it done once.
 
-eclipse-zenoh 1.x for Python has no asyncio API: ``zenoh.open`` blocks (so it runs in a
-thread), and callbacks run on Zenoh's own threads (so they hand results to the loop with
-``loop.call_soon_threadsafe``).
+eclipse-zenoh 1.x for Python has no asyncio API: ``zenoh.open`` blocks (so it runs on a daemon
+thread of its own, :func:`_in_thread`), and callbacks run on Zenoh's own threads (so they hand
+results to the loop with ``loop.call_soon_threadsafe``).
 
 How "connected" is known (zenoh 1.x):
 - client mode: ``zenoh.open`` raises ``ZError`` when no endpoint of ``connect`` answers within
@@ -30,8 +30,10 @@ import asyncio
 import contextlib
 import json
 import re
+import threading
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, TypeVar
 
 import structlog
 from pydantic import Field, ValidationInfo, field_validator
@@ -215,7 +217,7 @@ class ZenohLink:
             return session, listener, pubs
 
         self._transports.clear()
-        fut = asyncio.ensure_future(asyncio.to_thread(open_blocking))
+        fut = _in_thread(open_blocking)
         try:
             self.session, self._listener, self.publishers = await asyncio.shield(fut)
         except asyncio.CancelledError:
@@ -287,7 +289,7 @@ class ZenohLink:
         self._generation += 1
         if session is None:
             return
-        fut = asyncio.ensure_future(asyncio.to_thread(_close_blocking, session, listener, pubs))
+        fut = _in_thread(_close_blocking, session, listener, pubs)
         try:
             await asyncio.shield(fut)
         except asyncio.CancelledError:
@@ -296,6 +298,42 @@ class ZenohLink:
             self._log.warning("zenoh_close_failed", error=f"{type(e).__name__}: {e}")
         else:
             self._log.info("zenoh_closed")
+
+
+_T = TypeVar("_T")
+
+
+def _in_thread(fn: Callable[..., _T], *args: Any) -> asyncio.Future[_T]:
+    """``fn(*args)`` on a daemon thread of its own, as a future of the running loop.
+
+    Not ``asyncio.to_thread``: ``asyncio.run`` waits for the default executor's threads before it
+    returns, and a ``zenoh.open`` towards an unreachable router blocks for ``connect_timeout_s``
+    whatever the caller's timeout, so a shutdown that retried the connect would exit only when
+    that open gave up (2.1 s after SIGTERM, past the 2 s promise). A daemon thread is left behind
+    at exit instead; on a loop that goes on, its result is handed over as before."""
+    loop = asyncio.get_running_loop()
+    fut: asyncio.Future[_T] = loop.create_future()
+
+    def deliver(result: Any, error: BaseException | None) -> None:
+        if fut.cancelled():
+            return
+        if error is not None:
+            fut.set_exception(error)
+        else:
+            fut.set_result(result)
+
+    def work() -> None:
+        result: Any = None
+        error: BaseException | None = None
+        try:
+            result = fn(*args)
+        except BaseException as e:  # noqa: BLE001 - handed to the loop, raised there
+            error = e
+        with contextlib.suppress(RuntimeError):  # the loop has closed meanwhile: nobody is waiting
+            loop.call_soon_threadsafe(deliver, result, error)
+
+    threading.Thread(target=work, name=f"zenoh-{getattr(fn, '__name__', 'call')}", daemon=True).start()
+    return fut
 
 
 def _close_blocking(session: Any, listener: Any, publishers: list[Any]) -> None:

@@ -373,12 +373,12 @@ class RobotRunner:
             self._log.warning("robot_refused", action=action, error=str(e))
             return False
         except (OSError, TimeoutError, ConnectionError) as e:
-            self._lost(action, f"{type(e).__name__}: {e}")
+            self._lost(action, self._describe(e, action, self.config.command_timeout_s))
             self._log.warning("robot_lost", action=action, error=self.stats.last_error)
             await self._close()
             return False
         except Exception as e:  # noqa: BLE001 - a backend bug must not end the runner: it keeps the fail-safe
-            self._lost(action, f"{type(e).__name__}: {e}")
+            self._lost(action, self._describe(e, action, self.config.command_timeout_s))
             self._log.exception("robot_error", action=action, error=self.stats.last_error)
             await self._close()
             return False
@@ -407,7 +407,7 @@ class RobotRunner:
         except Exception as e:  # noqa: BLE001 - whatever a backend raises, it is retried with backoff
             first = self._backoff.failures == 0
             delay = self._backoff.next_delay()
-            msg = f"{type(e).__name__}: {e}"
+            msg = self._describe(e, "connect", self.config.command_timeout_s)
             expected = isinstance(e, (OSError, TimeoutError, ConnectionError))
             report = self._log.warning if first else self._log.debug
             if not expected:
@@ -436,22 +436,40 @@ class RobotRunner:
             self.mailbox.changed.clear()
             await self.mailbox.changed.wait(left)
 
-    async def shutdown(self) -> None:
-        """Send the safe (or configured shutdown) action once, then close. Never raises."""
+    def _describe(self, e: BaseException, what: str, seconds: float) -> str:
+        """An error as one line of text; an ``asyncio.timeout``'s own TimeoutError has none, so
+        it is named: the robot, what it was doing, and the bound it ran past."""
+        if isinstance(e, TimeoutError) and not str(e):
+            return f"TimeoutError: {self.robot.name}: {what} took longer than {seconds:.3g} s"
+        return f"{type(e).__name__}: {e}"
+
+    async def shutdown(self, deadline: float) -> None:
+        """Send the safe (or configured shutdown) action once, then close, all before
+        ``deadline`` (the loop's time: the daemon's one shutdown budget, shared by every robot).
+        Never raises."""
+        loop = asyncio.get_running_loop()
         land = type(self.robot).LAND_ACTION
         action = self.config.shutdown_action or type(self.robot).SAFE_ACTION
         if self.mailbox.override == "land" and land:
             action = land
+        step, bound = "connect", 0.0
         try:
             if not self.stats.connected:
                 # "Not connected" may only mean an answer was missed: the robot may still hear
                 # us, so try once more within the shutdown budget.
-                async with asyncio.timeout(min(self.config.command_timeout_s, SHUTDOWN_CONNECT_S)):
+                bound = max(0.0, min(self.config.command_timeout_s, SHUTDOWN_CONNECT_S, deadline - loop.time()))
+                async with asyncio.timeout(bound):
                     await self.robot.connect()
                 self.stats.connected = True
-            async with asyncio.timeout(self.config.command_timeout_s):
+            step, bound = action, max(0.0, min(self.config.command_timeout_s, deadline - loop.time()))
+            async with asyncio.timeout(bound):
                 await self.robot.perform(action, self.mailbox.posture, False)
             self._log.info("robot_shutdown_action", action=action)
         except Exception as e:  # noqa: BLE001 - shutdown goes on to the next robot whatever happens
-            self._log.warning("robot_shutdown_failed", action=action, error=f"{type(e).__name__}: {e}")
-        await self._close()
+            self._log.warning("robot_shutdown_failed", action=action, error=self._describe(e, step, bound))
+        bound = max(0.0, deadline - loop.time())
+        try:
+            async with asyncio.timeout(bound):
+                await self._close()
+        except TimeoutError as e:
+            self._log.warning("robot_close_late", error=self._describe(e, "close", bound))
