@@ -3,8 +3,11 @@
 #   uwbposed run --config etc/turtlebot4.yaml
 # On the robot, zenoh-bridge-ros2dds runs as a router on tcp/7447 with namespace /robot1, e.g.
 #   zenoh-bridge-ros2dds -n /robot1 -l tcp/0.0.0.0:7447
-# It maps /robot1/cmd_vel to the Zenoh key robot1/cmd_vel and forwards our CDR to ROS 2 (only
-# once a ROS node subscribes cmd_vel; `uwbposed ctl status` shows subscribed: true then).
+# The bridge's namespace prefixes the Zenoh key, not the ROS topic: the robot's /cmd_vel is the
+# key robot1/cmd_vel, and our CDR on it reaches /cmd_vel (only once a ROS node subscribes it;
+# `uwbposed ctl status` shows subscribed: true then). A robot that is itself namespaced (topics
+# under /robot1, the TurtleBot 4's `robot_namespace`) has /robot1/cmd_vel: without -n that is
+# the key robot1/cmd_vel too; with -n /fleet it is fleet/robot1/cmd_vel (namespace: fleet/robot1).
 
 source:
   serial:
@@ -32,7 +35,8 @@ robots:
     #   connect_certificate: /etc/uwbposed/client.pem   # with enable_mtls: true on both ends
     #   connect_private_key: /etc/uwbposed/client.key
     #   enable_mtls: true
-    namespace: robot1             # key robot1/cmd_vel; "" gives cmd_vel (no leading/trailing '/')
+    namespace: robot1             # the key's prefix: the bridge's -n, then the robot's own ROS namespace;
+                                  # key robot1/cmd_vel; "" gives cmd_vel (no leading/trailing '/')
     topic: cmd_vel
     message: Twist                # Twist on ROS 2 Humble; TwistStamped on Jazzy (TurtleBot 4 image 2.x),
                                   # or keep Twist and set topic: cmd_vel_unstamped. The bridge does not

@@ -188,6 +188,16 @@ async def test_speeds_are_configurable_and_empty_namespace_is_plain_cmd_vel() ->
     assert b.twists(key="cmd_vel") == [(0.0, 0.0), (-0.46, 0.0), (0.0, -1.9)]
 
 
+@pytest.mark.parametrize(("namespace", "key"), [
+    ("robot1", "robot1/cmd_vel"),  # the bridge's -n /robot1 and the robot's /cmd_vel, or a robot namespaced /robot1
+    ("fleet/robot1", "fleet/robot1/cmd_vel"),  # -n /fleet and a robot namespaced /robot1
+])
+def test_the_namespace_is_the_whole_key_prefix(namespace: str, key: str) -> None:
+    cfg = parse_config({"source": {"serial": {"port": "/dev/null"}},
+                        "robots": [{**tb4_config("tcp/127.0.0.1:7447"), "namespace": namespace}]})
+    assert cfg.robots[0][1].key == key  # type: ignore[attr-defined]
+
+
 async def test_connect_fails_fast_without_a_router() -> None:
     robot = make_robot(tb4_config(f"tcp/127.0.0.1:{free_port()}", **FAST_RECONNECT))
     with pytest.raises(ConnectionError, match="zenoh"):

@@ -1,7 +1,8 @@
 """TurtleBot 4 through zenoh-bridge-ros2dds: ROS 2 ``cmd_vel`` as CDR on a Zenoh key, no ROS here.
 
-The bridge maps ``/<namespace>/cmd_vel`` to the Zenoh key ``<namespace>/cmd_vel`` and forwards
-raw CDR without checking the type, so ``message`` must match the robot's ROS distribution:
+The bridge maps a ROS topic to a Zenoh key by dropping its leading ``/`` and prefixing its own
+namespace (``-n /robot1``: the robot's ``/cmd_vel`` is ``robot1/cmd_vel``; a robot namespaced
+itself, ``/robot1/cmd_vel``, is ``robot1/cmd_vel`` without ``-n``), and forwards raw CDR without checking the type, so ``message`` must match the robot's ROS distribution:
 ``Twist`` on Humble, ``TwistStamped`` on Jazzy (TurtleBot 4 image 2.x). Messages are made by
 ``rosbags`` (Twist: 52 bytes, TwistStamped with an empty frame_id: 68 bytes).
 
@@ -39,7 +40,8 @@ MOTIONS: dict[str, tuple[int, int]] = {
 
 class TurtleBot4Config(ZenohRobotConfig):
     type: Literal["turtlebot4"] = "turtlebot4"
-    namespace: str = Field("", description="the bridge's namespace, e.g. robot1 -> key robot1/cmd_vel")
+    namespace: str = Field("", description="the key's prefix: the bridge's -n, then the robot's own ROS namespace "
+                           "(e.g. robot1 -> key robot1/cmd_vel)")
     topic: str = Field("cmd_vel", description="e.g. cmd_vel_unstamped to send Twist to a Jazzy robot")
     message: Literal["Twist", "TwistStamped"] = Field("Twist", description="Twist (Humble) or TwistStamped (Jazzy)")
     frame_id: str = Field("", description="header.frame_id of TwistStamped")
