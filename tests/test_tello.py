@@ -301,3 +301,32 @@ async def test_stand_in_stamps_each_datagram_with_the_kernels_arrival_time() -> 
         assert r.t_kernel is not None
         assert 0.0 <= r.t_kernel - t_sent < 0.01  # stamped at arrival ...
         assert r.t_kernel < held_until - 0.04  # ... not when the held loop handled it
+
+
+# -- no bursts at a real robot: a replay faster than real time refuses network backends ----------
+@pytest.mark.parametrize(("speed", "refused"), [(0.0, True), (4.0, True), (1.0, False), (0.5, False)])
+def test_a_replay_faster_than_real_time_refuses_a_network_robot(demo_log: Path, speed: float, refused: bool) -> None:
+    robots = [{"name": "console", "type": "console"},
+              {"name": "t", "type": "tello", "host": "127.0.0.1", "port": 9, "state_port": None}]
+    cfg = parse_config({"source": {"replay": str(demo_log)}, "robots": robots})
+    why = Service(cfg, use_model=False, speed=speed).replay_refusal()
+    assert (why is not None) == refused, why
+    if why is not None:
+        assert "robot 't' (tello)" in why and "--speed 1" in why and "console" not in why
+    # The console (REAL_RATE false) replays at any speed.
+    console = parse_config({"source": {"replay": str(demo_log)}, "robots": robots[:1]})
+    assert Service(console, use_model=False, speed=speed).replay_refusal() is None
+
+
+async def test_replay_command_refuses_a_flat_out_replay_to_a_tello(demo_log: Path, tmp_path: Path) -> None:
+    async with StandInTello() as drone:
+        config = tmp_path / "t.yaml"
+        config.write_text(json.dumps({"source": {"replay": str(demo_log)}, "robots": [tello(drone)]}))
+        proc = await asyncio.create_subprocess_exec(
+            sys.executable, "-m", "uwbposed", "replay", str(demo_log), "--config", str(config), "--no-model",
+            "--speed", "0", stderr=asyncio.subprocess.PIPE, stdout=asyncio.subprocess.DEVNULL)
+        async with asyncio.timeout(60):
+            _, err = await proc.communicate()
+    assert proc.returncode == 64, err.decode()
+    assert "flat out" in err.decode() and "--speed 1" in err.decode()
+    assert drone.received == []  # refused before anything was opened

@@ -251,6 +251,21 @@ class Service:
             runner.grid_hz = self.config.root.frames.rate_hz  # re-sends ride the paced read's wakes
         self.runners.append(runner)
 
+    def replay_refusal(self) -> str | None:
+        """Why this replay must not run, or None: faster than real time (flat out, or a speed
+        above 1), it would send a robot that takes commands only at their real rate (REAL_RATE:
+        the network backends) its stream of commands in bursts. The console and test doubles
+        may replay at any speed."""
+        if self.replay is None or 0 < self.speed <= 1:
+            return None
+        real = [f"{r.robot.name!r} ({r.config.type})" for r in self.runners if type(r.robot).REAL_RATE]
+        if not real:
+            return None
+        how = "flat out (speed 0)" if self.speed <= 0 else f"at {self.speed:g}x real time"
+        which = f"robot {real[0]}" if len(real) == 1 else f"robots {', '.join(real)}"
+        return (f"a replay {how} would send {which} its commands in bursts; replay at --speed 1 (real time) "
+                "to drive a real robot, or replay without it")
+
     # -- operator override ------------------------------------------------------------------
     def override(self, command: str) -> None:
         """``hover`` or ``land`` hold every robot until ``resume``."""

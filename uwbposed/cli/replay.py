@@ -62,6 +62,10 @@ def cmd_replay(args: argparse.Namespace) -> int:
     except ModelError as e:
         print(f"error: model: {e}", file=sys.stderr)
         return EX_CONFIG
+    refusal = service.replay_refusal()
+    if refusal is not None:
+        print(f"error: {refusal}", file=sys.stderr)
+        return EX_USAGE
     try:
         if ui_cfg is not None:
             from uwbposed.components.ui.server import replay_with_ui

@@ -22,34 +22,37 @@ def add_commands(sub: Any) -> None:
     p.set_defaults(func=cmd_check_config)
 
 
-def cmd_check_config(args: argparse.Namespace) -> int:
-    import yaml
-
+def _service(cfg: Any) -> Any:
+    """The service of ``cfg`` (nothing opened yet), or exit 78 naming what the config cannot do."""
     from uwbposed.model import ModelError
     from uwbposed.service import Service
 
-    cfg = load_config(args.config)
     try:
-        Service(cfg)  # builds the model contract checks without opening anything
+        service = Service(cfg)
     except ModelError as e:
         print(f"config error: model: {e}", file=sys.stderr)
-        return EX_CONFIG
+        raise SystemExit(EX_CONFIG) from None
+    if (refusal := service.replay_refusal()) is not None:
+        print(f"config error: source.replay.speed: {refusal}", file=sys.stderr)
+        raise SystemExit(EX_CONFIG)
+    return service
+
+
+def cmd_check_config(args: argparse.Namespace) -> int:
+    import yaml
+
+    cfg = load_config(args.config)
+    _service(cfg)  # the model contract and the replay checks, without opening anything
     print(yaml.safe_dump(cfg.effective(), sort_keys=False), end="")
     return 0
 
 
 def cmd_run(args: argparse.Namespace) -> int:
     from uwbposed.components.notify import notify_component
-    from uwbposed.model import ModelError
-    from uwbposed.service import Service
 
     cfg = load_config(args.config)
     setup_logs(args, cfg.root.log.format, cfg.root.log.level)
-    try:
-        service = Service(cfg)  # everything is checked here; nothing is opened before run()
-    except ModelError as e:
-        print(f"config error: model: {e}", file=sys.stderr)
-        return EX_CONFIG
+    service = _service(cfg)  # everything is checked here; nothing is opened before run()
     # systemd notify (a no-op unless started by systemd), then the operator's control socket.
     service.components.append(notify_component)
     if cfg.root.control.enabled:

@@ -137,6 +137,10 @@ class Robot(ABC):
     DEFAULT_MAPPING: ClassVar[dict[str, str]] = {}
     SAFE_ACTION: ClassVar[str] = "stop"
     LAND_ACTION: ClassVar[str | None] = None  # what `ctl land` sends, if the robot can land
+    # True: a device (or an emulator of one) that takes commands at their real rate only, over a
+    # network: a replay faster than real time would send it bursts (a Tello emulator missed
+    # `land` in one), so `replay` refuses it (Service.replay_refusal).
+    REAL_RATE: ClassVar[bool] = False
 
     def __init__(self, config: RobotConfig, emit: Callable[[str], None]) -> None:
         self.config = config

@@ -151,6 +151,7 @@ class TelloRobot(Robot):
     }
     SAFE_ACTION = "hover"
     LAND_ACTION = "land"
+    REAL_RATE = True
 
     def __init__(self, config: RobotConfig, emit: Callable[[str], None]) -> None:
         if not isinstance(config, TelloConfig):

@@ -2,8 +2,9 @@
 
 The bridge maps a ROS topic to a Zenoh key by dropping its leading ``/`` and prefixing its own
 namespace (``-n /robot1``: the robot's ``/cmd_vel`` is ``robot1/cmd_vel``; a robot namespaced
-itself, ``/robot1/cmd_vel``, is ``robot1/cmd_vel`` without ``-n``), and forwards raw CDR without checking the type, so ``message`` must match the robot's ROS distribution:
-``Twist`` on Humble, ``TwistStamped`` on Jazzy (TurtleBot 4 image 2.x). Messages are made by
+itself, ``/robot1/cmd_vel``, is ``robot1/cmd_vel`` without ``-n``), and forwards raw CDR without
+checking the type, so ``message`` must match the robot's ROS distribution: ``Twist`` on Humble,
+``TwistStamped`` on Jazzy (TurtleBot 4 image 2.x). Messages are made by
 ``rosbags`` (Twist: 52 bytes, TwistStamped with an empty frame_id: 68 bytes).
 
 Every action is a velocity setpoint streamed at ``rate_hz`` (the Create 3 stops by itself when
@@ -122,6 +123,7 @@ class TurtleBot4Robot(Robot):
     }
     SAFE_ACTION = "stop"
     LAND_ACTION = None
+    REAL_RATE = True
 
     def __init__(self, config: TurtleBot4Config, emit: Callable[[str], None]) -> None:
         super().__init__(config, emit)

@@ -46,6 +46,7 @@ class ZenohPostureRobot(Robot):
     DEFAULT_MAPPING: ClassVar[dict[str, str]] = {p: p for p in POSTURES}
     SAFE_ACTION = UNSURE
     LAND_ACTION = None
+    REAL_RATE = True
 
     def __init__(self, config: ZenohPostureConfig, emit: Callable[[str], None]) -> None:
         super().__init__(config, emit)
