@@ -58,6 +58,8 @@ def test_every_valid_line_parses(a: int, b: int, d1: float, d2: float, tdoa: str
         assert s is None and fmt.skipped["self_pair"] == 1
     elif not (ok1 or ok2):
         assert s is None and fmt.skipped["out_of_range"] == 1
+    elif abs(d1 - d2) > fmt.config.max_one_way_diff_m:
+        assert s is None and fmt.skipped["one_way_mismatch"] == 1
     else:
         assert s is not None, text
         assert (s.a, s.b) == (min(a, b), max(a, b))
@@ -100,3 +102,30 @@ def test_uwblog_from_any_bytes_is_an_error_or_lines(tmp: bytes) -> None:
         log = open_uwblog(p)
         for _ in log.lines():  # a damaged body never raises: bad records are counted
             pass
+
+
+@given(st.integers(1, 255), st.integers(1, 60))
+@example(20, 10)  # -0.20 m wraps to 2.36 m; the other direction measured 0.10 m
+def test_a_wrapped_negative_distance_is_not_averaged(negative_cm: int, other_cm: int) -> None:
+    """The firmware sends centimetres as (int)(d*100) % 256 and (int)(d*100 / 256) in two bytes:
+    a small negative SS-TWR result arrives as 2.56 m + d. Beside the other direction's small
+    distance, it is skipped by a reason of its own, not averaged into a bogus ~1.2 m."""
+    cm = -negative_cm
+    wrapped = (int(cm / 256) % 256) * 256 + (cm - 256 * int(cm / 256)) % 256  # C's truncating / and %
+    assert wrapped == 256 - negative_cm
+    fmt = TiersFormat()
+    text = f"3;2;{wrapped / 100:.2f};{other_cm / 100:.2f};0.00;0.00"
+    if abs(wrapped - other_cm) / 100 > fmt.config.max_one_way_diff_m:
+        assert fmt.parse(0.0, text) is None and dict(fmt.skipped) == {"one_way_mismatch": 1}, text
+    # Close values (both far from the wrap) still average.
+    assert fmt.parse(0.0, "3;2;1.20;1.30;0.00;0.00") == RangeSample(0.0, 2, 3, 1.25)
+
+
+def test_node_1_s_own_output_is_waiting_not_garbage() -> None:
+    """Node 1's port (or a port it shares): '-' every 100 ms while it waits for its start byte,
+    with no newline (so they run together), 'S' when released, its cycle counter, its banner."""
+    fmt = TiersFormat()
+    for text in ("-", "-----", "----S", "S", "S\r", "17", "4096"):
+        assert fmt.parse(0.0, text) is None
+    assert fmt.parse(0.0, "NODE_ID 1") is None
+    assert dict(fmt.skipped) == {"waiting": 7, "banner": 1}

@@ -182,7 +182,7 @@ def _fill(template: str, rnd: random.Random, ids: list[str]) -> str:
 _OTHERS = ["-", "RESET 3 2, ori 3 des 2 pos 7", "Singled Sided Two Way Ranging Listener Example", "3;2;1.",
            "\\xff\\xfe\\x9a", "", "3;2;1.55;1.55;0.00", "3;2;nan;1.55;0.00;0.00", "3;3;1.55;1.55;0.00;0.00",
            "3;2;0.00;0.00;0.00;0.00", "3;2;99.00;1.55;0.00;0.00", "2;3;-0.00;-0.00;0;0", "-0.00;3;1;1;0;0",
-           "3;2;1.55;1.55;0.00;0.00 ", " 3;2;1.55;1.55;0.00;0.00"]
+           "3;2;1.55;1.55;0.00;0.00 ", " 3;2;1.55;1.55;0.00;0.00", "3;2;2.36;0.10;0.00;0.00", "----S", "S", "17"]
 
 
 @st.composite
@@ -202,19 +202,21 @@ def _block_texts(draw: st.DrawFn) -> list[str]:
 
 
 @settings(max_examples=300, deadline=None)
-@given(_block_texts(), st.randoms(use_true_random=False), st.sampled_from([(0.05, 20.0), (0.0, 1.5), (1.0, 1e9)]),
+@given(_block_texts(), st.randoms(use_true_random=False),
+       st.sampled_from([(0.05, 20.0, 1.0), (0.0, 1.5, 0.01), (1.0, 1e9, 1e9), (0.05, 20.0, 0.5)]),
        st.sampled_from([8, 1, 3]), st.sampled_from([tiers.MEMO_LINES, 5]), st.sampled_from([64, 0, 3]))
 def test_parse_block_of_raw_blocks_gives_parse_many_s_samples_and_counts(
-    texts: list[str], rnd: random.Random, limits: tuple[float, float], min_rows: int, memo: int, few: int
+    texts: list[str], rnd: random.Random, limits: tuple[float, float, float], min_rows: int, memo: int, few: int
 ) -> None:
     """Cut into blocks of any size, each raw, of texts, or through parse_many (one format, one
     memo): the samples bit for bit and the counts, in their order, of parse_many alone."""
-    lo, hi = limits
+    lo, hi, diff = limits
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(tiers, "_MIN_ROWS", min_rows)
         mp.setattr(tiers, "MEMO_LINES", memo)
         mp.setattr(tiers, "_FEW_OTHERS", few)
-        one, blk = TiersFormat(TiersConfig(min_m=lo, max_m=hi)), TiersFormat(TiersConfig(min_m=lo, max_m=hi))
+        cfg = TiersConfig(min_m=lo, max_m=hi, max_one_way_diff_m=diff)
+        one, blk = TiersFormat(cfg), TiersFormat(cfg)
         i = 0
         while i < len(texts) or i == 0:
             chunk = texts[i : i + rnd.choice([1, 7, 40, 300])]

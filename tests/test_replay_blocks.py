@@ -177,7 +177,8 @@ def test_a_file_s_blocks_are_its_lines(demo_log: Path) -> None:
 # -- parse_block -------------------------------------------------------------------------------
 
 _texts = st.lists(st.one_of(_range_line, _other, st.sampled_from(["3;2;1.55;1.55;0.00;0.00", "-0.00;3;1;1;0;0",
-                                                                  "2;3;-0.00;-0.00;0;0"])), max_size=40)
+                                                                  "2;3;-0.00;-0.00;0;0", "3;2;2.36;0.10;0;0"])),
+                  max_size=40)
 
 
 def _same_samples(got: SampleBlock, want: SampleBlock) -> None:
@@ -188,14 +189,15 @@ def _same_samples(got: SampleBlock, want: SampleBlock) -> None:
 
 @settings(max_examples=200, deadline=None)
 @given(_texts, st.lists(st.integers(0, 12), max_size=8), st.sampled_from([tiers.MEMO_LINES, 3, 1]),
-       st.sampled_from([(0.05, 20.0), (0.0, 1.5)]))
+       st.sampled_from([(0.05, 20.0, 1.0), (0.0, 1.5, 0.02)]))
 def test_parse_block_gives_parse_many_s_samples_and_counts(texts: list[str], cuts: list[int], memo: int,
-                                                           limits: tuple[float, float]) -> None:
+                                                           limits: tuple[float, float, float]) -> None:
     """Over any chunks (parse_many and parse_block sharing one memo, which may start over),
     repeats included: the same samples as columns, the same counts in the same order."""
     lines = [Line(1e9 + t / 7, text) for t, text in enumerate(texts * 3)]
-    lo, hi = limits
-    one, blk = TiersFormat(tiers.TiersConfig(min_m=lo, max_m=hi)), TiersFormat(tiers.TiersConfig(min_m=lo, max_m=hi))
+    lo, hi, diff = limits
+    cfg = tiers.TiersConfig(min_m=lo, max_m=hi, max_one_way_diff_m=diff)
+    one, blk = TiersFormat(cfg), TiersFormat(cfg)
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(tiers, "MEMO_LINES", memo)
         i = 0
@@ -232,12 +234,14 @@ def _shaped_texts(draw: st.DrawFn) -> list[str]:
 
 
 @settings(max_examples=300, deadline=None)
-@given(_shaped_texts(), st.sampled_from([(0.05, 20.0), (0.0, 1.5)]))
-def test_new_lines_of_one_shape_parse_as_the_regex_parses_them(texts: list[str], limits: tuple[float, float]) -> None:
+@given(_shaped_texts(), st.sampled_from([(0.05, 20.0, 1.0), (0.0, 1.5, 0.02)]))
+def test_new_lines_of_one_shape_parse_as_the_regex_parses_them(texts: list[str],
+                                                               limits: tuple[float, float, float]) -> None:
     """A block's new lines learnt at once (the usual shape's columns, the regex for the rest)."""
     lines = [Line(float(i), text) for i, text in enumerate(texts)]
-    lo, hi = limits
-    one, blk = TiersFormat(tiers.TiersConfig(min_m=lo, max_m=hi)), TiersFormat(tiers.TiersConfig(min_m=lo, max_m=hi))
+    lo, hi, diff = limits
+    cfg = tiers.TiersConfig(min_m=lo, max_m=hi, max_one_way_diff_m=diff)
+    one, blk = TiersFormat(cfg), TiersFormat(cfg)
     want = SampleBlock.of(one.parse_many(lines))
     _same_samples(blk.parse_block(LineBlock(np.arange(len(texts), dtype=np.float64), texts)), want)
     assert list(blk.skipped.items()) == list(one.skipped.items()) and blk.samples == one.samples

@@ -38,6 +38,8 @@ class _RangeSourceConfig(_Strict):
     format: str = "tiers"
     max_m: float = Field(20.0, gt=0)
     min_m: float = Field(0.05, ge=0)
+    max_one_way_diff_m: float = Field(
+        1.0, gt=0, description="a pair's two one-way distances further apart than this are not averaged (m)")
 
     @model_validator(mode="after")
     def _range_order(self) -> _RangeSourceConfig:

@@ -194,7 +194,7 @@ class Service:
         nodes = model.info.nodes if model else tuple(root.nodes or (2, 3, 4, 5, 6))
         src = root.source.serial or root.source.replay
         assert src is not None
-        fmt = make_format(src.format, min_m=src.min_m, max_m=src.max_m)
+        fmt = make_format(src.format, min_m=src.min_m, max_m=src.max_m, max_one_way_diff_m=src.max_one_way_diff_m)
         self.pipeline = Pipeline(fmt, model, nodes, root.frames.rate_hz, root.frames.stale_s,
                                  Debouncer(root.posture), self.clock)
         # config wearer:, else the name a per-wearer model was enrolled for (uwbposed enroll)

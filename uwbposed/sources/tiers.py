@@ -5,8 +5,17 @@ One line per node pair after its reversed exchange::
     responder;sender;d_sr;d_rs;tdoa_sr;tdoa_rs      e.g.  3;2;1.55;1.55;0.00;0.00
 
 two node ids, two one-way SS-TWR distances in metres, two TDoA differences. Everything else on
-the port (start banner, ``RESET …`` lines, node 1's ``-`` while it waits for its start byte,
-cut lines, garbage bytes) is counted by reason and skipped.
+the port (start banner, ``RESET …`` lines, node 1's own output: its ``-`` while it waits for its
+start byte, ``S`` when released, its cycle counter; cut lines, garbage bytes) is counted by
+reason and skipped.
+
+The sample is the mean of the two one-way distances, each within ``min_m``…``max_m`` (one alone
+if only one is). But the firmware sends each one as centimetres in two bytes, ``(int)(d*100) %
+256`` and ``(int)(d*100 / 256)``, so a small negative SS-TWR result (nodes very close) wraps:
+−0.20 m arrives as 2.36 m, a plausible value. Its mean with the other direction's 0.10 m would be
+a bogus 1.23 m, so two one-way distances more than ``max_one_way_diff_m`` apart are not
+averaged: the line is skipped as ``one_way_mismatch`` (which of the two is right cannot be told
+from the line alone, and the pair's previous sample holds meanwhile).
 """
 
 from __future__ import annotations
@@ -37,6 +46,8 @@ MEMO_LINES = 16384
 class TiersConfig(LineFormatConfig):
     min_m: float = Field(0.05, ge=0.0, description="distances below this are bogus (m)")
     max_m: float = Field(20.0, gt=0.0, description="distances above this are bogus (m)")
+    max_one_way_diff_m: float = Field(
+        1.0, gt=0.0, description="a pair's two one-way distances further apart than this are not averaged (m)")
 
 
 class TiersFormat(LineFormat):
@@ -47,6 +58,7 @@ class TiersFormat(LineFormat):
         super().__init__(config)
         self._min = self.config.min_m
         self._max = self.config.max_m
+        self._max_diff = self.config.max_one_way_diff_m
         # Text -> (a, b, metres) or the reason it is skipped. Distances come in whole cm and a
         # body holds still, so the same lines recur: most lines are parsed by one dict lookup.
         self._memo: dict[str, tuple[int, int, float] | str] = {}
@@ -183,18 +195,21 @@ class TiersFormat(LineFormat):
 
     def _judge(self, a: _Ints, b: _Ints, d1: _Floats, d2: _Floats) -> tuple[npt.NDArray[np.intp] | None, _Ints, _Ints,
                                                                             _Floats]:
-        """_parse_text's tests (self pair, range, the mean of the two, a < b) on whole arrays, for
-        lines that match the regex with these four numbers: the reason's number (-1: a sample;
-        None: all are samples), a, b and metres."""
+        """_parse_text's tests (self pair, range, the two one-way distances' agreement, the mean
+        of the two, a < b) on whole arrays, for lines that match the regex with these four
+        numbers: the reason's number (-1: a sample; None: all are samples), a, b and metres."""
         lo, hi = self._min, self._max
         metres = (d1 + d2) * 0.5
+        apart = np.abs(d1 - d2) > self._max_diff
         if not len(a) or (lo <= min(d1.min(), d2.min()) and max(d1.max(), d2.max()) <= hi
-                          and not np.any(a == b)):
+                          and not np.any(a == b) and not apart.any()):
             return None, np.minimum(a, b), np.maximum(a, b), metres
         ok1 = (lo <= d1) & (d1 <= hi)
         ok2 = (lo <= d2) & (d2 <= hi)
         number = self._reason_number
-        reason = np.where(a == b, number("self_pair"), np.where(ok1 | ok2, -1, number("out_of_range")))
+        reason = np.where(a == b, number("self_pair"),
+                          np.where(~(ok1 | ok2), number("out_of_range"),
+                                   np.where(apart, number("one_way_mismatch"), -1)))
         metres = np.where(ok1 & ok2, metres, np.where(ok1, d1, d2))
         return reason.astype(np.intp, copy=False), np.minimum(a, b), np.maximum(a, b), metres
 
@@ -258,14 +273,16 @@ class TiersFormat(LineFormat):
         d1, d2 = float(s1), float(s2)
         ok1 = lo <= d1 <= hi
         ok2 = lo <= d2 <= hi
+        if not (ok1 or ok2):
+            return "out_of_range"
+        if abs(d1 - d2) > self._max_diff:
+            return "one_way_mismatch"  # one of them wrapped round (see the module docstring) or is bogus
         if ok1 and ok2:
             d = (d1 + d2) * 0.5
         elif ok1:
             d = d1
-        elif ok2:
-            d = d2
         else:
-            return "out_of_range"
+            d = d2
         return (b, a, d) if a > b else (a, b, d)
 
 
@@ -444,8 +461,13 @@ def _why_not(text: str) -> str:
     s = text.strip()
     if not s:
         return "empty"
-    if set(s) <= {"-"}:
-        return "waiting"  # node 1 prints '-' every 100 ms until it gets its start byte
+    if s.strip("-") in ("", "S") or s.isdigit():
+        # Node 1's own output (its port, or one shared with the listener): '-' every 100 ms while
+        # it waits for its start byte (no newline, so they run together), 'S' when it gets one,
+        # and its cycle counter at the end of every cycle.
+        return "waiting"
+    if s.startswith("NODE_ID"):
+        return "banner"
     if s.startswith("RESET"):
         return "reset"
     if "Ranging" in s or "Listener" in s:
