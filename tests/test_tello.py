@@ -21,7 +21,7 @@ from uwbposed.devtools.simulate import SimOptions, parse_script, simulate, truth
 from uwbposed.devtools.standins import StandInTello, free_udp_port
 from uwbposed.model import PostureModel
 from uwbposed.robots.base import RobotError
-from uwbposed.robots.tello import TelloConfig, TelloRobot, parse_state, rc_command
+from uwbposed.robots.tello import TelloConfig, TelloRobot, is_ok, parse_state, rc_command
 from uwbposed.service import Service
 from uwbposed.uwblog import open_uwblog
 
@@ -330,3 +330,72 @@ async def test_replay_command_refuses_a_flat_out_replay_to_a_tello(demo_log: Pat
     assert proc.returncode == 64, err.decode()
     assert "flat out" in err.decode() and "--speed 1" in err.decode()
     assert drone.received == []  # refused before anything was opened
+
+
+# -- answers to rc: never taken for a manoeuvre's ---------------------------------------------
+async def flying_with_state(drone: StandInTello, port: int, **extra: Any) -> TelloRobot:
+    robot = TelloRobot(TelloConfig(name="t", host=drone.host, port=drone.port, state_port=port, **extra),
+                       lambda _: None)
+    await robot.connect()
+    await eventually(lambda: robot.state_packets > 0)  # the state stream runs
+    return robot
+
+
+async def test_an_rc_s_answer_is_not_taken_for_takeoff_s_or_land_s() -> None:
+    """A drone (or emulator) that answers every rc, with a delay, and takes 500 ms to take off and
+    to land: the rc stream pauses before each manoeuvre and the rc's answer still in flight is
+    dropped, so the flight state follows the drone's."""
+    port = free_udp_port()
+    delays = {"rc": 0.05, "takeoff": 0.5, "land": 0.5}
+    async with StandInTello(answers={"rc": "ok"}, delays=delays, state_port=port, state_rate_hz=20) as drone:
+        robot = await flying_with_state(drone, port)
+        await robot.perform("up", None, False)
+        await robot.perform("takeoff", None, False)
+        assert drone.flying and robot.flight == "flying"  # believed only once the drone had taken off
+        assert robot.stale_answers >= 1  # the rc's "ok", dropped
+        await robot.perform("hover", None, False)
+        await robot.perform("land", None, False)
+        assert not drone.flying and robot.flight == "landed"
+        await robot.close()
+    assert drone.commands() == ["command", "rc 0 0 40 0", "takeoff", "rc 0 0 0 0", "land"]
+
+
+async def test_an_rc_answer_later_than_the_drain_is_caught_by_the_height() -> None:
+    """An rc's answer that comes after the drain, while takeoff (or land) waits, is taken for its
+    answer; the state stream's height must then bear it out before the flight state changes."""
+    port = free_udp_port()
+    delays = {"rc": 0.2, "takeoff": 0.6, "land": 0.6}
+    async with StandInTello(answers={"rc": "ok"}, delays=delays, state_port=port, state_rate_hz=20) as drone:
+        robot = await flying_with_state(drone, port, rc_drain_s=0.0)
+        await robot.perform("up", None, False)
+        await robot.perform("takeoff", None, False)
+        assert drone.flying and robot.flight == "flying"
+        await robot.perform("hover", None, False)
+        await robot.perform("land", None, False)
+        assert not drone.flying and robot.flight == "landed"
+        await robot.close()
+
+
+async def test_an_ok_the_height_does_not_bear_out_leaves_the_flight_unknown() -> None:
+    port = free_udp_port()
+    async with StandInTello(state_port=port, state_rate_hz=20, flying_height_cm=0) as drone:
+        robot = await flying_with_state(drone, port, takeoff_timeout_s=0.1)
+        with pytest.raises(RobotError, match=r"answered ok to 'takeoff' but its height is 0 cm"):
+            await robot.perform("takeoff", None, False)
+        assert robot.flight == "unknown"  # no second takeoff; land allowed
+        await robot.close()
+
+
+@pytest.mark.parametrize(("answer", "ok"), [("ok", True), ("OK", True), ("Ok\r\n", True), ("error", False),
+                                            ("error Not joystick", False), ("unknown command: rc", False),
+                                            ("forced stop", False), ("87", False)])
+def test_ok_is_any_answer_containing_ok_in_any_case(answer: str, ok: bool) -> None:
+    assert is_ok(answer) is ok
+
+
+async def test_an_upper_case_ok_is_accepted() -> None:
+    async with StandInTello(answers={"command": "OK", "takeoff": "OK"}) as drone:
+        robot = await connected(drone, [])
+        await robot.perform("takeoff", None, False)
+        assert robot.flight == "flying" and drone.flying
+        await robot.close()

@@ -11,7 +11,9 @@
 It answers ``ok`` to ``command``, ``takeoff``, ``land``, ``emergency``, ``stop``, ``speed x`` and
 the moves, a value to the read commands (``battery?`` -> ``87``), and nothing to ``rc``, like the
 drone. ``answers={"takeoff": "error"}`` overrides the answer of one command word (``None``: no
-answer at all), ``respond=False`` makes it mute, ``delay_s`` delays every answer.
+answer at all; ``answers={"rc": "ok"}`` answers every rc, as the SDK 2.0 table lists and some
+firmwares and emulators do), ``respond=False`` makes it mute, ``delay_s`` delays every answer and
+``delays={"takeoff": 0.5}`` the answers of one command word (a manoeuvre takes its time).
 ``state_port=P`` streams state datagrams (SDK 1.3, or 2.0 EDU with ``edu=True``) at
 ``state_rate_hz`` to the sender's address on port ``P`` once it has seen ``command``, as the drone
 does; the height follows the flight (0 cm landed, ``flying_height_cm`` in the air);
@@ -129,7 +131,8 @@ class _Flight:
 
 class StandInTello(asyncio.DatagramProtocol):
     def __init__(self, *, host: str = "127.0.0.1", port: int = 0, respond: bool = True,
-                 answers: dict[str, str | None] | None = None, delay_s: float = 0.0, battery: int = 87,
+                 answers: dict[str, str | None] | None = None, delay_s: float = 0.0,
+                 delays: dict[str, float] | None = None, battery: int = 87,
                  state_port: int | None = None, state_rate_hz: float = 10.0, edu: bool = False,
                  flying_height_cm: int = 80) -> None:
         self.host = host
@@ -137,6 +140,7 @@ class StandInTello(asyncio.DatagramProtocol):
         self.respond = respond
         self.answers = dict(answers or {})
         self.delay_s = delay_s
+        self.delays = dict(delays or {})
         self.battery = battery
         self.state_port = state_port
         self.state_rate_hz = state_rate_hz
@@ -204,8 +208,9 @@ class StandInTello(asyncio.DatagramProtocol):
         answer = self._answer(word, text)
         if answer is None or not self.respond:
             return
-        if self.delay_s > 0:
-            self._spawn(self._answer_later(answer, addr, word))
+        delay = self.delays.get(word, self.delay_s)
+        if delay > 0:
+            self._spawn(self._answer_later(answer, addr, word, delay))
         else:
             self._reply(answer, addr, word)
 
@@ -224,7 +229,7 @@ class StandInTello(asyncio.DatagramProtocol):
     def _reply(self, answer: str, addr: tuple[str | Any, int], word: str) -> None:
         if self._transport is None:
             return
-        if answer == "ok":
+        if answer.lower() == "ok":
             if word == "takeoff":
                 self._flight.flying, self._flight.took_off_at = True, time.monotonic()
             elif word in ("land", "emergency"):
@@ -232,8 +237,8 @@ class StandInTello(asyncio.DatagramProtocol):
                 self._flight.flying, self._flight.took_off_at = False, None
         self._transport.sendto(answer.encode(), addr)
 
-    async def _answer_later(self, answer: str, addr: tuple[str | Any, int], word: str) -> None:
-        await asyncio.sleep(self.delay_s)
+    async def _answer_later(self, answer: str, addr: tuple[str | Any, int], word: str, delay: float) -> None:
+        await asyncio.sleep(delay)
         self._reply(answer, addr, word)
 
     def _motor_time(self) -> float:

@@ -3,7 +3,9 @@
 Protocol facts (``PROTOCOLS.md``): UTF-8 text datagrams to the drone's UDP 8889; it answers to
 the sender's source port, so ours is ephemeral by default. ``command`` enters SDK mode.
 ``takeoff``/``land`` answer ``ok`` (or an error text) only when the manoeuvre ends; ``rc a b c d``
-gets no answer and is a setpoint streamed at ``rate_hz``. Without any command for 15 s the drone
+is a setpoint streamed at ``rate_hz``, sent without waiting for an answer (most drones give none,
+but the SDK 2.0 table lists ``ok``/``error`` for it, and some firmwares and emulators answer it).
+Without any command for 15 s the drone
 lands by itself; the runner streams the safe setpoint (``rc 0 0 0 0``) even after ONCE actions,
 so something is sent every 1/rate_hz s. The state stream (``key:value;`` pairs, about 10 Hz) goes
 to the host's UDP 8890.
@@ -15,7 +17,12 @@ answer to the next command; it also cannot talk to a stand-in drone on the same 
 Answers carry no id, so we keep one command outstanding at a time, drop whatever arrives while
 none is (a stale or unsolicited answer), and treat a missing answer as a lost link: the runner
 then closes this socket and reconnects on a fresh one, so a late answer can never reach the
-next command.
+next command. An ``rc``'s answer could still be taken for a manoeuvre's (an emulator answered
+``rc`` within 1 ms and ``takeoff`` after 500 ms), so before ``takeoff``/``land``/``emergency``
+the rc stream pauses ``rc_drain_s`` after its last setpoint, and answers arriving meanwhile are
+dropped; and once the state stream runs, a ``takeoff``/``land`` is believed only when the drone's
+height shows it (up to ``FLYING_MIN_HEIGHT_CM`` after takeoff, down to 0 after land), within the
+manoeuvre's own timeout. An answer is ``ok`` when it contains ``ok`` in any case (djitellopy's rule).
 """
 
 from __future__ import annotations
@@ -36,6 +43,8 @@ log = structlog.get_logger("uwbposed.tello")
 
 FLYING_MIN_HEIGHT_CM = 20  # the state stream's h above this: the drone is in the air
 GROUND_CONFIRM_S = 2.0  # h <= 0 this long (and no takeoff/land outstanding): the drone is down
+STATE_CONFIRM_GRACE_S = 1.0  # past the manoeuvre's timeout, for the state stream to show its end
+STATE_FRESH_S = 1.0  # a state datagram younger than this tells the drone's height now
 STALE_ANSWER_LOG_LIMIT = 20  # stale answers are logged one by one up to this many
 
 FlightState = Literal["landed", "flying", "unknown"]
@@ -55,6 +64,8 @@ class TelloConfig(RobotConfig):
     speed_ud: int | None = Field(None, ge=0, le=100, description="up/down speed (default: speed)")
     speed_yaw: int | None = Field(None, ge=0, le=100, description="yaw speed (default: speed)")
     answer_timeout_s: float = Field(3.0, gt=0.0, description="wait this long for the answer to `command` (s)")
+    rc_drain_s: float = Field(
+        0.3, ge=0.0, description="before takeoff/land, no rc for this long: rc answers still in flight are dropped (s)")
     takeoff_timeout_s: float = Field(20.0, gt=0.0, description="wait this long for takeoff's answer (s)")
     land_timeout_s: float = Field(15.0, gt=0.0, description="wait this long for land's answer (s)")
     # The runner bounds every perform() by command_timeout_s: it must outlast a takeoff.
@@ -65,11 +76,14 @@ class TelloConfig(RobotConfig):
 
     @model_validator(mode="after")
     def _timeouts_fit(self) -> TelloConfig:
-        longest = max(self.takeoff_timeout_s, self.land_timeout_s, self.answer_timeout_s)
+        # A manoeuvre: the rc drain, its answer, then the state stream showing it.
+        longest = self.rc_drain_s + max(self.takeoff_timeout_s, self.land_timeout_s) + STATE_CONFIRM_GRACE_S
+        longest = max(longest, self.answer_timeout_s)
         if self.command_timeout_s <= longest:
             raise ValueError(
-                f"command_timeout_s ({self.command_timeout_s:g}) must exceed takeoff_timeout_s, land_timeout_s "
-                f"and answer_timeout_s (longest {longest:g}): the runner would cut the wait short"
+                f"command_timeout_s ({self.command_timeout_s:g}) must exceed rc_drain_s + the longer of "
+                f"takeoff_timeout_s and land_timeout_s + {STATE_CONFIRM_GRACE_S:g} s to see it in the state stream, "
+                f"and answer_timeout_s ({longest:g} s in all): the runner would cut the wait short"
             )
         return self
 
@@ -82,6 +96,12 @@ def rc_command(lr: int = 0, fb: int = 0, ud: int = 0, yaw: int = 0) -> str:
     """``rc a b c d``; each value clamped to the SDK's −100…100."""
     vals = (max(-100, min(100, int(v))) for v in (lr, fb, ud, yaw))
     return "rc " + " ".join(str(v) for v in vals)
+
+
+def is_ok(answer: str) -> bool:
+    """The drone's success answer, however it writes it (``ok``, ``OK``, ``ok\r\n``): any answer
+    containing ``ok`` in any case, as djitellopy takes it."""
+    return "ok" in answer.lower()
 
 
 def parse_state(text: str) -> dict[str, Any]:
@@ -180,6 +200,8 @@ class TelloRobot(Robot):
         self.stale_answers = 0
         self._ground_since: float | None = None
         self._state_since_connect = False
+        self._last_rc_at = float("-inf")  # loop time of the last rc sent
+        self._state_seen = asyncio.Event()  # set by each state datagram (a manoeuvre's confirmation waits on it)
 
     def _rc_table(self) -> dict[str, str]:
         c = self.config
@@ -211,7 +233,7 @@ class TelloRobot(Robot):
         if c.state_port is not None and self._state_transport is None:
             await self._open_state_listener()
         answer = await self._request("command", c.answer_timeout_s)
-        if answer != "ok":
+        if not is_ok(answer):
             raise ConnectionError(f"the drone answered {answer!r} to 'command' (SDK mode refused)")
 
     async def _open_state_listener(self) -> None:
@@ -296,15 +318,16 @@ class TelloRobot(Robot):
         # Answers nobody waits for: late ones after a timeout, or the drone's own complaints
         # (e.g. an error answered to an rc setpoint). Logged, never taken for a later command.
         if self.stale_answers <= STALE_ANSWER_LOG_LIMIT:
-            report = self._log.debug if text == "ok" else self._log.warning
+            report = self._log.debug if is_ok(text) else self._log.warning
             report("tello_unsolicited_answer", answer=text)
 
     # -- actions -----------------------------------------------------------------------------
     async def perform(self, action: str, posture: Posture | None, repeat: bool) -> None:
         self._check_state_stream()
         if action in self._rc:
-            # rc gets no answer: send and go on.
+            # Not awaited: an answer to it, if the drone gives one, is dropped as stale.
             self._send(self._rc[action])
+            self._last_rc_at = asyncio.get_running_loop().time()
             return
         if action == "takeoff":
             if self.flight != "landed":
@@ -325,7 +348,15 @@ class TelloRobot(Robot):
             raise RobotError(f"unknown tello action {action!r}")
 
     async def _manoeuvre(self, command: str, timeout_s: float, after_ok: FlightState) -> None:
-        """Send takeoff/land once and wait for its answer; never re-sent here."""
+        """Send takeoff/land once, wait for its answer and (takeoff/land, with a live state
+        stream) for the height to show it; never re-sent here."""
+        loop = asyncio.get_running_loop()
+        # No rc for rc_drain_s before it: an answer to an rc still in flight arrives meanwhile,
+        # with nothing outstanding, and is dropped, rather than taken for this command's.
+        drain = self._last_rc_at + self.config.rc_drain_s - loop.time()
+        if drain > 0:
+            await asyncio.sleep(drain)
+        sent_at = loop.time()
         try:
             answer = await self._request(command, timeout_s)
         except BaseException:
@@ -335,11 +366,46 @@ class TelloRobot(Robot):
             if self._sent:
                 self._set_flight("unknown", f"{command}: no answer")
             raise
-        if answer != "ok":
+        if not is_ok(answer):
             if command == "takeoff" and self.flight == "landed":
                 self._landed_seen = True  # a refused takeoff: it is still on the ground
             raise RobotError(f"the drone answered {answer!r} to {command!r}")
+        if command in ("takeoff", "land"):
+            try:
+                await self._confirm(command, sent_at + timeout_s + STATE_CONFIRM_GRACE_S)
+            except BaseException:
+                self._set_flight("unknown", f"{command}: ok, not borne out by the height")
+                raise
         self._set_flight(after_ok, f"{command}: ok")
+
+    async def _confirm(self, command: str, deadline: float) -> None:
+        """Wait until the state stream shows the manoeuvre done (takeoff: h up to
+        FLYING_MIN_HEIGHT_CM; land: h down to 0), by ``deadline`` (loop time); RobotError if it
+        does not. An ``ok`` that came too soon (an rc's) is then seen for what it is. Without a
+        live state stream the answer is all there is, and is believed."""
+        if not self._state_live():
+            return
+        loop = asyncio.get_running_loop()
+        while not self._height_shows(command):
+            left = deadline - loop.time()
+            if left <= 0:
+                raise RobotError(f"the drone answered ok to {command!r} but its height is "
+                                 f"{self.state.get('h')} cm (state stream)")
+            self._state_seen.clear()
+            with contextlib.suppress(TimeoutError):
+                async with asyncio.timeout(left):
+                    await self._state_seen.wait()
+
+    def _height_shows(self, command: str) -> bool:
+        h = self.state.get("h")
+        if not isinstance(h, int | float) or not self._state_live():
+            return False
+        return h >= FLYING_MIN_HEIGHT_CM if command == "takeoff" else h <= 0
+
+    def _state_live(self) -> bool:
+        """Whether the state stream runs now (seen since the connect, fresh)."""
+        return (self.config.state_port is not None and self._state_since_connect and self.state_at is not None
+                and time.monotonic() - self.state_at < STATE_FRESH_S)
 
     def _set_flight(self, flight: FlightState, why: str) -> None:
         self._landed_seen = flight == "landed" and not why.startswith("assumed")
@@ -358,13 +424,14 @@ class TelloRobot(Robot):
         self.state, self.state_at = state, now
         self.state_packets += 1
         self._state_since_connect = True
+        self._state_seen.set()
         h = state.get("h")
         if isinstance(h, int | float) and self._outstanding not in ("takeoff", "land"):
             self._flight_from_height(float(h), now)
 
     def _on_ground_per_state(self) -> bool:
         h = self.state.get("h") if self.state else None
-        fresh = self.state_at is not None and time.monotonic() - self.state_at < 1.0
+        fresh = self.state_at is not None and time.monotonic() - self.state_at < STATE_FRESH_S
         return fresh and isinstance(h, int | float) and h <= 0
 
     def _flight_from_height(self, h: float, now: float) -> None:
