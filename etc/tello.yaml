@@ -13,7 +13,13 @@ source:
     bytesize: 7
     parity: O
     stopbits: 2
-    # start_byte: s        # only if the listener is node 1, which waits for 's' before ranging
+    # Node 1 of the TIERS ToF firmware starts every ranging cycle only once it reads 's' on its
+    # own USB port: the gate feeds it (and sends 'r', a fresh sequence, on every (re)open).
+    # Without it the listener prints one cycle, then nothing. Its line settings are the above.
+    gate:
+      port: /dev/uwb-node1        # node 1's udev symlink (its own J-Link serial number)
+      # byte: s
+      # reset_byte: r
 
 # model: ../models/default.onnx   # omitted: the bundled default model (relative to this file)
 

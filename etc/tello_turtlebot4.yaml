@@ -10,6 +10,7 @@
 source:
   serial:
     port: /dev/uwb-listener       # udev symlink of the TIERS listener node (115200 7O2 by default)
+    gate: {port: /dev/uwb-node1}  # node 1, fed 's' before every ranging cycle (docs/tof-gate.md)
 
 wearer: w1
 

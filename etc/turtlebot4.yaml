@@ -19,6 +19,8 @@ source:
     bytesize: 7
     parity: O
     stopbits: 2
+    gate:                         # node 1, fed 's' before every ranging cycle (docs/tof-gate.md)
+      port: /dev/uwb-node1
 
 # model: ../models/default.onnx   # omitted: the bundled default model (relative to this file)
 wearer: w1                        # who wears the nodes (the posture stream below reports it too)

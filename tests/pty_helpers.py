@@ -66,3 +66,15 @@ async def feed(listener: FakeListener, lines: Iterable[tuple[float, str]], speed
             await listener.write_bytewise(data)
         else:
             listener.write(data)
+
+
+def tiers_cycles(script: str, seed: int = 0) -> list[list[tuple[float, str]]]:
+    """Simulated listener lines of a posture script, cut into the firmware's ranging cycles: for
+    each cycle, its lines as (offset from the cycle's start, text) (``StandInToF``'s cycles)."""
+    from uwbposed.devtools.simulate import CYCLE_S
+
+    cycles: dict[int, list[tuple[float, str]]] = {}
+    for t, text in tiers_lines(script, seed):
+        k = int(t // CYCLE_S)
+        cycles.setdefault(k, []).append((t - k * CYCLE_S, text))
+    return [cycles[k] for k in sorted(cycles)]

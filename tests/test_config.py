@@ -181,12 +181,12 @@ def test_good_config_prints_the_effective_one(tmp_path: Path, tiny_model: Path) 
 
 def test_serial_command_line_defaults_are_the_configs() -> None:
     from uwbposed.cli import build_parser
-    from uwbposed.config import SerialConfig
+    from uwbposed.config import SerialConfig, serial_options
 
     want = SerialConfig(port="/dev/ttyACM0")
     for argv in (["record", "--port", "/dev/ttyACM0", "--output", "o.uwblog"],
                  ["enroll", "--port", "/dev/ttyACM0", "--output", "o.onnx"]):
-        a = build_parser().parse_args(argv)
-        got = SerialConfig(port=a.port, baudrate=a.baudrate, bytesize=a.bytesize, parity=a.parity,
-                           stopbits=a.stopbits, start_byte=a.start_byte)
-        assert got == want, argv
+        assert serial_options(build_parser().parse_args(argv)) == want, argv
+    gated = serial_options(build_parser().parse_args(["record", "--port", "/dev/a", "--gate-port", "/dev/b",
+                                                      "--output", "o.uwblog"]))
+    assert gated.gate is not None and gated.gate.port == "/dev/b" and gated.gate_serial().bytesize == 7

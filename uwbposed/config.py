@@ -48,23 +48,59 @@ class _RangeSourceConfig(_Strict):
         return self
 
 
+def _device_path(v: str) -> str:
+    if not (v.startswith("/") or v.startswith("COM") or v.startswith("socket://") or v.startswith("rfc2217://")):
+        raise ValueError(f"{v!r} is not a serial device path (e.g. /dev/ttyACM0 or /dev/uwb-listener)")
+    return v
+
+
+def _stopbits(v: float | None) -> float | None:
+    if v is not None and v not in STOPBITS:
+        raise ValueError("stopbits must be 1, 1.5 or 2")
+    return v
+
+
+class GateConfig(_Strict):
+    """Node 1 of the TIERS ToF firmware, on its own USB port: it starts every ranging cycle only
+    once it reads ``byte`` on its UART (printing ``-`` every 100 ms while it waits, ``S`` when
+    released), and ``reset_byte`` restarts the sequence (``sources/gate.py``)."""
+
+    port: str = Field(min_length=1, description="node 1's device path (not the listener's), ideally a udev symlink")
+    baudrate: int | None = Field(None, gt=0, description="default: the source's")
+    bytesize: Literal[5, 6, 7, 8] | None = Field(None, description="default: the source's")
+    parity: Literal["N", "E", "O", "M", "S"] | None = Field(None, description="default: the source's")
+    stopbits: float | None = Field(None, description="1, 1.5 or 2; default: the source's")
+    byte: str = Field("s", min_length=1, max_length=1, description="releases one ranging cycle")
+    reset_byte: str | None = Field("r", min_length=1, max_length=1,
+                                   description="restarts the sequence; sent on every (re)open (null: never)")
+
+    _port = field_validator("port")(_device_path)
+    _stop = field_validator("stopbits")(_stopbits)
+
+
 class SerialConfig(_RangeSourceConfig):
     port: str = Field(min_length=1, description="device path, ideally a udev symlink")
     baudrate: int = Field(115200, gt=0)
     bytesize: Literal[5, 6, 7, 8] = 7
     parity: Literal["N", "E", "O", "M", "S"] = "O"
     stopbits: float = Field(2, description="1, 1.5 or 2")
-    start_byte: str | None = Field(None, max_length=1, description="written on open for a gate node, e.g. 's'")
+    gate: GateConfig | None = Field(None, description="node 1's port, to keep the ranging cycles going")
     stall_timeout_s: float = Field(2.0, gt=0, description="no byte for this long: reopen the port (s)")
     reconnect_min_s: float = Field(0.5, gt=0)
     reconnect_max_s: float = Field(5.0, gt=0)
 
-    @field_validator("stopbits")
+    _port = field_validator("port")(_device_path)
+    _stop = field_validator("stopbits")(_stopbits)
+
+    @model_validator(mode="before")
     @classmethod
-    def _stopbits(cls, v: float) -> float:
-        if v not in STOPBITS:
-            raise ValueError("stopbits must be 1, 1.5 or 2")
-        return v
+    def _no_start_byte(cls, data: Any) -> Any:
+        if isinstance(data, dict) and "start_byte" in data:
+            # One byte per open on the listener's port released one cycle, then silence: node 1
+            # (its own port) must be fed before every cycle.
+            raise ValueError("start_byte is replaced by gate: {port: <node 1's port>} (node 1 waits for 's' "
+                             "before every cycle, on its own USB port)")
+        return data
 
     @model_validator(mode="after")
     def _backoff_order(self) -> SerialConfig:
@@ -73,12 +109,36 @@ class SerialConfig(_RangeSourceConfig):
                              f"reconnect_max_s ({self.reconnect_max_s:g})")
         return self
 
-    @field_validator("port")
-    @classmethod
-    def _device_path(cls, v: str) -> str:
-        if not (v.startswith("/") or v.startswith("COM") or v.startswith("socket://") or v.startswith("rfc2217://")):
-            raise ValueError(f"{v!r} is not a serial device path (e.g. /dev/ttyACM0 or /dev/uwb-listener)")
-        return v
+    @model_validator(mode="after")
+    def _gate_apart(self) -> SerialConfig:
+        if self.gate is not None and self.gate.port == self.port:
+            raise ValueError(f"gate.port is the listener's port {self.port}: node 1 is a board of its own")
+        return self
+
+    def gate_serial(self) -> SerialConfig:
+        """The gate's port as a SerialConfig: its own line settings where given, else the source's;
+        the source's stall and reconnect times."""
+        assert self.gate is not None
+        g = self.gate
+        settings = {k: v for k, v in (("baudrate", g.baudrate), ("bytesize", g.bytesize), ("parity", g.parity),
+                                      ("stopbits", g.stopbits)) if v is not None}
+        return self.model_copy(update={"port": g.port, "gate": None, **settings})
+
+
+def serial_options(args: Any) -> SerialConfig:
+    """The SerialConfig of a command line's serial options (``uwbposed.cli.common.add_serial_args``:
+    ``--port``, ``--baudrate``, ``--bytesize``, ``--parity``, ``--stopbits``, ``--gate-port``);
+    ConfigError naming the option of each mistake."""
+    data = {"port": args.port, "baudrate": args.baudrate, "bytesize": args.bytesize, "parity": args.parity,
+            "stopbits": args.stopbits, "gate": {"port": args.gate_port} if args.gate_port else None}
+    try:
+        return SerialConfig.model_validate(data)
+    except ValidationError as e:
+        errors = []
+        for err in _errors(e):  # "gate.port: message" -> "--gate-port: message"
+            path, sep, msg = err.partition(": ")
+            errors.append(f"--{path.replace('.', '-').replace('_', '-')}{sep}{msg}" if sep else err)
+        raise ConfigError(errors) from None
 
 
 class ReplaySourceConfig(_RangeSourceConfig):

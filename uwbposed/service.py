@@ -21,7 +21,7 @@ import time
 from collections import Counter
 from collections.abc import AsyncIterator, Callable, Coroutine, Iterator, Sequence
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, TYPE_CHECKING, Any
 
 import structlog
 
@@ -35,6 +35,9 @@ from uwbposed.robots.base import PostureMailbox, Robot, RobotConfig, RobotRunner
 from uwbposed.sources.base import LineFormat, LineFormatConfig
 from uwbposed.types import Frame, Line, LineBlock, Posture, Prediction
 from uwbposed.uwblog import open_uwblog
+
+if TYPE_CHECKING:  # imported when live only: a replay never loads the serial stack
+    from uwbposed.sources.serial import SourceState
 
 log = structlog.get_logger("uwbposed.service")
 
@@ -219,6 +222,12 @@ class Service:
         self.override_state: str | None = None  # the operator's hover/land, until resume
         self.control_socket: Path | None = None  # set by the control component once listening
         self._source_task: asyncio.Task[None] | None = None
+        # The live source's state (its fault, the gate's counters); None in a replay.
+        self.source_state: SourceState | None = None
+        if replay is None and root.source.serial is not None:
+            from uwbposed.sources.serial import SourceState
+
+            self.source_state = SourceState(root.source.serial.port)
         self._runner_tasks: list[asyncio.Task[None]] = []
         self._rate_mark = (time.monotonic(), 0)
         self._frame_rate = 0.0
@@ -323,7 +332,7 @@ class Service:
                 for r in self.runners
             },
             "failed_robots": dict(self.failed_robots),
-        }
+        } | ({"source": self.source_state.status()} if self.source_state is not None else {})
 
     # -- the supervisor -------------------------------------------------------------------
     async def run(self) -> int:
@@ -462,7 +471,7 @@ class Service:
         assert serial is not None
         # Paced at the frame rate: one read per frame, just after its tick (sources/serial.py).
         async for chunk in serial_forever(serial, self.clock, self.stop_event, on_open=self.pipeline.reset,
-                                          pace_hz=self.config.root.frames.rate_hz):
+                                          pace_hz=self.config.root.frames.rate_hz, state=self.source_state):
             yield chunk
 
 

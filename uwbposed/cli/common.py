@@ -43,4 +43,6 @@ def add_serial_args(p: argparse.ArgumentParser, required: bool,
     p.add_argument("--bytesize", type=int, default=f["bytesize"].default, choices=get_args(f["bytesize"].annotation))
     p.add_argument("--parity", default=f["parity"].default, choices=get_args(f["parity"].annotation))
     p.add_argument("--stopbits", type=float, default=f["stopbits"].default, choices=STOPBITS)
-    p.add_argument("--start-byte", default=f["start_byte"].default, help=f["start_byte"].description)
+    p.add_argument("--gate-port", default=None,
+                   help="node 1's serial device, fed 's' before every ranging cycle (the TIERS ToF firmware); "
+                        "its line settings are the ones above")

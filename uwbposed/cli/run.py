@@ -6,10 +6,13 @@ import argparse
 import asyncio
 import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from uwbposed.cli.common import load_config, setup_logs
 from uwbposed.exits import EX_CONFIG
+
+if TYPE_CHECKING:
+    from uwbposed.service import Service
 
 
 def add_commands(sub: Any) -> None:
@@ -22,7 +25,7 @@ def add_commands(sub: Any) -> None:
     p.set_defaults(func=cmd_check_config)
 
 
-def _service(cfg: Any) -> Any:
+def _service(cfg: Any) -> Service:
     """The service of ``cfg`` (nothing opened yet), or exit 78 naming what the config cannot do."""
     from uwbposed.model import ModelError
     from uwbposed.service import Service

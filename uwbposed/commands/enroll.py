@@ -250,9 +250,11 @@ class Session:
             if self.clock.now() - start > self.o.link_timeout_s:
                 silent = [f"{a}-{b}" for (a, b), n in per_pair.items() if n == 0]
                 if not lines:
+                    fed = "" if getattr(self.port, "gate", None) else (
+                        " (the TIERS ToF firmware's node 1 ranges only when fed: --gate-port)")
                     raise LinkError(
                         f"no lines from {self.port_name} in {self.o.link_timeout_s:g} s; "
-                        "is the listener node connected and ranging?"
+                        f"is the listener node connected and ranging?{fed}"
                     )
                 raise LinkError(
                     f"no complete frames from {self.port_name} in {self.o.link_timeout_s:g} s; "
@@ -352,31 +354,30 @@ class Session:
 
 async def guided(args: argparse.Namespace, inp: LineInput, out: TextIO) -> int:
     from uwbposed.clock import WallClock
-    from uwbposed.config import SerialConfig
+    from uwbposed.config import ConfigError, serial_options
     from uwbposed.model import ModelError, PostureModel
-    from uwbposed.sources.serial import SerialLines, SourceLost
+    from uwbposed.sources.serial import SerialSource, SourceLost
 
     try:
         info = PostureModel.load(args.base).info
     except ModelError as e:
         print(f"error: base model: {e}", file=out)
         return EX_NOINPUT
-    cfg = SerialConfig(
-        port=args.port,
-        baudrate=args.baudrate,
-        bytesize=args.bytesize,
-        parity=args.parity,
-        stopbits=args.stopbits,
-        start_byte=args.start_byte,
-    )
+    try:
+        cfg = serial_options(args)
+    except ConfigError as e:
+        for err in e.errors:
+            print(f"error: {err}", file=out)
+        return EX_USAGE
     opts = SessionOptions(args.wearer, args.output, args.seconds, args.countdown)
-    port = SerialLines(cfg, WallClock())
+    clock = WallClock()
+    port = SerialSource(cfg, clock)
     try:
         await port.open()
     except SourceLost as e:
         print(f"error: {e}", file=out)
         return EX_UNAVAILABLE
-    session = Session(port, info, opts, inp, out, port.clock, args.port)
+    session = Session(port, info, opts, inp, out, clock, args.port)
     try:
         saved = await session.run()
     except SessionAborted as e:

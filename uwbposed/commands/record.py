@@ -10,27 +10,34 @@ import sys
 from typing import TextIO
 
 from uwbposed.clock import WallClock
-from uwbposed.config import SerialConfig
-from uwbposed.sources.serial import SerialLines, SourceLost
+from uwbposed.config import ConfigError, serial_options
+from uwbposed.exits import EX_UNAVAILABLE, EX_USAGE
+from uwbposed.sources.serial import SerialSource, SourceLost
 from uwbposed.sources.tiers import TiersFormat
 from uwbposed.uwblog import UwblogWriter
 
 
 async def record(args: argparse.Namespace, out: TextIO = sys.stderr) -> int:
-    cfg = SerialConfig(port=args.port, baudrate=args.baudrate, bytesize=args.bytesize, parity=args.parity,
-                       stopbits=args.stopbits, start_byte=args.start_byte)
+    try:
+        cfg = serial_options(args)
+    except ConfigError as e:
+        for err in e.errors:
+            print(f"error: {err}", file=out)
+        return EX_USAGE
     header = {"port": args.port}
+    if args.gate_port:
+        header["gate"] = args.gate_port
     if args.label:
         header["label"] = args.label
     if args.wearer:
         header["wearer"] = args.wearer
     clock = WallClock()
-    port = SerialLines(cfg, clock)
+    port = SerialSource(cfg, clock)
     try:
         await port.open()
     except SourceLost as e:
         print(f"error: {e}", file=out)
-        return 69  # EX_UNAVAILABLE
+        return EX_UNAVAILABLE
     fmt = TiersFormat()
     pairs: dict[tuple[int, int], int] = {}
     stop = asyncio.Event()
@@ -68,5 +75,6 @@ async def record(args: argparse.Namespace, out: TextIO = sys.stderr) -> int:
             print(f"\nerror: {results[0]}", file=out)
             rc = 74  # EX_IOERR
         await port.close()
-        print(f"\nwrote {args.output}: {w.lines} lines, pairs {sorted(pairs)}", file=out)
+        gate = f"; gate {port.gate.name}: {port.gate.stats.releases} cycles released" if port.gate else ""
+        print(f"\nwrote {args.output}: {w.lines} lines, pairs {sorted(pairs)}{gate}", file=out)
     return rc

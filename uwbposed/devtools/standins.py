@@ -23,6 +23,17 @@ does; the height follows the flight (0 cm landed, ``flying_height_cm`` in the ai
 slave by a stable symlink (what a udev rule gives a real listener), the caller writes TIERS lines
 into the master; ``unplug()`` makes the device vanish (reads fail, the path dangles), ``plug()``
 makes a new pty and re-points the symlink, like re-plugging the USB.
+
+:class:`StandInToF` is both boards of the TIERS ToF firmware on two ptys: the listener, and node 1
+(``StandInNode1``), which gates every cycle as ``Dynamic/TOF/main.c`` does. At the start of each
+cycle node 1 reads one byte from its UART: the start byte releases the cycle (it prints ``S``), the
+reset byte resets the sequence, anything else or nothing makes it print ``-`` and wait
+``wait_s``; so the listener's lines of one cycle are written only after an ``s``, and node 1
+prints its cycle counter at the end of each::
+
+    tof = StandInToF(tmp / "uwb", tmp / "node1", cycles)   # cycles: lists of (t offset, text)
+    task = asyncio.create_task(tof.run())
+    ...  tof.node1.read                                       # every byte node 1 has read, in order
 """
 
 from __future__ import annotations
@@ -34,11 +45,13 @@ import os
 import socket
 import struct
 import time
+import tty
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NamedTuple
 
-__all__ = ["Received", "StandInListener", "StandInTello", "free_udp_port"]
+__all__ = ["Received", "StandInListener", "StandInNode1", "StandInTello", "StandInToF", "free_udp_port"]
 
 
 class StandInListener:
@@ -84,6 +97,103 @@ class StandInListener:
         for i in range(len(data)):
             self.write(data[i : i + 1])
             await asyncio.sleep(0)
+
+
+class StandInNode1(StandInListener):
+    """Node 1's USB port: a pty as the listener's, whose master is also read (what the host
+    writes to node 1's UART), one byte at a time as the firmware reads it."""
+
+    def __init__(self, link: Path) -> None:
+        self.read = bytearray()  # every byte read so far, in order
+        super().__init__(link)
+
+    def plug(self) -> None:
+        super().plug()
+        assert self._slave is not None
+        # Raw from the start: else the tty echoes node 1's own output back to it until the host
+        # opens the port (pyserial sets raw then).
+        tty.setraw(self._slave)
+
+    def read_byte(self) -> int | None:
+        """The next byte the host wrote, or None if there is none (or the port is unplugged)."""
+        if self.master is None:
+            return None
+        try:
+            data = os.read(self.master, 1)
+        except (BlockingIOError, OSError):
+            return None
+        if not data:
+            return None
+        self.read += data
+        return data[0]
+
+    def pending(self) -> int:
+        """Bytes the host wrote that node 1 has not read yet."""
+        if self.master is None:
+            return 0
+        import termios
+
+        buf = fcntl.ioctl(self.master, termios.FIONREAD, bytes(4))
+        return int(struct.unpack("i", buf)[0])
+
+
+class StandInToF:
+    """The listener and node 1 of the TIERS ToF firmware (see the module docstring). ``cycles``:
+    the listener's lines of each cycle, as (offset from the cycle's start in s, text); after the
+    last, the listener goes quiet and node 1 keeps gating (``stop_after_last=False``: start over).
+    ``wait_s``: node 1's wait between two reads while gated (100 ms in the firmware)."""
+
+    def __init__(self, listener_link: Path, node1_link: Path, cycles: Sequence[Sequence[tuple[float, str]]],
+                 *, byte: bytes = b"s", reset_byte: bytes = b"r", wait_s: float = 0.1,
+                 stop_after_last: bool = True) -> None:
+        self.listener = StandInListener(listener_link)
+        self.node1 = StandInNode1(node1_link)
+        self.cycles = [list(c) for c in cycles]
+        self.byte, self.reset_byte, self.wait_s = byte[0], reset_byte[0], wait_s
+        self.stop_after_last = stop_after_last
+        self.released = 0  # cycles released (an 's' read at position 0)
+        self.resets = 0  # 'r' read at position 0
+        self.waits = 0  # '-' printed
+        self.counter = 0  # node 1's cycle counter (printed at each cycle's end)
+
+    def _say(self, text: bytes) -> None:
+        if self.node1.master is not None:
+            self.node1.write(text)
+
+    async def run(self) -> None:
+        """Node 1's main loop: gate, range one cycle (the listener prints it), count; forever."""
+        loop = asyncio.get_running_loop()
+        self._say(b"Singled Sided Two Way Ranging Responder Example \r\nNODE_ID 1\r\n")
+        while True:
+            while True:  # position 0: one read per wait, as the firmware's loop
+                b = self.node1.read_byte()
+                if b == self.byte:
+                    self._say(b"S\r\n")
+                    break
+                if b == self.reset_byte:
+                    self.resets += 1
+                self._say(b"-")
+                self.waits += 1
+                await asyncio.sleep(self.wait_s)
+            self.released += 1
+            i = self.released - 1
+            if i >= len(self.cycles) and not self.stop_after_last:
+                i %= len(self.cycles)
+            start = loop.time()
+            for offset, text in self.cycles[i] if i < len(self.cycles) else []:
+                delay = start + offset - loop.time()
+                if delay > 0:
+                    await asyncio.sleep(delay)
+                if self.listener.master is not None:
+                    self.listener.write(text.encode("utf-8", errors="replace") + b"\r\n")
+            if i >= len(self.cycles):
+                await asyncio.sleep(self.wait_s)  # no lines left: a cycle of nothing, not a spin
+            self.counter += 1
+            self._say(f"{self.counter}\r\n".encode())
+
+    def close(self) -> None:
+        self.listener.unplug()
+        self.node1.unplug()
 
 
 class Received(NamedTuple):

@@ -32,6 +32,7 @@ import math
 import os
 import select
 from collections.abc import AsyncIterator, Callable
+from dataclasses import dataclass
 from typing import Any
 
 import structlog
@@ -39,6 +40,7 @@ import structlog
 from uwbposed.backoff import Backoff
 from uwbposed.clock import Clock
 from uwbposed.config import SerialConfig
+from uwbposed.sources.gate import Gate
 from uwbposed.ticker import Ticker
 from uwbposed.types import Line
 from uwbposed.uwblog import decode_line
@@ -46,7 +48,7 @@ from uwbposed.uwblog import decode_line
 log = structlog.get_logger("uwbposed.serial")
 
 READ_CHUNK = 4096
-START_BYTE_TIMEOUT_S = 1.0
+WRITE_TIMEOUT_S = 1.0  # a byte written to the port (the gate's) must be out within this
 MAX_LINE_BYTES = 512  # a longer run without a newline is garbage: cut it into a line of its own
 PACE_LAG_S = 0.00002  # a paced read this long after its tick (the float error at unix times: < 1 µs)
 # Lines of a paced read are stamped this long before their tick: far more than the float error of
@@ -108,14 +110,6 @@ class SerialLines:
                              "(check source.serial.bytesize/parity/stopbits; a pty needs bytesize 8, parity N)"
                              ) from None
         self._buf = b""
-        if c.start_byte:
-            # The gate node (node 1) starts the ranging cycle when it reads this byte.
-            self._writer.write(c.start_byte.encode("ascii"))
-            try:
-                async with asyncio.timeout(START_BYTE_TIMEOUT_S):
-                    await self._writer.drain()
-            except TimeoutError:
-                raise SourceLost(f"{c.port}: the start byte could not be written in {START_BYTE_TIMEOUT_S} s") from None
         transport = self._writer.transport
         if os.name == "posix" and isinstance(transport.get_extra_info("serial"), serial.Serial):
             await self._read_fd_directly(transport)
@@ -137,6 +131,26 @@ class SerialLines:
         loop.add_reader(fd, self._on_readable)
         # The stall check: one timer per stall_timeout_s, not one per read (see _check_stall).
         self._stall_timer = loop.call_later(self.config.stall_timeout_s, self._check_stall)
+
+    async def write(self, data: bytes) -> None:
+        """Write to the port (the gate's bytes to node 1); SourceLost if it cannot take them."""
+        if self._writer is None or self._writer.transport.is_closing():
+            raise SourceLost(f"{self.config.port} closed")
+        self._writer.write(data)
+        try:
+            async with asyncio.timeout(WRITE_TIMEOUT_S):
+                await self._writer.drain()
+        except TimeoutError:
+            raise SourceLost(f"{self.config.port}: {data!r} could not be written in {WRITE_TIMEOUT_S} s") from None
+        except OSError as e:
+            raise SourceLost(f"{self.config.port}: {e}") from None
+
+    def fail(self, lost: SourceLost) -> None:
+        """Stop reading because of ``lost`` (the gate's port went away): ``chunks()`` raises it
+        once the bytes read before are out."""
+        self._stop_reading(lost)
+        if self._reader is not None:  # the transport's reader (a port without a tty fd): wake it
+            self._reader.feed_eof()
 
     def _on_readable(self) -> None:
         """The loop's callback when the fd is readable: read what is there, wake chunks()."""
@@ -203,20 +217,26 @@ class SerialLines:
 
     async def chunks(self) -> AsyncIterator[list[Line]]:
         """Lines as they arrive, grouped by read. Raises SourceLost when the port goes away."""
-        if self._loop is None:
-            async for lines in self._stream_chunks():
-                yield lines
-            return
-        if self.pace_hz is not None:
+        if self.pace_hz is not None and self._loop is not None:
             async for lines in self._paced_chunks(self.pace_hz):
                 yield lines
+            return
+        async for t, data in self.reads():
+            lines = self._split(t, data)
+            if lines:
+                yield lines
+
+    async def reads(self) -> AsyncIterator[tuple[float, bytes | bytearray]]:
+        """The port's bytes as they arrive, with the clock's time of each read (not paced).
+        Raises SourceLost when the port goes away."""
+        if self._loop is None:
+            async for read in self._stream_reads():
+                yield read
             return
         while True:
             if self._pending:
                 data, self._pending = self._pending, bytearray()  # a swap, not a copy
-                lines = self._split(self.clock.now(), data)
-                if lines:
-                    yield lines
+                yield self.clock.now(), data
             elif self._lost is not None:
                 raise self._lost  # after the bytes read before it, which were just yielded
             else:
@@ -277,8 +297,8 @@ class SerialLines:
             raise self._lost
         return b"".join(parts)
 
-    async def _stream_chunks(self) -> AsyncIterator[list[Line]]:
-        """chunks() for a port without a tty fd (socket://, rfc2217://): the transport reads."""
+    async def _stream_reads(self) -> AsyncIterator[tuple[float, bytes]]:
+        """reads() for a port without a tty fd (socket://, rfc2217://): the transport reads."""
         assert self._reader is not None, "open() first"
         while True:
             try:
@@ -289,11 +309,8 @@ class SerialLines:
             except OSError as e:
                 raise SourceLost(f"{self.config.port}: {e}") from None
             if not data:
-                raise SourceLost(f"{self.config.port} closed")
-            t = self.clock.now()
-            lines = self._split(t, data)
-            if lines:
-                yield lines
+                raise self._lost or SourceLost(f"{self.config.port} closed")
+            yield self.clock.now(), data
 
     def _split(self, t: float, data: bytes | bytearray) -> list[Line]:
         buf = self._buf + data  # bytes, even when data is a bytearray
@@ -313,12 +330,76 @@ def _hung_up(fd: int) -> bool:
     return any(ev & (select.POLLHUP | select.POLLERR | select.POLLNVAL) for _, ev in poller.poll(0))
 
 
+class SerialSource:
+    """The live source: the listener's port and, when ``config.gate`` is set, node 1's (the ToF
+    gate, ``sources/gate.py``), opened, read and closed together. A gate that fails fails the
+    source: ``chunks()`` raises its SourceLost (``gate: …``), so the reconnect with backoff, the
+    robots' fail-safe (no lines, no fresh posture) and the reports are the listener's."""
+
+    def __init__(self, config: SerialConfig, clock: Clock, pace_hz: float | None = None) -> None:
+        self.config = config
+        self.listener = SerialLines(config, clock, pace_hz)
+        self.gate = Gate(SerialLines(config.gate_serial(), clock), config.gate) if config.gate else None
+        self._gate_task: asyncio.Task[None] | None = None
+
+    async def open(self) -> None:
+        """Open both (the gate first: it resets the sequence and releases the first cycle);
+        SourceLost if either cannot be, with nothing left open."""
+        try:
+            if self.gate is not None:
+                try:
+                    await self.gate.open()
+                except SourceLost as e:
+                    raise SourceLost(f"gate: {e}") from None
+            await self.listener.open()
+        except BaseException:
+            await self.close()
+            raise
+        if self.gate is not None:
+            self._gate_task = asyncio.create_task(self.gate.run(), name=f"gate:{self.gate.name}")
+            self._gate_task.add_done_callback(self._gate_ended)
+
+    def _gate_ended(self, task: asyncio.Task[None]) -> None:
+        if task.cancelled():
+            return
+        e = task.exception()
+        self.listener.fail(SourceLost(f"gate: {e}" if isinstance(e, SourceLost) else f"gate: {e!r}"))
+
+    async def chunks(self) -> AsyncIterator[list[Line]]:
+        """The listener's lines (SerialLines.chunks); SourceLost when either port goes away."""
+        async for lines in self.listener.chunks():
+            yield lines
+
+    async def close(self) -> None:
+        if self._gate_task is not None:
+            self._gate_task.cancel()
+            await asyncio.gather(self._gate_task, return_exceptions=True)
+            self._gate_task = None
+        if self.gate is not None:
+            await self.gate.close()
+        await self.listener.close()
+
+
+@dataclass
+class SourceState:
+    """What the live source is doing, for the status, the live view and the watchdog's reader:
+    ``fault`` is why no lines come (the listener's or the gate's port lost), None while they do."""
+
+    port: str
+    fault: str | None = None
+    source: SerialSource | None = None  # the one open now (or being opened)
+
+    def status(self) -> dict[str, Any]:
+        gate = self.source.gate if self.source is not None else None
+        return {"port": self.port, "fault": self.fault, "gate": gate.status() if gate is not None else None}
+
+
 async def serial_forever(
     config: SerialConfig, clock: Clock, stop: asyncio.Event, on_open: Callable[[], None] | None = None,
-    pace_hz: float | None = None,
+    pace_hz: float | None = None, state: SourceState | None = None,
 ) -> AsyncIterator[list[Line]]:
-    """Lines from the port, reopening it with backoff whenever it fails or vanishes; ``pace_hz``
-    as for SerialLines.
+    """Lines from the port (and its gate: SerialSource), reopening them with backoff whenever
+    either fails or vanishes; ``pace_hz`` as for SerialLines; ``state`` kept up to date.
 
     One WARNING when the source is lost, DEBUG while retrying, one INFO when it is back.
     ``on_open`` runs each time the port is (re)opened, before its first line: the pipeline
@@ -327,14 +408,17 @@ async def serial_forever(
     backoff = Backoff(config.reconnect_min_s, config.reconnect_max_s)
     lost_since: float | None = None
     first = True
+    gate = config.gate.port if config.gate is not None else None
     while not stop.is_set():
-        port = SerialLines(config, clock, pace_hz)
+        port = SerialSource(config, clock, pace_hz)
+        if state is not None:
+            state.source = port
         try:
             await port.open()
             if on_open is not None:
                 on_open()
             if first:
-                log.info("source_open", port=config.port)
+                log.info("source_open", port=config.port, gate=gate)
                 first = False
             async for lines in port.chunks():
                 # Back means data again, not just an open port: a reopened port that stays
@@ -343,16 +427,20 @@ async def serial_forever(
                     log.info("source_back", port=config.port, down_s=round(clock.now() - lost_since, 2),
                              attempts=backoff.failures)
                     lost_since = None
+                    if state is not None:
+                        state.fault = None
                 backoff.reset()
                 yield lines
         except (SourceLost, OSError) as e:
-            # OSError too: a port that vanishes between open and the first read (or a start
-            # byte written to an unplugged device) fails there, not in chunks().
+            # OSError too: a port that vanishes between open and the first read (or a byte
+            # written to an unplugged gate) fails there, not in chunks().
+            if state is not None:
+                state.fault = str(e)
             if lost_since is None:
                 lost_since = clock.now()
-                log.warning("source_lost", port=config.port, error=str(e))
+                log.warning("source_lost", port=config.port, gate=gate, error=str(e))
             else:
-                log.debug("source_retry", port=config.port, error=str(e))
+                log.debug("source_retry", port=config.port, gate=gate, error=str(e))
         finally:
             await port.close()
         if stop.is_set():

@@ -237,8 +237,8 @@ class UiServer:
                        "age": _ages(now, times)}
         s["recent_commands"] = {name: [list(r) for r in rows] for name, rows in self._recent.items()}
         s["override"] = svc.override_state  # the service's own, not one runner's mailbox
-        s["source"] = {"replay": svc.replay.name if svc.replay else None, "speed": svc.speed,
-                       "finished": self.finished}
+        s["source"] = {**s.get("source", {}), "replay": svc.replay.name if svc.replay else None,
+                       "speed": svc.speed, "finished": self.finished}
         s["ui"] = {"clients": len(self._clients), "dropped": self._dropped_gone + sum(c.dropped for c in self._clients),
                    "dropped_frames": self._dropped_frames_gone + sum(c.dropped_frames for c in self._clients)}
         return s

@@ -164,7 +164,11 @@ function showStatus(s) {
   const src = s.source || {};
   let where = src.replay ? `replay ${src.replay}${src.speed ? ` ×${src.speed}` : " (flat out)"}` : "live";
   if (src.finished) where += " — finished";
+  // A live source that delivers no lines (the listener's port or node 1's gate lost): the robots
+  // are held safe by their fail-safe meanwhile.
+  if (src.fault) where += ` — source down: ${src.fault}`;
   text($("source"), where);
+  $("source").classList.toggle("fault", Boolean(src.fault));
 
   const ov = $("override");
   ov.hidden = !s.override;
@@ -176,6 +180,7 @@ function showStatus(s) {
     ["incomplete frames", s.incomplete_frames],
     ["garbage lines", Object.values(s.skipped || {}).reduce((a, b) => a + b, 0)],
   ];
+  if (src.gate) counters.push(["gate: cycles released", src.gate.releases], ["gate: waits for 's'", src.gate.waits]);
   if (s.ui && s.ui.dropped) counters.push(["events dropped (slow viewer)", s.ui.dropped]);
   $("counters").innerHTML = counters.map(([k, v]) => `<tr><td>${k}</td><td>${v ?? "—"}</td></tr>`).join("");
   const garbage = Object.entries(s.skipped || {}).sort((a, b) => b[1] - a[1]);
