@@ -30,7 +30,7 @@ from uwbposed.uwblog import Uwblog, open_uwblog
 _RANGE = re.compile(r"\s*(\d{1,9});(\d{1,9});(-?\d{1,6}(?:\.\d*)?);(-?\d{1,6}(?:\.\d*)?);[^;]*;[^;]*\s*")
 
 
-def reference_parse(text: str, lo: float = 0.05, hi: float = 20.0) -> RangeSample | str:
+def reference_parse(text: str, lo: float = 0.05, hi: float = 20.0, diff: float = 1.0) -> RangeSample | str:
     m = _RANGE.fullmatch(text)
     if m is None:
         return reference_why_not(text)
@@ -40,14 +40,16 @@ def reference_parse(text: str, lo: float = 0.05, hi: float = 20.0) -> RangeSampl
     d1, d2 = float(m[3]), float(m[4])
     ok1 = lo <= d1 <= hi
     ok2 = lo <= d2 <= hi
+    if not (ok1 or ok2):
+        return "out_of_range"
+    if abs(d1 - d2) > diff:
+        return "one_way_mismatch"
     if ok1 and ok2:
         d = (d1 + d2) * 0.5
     elif ok1:
         d = d1
-    elif ok2:
-        d = d2
     else:
-        return "out_of_range"
+        d = d2
     if a > b:
         a, b = b, a
     return RangeSample(1.0, a, b, d)
@@ -57,8 +59,10 @@ def reference_why_not(text: str) -> str:
     s = text.strip()
     if not s:
         return "empty"
-    if set(s) <= {"-"}:
+    if re.fullmatch(r"-*S?|[0-9]+", s):  # node 1: '-' while it waits, 'S' released, its cycle counter
         return "waiting"
+    if s.startswith("NODE_ID"):
+        return "banner"
     if s.startswith("RESET"):
         return "reset"
     if "Ranging" in s or "Listener" in s:
@@ -153,17 +157,18 @@ _range_line = st.builds(
 _other = st.one_of(
     st.text(max_size=40),
     st.sampled_from(["-", "---", "RESET 3 2, ori 3 des 2 pos 7", "Singled Sided Two Way Ranging Listener Example",
-                     "3;2;1.", "\\xff\\xfe", "3;2;1.55;1.55;0.00", "3;2;1.55;1.55;0.00;0.00;9"]),
+                     "3;2;1.", "\\xff\\xfe", "3;2;1.55;1.55;0.00", "3;2;1.55;1.55;0.00;0.00;9", "---S", "S", "-S-",
+                     "S-", "17", "٣", "NODE_ID 1", "3;2;2.36;0.10;0.00;0.00"]),
 )
 
 
 @settings(max_examples=600, deadline=None)
-@given(st.one_of(_range_line, _other), st.sampled_from([(0.05, 20.0), (0.0, 1.5)]))
-def test_parser_matches_the_reference(text: str, limits: tuple[float, float]) -> None:
-    lo, hi = limits
-    fmt = TiersFormat(TiersConfig(min_m=lo, max_m=hi))
+@given(st.one_of(_range_line, _other), st.sampled_from([(0.05, 20.0, 1.0), (0.0, 1.5, 0.05)]))
+def test_parser_matches_the_reference(text: str, limits: tuple[float, float, float]) -> None:
+    lo, hi, diff = limits
+    fmt = TiersFormat(TiersConfig(min_m=lo, max_m=hi, max_one_way_diff_m=diff))
     got = fmt.parse(1.0, text)
-    want = reference_parse(text, lo, hi)
+    want = reference_parse(text, lo, hi, diff)
     if isinstance(want, str):
         assert got is None and dict(fmt.skipped) == {want: 1}
     else:

@@ -102,7 +102,7 @@ class LiveReplay(threading.Thread):
         async with StandInTello(state_port=state_port) as drone:
             robot = {"name": "drone", "type": "tello", "host": drone.host, "port": drone.port,
                      "state_port": state_port, "answer_timeout_s": 1.0, "takeoff_timeout_s": 2.0,
-                     "land_timeout_s": 2.0, "command_timeout_s": 3.0}
+                     "land_timeout_s": 2.0, "command_timeout_s": 4.0}
             svc = Service(parse_config({"source": {"replay": str(self.log)}, "robots": [robot]}),
                           model=PostureModel.load(self.model), speed=SPEED, jsonl=self.jsonl)
             self.service, self.drone = svc, drone

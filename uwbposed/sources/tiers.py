@@ -461,7 +461,7 @@ def _why_not(text: str) -> str:
     s = text.strip()
     if not s:
         return "empty"
-    if s.strip("-") in ("", "S") or s.isdigit():
+    if s.lstrip("-") in ("", "S") or (s.isascii() and s.isdigit()):
         # Node 1's own output (its port, or one shared with the listener): '-' every 100 ms while
         # it waits for its start byte (no newline, so they run together), 'S' when it gets one,
         # and its cycle counter at the end of every cycle.
