@@ -46,7 +46,8 @@ robots:
     takeoff_timeout_s: 20    # takeoff answers when the drone is up
     land_timeout_s: 15
     answer_timeout_s: 3      # for `command`
-    command_timeout_s: 25    # the runner's bound on one command: must exceed the three above
+    rc_drain_s: 0.3          # no rc this long before takeoff/land: an rc's answer in flight is dropped
+    command_timeout_s: 25    # the runner's bound on one command: over rc_drain_s + takeoff/land + 1 s
     stall_s: 0.5             # no fresh posture for this long: hover (rc 0 0 0 0)
     stall_action: land       # ... and after stall_action_after_s of it, land once
     stall_action_after_s: 10
