@@ -413,7 +413,7 @@ class Service:
         for r in self.runners:
             r.mailbox.stop()
         if runner_tasks:
-            _, pending = await asyncio.wait(runner_tasks, timeout=min(RUNNER_STOP_S, deadline - loop.time()))
+            _, pending = await asyncio.wait(runner_tasks, timeout=max(0.0, min(RUNNER_STOP_S, deadline - loop.time())))
             for t in pending:
                 t.cancel()
             await asyncio.gather(*runner_tasks, return_exceptions=True)
