@@ -13,7 +13,13 @@ source:
     bytesize: 7
     parity: O
     stopbits: 2
-    # start_byte: s        # only if the listener is node 1, which waits for 's' before ranging
+    # Node 1 of the TIERS ToF firmware starts every ranging cycle only once it reads 's' on its
+    # own USB port: the gate feeds it (and sends 'r', a fresh sequence, on every (re)open).
+    # Without it the listener prints one cycle, then nothing. Its line settings are the above.
+    gate:
+      port: /dev/uwb-node1        # node 1's udev symlink (its own J-Link serial number)
+      # byte: s
+      # reset_byte: r
 
 # model: ../models/default.onnx   # omitted: the bundled default model (relative to this file)
 
@@ -40,7 +46,8 @@ robots:
     takeoff_timeout_s: 20    # takeoff answers when the drone is up
     land_timeout_s: 15
     answer_timeout_s: 3      # for `command`
-    command_timeout_s: 25    # the runner's bound on one command: must exceed the three above
+    rc_drain_s: 0.3          # no rc this long before takeoff/land: an rc's answer in flight is dropped
+    command_timeout_s: 25    # the runner's bound on one command: over rc_drain_s + takeoff/land + 1 s
     stall_s: 0.5             # no fresh posture for this long: hover (rc 0 0 0 0)
     stall_action: land       # ... and after stall_action_after_s of it, land once
     stall_action_after_s: 10

@@ -188,6 +188,16 @@ async def test_speeds_are_configurable_and_empty_namespace_is_plain_cmd_vel() ->
     assert b.twists(key="cmd_vel") == [(0.0, 0.0), (-0.46, 0.0), (0.0, -1.9)]
 
 
+@pytest.mark.parametrize(("namespace", "key"), [
+    ("robot1", "robot1/cmd_vel"),  # the bridge's -n /robot1 and the robot's /cmd_vel, or a robot namespaced /robot1
+    ("fleet/robot1", "fleet/robot1/cmd_vel"),  # -n /fleet and a robot namespaced /robot1
+])
+def test_the_namespace_is_the_whole_key_prefix(namespace: str, key: str) -> None:
+    cfg = parse_config({"source": {"serial": {"port": "/dev/null"}},
+                        "robots": [{**tb4_config("tcp/127.0.0.1:7447"), "namespace": namespace}]})
+    assert cfg.robots[0][1].key == key  # type: ignore[attr-defined]
+
+
 async def test_connect_fails_fast_without_a_router() -> None:
     robot = make_robot(tb4_config(f"tcp/127.0.0.1:{free_port()}", **FAST_RECONNECT))
     with pytest.raises(ConnectionError, match="zenoh"):
@@ -265,7 +275,7 @@ async def test_late_router_is_joined_and_lost_router_gets_zero_velocity_first() 
         stop.set()
         mailbox.stop()
         await asyncio.gather(feeder, task)
-        await runner.shutdown()
+        await runner.shutdown(asyncio.get_running_loop().time() + 30)
     assert robot.link.session is None
 
 
@@ -350,7 +360,7 @@ async def test_router_lost_without_a_close_is_found_by_its_lease() -> None:
             stop.set()
             mailbox.stop()
             await asyncio.gather(feeder, task)
-            await runner.shutdown()
+            await runner.shutdown(asyncio.get_running_loop().time() + 30)
 
 
 @pytest.mark.parametrize(

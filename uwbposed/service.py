@@ -22,7 +22,7 @@ import time
 from collections import Counter
 from collections.abc import AsyncIterator, Callable, Coroutine, Iterator, Sequence
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, TYPE_CHECKING, Any
 
 import structlog
 
@@ -38,11 +38,17 @@ from uwbposed.sources.zenoh import Lost, ZenohSource
 from uwbposed.types import Frame, Line, LineBlock, Posture, Prediction, RangeSample
 from uwbposed.uwblog import open_uwblog
 
+if TYPE_CHECKING:  # imported when live only: a replay never loads the serial stack
+    from uwbposed.sources.serial import SourceState
+
 log = structlog.get_logger("uwbposed.service")
 
-SHUTDOWN_TIMEOUT_S = 1.4  # each robot's safe-state send and close, at shutdown
+# The whole shutdown, from the stop to the last cleanup: the runners finishing, every robot's
+# safe state and close, the other tasks' cleanups (port, control socket, web server). One deadline
+# that all of them share, so the exit (the interpreter's own teardown after it) stays within
+# systemd's and the daemon's promised 2 s of the signal however the robots fail.
+SHUTDOWN_BUDGET_S = 1.6
 RUNNER_STOP_S = 0.3  # a runner finishing the command it is in, before the shutdown action
-SHUTDOWN_TOTAL_S = 0.2  # what is left for other cleanups after the robots (within systemd's 2 s)
 REPLAY_CHUNK_LINES = 4096  # a flat-out replay's chunk: ~17 s of log, ~10 ms of work between turns of the loop
 REPLAY_TAIL_S = 1.0  # after the last line, let robots see the stall and go safe
 REPLAY_CONNECT_WAIT_S = 5.0  # a replay waits this long at most for every robot's first connect
@@ -207,7 +213,8 @@ class Service:
         nodes = model.info.nodes if model else tuple(root.nodes or (2, 3, 4, 5, 6))
         src = root.source.serial or root.source.replay
         # A Zenoh source brings no lines: the default format stands in, its counters left at 0.
-        fmt = make_format(src.format, min_m=src.min_m, max_m=src.max_m) if src is not None else make_format("tiers")
+        fmt = (make_format(src.format, min_m=src.min_m, max_m=src.max_m, max_one_way_diff_m=src.max_one_way_diff_m)
+               if src is not None else make_format("tiers"))
         self.pipeline = Pipeline(fmt, model, nodes, root.frames.rate_hz, root.frames.stale_s,
                                  Debouncer(root.posture), self.clock)
         # config wearer:, else the name a per-wearer model was enrolled for (uwbposed enroll)
@@ -232,6 +239,12 @@ class Service:
         self.override_state: str | None = None  # the operator's hover/land, until resume
         self.control_socket: Path | None = None  # set by the control component once listening
         self._source_task: asyncio.Task[None] | None = None
+        # The live source's state (its fault, the gate's counters); None in a replay.
+        self.source_state: SourceState | None = None
+        if replay is None and root.source.serial is not None:
+            from uwbposed.sources.serial import SourceState
+
+            self.source_state = SourceState(root.source.serial.port)
         self._runner_tasks: list[asyncio.Task[None]] = []
         self._rate_mark = (time.monotonic(), 0)
         self._frame_rate = 0.0
@@ -270,6 +283,21 @@ class Service:
         else:
             if on_frame is not None:
                 self.pipeline.listeners.append(lambda frame, _pred, _posture: on_frame(frame))
+
+    def replay_refusal(self) -> str | None:
+        """Why this replay must not run, or None: faster than real time (flat out, or a speed
+        above 1), it would send a robot that takes commands only at their real rate (REAL_RATE:
+        the network backends) its stream of commands in bursts. The console and test doubles
+        may replay at any speed."""
+        if self.replay is None or 0 < self.speed <= 1:
+            return None
+        real = [f"{r.robot.name!r} ({r.config.type})" for r in self.runners if type(r.robot).REAL_RATE]
+        if not real:
+            return None
+        how = "flat out (speed 0)" if self.speed <= 0 else f"at {self.speed:g}x real time"
+        which = f"robot {real[0]}" if len(real) == 1 else f"robots {', '.join(real)}"
+        return (f"a replay {how} would send {which} its commands in bursts; replay at --speed 1 (real time) "
+                "to drive a real robot, or replay without it")
 
     # -- operator override ------------------------------------------------------------------
     def override(self, command: str) -> None:
@@ -335,7 +363,7 @@ class Service:
             "failed_robots": dict(self.failed_robots),
             "remote": self.remote.status() if self.remote is not None else None,
             "wearers_seen": sorted(seen),
-        }
+        } | ({"source": self.source_state.status()} if self.source_state is not None else {})
 
     # -- the supervisor -------------------------------------------------------------------
     async def run(self) -> int:
@@ -386,16 +414,18 @@ class Service:
             # components see it (notify sends STOPPING=1) while the robots are made safe.
             # stop_event stays as it was: it tells whether a stop was asked for (`replay --ui`
             # keeps serving after a recording ends by itself).
+            loop = asyncio.get_running_loop()
+            deadline = loop.time() + SHUTDOWN_BUDGET_S
             self.stopping.set()
             await settle()
             for t in others:
                 t.cancel()
             # The robots' safe state, and meanwhile every other cleanup (closing the port, the
             # control socket, the web server), all under the one shutdown deadline.
-            await self._shutdown(runner_tasks)
-            _, late = await asyncio.wait(others, timeout=SHUTDOWN_TOTAL_S)
+            await self._shutdown(runner_tasks, deadline)
+            _, late = await asyncio.wait(others, timeout=max(0.0, deadline - loop.time()))
             for t in late:
-                log.warning("shutdown_cleanup_late", task=t.get_name())
+                log.warning("shutdown_cleanup_late", task=t.get_name(), budget_s=SHUTDOWN_BUDGET_S)
         return 0
 
     async def _first_connects(self) -> None:
@@ -409,20 +439,23 @@ class Service:
                 w.cancel()
             await asyncio.gather(*waits, return_exceptions=True)
 
-    async def _shutdown(self, runner_tasks: list[asyncio.Task[None]]) -> None:
+    async def _shutdown(self, runner_tasks: list[asyncio.Task[None]], deadline: float) -> None:
+        loop = asyncio.get_running_loop()
         for r in self.runners:
             r.mailbox.stop()
-        _, pending = await asyncio.wait(runner_tasks, timeout=RUNNER_STOP_S) if runner_tasks else (set(), set())
-        for t in pending:
-            t.cancel()
-        await asyncio.gather(*runner_tasks, return_exceptions=True)
+        if runner_tasks:
+            _, pending = await asyncio.wait(runner_tasks, timeout=max(0.0, min(RUNNER_STOP_S, deadline - loop.time())))
+            for t in pending:
+                t.cancel()
+            await asyncio.gather(*runner_tasks, return_exceptions=True)
         if self.runners:
-            # All robots at once, each bounded: a dead link must not keep the others waiting,
-            # and the whole shutdown stays inside the 2 s promised (README).
-            tasks = [asyncio.create_task(r.shutdown(), name=f"shutdown:{r.robot.name}") for r in self.runners]
-            _, late = await asyncio.wait(tasks, timeout=SHUTDOWN_TIMEOUT_S)
+            # All robots at once, each within the one deadline: a dead link must not keep the
+            # others waiting. A runner keeps to the deadline itself; this wait is the backstop.
+            tasks = {asyncio.create_task(r.shutdown(deadline), name=f"shutdown:{r.robot.name}"): r
+                     for r in self.runners}
+            _, late = await asyncio.wait(tasks, timeout=max(0.0, deadline - loop.time()))
             for t in late:
-                log.warning("robot_shutdown_timeout", task=t.get_name(), timeout_s=SHUTDOWN_TIMEOUT_S)
+                log.warning("robot_shutdown_timeout", robot=tasks[t].robot.name, budget_s=SHUTDOWN_BUDGET_S)
                 t.cancel()
             await asyncio.gather(*tasks, return_exceptions=True)
         log.info("stopped", **self.counters())
@@ -483,7 +516,7 @@ class Service:
         assert serial is not None
         # Paced at the frame rate: one read per frame, just after its tick (sources/serial.py).
         async for chunk in serial_forever(serial, self.clock, self.stop_event, on_open=self.pipeline.reset,
-                                          pace_hz=self.config.root.frames.rate_hz):
+                                          pace_hz=self.config.root.frames.rate_hz, state=self.source_state):
             yield chunk
 
 
