@@ -4,14 +4,22 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint typecheck pytest model evaluate bench clean
+.PHONY: venv demo test lint typecheck pytest model evaluate bench clean
 
-$(STAMP): pyproject.toml
-	$(PY) -m venv $(VENV)
-	$(BIN)/pip install -q --upgrade pip
-	$(BIN)/pip install -q -e '.[dev]'
-	$(BIN)/pip install -q -e plugins/uwbposed-udpjson
-	touch $(STAMP)
+# Everything: the daemon, the train extra (scikit-learn, skl2onnx, matplotlib, ...) and the dev
+# tools. A Pi that only runs the daemon needs `pip install .` (see the README).
+$(STAMP): pyproject.toml setup.py
+	@echo "make: setting up $(VENV) (the first time takes a minute or two; pip's own output is hidden)"
+	@echo "make: [1/4] creating the virtual environment with $(PY)"
+	@$(PY) -m venv $(VENV)
+	@echo "make: [2/4] upgrading pip"
+	@$(BIN)/pip install -q --upgrade pip
+	@echo "make: [3/4] installing uwbposed from this checkout (editable) with its train and dev extras"
+	@$(BIN)/pip install -q -e '.[dev]'
+	@echo "make: [4/4] installing the example plugin (plugins/uwbposed-udpjson)"
+	@$(BIN)/pip install -q -e plugins/uwbposed-udpjson
+	@touch $(STAMP)
+	@echo "make: $(VENV) is ready ($$($(BIN)/uwbposed --version))"
 
 venv: $(STAMP)
 

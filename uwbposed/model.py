@@ -7,9 +7,12 @@ loaded here (no pickle): a model file cannot run code on the host.
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
 import json
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -22,7 +25,17 @@ from uwbposed.types import Frame, Prediction, pairs_of
 _F32 = np.dtype(np.float32)
 _I64 = np.dtype(np.int64)
 
-DEFAULT_MODEL: Path = Path(__file__).resolve().parent.parent / "models" / "default.onnx"
+
+
+def _bundled_models() -> Path:
+    """The folder of the bundled model: ``uwbposed/models/`` in an installed wheel (setup.py maps
+    the repository's ``models/`` there), else the repository's ``models/`` (a checkout, or an
+    editable install of one)."""
+    installed = Path(str(resources.files("uwbposed").joinpath("models")))
+    return installed if installed.is_dir() else Path(__file__).resolve().parent.parent / "models"
+
+
+DEFAULT_MODEL: Path = _bundled_models() / "default.onnx"
 
 META_PREFIX = "uwbposed."
 # Metadata keys every uwbposed model must carry; the rest are provenance.
@@ -41,6 +54,7 @@ class ModelInfo:
     pairs: tuple[tuple[int, int], ...]
     spec: FeatureSpec
     metadata: dict[str, str]
+    sha256: str | None = None  # of the file, once loaded (PostureModel.load)
 
 
 def parse_metadata(path: Path, meta: dict[str, str]) -> ModelInfo:
@@ -131,6 +145,7 @@ class PostureModel:
             first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
             raise ModelError(f"{p}: not a loadable ONNX model ({first[:200]})") from None
         info = parse_metadata(p, dict(session.get_modelmeta().custom_metadata_map))
+        info = dataclasses.replace(info, sha256=file_sha256(p))
         model = cls(session, info)
         prob_shape = session.get_outputs()[1].shape
         if len(prob_shape) == 2 and isinstance(prob_shape[1], int) and prob_shape[1] != len(info.classes):
@@ -235,6 +250,48 @@ class ModelStream:
             for i, label, c in zip(where, labels.tolist(), confidence, strict=True):
                 out[i] = new(Prediction, (frames[i].t, classes[label], c))
         return out
+
+
+def file_sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _meta_json(info: ModelInfo, key: str) -> Any:
+    """A JSON metadata value of the model, or None if it has none (or an unreadable one)."""
+    text = info.metadata.get(META_PREFIX + key)
+    if not text:
+        return None
+    try:
+        return json.loads(text)
+    except ValueError:
+        return None
+
+
+def describe(info: ModelInfo) -> dict[str, Any]:
+    """What a loaded model is, for people (``uwbposed model info``, the daemon's start-up log and
+    status): its file, contract and provenance, from its metadata alone."""
+    spec = info.spec
+    out: dict[str, Any] = {
+        "path": str(info.path),
+        "bytes": info.path.stat().st_size if info.path.is_file() else None,
+        "sha256": info.sha256,
+        "classes": list(info.classes),
+        "nodes": list(info.nodes),
+        "pairs": [f"{a}-{b}" for a, b in info.pairs],
+        "features": {"name": spec.name, "version": spec.version, "window_frames": spec.window,
+                     "window_s": round(spec.window / spec.rate_hz, 3), "rate_hz": spec.rate_hz,
+                     "n_features": FeaturePipeline(spec).n_features},
+        "estimator": info.metadata.get(META_PREFIX + "estimator"),
+        "created": info.metadata.get(META_PREFIX + "created"),
+        "training_wearers": _meta_json(info, "training_wearers"),
+        "source": info.metadata.get(META_PREFIX + "source"),
+        "wearer": info.metadata.get(META_PREFIX + "wearer"),  # set by `uwbposed enroll`
+        "leave_one_wearer_out": _meta_json(info, "lowo") or None,
+        "enrollment": _meta_json(info, "enrollment"),
+        # the model card `uwbposed train` writes beside the file, if it is there
+        "card": str(card) if (card := info.path.with_suffix(".md")).is_file() else None,
+    }
+    return out
 
 
 def _ids(xs: Iterable[int]) -> str:
