@@ -21,7 +21,7 @@ import pytest
 
 from uwbposed.cli import build_parser, main
 from uwbposed.commands.enroll import EX_DATAERR, guided
-from uwbposed.devtools.simulate import Segment, SimOptions, simulate
+from uwbposed.devtools.simulate import SimOptions, simulate_enrollment
 from uwbposed.features import FeaturePipeline
 from uwbposed.model import PostureModel
 from uwbposed.training.bags import read_uwblog_recording
@@ -30,20 +30,14 @@ from uwbposed.training.enrollment import EnrollError, check_recordings
 from uwbposed.types import POSTURES
 from uwbposed.uwblog import UwblogWriter, open_uwblog
 
-NEW_WEARER = SimOptions(wearer="person4", body_scale=1.12)
+NEW_WEARER = SimOptions(body="person4", body_scale=1.12)
 # This kernel's ptys refuse the listener's 7O2 (tcsetattr: EINVAL); a pty needs no framing anyway.
 PTY_SERIAL = ("--bytesize", "8", "--parity", "N", "--stopbits", "1")
 
 
 def _record(folder: Path, seconds: float, seed: int, wearer: str = "zoe", **opts: object) -> list[Path]:
-    folder.mkdir(parents=True, exist_ok=True)
-    paths = []
-    for i, posture in enumerate(POSTURES):
-        path = folder / f"{posture}.uwblog"
-        options = dataclasses.replace(NEW_WEARER, seed=seed * 100 + i, **opts)  # type: ignore[arg-type]
-        simulate([Segment(posture, seconds)], path, options, header={"label": posture, "wearer": wearer})
-        paths.append(path)
-    return paths
+    options = dataclasses.replace(NEW_WEARER, seed=seed * 100, **opts)  # type: ignore[arg-type]
+    return simulate_enrollment(folder, seconds, options, wearer)
 
 
 @pytest.fixture(scope="module")
@@ -115,6 +109,54 @@ def test_unknown_label_is_refused(
                *map(str, enroll_logs), str(bad)])
     assert rc == EX_DATAERR
     assert "unknown posture 'jump'" in capsys.readouterr().err
+
+
+def test_every_unlabelled_recording_is_named(
+    tmp_path: Path, tiny_model: Path, enroll_logs: list[Path], capsys: pytest.CaptureFixture[str]
+) -> None:
+    lines = list(open_uwblog(enroll_logs[0]).lines())
+    bad = {"a.uwblog": {"wearer": "zoe"}, "b.uwblog": {}, "c.uwblog": {"label": "jump", "wearer": "zoe"}}
+    for name, header in bad.items():
+        with UwblogWriter(tmp_path / name, header) as w:
+            for ln in lines:
+                w.write(ln.t, ln.text)
+    rc = main(["enroll", "--base", str(tiny_model), "--output", str(tmp_path / "x.onnx"),
+               *map(str, enroll_logs), *(str(tmp_path / n) for n in bad)])
+    assert rc == EX_DATAERR
+    err = capsys.readouterr().err
+    assert f"{tmp_path / 'a.uwblog'}: no '# label:' header" in err
+    assert f"{tmp_path / 'b.uwblog'}: no '# label:' header" in err
+    assert f"{tmp_path / 'c.uwblog'}: unknown posture 'jump'" in err
+    assert not (tmp_path / "x.onnx").exists()
+
+
+def test_a_simulated_enrollment_set_enrolls(tmp_path: Path, tiny_model: Path,
+                                            capsys: pytest.CaptureFixture[str]) -> None:
+    """``simulate --enrollment`` writes what ``record --label`` would, one file per posture, into a
+    folder it makes; ``--wearer`` is the name in the headers, ``--body`` the geometry."""
+    folder = tmp_path / "new" / "rec"
+    assert main(["simulate", "--enrollment", "2", "--wearer", "zoe", "--body", "person2",
+                 "--output", str(folder)]) == 0
+    files = sorted(folder.glob("*.uwblog"))
+    assert sorted(p.stem for p in files) == sorted(POSTURES)
+    for p in files:
+        header = open_uwblog(p).header
+        assert header["label"] == p.stem and header["wearer"] == "zoe"
+    out = tmp_path / "zoe.onnx"
+    assert main(["enroll", "--base", str(tiny_model), "--output", str(out), *map(str, files)]) == 0
+    assert PostureModel.load(out).info.metadata["uwbposed.wearer"] == "zoe"
+    assert "enrolled zoe" in capsys.readouterr().err
+
+
+def test_simulate_writes_one_labelled_recording(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "missing" / "up.uwblog"
+    assert main(["simulate", "up:2", "--label", "up", "--wearer", "zoe", "--output", str(out)]) == 0
+    rec = read_uwblog_recording(out)
+    assert (rec.label, rec.wearer) == ("up", "zoe") and rec.samples
+    assert main(["simulate", "up:2,down:2", "--label", "up", "--output", str(out)]) == 64
+    assert "the script also has down" in capsys.readouterr().err
+    assert main(["simulate", "up:2", "--body", "nobody", "--output", str(out)]) == 64
+    assert "the measured bodies are person1, person2, person3, person4" in capsys.readouterr().err
 
 
 def test_label_the_model_does_not_know_is_refused(tiny_model: Path, enroll_logs: list[Path]) -> None:

@@ -10,8 +10,10 @@ import asyncio
 import contextlib
 import math
 import os
+import re
 from collections.abc import AsyncIterator
 from pathlib import Path
+from typing import Literal
 
 import pytest
 from structlog.testing import capture_logs
@@ -105,12 +107,18 @@ async def test_lines_bytewise_bursts_garbage_and_cut_lines(tmp_path: Path) -> No
     assert got[1].endswith("junk") and got[4].startswith("x")  # garbage kept as lines, for the parser to count
 
 
-async def test_pty_refuses_7o2_with_a_clear_error(tmp_path: Path) -> None:
-    """The TIERS default 7O2 on a pty: a SourceLost naming the settings, not a termios traceback."""
+@pytest.mark.parametrize(("settings_from", "hint"), [
+    ("config", "check source.serial.bytesize/parity/stopbits; a pty needs bytesize 8, parity N"),
+    ("cli", "check --bytesize/--parity/--stopbits; a pty needs --bytesize 8 --parity N"),
+])
+async def test_pty_refuses_7o2_with_a_clear_error(tmp_path: Path, settings_from: Literal["config", "cli"],
+                                                  hint: str) -> None:
+    """The TIERS default 7O2 on a pty: a SourceLost naming the settings, not a termios traceback,
+    in the words the user set them with (the config's fields, or record's and enroll's flags)."""
     lis = FakeListener(tmp_path / "uwb")
-    port = SerialLines(_cfg(lis.link, bytesize=7, parity="O", stopbits=2), WallClock())
+    port = SerialLines(_cfg(lis.link, bytesize=7, parity="O", stopbits=2), WallClock(), settings_from=settings_from)
     try:
-        with pytest.raises(SourceLost, match="bytesize"):
+        with pytest.raises(SourceLost, match=re.escape(hint)):
             await port.open()
     finally:
         await port.close()

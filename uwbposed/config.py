@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import ipaddress
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
@@ -17,6 +17,9 @@ from uwbposed import plugins
 from uwbposed.frames import DEFAULT_RATE_HZ, DEFAULT_STALE_S
 from uwbposed.posture import PostureConfig
 from uwbposed.robots.base import Robot, RobotConfig
+
+if TYPE_CHECKING:
+    from uwbposed.model import ModelInfo
 
 
 class ConfigError(Exception):
@@ -187,10 +190,32 @@ class Config:
         self.robots = robots
         self.path = path
 
-    def effective(self) -> dict[str, Any]:
+    def effective(self, model: ModelInfo | None = None) -> dict[str, Any]:
+        """The config as the daemon will run it: the model file it loads (and, given the loaded
+        ``model``, the nodes it reads), each robot's mapping merged over its backend's defaults,
+        and secrets masked (it is printed)."""
+        from uwbposed.model import DEFAULT_MODEL
+
         d = self.root.model_dump(mode="json")
-        d["robots"] = [cfg.model_dump(mode="json") for _, cfg in self.robots]
-        return d
+        d["model"] = str(model.path if model is not None else self.root.model or DEFAULT_MODEL)
+        if model is not None and self.root.nodes is None:
+            d["nodes"] = list(model.nodes)
+        d["robots"] = [cfg.model_dump(mode="json") | {"mapping": cls.validate_mapping(cfg)} for cls, cfg in self.robots]
+        masked: dict[str, Any] = _masked(d)
+        return masked
+
+
+SECRET_WORDS = ("token", "password", "secret")
+
+
+def _masked(value: Any) -> Any:
+    """``value`` with every set field whose name says it is a secret (``ui.token``) as ``"***"``."""
+    if isinstance(value, dict):
+        return {k: "***" if v is not None and any(w in str(k).lower() for w in SECRET_WORDS) else _masked(v)
+                for k, v in value.items()}
+    if isinstance(value, list):
+        return [_masked(v) for v in value]
+    return value
 
 
 def _fmt(loc: tuple[int | str, ...], msg: str, prefix: str = "") -> str:
@@ -208,9 +233,14 @@ def _errors(e: ValidationError, prefix: str = "") -> list[str]:
     return out
 
 
-def parse_config(data: Any, base_dir: Path | None = None, path: Path | None = None) -> Config:
+def parse_config(data: Any, base_dir: Path | None = None, path: Path | None = None,
+                 replay: Path | None = None) -> Config:
+    """``replay``: a recording to be replayed through this config; it is the source when the
+    config names none (a config of robots only)."""
     if not isinstance(data, dict):
         raise ConfigError(["(top level): the config must be a mapping of keys to values"])
+    if replay is not None and data.get("source") is None:
+        data = {**data, "source": {"replay": str(replay.resolve())}}
     errors: list[str] = []
     root: RootConfig | None = None
     try:
@@ -275,7 +305,7 @@ def parse_config(data: Any, base_dir: Path | None = None, path: Path | None = No
     return Config(root, robots, path)
 
 
-def load_config(path: str | Path) -> Config:
+def load_config(path: str | Path, replay: Path | None = None) -> Config:
     p = Path(path)
     try:
         text = p.read_text(encoding="utf-8")
@@ -287,4 +317,4 @@ def load_config(path: str | Path) -> Config:
         mark = getattr(e, "problem_mark", None)
         where = f" (line {mark.line + 1}, column {mark.column + 1})" if mark is not None else ""
         raise ConfigError([f"{p}: not valid YAML{where}: {getattr(e, 'problem', e)}"]) from None
-    return parse_config(data, p.resolve().parent, p)
+    return parse_config(data, p.resolve().parent, p, replay)

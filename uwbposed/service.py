@@ -25,7 +25,7 @@ from typing import IO, Any
 
 import structlog
 
-from uwbposed import plugins
+from uwbposed import __version__, plugins
 from uwbposed.clock import Clock, VirtualClock, WallClock, settle
 from uwbposed.config import Config
 from uwbposed.frames import FrameAssembler
@@ -61,10 +61,24 @@ def make_format(name: str, **options: Any) -> LineFormat:
 
 
 class JsonlSink:
-    """``--jsonl``: one object per frame and one per robot command, in log time."""
+    """``--jsonl``: one object per frame and one per robot command, in log time.
 
-    def __init__(self, out: IO[str]) -> None:
+    If the reader goes away (``--jsonl - | head``), the sink closes and calls ``on_closed``
+    (the service stops: nobody is reading any more)."""
+
+    def __init__(self, out: IO[str], on_closed: Callable[[], None] = lambda: None) -> None:
         self.out = out
+        self.on_closed = on_closed
+        self.closed = False
+
+    def _write(self, text: str) -> None:
+        if self.closed:
+            return
+        try:
+            self.out.write(text)
+        except BrokenPipeError:
+            self.closed = True
+            self.on_closed()
 
     def frame(self, frame: Frame, pairs: Sequence[tuple[int, int]], pred: Prediction | None, posture: Posture | None,
               with_model: bool) -> None:
@@ -75,10 +89,10 @@ class JsonlSink:
             d["posture"] = posture.state if posture else None
         else:
             d["ranges"] = {f"{a}-{b}": round(float(v), 3) for (a, b), v in zip(pairs, frame.values, strict=True)}
-        self.out.write(json.dumps(d) + "\n")
+        self._write(json.dumps(d) + "\n")
 
     def command(self, t: float, robot: str, command: str) -> None:
-        self.out.write(json.dumps({"t": round(t, 6), "robot": robot, "command": command}) + "\n")
+        self._write(json.dumps({"t": round(t, 6), "robot": robot, "command": command}) + "\n")
 
 
 class Pipeline:
@@ -182,7 +196,7 @@ class Service:
         self.replay = replay
         self.speed = speed or 0.0
         self.clock: Clock = VirtualClock(_first_time(replay)) if replay is not None else WallClock()
-        self.jsonl = JsonlSink(jsonl) if jsonl is not None else None
+        self.jsonl = JsonlSink(jsonl, lambda: self.stop_event.set()) if jsonl is not None else None
         if model is None and use_model:
             model = PostureModel.load(root.model)
         self.model = model
@@ -281,9 +295,18 @@ class Service:
             return "robot task(s) ended: " + ", ".join(dead)
         return None
 
+    def model_status(self) -> dict[str, Any] | None:
+        """The loaded model, as the daemon logs it at start and reports it in its status."""
+        if self.model is None:
+            return None
+        info = self.model.info
+        return {"path": str(info.path), "sha256": info.sha256, "classes": list(info.classes)}
+
     def status(self) -> dict[str, Any]:
         p = self.pipeline
         return {
+            "version": __version__,
+            "model": self.model_status(),
             "wearer": p.wearer,
             "posture": p.posture.state if p.posture else None,
             "override": self.override_state,
@@ -327,6 +350,8 @@ class Service:
         with contextlib.suppress(NotImplementedError, RuntimeError):
             for sig in (signal.SIGTERM, signal.SIGINT):
                 loop.add_signal_handler(sig, on_signal)
+        log.info("starting", version=__version__, model=self.model_status(), wearer=self.pipeline.wearer,
+                 robots=[r.robot.name for r in self.runners], replay=str(self.replay) if self.replay else None)
         try:
             return await self._supervise()
         finally:

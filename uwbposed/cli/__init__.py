@@ -4,18 +4,23 @@ service and its components)."""
 
 from __future__ import annotations
 
-import argparse
+import sys
 from collections.abc import Sequence
 
-from uwbposed.cli import bench, ctl, demo, enroll, record, replay, run, simulate, train
+from uwbposed import __version__
+from uwbposed.cli import bench, ctl, demo, enroll, model, record, replay, run, simulate, train
+from uwbposed.cli.common import Parser, examples, stdout_closed
 
-COMMAND_MODULES = (run, replay, record, simulate, enroll, train, ctl, bench, demo)
+COMMAND_MODULES = (run, replay, record, simulate, enroll, train, model, ctl, bench, demo)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="uwbposed", description="Robots controlled by body postures over UWB.")
-    ap.add_argument("--log-format", choices=("auto", "json", "console"), default=None)
-    ap.add_argument("--log-level", choices=("debug", "info", "warning", "error"), default=None)
+def build_parser() -> Parser:
+    ap = Parser(prog="uwbposed", description="Robots controlled by body postures over UWB.",
+                epilog=examples("uwbposed demo", "uwbposed replay rec.uwblog --jsonl - | head",
+                                "uwbposed check-config --config etc/tello.yaml",
+                                "uwbposed run --config /etc/uwbposed/config.yaml --log-level warning",
+                                "uwbposed COMMAND --help"))
+    ap.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for module in COMMAND_MODULES:
         module.add_commands(sub)
@@ -24,5 +29,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    rc: int = args.func(args)
+    try:
+        rc: int = args.func(args)
+        sys.stdout.flush()
+    except BrokenPipeError:
+        return stdout_closed()
     return rc
+

@@ -1,30 +1,92 @@
-"""What every command of the ``uwbposed`` command line shares: logging, the config
-loader that prints each error by field, and the serial port options."""
+"""What every command of the ``uwbposed`` command line shares: the parser (help with defaults
+and examples, the global options accepted after the command too), logging, the config loader
+that prints each error by field, the serial port options, and the check for an extra."""
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
+import os
 import sys
+import textwrap
 from pathlib import Path
 from typing import Any, get_args
 
-from uwbposed.exits import EX_CONFIG
+from uwbposed.exits import EX_CONFIG, EX_UNAVAILABLE
+
+EX_PIPE = 141  # what a shell reports for a command ended by SIGPIPE (128 + 13)
+
+# What each extra of the package brings, by the modules a command imports from it.
+EXTRAS: dict[str, tuple[str, ...]] = {"train": ("sklearn", "skl2onnx", "onnx", "matplotlib", "tqdm")}
+
+
+class HelpFormatter(argparse.HelpFormatter):
+    """Descriptions wrapped line by line, indented lines (examples, config snippets) as written;
+    every option's default after its help, unless the help already says what the default is (or
+    there is none to say)."""
+
+    def _fill_text(self, text: str, width: int, indent: str) -> str:
+        return "\n".join(indent + line if not line or line[0].isspace()
+                         else textwrap.fill(line, width, initial_indent=indent, subsequent_indent=indent)
+                         for line in text.splitlines())
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        text = action.help or ""
+        default = action.default
+        if ("default" in text or default is None or default is False or default == "" or default is argparse.SUPPRESS
+                or not action.option_strings
+                or isinstance(action, argparse._VersionAction | argparse._HelpAction)):
+            return text
+        return f"{text} (default: %(default)s)"
+
+
+class Parser(argparse.ArgumentParser):
+    """Every parser of the command line: the help formatter above, and the global options, so
+    ``uwbposed run --config F --log-level warning`` means the same as with them before ``run``.
+    Their default is SUPPRESS everywhere, so a command's parser never resets what was given
+    before the command."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        kwargs.setdefault("formatter_class", HelpFormatter)
+        super().__init__(*args, **kwargs)
+        g = self.add_argument_group("logging")
+        g.add_argument("--log-format", choices=("auto", "json", "console"), default=argparse.SUPPRESS,
+                       help="log lines as JSON or for people (default: the config's log.format; auto = JSON "
+                            "under systemd, else console)")
+        g.add_argument("--log-level", choices=("debug", "info", "warning", "error"), default=argparse.SUPPRESS,
+                       help="the least important log line shown (default: the config's log.level, else the "
+                            "command's own)")
+
+
+def examples(*lines: str) -> str:
+    """A command's help epilog: ``examples:`` and one command line each."""
+    return "examples:\n" + "\n".join(f"  {line}" for line in lines)
 
 
 def setup_logs(args: argparse.Namespace, fmt: str = "auto", level: str = "info") -> None:
     """Logging as the command line asks, else the command's (or its config's) defaults."""
     from uwbposed.logs import setup_logging
 
-    setup_logging(args.log_format or fmt, args.log_level or level)
+    setup_logging(getattr(args, "log_format", None) or fmt, getattr(args, "log_level", None) or level)
 
 
-def load_config(path: Path) -> Any:
-    """The validated config, or every error printed as ``config error: field: message`` and exit 78."""
+def require_extra(extra: str, command: str) -> None:
+    """Exit 69 with one line naming the extra to install if a module of it is missing."""
+    missing = [m for m in EXTRAS[extra] if importlib.util.find_spec(m) is None]
+    if missing:
+        print(f"error: `uwbposed {command}` needs the {extra} extra ({', '.join(missing)} not installed): "
+              f"pip install 'uwbposed[{extra}]'", file=sys.stderr)
+        raise SystemExit(EX_UNAVAILABLE)
+
+
+def load_config(path: Path, replay: Path | None = None) -> Any:
+    """The validated config, or every error printed as ``config error: field: message`` and exit 78.
+    ``replay``: the recording is the source, so the config needs no ``source:``."""
     from uwbposed.config import ConfigError
     from uwbposed.config import load_config as load
 
     try:
-        return load(path)
+        return load(path, replay=replay)
     except ConfigError as e:
         for err in e.errors:
             print(f"config error: {err}", file=sys.stderr)
@@ -39,8 +101,20 @@ def add_serial_args(p: argparse.ArgumentParser, required: bool,
 
     f = SerialConfig.model_fields
     p.add_argument("--port", required=required, default=None, help=port_help)
-    p.add_argument("--baudrate", type=int, default=f["baudrate"].default)
-    p.add_argument("--bytesize", type=int, default=f["bytesize"].default, choices=get_args(f["bytesize"].annotation))
-    p.add_argument("--parity", default=f["parity"].default, choices=get_args(f["parity"].annotation))
-    p.add_argument("--stopbits", type=float, default=f["stopbits"].default, choices=STOPBITS)
-    p.add_argument("--start-byte", default=f["start_byte"].default, help=f["start_byte"].description)
+    p.add_argument("--baudrate", type=int, default=f["baudrate"].default, help="bits per second")
+    p.add_argument("--bytesize", type=int, default=f["bytesize"].default, choices=get_args(f["bytesize"].annotation),
+                   help="data bits (the TIERS firmware's port is 7O2; a Linux pty only does 8N1)")
+    p.add_argument("--parity", default=f["parity"].default, choices=get_args(f["parity"].annotation),
+                   help="N none, E even, O odd, M mark, S space")
+    p.add_argument("--stopbits", type=float, default=f["stopbits"].default, choices=STOPBITS, help="stop bits")
+    p.add_argument("--start-byte", default=f["start_byte"].default,
+                   help=f"{f['start_byte'].description} (default: none)")
+
+
+def stdout_closed() -> int:
+    """The reader of our stdout went away (``| head``): stop quietly, as a Unix tool does.
+    Later writes, and the interpreter's flush at exit, go to /dev/null instead of raising."""
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, sys.stdout.fileno())
+    os.close(devnull)
+    return EX_PIPE

@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from uwbposed.cli.common import load_config
+from uwbposed.cli.common import examples, load_config
 from uwbposed.components.control import COMMANDS, ControlError, client_path, request
 from uwbposed.exits import EX_NOPERM, EX_UNAVAILABLE
 
@@ -42,8 +42,13 @@ def cmd_ctl(args: argparse.Namespace) -> int:
 
 
 def add_commands(sub: Any) -> None:
-    p = sub.add_parser("ctl", help="operator override: hover, land or resume every robot; status")
-    p.add_argument("action", choices=COMMANDS)
+    p = sub.add_parser("ctl", help="operator override: hover, land or resume every robot; status",
+                       description="Talk to the running daemon over its control socket: hover or land holds "
+                                   "every robot until resume; status prints the daemon's state as JSON (version, "
+                                   "model, posture, robots, counters).",
+                       epilog=examples("uwbposed ctl hover", "uwbposed ctl resume",
+                                       "sudo -u uwbposed uwbposed ctl status --config /etc/uwbposed/config.yaml"))
+    p.add_argument("action", choices=COMMANDS, help="what to do: " + ", ".join(COMMANDS))
     p.add_argument("--socket", type=Path, default=None, help="the daemon's control socket (default: found)")
     p.add_argument("--config", type=Path, default=None, help="read control.socket from this config")
     p.set_defaults(func=cmd_ctl)

@@ -8,12 +8,16 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from uwbposed.cli.common import setup_logs
+from uwbposed.cli.common import examples, setup_logs
 from uwbposed.exits import EX_NOINPUT
 
 
 def add_commands(sub: Any) -> None:
-    p = sub.add_parser("demo", help="replay the bundled simulated recording through the bundled model to robots")
+    p = sub.add_parser("demo", help="replay the bundled simulated recording through the bundled model to robots",
+                       description="Replay the bundled simulated recording through the bundled model to the "
+                                   "console robot and to a stand-in Tello on 127.0.0.1 that the demo starts; a "
+                                   "line per posture change and per new command, then a summary.",
+                       epilog=examples("uwbposed demo", "uwbposed demo --speed 1"))
     p.add_argument("--speed", type=float, default=0.0, help="1 = real time, 0 = as fast as possible (default 0)")
     p.add_argument("--log", type=Path, default=None, help="another .uwblog (default: the bundled one)")
     p.set_defaults(func=cmd_demo)

@@ -10,11 +10,12 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from uwbposed.cli.common import add_serial_args
+from uwbposed.cli.common import add_serial_args, examples, require_extra
 from uwbposed.exits import EX_DATAERR, EX_NOINPUT, EX_USAGE
 
 
 def cmd_enroll(args: argparse.Namespace) -> int:
+    require_extra("train", "enroll")
     if args.port is not None:
         if args.recordings:
             print("error: give either --port (guided session) or recordings, not both", file=sys.stderr)
@@ -44,6 +45,7 @@ def cmd_enroll(args: argparse.Namespace) -> int:
 
 
 def cmd_evaluate_enrollment(args: argparse.Namespace) -> int:
+    require_extra("train", "evaluate-enrollment")
     from uwbposed.training.enrollment import experiment, write_report
     from uwbposed.training.train import load_data
 
@@ -85,7 +87,15 @@ def cmd_evaluate_enrollment(args: argparse.Namespace) -> int:
 
 
 def add_commands(sub: Any) -> None:
-    p = sub.add_parser("enroll", help="adapt a model to a new wearer (from recordings, or a guided session)")
+    p = sub.add_parser(
+        "enroll", help="adapt a model to a new wearer (from recordings, or a guided session)",
+        description="Fit the wearer's own classifier in the base model's contract (classes, nodes, rate), from "
+                    "labelled recordings (one or more per posture), or from a guided session on the live port "
+                    "that records each posture in turn. Needs the train extra.",
+        epilog=examples("uwbposed enroll --output models/alice.onnx rec/*.uwblog",
+                        "uwbposed enroll --port /dev/ttyACM0 --wearer alice --output models/alice.onnx",
+                        "uwbposed simulate --enrollment 3 --wearer zoe --output rec/ && "
+                        "uwbposed enroll --output zoe.onnx rec/*.uwblog"))
     p.add_argument(
         "recordings",
         nargs="*",
@@ -101,12 +111,18 @@ def add_commands(sub: Any) -> None:
     add_serial_args(p, required=False, port_help="guided session on this serial device (e.g. /dev/ttyACM0)")
     p.set_defaults(func=cmd_enroll)
 
-    p = sub.add_parser("evaluate-enrollment", help="measure enrollment: zero-shot vs enrolled, per wearer")
+    p = sub.add_parser(
+        "evaluate-enrollment", help="measure enrollment: zero-shot vs enrolled, per wearer",
+        description="Leave one wearer out: the base model trained on the others, the held-out wearer enrolled "
+                    "with the first seconds of each posture, both tested on the same later frames. Writes "
+                    "enrollment.md and enrollment.json. Needs the train extra.",
+        epilog=examples("uwbposed evaluate-enrollment --data ../shared/datasets/uwb-posture --output "
+                        "models/evaluation"))
     p.add_argument("--data", required=True, type=Path, help="dataset folder, .npz cache or .uwblog files")
     p.add_argument("--output", required=True, type=Path, help="report folder (enrollment.md, enrollment.json)")
     p.add_argument("--budgets", default="1,2,3,5", help="enrollment seconds per posture")
     p.add_argument("--gap", type=float, default=1.0, help="seconds between enrollment and test frames")
     p.add_argument("--base-model", default="ours", help="registry name of the zero-shot base model")
     p.add_argument("--alternatives", default="", help="also measure these methods (comma-separated)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="random seed of the base model and the trees")
     p.set_defaults(func=cmd_evaluate_enrollment)

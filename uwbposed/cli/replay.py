@@ -9,14 +9,23 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from uwbposed.cli.common import load_config, setup_logs
+from uwbposed.cli.common import examples, load_config, setup_logs, stdout_closed
 from uwbposed.exits import EX_CONFIG, EX_NOINPUT, EX_USAGE
 
 
 def add_commands(sub: Any) -> None:
-    p = sub.add_parser("replay", help="run a .uwblog through the daemon's pipeline")
-    p.add_argument("log", type=Path)
-    p.add_argument("--config", type=Path, default=None)
+    p = sub.add_parser("replay", help="run a .uwblog through the daemon's pipeline",
+                       description="Replay a recording through the daemon's pipeline (model, debouncer, robots) "
+                                   "on its own clock: --speed 0 and --speed 1 send the same commands at the same "
+                                   "log times. A summary goes to stderr at the end.",
+                       epilog=examples("uwbposed replay rec.uwblog --jsonl - | head",
+                                       "uwbposed replay rec.uwblog --config robots.yaml --speed 1",
+                                       "uwbposed replay rec.uwblog --no-model --jsonl frames.jsonl",
+                                       "uwbposed replay rec.uwblog --ui"))
+    p.add_argument("log", type=Path, help="the .uwblog to replay")
+    p.add_argument("--config", type=Path, default=None,
+                   help="robots, model and debouncer from this config; it needs no source: (the recording is "
+                        "the source) (default: no robots, the bundled model)")
     p.add_argument("--model", type=Path, default=None, help="ONNX model (default: the config's, else the bundled one)")
     p.add_argument("--no-model", action="store_true", help="frames only, no classifier")
     p.add_argument("--speed", type=float, default=None,
@@ -39,7 +48,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     except (OSError, UwblogError) as e:
         print(f"error: {e}", file=sys.stderr)
         return EX_NOINPUT
-    cfg = load_config(args.config) if args.config else parse_config({"source": {"replay": str(args.log.resolve())}})
+    cfg = load_config(args.config, replay=args.log) if args.config else parse_config({}, replay=args.log)
     ui_cfg = None
     if args.ui is not None:
         from pydantic import ValidationError
@@ -72,6 +81,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
     finally:
         if out is not None and out is not sys.stdout:
             out.close()
+    if service.jsonl is not None and service.jsonl.closed:
+        return stdout_closed()
     s = service.status()
     summary = {k: s[k] for k in ("lines", "samples", "frames", "incomplete_frames", "skipped", "commands")}
     if service.model is not None:

@@ -8,17 +8,29 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from uwbposed.cli.common import load_config, setup_logs
+from uwbposed.cli.common import examples, load_config, setup_logs
 from uwbposed.exits import EX_CONFIG
 
 
 def add_commands(sub: Any) -> None:
-    p = sub.add_parser("run", help="run the daemon from a config")
-    p.add_argument("--config", required=True, type=Path)
+    p = sub.add_parser("run", help="run the daemon from a config",
+                       description="Read the listener's serial port (or a recording, source.replay), classify "
+                                   "postures and drive the config's robots until SIGTERM or Ctrl-C.",
+                       epilog=examples("uwbposed run --config /etc/uwbposed/config.yaml",
+                                       "uwbposed run --config etc/demo.yaml --log-level warning"))
+    p.add_argument("--config", required=True, type=Path, help="the YAML config (see etc/)")
     p.set_defaults(func=cmd_run)
 
-    p = sub.add_parser("check-config", help="validate a config and print the effective one")
-    p.add_argument("--config", required=True, type=Path)
+    p = sub.add_parser("check-config", help="validate a config and print the effective one",
+                       description="Validate a config without opening anything and print it as the daemon will "
+                                   "run it: every default filled in, the model file it loads, each robot's "
+                                   "mapping merged over its backend's defaults, secrets masked.",
+                       epilog=examples("uwbposed check-config --config etc/tello.yaml",
+                                       "uwbposed check-config --config robots.yaml --replay rec.uwblog"))
+    p.add_argument("--config", required=True, type=Path, help="the YAML config")
+    p.add_argument("--replay", type=Path, default=None, metavar="LOG",
+                   help="check it as `uwbposed replay LOG --config` would use it: LOG is the source if the "
+                        "config names none")
     p.set_defaults(func=cmd_check_config)
 
 
@@ -28,13 +40,13 @@ def cmd_check_config(args: argparse.Namespace) -> int:
     from uwbposed.model import ModelError
     from uwbposed.service import Service
 
-    cfg = load_config(args.config)
+    cfg = load_config(args.config, replay=args.replay)
     try:
-        Service(cfg)  # builds the model contract checks without opening anything
+        service = Service(cfg)  # builds the model contract checks without opening anything
     except ModelError as e:
         print(f"config error: model: {e}", file=sys.stderr)
         return EX_CONFIG
-    print(yaml.safe_dump(cfg.effective(), sort_keys=False), end="")
+    print(yaml.safe_dump(cfg.effective(service.model.info if service.model else None), sort_keys=False), end="")
     return 0
 
 

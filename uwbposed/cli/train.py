@@ -8,6 +8,7 @@ import shlex
 import sys
 from pathlib import Path
 
+from uwbposed.cli.common import examples, require_extra
 from uwbposed.exits import EX_DATAERR, EX_SOFTWARE
 from uwbposed.frames import DEFAULT_RATE_HZ
 
@@ -75,6 +76,7 @@ def cmd_dataset_import(args: argparse.Namespace) -> int:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
+    require_extra("train", "train")
     from uwbposed.training import train
 
     try:
@@ -103,6 +105,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
+    require_extra("train", "evaluate")
     from uwbposed.training import evaluate, models, report, train
 
     names = tuple(m.strip() for m in args.models.split(",") if m.strip())
@@ -139,11 +142,16 @@ def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
 
     body = ",".join(map(str, BODY_NODES))
 
-    ds = sub.add_parser("dataset", help="build training datasets")
-    ds_sub = ds.add_subparsers(dest="dataset_command", required=True)
+    ds = sub.add_parser("dataset", help="build training datasets",
+                        epilog=examples("uwbposed dataset import ../shared/datasets/uwb-posture -o frames.npz"))
+    ds_sub = ds.add_subparsers(dest="dataset_command", required=True, metavar="COMMAND")
     imp = ds_sub.add_parser(
         "import",
         help="ROS 2 bags (<wearer>/<posture>/) or labelled .uwblog files -> frames .npz",
+        description="Read ROS 2 bags of sensor_msgs/Range (<wearer>/<posture>/ folders) or labelled .uwblog "
+                    "files and write their frames, as the daemon assembles them, to one .npz.",
+        epilog=examples("uwbposed dataset import ../shared/datasets/uwb-posture -o frames.npz",
+                        "uwbposed dataset import rec/ --nodes 2,3,4,5,6 -o mine.npz"),
     )
     imp.add_argument("paths", nargs="+", metavar="PATH", help="bag dataset folder, .uwblog file or folder")
     imp.add_argument("--output", "-o", required=True, help="the .npz to write")
@@ -151,20 +159,34 @@ def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
     imp.add_argument("--rate", type=_rate, default=DEFAULT_RATE_HZ, help="frame rate in Hz (default 15)")
     imp.set_defaults(func=cmd_dataset_import)
 
-    tr = sub.add_parser("train", help="fit a model on all wearers, export ONNX and its model card")
+    tr = sub.add_parser(
+        "train", help="fit a model on all wearers, export ONNX and its model card",
+        description="Fit a model on every wearer of the data, export it to ONNX with its contract and "
+                    "leave-one-wearer-out figures as metadata, and write its model card (.json, .md) beside it. "
+                    "Needs the train extra.",
+        epilog=examples("uwbposed train --data ../shared/datasets/uwb-posture --output models/mine.onnx",
+                        "uwbposed train --data frames.npz --model svm --quick --output /tmp/svm.onnx"))
     tr.add_argument("--data", required=True, help="bag dataset folder, .uwblog file/folder, or .npz")
-    tr.add_argument("--output", "-o", default="models/default.onnx", help="the .onnx to write")
+    tr.add_argument("--output", "-o", required=True, help="the .onnx to write (its card goes beside it)")
     tr.add_argument("--model", default="ours", choices=list(REGISTRY), help="which model (default ours)")
     tr.add_argument("--nodes", type=_nodes, default=None, help=f"node ids (default {body})")
     tr.add_argument("--rate", type=_rate, default=DEFAULT_RATE_HZ, help="frame rate in Hz (default 15)")
-    tr.add_argument("--seed", type=int, default=0)
-    tr.add_argument("--source", default=None, help="provenance text for the metadata and card")
+    tr.add_argument("--seed", type=int, default=0, help="random seed")
+    tr.add_argument("--source", default=None,
+                    help="provenance text for the metadata and card (default: what --data names)")
     tr.add_argument("--no-lowo", action="store_true", help="skip the leave-one-wearer-out figures")
     tr.add_argument("--quick", action="store_true", help="smaller tuning grids")
     tr.add_argument("--report", default=None, help="an evaluate results.json to put in the model card")
     tr.set_defaults(func=cmd_train)
 
-    ev = sub.add_parser("evaluate", help="leave-one-wearer-out benchmark with report and plots")
+    ev = sub.add_parser(
+        "evaluate", help="leave-one-wearer-out benchmark with report and plots",
+        description="Train each model on all wearers but one and test it on every frame of that one, for each "
+                    "wearer; a report (report.md, results.json, plots) with noise, node ablation and latency. "
+                    "Needs the train extra.",
+        epilog=examples("uwbposed evaluate --data ../shared/datasets/uwb-posture --output models/evaluation "
+                        "--paper-config",
+                        "uwbposed evaluate --data frames.npz --models ours,svm --quick"))
     ev.add_argument("--data", required=True, help="bag dataset folder, .uwblog file/folder, or .npz")
     ev.add_argument("--output", "-o", default="reports/evaluate", help="report folder")
     ev.add_argument("--models", default="knn,svm,mlp,ours", help="comma-separated, from: " + ", ".join(REGISTRY))
@@ -176,9 +198,9 @@ def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
     ev.add_argument("--quick", action="store_true", help="fewer grid points, noise levels, latency frames")
     ev.add_argument("--nodes", type=_nodes, default=None, help=f"node ids (default {body})")
     ev.add_argument("--rate", type=_rate, default=DEFAULT_RATE_HZ, help="frame rate in Hz (default 15)")
-    ev.add_argument("--seed", type=int, default=0)
+    ev.add_argument("--seed", type=int, default=0, help="random seed")
     ev.add_argument("--jobs", type=int, default=2, help="parallel worker processes (default 2)")
-    ev.add_argument("--no-noise", action="store_true")
-    ev.add_argument("--no-ablation", action="store_true")
-    ev.add_argument("--no-latency", action="store_true")
+    ev.add_argument("--no-noise", action="store_true", help="skip the noise-robustness section")
+    ev.add_argument("--no-ablation", action="store_true", help="skip the node-ablation section")
+    ev.add_argument("--no-latency", action="store_true", help="skip the latency section")
     ev.set_defaults(func=cmd_evaluate)

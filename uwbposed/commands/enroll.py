@@ -51,16 +51,24 @@ class LinkError(Exception):
 
 
 def _read_recordings(paths: Sequence[Path]) -> tuple[list[Any], set[str]]:
-    """The recordings and the wearer names their headers give. Raises ValueError/OSError."""
+    """The recordings and the wearer names their headers give. Raises UwblogError or OSError
+    for a file that cannot be read, ValueError naming every file without a posture label."""
     from uwbposed.training.bags import read_uwblog_recording
-    from uwbposed.uwblog import open_uwblog
+    from uwbposed.uwblog import UwblogError, open_uwblog
 
-    recordings, wearers = [], set()
+    recordings, wearers, unlabelled = [], set(), []
     for p in paths:
         header = open_uwblog(p).header
         if header.get("wearer"):
             wearers.add(header["wearer"])
-        recordings.append(read_uwblog_recording(p, wearer=header.get("wearer") or "wearer"))
+        try:
+            recordings.append(read_uwblog_recording(p, wearer=header.get("wearer") or "wearer"))
+        except UwblogError:
+            raise
+        except ValueError as e:  # no label, or a label that is not a posture
+            unlabelled.append(str(e))
+    if unlabelled:
+        raise ValueError("cannot enroll:\n  " + "\n  ".join(unlabelled))
     return recordings, wearers
 
 
@@ -370,7 +378,7 @@ async def guided(args: argparse.Namespace, inp: LineInput, out: TextIO) -> int:
         start_byte=args.start_byte,
     )
     opts = SessionOptions(args.wearer, args.output, args.seconds, args.countdown)
-    port = SerialLines(cfg, WallClock())
+    port = SerialLines(cfg, WallClock(), settings_from="cli")
     try:
         await port.open()
     except SourceLost as e:

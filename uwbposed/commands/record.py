@@ -15,6 +15,8 @@ from uwbposed.sources.serial import SerialLines, SourceLost
 from uwbposed.sources.tiers import TiersFormat
 from uwbposed.uwblog import UwblogWriter
 
+REDRAW_S = 0.25  # the live count's redraw period: readable, and no terminal output at the line rate
+
 
 async def record(args: argparse.Namespace, out: TextIO = sys.stderr) -> int:
     cfg = SerialConfig(port=args.port, baudrate=args.baudrate, bytesize=args.bytesize, parity=args.parity,
@@ -25,7 +27,7 @@ async def record(args: argparse.Namespace, out: TextIO = sys.stderr) -> int:
     if args.wearer:
         header["wearer"] = args.wearer
     clock = WallClock()
-    port = SerialLines(cfg, clock)
+    port = SerialLines(cfg, clock, settings_from="cli")
     try:
         await port.open()
     except SourceLost as e:
@@ -43,7 +45,12 @@ async def record(args: argparse.Namespace, out: TextIO = sys.stderr) -> int:
     rc = 0
     with UwblogWriter(args.output, header) as w:
 
+        def draw() -> None:
+            print(f"\r{clock.now() - start:6.1f} s  lines {w.lines}  pairs {len(pairs)}  "
+                  f"skipped {sum(fmt.skipped.values())}", end="", file=out, flush=True)
+
         async def pump() -> None:
+            drawn = float("-inf")
             async for lines in port.chunks():
                 for line in lines:
                     w.write(line.t, line.text)
@@ -51,9 +58,9 @@ async def record(args: argparse.Namespace, out: TextIO = sys.stderr) -> int:
                     if s is not None:
                         pairs[(s.a, s.b)] = pairs.get((s.a, s.b), 0) + 1
                 w.flush()
-                el = clock.now() - start
-                print(f"\r{el:6.1f} s  lines {w.lines}  pairs {len(pairs)}  skipped {sum(fmt.skipped.values())}",
-                      end="", file=out, flush=True)
+                if clock.now() - drawn >= REDRAW_S:
+                    drawn = clock.now()
+                    draw()
 
         task = asyncio.create_task(pump())
         stopper = asyncio.create_task(stop.wait())
@@ -62,6 +69,7 @@ async def record(args: argparse.Namespace, out: TextIO = sys.stderr) -> int:
         for t in (task, stopper):
             t.cancel()
         results = await asyncio.gather(task, stopper, return_exceptions=True)
+        draw()  # the final count
         if isinstance(results[0], SourceLost | OSError):
             # The port went away, or writing the file failed (disk full): say so, exit non-zero;
             # what was written so far is kept.

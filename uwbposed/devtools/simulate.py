@@ -13,7 +13,7 @@ and (1,6) come twice, so each pair arrives at about 13 Hz.
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import cache
 from importlib import resources
 from pathlib import Path
@@ -68,7 +68,7 @@ class SimOptions:
     seed: int = 0
     start: float = 1_750_000_000.0
     body_scale: float = 1.0
-    wearer: str | None = None  # one measured wearer's medians instead of the pooled ones
+    body: str | None = None  # one measured wearer's medians (person1..person4) instead of the pooled ones
     noise_m: float = 0.02
     outlier_rate: float = 0.01
     dropout_rate: float = 0.02
@@ -101,7 +101,7 @@ def simulate(segments: list[Segment], output: str | Path, options: SimOptions | 
 
     def centre(posture: str) -> np.ndarray:
         p = g["postures"][posture]
-        med = p["wearer_medians"][o.wearer] if o.wearer else p["median"]
+        med = p["wearer_medians"][o.body] if o.body else p["median"]
         return np.asarray(med, float) * o.body_scale
 
     spread = {k: np.asarray(v["within_wearer_std"], float) for k, v in g["postures"].items()}
@@ -152,6 +152,29 @@ def simulate(segments: list[Segment], output: str | Path, options: SimOptions | 
                     n_lines += 1
             prev = target
     return {"lines": n_lines, "truth": truth, "start": o.start, "end": t}
+
+
+def bodies() -> list[str]:
+    """The measured wearers whose geometry ``SimOptions.body`` can take."""
+    return sorted(next(iter(geometry()["postures"].values()))["wearer_medians"])
+
+
+def simulate_enrollment(folder: str | Path, seconds: float, options: SimOptions | None = None,
+                        wearer: str | None = None, postures: tuple[str, ...] = POSTURES) -> list[Path]:
+    """One labelled recording per posture, ``<folder>/<posture>.uwblog``, as ``uwbposed record
+    --label`` writes them (``uwbposed enroll`` takes the folder's files): one after the other in
+    time, each with its own seed."""
+    o = options or SimOptions()
+    out = Path(folder)
+    out.mkdir(parents=True, exist_ok=True)
+    paths, start = [], o.start
+    for i, posture in enumerate(postures):
+        path = out / f"{posture}.uwblog"
+        header = {"label": posture, **({"wearer": wearer} if wearer else {})}
+        info = simulate([Segment(posture, seconds)], path, replace(o, seed=o.seed + i, start=start), header)
+        start = info["end"] + 1.0
+        paths.append(path)
+    return paths
 
 
 def _garbage(rng: np.random.Generator, p: tuple[int, int]) -> str:

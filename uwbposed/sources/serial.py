@@ -32,7 +32,7 @@ import math
 import os
 import select
 from collections.abc import AsyncIterator, Callable
-from typing import Any
+from typing import Any, Literal
 
 import structlog
 
@@ -58,15 +58,26 @@ class SourceLost(ConnectionError):
     pass
 
 
+# How the user changes the line settings, named in the error of a port that refuses them: the
+# config's fields, or the command line's flags (``uwbposed record``, ``enroll``).
+LINE_SETTINGS_HINT = {
+    "config": "check source.serial.bytesize/parity/stopbits; a pty needs bytesize 8, parity N",
+    "cli": "check --bytesize/--parity/--stopbits; a pty needs --bytesize 8 --parity N",
+}
+
+
 class SerialLines:
     """Reads lines from one open port. ``chunks()`` ends by raising SourceLost."""
 
-    def __init__(self, config: SerialConfig, clock: Clock, pace_hz: float | None = None) -> None:
+    def __init__(self, config: SerialConfig, clock: Clock, pace_hz: float | None = None,
+                 settings_from: Literal["config", "cli"] = "config") -> None:
         """``pace_hz``: read once per tick of the grid k / pace_hz of ``clock`` (see the module
-        docstring), lines stamped just before the tick; None: at every arrival, stamped then."""
+        docstring), lines stamped just before the tick; None: at every arrival, stamped then.
+        ``settings_from``: where ``config`` came from, for the hints of its errors."""
         if pace_hz is not None and pace_hz <= 0:
             raise ValueError("pace_hz must be positive")
         self.config = config
+        self.settings_hint = LINE_SETTINGS_HINT[settings_from]
         self.clock = clock
         self.pace_hz = pace_hz
         self._reader: asyncio.StreamReader | None = None  # used only when the fd is not read directly
@@ -105,8 +116,7 @@ class SerialLines:
             # settings fails the same way, or a port vanishing between open and configure.
             setting = f"{c.bytesize}{c.parity}{c.stopbits:g}"
             raise SourceLost(f"cannot configure {c.port} as {c.baudrate} baud {setting}: {e.args[-1]} "
-                             "(check source.serial.bytesize/parity/stopbits; a pty needs bytesize 8, parity N)"
-                             ) from None
+                             f"({self.settings_hint})") from None
         self._buf = b""
         if c.start_byte:
             # The gate node (node 1) starts the ranging cycle when it reads this byte.

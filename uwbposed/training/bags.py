@@ -71,11 +71,15 @@ def read_uwblog_recording(path: str | Path, wearer: str | None = None) -> Record
     label = log.header.get("label")
     if not label:
         raise ValueError(f"{path}: no '# label:' header; record it with --label POSTURE")
+    try:
+        label = normalise_label(label)
+    except ValueError as e:
+        raise ValueError(f"{path}: {e}") from None
     fmt = TiersFormat()
     samples = [s for line in log.lines() if (s := fmt.parse(line.t, line.text)) is not None]
     return Recording(
         wearer=wearer or log.header.get("wearer", Path(path).stem),
-        label=normalise_label(label),
+        label=label,
         samples=samples,
         source=str(path),
     )

@@ -165,6 +165,11 @@ function showStatus(s) {
   let where = src.replay ? `replay ${src.replay}${src.speed ? ` ×${src.speed}` : " (flat out)"}` : "live";
   if (src.finished) where += " — finished";
   text($("source"), where);
+  // Which model is running, and which uwbposed: the file's name and the start of its sha256 (all in the tooltip).
+  const m = s.model;
+  text($("model"), `${m ? `model ${m.path.split("/").pop()} ${(m.sha256 || "").slice(0, 12)}` : "no model"} · uwbposed ${s.version}`);
+  const tip = m ? `${m.path}\nsha256 ${m.sha256}\nclasses ${m.classes.join(", ")}` : "";
+  if ($("model").title !== tip) $("model").title = tip;
 
   const ov = $("override");
   ov.hidden = !s.override;
