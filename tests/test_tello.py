@@ -286,18 +286,20 @@ def test_config_defaults_and_errors() -> None:
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="SIOCGSTAMPNS is Linux's")
 async def test_stand_in_stamps_each_datagram_with_the_kernels_arrival_time() -> None:
     """The bench's latency ends at the datagram's arrival: the kernel's receive stamp of each
-    datagram, not when the stand-in's loop got round to it (issue 8)."""
+    datagram, not when the stand-in's loop got round to it (issue 8), the first one included.
+
+    Loopback delivers a datagram inside sendto, so its arrival lies between the clock read just
+    before the send and the one just after; the stand-in's loop handles them all only later."""
     async with StandInTello() as drone:
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
             sent = []
             for i in range(3):
-                sent.append(time.time())
+                before = time.time()
                 s.sendto(f"rc 0 0 0 {i}".encode(), (drone.host, drone.port))
+                sent.append((before, time.time()))
                 time.sleep(0.01)  # noqa: ASYNC251 - the loop is held on purpose: none is handled yet
-            time.sleep(0.05)  # noqa: ASYNC251
             held_until = time.time()
         await eventually(lambda: len(drone.received) == 3)
-    for t_sent, r in zip(sent, drone.received, strict=True):
+    for (before, after), r in zip(sent, drone.received, strict=True):
         assert r.t_kernel is not None
-        assert 0.0 <= r.t_kernel - t_sent < 0.01  # stamped at arrival ...
-        assert r.t_kernel < held_until - 0.04  # ... not when the held loop handled it
+        assert before <= r.t_kernel <= after < held_until  # stamped at arrival, not when handled

@@ -94,6 +94,7 @@ class Received(NamedTuple):
 
 
 SIOCGSTAMPNS = 0x8907  # linux/sockios.h: the receive time of the last datagram read, as a timespec
+STAMP_PROBES = 500  # at most this many probe datagrams (1 ms apart) while the kernel turns stamping on
 
 
 def _kernel_stamp(fd: int) -> float | None:
@@ -104,6 +105,29 @@ def _kernel_stamp(fd: int) -> float | None:
         return None
     sec, nsec = struct.unpack("qq", raw)
     return float(sec) + float(nsec) * 1e-9
+
+
+def _enable_stamps(sock: socket.socket) -> None:
+    """Turn on the kernel's receive stamps of ``sock`` before it receives anything, and wait
+    until they are live.
+
+    The first SIOCGSTAMPNS turns them on for the socket, but when no other socket of the host
+    has them on, Linux starts stamping arrivals a moment later (a deferred work item): a datagram
+    that comes before gets no stamp, and SIOCGSTAMPNS gives it the time of the call instead. So
+    probe datagrams go through the socket until one is stamped at its send, not at its read 1 ms
+    later. (SO_TIMESTAMPNS would not do: with it the kernel keeps the stamp for recvmsg's
+    ancillary data, which asyncio's transport does not read, and SIOCGSTAMPNS answers ENOENT.)"""
+    _kernel_stamp(sock.fileno())
+    host, port = sock.getsockname()[:2]
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+        for _ in range(STAMP_PROBES):
+            probe.sendto(b"", ("127.0.0.1" if host == "0.0.0.0" else host, port))
+            sent = time.time()  # the datagram is queued on sock by now (loopback delivers in sendto)
+            time.sleep(0.001)
+            sock.recv(1)
+            stamp = _kernel_stamp(sock.fileno())
+            if stamp is None or stamp <= sent:  # no stamps here at all, or stamped on arrival
+                return
 
 
 _OK_WORDS = frozenset(
@@ -154,12 +178,17 @@ class StandInTello(asyncio.DatagramProtocol):
     # -- lifecycle ---------------------------------------------------------------------------
     async def start(self) -> StandInTello:
         loop = asyncio.get_running_loop()
-        self._transport, _ = await loop.create_datagram_endpoint(lambda: self, local_addr=(self.host, self.port))
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            sock.bind((self.host, self.port))
+            await asyncio.to_thread(_enable_stamps, sock)  # every datagram from now on carries its own
+            sock.setblocking(False)
+            self._transport, _ = await loop.create_datagram_endpoint(lambda: self, sock=sock)
+        except BaseException:
+            sock.close()
+            raise
         self.port = self._transport.get_extra_info("sockname")[1]
-        # The first SIOCGSTAMPNS turns the kernel's receive stamps on: every datagram from now on
-        # carries its own (this call itself finds none and returns None).
-        self._fd = self._transport.get_extra_info("socket").fileno()
-        _kernel_stamp(self._fd)
+        self._fd = sock.fileno()
         if self.state_port is not None:
             self._state_transport, _ = await loop.create_datagram_endpoint(
                 asyncio.DatagramProtocol, local_addr=(self.host, 0))
