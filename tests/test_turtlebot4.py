@@ -22,6 +22,7 @@ import pytest
 from uwbposed.clock import WallClock
 from uwbposed.config import ConfigError, parse_config
 from uwbposed.devtools.simulate import truth_from_header
+from uwbposed.devtools.standins import StandInZenohPeer
 from uwbposed.model import PostureModel
 from uwbposed.robots.base import PostureMailbox, RobotRunner
 from uwbposed.robots.turtlebot4 import MAX_ANGULAR_RAD_S, MAX_LINEAR_M_S, TurtleBot4Robot, decode_twist
@@ -41,70 +42,27 @@ def free_port() -> int:
         return port
 
 
-class Bus:
-    """A listening Zenoh peer on 127.0.0.1 recording each payload that arrives on ``keys``."""
+class Bus(StandInZenohPeer):
+    """The stand-in peer (``uwbposed standin turtlebot4``) on a free port of 127.0.0.1, with the
+    waits these tests need."""
 
     def __init__(self, port: int, keys: list[str], lease_ms: int | None = None) -> None:
-        self.endpoint = f"tcp/127.0.0.1:{port}"
-        self.lease_ms = lease_ms  # the lease it announces: how soon the robot finds it silent
-        self.keys = keys
-        self.received: dict[str, list[bytes]] = {k: [] for k in keys}
-        self._session: Any = None
-        self._subs: list[Any] = []
-        self._arrived = asyncio.Event()
-
-    async def open(self) -> Bus:
-        import zenoh
-
-        loop = asyncio.get_running_loop()
-
-        def on_sample(sample: Any) -> None:  # a Zenoh thread: hand it to the loop
-            loop.call_soon_threadsafe(self._got, str(sample.key_expr), bytes(sample.payload.to_bytes()))
-
-        def open_blocking() -> None:
-            cfg = zenoh.Config()
-            cfg.insert_json5("mode", '"peer"')
-            cfg.insert_json5("scouting/multicast/enabled", "false")
-            cfg.insert_json5("listen/endpoints", json.dumps([self.endpoint]))
-            if self.lease_ms:
-                cfg.insert_json5("transport/link/tx/lease", str(self.lease_ms))
-            self._session = zenoh.open(cfg)
-            self._subs = [self._session.declare_subscriber(k, on_sample) for k in self.keys]
-
-        await asyncio.to_thread(open_blocking)
-        return self
-
-    def _got(self, key: str, payload: bytes) -> None:
-        if self._session is not None:
-            self.received[key].append(payload)
-            self._arrived.set()
+        super().__init__(f"tcp/127.0.0.1:{port}", keys, lease_ms)
 
     async def wait_for(self, done: Callable[[], bool], within_s: float = 15.0) -> None:
         async with asyncio.timeout(within_s):
             while not done():
-                self._arrived.clear()
-                await self._arrived.wait()
+                self.arrived.clear()
+                await self.arrived.wait()
 
     async def settle(self, done: Callable[[], bool], quiet_s: float = 1.0) -> None:
         """Wait until ``done()``, or until nothing more arrives for ``quiet_s``."""
         while not done():
-            self._arrived.clear()
+            self.arrived.clear()
             try:
-                await asyncio.wait_for(self._arrived.wait(), quiet_s)
+                await asyncio.wait_for(self.arrived.wait(), quiet_s)
             except TimeoutError:
                 return
-
-    async def close(self) -> None:
-        session, subs = self._session, self._subs
-        self._session, self._subs = None, []
-
-        def close_blocking() -> None:
-            for s in subs:
-                s.undeclare()
-            session.close()
-
-        if session is not None:
-            await asyncio.to_thread(close_blocking)
 
     def twists(self, message: str = "Twist", key: str = CMD_VEL) -> list[tuple[float, float]]:
         out = []
@@ -118,7 +76,8 @@ class Bus:
 @contextlib.asynccontextmanager
 async def bus(port: int | None = None, keys: tuple[str, ...] = (CMD_VEL,),
               lease_ms: int | None = None) -> AsyncIterator[Bus]:
-    b = await Bus(port or free_port(), list(keys), lease_ms).open()
+    b = Bus(port or free_port(), list(keys), lease_ms)
+    await b.open()
     try:
         yield b
     finally:

@@ -1,4 +1,4 @@
-"""Stand-in robots on 127.0.0.1, for tests, the demo and benchmarks.
+"""Stand-in robots on 127.0.0.1, for tests, the demo, benchmarks and trying a config without hardware.
 
 :class:`StandInTello` is a UDP server that speaks the Tello SDK's side of the conversation::
 
@@ -21,6 +21,10 @@ does; the height follows the flight (0 cm landed, ``flying_height_cm`` in the ai
 slave by a stable symlink (what a udev rule gives a real listener), the caller writes TIERS lines
 into the master; ``unplug()`` makes the device vanish (reads fail, the path dangles), ``plug()``
 makes a new pty and re-points the symlink, like re-plugging the USB.
+
+:class:`StandInZenohPeer` is a listening Zenoh peer that records (and :func:`describe_sample`
+decodes) what the ``turtlebot4`` and ``zenoh`` backends publish. ``uwbposed standin tello`` and
+``uwbposed standin turtlebot4`` run the two stand-in robots from the command line.
 """
 
 from __future__ import annotations
@@ -28,15 +32,18 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import fcntl
+import json
 import os
 import socket
 import struct
 import time
+from collections import defaultdict
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NamedTuple
 
-__all__ = ["Received", "StandInListener", "StandInTello", "free_udp_port"]
+__all__ = ["Received", "StandInListener", "StandInTello", "StandInZenohPeer", "describe_sample", "free_udp_port"]
 
 
 class StandInListener:
@@ -155,7 +162,10 @@ class StandInTello(asyncio.DatagramProtocol):
     def __init__(self, *, host: str = "127.0.0.1", port: int = 0, respond: bool = True,
                  answers: dict[str, str | None] | None = None, delay_s: float = 0.0, battery: int = 87,
                  state_port: int | None = None, state_rate_hz: float = 10.0, edu: bool = False,
-                 flying_height_cm: int = 80) -> None:
+                 flying_height_cm: int = 80,
+                 on_datagram: Callable[[Received, str | None], None] | None = None) -> None:
+        """``on_datagram(received, answer)``: called for each datagram, with the answer it gets
+        (None: none), e.g. to print the conversation (``uwbposed standin tello``)."""
         self.host = host
         self.port = port  # the bound port once started
         self.respond = respond
@@ -166,6 +176,7 @@ class StandInTello(asyncio.DatagramProtocol):
         self.state_rate_hz = state_rate_hz
         self.edu = edu
         self.flying_height_cm = flying_height_cm
+        self.on_datagram = on_datagram
         self.send_state = True
         self.received: list[Received] = []
         self._flight = _Flight()
@@ -226,12 +237,15 @@ class StandInTello(asyncio.DatagramProtocol):
         # asyncio's transport hands each datagram over as soon as it has read it, so the last
         # datagram read on the socket is this one.
         stamp = _kernel_stamp(self._fd) if self._fd is not None else None
-        self.received.append(Received(time.monotonic(), text, (str(addr[0]), int(addr[1])), stamp))
+        received = Received(time.monotonic(), text, (str(addr[0]), int(addr[1])), stamp)
+        self.received.append(received)
         word = text.split(" ", 1)[0]
         if word == "command" and self.state_port is not None:
             self._state_to = (str(addr[0]), self.state_port)
-        answer = self._answer(word, text)
-        if answer is None or not self.respond:
+        answer = self._answer(word, text) if self.respond else None
+        if self.on_datagram is not None:
+            self.on_datagram(received, answer)
+        if answer is None:
             return
         if self.delay_s > 0:
             self._spawn(self._answer_later(answer, addr, word))
@@ -294,3 +308,95 @@ class StandInTello(asyncio.DatagramProtocol):
         task = asyncio.get_running_loop().create_task(coro)
         self._tasks.add(task)
         task.add_done_callback(self._tasks.discard)
+
+
+class StandInZenohPeer:
+    """A listening Zenoh peer (scouting off) that records every sample arriving on ``keys`` (key
+    expressions; ``**`` is everything): what zenoh-bridge-ros2dds is to the ``turtlebot4``
+    backend, and a subscriber of the ``zenoh`` posture stream. Robots connect to ``endpoint``.
+
+    ``received[key]``: the payloads that came on each concrete key, in order; ``on_sample(key,
+    payload)`` is called for each, on the event loop. ``lease_ms``: the lease it announces (how
+    soon a robot finds it silent after it vanished)."""
+
+    def __init__(self, endpoint: str, keys: Sequence[str] = ("**",), lease_ms: int | None = None,
+                 on_sample: Callable[[str, bytes], None] | None = None) -> None:
+        self.endpoint = endpoint
+        self.keys = list(keys)
+        self.lease_ms = lease_ms
+        self.on_sample = on_sample
+        self.received: defaultdict[str, list[bytes]] = defaultdict(list)
+        self.arrived = asyncio.Event()  # set at each sample; clear it to wait for the next
+        self._session: Any = None
+        self._subs: list[Any] = []
+
+    async def open(self) -> StandInZenohPeer:
+        import zenoh
+
+        loop = asyncio.get_running_loop()
+
+        def on_sample(sample: Any) -> None:  # a Zenoh thread: hand it to the loop
+            loop.call_soon_threadsafe(self._got, str(sample.key_expr), bytes(sample.payload.to_bytes()))
+
+        def open_blocking() -> None:
+            cfg = zenoh.Config()
+            cfg.insert_json5("mode", '"peer"')
+            cfg.insert_json5("scouting/multicast/enabled", "false")
+            cfg.insert_json5("listen/endpoints", json.dumps([self.endpoint]))
+            if self.lease_ms:
+                cfg.insert_json5("transport/link/tx/lease", str(self.lease_ms))
+            self._session = zenoh.open(cfg)
+            self._subs = [self._session.declare_subscriber(k, on_sample) for k in self.keys]
+
+        await asyncio.to_thread(open_blocking)
+        return self
+
+    def _got(self, key: str, payload: bytes) -> None:
+        if self._session is not None:
+            self.received[key].append(payload)
+            self.arrived.set()
+            if self.on_sample is not None:
+                self.on_sample(key, payload)
+
+    async def close(self) -> None:
+        session, subs = self._session, self._subs
+        self._session, self._subs = None, []
+
+        def close_blocking() -> None:
+            for sub in subs:
+                sub.undeclare()
+            session.close()
+
+        if session is not None:
+            await asyncio.to_thread(close_blocking)
+
+    async def __aenter__(self) -> StandInZenohPeer:
+        return await self.open()
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.close()
+
+
+TWIST_CDR_BYTES = 52  # a Twist: the 4-byte encapsulation header and six float64; TwistStamped is longer
+
+
+def describe_sample(payload: bytes) -> str:
+    """What a robot sent, in one line: a posture stream message, a ``cmd_vel`` Twist or
+    TwistStamped (CDR), else its size."""
+    from uwbposed.robots.turtlebot4 import decode_twist
+
+    with contextlib.suppress(ValueError):
+        m = json.loads(payload)
+        if isinstance(m, dict) and "posture" in m:
+            return (f"posture {m['posture'] or '(unsure)'}  confidence {m.get('confidence')}  "
+                    f"wearer {m.get('wearer')}  t {m.get('t')}")
+    message = "Twist" if len(payload) == TWIST_CDR_BYTES else "TwistStamped"
+    try:
+        msg = decode_twist(message, payload)
+    except Exception:  # noqa: BLE001 - rosbags raises several types on bytes that are not this message
+        return f"{len(payload)} bytes (neither a posture message nor a Twist)"
+    twist = msg.twist if message == "TwistStamped" else msg
+    text = f"{message} linear.x={twist.linear.x:.2f} angular.z={twist.angular.z:.2f}"
+    if message == "TwistStamped":
+        text += f"  stamp {msg.header.stamp.sec}.{msg.header.stamp.nanosec:09d} frame_id {msg.header.frame_id!r}"
+    return text
