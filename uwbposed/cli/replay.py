@@ -30,7 +30,8 @@ def add_commands(sub: Any) -> None:
     p.add_argument("--no-model", action="store_true", help="frames only, no classifier")
     p.add_argument("--speed", type=float, default=None,
                    help="1 = real time, 0 = as fast as possible (default 0; 1 with --ui)")
-    p.add_argument("--jsonl", default=None, help="write frames and commands as JSON lines to FILE or -")
+    p.add_argument("--jsonl", default=None, metavar="FILE",
+                   help="write frames and commands as JSON lines to FILE, or - for stdout (default: off)")
     p.add_argument("--ui", nargs="?", const="", default=None, metavar="HOST:PORT",
                    help="serve the live view while replaying (default: --config's ui.listen, else 127.0.0.1:8080; "
                         "a non-loopback address needs ui.token in --config); it stays up after the end until Ctrl-C")
