@@ -126,7 +126,8 @@ def _enable_stamps(sock: socket.socket) -> None:
     ancillary data, which asyncio's transport does not read, and SIOCGSTAMPNS answers ENOENT.)"""
     _kernel_stamp(sock.fileno())
     host, port = sock.getsockname()[:2]
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+    sock.settimeout(1.0)  # a probe that never comes back ends the probing, it does not hang the start
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe, contextlib.suppress(TimeoutError):
         for _ in range(STAMP_PROBES):
             probe.sendto(b"", ("127.0.0.1" if host == "0.0.0.0" else host, port))
             sent = time.time()  # the datagram is queued on sock by now (loopback delivers in sendto)
