@@ -22,6 +22,7 @@ from typing import Any
 
 import pytest
 
+from uwbposed import __version__
 from uwbposed.components.ui.server import UiServer
 from uwbposed.config import parse_config
 from uwbposed.devtools.simulate import SimOptions, parse_script, simulate
@@ -170,6 +171,10 @@ def test_page_follows_the_replay_and_hover_reaches_the_drone(browser: Any, tmp_p
         _wait("the robot's action and battery on the page",
               lambda: page_text("[data-robot=drone] .robot-action") == "up"
               and "battery 87 %" in page_text("[data-robot=drone]"))
+        model = svc.model_status()
+        assert model is not None
+        _wait("the model and the version in the header", lambda: page_text("#model")
+              == f"model {tiny_model.name} {model['sha256'][:12]} · uwbposed {__version__}")
         screenshot = Path(os.environ.get("UWBPOSED_UI_SCREENSHOT") or tmp_path / "ui.png")
         browser.save_screenshot(str(screenshot))
 
