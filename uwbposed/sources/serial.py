@@ -33,7 +33,7 @@ import os
 import select
 from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import structlog
 
@@ -60,15 +60,26 @@ class SourceLost(ConnectionError):
     pass
 
 
+# How the user changes the line settings, named in the error of a port that refuses them: the
+# config's fields, or the command line's flags (``uwbposed record``, ``enroll``).
+LINE_SETTINGS_HINT = {
+    "config": "check source.serial.bytesize/parity/stopbits; a pty needs bytesize 8, parity N",
+    "cli": "check --bytesize/--parity/--stopbits; a pty needs --bytesize 8 --parity N",
+}
+
+
 class SerialLines:
     """Reads lines from one open port. ``chunks()`` ends by raising SourceLost."""
 
-    def __init__(self, config: SerialConfig, clock: Clock, pace_hz: float | None = None) -> None:
+    def __init__(self, config: SerialConfig, clock: Clock, pace_hz: float | None = None,
+                 settings_from: Literal["config", "cli"] = "config") -> None:
         """``pace_hz``: read once per tick of the grid k / pace_hz of ``clock`` (see the module
-        docstring), lines stamped just before the tick; None: at every arrival, stamped then."""
+        docstring), lines stamped just before the tick; None: at every arrival, stamped then.
+        ``settings_from``: where ``config`` came from, for the hints of its errors."""
         if pace_hz is not None and pace_hz <= 0:
             raise ValueError("pace_hz must be positive")
         self.config = config
+        self.settings_hint = LINE_SETTINGS_HINT[settings_from]
         self.clock = clock
         self.pace_hz = pace_hz
         self._reader: asyncio.StreamReader | None = None  # used only when the fd is not read directly
@@ -107,8 +118,7 @@ class SerialLines:
             # settings fails the same way, or a port vanishing between open and configure.
             setting = f"{c.bytesize}{c.parity}{c.stopbits:g}"
             raise SourceLost(f"cannot configure {c.port} as {c.baudrate} baud {setting}: {e.args[-1]} "
-                             "(check source.serial.bytesize/parity/stopbits; a pty needs bytesize 8, parity N)"
-                             ) from None
+                             f"({self.settings_hint})") from None
         self._buf = b""
         transport = self._writer.transport
         if os.name == "posix" and isinstance(transport.get_extra_info("serial"), serial.Serial):
@@ -336,10 +346,12 @@ class SerialSource:
     source: ``chunks()`` raises its SourceLost (``gate: …``), so the reconnect with backoff, the
     robots' fail-safe (no lines, no fresh posture) and the reports are the listener's."""
 
-    def __init__(self, config: SerialConfig, clock: Clock, pace_hz: float | None = None) -> None:
+    def __init__(self, config: SerialConfig, clock: Clock, pace_hz: float | None = None,
+                 settings_from: Literal["config", "cli"] = "config") -> None:
         self.config = config
-        self.listener = SerialLines(config, clock, pace_hz)
-        self.gate = Gate(SerialLines(config.gate_serial(), clock), config.gate) if config.gate else None
+        self.listener = SerialLines(config, clock, pace_hz, settings_from=settings_from)
+        self.gate = (Gate(SerialLines(config.gate_serial(), clock, settings_from=settings_from), config.gate)
+                     if config.gate else None)
         self._gate_task: asyncio.Task[None] | None = None
 
     async def open(self) -> None:
