@@ -40,7 +40,7 @@ def test_refuses_a_world_writable_dir_and_non_sockets(tmp_path: Path) -> None:
     d = tmp_path / "open"
     d.mkdir()
     d.chmod(0o777)
-    with pytest.raises(ControlError, match="world-writable"):
+    with pytest.raises(ControlError, match="writable by other users"):
         bind_socket(d / "control.sock")
     f = tmp_path / "file"
     f.write_text("x")

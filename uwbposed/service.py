@@ -215,6 +215,7 @@ class Service:
         self.components: list[Component] = []
         self.override_state: str | None = None  # the operator's hover/land, until resume
         self.control_socket: Path | None = None  # set by the control component once listening
+        self.ui_url: str | None = None  # the live view's URL with its token, set by the ui component (ctl ui-url)
         self._source_task: asyncio.Task[None] | None = None
         self._runner_tasks: list[asyncio.Task[None]] = []
         self._rate_mark = (time.monotonic(), 0)

@@ -1,5 +1,5 @@
-"""``uwbposed ctl hover|land|resume|status``: the operator override, through the daemon's control
-socket (:mod:`uwbposed.components.control`)."""
+"""``uwbposed ctl hover|land|resume|status|ui-url``: the operator override, through the daemon's
+control socket (:mod:`uwbposed.components.control`)."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from uwbposed.cli.common import load_config
-from uwbposed.components.control import COMMANDS, ControlError, client_path, request
+from uwbposed.components.control import COMMANDS, ControlError, UntrustedSocket, client_path, request
 from uwbposed.exits import EX_NOPERM, EX_UNAVAILABLE
 
 
@@ -21,6 +21,10 @@ def cmd_ctl(args: argparse.Namespace) -> int:
     try:
         path = client_path(socket_path)
         answer = request(path, args.action)
+    except UntrustedSocket as e:
+        print(f"error: refusing to talk to this control socket: {e}; nothing was sent "
+              "(set XDG_RUNTIME_DIR, or pass --socket PATH to the daemon's own)", file=sys.stderr)
+        return EX_NOPERM
     except ControlError as e:
         print(f"error: {e}", file=sys.stderr)
         return EX_UNAVAILABLE
@@ -36,13 +40,16 @@ def cmd_ctl(args: argparse.Namespace) -> int:
         return 1
     if args.action == "status":
         print(json.dumps(answer["status"], indent=2))
+    elif args.action == "ui-url":
+        print(answer["url"])
     else:
         print(f"override: {answer['override'] or 'none (robots follow the wearer)'}")
     return 0
 
 
 def add_commands(sub: Any) -> None:
-    p = sub.add_parser("ctl", help="operator override: hover, land or resume every robot; status")
+    p = sub.add_parser("ctl", help="operator override: hover, land or resume every robot; status; "
+                                   "ui-url (the live view's URL with its token)")
     p.add_argument("action", choices=COMMANDS)
     p.add_argument("--socket", type=Path, default=None, help="the daemon's control socket (default: found)")
     p.add_argument("--config", type=Path, default=None, help="read control.socket from this config")

@@ -50,6 +50,11 @@ def cmd_run(args: argparse.Namespace) -> int:
     except ModelError as e:
         print(f"config error: model: {e}", file=sys.stderr)
         return EX_CONFIG
+    # Descriptors for the source, the robots and the operator however many clients come (the
+    # control socket and the live view also stop accepting before the limit: components/listen.py).
+    from uwbposed.components.listen import raise_fd_limit
+
+    raise_fd_limit()
     # systemd notify (a no-op unless started by systemd), then the operator's control socket.
     service.components.append(notify_component)
     if cfg.root.control.enabled:

@@ -6,12 +6,20 @@ robot (in its safe state, or landed) until ``resume``; the runners wake on the m
 so the command reaches the robots at once, not at their next tick.
 
 Wire protocol (one request per connection): the client sends one line, ``hover``, ``land``,
-``resume`` or ``status``; the server answers one JSON object and closes::
+``resume``, ``status`` or ``ui-url``; the server answers one JSON object and closes::
 
     {"ok": true, "override": "hover"}            {"ok": false, "error": "unknown command 'fly'"}
 
-The socket is owner-only (0600) in a directory that is not world-writable (created 0700 when
-the daemon makes it), so only the service user (and root) can drive the robots.
+The socket is owner-only (0600) in a directory nobody else can write (created 0700 when the
+daemon makes it), so only the service user (and root) can drive the robots. Both sides check the
+other: the daemon serves only peers of its own user or root (SO_PEERCRED), and the client talks
+only to a socket that no other user could have put there (:func:`check_socket`: its directory
+and the socket belong to the client's user or root, or the directory was made by root, as
+systemd's ``RuntimeDirectory=``) and whose listening process is the socket's owner or root. An
+impostor's socket (``/tmp/uwbposed-<uid>/`` made first by another user) is refused loudly.
+
+At most ``MAX_CONNECTIONS`` clients at once (:mod:`uwbposed.components.listen`); one more is
+answered ``busy`` and closed.
 """
 
 from __future__ import annotations
@@ -22,10 +30,13 @@ import json
 import os
 import socket
 import stat
+import struct
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import structlog
+
+from uwbposed.components.listen import Gate, fd_limit
 
 if TYPE_CHECKING:
     from uwbposed.service import Service
@@ -36,11 +47,19 @@ SOCKET_NAME = "control.sock"
 SYSTEM_DIR = Path("/run/uwbposed")  # systemd's RuntimeDirectory=uwbposed
 REQUEST_TIMEOUT_S = 2.0  # a client that sends nothing for this long is dropped
 MAX_REQUEST_BYTES = 256
-COMMANDS = ("hover", "land", "resume", "status")
+MAX_CONNECTIONS = 8  # clients at once
+ACCEPT_RATE_PER_S = 200.0
+FD_RESERVE_FRACTION = 16  # stops accepting with fewer than limit/16 descriptors left (the view stops at 1/4)
+BUSY = b'{"ok": false, "error": "busy: too many control connections at once"}\n'
+COMMANDS = ("hover", "land", "resume", "status", "ui-url")
 
 
 class ControlError(Exception):
     pass
+
+
+class UntrustedSocket(ControlError):
+    """The socket, its directory or the process behind it could be another user's."""
 
 
 def _user_dir() -> Path:
@@ -84,7 +103,9 @@ def client_path(given: Path | None) -> Path:
                        + "); is the daemon running? pass --socket PATH")
 
 
-def _prepare_dir(d: Path) -> None:
+def prepare_dir(d: Path) -> None:
+    """The daemon's runtime directory: made 0700 if missing, else refused unless it is ours (or
+    root's) and nobody else can write in it."""
     if not d.exists():
         d.mkdir(mode=0o700, parents=True)
         return
@@ -92,10 +113,45 @@ def _prepare_dir(d: Path) -> None:
     if not stat.S_ISDIR(st.st_mode):
         raise ControlError(f"{d} is not a directory")
     if st.st_uid not in (os.getuid(), 0):
-        raise ControlError(f"{d} belongs to another user (uid {st.st_uid})")
-    if st.st_mode & stat.S_IWOTH:
-        # Anyone could swap our socket for theirs in a world-writable directory.
-        raise ControlError(f"{d} is world-writable; put the control socket in a private directory")
+        raise ControlError(f"{d} belongs to another user (uid {st.st_uid}), who could pose as this daemon; "
+                           "set XDG_RUNTIME_DIR or control.socket to a directory of your own")
+    if st.st_mode & (stat.S_IWGRP | stat.S_IWOTH):
+        # Anyone else could swap our socket for theirs in a directory they can write.
+        raise ControlError(f"{d} is writable by other users; put the control socket in a private directory")
+
+
+def _trusted(uid: int) -> bool:
+    return uid in (os.getuid(), 0)
+
+
+def check_socket(path: Path) -> None:
+    """Refuse (:class:`UntrustedSocket`) a control socket another user could have made: its
+    directory must be nobody else's to write in, and belong to this user or root, or have been
+    made by root (in a root-owned directory nobody else can write, as /run/uwbposed); the socket
+    must be the directory owner's, this user's or root's, and owner-only as the daemon makes it."""
+    d = Path(os.path.realpath(path.parent))
+    st = d.stat()
+    if st.st_mode & (stat.S_IWGRP | stat.S_IWOTH):
+        raise UntrustedSocket(f"{d} is writable by other users: anyone could have put {path.name} there")
+    if not _trusted(st.st_uid):
+        parent = d.parent.stat()
+        if not (parent.st_uid == 0 and not parent.st_mode & (stat.S_IWGRP | stat.S_IWOTH)):
+            raise UntrustedSocket(f"{d} belongs to uid {st.st_uid}, not to you (uid {os.getuid()}) or root: "
+                                  "another user may be posing as the daemon")
+    sst = (d / path.name).lstat()
+    if not stat.S_ISSOCK(sst.st_mode):
+        raise UntrustedSocket(f"{path} is not a socket")
+    if sst.st_uid not in (os.getuid(), 0, st.st_uid):
+        raise UntrustedSocket(f"{path} belongs to uid {sst.st_uid}, not to the directory's owner, you or root")
+    if stat.S_IMODE(sst.st_mode) & 0o077:
+        raise UntrustedSocket(f"{path} is not owner-only (mode {stat.S_IMODE(sst.st_mode):o}): "
+                              "uwbposed never makes it so")
+
+
+def peer_uid(sock: socket.socket) -> int:
+    """The user id of the process at the other end of a connected Unix socket (SO_PEERCRED)."""
+    _, uid, _ = struct.unpack("3i", sock.getsockopt(socket.SOL_SOCKET, socket.SO_PEERCRED, struct.calcsize("3i")))
+    return int(uid)
 
 
 def _remove_stale(path: Path) -> None:
@@ -120,7 +176,7 @@ def _remove_stale(path: Path) -> None:
 
 def bind_socket(path: Path) -> socket.socket:
     """A listening Unix socket at ``path``, owner-only (0600) from the moment it exists."""
-    _prepare_dir(path.parent)
+    prepare_dir(path.parent)
     _remove_stale(path)
     sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
     old = os.umask(0o177)  # the socket file is created by bind(): make it 0600 right away
@@ -132,7 +188,7 @@ def bind_socket(path: Path) -> socket.socket:
     finally:
         os.umask(old)
     os.chmod(path, 0o600)
-    sock.listen(8)
+    sock.listen(MAX_CONNECTIONS * 4)
     sock.setblocking(False)
     return sock
 
@@ -144,6 +200,10 @@ def handle_request(service: Service, text: str) -> dict[str, Any]:
     if command in ("hover", "land", "resume"):
         service.override(command)
         return {"ok": True, "override": None if command == "resume" else command}
+    if command == "ui-url":
+        if service.ui_url is None:
+            return {"ok": False, "error": "the live view is not running (no ui: section in the config, or it failed)"}
+        return {"ok": True, "url": service.ui_url}
     return {"ok": False, "error": f"unknown command {command[:40]!r}; commands are {', '.join(COMMANDS)}"}
 
 
@@ -170,8 +230,8 @@ async def control_component(service: Service) -> None:
                 reply: dict[str, Any] = {"ok": False, "error": "request too long"}
             else:
                 reply = handle_request(service, text)
-            # Overrides are state changes (INFO, and the service logs a WARNING); status polls are not.
-            report = log.debug if text.strip() == "status" else log.info
+            # Overrides are state changes (INFO, and the service logs a WARNING); the rest are not.
+            report = log.debug if text.strip() in ("status", "ui-url") else log.info
             report("control_request", command=text.strip()[:40], ok=reply["ok"])
             writer.write(json.dumps(reply, default=str).encode("utf-8") + b"\n")
             await writer.drain()
@@ -182,25 +242,47 @@ async def control_component(service: Service) -> None:
             with contextlib.suppress(OSError):
                 await writer.wait_closed()
 
-    server = await asyncio.start_unix_server(serve, sock=sock, limit=MAX_REQUEST_BYTES * 4)
+    clients: set[asyncio.Task[None]] = set()
+
+    async def admit(conn: socket.socket) -> None:
+        reader, writer = await asyncio.open_unix_connection(sock=conn, limit=MAX_REQUEST_BYTES * 4)
+        task = asyncio.create_task(serve(reader, writer), name="control-client")
+        clients.add(task)
+        task.add_done_callback(clients.discard)
+
+    def check(conn: socket.socket) -> str | None:
+        return None if _trusted(peer_uid(conn)) else "peer"  # the socket's mode is not all that stands guard
+
+    gate = Gate("control", sock, admit, limit=MAX_CONNECTIONS, rate_per_s=ACCEPT_RATE_PER_S,
+                reserve=fd_limit() // FD_RESERVE_FRACTION, refusal=BUSY, check=check)
     log.info("control_listening", path=str(path))
     try:
-        await asyncio.Event().wait()  # serve until the service cancels us
+        await gate.serve()  # until the service cancels us
     finally:
-        server.close()
+        sock.close()
+        gate.refusals.close()
+        for t in clients:
+            t.cancel()
         # Never swallow a cancel here; a client still connected only costs the wait.
-        with contextlib.suppress(OSError, TimeoutError):
-            await asyncio.wait_for(server.wait_closed(), 0.5)
+        if clients:
+            await asyncio.wait(clients, timeout=0.5)
         with contextlib.suppress(OSError):
             path.unlink()
 
 
 # -- the client -----------------------------------------------------------------------------------
 def request(path: Path, command: str, timeout_s: float = REQUEST_TIMEOUT_S) -> dict[str, Any]:
-    """Send one command to the daemon and return its JSON answer (blocking; for the CLI)."""
+    """Send one command to the daemon and return its JSON answer (blocking; for the CLI). Raises
+    :class:`UntrustedSocket` before sending anything to a socket another user could have made."""
+    check_socket(path)
+    owner = path.lstat().st_uid
     with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
         s.settimeout(timeout_s)
         s.connect(str(path))
+        uid = peer_uid(s)
+        if uid != owner and not _trusted(uid):
+            raise UntrustedSocket(f"the process listening on {path} runs as uid {uid}, not as the socket's owner "
+                                  f"(uid {owner}), you or root: another user may be posing as the daemon")
         s.sendall(command.encode("ascii") + b"\n")
         chunks: list[bytes] = []
         while True:
