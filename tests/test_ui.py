@@ -25,10 +25,12 @@ TOKEN = "s3cret-token-for-tests"
 
 
 def _service(log: Path, model: Path, speed: float = 0.0, jsonl: io.StringIO | None = None,
-             ui: dict[str, Any] | None = None) -> Service:
+             ui: dict[str, Any] | None = None, runtime_dir: Path | None = None) -> Service:
     data: dict[str, Any] = {"source": {"replay": str(log)}, "robots": [{"name": "c", "type": "console"}]}
     if ui is not None:
         data["ui"] = ui
+    if runtime_dir is not None:  # where the ui component keeps its override token
+        data["control"] = {"socket": str(runtime_dir / "control.sock")}
     return Service(parse_config(data), model=PostureModel.load(model), speed=speed, jsonl=jsonl)
 
 
@@ -101,7 +103,10 @@ async def test_status_and_page_on_loopback_without_token(demo_log: Path, tiny_mo
         # A page on another site reaching us through DNS rebinding, or posting a form to us.
         async with http.get(ui.url + "api/status", headers={"Host": "evil.example:80"}) as r:
             assert r.status == 403
-        async with http.post(ui.url + "api/override/resume", headers={"Origin": "http://evil.example"}) as r:
+        assert ui.operator_url is not None
+        token = ui.operator_url.split("?token=")[1]
+        async with http.post(ui.url + "api/override/resume", headers={"Origin": "http://evil.example",
+                                                                      "Authorization": f"Bearer {token}"}) as r:
             assert r.status == 403
         async with http.get(ui.url + "static/../server.py") as r:
             assert r.status in (403, 404)
@@ -135,8 +140,17 @@ async def test_token_is_enforced(demo_log: Path, tiny_model: Path) -> None:
 
 async def test_override_reaches_the_service(demo_log: Path, tiny_model: Path) -> None:
     svc = _service(demo_log, tiny_model)
-    async with UiServer(svc, "127.0.0.1:0") as ui, aiohttp.ClientSession() as http:
+    jar = aiohttp.CookieJar(unsafe=True)
+    async with UiServer(svc, "127.0.0.1:0") as ui, aiohttp.ClientSession(cookie_jar=jar) as http:
         mb = svc.runners[0].mailbox
+        # Reading is open on loopback; an override is not, whoever the local user.
+        async with http.post(f"{ui.url}api/override/hover") as r:
+            assert r.status == 401 and "ctl ui-url" in await r.text()
+        assert mb.override is None and svc.override_state is None
+        # The operator's URL (what `uwbposed ctl ui-url` prints) sets the cookie the page's buttons send.
+        assert ui.operator_url is not None and ui.operator_url.startswith(f"{ui.url}?token=")
+        async with http.get(ui.operator_url) as r:
+            assert r.status == 200
         for command, expect in (("hover", "hover"), ("land", "land"), ("resume", None)):
             async with http.post(f"{ui.url}api/override/{command}") as r:
                 assert r.status == 200
@@ -146,6 +160,12 @@ async def test_override_reaches_the_service(demo_log: Path, tiny_model: Path) ->
                 assert (await r.json())["override"] == expect
         async with http.post(f"{ui.url}api/override/takeoff") as r:
             assert r.status in (404, 405)
+    async with UiServer(svc, "127.0.0.1:0", override_token=TOKEN) as ui, aiohttp.ClientSession() as http:
+        async with http.post(f"{ui.url}api/override/hover", headers={"Authorization": "Bearer wrong-token"}) as r:
+            assert r.status == 401
+        async with http.post(f"{ui.url}api/override/hover", headers={"Authorization": f"Bearer {TOKEN}"}) as r:
+            assert r.status == 200
+        assert mb.override == "hover"
 
 
 async def test_an_event_per_frame_while_replaying(demo_log: Path, tiny_model: Path) -> None:
@@ -205,20 +225,20 @@ async def test_a_failing_view_never_stops_the_pipeline(demo_log: Path, tiny_mode
     assert svc.pipeline.assembler.stats.frames > 300 and svc.pipeline.postures["land"] == 1
 
 
-async def test_ui_component_runs_with_the_service(demo_log: Path, tiny_model: Path) -> None:
-    svc = _service(demo_log, tiny_model, ui={"listen": "127.0.0.1:0"})
+async def test_ui_component_runs_with_the_service(demo_log: Path, tiny_model: Path, tmp_path: Path) -> None:
+    svc = _service(demo_log, tiny_model, ui={"listen": "127.0.0.1:0"}, runtime_dir=tmp_path)
     svc.components.append(ui_component)
     assert await svc.run() == 0
     # Stopped with the service, and unhooked from it.
     assert svc.pipeline.listeners == [] and svc.command_listeners == []
 
 
-async def test_busy_port_is_reported_not_fatal(demo_log: Path, tiny_model: Path) -> None:
+async def test_busy_port_is_reported_not_fatal(demo_log: Path, tiny_model: Path, tmp_path: Path) -> None:
     svc = _service(demo_log, tiny_model)
     async with UiServer(svc, "127.0.0.1:0") as first:
         assert first.url is not None
         port = first.url.rsplit(":", 1)[1].strip("/")
-        svc2 = _service(demo_log, tiny_model, ui={"listen": f"127.0.0.1:{port}"})
+        svc2 = _service(demo_log, tiny_model, ui={"listen": f"127.0.0.1:{port}"}, runtime_dir=tmp_path)
         svc2.components.append(ui_component)
         assert await svc2.run() == 0
 
@@ -234,17 +254,21 @@ def test_replay_with_ui_serves_until_interrupted(demo_log: Path, tiny_model: Pat
                             env={**os.environ, "PYTHONUNBUFFERED": "1"})
     try:
         assert proc.stderr is not None
-        url = None
+        url = operator_url = None
         for line in proc.stderr:
             if line.startswith("ui: http://"):
-                url = line.split()[1]
+                # ui: http://127.0.0.1:PORT/ (overrides: http://127.0.0.1:PORT/?token=...)
+                url, operator_url = line.split()[1], line.split()[3].rstrip(")")
             if "replay finished" in line:
                 break
         assert url is not None and url.startswith("http://127.0.0.1:")
         status = asyncio.run(_get_json(url + "api/status"))
         assert status["source"]["finished"] is True
         assert status["frames"] > 300
-        assert asyncio.run(_post_status(url + "api/override/hover")) == 409  # nothing left to hold
+        assert operator_url is not None and operator_url.startswith(url + "?token=")
+        token = operator_url.split("?token=")[1]
+        assert asyncio.run(_post_status(url + "api/override/hover")) == 401  # the terminal's token is needed
+        assert asyncio.run(_post_status(url + "api/override/hover", token)) == 409  # nothing left to hold
         proc.send_signal(signal.SIGINT)
         _, err = proc.communicate(timeout=10)
         assert proc.returncode == 0, err
@@ -261,6 +285,7 @@ async def _get_json(url: str) -> Any:
         return await r.json()
 
 
-async def _post_status(url: str) -> int:
-    async with aiohttp.ClientSession() as http, http.post(url) as r:
+async def _post_status(url: str, token: str | None = None) -> int:
+    headers = {"Authorization": f"Bearer {token}"} if token else {}
+    async with aiohttp.ClientSession() as http, http.post(url, headers=headers) as r:
         return r.status

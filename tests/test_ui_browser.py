@@ -107,7 +107,7 @@ class LiveReplay(threading.Thread):
                           model=PostureModel.load(self.model), speed=SPEED, jsonl=self.jsonl)
             self.service, self.drone = svc, drone
             async with UiServer(svc, "127.0.0.1:0", queue_events=100_000) as ui:
-                self.url = ui.url
+                self.url = ui.operator_url  # what `uwbposed ctl ui-url` prints: the buttons need its token
                 self.ready.set()
                 async with asyncio.timeout(WAIT_S):
                     await ui.viewer_connected.wait()

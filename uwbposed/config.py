@@ -141,7 +141,11 @@ def is_loopback(host: str) -> bool:
 
 class UiConfig(_Strict):
     listen: str = Field("127.0.0.1:8080", description="HOST:PORT of the web UI; loopback unless a token is set")
-    token: str | None = Field(None, min_length=8, description="required to bind a non-loopback address")
+    token: str | None = Field(None, min_length=8, description="needed by every request; required to bind a "
+                              "non-loopback address (without it, overrides need the generated one: "
+                              "`uwbposed ctl ui-url`)")
+    max_connections: int = Field(64, ge=1, le=1024, description="open connections at once (viewers, page loads); "
+                                 "one more is answered 503 and closed")
 
     @field_validator("listen")
     @classmethod

@@ -340,7 +340,11 @@ function setLink(ok, label) {
 function connect() {
   const es = new EventSource(withToken("api/events"));
   es.onopen = () => setLink(true, "connected");
-  es.onerror = () => setLink(false, "disconnected — retrying");
+  es.onerror = () => {
+    setLink(false, "disconnected — retrying");
+    // A refusal (503: the server is at its connection limit) closes the stream for good: retry.
+    if (es.readyState === EventSource.CLOSED) setTimeout(connect, 5000);
+  };
   es.addEventListener("hello", (e) => {
     const hello = JSON.parse(e.data);
     ui.hello = hello;
@@ -385,7 +389,8 @@ for (const btn of document.querySelectorAll("button[data-command]")) {
       const r = await fetch(`api/override/${cmd}`, {
         method: "POST", headers: token ? {Authorization: `Bearer ${token}`} : {},
       });
-      if (!r.ok) throw new Error(`${r.status} ${await r.text()}`);
+      // 401: the page was opened without the token (open the URL `uwbposed ctl ui-url` prints).
+      if (!r.ok) throw new Error(await r.text());
       text(out, cmd === "resume" ? "Resumed: postures drive the robots again." : `Sent ${cmd}: robots held until resume.`);
     } catch (err) {
       text(out, `Failed: ${err.message}`);
