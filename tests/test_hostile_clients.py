@@ -97,6 +97,22 @@ async def test_connections_beyond_the_cap_are_refused_and_logged_once(demo_log: 
     assert [(e["kind"], e["count"]) for e in events] == [("full", 1), ("full", 19)]
 
 
+async def test_idle_connections_make_room_for_a_client_that_asks(demo_log: Path, tiny_model: Path) -> None:
+    """Off loopback the token is checked only once a request comes: idle connections filling the
+    view must not keep the operator's page out."""
+    svc = _replay_service(demo_log, tiny_model)
+    async with UiServer(svc, "127.0.0.1:0", max_connections=2) as ui:
+        assert ui.url is not None and ui.gate is not None
+        idle = [await _connect(ui.url) for _ in range(2)]
+        await eventually(lambda: ui.gate is not None and ui.gate.active == 2)
+        async with _events(ui.url) as (reader, _):
+            assert (await reader.readuntil(b"event: hello\n")).startswith(b"HTTP/1.1 200")
+        assert await _read_until_closed(idle[0][0]) == b""  # the oldest idle one made room
+        assert ui.gate.refusals.total == {"evicted": 1}
+        for _, w in idle:
+            w.close()
+
+
 async def test_idle_and_half_sent_requests_are_closed(demo_log: Path, tiny_model: Path,
                                                       monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(ui_server, "REQUEST_TIMEOUT_S", 0.2)

@@ -4,7 +4,9 @@ The live view's TCP port and the control socket are each served by a :class:`Gat
 only accept loop:
 
 - at most ``limit`` connections open at once; one beyond is accepted, sent a short refusal and
-  closed at once (no parser, no task: a few microseconds);
+  closed at once (no parser, no task: a few microseconds), unless ``make_room`` closes one that
+  has not yet said anything (the live view's: so idle connections cannot keep clients out that
+  ask at once);
 - at most ``rate_per_s`` accepts a second (a bucket of ``limit``): past it the listening socket is
   not read until a token is due, so a connect flood waits in the kernel's backlog, costing the
   event loop nothing;
@@ -12,8 +14,9 @@ only accept loop:
   the lowest free descriptor, so its number tells how full the table is; the live view's reserve is
   larger than the control socket's, so the view stops first and the source, the robots and the
   operator keep the last descriptors;
-- an accept that fails for want of descriptors or memory (EMFILE, ENFILE, ENOBUFS, ENOMEM) pauses
-  accepting for ``ACCEPT_PAUSE_S`` instead of spinning on a socket that stays readable.
+- an accept that fails (EMFILE, ENFILE, ENOBUFS, ENOMEM, anything but a client gone before it
+  was accepted) pauses accepting for ``ACCEPT_PAUSE_S`` instead of spinning on a socket that
+  stays readable, and never ends the loop: the operator's socket must keep being served.
 
 Every refusal is counted by kind (:class:`Refusals`) and logged once per kind per
 ``REFUSAL_LOG_INTERVAL_S`` with the count since the last, never once per connection.
@@ -25,7 +28,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import errno
 import resource
 import socket
 import time
@@ -39,7 +41,6 @@ log = structlog.get_logger("uwbposed.components.listen")
 FD_LIMIT_TARGET = 65536  # the soft limit asked for at start (never above the hard limit)
 ACCEPT_PAUSE_S = 0.5  # after an accept failed for want of descriptors or memory
 REFUSAL_LOG_INTERVAL_S = 10.0
-OUT_OF_RESOURCES = (errno.EMFILE, errno.ENFILE, errno.ENOBUFS, errno.ENOMEM)
 
 
 def fd_limit() -> int:
@@ -74,12 +75,13 @@ class Refusals:
         self._pending: Counter[str] = Counter()
         self._windows: dict[str, asyncio.TimerHandle] = {}
 
-    def add(self, kind: str) -> None:
+    def add(self, kind: str, error: str | None = None) -> None:
         self.total[kind] += 1
         if kind in self._windows:
             self._pending[kind] += 1
             return
-        log.warning("connections_refused", listener=self.listener, kind=kind, count=1)
+        extra = {"error": error} if error else {}
+        log.warning("connections_refused", listener=self.listener, kind=kind, count=1, **extra)
         self._windows[kind] = asyncio.get_running_loop().call_later(self.interval_s, self._flush, kind)
 
     def _flush(self, kind: str) -> None:
@@ -103,11 +105,13 @@ class Refusals:
 class Gate:
     """Accept on ``sock`` (listening, non-blocking) until cancelled; each admitted connection goes
     to ``admit`` (awaited: it hands the socket to its transport and returns). ``check`` may refuse
-    a connection by returning a kind (the control socket's peer credentials)."""
+    a connection by returning a kind (the control socket's peer credentials); ``make_room``, called
+    when full, may close a connection to let the new one in (True if it did)."""
 
     def __init__(self, name: str, sock: socket.socket, admit: Callable[[socket.socket], Awaitable[None]], *,
                  limit: int, rate_per_s: float, reserve: int, refusal: bytes,
-                 check: Callable[[socket.socket], str | None] | None = None) -> None:
+                 check: Callable[[socket.socket], str | None] | None = None,
+                 make_room: Callable[[], bool] | None = None) -> None:
         self.name = name
         self.sock = sock
         self.limit = limit
@@ -117,6 +121,7 @@ class Gate:
         self.fd_ceiling = fd_limit() - reserve  # an accepted descriptor this high: too few left
         self._admit = admit
         self._check = check
+        self._make_room = make_room
         self._open: set[socket.socket] = set()
         self._tokens = float(limit)
         self._filled_at = time.monotonic()
@@ -133,10 +138,10 @@ class Gate:
             await self._take_token()
             try:
                 conn, _ = await loop.sock_accept(self.sock)
+            except ConnectionAbortedError:
+                continue  # the client left before it was accepted
             except OSError as e:
-                if e.errno not in OUT_OF_RESOURCES:
-                    raise
-                self.refusals.add("accept_failed")  # the connection waits in the backlog
+                self.refusals.add("accept_failed", f"{type(e).__name__}: {e}")  # it waits in the backlog
                 await asyncio.sleep(ACCEPT_PAUSE_S)
                 continue
             kind = self._refuse_kind(conn)
@@ -153,7 +158,8 @@ class Gate:
     def _refuse_kind(self, conn: socket.socket) -> str | None:
         if conn.fileno() >= self.fd_ceiling:
             return "descriptors"
-        if len(self._open) >= self.limit and self.active >= self.limit:
+        full = len(self._open) >= self.limit and self.active >= self.limit
+        if full and not (self._make_room is not None and self._make_room()):
             return "full"
         return self._check(conn) if self._check is not None else None
 

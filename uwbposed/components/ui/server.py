@@ -181,7 +181,7 @@ class UiServer:
         self._runner: web.AppRunner | None = None
         self._sock: socket.socket | None = None
         self._tasks: list[asyncio.Task[None]] = []
-        self._awaiting_request: dict[asyncio.BaseTransport, asyncio.TimerHandle] = {}
+        self._awaiting_request: dict[asyncio.Transport, asyncio.TimerHandle] = {}
 
     # -- lifecycle ------------------------------------------------------------------------
     async def start(self) -> str:
@@ -205,7 +205,7 @@ class UiServer:
         self.url = f"http://{f'[{host}]' if ':' in host else host}:{port}/"
         self.operator_url = f"{self.url}?token={self._secret}"
         self.gate = Gate("ui", sock, self._admit, limit=self.max_connections, rate_per_s=ACCEPT_RATE_PER_S,
-                         reserve=fd_limit() // FD_RESERVE_FRACTION, refusal=REFUSAL)
+                         reserve=fd_limit() // FD_RESERVE_FRACTION, refusal=REFUSAL, make_room=self._evict_idle)
         self.service.pipeline.listeners.append(self._on_frame)
         self.service.command_listeners.append(self._on_command)
         self.service.ui_url = self.operator_url
@@ -263,7 +263,21 @@ class UiServer:
         transport, _ = await loop.connect_accepted_socket(self._runner.server, conn)
         self._awaiting_request[transport] = loop.call_later(REQUEST_TIMEOUT_S, self._no_request, transport)
 
-    def _no_request(self, transport: asyncio.BaseTransport) -> None:
+    def _evict_idle(self) -> bool:
+        """Full: close the oldest connection that has not sent a request yet, if any, so that idle
+        connections (off loopback: before any token was checked) never keep out a client that asks."""
+        while self._awaiting_request:
+            transport, handle = next(iter(self._awaiting_request.items()))
+            del self._awaiting_request[transport]
+            handle.cancel()
+            if not transport.is_closing():
+                assert self.gate is not None
+                self.gate.refusals.add("evicted")
+                transport.abort()
+                return True
+        return False
+
+    def _no_request(self, transport: asyncio.Transport) -> None:
         del self._awaiting_request[transport]
         if not transport.is_closing():
             assert self.gate is not None
