@@ -252,6 +252,7 @@ class Service:
         self.components: list[Component] = []
         self.override_state: str | None = None  # the operator's hover/land, until resume
         self.control_socket: Path | None = None  # set by the control component once listening
+        self.ui_url: str | None = None  # the live view's URL with its token, set by the ui component (ctl ui-url)
         self._source_task: asyncio.Task[None] | None = None
         # The live source's state (its fault, the gate's counters); None in a replay.
         self.source_state: SourceState | None = None
