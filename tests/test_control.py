@@ -174,3 +174,23 @@ async def test_status_without_robots_and_a_stale_client(tmp_path: Path) -> None:
         svc.stop_event.set()
         await run
     assert not sock.exists()  # removed on exit
+
+
+@pytest.mark.parametrize("mode", [0o777, 0o770])
+def test_run_refuses_to_start_where_its_control_socket_cannot_be_trusted(
+        tmp_path: Path, demo_log: Path, mode: int, capsys: pytest.CaptureFixture[str]) -> None:
+    """A daemon whose operator could be cut off (or impersonated) must not drive robots: exit 77
+    before anything is opened, naming the field."""
+    from uwbposed.cli import main
+
+    shared = tmp_path / "shared"
+    shared.mkdir()
+    shared.chmod(mode)
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text(json.dumps({"source": {"replay": {"file": str(demo_log), "speed": 1}},
+                               "robots": [{"name": "c", "type": "console"}],
+                               "control": {"socket": str(shared / "ctl.sock")}}))
+    assert main(["run", "--config", str(cfg)]) == 77
+    err = capsys.readouterr().err
+    assert err.startswith("error: control.socket: ") and "writable by other users" in err
+    assert "not starting" in err and not (shared / "ctl.sock").exists()

@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from uwbposed.cli.common import examples, load_config, setup_logs
-from uwbposed.exits import EX_CONFIG
+from uwbposed.exits import EX_CONFIG, EX_NOPERM
 
 if TYPE_CHECKING:
     from uwbposed.service import Service
@@ -68,6 +68,15 @@ def cmd_run(args: argparse.Namespace) -> int:
     cfg = load_config(args.config)
     setup_logs(args, cfg.root.log.format, cfg.root.log.level)
     service = _service(cfg)  # everything is checked here; nothing is opened before run()
+    if cfg.root.control.enabled:
+        from uwbposed.components.control import ControlError, preflight
+
+        try:
+            preflight(cfg.root.control.socket)
+        except (ControlError, OSError) as e:
+            print(f"error: control.socket: {e}; not starting: the operator could not hold the robots",
+                  file=sys.stderr)
+            return EX_NOPERM
     # Descriptors for the source, the robots and the operator however many clients come (the
     # control socket and the live view also stop accepting before the limit: components/listen.py).
     from uwbposed.components.listen import raise_fd_limit

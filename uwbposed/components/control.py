@@ -174,6 +174,16 @@ def _remove_stale(path: Path) -> None:
     raise ControlError(f"another uwbposed is already listening on {path}")
 
 
+def preflight(configured: Path | None) -> Path:
+    """Where the daemon will listen, checked before anything is opened: a directory that is not
+    ours to trust, or another daemon on the socket, is a ControlError (``run`` refuses to start:
+    a daemon whose operator cannot stop its robots must not drive them)."""
+    path = server_path(configured)
+    prepare_dir(path.parent)
+    _remove_stale(path)
+    return path
+
+
 def bind_socket(path: Path) -> socket.socket:
     """A listening Unix socket at ``path``, owner-only (0600) from the moment it exists."""
     prepare_dir(path.parent)
