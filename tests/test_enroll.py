@@ -141,6 +141,25 @@ def test_missing_node_is_refused(
     assert "up.uwblog: node(s) 6 never ranged; the model needs nodes 2,3,4,5,6" in err
 
 
+def test_a_recording_whose_first_time_is_damaged_enrolls(
+    tmp_path: Path, tiny_model: Path, enroll_logs: list[Path], capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A first time written in other digits (١٢.٥, which str.isdigit and float() take) lost the
+    whole recording, and enroll blamed the radios ("node(s) 2,3,4,5,6 never ranged"): it is one
+    bad record now."""
+    up = next(p for p in enroll_logs if p.stem == "up")
+    lines = up.read_text(encoding="utf-8").splitlines()
+    first = next(i for i, ln in enumerate(lines) if not ln.startswith("#"))
+    lines[first] = "١٢.٥\t" + lines[first].partition("\t")[2]
+    damaged = tmp_path / "up.uwblog"
+    damaged.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    logs = [damaged if p.stem == "up" else p for p in enroll_logs]
+    rc = main(["enroll", "--base", str(tiny_model), "--output", str(tmp_path / "zoe.onnx"), *map(str, logs)])
+    assert rc == 0, capsys.readouterr().err
+    log = open_uwblog(damaged)
+    assert len(list(log.lines())) == len(list(open_uwblog(up).lines())) - 1 and log.bad_records == 1
+
+
 def test_recordings_of_two_wearers_need_a_name(
     tmp_path: Path, tiny_model: Path, enroll_logs: list[Path], capsys: pytest.CaptureFixture[str]
 ) -> None:

@@ -2,9 +2,11 @@
 
 Each optimised stage is checked against the plain implementation it replaced (kept here as the
 reference, as it was in commit 5dd2ad9): the TIERS line parser, the .uwblog record reader and the
-frame assembler, on generated input (hypothesis) and on a simulated log. One difference is on
-purpose: a .uwblog time such as '²' (a digit to str.isdigit, not to float) used to raise; it is
-now a bad record like any other.
+frame assembler, on generated input (hypothesis) and on a simulated log. Differences on purpose:
+a .uwblog time such as '²' (a digit to str.isdigit, not to float) used to raise, and one in other
+scripts' digits was read: both are bad records now; and which records are damaged by their time
+is decided by their neighbours (reference_times), where a record out of order with the one
+before used to be all there was to it.
 """
 
 from __future__ import annotations
@@ -79,17 +81,30 @@ def reference_records(text: str) -> tuple[list[Line], int]:
         line = raw.rstrip("\r\n")
         tab = line.find("\t")
         ts = line[:tab] if tab > 0 else ""
-        # isdigit() here let '²' through to float(), which raised: the one change, on purpose.
-        if tab < 0 or not ts.replace(".", "", 1).isdecimal():
+        # isdigit() here let '²' through to float(), which raised; and a time is ASCII digits only.
+        if tab < 0 or not (ts.isascii() and ts.replace(".", "", 1).isdigit()):
             bad += 1
             continue
-        t = float(ts)
-        # Damage by time (on purpose): a record that goes back or jumps over an hour ahead.
-        if out and (t < out[-1].t or t - out[-1].t > 3600.0):
-            bad += 1
+        out.append(Line(float(ts), line[tab + 1 :]))
+    kept = reference_times(out)
+    return kept, bad + len(out) - len(kept)
+
+
+def reference_times(records: list[Line]) -> list[Line]:
+    """The records kept by their times, the rule written out on a whole list: a record is kept
+    if it is in order after the last one kept (not before it, at most 3600 s after it; the first
+    one not past 1e11) and one of the next two records does not contradict it (fall between the
+    last one kept and it; with none kept yet, be anywhere but within 3600 s after it)."""
+    kept: list[Line] = []
+    for i, r in enumerate(records):
+        last = kept[-1].t if kept else None
+        if not (r.t <= 1e11 if last is None else last <= r.t <= last + 3600.0):
             continue
-        out.append(Line(t, line[tab + 1 :]))
-    return out, bad
+        later = [x.t for x in records[i + 1 : i + 3]]
+        fits = [r.t <= x <= r.t + 3600.0 if last is None else not last <= x < r.t for x in later]
+        if not later or any(fits):
+            kept.append(r)
+    return kept
 
 
 class ReferenceAssembler:

@@ -20,7 +20,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from tests.test_hot_path import _other, _range_line
+from tests.test_hot_path import _other, _range_line, reference_times
 from uwbposed import service, uwblog
 from uwbposed.config import parse_config
 from uwbposed.devtools.simulate import SimOptions, parse_script, simulate
@@ -37,24 +37,19 @@ _NODES = (2, 3, 4, 5, 6)
 
 
 def original_records(text: str) -> tuple[list[Line], int]:
-    """Uwblog._records as it was before the block reader (bf8c0a5), line by line. (Not
-    test_hot_path's reference_records: that one tests a jump as `t - last > 3600`, which a
-    float rounding can tell apart from the reader's `t <= last + 3600` by one record.) With one
-    rule added since: a first time past MAX_TIME_S (1e11) is damage."""
+    """Uwblog._records as it was before the block reader (bf8c0a5), line by line, with the
+    rules changed since: a time is ASCII digits only, and which records are damaged by their
+    time is test_hot_path's reference_times. (Not test_hot_path's reference_records: that one
+    checks a record's shape its own way.)"""
     out, bad = [], 0
-    lo, hi = -math.inf, 1e11
     for raw in io.StringIO(text, newline="\n"):
         ts, tab, rest = raw.partition("\t")
-        if tab and ts.replace(".", "", 1).isdecimal():
-            t = float(ts)
-            if not lo <= t <= hi:
-                bad += 1
-                continue
-            lo, hi = t, t + 3600.0
-            out.append(Line(t, rest.rstrip("\r\n")))
+        if tab and ts.isascii() and ts.replace(".", "", 1).isdecimal():
+            out.append(Line(float(ts), rest.rstrip("\r\n")))
         elif not raw.startswith("#"):
             bad += 1
-    return out, bad
+    kept = reference_times(out)
+    return kept, bad + len(out) - len(kept)
 
 # -- generated logs --------------------------------------------------------------------------
 
@@ -70,6 +65,7 @@ _good = st.tuples(st.just("good"), st.one_of(st.floats(0, 0.05), st.just(0.0), s
                   _text)
 _damage = st.one_of(
     st.tuples(st.just("back"), st.floats(1e-6, 10.0), _text),  # a time that goes back
+    st.tuples(st.just("moved"), st.sampled_from([0.3, 3000.0, -7200.0, 3600.5, 1e9, -1e9]), _text),  # one time moved
     st.tuples(st.just("jump"), st.sampled_from([3600.0, 3600.000001, 5000.0, 800.0]), _text),  # 3600 is allowed
     st.tuples(st.just("raw"), st.just(0.0), st.sampled_from(
         ["# note", "#", "", "\t3;2", "12\t", "1.2.3\tx", "-1.0\tx", "1e9\tx", "٣.٥\tx", "12.5 x", "\r", ".5\tx",
@@ -87,6 +83,8 @@ def _log_text(t0: float, records: list[tuple[str, object, str]], final_newline: 
             out.append(f"{t:.6f}\t{text}")
         elif kind == "back":
             out.append(f"{t - float(x):.6f}\t{text}")  # type: ignore[arg-type]
+        elif kind == "moved":
+            out.append(f"{max(t + float(x), 0.0):.6f}\t{text}")  # type: ignore[arg-type]
         elif kind == "jump":
             t += float(x)  # type: ignore[arg-type]
             out.append(f"{t:.6f}\t{text}")
@@ -156,14 +154,38 @@ def test_each_shape_of_read_gives_the_original_records(body: str) -> None:
     assert got_bad == bad
 
 
+def _order_after(last: float | None) -> uwblog._TimeOrder:
+    """A _TimeOrder that has kept a record at ``last`` (None: none yet) and holds nothing."""
+    order = uwblog._TimeOrder(Uwblog(Path("<memory>")))
+    if last is not None:
+        list(order.push(LineBlock(np.array([last]), ["x"])))
+        list(order._decide(order._held, final=True))
+    return order
+
+
+def _takes_the_fast_path(text: str, last: float | None) -> bool:
+    """Whether a read of whole lines is turned into columns and kept whole without a decision
+    record by record (the records of the read but its last one kept)."""
+    records = uwblog._fast_records(text)
+    if records is None:
+        return False
+    order = _order_after(last)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(order, "_decide", lambda *a, **k: iter(()))
+        kept = list(order.push(records))
+    return sum(map(len, kept)) == len(records) - 1
+
+
 def test_the_common_read_takes_the_fast_path() -> None:
     good = "".join(f"{1750000000 + i / 16:.6f}\t{i % 3};4;1.{i % 100:02d};1.55;0.00;0.00\n" for i in range(500))
-    fast = uwblog._fast_records(good, None)
+    fast = uwblog._fast_records(good)
     assert fast is not None and len(fast.texts) == 500
-    assert uwblog._fast_records(good, 1750000000.0 - 3600.0) is not None
-    assert uwblog._fast_records(good, 1750000000.0 - 3600.001) is None  # the first record jumps
-    assert uwblog._fast_records(good, 1750000000.1) is None  # the first record goes back
-    assert uwblog._fast_records(good.replace("1.55", "1\t55", 1), None) is None
+    assert _takes_the_fast_path(good, None)
+    assert _takes_the_fast_path(good, 1750000000.0 - 3600.0)
+    assert not _takes_the_fast_path(good, 1750000000.0 - 3600.001)  # the first record jumps
+    assert not _takes_the_fast_path(good, 1750000000.1)  # the first record goes back
+    assert not _takes_the_fast_path(good.replace("1750000010.000000", "1750003000.000000"), None)  # one moved ahead
+    assert uwblog._fast_records(good.replace("1.55", "1\t55", 1)) is None
 
 
 def test_a_file_s_blocks_are_its_lines(demo_log: Path) -> None:
@@ -399,15 +421,14 @@ def _exact_jump() -> tuple[str, str]:
 def test_boundaries_of_the_fast_reader() -> None:
     a, b = _exact_jump()
     over = f"{float(b) + 1e-6:.6f}"
-    for body in (f"{a}\tx\n{a}\ty\n", f"{a}\tx\n{b}\ty\n", f"{a}\tx\n{over}\ty\n"):
+    for body in (f"{a}\tx\n{a}\ty\n{a}\tz\n", f"{a}\tx\n{b}\ty\n{b}\tz\n", f"{a}\tx\n{over}\ty\n{over}\tz\n"):
         want, bad = original_records(body)
-        fast = uwblog._fast_records(body, None)
-        assert (fast is None) == (bad > 0)
+        assert _takes_the_fast_path(body, None) == (bad == 0)
         assert _lines_of(_blocks_of(body, 9)[0]) == want
     # Across two reads: the first record of a read against the last of the one before.
-    assert uwblog._fast_records(f"{a}\tx\n", float(a)) is not None  # the same time again
-    assert uwblog._fast_records(f"{b}\tx\n", float(a)) is not None  # exactly MAX_JUMP_S on
-    assert uwblog._fast_records(f"{over}\tx\n", float(a)) is None
+    assert _takes_the_fast_path(f"{a}\tx\n{a}\ty\n", float(a))  # the same time again
+    assert _takes_the_fast_path(f"{b}\tx\n{b}\ty\n", float(a))  # exactly MAX_JUMP_S on
+    assert not _takes_the_fast_path(f"{over}\tx\n{over}\ty\n", float(a))
 
 
 def test_boundaries_of_push_block() -> None:

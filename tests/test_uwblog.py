@@ -6,7 +6,7 @@ import contextlib
 import io
 import json
 import os
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
@@ -134,3 +134,44 @@ def test_times_going_back_or_jumping_far_ahead_are_damage() -> None:
     log = Uwblog(Path("<memory>"))
     assert [ln.text for ln in log._records(f)] == ["a", "b", "c"]
     assert log.bad_records == 3
+
+
+def _moved(record: str, by: float) -> str:
+    ts, _, text = record.partition("\t")
+    return f"{float(ts) + by:.6f}\t{text}"
+
+
+def _other_digits(record: str) -> str:
+    """The record with a time of 12.5 s written in Arabic-Indic digits (str.isdigit and float()
+    take them)."""
+    return "١٢.٥\t" + record.partition("\t")[2]
+
+
+@pytest.mark.parametrize(("first", "damage"), [
+    pytest.param(False, lambda r: _moved(r, 3000.0), id="one-moved-ahead-3000s"),
+    pytest.param(False, lambda r: _moved(r, -3000.0), id="one-moved-back-3000s"),
+    pytest.param(True, lambda r: _moved(r, -7200.0), id="first-moved-back-7200s"),
+    pytest.param(True, lambda r: _moved(r, 9000.0), id="first-moved-ahead-9000s"),
+    pytest.param(True, _other_digits, id="first-in-other-digits"),
+])
+def test_a_damaged_time_costs_its_own_record_only(good: Path, tmp_path: Path, first: bool,
+                                                   damage: Callable[[str], str]) -> None:
+    """Each reader path, and a replay, drop the one damaged record and keep every other (a time
+    moved 3000 s ahead dropped every record after it, 1,064 of 1,419; a first one moved 7200 s
+    back, all but itself)."""
+    lines = good.read_text().splitlines()
+    header = [ln for ln in lines if ln.startswith("#")]
+    records = lines[len(header):]
+    at = 0 if first else len(records) // 3
+    records[at] = damage(records[at])
+    p = tmp_path / "damaged.uwblog"
+    p.write_text("\n".join(header + records) + "\n")
+    want = list(open_uwblog(good).lines())
+    del want[at]
+    by_lines, by_blocks = open_uwblog(p), open_uwblog(p)
+    assert list(by_lines.lines()) == want and by_lines.bad_records == 1
+    blocks = list(by_blocks.blocks(256))
+    assert [(t, x) for b in blocks for t, x in zip(b.t.tolist(), b.texts, strict=True)] == want
+    assert by_blocks.bad_records == 1
+    rc, err = _replay(str(p), "--no-model")
+    assert rc == 0 and json.loads(err.strip().splitlines()[-1])["summary"]["lines"] == len(want)

@@ -11,8 +11,9 @@
 The first line names the format and its version. Then optional ``# key: value`` header lines.
 Then one line per serial line received: the unix receive time in seconds with six decimals, a
 tab, and the line as received without CR/LF, decoded as UTF-8 with ``errors='backslashreplace'``.
-A reader skips (and counts) lines that do not have this shape, so a truncated or damaged file
-loses only its damaged lines.
+A reader skips (and counts) lines that do not have this shape (the time is ASCII digits and one
+'.'), and records whose time does not fit their neighbours' (see _TimeOrder), so a truncated or
+damaged file loses only its damaged lines.
 """
 
 from __future__ import annotations
@@ -20,7 +21,6 @@ from __future__ import annotations
 import contextlib
 import io
 import itertools
-import math
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,7 +34,7 @@ from uwbposed.types import Line, LineBlock, byte_rows
 _Offsets = npt.NDArray[np.intp]
 
 MAGIC = "# uwbposed-log 1"
-MAX_JUMP_S = 3600.0  # a record this far ahead of the one before is damaged, not a pause
+MAX_JUMP_S = 3600.0  # a record further ahead of the one before is damaged, not a pause
 MAX_TIME_S = 1e11  # a record time past this (the year 5138) is damaged (and keeps time * rate finite)
 READ_CHARS = 1 << 18  # a reader's read: some 6000 lines, checked and split at once
 READ_BYTES = 1 << 18  # the same for blocks(), which reads bytes
@@ -113,64 +113,148 @@ class Uwblog:
 
     def _blocks(self, f: TextIO) -> Iterator[LineBlock]:
         """The records after the header, read READ_CHARS at a time: each read's whole lines are
-        checked at once and, in the common case (every record good, see _fast_records), turned
-        into columns by whole-array operations; a read with any other line goes record by record
-        (_slow_records), the one definition of what a good record is."""
-        last: float | None = None  # the time of the last record accepted (bounds the next one)
+        checked at once and, in the common case (every line a record of the usual shape, see
+        _fast_records), turned into columns by whole-array operations; a read with any other
+        line goes line by line (_parsed_records, the one definition of a record's shape). Then
+        _TimeOrder keeps the records whose times fit their neighbours'."""
+        order = _TimeOrder(self)
         for lines in _whole_lines(f.read, READ_CHARS, "\n"):
-            block = self._records_of(lines, last)
-            if block.texts:
-                last = float(block.t[-1])
-                yield block
+            yield from order.push(self._records_of(lines))
+        yield from order.end()
 
     def _byte_blocks(self, f: BinaryIO) -> Iterator[LineBlock]:
         """_blocks over the file's bytes, READ_BYTES at a time: a read of ASCII bytes whose every
-        record is good and of the usual shape (_fast_columns, as for _fast_records) is a raw
+        line is a record of the usual shape (_fast_columns, as for _fast_records) is a raw
         block, its texts left in the bytes; any other read is decoded as the text reader decodes
         it and goes _blocks' way. (A read is whole lines: a '\n' ends any UTF-8 sequence, so
         decoding each read on its own gives the text of the whole file.)"""
-        last: float | None = None
+        order = _TimeOrder(self)
         for lines in _whole_lines(f.read, READ_BYTES, b"\n"):
-            block = self._byte_records_of(lines, last)
-            if len(block):
-                last = float(block.t[-1])
-                yield block
+            yield from order.push(self._byte_records_of(lines))
+        yield from order.end()
 
-    def _byte_records_of(self, raw: bytes, last: float | None) -> LineBlock:
+    def _byte_records_of(self, raw: bytes) -> LineBlock:
         if not raw.isascii():
-            return self._records_of(raw.decode("utf-8", errors="backslashreplace"), last)
-        fast = None if b"\r" in raw else _fast_columns(raw, last)
+            return self._records_of(raw.decode("utf-8", errors="backslashreplace"))
+        fast = None if b"\r" in raw else _fast_columns(raw)
         if fast is None:
-            return self._slow_records(raw.decode("ascii"), last)
+            return self._parsed_records(raw.decode("ascii"))
         t, tabs, ends = fast
         return LineBlock(t, raw=(raw, tabs + 1, ends))
 
-    def _records_of(self, text: str, last: float | None) -> LineBlock:
-        fast = _fast_records(text, last)
-        return fast if fast is not None else self._slow_records(text, last)
+    def _records_of(self, text: str) -> LineBlock:
+        fast = _fast_records(text)
+        return fast if fast is not None else self._parsed_records(text)
 
-    def _slow_records(self, text: str, last: float | None) -> LineBlock:
-        """The good records of whole lines, one by one; the others counted in bad_records."""
-        lo, hi = (-math.inf, MAX_TIME_S) if last is None else (last, last + MAX_JUMP_S)  # where the next time may fall
+    def _parsed_records(self, text: str) -> LineBlock:
+        """The records of whole lines, one by one, in file order; lines of any other shape are
+        counted in bad_records (a comment line is not a record, and not bad)."""
         times: list[float] = []
         texts: list[str] = []
         for raw in text.split("\n")[:-1]:
             ts, tab, line = raw.partition("\t")
-            # The time is decimal digits with one '.'; checking keeps exceptions off the common
-            # path. (isdecimal, not isdigit: float() refuses digits such as '²'.)
-            if tab and ts.replace(".", "", 1).isdecimal():
-                t = float(ts)
-                # Records are written in time order: one that goes back, or jumps more than
-                # MAX_JUMP_S ahead, is damage (it would drag the replay's clock with it).
-                if not lo <= t <= hi:
-                    self.bad_records += 1
-                    continue
-                lo, hi = t, t + MAX_JUMP_S
-                times.append(t)
+            # The time is ASCII digits with one '.' (str.isdigit alone takes other scripts'
+            # digits, which float() reads too); checking keeps exceptions off the common path.
+            if tab and ts.isascii() and ts.replace(".", "", 1).isdigit():
+                times.append(float(ts))
                 texts.append(line.rstrip("\r\n"))
             elif not raw.startswith("#"):
                 self.bad_records += 1
         return LineBlock(np.array(times, dtype=np.float64), texts)
+
+
+def _in_order(last: float | None, t: float) -> bool:
+    """Whether a record at ``t`` may follow the last record kept (at ``last``; None: none yet)."""
+    return t <= MAX_TIME_S if last is None else last <= t <= last + MAX_JUMP_S
+
+
+def _leaves_in_place(last: float | None, t: float, later: float) -> bool:
+    """Whether a later record at ``later`` leaves one at ``t`` in place: it does not fall
+    between the last record kept and ``t`` (then ``t`` is too late for it, or ``later`` is
+    damaged itself); with nothing kept yet, it is in order within MAX_JUMP_S after ``t``."""
+    return t <= later <= t + MAX_JUMP_S if last is None else not last <= later < t
+
+
+class _TimeOrder:
+    """Which records a reader keeps, by their times. Records are written in time order, so a
+    time that does not fit its neighbours is damage (it would drag the replay's clock with it):
+    a record is kept if it is in order after the last one kept (not before it, at most
+    MAX_JUMP_S after it; the first one not past MAX_TIME_S) and one of the next two records
+    leaves it in place (_leaves_in_place). So one damaged record costs itself only: a time moved
+    far ahead is dropped and not the records after it that seem to go back; a first time moved
+    far back is dropped and not every record after it that seems to jump.
+
+    Causal, with a delay: each record is decided once the next (rarely the one after) is read,
+    so the last one or two of each read wait for the next read (``held``)."""
+
+    def __init__(self, log: Uwblog) -> None:
+        self._log = log
+        self._last: float | None = None  # the time of the last record kept
+        self._held = LineBlock(np.empty(0, dtype=np.float64), [])  # read, not decided yet (0-2 records)
+
+    def push(self, records: LineBlock) -> Iterator[LineBlock]:
+        """The records kept of those held and these (the next records of the file)."""
+        n, held = len(records), self._held
+        if not n:
+            return
+        # The common case by whole-array operations: every record in order within MAX_JUMP_S
+        # of the one before. Then each is left in place by the next: all are kept but the last.
+        t = records.t if not len(held) else np.concatenate((held.t, records.t))
+        if (len(held) <= 1 and _in_order(self._last, float(t[0]))
+                and np.all(t[1:] >= t[:-1]) and np.all(t[1:] <= t[:-1] + MAX_JUMP_S)):
+            if len(held):
+                yield held
+            if n > 1:
+                yield records.part(0, n - 1)
+            if len(t) > 1:
+                self._last = float(t[-2])
+            self._held = records.part(n - 1, n)
+            return
+        yield from self._decide(LineBlock.join([held, records]) if len(held) else records, final=False)
+
+    def end(self) -> Iterator[LineBlock]:
+        """The records kept of those still held at the end of the file."""
+        yield from self._decide(self._held, final=True)
+
+    def _decide(self, block: LineBlock, final: bool) -> Iterator[LineBlock]:
+        ts = block.t.tolist()
+        keep: list[bool] = []
+        last, i, n = self._last, 0, len(ts)
+        while i < n:
+            t = ts[i]
+            if not _in_order(last, t):
+                kept = False
+            elif i + 1 == n:
+                if not final:
+                    break
+                kept = True
+            elif _leaves_in_place(last, t, ts[i + 1]):
+                kept = True
+            elif i + 2 == n:
+                if not final:
+                    break
+                kept = False
+            else:
+                kept = _leaves_in_place(last, t, ts[i + 2])
+            keep.append(kept)
+            if kept:
+                last = t
+            i += 1
+        self._last = last
+        self._log.bad_records += keep.count(False)
+        self._held = block.part(i, n)
+        if any(keep):
+            yield _kept(block, keep)
+
+
+def _kept(block: LineBlock, keep: list[bool]) -> LineBlock:
+    """The lines of the block whose flag in ``keep`` (one for each of its first lines) is set."""
+    mask = np.array(keep, dtype=bool)
+    t = block.t[: len(keep)][mask]
+    if block.raw is None:
+        return LineBlock(t, list(itertools.compress(block.texts, keep)))
+    data, starts, ends = block.raw
+    return LineBlock(t, raw=(data, starts[: len(keep)][mask], ends[: len(keep)][mask]))
 
 
 def _whole_lines(read: Callable[[int], AnyStr], size: int, newline: AnyStr) -> Iterator[AnyStr]:
@@ -192,24 +276,24 @@ def _whole_lines(read: Callable[[int], AnyStr], size: int, newline: AnyStr) -> I
         yield newline[:0].join(held)
 
 
-def _fast_records(text: str, last: float | None) -> LineBlock | None:
-    """The records of whole lines by whole-array operations, if every line is a good record of
-    the usual shape (see _fast_columns) and there is no '\r'. Then the answer is _slow_records'
-    (with no bad record); else None."""
+def _fast_records(text: str) -> LineBlock | None:
+    """The records of whole lines by whole-array operations, if every line is a record of the
+    usual shape (see _fast_columns) and there is no '\r'. Then the answer is _parsed_records'
+    (with no bad line); else None."""
     if "\r" in text:
         return None
-    fast = _fast_columns(text.encode("utf-8", "surrogatepass"), last)
+    fast = _fast_columns(text.encode("utf-8", "surrogatepass"))
     if fast is None:
         return None
     # One tab a line: the texts are every other piece (the last piece is after the last '\n').
     return LineBlock(fast[0], text.replace("\n", "\t").split("\t")[1::2])
 
 
-def _fast_columns(raw: bytes, last: float | None) -> tuple[npt.NDArray[np.float64], _Offsets, _Offsets] | None:
+def _fast_columns(raw: bytes) -> tuple[npt.NDArray[np.float64], _Offsets, _Offsets] | None:
     """The times of whole lines of UTF-8 (ending in '\n', none with a '\r') and where each
-    line's tab and '\n' are, if every line is a good record of the usual shape: exactly one
-    tab, before it a time of the same width on every line (digits and one '.' in the same
-    place), times in order and no jump over MAX_JUMP_S, the first one after ``last``; else None.
+    line's tab and '\n' are, if every line is a record of the usual shape: exactly one tab,
+    before it a time of the same width on every line (ASCII digits and one '.' in the same
+    place); else None.
 
     Each time is read as N / 10**decimals with N the integer of its digits: N below 2**53 is
     exact in a float64 (every partial sum of digit * 10**k is an integer below N), and so the
@@ -230,7 +314,7 @@ def _fast_columns(raw: bytes, last: float | None) -> tuple[npt.NDArray[np.float6
         return None
     fields = byte_rows(raw, starts, width)  # (n, width)
     decimals = width - 1 - dot
-    # (Over 24 characters, N < 2**53 only with leading zeros: left to _slow_records.)
+    # (Over 24 characters, N < 2**53 only with leading zeros: left to _parsed_records.)
     if width < 2 or width > 24 or decimals > 22 or not np.all(fields[:, dot] == ord(".")):
         return None
     digits = fields - np.uint8(ord("0"))  # anything below '0' wraps round to > 9
@@ -243,10 +327,6 @@ def _fast_columns(raw: bytes, last: float | None) -> tuple[npt.NDArray[np.float6
     if not np.all(whole < 2.0**53):
         return None
     t = whole / float(10**decimals)
-    if not (t[0] <= MAX_TIME_S if last is None else last <= t[0] <= last + MAX_JUMP_S):
-        return None
-    if not (np.all(t[1:] >= t[:-1]) and np.all(t[1:] <= t[:-1] + MAX_JUMP_S)):
-        return None
     return t, tabs, ends
 
 
