@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import ipaddress
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
@@ -17,6 +17,7 @@ from uwbposed import plugins
 from uwbposed.frames import DEFAULT_RATE_HZ, DEFAULT_STALE_S
 from uwbposed.posture import PostureConfig
 from uwbposed.robots.base import Robot, RobotConfig
+from uwbposed.types import MAX_NODES, NODE_ID_MAX
 
 
 class ConfigError(Exception):
@@ -26,7 +27,7 @@ class ConfigError(Exception):
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
 STOPBITS = (1, 1.5, 2)
@@ -53,9 +54,9 @@ class SerialConfig(_RangeSourceConfig):
     parity: Literal["N", "E", "O", "M", "S"] = "O"
     stopbits: float = Field(2, description="1, 1.5 or 2")
     start_byte: str | None = Field(None, max_length=1, description="written on open for a gate node, e.g. 's'")
-    stall_timeout_s: float = Field(2.0, gt=0, description="no byte for this long: reopen the port (s)")
-    reconnect_min_s: float = Field(0.5, gt=0)
-    reconnect_max_s: float = Field(5.0, gt=0)
+    stall_timeout_s: float = Field(2.0, gt=0, le=60, description="no byte for this long: reopen the port (s)")
+    reconnect_min_s: float = Field(0.5, gt=0, le=300)
+    reconnect_max_s: float = Field(5.0, gt=0, le=300)
 
     @field_validator("stopbits")
     @classmethod
@@ -79,9 +80,23 @@ class SerialConfig(_RangeSourceConfig):
         return v
 
 
+SERIAL_OPTIONS = ("port", "baudrate", "bytesize", "parity", "stopbits", "start_byte")
+"""The SerialConfig fields a command line gives as options (``--start-byte`` for start_byte)."""
+
+
+def serial_options(options: Any) -> SerialConfig:
+    """The SerialConfig of a command line's serial options (attributes of ``options``), or
+    ConfigError naming each bad one as its option: ``--port: '/x' is not a serial device path``."""
+    try:
+        return SerialConfig(**{k: getattr(options, k) for k in SERIAL_OPTIONS})
+    except ValidationError as e:
+        fields = (err.partition(": ") for err in _errors(e))
+        raise ConfigError([f"--{field.replace('_', '-')}{sep}{msg}" for field, sep, msg in fields]) from None
+
+
 class ReplaySourceConfig(_RangeSourceConfig):
     file: Path
-    speed: float = Field(0.0, ge=0.0, description="1 = real time, 0 = as fast as possible")
+    speed: float = Field(0.0, ge=0.0, le=1000.0, description="1 = real time, 0 = as fast as possible")
 
 
 class SourceConfig(_Strict):
@@ -102,7 +117,7 @@ class SourceConfig(_Strict):
 
 class FramesConfig(_Strict):
     rate_hz: float = Field(DEFAULT_RATE_HZ, gt=0, le=200)
-    stale_s: float = Field(DEFAULT_STALE_S, gt=0)
+    stale_s: float = Field(DEFAULT_STALE_S, gt=0, le=5, description="a pair's range older than this is missing (s)")
 
 
 class ControlConfig(_Strict):
@@ -161,15 +176,16 @@ class UiConfig(_Strict):
 class LogConfig(_Strict):
     format: Literal["auto", "json", "console"] = "auto"
     level: Literal["debug", "info", "warning", "error"] = "info"
-    stats_interval_s: float = Field(60.0, gt=0)
+    stats_interval_s: float = Field(60.0, gt=0, le=86400)
 
 
 class RootConfig(_Strict):
     source: SourceConfig
     model: Path | None = None
     wearer: str | None = Field(None, description="who wears the nodes: in logs and the posture stream")
-    nodes: list[int] | None = Field(
-        None, min_length=2, description="the node ids worn; a model that needs others is refused (default: the model's)"
+    nodes: list[Annotated[int, Field(ge=0, le=NODE_ID_MAX)]] | None = Field(
+        None, min_length=2, max_length=MAX_NODES,
+        description="the node ids worn; a model that needs others is refused (default: the model's)"
     )
     frames: FramesConfig = Field(default_factory=FramesConfig)
     posture: PostureConfig = Field(default_factory=PostureConfig)
@@ -177,6 +193,9 @@ class RootConfig(_Strict):
     control: ControlConfig = Field(default_factory=ControlConfig)
     ui: UiConfig | None = None
     log: LogConfig = Field(default_factory=LogConfig)
+
+
+HIDDEN = "***"  # a secret in the effective config (too short to pass for a token if copied back)
 
 
 class Config:
@@ -188,8 +207,12 @@ class Config:
         self.path = path
 
     def effective(self) -> dict[str, Any]:
+        """The whole config with every default, as plain data; ``ui.token`` masked (it is
+        printed, and the live view's overrides need it)."""
         d = self.root.model_dump(mode="json")
         d["robots"] = [cfg.model_dump(mode="json") for _, cfg in self.robots]
+        if d["ui"] is not None and d["ui"]["token"] is not None:
+            d["ui"]["token"] = HIDDEN
         return d
 
 
@@ -208,10 +231,58 @@ def _errors(e: ValidationError, prefix: str = "") -> list[str]:
     return out
 
 
+def _nul_bytes(data: Any, where: str = "", seen: set[int] | None = None) -> list[str]:
+    """An error for every key or string value that holds a NUL byte: no path, device, host or
+    name has one (the OS refuses it in a path: an exception deep inside, not a config error).
+    Each list or mapping is looked at once: YAML aliases share them, and a few lines of aliases
+    of aliases make a document of billions of items."""
+    if isinstance(data, str):
+        return [f"{where or '(top level)'}: contains a NUL byte"] if "\0" in data else []
+    seen = set() if seen is None else seen
+    if not isinstance(data, dict | list) or id(data) in seen:
+        return []
+    seen.add(id(data))
+    errors = []
+    for key, value in data.items() if isinstance(data, dict) else enumerate(data):
+        name = f"{where}.{key}" if where else str(key)
+        if isinstance(key, str) and "\0" in key:
+            errors.append(f"{name!r}: a key contains a NUL byte")
+        errors += _nul_bytes(value, name, seen)
+    return errors
+
+
+MAX_ITEMS = 100_000
+"""The most keys, values and items a config may hold, YAML aliases expanded (a few lines of
+aliases of aliases make billions, which validating would take hours over)."""
+
+
+def _items(data: Any, sizes: dict[int, int]) -> int:
+    """How many keys, values and items ``data`` holds with every alias expanded; each shared list
+    or mapping is sized once (``sizes``, by id)."""
+    if not isinstance(data, dict | list):
+        return 1
+    if id(data) not in sizes:
+        parts = [*data.keys(), *data.values()] if isinstance(data, dict) else data
+        sizes[id(data)] = 1 + sum(_items(x, sizes) for x in parts)
+    return sizes[id(data)]
+
+
+def _is_file(path: Path) -> bool:
+    """Path.is_file, False for a path the OS cannot even look up (too long, say)."""
+    try:
+        return path.is_file()
+    except OSError:
+        return False
+
+
 def parse_config(data: Any, base_dir: Path | None = None, path: Path | None = None) -> Config:
     if not isinstance(data, dict):
         raise ConfigError(["(top level): the config must be a mapping of keys to values"])
-    errors: list[str] = []
+    if _items(data, {}) > MAX_ITEMS:
+        raise ConfigError([f"(top level): the config holds over {MAX_ITEMS} items (YAML aliases of aliases?)"])
+    errors = _nul_bytes(data)
+    if errors:
+        raise ConfigError(errors)
     root: RootConfig | None = None
     try:
         root = RootConfig.model_validate(data)
@@ -266,25 +337,54 @@ def parse_config(data: Any, base_dir: Path | None = None, path: Path | None = No
                 plugins.load(plugins.SOURCES, src.format)
             except plugins.PluginError as e:
                 errors.append(f"source.{key}.format: {e}")
-    if root.model is not None and not root.model.is_file():
+    if root.model is not None and not _is_file(root.model):
         errors.append(f"model: no such model file {root.model}")
-    if root.source.replay is not None and not root.source.replay.file.is_file():
+    if root.source.replay is not None and not _is_file(root.source.replay.file):
         errors.append(f"source.replay.file: no such file {root.source.replay.file}")
     if errors:
         raise ConfigError(errors)
     return Config(root, robots, path)
 
 
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """yaml.safe_load's loader, but a key given twice in one mapping is an error (YAML says keys
+    are unique; PyYAML keeps the last one, so a second ``source:`` silently replaced the first)."""
+
+    def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict[Any, Any]:
+        first: dict[Any, int] = {}
+        for key_node, _ in node.value:
+            if key_node.tag == "tag:yaml.org,2002:merge":  # `<<: *anchor`: its keys may be given again
+                continue
+            key = self.construct_object(key_node, deep=deep)
+            try:
+                seen = key in first
+            except TypeError:  # an unhashable key: the constructor's own error names it
+                continue
+            if seen:
+                raise yaml.constructor.ConstructorError(
+                    None, None, f"duplicate key {key!r} (first on line {first[key] + 1})", key_node.start_mark)
+            first[key] = key_node.start_mark.line
+        mapping: dict[Any, Any] = super().construct_mapping(node, deep)
+        return mapping
+
+
 def load_config(path: str | Path) -> Config:
     p = Path(path)
     try:
-        text = p.read_text(encoding="utf-8")
+        raw = p.read_bytes()
     except OSError as e:
         raise ConfigError([f"{p}: cannot read the config: {e.strerror or e}"]) from None
     try:
-        data = yaml.safe_load(text)
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as e:
+        line = raw.count(b"\n", 0, e.start) + 1
+        raise ConfigError([f"{p}: not UTF-8 text (line {line}: byte 0x{raw[e.start]:02x})"]) from None
+    try:
+        data = yaml.load(text, Loader=_UniqueKeyLoader)  # a SafeLoader
     except yaml.YAMLError as e:
         mark = getattr(e, "problem_mark", None)
         where = f" (line {mark.line + 1}, column {mark.column + 1})" if mark is not None else ""
         raise ConfigError([f"{p}: not valid YAML{where}: {getattr(e, 'problem', e)}"]) from None
+    except RecursionError:
+        raise ConfigError([f"{p}: not a config: lists or mappings nested too deeply to read"]) from None
     return parse_config(data, p.resolve().parent, p)

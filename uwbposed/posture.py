@@ -16,16 +16,16 @@ from uwbposed.types import Posture, Prediction
 
 
 class PostureConfig(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     n: int = Field(8, ge=1, le=200, description="window of recent predictions (frames)")
     k: int = Field(6, ge=1, description="votes of n needed to enter a posture")
     k_exit: int = Field(3, ge=0, description="votes of n below which the posture is left (unsure)")
     min_confidence: float = Field(0.6, ge=0.0, le=1.0, description="predictions below this do not vote")
-    hold_s: float = Field(0.2, ge=0.0, description="how long a posture must win before it is entered (s)")
-    long_hold_s: float = Field(1.0, ge=0.0, description="the same for long_hold postures (s)")
+    hold_s: float = Field(0.2, ge=0.0, le=10.0, description="how long a posture must win before it is entered (s)")
+    long_hold_s: float = Field(1.0, ge=0.0, le=10.0, description="the same for long_hold postures (s)")
     long_hold: list[str] = Field(default_factory=lambda: ["takeoff", "land"])
-    gap_s: float = Field(0.5, gt=0.0, description="a gap between frames longer than this resets the state (s)")
+    gap_s: float = Field(0.5, gt=0.0, le=10.0, description="a gap between frames longer than this resets the state (s)")
 
     @model_validator(mode="after")
     def _votes_fit(self) -> PostureConfig:

@@ -168,6 +168,13 @@ class Posture(NamedTuple):
     confidence: float
 
 
+NODE_ID_MAX = 65535
+"""The largest node id a config or a model may name (a UWB short address is 16 bits; the TIERS
+firmware numbers its nodes from 1)."""
+MAX_NODES = 64
+"""The most nodes a config or a model may name (2,016 pairs)."""
+
+
 def pairs_of(nodes: tuple[int, ...] | list[int]) -> tuple[tuple[int, int], ...]:
     """The documented pair order: sorted node ids, then lexicographic (a, b) with a < b.
 

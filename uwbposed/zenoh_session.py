@@ -75,7 +75,7 @@ class ZenohRobotConfig(RobotConfig):
     tls: dict[str, str | bool | int] | None = Field(
         None, description="zenoh transport/link/tls settings, e.g. root_ca_certificate: /etc/uwbposed/ca.pem")
     require_peer: bool = Field(True, description="count as connected only with a router or peer on the other end")
-    connect_timeout_s: float = Field(2.0, gt=0.0, validate_default=True,
+    connect_timeout_s: float = Field(2.0, gt=0.0, le=60.0, validate_default=True,
                                      description="how long one open may take, waiting for a router or peer (s)")
     lease_s: float | None = Field(
         None, gt=0.0, le=3600.0,

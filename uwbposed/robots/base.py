@@ -106,7 +106,9 @@ class RobotError(Exception):
 
 
 class RobotConfig(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    # No float is ever inf or nan, and every time is bounded: `stall_s: .inf` turned the
+    # fail-safe off.
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     name: str = Field(min_length=1)
     type: str
@@ -114,15 +116,15 @@ class RobotConfig(BaseModel):
         default_factory=dict, description="posture -> action; merged over the backend's defaults"
     )
     rate_hz: float = Field(10.0, gt=0.0, le=100.0, description="stream rate of setpoints (Hz)")
-    stall_s: float = Field(0.5, gt=0.0, description="no fresh posture for this long -> safe action (s)")
+    stall_s: float = Field(0.5, gt=0.0, le=10.0, description="no fresh posture for this long -> safe action (s)")
     unsure_s: float = Field(
-        2.0, gt=0.0, description="posture unsure (fresh frames, no state) this long counts as a stall (s)")
+        2.0, gt=0.0, le=60.0, description="posture unsure (fresh frames, no state) this long counts as a stall (s)")
     stall_action: str | None = Field(None, description="action after stall_action_after_s of stall, e.g. land")
-    stall_action_after_s: float = Field(10.0, gt=0.0, description="stall this long -> stall_action (s)")
+    stall_action_after_s: float = Field(10.0, gt=0.0, le=600.0, description="stall this long -> stall_action (s)")
     shutdown_action: str | None = Field(None, description="action sent on shutdown (default: safe action)")
-    command_timeout_s: float = Field(3.0, gt=0.0, description="wait this long for one command (s)")
-    reconnect_min_s: float = Field(0.5, gt=0.0)
-    reconnect_max_s: float = Field(10.0, gt=0.0)
+    command_timeout_s: float = Field(3.0, gt=0.0, le=120.0, description="wait this long for one command (s)")
+    reconnect_min_s: float = Field(0.5, gt=0.0, le=300.0)
+    reconnect_max_s: float = Field(10.0, gt=0.0, le=300.0)
 
     @model_validator(mode="after")
     def _backoff_order(self) -> RobotConfig:

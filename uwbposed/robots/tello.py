@@ -48,17 +48,18 @@ class TelloConfig(RobotConfig):
     local_port: int = Field(0, ge=0, lt=65536, description="our command port (0: ephemeral)")
     state_port: int | None = Field(8890, ge=0, lt=65536, description="listen for the state stream here (null: off)")
     state_timeout_s: float | None = Field(
-        3.0, gt=0.0, description="the state stream, once seen, silent this long: the link is lost (null: no check)")
+        3.0, gt=0.0, le=60.0,
+        description="the state stream, once seen, silent this long: the link is lost (null: no check)")
     speed: int = Field(40, ge=0, le=100, description="rc setpoint magnitude for moves, % of full")
     speed_lr: int | None = Field(None, ge=0, le=100, description="left/right speed (default: speed)")
     speed_fb: int | None = Field(None, ge=0, le=100, description="forward/backward speed (default: speed)")
     speed_ud: int | None = Field(None, ge=0, le=100, description="up/down speed (default: speed)")
     speed_yaw: int | None = Field(None, ge=0, le=100, description="yaw speed (default: speed)")
-    answer_timeout_s: float = Field(3.0, gt=0.0, description="wait this long for the answer to `command` (s)")
-    takeoff_timeout_s: float = Field(20.0, gt=0.0, description="wait this long for takeoff's answer (s)")
-    land_timeout_s: float = Field(15.0, gt=0.0, description="wait this long for land's answer (s)")
+    answer_timeout_s: float = Field(3.0, gt=0.0, le=60.0, description="wait this long for the answer to `command` (s)")
+    takeoff_timeout_s: float = Field(20.0, gt=0.0, le=60.0, description="wait this long for takeoff's answer (s)")
+    land_timeout_s: float = Field(15.0, gt=0.0, le=60.0, description="wait this long for land's answer (s)")
     # The runner bounds every perform() by command_timeout_s: it must outlast a takeoff.
-    command_timeout_s: float = Field(25.0, gt=0.0, description="the runner's bound on one command (s)")
+    command_timeout_s: float = Field(25.0, gt=0.0, le=120.0, description="the runner's bound on one command (s)")
     # A drone left hovering on a dead posture source should come down rather than hover until
     # its battery is flat.
     stall_action: str | None = Field("land", description="action after stall_action_after_s of stall")

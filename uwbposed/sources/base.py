@@ -19,7 +19,7 @@ from uwbposed.types import Line, LineBlock, RangeSample, SampleBlock
 
 
 class LineFormatConfig(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
 class LineFormat(ABC):
