@@ -17,7 +17,7 @@ import numpy as np
 import numpy.typing as npt
 
 from uwbposed.features import FeaturePipeline, FeatureSpec
-from uwbposed.types import Frame, Prediction, pairs_of
+from uwbposed.types import MAX_NODES, NODE_ID_MAX, Frame, Prediction, pairs_of
 
 _F32 = np.dtype(np.float32)
 _I64 = np.dtype(np.int64)
@@ -43,20 +43,73 @@ class ModelInfo:
     metadata: dict[str, str]
 
 
+# The feature spec's fields a sound model has: (JSON type, least, greatest). A window of over a
+# minute of frames, or a rate the config would refuse, is a crafted file.
+MAX_WINDOW = 1000
+_SPEC_FIELDS: dict[str, tuple[type, float, float]] = {
+    "name": (str, 0, 0),
+    "version": (int, 0, 2**31),
+    "n_pairs": (int, 1, MAX_NODES * (MAX_NODES - 1) // 2),
+    "window": (int, 1, MAX_WINDOW),
+    "rate_hz": (float, 0.0, 200.0),  # (numbers: above the least, as frames.rate_hz)
+    "gap_factor": (float, 1.0, 100.0),  # (a gap is more than one frame period)
+}
+
+
+def _json(path: Path, meta: dict[str, str], key: str) -> Any:
+    try:
+        return json.loads(meta[META_PREFIX + key])
+    except (ValueError, RecursionError) as exc:
+        raise ModelError(f"{path}: metadata {META_PREFIX}{key} is not JSON ({exc})") from None
+
+
+def _is_int(x: object) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool)
+
+
+def _node_ids(path: Path, value: Any, key: str) -> list[int]:
+    if not isinstance(value, list) or not all(_is_int(n) and 0 <= n <= NODE_ID_MAX for n in value):
+        raise ModelError(f"{path}: metadata {META_PREFIX}{key}: want a list of node ids 0..{NODE_ID_MAX}, "
+                         f"not {json.dumps(value)[:80]}")
+    return value
+
+
+def _feature_spec(path: Path, value: Any) -> FeatureSpec:
+    where = f"{path}: metadata {META_PREFIX}feature_spec"
+    if not isinstance(value, dict) or set(value) != set(_SPEC_FIELDS):
+        raise ModelError(f"{where}: want an object of {', '.join(_SPEC_FIELDS)}, not {json.dumps(value)[:80]}")
+    for name, (kind, lo, hi) in _SPEC_FIELDS.items():
+        x = value[name]
+        if kind is str:
+            ok, want = isinstance(x, str), "a string"
+        elif kind is int:
+            ok, want = _is_int(x) and lo <= x <= hi, f"an integer from {lo:g} to {hi:g}"
+        else:  # (a JSON integer is a number too; inf and nan are never in range)
+            ok, want = (_is_int(x) or isinstance(x, float)) and lo < x <= hi, f"a number above {lo:g}, at most {hi:g}"
+        if not ok:
+            raise ModelError(f"{where}: {name} must be {want}, not {json.dumps(x)[:40]}")
+    return FeatureSpec(**value)
+
+
 def parse_metadata(path: Path, meta: dict[str, str]) -> ModelInfo:
-    """The model's contract from its ``uwbposed.*`` metadata; ModelError if it is not sound."""
+    """The model's contract from its ``uwbposed.*`` metadata; ModelError, naming the key and
+    field, if it is not sound (any type or size a crafted file may give)."""
     missing = [k for k in REQUIRED_KEYS if META_PREFIX + k not in meta]
     if missing:
         raise ModelError(
             f"{path}: not a uwbposed model (metadata {', '.join(META_PREFIX + k for k in missing)} missing)"
         )
-    try:
-        classes = tuple(str(c) for c in json.loads(meta[META_PREFIX + "classes"]))
-        nodes = tuple(int(n) for n in json.loads(meta[META_PREFIX + "nodes"]))
-        pairs = tuple((int(a), int(b)) for a, b in json.loads(meta[META_PREFIX + "pairs"]))
-        spec = FeatureSpec.from_json(meta[META_PREFIX + "feature_spec"])
-    except (ValueError, TypeError) as exc:
-        raise ModelError(f"{path}: unreadable uwbposed metadata ({exc})") from None
+    classes = _json(path, meta, "classes")
+    if not isinstance(classes, list) or not all(isinstance(c, str) for c in classes):
+        raise ModelError(f"{path}: metadata {META_PREFIX}classes: want a list of names, not {json.dumps(classes)[:80]}")
+    nodes = tuple(_node_ids(path, _json(path, meta, "nodes"), "nodes"))
+    if not 2 <= len(set(nodes)) == len(nodes) <= MAX_NODES:
+        raise ModelError(f"{path}: metadata {META_PREFIX}nodes: want 2 to {MAX_NODES} distinct node ids, not {nodes}")
+    raw_pairs = _json(path, meta, "pairs")
+    if not isinstance(raw_pairs, list) or not all(isinstance(p, list) and len(p) == 2 for p in raw_pairs):
+        raise ModelError(f"{path}: metadata {META_PREFIX}pairs: want a list of [a, b] pairs")
+    pairs = tuple((a, b) for a, b in (_node_ids(path, p, "pairs") for p in raw_pairs))
+    spec = _feature_spec(path, _json(path, meta, "feature_spec"))
     if not classes:
         raise ModelError(f"{path}: the model names no classes")
     if pairs != pairs_of(nodes):
@@ -67,7 +120,13 @@ def parse_metadata(path: Path, meta: dict[str, str]) -> ModelInfo:
         FeaturePipeline(spec)
     except ValueError as exc:
         raise ModelError(f"{path}: {exc}") from None
-    return ModelInfo(path, classes, nodes, pairs, spec, dict(meta))
+    return ModelInfo(path, tuple(classes), nodes, pairs, spec, dict(meta))
+
+
+def _first_line(exc: BaseException) -> str:
+    """An exception's message in one line of at most 200 characters (onnxruntime's span many)."""
+    text = str(exc).strip()
+    return (text.splitlines()[0] if text else type(exc).__name__)[:200]
 
 
 def _session_options() -> Any:
@@ -114,6 +173,15 @@ class PostureModel:
         self._outputs = outputs[:2]
         self._n_classes = len(info.classes)
         self._n_features = self._pipeline.n_features
+        prob_shape = session.get_outputs()[1].shape
+        if len(prob_shape) == 2 and isinstance(prob_shape[1], int) and prob_shape[1] != self._n_classes:
+            raise ModelError(f"{info.path}: the model outputs {prob_shape[1]} class probabilities "
+                             f"but names {self._n_classes} classes")
+        shape = session.get_inputs()[0].shape
+        got = shape[1] if len(shape) == 2 else None
+        if isinstance(got, int) and got != self._n_features:
+            raise ModelError(f"{info.path}: the model takes {got} features "
+                             f"but its feature spec makes {self._n_features}")
         self._run = binding_run(session)
         self._run_options = ort.RunOptions()
         self._outputs_as_returned = self._check_outputs()
@@ -128,21 +196,9 @@ class PostureModel:
         try:
             session = ort.InferenceSession(str(p), _session_options(), providers=["CPUExecutionProvider"])
         except Exception as exc:  # noqa: BLE001 - onnxruntime raises several private types
-            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-            raise ModelError(f"{p}: not a loadable ONNX model ({first[:200]})") from None
+            raise ModelError(f"{p}: not a loadable ONNX model ({_first_line(exc)})") from None
         info = parse_metadata(p, dict(session.get_modelmeta().custom_metadata_map))
-        model = cls(session, info)
-        prob_shape = session.get_outputs()[1].shape
-        if len(prob_shape) == 2 and isinstance(prob_shape[1], int) and prob_shape[1] != len(info.classes):
-            raise ModelError(
-                f"{p}: the model outputs {prob_shape[1]} class probabilities but names {len(info.classes)} classes"
-            )
-        want = model._pipeline.n_features
-        shape = session.get_inputs()[0].shape
-        got = shape[1] if len(shape) == 2 else None
-        if isinstance(got, int) and got != want:
-            raise ModelError(f"{p}: the model takes {got} features but its feature spec makes {want}")
-        return model
+        return cls(session, info)
 
     @property
     def n_features(self) -> int:
@@ -168,15 +224,33 @@ class PostureModel:
         return labels, probs
 
     def _check_outputs(self) -> bool:
-        """Whether the session's outputs already are int64 (n,) labels and float32 (n, classes)
+        """Run the model once, on two rows of zeros: ModelError if it fails or what it returns
+        is not labels and probabilities of the model's classes (a graph can be loadable and
+        still fail on every input: found at load, not by the daemon's first frame). Returns
+        whether its outputs already are int64 (n,) labels and float32 (n, classes)
         probabilities (skl2onnx's, zipmap off): then predict_features returns them as they come."""
+        import onnxruntime as ort
+
         zeros = np.zeros((2, self._n_features), np.float32)
+        quiet = ort.RunOptions()
+        quiet.log_severity_level = 4  # fatal only: a failure is this method's one-line ModelError
         try:
-            labels, probs = self._run(self._outputs, {self._input: zeros}, self._run_options)
-        except Exception:  # noqa: BLE001 - a model that cannot run is reported by its first real call
-            return False
-        return bool(isinstance(labels, np.ndarray) and labels.dtype == _I64 and labels.shape == (2,)
-                    and isinstance(probs, np.ndarray) and probs.dtype == _F32 and probs.shape == (2, self._n_classes))
+            labels, probs = self._run(self._outputs, {self._input: zeros}, quiet)
+        except Exception as exc:  # noqa: BLE001 - onnxruntime raises several private types
+            raise ModelError(f"{self.info.path}: the model fails on a test input ({_first_line(exc)})") from None
+        as_returned = bool(isinstance(labels, np.ndarray) and labels.dtype == _I64 and labels.shape == (2,)
+                           and isinstance(probs, np.ndarray) and probs.dtype == _F32
+                           and probs.shape == (2, self._n_classes))
+        try:
+            labels = np.asarray(labels, np.int64).reshape(2)
+            np.asarray(probs, np.float32).reshape(2, self._n_classes)
+        except (TypeError, ValueError) as exc:
+            raise ModelError(f"{self.info.path}: the model's outputs are not labels and probabilities of its "
+                             f"{self._n_classes} classes ({_first_line(exc)})") from None
+        if not np.all((labels >= 0) & (labels < self._n_classes)):
+            raise ModelError(f"{self.info.path}: the model outputs label {labels.tolist()} "
+                             f"for {self._n_classes} classes")
+        return as_returned
 
     def prediction(self, t: float, label: int, probs: npt.NDArray[np.float32]) -> Prediction:
         # Confidence is the probability of the predicted class, which is the maximum class
