@@ -49,16 +49,29 @@ def decode_line(raw: bytes) -> str:
     return raw.rstrip(b"\r\n").decode("utf-8", errors="backslashreplace")
 
 
+def header_problem(key: str, value: str) -> str | None:
+    """Why ``# key: value`` cannot be a header line that reads back as itself (None: it can)."""
+    for what, text in (("key", key), ("value", value)):
+        if "\n" in text or "\r" in text:
+            return f"the {what} {text!r} holds a line break"
+        try:
+            text.encode("utf-8")
+        except UnicodeEncodeError:
+            return f"the {what} {text!r} is not UTF-8 text"
+    return f"the key {key!r} holds a ':'" if ":" in key else None
+
+
 class UwblogWriter:
     def __init__(self, path: str | Path, header: dict[str, str] | None = None) -> None:
+        header = header or {}
+        for k, v in header.items():  # before the file is made: a bad header leaves no partial file
+            problem = header_problem(k, v)
+            if problem is not None:
+                raise ValueError(f"bad header entry {k!r}: {problem}")
         self.path = Path(path)
         self._f: TextIO = self.path.open("w", encoding="utf-8", newline="\n")
         self.lines = 0
-        self._f.write(MAGIC + "\n")
-        for k, v in (header or {}).items():
-            if "\n" in k or "\n" in v or ":" in k:
-                raise ValueError(f"bad header entry {k!r}: {v!r}")
-            self._f.write(f"# {k}: {v}\n")
+        self._f.write(MAGIC + "\n" + "".join(f"# {k}: {v}\n" for k, v in header.items()))
 
     def write(self, t: float, text: str) -> None:
         # A line may never span two records: escape what would break the framing.

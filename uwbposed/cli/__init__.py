@@ -5,9 +5,12 @@ service and its components)."""
 from __future__ import annotations
 
 import argparse
+import signal
+import sys
 from collections.abc import Sequence
 
 from uwbposed.cli import bench, ctl, demo, enroll, record, replay, run, simulate, train
+from uwbposed.exits import EX_INTERRUPTED
 
 COMMAND_MODULES = (run, replay, record, simulate, enroll, train, ctl, bench, demo)
 
@@ -23,6 +26,18 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """Run the command line ``argv`` (default: the program's own, ``sys.argv``) and return its
+    exit code. A Ctrl-C no command handles (while loading; or a second one after the daemon has
+    made its robots safe and stopped, while the command ends) is one line and exit 130, not a
+    traceback. As the program itself (``argv`` None), Ctrl-C is then ignored: the interpreter's
+    exit takes a tenth of a second, and a SIGINT in it killed the process (exit -2) or printed
+    a traceback, with nothing left to stop."""
     args = build_parser().parse_args(argv)
-    rc: int = args.func(args)
+    try:
+        rc: int = args.func(args)
+    except KeyboardInterrupt:
+        print("\ninterrupted", file=sys.stderr)
+        rc = EX_INTERRUPTED
+    if argv is None:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
     return rc

@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import errno
 import json
 import sys
 from pathlib import Path
 from typing import Any
 
 from uwbposed.cli.common import load_config, setup_logs
-from uwbposed.exits import EX_CONFIG, EX_NOINPUT, EX_USAGE
+from uwbposed.exits import EX_CANTCREAT, EX_CONFIG, EX_NOINPUT, EX_UNAVAILABLE, EX_USAGE
 
 
 def add_commands(sub: Any) -> None:
@@ -55,7 +56,11 @@ def cmd_replay(args: argparse.Namespace) -> int:
             return EX_USAGE
     speed = args.speed if args.speed is not None else (1.0 if ui_cfg is not None else 0.0)
     setup_logs(args, cfg.root.log.format, "warning")
-    out = sys.stdout if args.jsonl == "-" else (open(args.jsonl, "w", encoding="utf-8") if args.jsonl else None)  # noqa: SIM115
+    try:
+        out = sys.stdout if args.jsonl == "-" else (open(args.jsonl, "w", encoding="utf-8") if args.jsonl else None)  # noqa: SIM115
+    except OSError as e:
+        print(f"error: --jsonl {args.jsonl}: {e.strerror or e}", file=sys.stderr)
+        return EX_CANTCREAT
     try:
         model = None if args.no_model else PostureModel.load(args.model or cfg.root.model)
         service = Service(cfg, replay=args.log, speed=speed, jsonl=out, model=model, use_model=not args.no_model)
@@ -66,7 +71,13 @@ def cmd_replay(args: argparse.Namespace) -> int:
         if ui_cfg is not None:
             from uwbposed.components.ui.server import replay_with_ui
 
-            rc = asyncio.run(replay_with_ui(service, ui_cfg))
+            try:
+                rc = asyncio.run(replay_with_ui(service, ui_cfg))
+            except OSError as e:
+                if e.errno not in (errno.EADDRINUSE, errno.EADDRNOTAVAIL, errno.EACCES):
+                    raise
+                print(f"error: --ui {ui_cfg.listen}: cannot listen ({e.strerror})", file=sys.stderr)
+                return EX_UNAVAILABLE
         else:
             rc = asyncio.run(service.run())
     finally:

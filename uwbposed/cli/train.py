@@ -10,6 +10,7 @@ from pathlib import Path
 
 from uwbposed.exits import EX_DATAERR, EX_SOFTWARE
 from uwbposed.frames import DEFAULT_RATE_HZ
+from uwbposed.types import MAX_NODES, NODE_ID_MAX
 
 
 def _nodes(text: str) -> tuple[int, ...]:
@@ -19,6 +20,8 @@ def _nodes(text: str) -> tuple[int, ...]:
         raise argparse.ArgumentTypeError(f"--nodes wants comma-separated node ids, not {text!r}") from None
     if len(nodes) < 2:
         raise argparse.ArgumentTypeError("--nodes needs at least two node ids")
+    if len(nodes) > MAX_NODES or not all(0 <= n <= NODE_ID_MAX for n in nodes):
+        raise argparse.ArgumentTypeError(f"--nodes wants at most {MAX_NODES} node ids from 0 to {NODE_ID_MAX}")
     return nodes
 
 

@@ -352,7 +352,7 @@ class Session:
 
 async def guided(args: argparse.Namespace, inp: LineInput, out: TextIO) -> int:
     from uwbposed.clock import WallClock
-    from uwbposed.config import SerialConfig
+    from uwbposed.config import ConfigError, serial_options
     from uwbposed.model import ModelError, PostureModel
     from uwbposed.sources.serial import SerialLines, SourceLost
 
@@ -361,14 +361,11 @@ async def guided(args: argparse.Namespace, inp: LineInput, out: TextIO) -> int:
     except ModelError as e:
         print(f"error: base model: {e}", file=out)
         return EX_NOINPUT
-    cfg = SerialConfig(
-        port=args.port,
-        baudrate=args.baudrate,
-        bytesize=args.bytesize,
-        parity=args.parity,
-        stopbits=args.stopbits,
-        start_byte=args.start_byte,
-    )
+    try:
+        cfg = serial_options(args)
+    except ConfigError as e:
+        print("\n".join(f"error: {err}" for err in e.errors), file=out)
+        return EX_USAGE
     opts = SessionOptions(args.wearer, args.output, args.seconds, args.countdown)
     port = SerialLines(cfg, WallClock())
     try:

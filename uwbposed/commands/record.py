@@ -10,27 +10,43 @@ import sys
 from typing import TextIO
 
 from uwbposed.clock import WallClock
-from uwbposed.config import SerialConfig
+from uwbposed.config import ConfigError, serial_options
+from uwbposed.exits import EX_CANTCREAT, EX_IOERR, EX_UNAVAILABLE, EX_USAGE
 from uwbposed.sources.serial import SerialLines, SourceLost
 from uwbposed.sources.tiers import TiersFormat
-from uwbposed.uwblog import UwblogWriter
+from uwbposed.uwblog import UwblogWriter, header_problem
 
 
-async def record(args: argparse.Namespace, out: TextIO = sys.stderr) -> int:
-    cfg = SerialConfig(port=args.port, baudrate=args.baudrate, bytesize=args.bytesize, parity=args.parity,
-                       stopbits=args.stopbits, start_byte=args.start_byte)
+async def record(args: argparse.Namespace, out: TextIO | None = None) -> int:
+    out = out or sys.stderr  # (looked up now: the one of the call, not of the import)
+    try:
+        cfg = serial_options(args)
+    except ConfigError as e:
+        print("\n".join(f"error: {err}" for err in e.errors), file=out)
+        return EX_USAGE
     header = {"port": args.port}
     if args.label:
         header["label"] = args.label
     if args.wearer:
         header["wearer"] = args.wearer
+    for key, value in header.items():  # before anything is opened
+        problem = header_problem(key, value)
+        if problem is not None:
+            print(f"error: --{key}: {problem}", file=out)
+            return EX_USAGE
     clock = WallClock()
     port = SerialLines(cfg, clock)
     try:
         await port.open()
     except SourceLost as e:
         print(f"error: {e}", file=out)
-        return 69  # EX_UNAVAILABLE
+        return EX_UNAVAILABLE
+    try:
+        writer = UwblogWriter(args.output, header)
+    except OSError as e:
+        await port.close()
+        print(f"error: --output {args.output}: {e.strerror or e}", file=out)
+        return EX_CANTCREAT
     fmt = TiersFormat()
     pairs: dict[tuple[int, int], int] = {}
     stop = asyncio.Event()
@@ -41,7 +57,7 @@ async def record(args: argparse.Namespace, out: TextIO = sys.stderr) -> int:
     start = clock.now()
     end = start + args.duration if args.duration else None
     rc = 0
-    with UwblogWriter(args.output, header) as w:
+    with writer as w:
 
         async def pump() -> None:
             async for lines in port.chunks():
@@ -66,7 +82,7 @@ async def record(args: argparse.Namespace, out: TextIO = sys.stderr) -> int:
             # The port went away, or writing the file failed (disk full): say so, exit non-zero;
             # what was written so far is kept.
             print(f"\nerror: {results[0]}", file=out)
-            rc = 74  # EX_IOERR
+            rc = EX_IOERR
         await port.close()
         print(f"\nwrote {args.output}: {w.lines} lines, pairs {sorted(pairs)}", file=out)
     return rc
