@@ -13,10 +13,14 @@ import contextlib
 import io
 import json
 import os
+import resource
 import signal
 import socket
 import subprocess
 import sys
+import threading
+import time
+import tty
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -29,8 +33,8 @@ from onnx import TensorProto, helper, numpy_helper
 
 from uwbposed.cli import main
 from uwbposed.devtools.simulate import SimOptions, parse_script, simulate
-from uwbposed.exits import EX_CANTCREAT, EX_CONFIG, EX_INTERRUPTED, EX_NOINPUT, EX_UNAVAILABLE, EX_USAGE
-from uwbposed.uwblog import UwblogWriter
+from uwbposed.exits import EX_CANTCREAT, EX_CONFIG, EX_INTERRUPTED, EX_IOERR, EX_NOINPUT, EX_UNAVAILABLE, EX_USAGE
+from uwbposed.uwblog import UwblogWriter, open_uwblog
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -234,6 +238,15 @@ def test_replay_jsonl_into_a_missing_folder(log: Path) -> None:
     assert _one_line(err) == "error: --jsonl /no/dir/x.jsonl: No such file or directory"
 
 
+@pytest.mark.skipif(not Path("/dev/full").exists(), reason="no /dev/full")
+def test_replay_jsonl_onto_a_full_disk(log: Path) -> None:
+    """Every write fails (ENOSPC): the replay runs to its end and says so, exit 74 (a failed
+    frame listener was logged with a traceback, and the replay exited 0)."""
+    rc, _, err = _cli("replay", str(log), "--no-model", "--jsonl", "/dev/full")
+    assert rc == EX_IOERR and "Traceback" not in err
+    assert err.strip().splitlines()[-1] == "error: --jsonl /dev/full: No space left on device"
+
+
 def test_replay_ui_on_a_busy_port(log: Path) -> None:
     with socket.socket() as busy:
         busy.bind(("127.0.0.1", 0))
@@ -263,6 +276,46 @@ def test_record_into_a_missing_folder(pty_port: str) -> None:
     rc, _, err = _cli("record", "--port", pty_port, *_PTY, "--output", "/no/dir/x.uwblog")
     assert rc == EX_CANTCREAT
     assert _one_line(err) == "error: --output /no/dir/x.uwblog: No such file or directory"
+
+
+@pytest.mark.skipif(not Path("/dev/full").exists(), reason="no /dev/full")
+def test_record_onto_a_full_disk(pty_port: str) -> None:
+    rc, _, err = _cli("record", "--port", pty_port, *_PTY, "--output", "/dev/full")
+    assert rc == EX_CANTCREAT
+    assert _one_line(err) == "error: --output /dev/full: No space left on device"
+
+
+def test_record_past_the_file_size_limit_keeps_what_was_written(tmp_path: Path) -> None:
+    """Writes start failing (EFBIG, as a full disk fails them) while lines arrive: one error
+    naming the file, exit 74, the records written so far kept (closing raised the error a second
+    time, as a traceback)."""
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    out = tmp_path / "r.uwblog"
+    limit = 8192
+
+    def feed() -> None:
+        with contextlib.suppress(OSError):  # the master is closed at the end
+            for i in range(100_000):
+                os.write(master, f"3;2;1.{i % 100:02d};1.55;0.00;0.00\r\n".encode() * 20)
+                time.sleep(0.005)
+
+    def limited() -> None:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+
+    threading.Thread(target=feed, daemon=True).start()
+    try:
+        proc = subprocess.run([sys.executable, "-m", "uwbposed", "record", "--port", os.ttyname(slave), *_PTY[:-2],
+                               "--duration", "30", "--output", str(out)], capture_output=True, text=True,
+                              cwd=REPO, preexec_fn=limited, timeout=120)
+    finally:
+        os.close(master)
+        os.close(slave)
+    assert proc.returncode == EX_IOERR, proc.stderr[-2000:]
+    assert "Traceback" not in proc.stderr
+    assert f"error: --output {out}: File too large" in proc.stderr.splitlines()
+    log = open_uwblog(out)
+    assert len(list(log.lines())) > 100 and log.bad_records <= 1  # (a line cut at the limit)
 
 
 @pytest.mark.parametrize(("option", "value", "needle"), [

@@ -65,6 +65,14 @@ class JsonlSink:
 
     def __init__(self, out: IO[str]) -> None:
         self.out = out
+        self.error: OSError | None = None  # the first write that failed (a full disk): none is tried after it
+
+    def write(self, line: str) -> None:
+        if self.error is None:
+            try:
+                self.out.write(line)
+            except OSError as e:
+                self.error = e
 
     def frame(self, frame: Frame, pairs: Sequence[tuple[int, int]], pred: Prediction | None, posture: Posture | None,
               with_model: bool) -> None:
@@ -75,10 +83,10 @@ class JsonlSink:
             d["posture"] = posture.state if posture else None
         else:
             d["ranges"] = {f"{a}-{b}": round(float(v), 3) for (a, b), v in zip(pairs, frame.values, strict=True)}
-        self.out.write(json.dumps(d) + "\n")
+        self.write(json.dumps(d) + "\n")
 
     def command(self, t: float, robot: str, command: str) -> None:
-        self.out.write(json.dumps({"t": round(t, 6), "robot": robot, "command": command}) + "\n")
+        self.write(json.dumps({"t": round(t, 6), "robot": robot, "command": command}) + "\n")
 
 
 class Pipeline:

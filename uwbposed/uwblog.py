@@ -62,6 +62,9 @@ def header_problem(key: str, value: str) -> str | None:
 
 
 class UwblogWriter:
+    """Writes a .uwblog. A write or flush that fails (a full disk) raises OSError once, to its
+    caller: closing afterwards drops what could not be written instead of raising it again."""
+
     def __init__(self, path: str | Path, header: dict[str, str] | None = None) -> None:
         header = header or {}
         for k, v in header.items():  # before the file is made: a bad header leaves no partial file
@@ -70,21 +73,40 @@ class UwblogWriter:
                 raise ValueError(f"bad header entry {k!r}: {problem}")
         self.path = Path(path)
         self._f: TextIO = self.path.open("w", encoding="utf-8", newline="\n")
+        self._failed = False
         self.lines = 0
-        self._f.write(MAGIC + "\n" + "".join(f"# {k}: {v}\n" for k, v in header.items()))
+        try:  # flushed: a full disk is found now, not at the first flush of records
+            self._f.write(MAGIC + "\n" + "".join(f"# {k}: {v}\n" for k, v in header.items()))
+            self._f.flush()
+        except OSError:
+            self._failed = True
+            self.close()
+            raise
 
     def write(self, t: float, text: str) -> None:
         # A line may never span two records: escape what would break the framing.
         if "\n" in text or "\r" in text:
             text = text.replace("\r", "\\r").replace("\n", "\\n")
-        self._f.write(f"{t:.6f}\t{text}\n")
+        try:
+            self._f.write(f"{t:.6f}\t{text}\n")
+        except OSError:
+            self._failed = True
+            raise
         self.lines += 1
 
     def flush(self) -> None:
-        self._f.flush()
+        try:
+            self._f.flush()
+        except OSError:
+            self._failed = True
+            raise
 
     def close(self) -> None:
-        self._f.close()
+        try:
+            self._f.close()
+        except OSError:
+            if not self._failed:
+                raise
 
     def __enter__(self) -> UwblogWriter:
         return self

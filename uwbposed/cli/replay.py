@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from uwbposed.cli.common import load_config, setup_logs
-from uwbposed.exits import EX_CANTCREAT, EX_CONFIG, EX_NOINPUT, EX_UNAVAILABLE, EX_USAGE
+from uwbposed.exits import EX_CANTCREAT, EX_CONFIG, EX_IOERR, EX_NOINPUT, EX_UNAVAILABLE, EX_USAGE
 
 
 def add_commands(sub: Any) -> None:
@@ -82,10 +82,17 @@ def cmd_replay(args: argparse.Namespace) -> int:
             rc = asyncio.run(service.run())
     finally:
         if out is not None and out is not sys.stdout:
-            out.close()
+            try:
+                out.close()
+            except OSError as e:  # the last lines, flushed at close
+                if service.jsonl is not None and service.jsonl.error is None:
+                    service.jsonl.error = e
     s = service.status()
     summary = {k: s[k] for k in ("lines", "samples", "frames", "incomplete_frames", "skipped", "commands")}
     if service.model is not None:
         summary["postures_entered"] = dict(service.pipeline.postures)
     print(json.dumps({"summary": summary}), file=sys.stderr)
+    if service.jsonl is not None and service.jsonl.error is not None:
+        print(f"error: --jsonl {args.jsonl}: {service.jsonl.error.strerror or service.jsonl.error}", file=sys.stderr)
+        return EX_IOERR
     return rc

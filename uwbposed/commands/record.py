@@ -81,7 +81,9 @@ async def record(args: argparse.Namespace, out: TextIO | None = None) -> int:
         if isinstance(results[0], SourceLost | OSError):
             # The port went away, or writing the file failed (disk full): say so, exit non-zero;
             # what was written so far is kept.
-            print(f"\nerror: {results[0]}", file=out)
+            error = results[0]
+            where = "" if isinstance(error, SourceLost) else f"--output {args.output}: "
+            print(f"\nerror: {where}{error.strerror or error}", file=out)
             rc = EX_IOERR
         await port.close()
         print(f"\nwrote {args.output}: {w.lines} lines, pairs {sorted(pairs)}", file=out)
