@@ -310,7 +310,7 @@ async def test_bad_config_exits_78_before_opening_anything(tmp_path: Path) -> No
 async def test_a_stuck_robot_does_not_hold_up_shutdown(tmp_path: Path) -> None:
     lis = FakeListener(tmp_path / "uwb")
     base = _config(lis.link, None)
-    cfg = Config(base.root, [(StuckRobot, StuckConfig(name="s", command_timeout_s=600)),
+    cfg = Config(base.root, [(StuckRobot, StuckConfig(name="s", command_timeout_s=120)),
                              (UdpRobot, UdpConfig(name="d", port=9))], None)
     svc = Service(cfg, use_model=False)
     task = asyncio.create_task(svc.run())
@@ -323,8 +323,8 @@ async def test_a_stuck_robot_does_not_hold_up_shutdown(tmp_path: Path) -> None:
         finally:
             StuckRobot.stuck = False
             lis.unplug()
-    # The stuck robot's command would wait 600 s: the shutdown did not wait for it (the guard
-    # above is a tenth of that). How soon it exits: benchmarks/shutdown_refusing.py.
+    # The stuck robot's command would wait 120 s: the shutdown did not wait for it (the guard
+    # above is half that). How soon it exits: benchmarks/shutdown_refusing.py.
     # What timed out is named: the robot, the action, the bound it ran past (not "TimeoutError: ").
     failed = [e for e in logs if e["event"] == "robot_shutdown_failed"]
     assert [e["robot"] for e in failed] == ["s"], logs
@@ -340,7 +340,7 @@ from uwbposed.devtools.simulate import SimOptions, parse_script, simulate
 
 StuckRobot.stuck = True  # every command hangs: the first signal's shutdown takes its full time
 base = parse_config({"source": {"serial": {"port": sys.argv[1]}}})
-svc = Service(Config(base.root, [(StuckRobot, StuckConfig(name="s", command_timeout_s=600))], None), use_model=False)
+svc = Service(Config(base.root, [(StuckRobot, StuckConfig(name="s", command_timeout_s=30))], None), use_model=False)
 print("ready", flush=True)
 sys.exit(asyncio.run(svc.run()))
 """

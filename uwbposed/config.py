@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import ipaddress
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
@@ -18,6 +18,7 @@ from uwbposed.bus import wearer_key
 from uwbposed.frames import DEFAULT_RATE_HZ, DEFAULT_STALE_S
 from uwbposed.posture import PostureConfig
 from uwbposed.robots.base import Robot, RobotConfig
+from uwbposed.types import MAX_NODES, NODE_ID_MAX
 from uwbposed.zenoh_session import ZenohConfig, check_chunk
 
 if TYPE_CHECKING:
@@ -31,7 +32,7 @@ class ConfigError(Exception):
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
 STOPBITS = (1, 1.5, 2)
@@ -90,9 +91,9 @@ class SerialConfig(_RangeSourceConfig):
     parity: Literal["N", "E", "O", "M", "S"] = "O"
     stopbits: float = Field(2, description="1, 1.5 or 2")
     gate: GateConfig | None = Field(None, description="node 1's port, to keep the ranging cycles going")
-    stall_timeout_s: float = Field(2.0, gt=0, description="no byte for this long: reopen the port (s)")
-    reconnect_min_s: float = Field(0.5, gt=0)
-    reconnect_max_s: float = Field(5.0, gt=0)
+    stall_timeout_s: float = Field(2.0, gt=0, le=60, description="no byte for this long: reopen the port (s)")
+    reconnect_min_s: float = Field(0.5, gt=0, le=300)
+    reconnect_max_s: float = Field(5.0, gt=0, le=300)
 
     _port = field_validator("port")(_device_path)
     _stop = field_validator("stopbits")(_stopbits)
@@ -148,7 +149,7 @@ def serial_options(args: Any) -> SerialConfig:
 
 class ReplaySourceConfig(_RangeSourceConfig):
     file: Path
-    speed: float = Field(0.0, ge=0.0, description="1 = real time, 0 = as fast as possible")
+    speed: float = Field(0.0, ge=0.0, le=1000.0, description="1 = real time, 0 = as fast as possible")
 
 
 class ZenohSourceConfig(ZenohConfig):
@@ -193,7 +194,7 @@ class SourceConfig(_Strict):
 
 class FramesConfig(_Strict):
     rate_hz: float = Field(DEFAULT_RATE_HZ, gt=0, le=200)
-    stale_s: float = Field(DEFAULT_STALE_S, gt=0)
+    stale_s: float = Field(DEFAULT_STALE_S, gt=0, le=5, description="a pair's range older than this is missing (s)")
 
 
 class ControlConfig(_Strict):
@@ -256,7 +257,7 @@ class UiConfig(_Strict):
 class LogConfig(_Strict):
     format: Literal["auto", "json", "console"] = "auto"
     level: Literal["debug", "info", "warning", "error"] = "info"
-    stats_interval_s: float = Field(60.0, gt=0)
+    stats_interval_s: float = Field(60.0, gt=0, le=86400)
 
 
 class RootConfig(_Strict):
@@ -264,8 +265,9 @@ class RootConfig(_Strict):
     model: Path | None = None
     wearer: str | None = Field(None, description="who wears the nodes: in logs and the Zenoh keys "
                                "uwbposed/<wearer>/...")
-    nodes: list[int] | None = Field(
-        None, min_length=2, description="the node ids worn; a model that needs others is refused (default: the model's)"
+    nodes: list[Annotated[int, Field(ge=0, le=NODE_ID_MAX)]] | None = Field(
+        None, min_length=2, max_length=MAX_NODES,
+        description="the node ids worn; a model that needs others is refused (default: the model's)"
     )
     frames: FramesConfig = Field(default_factory=FramesConfig)
     posture: PostureConfig = Field(default_factory=PostureConfig)
@@ -297,6 +299,9 @@ class RootConfig(_Strict):
         return self
 
 
+HIDDEN = "***"  # a secret in the effective config (too short to pass for a token if copied back)
+
+
 class Config:
     """The validated configuration: the root, and each robot's own typed config."""
 
@@ -326,7 +331,7 @@ SECRET_WORDS = ("token", "password", "secret")
 def _masked(value: Any) -> Any:
     """``value`` with every set field whose name says it is a secret (``ui.token``) as ``"***"``."""
     if isinstance(value, dict):
-        return {k: "***" if v is not None and any(w in str(k).lower() for w in SECRET_WORDS) else _masked(v)
+        return {k: HIDDEN if v is not None and any(w in str(k).lower() for w in SECRET_WORDS) else _masked(v)
                 for k, v in value.items()}
     if isinstance(value, list):
         return [_masked(v) for v in value]
@@ -348,15 +353,63 @@ def _errors(e: ValidationError, prefix: str = "") -> list[str]:
     return out
 
 
+def _nul_bytes(data: Any, where: str = "", seen: set[int] | None = None) -> list[str]:
+    """An error for every key or string value that holds a NUL byte: no path, device, host or
+    name has one (the OS refuses it in a path: an exception deep inside, not a config error).
+    Each list or mapping is looked at once: YAML aliases share them, and a few lines of aliases
+    of aliases make a document of billions of items."""
+    if isinstance(data, str):
+        return [f"{where or '(top level)'}: contains a NUL byte"] if "\0" in data else []
+    seen = set() if seen is None else seen
+    if not isinstance(data, dict | list) or id(data) in seen:
+        return []
+    seen.add(id(data))
+    errors = []
+    for key, value in data.items() if isinstance(data, dict) else enumerate(data):
+        name = f"{where}.{key}" if where else str(key)
+        if isinstance(key, str) and "\0" in key:
+            errors.append(f"{name!r}: a key contains a NUL byte")
+        errors += _nul_bytes(value, name, seen)
+    return errors
+
+
+MAX_ITEMS = 100_000
+"""The most keys, values and items a config may hold, YAML aliases expanded (a few lines of
+aliases of aliases make billions, which validating would take hours over)."""
+
+
+def _items(data: Any, sizes: dict[int, int]) -> int:
+    """How many keys, values and items ``data`` holds with every alias expanded; each shared list
+    or mapping is sized once (``sizes``, by id)."""
+    if not isinstance(data, dict | list):
+        return 1
+    if id(data) not in sizes:
+        parts = [*data.keys(), *data.values()] if isinstance(data, dict) else data
+        sizes[id(data)] = 1 + sum(_items(x, sizes) for x in parts)
+    return sizes[id(data)]
+
+
+def _is_file(path: Path) -> bool:
+    """Path.is_file, False for a path the OS cannot even look up (too long, say)."""
+    try:
+        return path.is_file()
+    except OSError:
+        return False
+
+
 def parse_config(data: Any, base_dir: Path | None = None, path: Path | None = None,
                  replay: Path | None = None) -> Config:
     """``replay``: a recording to be replayed through this config; it is the source when the
     config names none (a config of robots only)."""
     if not isinstance(data, dict):
         raise ConfigError(["(top level): the config must be a mapping of keys to values"])
+    if _items(data, {}) > MAX_ITEMS:
+        raise ConfigError([f"(top level): the config holds over {MAX_ITEMS} items (YAML aliases of aliases?)"])
+    errors = _nul_bytes(data)
+    if errors:
+        raise ConfigError(errors)
     if replay is not None and data.get("source") is None:
         data = {**data, "source": {"replay": str(replay.resolve())}}
-    errors: list[str] = []
     root: RootConfig | None = None
     try:
         root = RootConfig.model_validate(data)
@@ -414,9 +467,9 @@ def parse_config(data: Any, base_dir: Path | None = None, path: Path | None = No
                 plugins.load(plugins.SOURCES, src.format)
             except plugins.PluginError as e:
                 errors.append(f"source.{key}.format: {e}")
-    if root.model is not None and not root.model.is_file():
+    if root.model is not None and not _is_file(root.model):
         errors.append(f"model: no such model file {root.model}")
-    if root.source.replay is not None and not root.source.replay.file.is_file():
+    if root.source.replay is not None and not _is_file(root.source.replay.file):
         errors.append(f"source.replay.file: no such file {root.source.replay.file}")
     if errors:
         raise ConfigError(errors)
@@ -431,16 +484,47 @@ def _republishes(cfg: RobotConfig, remote: ZenohSourceConfig) -> bool:
     return wearer == remote.wearer or getattr(cfg, "key", None) == wearer_key(remote.wearer, "posture")
 
 
+
+
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """yaml.safe_load's loader, but a key given twice in one mapping is an error (YAML says keys
+    are unique; PyYAML keeps the last one, so a second ``source:`` silently replaced the first)."""
+
+    def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict[Any, Any]:
+        first: dict[Any, int] = {}
+        for key_node, _ in node.value:
+            if key_node.tag == "tag:yaml.org,2002:merge":  # `<<: *anchor`: its keys may be given again
+                continue
+            key = self.construct_object(key_node, deep=deep)
+            try:
+                seen = key in first
+            except TypeError:  # an unhashable key: the constructor's own error names it
+                continue
+            if seen:
+                raise yaml.constructor.ConstructorError(
+                    None, None, f"duplicate key {key!r} (first on line {first[key] + 1})", key_node.start_mark)
+            first[key] = key_node.start_mark.line
+        mapping: dict[Any, Any] = super().construct_mapping(node, deep)
+        return mapping
+
+
 def load_config(path: str | Path, replay: Path | None = None) -> Config:
     p = Path(path)
     try:
-        text = p.read_text(encoding="utf-8")
+        raw = p.read_bytes()
     except OSError as e:
         raise ConfigError([f"{p}: cannot read the config: {e.strerror or e}"]) from None
     try:
-        data = yaml.safe_load(text)
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as e:
+        line = raw.count(b"\n", 0, e.start) + 1
+        raise ConfigError([f"{p}: not UTF-8 text (line {line}: byte 0x{raw[e.start]:02x})"]) from None
+    try:
+        data = yaml.load(text, Loader=_UniqueKeyLoader)  # a SafeLoader
     except yaml.YAMLError as e:
         mark = getattr(e, "problem_mark", None)
         where = f" (line {mark.line + 1}, column {mark.column + 1})" if mark is not None else ""
         raise ConfigError([f"{p}: not valid YAML{where}: {getattr(e, 'problem', e)}"]) from None
+    except RecursionError:
+        raise ConfigError([f"{p}: not a config: lists or mappings nested too deeply to read"]) from None
     return parse_config(data, p.resolve().parent, p, replay)

@@ -77,16 +77,19 @@ class JsonlSink:
     def __init__(self, out: IO[str], on_closed: Callable[[], None] = lambda: None) -> None:
         self.out = out
         self.on_closed = on_closed
-        self.closed = False
+        self.closed = False  # the reader went away
+        self.error: OSError | None = None  # the first write that failed (a full disk): none is tried after it
 
-    def _write(self, text: str) -> None:
-        if self.closed:
+    def write(self, text: str) -> None:
+        if self.closed or self.error is not None:
             return
         try:
             self.out.write(text)
         except BrokenPipeError:
             self.closed = True
             self.on_closed()
+        except OSError as e:
+            self.error = e
 
     def frame(self, frame: Frame, pairs: Sequence[tuple[int, int]], pred: Prediction | None, posture: Posture | None,
               with_model: bool) -> None:
@@ -97,10 +100,10 @@ class JsonlSink:
             d["posture"] = posture.state if posture else None
         else:
             d["ranges"] = {f"{a}-{b}": round(float(v), 3) for (a, b), v in zip(pairs, frame.values, strict=True)}
-        self._write(json.dumps(d) + "\n")
+        self.write(json.dumps(d) + "\n")
 
     def command(self, t: float, robot: str, command: str) -> None:
-        self._write(json.dumps({"t": round(t, 6), "robot": robot, "command": command}) + "\n")
+        self.write(json.dumps({"t": round(t, 6), "robot": robot, "command": command}) + "\n")
 
 
 class Pipeline:

@@ -374,8 +374,7 @@ async def guided(args: argparse.Namespace, inp: LineInput, out: TextIO) -> int:
     try:
         cfg = serial_options(args)
     except ConfigError as e:
-        for err in e.errors:
-            print(f"error: {err}", file=out)
+        print("\n".join(f"error: {err}" for err in e.errors), file=out)
         return EX_USAGE
     opts = SessionOptions(args.wearer, args.output, args.seconds, args.countdown)
     clock = WallClock()
