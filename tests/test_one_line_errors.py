@@ -394,3 +394,10 @@ def test_a_second_ctrl_c_as_a_replay_ends(long_log: Path, after_s: float) -> Non
     err = "".join(lines) + rest
     assert proc.returncode in (0, EX_INTERRUPTED), err[-2000:]
     assert "Traceback" not in err and "KeyboardInterrupt" not in err
+
+
+@pytest.mark.parametrize("value", ["nan", "inf", "-1", "fast"])
+def test_replay_speed_is_a_finite_number_in_range(log: Path, value: str) -> None:
+    rc, _, err = _cli("replay", str(log), "--no-model", "--speed", value)
+    assert rc == 2 and "Traceback" not in err  # argparse's usage error: the usage, then one line
+    assert err.strip().splitlines()[-1].startswith("uwbposed replay: error: argument --speed: ")

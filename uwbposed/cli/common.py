@@ -119,3 +119,14 @@ def stdout_closed() -> int:
     os.dup2(devnull, sys.stdout.fileno())
     os.close(devnull)
     return EX_PIPE
+
+
+def speed(text: str) -> float:
+    """``--speed``: a finite number from 0 (as fast as possible) to 1000 (times real time)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"wants a number (1 = real time, 0 = flat out), not {text!r}") from None
+    if not 0.0 <= value <= 1000.0:  # nan fails both comparisons
+        raise argparse.ArgumentTypeError(f"must be from 0 (flat out) to 1000 (times real time), not {text}")
+    return value

@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from uwbposed.cli.common import examples, setup_logs
+from uwbposed.cli.common import examples, setup_logs, speed
 from uwbposed.exits import EX_NOINPUT
 
 
@@ -18,7 +18,7 @@ def add_commands(sub: Any) -> None:
                                    "console robot and to a stand-in Tello on 127.0.0.1 that the demo starts; a "
                                    "line per posture change and per new command, then a summary.",
                        epilog=examples("uwbposed demo", "uwbposed demo --speed 1"))
-    p.add_argument("--speed", type=float, default=0.0, help="1 = real time, 0 = as fast as possible (default 0)")
+    p.add_argument("--speed", type=speed, default=0.0, help="1 = real time, 0 = as fast as possible (default 0)")
     p.add_argument("--log", type=Path, default=None, help="another .uwblog (default: the bundled one)")
     p.set_defaults(func=cmd_demo)
 

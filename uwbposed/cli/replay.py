@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from uwbposed.cli.common import examples, load_config, setup_logs, stdout_closed
+from uwbposed.cli.common import examples, load_config, setup_logs, speed, stdout_closed
 from uwbposed.exits import EX_CANTCREAT, EX_CONFIG, EX_IOERR, EX_NOINPUT, EX_UNAVAILABLE, EX_USAGE
 
 
@@ -30,7 +30,7 @@ def add_commands(sub: Any) -> None:
                         "the source) (default: no robots, the bundled model)")
     p.add_argument("--model", type=Path, default=None, help="ONNX model (default: the config's, else the bundled one)")
     p.add_argument("--no-model", action="store_true", help="frames only, no classifier")
-    p.add_argument("--speed", type=float, default=None,
+    p.add_argument("--speed", type=speed, default=None,
                    help="1 = real time, 0 = as fast as possible (default 0; 1 with --ui)")
     p.add_argument("--jsonl", default=None, metavar="FILE",
                    help="write frames and commands as JSON lines to FILE, or - for stdout (default: off)")
