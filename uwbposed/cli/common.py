@@ -9,6 +9,7 @@ import importlib.util
 import os
 import sys
 import textwrap
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, get_args
 
@@ -121,12 +122,22 @@ def stdout_closed() -> int:
     return EX_PIPE
 
 
-def speed(text: str) -> float:
-    """``--speed``: a finite number from 0 (as fast as possible) to 1000 (times real time)."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"wants a number (1 = real time, 0 = flat out), not {text!r}") from None
-    if not 0.0 <= value <= 1000.0:  # nan fails both comparisons
-        raise argparse.ArgumentTypeError(f"must be from 0 (flat out) to 1000 (times real time), not {text}")
-    return value
+def number(low: float, high: float, what: str, *, above_low: bool = False) -> Callable[[str], float]:
+    """An argparse type: a finite number from ``low`` (or above it) to ``high``; ``what`` says
+    what it means in the error."""
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"wants a number ({what}), not {text!r}") from None
+        if not (low < value if above_low else low <= value) or not value <= high:  # nan fails both
+            raise argparse.ArgumentTypeError(
+                f"must be {'above' if above_low else 'from'} {low:g} {'and up' if above_low else ''} to "
+                f"{high:g} ({what}), not {text}".replace("  ", " "))
+        return value
+
+    return parse
+
+
+speed = number(0.0, 1000.0, "1 = real time, 0 = flat out")
+rate_hz = number(0.0, 200.0, "Hz", above_low=True)

@@ -8,7 +8,7 @@ import shlex
 import sys
 from pathlib import Path
 
-from uwbposed.cli.common import examples, require_extra
+from uwbposed.cli.common import examples, rate_hz, require_extra
 from uwbposed.exits import EX_DATAERR, EX_SOFTWARE
 from uwbposed.frames import DEFAULT_RATE_HZ
 from uwbposed.types import MAX_NODES, NODE_ID_MAX
@@ -24,16 +24,6 @@ def _nodes(text: str) -> tuple[int, ...]:
     if len(nodes) > MAX_NODES or not all(0 <= n <= NODE_ID_MAX for n in nodes):
         raise argparse.ArgumentTypeError(f"--nodes wants at most {MAX_NODES} node ids from 0 to {NODE_ID_MAX}")
     return nodes
-
-
-def _rate(text: str) -> float:
-    try:
-        rate = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--rate wants a number of Hz, not {text!r}") from None
-    if rate <= 0:
-        raise argparse.ArgumentTypeError("--rate must be positive")
-    return rate
 
 
 def _err(msg: str) -> None:
@@ -159,7 +149,7 @@ def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
     imp.add_argument("paths", nargs="+", metavar="PATH", help="bag dataset folder, .uwblog file or folder")
     imp.add_argument("--output", "-o", required=True, help="the .npz to write")
     imp.add_argument("--nodes", type=_nodes, default=BODY_NODES, help=f"node ids (default {body})")
-    imp.add_argument("--rate", type=_rate, default=DEFAULT_RATE_HZ, help="frame rate in Hz (default 15)")
+    imp.add_argument("--rate", type=rate_hz, default=DEFAULT_RATE_HZ, help="frame rate in Hz (default 15)")
     imp.set_defaults(func=cmd_dataset_import)
 
     tr = sub.add_parser(
@@ -173,7 +163,7 @@ def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
     tr.add_argument("--output", "-o", required=True, help="the .onnx to write (its card goes beside it)")
     tr.add_argument("--model", default="ours", choices=list(REGISTRY), help="which model (default ours)")
     tr.add_argument("--nodes", type=_nodes, default=None, help=f"node ids (default {body})")
-    tr.add_argument("--rate", type=_rate, default=DEFAULT_RATE_HZ, help="frame rate in Hz (default 15)")
+    tr.add_argument("--rate", type=rate_hz, default=DEFAULT_RATE_HZ, help="frame rate in Hz (default 15)")
     tr.add_argument("--seed", type=int, default=0, help="random seed")
     tr.add_argument("--source", default=None,
                     help="provenance text for the metadata and card (default: what --data names)")
@@ -200,7 +190,7 @@ def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
     )
     ev.add_argument("--quick", action="store_true", help="fewer grid points, noise levels, latency frames")
     ev.add_argument("--nodes", type=_nodes, default=None, help=f"node ids (default {body})")
-    ev.add_argument("--rate", type=_rate, default=DEFAULT_RATE_HZ, help="frame rate in Hz (default 15)")
+    ev.add_argument("--rate", type=rate_hz, default=DEFAULT_RATE_HZ, help="frame rate in Hz (default 15)")
     ev.add_argument("--seed", type=int, default=0, help="random seed")
     ev.add_argument("--jobs", type=int, default=2, help="parallel worker processes (default 2)")
     ev.add_argument("--no-noise", action="store_true", help="skip the noise-robustness section")
