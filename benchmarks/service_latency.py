@@ -13,8 +13,9 @@ at the stand-in, on its arrival times:
 
     .venv/bin/python benchmarks/service_latency.py --overrides 20 --runs 3
 
-Also times the ``uwbposed ctl status`` command itself (a Python start-up). Prints a table and a
-JSON summary as the last line.
+Also times the ``uwbposed ctl status`` command itself (a Python start-up). Prints a line per run
+and a JSON summary as the last line; ``--markdown`` prints the table of docs/service.md instead of
+the JSON.
 """
 
 from __future__ import annotations
@@ -167,6 +168,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--overrides", type=int, default=10, help="hover/resume cycles per run")
     ap.add_argument("--model", type=Path, default=None, help="ONNX model (default: the bundled one)")
+    ap.add_argument("--markdown", action="store_true", help="print the figures as docs/service.md's table")
     args = ap.parse_args(argv)
     results = []
     for i in range(args.runs):
@@ -186,8 +188,28 @@ def main(argv: list[str] | None = None) -> int:
         "exit_codes": [r["rc"] for r in results], "last_datagrams": [r["last_datagram"] for r in results],
         "ctl_cli_s": round(ctl_cli_time(), 3),
     }
-    print(json.dumps(summary))
+    print(markdown(summary) if args.markdown else json.dumps(summary))
     return 0
+
+
+def _span(values: list[int]) -> str:
+    return f"{min(values)}–{max(values)}" if min(values) != max(values) else str(values[0])
+
+
+def markdown(summary: dict[str, Any]) -> str:
+    """The summary as docs/service.md's table of the service's safety figures."""
+    ov, runs = summary["override_ms"], len(summary["exit_codes"])
+    codes = ", ".join(sorted({str(c) for c in summary["exit_codes"]}))
+    last = ", ".join(sorted({f"`{d}`" for d in summary["last_datagrams"]}))
+    rows = [
+        (f"operator `hover` → the drone's `rc 0 0 0 0` ({ov['n']} requests)",
+         f"median {ov['median']:.1f} ms, p95 {ov['p95']:.1f} ms, max {ov['max']:.1f} ms"),
+        (f"last line written → hover datagram ({runs} runs)", f"{_span(summary['stall_to_hover_ms'])} ms"),
+        (f"SIGTERM → process exited ({runs} runs)", f"{_span(summary['sigterm_exit_ms'])} ms, exit {codes}, "
+                                                   f"last datagram {last}"),
+        ("`uwbposed ctl status` (its Python start-up)", f"{summary['ctl_cli_s']:.2f} s"),
+    ]
+    return "\n".join(["| figure | value |", "|---|---|", *(f"| {a} | {b} |" for a, b in rows)])
 
 
 if __name__ == "__main__":
