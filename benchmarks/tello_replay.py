@@ -1,4 +1,5 @@
-"""Held-out wearers flying the stand-in Tello: the issue's "done when", and the debouncer sweep.
+"""Held-out wearers flying the stand-in Tello: takeoff and land once each, in their own segments,
+and the debouncer sweep.
 
 For each held-out wearer: a leave-one-wearer-out model (``uwbposed.training.train`` on the other
 three wearers' frames), a .uwblog made of that wearer's own recordings (one recording per
@@ -60,7 +61,7 @@ from uwbposed.uwblog import UwblogWriter, open_uwblog
 
 SCRIPT = ("standby", "takeoff", "standby", "up", "down", "left", "right", "forward", "backward", "standby",
           "land", "standby")
-SETTLE_S = 1.5  # the issue: accuracy counted from 1.5 s into each posture
+SETTLE_S = 1.5  # accuracy is counted from 1.5 s into each posture
 TELLO_SPEED = 40
 COMMAND_OF = {  # the Tello's default mapping, as SDK text
     "takeoff": "takeoff", "land": "land", "up": f"rc 0 0 {TELLO_SPEED} 0", "down": f"rc 0 0 -{TELLO_SPEED} 0",
@@ -354,7 +355,7 @@ def prepare(args: argparse.Namespace) -> Prepared:
 
 
 def flight_row(f: dict[str, Any]) -> dict[str, Any]:
-    """One wearer's replay in the terms of the issue's "done when"."""
+    """One wearer's replay: takeoffs and lands in and out of their segments, accuracy, latency."""
     segs = [s for s in f["segments"] if not s["missed"]]
     lat = [s["latency_s"] for s in segs]
     e2e = [s["end_to_end_s"] for s in segs]
