@@ -10,6 +10,7 @@ time (console robot) ``--runs`` times in each venv: the time from exec to the da
 ``starting`` log line (imports, config, model loaded, pipeline built), and its RSS 3 s in.
 ``--with-train`` also installs ``uwbposed[train]`` into a second venv, for its size. Sizes are
 per distribution, from each one's RECORD, without pip and setuptools (every venv has them).
+Prints the figures as JSON; ``--markdown`` prints docs/install.md's table instead.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 REPO = Path(__file__).resolve().parent.parent
 RSS_AFTER_S = 3.0
@@ -112,6 +114,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--runs", type=int, default=5, help="start-ups per venv (default 5)")
     ap.add_argument("--with-train", action="store_true", help="also install uwbposed[train], for its size")
+    ap.add_argument("--markdown", action="store_true", help="print docs/install.md's table instead of the JSON")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory(prefix="uwbposed-lean-") as tmp_name:
         tmp = Path(tmp_name)
@@ -139,10 +142,46 @@ def main() -> int:
                           "  - {name: console, type: console, stream: stderr}\ncontrol: {enabled: false}\n")
         result["lean"] = figures(lean / "uwbposed", config, args.runs)
         result["full"] = figures(REPO / ".venv" / "bin" / "uwbposed", config, args.runs)
+        result["runs"] = args.runs
     result["machine"] = {"cpus": os.cpu_count(), "load_average": round(os.getloadavg()[0], 2),
                          "python": sys.version.split()[0]}
-    print(json.dumps(result, indent=2))
+    print(markdown(result) if args.markdown else json.dumps(result, indent=2))
     return 0
+
+
+def markdown(result: dict[str, Any]) -> str:
+    """The figures as docs/install.md's table: lean, with [train] (if measured), this checkout's venv."""
+    lean, full, train = result["lean_installed"], result["full_venv_installed"], result.get("train_installed")
+
+    def installed(d: dict[str, Any], bold: bool = False) -> str:
+        size = f"{d['total_mb']} MB"
+        return f"{f'**{size}**' if bold else size}, {d['distributions']} distributions"
+
+    def largest(d: dict[str, Any], shown: dict[str, Any] | None = None) -> str:
+        names = [(k, v) for k, v in d["largest_mb"].items() if shown is None or k not in shown["largest_mb"]]
+        return ("+ " if shown is not None else "") + ", ".join(f"{k} {v}" for k, v in names[:5]) + " MB"
+
+    def start(f: dict[str, Any]) -> str:
+        lo, hi = f["start_s_range"]
+        return f"{f['start_s_median']} s (range {lo}–{hi})"
+
+    def rss(f: dict[str, Any]) -> str:
+        lo, hi = f["rss_mb_range"]
+        return f"{lo}–{hi} MB" if lo != hi else f"{lo} MB"
+
+    runs = "median" if result.get("runs") is None else f"median of {result['runs']}"
+    rows = [
+        ("figure", "lean (`pip install uwbposed`)", "with `[train]`", "this checkout's `.venv` (`[dev]`)"),
+        ("installed", installed(lean, bold=True), installed(train) if train else "", installed(full)),
+        ("largest", largest(lean), largest(train, lean) if train else "", largest(full, train or lean)),
+        (f"`uwbposed run` start-up, exec → the `starting` log line, {runs}", start(result["lean"]), "",
+         start(result["full"])),
+        (f"`uwbposed run` RSS, {RSS_AFTER_S:g} s in (replaying in real time, console robot)",
+         f"**{rss(result['lean'])}**", "", rss(result["full"])),
+    ]
+    lines = [f"| {' | '.join(r)} |" for r in rows]
+    lines.insert(1, "|---|---:|---:|---:|")
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":
