@@ -1,15 +1,16 @@
 """Records a .uwblog reader loses to one damaged time, on both paths, and what the reader costs.
 
-    .venv/bin/python benchmarks/damaged_times.py [--repeat N]
+    .venv/bin/python benchmarks/damaged_times.py [--repeat N] [--markdown]
 
 A simulated recording (``standby:4,up:4``, seed 1) with one record's time damaged in each way
-that cost whole files before (moved ahead in the middle, the first moved back or ahead, the first
-written in other digits; and the second moved ahead): the records kept by ``Uwblog.lines()`` and
-``Uwblog.blocks()`` and the bad records counted. Then the best time of ``blocks(4096)`` and
-``lines()`` over the bench's 60-second replay log (30,448 records). glibc's dynamic mmap
+that would cost a reader trusting the times whole files (moved ahead in the middle, the first
+moved back or ahead, the first written in other digits; and the second moved ahead): the records
+kept by ``Uwblog.lines()`` and ``Uwblog.blocks()`` and the bad records counted. Then the best
+time of ``blocks(4096)`` and ``lines()`` over the bench's 60-second replay log (30,448 records). glibc's dynamic mmap
 threshold makes a fresh process's first reads slower or faster by up to a fifth depending on
 what else is alive; ``MALLOC_MMAP_THRESHOLD_=4000000 MALLOC_TRIM_THRESHOLD_=100000000`` in the
-environment takes that out.
+environment takes that out. ``--markdown`` prints the losses as docs/bad-input.md's table, and
+nothing else.
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ def _moved(record: str, by: float) -> str:
 
 
 DAMAGE: dict[str, tuple[int | None, Callable[[str], str]]] = {  # (which record, None: a third in), what is done
-    "one record +3000 s": (None, lambda r: _moved(r, 3000.0)),
+    "one record, a third in, +3000 s": (None, lambda r: _moved(r, 3000.0)),
     "the first record -7200 s": (0, lambda r: _moved(r, -7200.0)),
     "the first record +9000 s": (0, lambda r: _moved(r, 9000.0)),
     "the first time in Arabic-Indic digits": (0, lambda r: "١٢.٥\t" + r.partition("\t")[2]),
@@ -39,13 +40,17 @@ DAMAGE: dict[str, tuple[int | None, Callable[[str], str]]] = {  # (which record,
 }
 
 
-def losses(folder: Path) -> None:
+def losses(folder: Path, markdown: bool = False) -> None:
     good = folder / "good.uwblog"
     simulate(parse_script("standby:4,up:4"), good, SimOptions(seed=1))
     lines = good.read_text(encoding="utf-8").splitlines()
     header = [ln for ln in lines if ln.startswith("#")]
     records = lines[len(header):]
-    print(f"{len(records)} records; lost by each path (bad records counted):")
+    if markdown:
+        print(f"| damage (`uwbposed simulate standby:4,up:4 --seed 1`: {len(records):,} records) "
+              "| records lost by `lines()` | by `blocks()` |\n|---|---|---|")
+    else:
+        print(f"{len(records)} records; lost by each path (bad records counted):")
     for name, (at, damage) in DAMAGE.items():
         i = len(records) // 3 if at is None else at
         path = folder / "damaged.uwblog"
@@ -54,8 +59,11 @@ def losses(folder: Path) -> None:
         by_lines, by_blocks = open_uwblog(path), open_uwblog(path)
         n_lines = sum(1 for _ in by_lines.lines())
         n_blocks = sum(len(b) for b in by_blocks.blocks(4096))
-        print(f"  {name:40s} lines() {len(records) - n_lines} ({by_lines.bad_records}), "
-              f"blocks() {len(records) - n_blocks} ({by_blocks.bad_records})")
+        if markdown:
+            print(f"| {name} | {len(records) - n_lines} | {len(records) - n_blocks} |")
+        else:
+            print(f"  {name:40s} lines() {len(records) - n_lines} ({by_lines.bad_records}), "
+                  f"blocks() {len(records) - n_blocks} ({by_blocks.bad_records})")
 
 
 def _best_ms(f: Callable[[], object], repeat: int) -> float:
@@ -80,10 +88,12 @@ def speed(folder: Path, repeat: int) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=30)
+    ap.add_argument("--markdown", action="store_true", help="only the losses, as docs/bad-input.md's table")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory(prefix="uwbposed-damaged-") as d:
-        losses(Path(d))
-        speed(Path(d), args.repeat)
+        losses(Path(d), args.markdown)
+        if not args.markdown:
+            speed(Path(d), args.repeat)
 
 
 if __name__ == "__main__":
