@@ -460,7 +460,7 @@ def report_variant(name: str, wearers: list[str], flights: dict[str, dict[str, A
 
 
 def comparison_markdown(variants: dict[str, dict[str, Any]], wearers: list[str]) -> str:
-    """The per-wearer table of every variant, as docs/tello.md shows it."""
+    """The per-wearer table of every variant."""
     lines = ["| model | wearer | takeoff / land sent | right | state == truth ≥1.5 s in | "
              "change → command median / p95 (s) | "
              "at the drone median / p95 (s) | wrong postures entered (takeoff/land) | no command |",

@@ -3,7 +3,7 @@
 # (etc/base-station.yaml). Two machines, one Wi-Fi; no robot is driven from here.
 #   uwbposed check-config --config etc/pi-listener.yaml
 #   uwbposed run --config etc/pi-listener.yaml
-# It publishes (docs/zenoh.md, "Across machines"):
+# It publishes (docs/zenoh.md, "The wearer on Zenoh"):
 #   uwbposed/w1/posture   the posture JSON, at each change and at rate_hz
 #   uwbposed/w1/ranges    every frame's ten distances (70 bytes at 15 Hz)
 #   uwbposed/w1/alive     a liveliness token: the base station's robots go safe when it goes

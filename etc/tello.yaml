@@ -55,7 +55,7 @@ robots:
     mapping:                 # posture -> action; these are the defaults (the paper uses all nine)
       standby: hover         # rc 0 0 0 0
       takeoff: takeoff       # sent once, only when landed; never re-sent
-      land: land             # sent once, only when flying (or when the flight state is unknown)
+      land: land             # sent once, unless the drone is known to be landed
       up: up                 # rc 0 0 +speed 0
       down: down             # rc 0 0 -speed 0
       left: left             # rc -speed 0 0 0

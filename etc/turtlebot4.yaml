@@ -62,7 +62,7 @@ robots:
   # The wearer for anyone on the Zenoh network (another daemon, a logger, a UI): the posture JSON
   # {"t", "posture", "confidence", "wearer"} on uwbposed/w1/posture at each change and at rate_hz,
   # every frame's ranges on uwbposed/w1/ranges, and the liveliness token uwbposed/w1/alive
-  # (docs/zenoh.md, "Across machines").
+  # (docs/zenoh.md, "The wearer on Zenoh").
   - name: postures
     type: zenoh
     connect: [tcp/192.168.1.20:7447]   # the same router

@@ -3,7 +3,7 @@
 # following one operator (robot-alice.yaml, robot-bob.yaml). The keys are per wearer, so the
 # robots never take each other's operator's postures.
 #   uwbposed run --config etc/two-operators/pi-alice.yaml
-# Check that each listener reports its own wearer's nodes only (docs/zenoh.md, "Two operators").
+# Check that each listener reports its own wearer's nodes only (docs/zenoh.md, "Set-ups").
 
 source:
   serial:
