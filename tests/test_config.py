@@ -190,3 +190,44 @@ def test_serial_command_line_defaults_are_the_configs() -> None:
     gated = serial_options(build_parser().parse_args(["record", "--port", "/dev/a", "--gate-port", "/dev/b",
                                                       "--output", "o.uwblog"]))
     assert gated.gate is not None and gated.gate.port == "/dev/b" and gated.gate_serial().bytesize == 7
+
+
+def _models_in(annotation: object) -> list[type]:
+    """The pydantic models an annotation names (``X | None``, ``list[X]``, ``dict[str, X]``)."""
+    import typing
+
+    from pydantic import BaseModel
+
+    if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+        return [annotation]
+    return [m for arg in typing.get_args(annotation) for m in _models_in(arg)]
+
+
+def test_every_float_in_the_config_is_finite_and_every_time_bounded() -> None:
+    """No config float may be inf or nan, and every time (``*_s``) has an upper bound:
+    `stall_s: .inf` would turn the fail-safe off, and `reconnect_max_s: .inf` would stop a source
+    retrying. Every model the config can hold is walked, the built-in robots' too."""
+    import typing
+
+    import annotated_types
+
+    from uwbposed import plugins
+    from uwbposed.config import RootConfig
+
+    robots = [plugins.load("uwbposed.robots", n).Config for n in plugins.available("uwbposed.robots")]
+    todo: list[type] = [RootConfig, *robots]
+    seen: set[type] = set()
+    unbounded = []
+    while todo:
+        model = todo.pop()
+        if model in seen:
+            continue
+        seen.add(model)
+        assert model.model_config.get("allow_inf_nan") is False, f"{model.__name__} allows inf/nan"
+        for name, field in model.model_fields.items():
+            todo += _models_in(field.annotation)
+            floats = field.annotation is float or float in typing.get_args(field.annotation)
+            bounded = any(isinstance(m, annotated_types.Le | annotated_types.Lt) for m in field.metadata)
+            if floats and name.endswith("_s") and not bounded:
+                unbounded.append(f"{model.__name__}.{name}")
+    assert not unbounded, f"times with no upper bound: {unbounded}"

@@ -158,9 +158,10 @@ class ZenohSourceConfig(ZenohConfig):
     wearer: str | None = Field(None, description="the wearer to follow (default: the config's wearer)")
     take: Literal["posture", "ranges"] = Field("posture", description="their postures, or their ranges "
                                                 "classified by this daemon's model")
-    max_ahead_s: float = Field(5.0, gt=0.0, description="a message this far ahead of our clock is refused (s)")
-    reconnect_min_s: float = Field(0.5, gt=0)
-    reconnect_max_s: float = Field(10.0, gt=0)
+    max_ahead_s: float = Field(5.0, gt=0.0, le=3600.0,
+                               description="a message this far ahead of our clock is refused (s)")
+    reconnect_min_s: float = Field(0.5, gt=0, le=300)
+    reconnect_max_s: float = Field(10.0, gt=0, le=300)
 
     @field_validator("wearer")
     @classmethod

@@ -86,7 +86,7 @@ class ZenohConfig(BaseModel):
     Cross-field checks are field validators (fields are validated in this order) so that each
     error names its field."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     mode: Literal["client", "peer"] = Field("client", description="client of a router (the bridge), or a peer")
     scouting: bool = Field(False, description="multicast scouting (off: only the endpoints given)")
