@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 from pathlib import Path
 
 import numpy as np
@@ -116,12 +117,23 @@ def test_import_command_writes_npz(bag_root: Path, tmp_path: Path, capsys: pytes
     assert "4 recordings" in capsys.readouterr().out
 
 
-def test_import_refuses_unknown_posture_and_empty_dir(tmp_path: Path) -> None:
-    folder = tmp_path / "bags" / "carol" / "juggle"
-    folder.parent.mkdir(parents=True)
-    write_bag(folder, 0, cycles=3)
-    with pytest.raises(ValueError, match="unknown posture 'juggle'"):
+def test_a_bag_folder_names_any_posture(tmp_path: Path) -> None:
+    """A folder of a posture the project never heard of is that class; one whose name cannot be a
+    class is refused, naming the folder."""
+    for name in ("juggle", "nothing"):
+        (tmp_path / "bags" / "carol").mkdir(parents=True, exist_ok=True)
+        write_bag(tmp_path / "bags" / "carol" / name, 0, cycles=3)
+    recs = list(iter_dataset_dir(tmp_path / "bags"))
+    assert [r.label for r in recs] == ["juggle", "standby"]
+    assert frames_dataset(recs, NODES).classes == ("standby", "juggle")  # the paper's first, then the rest
+    bad = tmp_path / "bags" / "carol" / "Jump Jacks"
+    write_bag(bad, 0, cycles=3)
+    with pytest.raises(ValueError, match=rf"^{re.escape(str(bad))}: the folder name is the posture's: posture name "
+                                         r"'Jump Jacks' must be lower-case"):
         list(iter_dataset_dir(tmp_path / "bags"))
+
+
+def test_import_refuses_an_empty_dir(tmp_path: Path) -> None:
     (tmp_path / "empty").mkdir()
     with pytest.raises(FileNotFoundError, match=r"no <wearer>/<posture>/metadata\.yaml"):
         list(iter_dataset_dir(tmp_path / "empty"))

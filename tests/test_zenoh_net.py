@@ -164,8 +164,9 @@ def test_posture_json_is_checked_field_by_field() -> None:
     assert reason('{"posture": "up"}') == "bad_time"
     assert reason('{"t": true, "posture": "up"}') == "bad_time"
     assert reason('{"t": NaN, "posture": "up"}') == "bad_time"
-    assert reason('{"t": 1, "posture": "fly"}') == "unknown_posture"
+    assert reason('{"t": 1, "posture": "Fly!"}') == "unknown_posture"  # not a class name
     assert reason('{"t": 1, "posture": 7}') == "unknown_posture"
+    assert decode_posture(b'{"t": 1, "posture": "climb"}').posture == "climb"  # a class of the wearer's own model
     assert reason('{"t": 1, "posture": "up", "confidence": 1.5}') == "bad_confidence"
     assert reason('{"t": 1, "posture": "up", "wearer": 5}') == "bad_wearer"
     assert reason(json.dumps({"t": 1, "pad": "x" * 2000})) == "too_large"
@@ -222,7 +223,7 @@ async def test_untrusted_postures_are_refused_and_counted_and_liveliness_decides
         await eventually(lambda: remote.alive)
         h.put(key, msg(now, "up"))
         await eventually(lambda: svc.runners[0].stats.last_action == "up")
-        for payload in (b"not json", msg(now + 1, "fly"), msg(now - 10, "down"), msg(now + 3600, "down"),
+        for payload in (b"not json", msg(now + 1, "Fly!"), msg(now - 10, "down"), msg(now + 3600, "down"),
                         msg(now + 1, "down", wearer="bob"), msg(now + 1, "down", pad="x" * 2000)):
             h.put(key, payload)
         h.put(key, msg(now + 1, "forward"))  # in order after all that

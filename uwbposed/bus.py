@@ -11,8 +11,10 @@ Keys, per wearer (the config's top-level ``wearer``, one chunk of a key)::
     {"t": 1765689600.12, "posture": "forward", "confidence": 0.97, "wearer": "w1"}
 
 ``t`` (always a number) is the publisher's clock at the latest posture (log time in a replay); it
-never goes backwards within one session. ``posture`` is one of the nine postures, or null while
-the publisher is unsure, its input is stale, or its operator holds the robots. ``confidence`` is
+never goes backwards within one session. ``posture`` is a class of the publisher's model (any
+name :func:`uwbposed.types.check_class_name` takes: the nine of the bundled model, or a user's
+own), or null while the publisher is unsure, its input is stale, or its operator holds the
+robots; what a class does is up to the receiver's mapping (a class it does not map holds). ``confidence`` is
 in [0, 1], or null before the first posture. Other keys are ignored (room to grow).
 
 **ranges** (little-endian; 10 + 6 n bytes, 70 for the ten pairs of five nodes)::
@@ -40,7 +42,7 @@ from typing import Literal, NamedTuple, TypeGuard
 import numpy as np
 import numpy.typing as npt
 
-from uwbposed.types import POSTURES
+from uwbposed.types import check_class_name
 from uwbposed.zenoh_session import check_chunk
 
 PREFIX = "uwbposed"
@@ -51,7 +53,6 @@ MAX_PAIRS = 120  # 16 nodes
 MAX_RANGES_BYTES = 10 + 6 * MAX_PAIRS
 MAX_RANGE_M = 1000.0  # a distance past this is not a body's
 _HEADER = struct.Struct("<BBd")
-_POSTURES = frozenset(POSTURES)
 
 Stream = Literal["posture", "ranges", "alive"]
 
@@ -101,8 +102,11 @@ def decode_posture(payload: bytes) -> RemotePosture:
     t, posture, confidence, wearer = d.get("t"), d.get("posture"), d.get("confidence"), d.get("wearer")
     if not _number(t) or not math.isfinite(t):
         raise BadMessage("bad_time", repr(t))
-    if posture is not None and (not isinstance(posture, str) or posture not in _POSTURES):
-        raise BadMessage("unknown_posture", repr(posture)[:40])
+    if posture is not None:
+        try:
+            check_class_name(posture)
+        except ValueError:
+            raise BadMessage("unknown_posture", repr(posture)[:40]) from None  # not a class name
     if confidence is not None and (not _number(confidence) or not 0.0 <= confidence <= 1.0):
         raise BadMessage("bad_confidence", repr(confidence)[:40])
     if wearer is not None and not isinstance(wearer, str):

@@ -20,7 +20,7 @@ import numpy as np
 import numpy.typing as npt
 
 from uwbposed.features import FeaturePipeline, FeatureSpec
-from uwbposed.types import Frame, Prediction, pairs_of
+from uwbposed.types import Frame, Prediction, check_class_name, pairs_of
 
 _F32 = np.dtype(np.float32)
 _I64 = np.dtype(np.int64)
@@ -73,6 +73,13 @@ def parse_metadata(path: Path, meta: dict[str, str]) -> ModelInfo:
         raise ModelError(f"{path}: unreadable uwbposed metadata ({exc})") from None
     if not classes:
         raise ModelError(f"{path}: the model names no classes")
+    try:
+        for c in classes:
+            check_class_name(c)
+    except ValueError as exc:
+        raise ModelError(f"{path}: {META_PREFIX}classes: {exc}") from None
+    if len(set(classes)) != len(classes):
+        raise ModelError(f"{path}: {META_PREFIX}classes names a class twice ({', '.join(classes)})")
     if pairs != pairs_of(nodes):
         raise ModelError(f"{path}: pair order {pairs} does not match nodes {nodes} (expected sorted pairs)")
     if spec.n_pairs != len(pairs):

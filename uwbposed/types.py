@@ -6,6 +6,7 @@ serial bytes -> lines -> RangeSample -> Frame -> Prediction -> Posture -> comman
 from __future__ import annotations
 
 import itertools
+import re
 from collections.abc import Sequence
 from typing import NamedTuple
 
@@ -23,7 +24,31 @@ POSTURES: tuple[str, ...] = (
     "forward",
     "backward",
 )
-"""The nine postures, in the paper's class order."""
+"""The nine postures of the paper, in its class order: the bundled model's classes and the
+vocabulary of the built-in mappings. A model trained on other recordings has the classes their
+labels name (:func:`check_class_name`); nothing requires these nine."""
+
+MAX_CLASS_NAME = 32
+_CLASS_NAME = re.compile(r"[a-z][a-z0-9_]*")
+RESERVED_CLASS_NAMES = frozenset({"unsure", "none", "null"})
+"""Names a class may not take: what the posture stream and the live view say while unsure."""
+
+
+def check_class_name(name: object) -> str:
+    """A posture class's name (a recording's label, a model's class, a mapping's key): lower-case
+    letters, digits and ``_``, starting with a letter, at most ``MAX_CLASS_NAME`` characters, and
+    not one of ``RESERVED_CLASS_NAMES``. Returns it; ValueError saying what is wrong."""
+    if not isinstance(name, str):
+        raise ValueError(f"a posture name is text, not {type(name).__name__}")
+    shown = repr(name) if len(name) <= MAX_CLASS_NAME else repr(name[:MAX_CLASS_NAME]) + "..."
+    if len(name) > MAX_CLASS_NAME:
+        raise ValueError(f"posture name {shown} is longer than {MAX_CLASS_NAME} characters")
+    if not _CLASS_NAME.fullmatch(name):
+        raise ValueError(f"posture name {shown} must be lower-case letters, digits and _, starting with a letter "
+                         "(e.g. climb, yaw_left)")
+    if name in RESERVED_CLASS_NAMES:
+        raise ValueError(f"posture name {shown} is reserved (it means no posture)")
+    return name
 
 
 class Line(NamedTuple):

@@ -18,10 +18,11 @@ def add_commands(sub: Any) -> None:
         description="Write what a listener would print for a wearer going through the postures of SCRIPT "
                     "(posture:seconds,...), from body geometry measured on real recordings; no recorded "
                     "sample is used. With --label, a labelled recording of one posture (as `uwbposed record "
-                    "--label` writes); with --enrollment, one labelled recording per posture into a folder, "
-                    "which `uwbposed enroll` takes.",
+                    "--label` writes), under its own name or one of yours; with --enrollment, one labelled "
+                    "recording per posture into a folder, which `uwbposed enroll` takes.",
         epilog=examples('uwbposed simulate "standby:4,takeoff:3,up:4,land:3" --output demo.uwblog',
                         "uwbposed simulate up:3 --label up --wearer zoe --body person2 --output rec/up.uwblog",
+                        "uwbposed simulate up:3 --label climb --wearer zoe --output rec/climb.uwblog",
                         "uwbposed simulate --enrollment 3 --wearer zoe --body person2 --output rec/",
                         "uwbposed enroll --output zoe.onnx rec/*.uwblog"))
     p.add_argument("script", nargs="?", default=None,
@@ -30,8 +31,8 @@ def add_commands(sub: Any) -> None:
     p.add_argument("--output", required=True, type=Path,
                    help="the .uwblog to write; with --enrollment, the folder (made if missing)")
     p.add_argument("--label", default=None, metavar="POSTURE",
-                   help="write a labelled recording (# label: header); SCRIPT must hold only this posture "
-                        "(default: none)")
+                   help="write a labelled recording (# label: header) of SCRIPT's one posture: its name, or a "
+                        "class of your own that its geometry stands in for (up:5 --label climb) (default: none)")
     p.add_argument("--enrollment", type=float, default=None, metavar="SECONDS",
                    help="one labelled recording of SECONDS per posture, <output>/<posture>.uwblog (default: off)")
     p.add_argument("--wearer", default=None,
@@ -56,6 +57,7 @@ def _error(msg: str, rc: int = EX_USAGE) -> int:
 
 def cmd_simulate(args: argparse.Namespace) -> int:
     from uwbposed.devtools.simulate import SimOptions, bodies, parse_script, simulate, simulate_enrollment
+    from uwbposed.types import check_class_name
 
     if args.body is not None and args.body not in bodies():
         return _error(f"--body {args.body}: the measured bodies are {', '.join(bodies())}")
@@ -81,10 +83,14 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         return _error(f"script: {e}")
     header = {"wearer": args.wearer} if args.wearer else {}
     if args.label is not None:
-        others = sorted({s.posture for s in segs} - {args.label})
-        if others:
-            return _error(f"--label {args.label}: a labelled recording holds that one posture; the script also "
-                          f"has {', '.join(others)}")
+        try:
+            check_class_name(args.label)
+        except ValueError as e:
+            return _error(f"--label: {e}")
+        held = sorted({s.posture for s in segs})
+        if len(held) > 1:
+            return _error(f"--label {args.label}: a labelled recording holds one posture; the script has "
+                          f"{', '.join(held)}")
         header["label"] = args.label
     try:
         args.output.parent.mkdir(parents=True, exist_ok=True)

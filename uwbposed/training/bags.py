@@ -47,7 +47,8 @@ def read_bag(path: str | Path) -> list[RangeSample]:
 
 
 def iter_dataset_dir(root: str | Path) -> Iterator[Recording]:
-    """Every bag under ``root/<wearer>/<posture>/`` as a Recording (label from the folder)."""
+    """Every bag under ``root/<wearer>/<posture>/`` as a Recording (label from the folder: any
+class name, ``nothing`` read as ``standby``)."""
     base = Path(root)
     if not base.is_dir():
         raise FileNotFoundError(f"{base}: no such dataset folder")
@@ -55,9 +56,13 @@ def iter_dataset_dir(root: str | Path) -> Iterator[Recording]:
     for meta in sorted(base.glob("*/*/metadata.yaml")):
         folder = meta.parent
         found = True
+        try:
+            label = normalise_label(folder.name)
+        except ValueError as e:
+            raise ValueError(f"{folder}: the folder name is the posture's: {e}") from None
         yield Recording(
             wearer=folder.parent.name,
-            label=normalise_label(folder.name),
+            label=label,
             samples=read_bag(folder),
             source=str(folder.relative_to(base)),
         )
@@ -66,7 +71,8 @@ def iter_dataset_dir(root: str | Path) -> Iterator[Recording]:
 
 
 def read_uwblog_recording(path: str | Path, wearer: str | None = None) -> Recording:
-    """A labelled .uwblog (``# label:`` header, as ``uwbposed record --label`` writes)."""
+    """A labelled .uwblog (``# label:`` header, as ``uwbposed record --label`` and ``uwbposed
+    collect`` write): its label is any class name."""
     log = open_uwblog(path)
     label = log.header.get("label")
     if not label:

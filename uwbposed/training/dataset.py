@@ -16,7 +16,7 @@ import numpy as np
 import numpy.typing as npt
 
 from uwbposed.frames import DEFAULT_RATE_HZ, DEFAULT_STALE_S, FrameAssembler
-from uwbposed.types import POSTURES, RangeSample, pairs_of
+from uwbposed.types import POSTURES, RangeSample, check_class_name, pairs_of
 
 BODY_NODES: tuple[int, ...] = (2, 3, 4, 5, 6)
 """The paper's five body nodes in the dataset's numbering (wrists 2,3; ankles 4,5; belly 6)."""
@@ -26,10 +26,16 @@ LABEL_ALIASES = {"nothing": "standby"}
 
 
 def normalise_label(name: str) -> str:
-    label = LABEL_ALIASES.get(name, name)
-    if label not in POSTURES:
-        raise ValueError(f"unknown posture {name!r}; expected one of {', '.join(POSTURES)}")
-    return label
+    """A recording's label as a class name (``nothing`` is ``standby``); ValueError if it cannot
+    be one (:func:`uwbposed.types.check_class_name`)."""
+    return check_class_name(LABEL_ALIASES.get(name, name))
+
+
+def classes_of(labels: Iterable[str]) -> tuple[str, ...]:
+    """The classes of a set of recordings' labels: the paper's postures among them in the paper's
+    order, then any others alphabetically (the same labels always give the same class order)."""
+    found = set(labels)
+    return (*(p for p in POSTURES if p in found), *sorted(found - set(POSTURES)))
 
 
 @dataclass
@@ -99,9 +105,13 @@ def frames_dataset(
     nodes: Sequence[int] = BODY_NODES,
     rate_hz: float = DEFAULT_RATE_HZ,
     stale_s: float = DEFAULT_STALE_S,
-    classes: tuple[str, ...] = POSTURES,
+    classes: tuple[str, ...] | None = None,
 ) -> Dataset:
-    """Frames of every recording, made by the daemon's own assembler."""
+    """Frames of every recording, made by the daemon's own assembler. ``classes``: the class
+    order (a model's); default: the recordings' own labels (:func:`classes_of`)."""
+    recordings = list(recordings)
+    if classes is None:
+        classes = classes_of(r.label for r in recordings)
     xs, ys, ts, ws, segs = [], [], [], [], []
     for i, rec in enumerate(recordings):
         asm = FrameAssembler(tuple(nodes), rate_hz, stale_s)

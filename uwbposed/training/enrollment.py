@@ -3,12 +3,13 @@
 The method, chosen by measurement (``uwbposed evaluate-enrollment``, docs/enrollment.md):
 
 - **A model of the wearer's own frames only**: extremely randomised trees (``ExtraTrees``) on the
-  enrollment frames, through the base model's contract (classes, nodes, pair order, frame
-  rate), on raw frames (:func:`enrollment_spec`). Within one wearer the nine postures are far
-  apart; between wearers they overlap,
-  so the base model's training data does not help once the wearer's own frames are there
-  (retraining on base + weighted wearer frames measured worse), and the method needs nothing
-  but the recordings and the base ONNX file: it runs on a Pi with only the shipped artefacts.
+  enrollment frames, through the base model's contract (nodes, pair order, frame rate), on raw
+  frames (:func:`enrollment_spec`), with the recordings' labels as its classes
+  (:func:`enrolled_classes`). Within one wearer the nine postures are far apart; between
+  wearers they overlap, so the base model's training data does not help once the wearer's own
+  frames are there (retraining on base + weighted wearer frames measured worse), and the
+  method needs nothing but the recordings and the base ONNX file: it runs on a Pi with only
+  the shipped artefacts.
 - Trees, because a line-of-sight outlier moves one distance far off: a split on the other
   distances still holds, where distance-based models (KNN, LDA, an MLP) are pulled away.
 - **Sharpened votes**: the fraction of trees voting for a class is a poor confidence on a few
@@ -60,16 +61,20 @@ class EnrollError(ValueError):
 # ---- checking the recordings -------------------------------------------------------------------
 
 
+def enrolled_classes(info: ModelInfo, recordings: Sequence[Recording]) -> tuple[str, ...]:
+    """The enrolled model's classes: the recordings' labels, those of the base model in its order
+    first (the method learns the wearer's own frames only: a label the base lacks is a class
+    too, and a base class without a recording is not one of the enrolled model's)."""
+    labels = {r.label for r in recordings}
+    return (*(c for c in info.classes if c in labels), *sorted(labels - set(info.classes)))
+
+
 def check_recordings(info: ModelInfo, recordings: Sequence[Recording]) -> None:
-    """Refuse recordings whose labels or nodes do not fit the model, or a missing posture."""
+    """Refuse recordings whose nodes do not fit the model, or fewer than two postures."""
     if not recordings:
         raise EnrollError("no recordings given")
     problems: list[str] = []
     for rec in recordings:
-        if rec.label not in info.classes:
-            problems.append(
-                f"{rec.source}: label {rec.label!r} is not a posture of the model (it knows {', '.join(info.classes)})"
-            )
         seen = {(s.a, s.b) for s in rec.samples}
         missing_pairs = [p for p in info.pairs if p not in seen]
         if missing_pairs:
@@ -81,24 +86,24 @@ def check_recordings(info: ModelInfo, recordings: Sequence[Recording]) -> None:
                 else "pair(s) " + " ".join(f"{a}-{b}" for a, b in missing_pairs) + " never ranged"
             )
             problems.append(f"{rec.source}: {what}; the model needs nodes {_ids(info.nodes)}")
-    labels = {r.label for r in recordings}
-    missing = [c for c in info.classes if c not in labels]
-    if missing:
-        problems.append(f"no recording of posture(s) {', '.join(missing)}; record every posture of the model")
+    labels = enrolled_classes(info, recordings)
+    if len(labels) < 2:
+        problems.append(f"recordings of one posture only ({', '.join(labels)}); a model tells two or more apart")
     if problems:
         raise EnrollError("cannot enroll:\n  " + "\n  ".join(problems))
 
 
 def enrollment_frames(info: ModelInfo, recordings: Sequence[Recording]) -> Dataset:
-    """The checked recordings as frames over the model's nodes; every posture must have enough."""
+    """The checked recordings as frames over the model's nodes, classed by their labels
+    (:func:`enrolled_classes`); every posture must have enough."""
     check_recordings(info, recordings)
     try:
-        ds = frames_dataset(recordings, info.nodes, info.spec.rate_hz, classes=info.classes)
+        ds = frames_dataset(recordings, info.nodes, info.spec.rate_hz, classes=enrolled_classes(info, recordings))
     except ValueError as e:
         raise EnrollError(f"cannot enroll: {e}") from None
     _, keep = FeaturePipeline(enrollment_spec(info)).transform(ds.X, ds.t, ds.segment)
-    counts = np.bincount(ds.y[keep], minlength=len(info.classes))
-    short = [f"{c} ({int(counts[i])})" for i, c in enumerate(info.classes) if counts[i] < MIN_FRAMES_PER_POSTURE]
+    counts = np.bincount(ds.y[keep], minlength=len(ds.classes))
+    short = [f"{c} ({int(counts[i])})" for i, c in enumerate(ds.classes) if counts[i] < MIN_FRAMES_PER_POSTURE]
     if short:
         raise EnrollError(
             f"cannot enroll: too few complete frames for posture(s) {', '.join(short)}; "
@@ -194,8 +199,8 @@ def adapt(info: ModelInfo, ds: Dataset, seed: int = 0, self_check: bool = True) 
         "method": METHOD,
         "estimator": f"ExtraTreesClassifier(n_estimators={N_TREES}, min_samples_leaf={MIN_SAMPLES_LEAF}), "
         f"votes sharpened v**{SHARPEN_POWER:g}",
-        "frames": {c: int(np.sum(y == i)) for i, c in enumerate(info.classes)},
-        "seconds": {c: round(_seconds(ds, i), 2) for i, c in enumerate(info.classes)},
+        "frames": {c: int(np.sum(y == i)) for i, c in enumerate(ds.classes)},
+        "seconds": {c: round(_seconds(ds, i), 2) for i, c in enumerate(ds.classes)},
         "onnx_agreement": round(agreement, 5),
     }
     if self_check:
@@ -256,17 +261,21 @@ class EnrollResult:
     wearer: str
     figures: dict[str, Any]
     wall_s: float
+    classes: tuple[str, ...] = ()  # the enrolled model's
+    base_classes: tuple[str, ...] = ()
 
 
 def enrollment_metadata(
-    info: ModelInfo, spec: FeatureSpec, wearer: str, figures: dict[str, Any], sources: list[str]
+    info: ModelInfo, spec: FeatureSpec, wearer: str, figures: dict[str, Any], sources: list[str],
+    classes: Sequence[str] | None = None,
 ) -> dict[str, str]:
-    """The base model's metadata with the enrollment on top (contract keys unchanged)."""
+    """The base model's metadata with the enrollment on top: its contract (nodes, pairs, rate),
+    the enrolled ``classes`` (default: the base model's)."""
     from uwbposed.training import export
 
     base = info.metadata
     meta = export.contract_metadata(
-        info.classes,
+        info.classes if classes is None else tuple(classes),
         info.nodes,
         spec,
         wearers=[wearer],
@@ -301,11 +310,12 @@ def enroll(
     info = PostureModel.load(base).info
     ds = enrollment_frames(info, recordings)
     adapted = adapt(info, ds, seed)
-    meta = enrollment_metadata(info, adapted.spec, wearer, adapted.figures, [Path(r.source).name for r in recordings])
+    meta = enrollment_metadata(info, adapted.spec, wearer, adapted.figures, [Path(r.source).name for r in recordings],
+                               ds.classes)
     export.set_metadata(adapted.onnx, meta)
     path = export.save(adapted.onnx, output)
     PostureModel.load(path)  # what the daemon will do: refuse to report success on a bad file
-    return EnrollResult(path, wearer, adapted.figures, round(time.perf_counter() - t0, 3))
+    return EnrollResult(path, wearer, adapted.figures, round(time.perf_counter() - t0, 3), ds.classes, info.classes)
 
 
 # ---- the experiment ----------------------------------------------------------------------------
