@@ -153,14 +153,35 @@ def _relabelled(tiny_model: Path, out: Path, key: str, value: Any) -> Path:
     return out
 
 
-def test_model_classes_not_fitting_the_mapping_are_named(tmp_path: Path, tiny_model: Path) -> None:
+def test_a_mapping_follows_the_models_classes(tmp_path: Path, tiny_model: Path) -> None:
+    """The defaults map what the model has (a class it lacks is left out, silently); a class it
+    has and no robot maps is warned about; a mapping naming a class it lacks is refused (78)."""
     from uwbposed.types import POSTURES
 
     classes = [("wave" if p == "left" else p) for p in POSTURES]  # a model that cannot see "left"
     model = _relabelled(tiny_model, tmp_path / "m.onnx", "uwbposed.classes", classes)
     r = _run("check-config", "--config", str(_write(tmp_path, _base(tmp_path, model=str(model)))))
+    assert r.returncode == 0, r.stderr
+    assert "warning: no robot maps the model's class(es) wave: they hold every robot still" in r.stderr
+    mapping = yaml.safe_load(r.stdout)["robots"][0]["mapping"]
+    assert "left" not in mapping and "wave" not in mapping and mapping["right"] == "right"
+
+    data = _base(tmp_path, model=str(model))
+    data["robots"][0]["mapping"] = {"wave": "left", "left": "right"}
+    r = _run("check-config", "--config", str(_write(tmp_path, data)))
     assert r.returncode == 78
-    assert "left" in r.stderr and "m.onnx" in r.stderr
+    assert r.stderr.startswith("config error: robots.0.mapping: names posture(s) left the model cannot recognise "
+                               "(it knows standby, up, down, takeoff, land, wave, right, forward, backward); "
+                               "model m.onnx"), r.stderr
+    assert "Traceback" not in r.stderr
+
+
+def test_a_mapping_key_must_be_a_class_name(tmp_path: Path) -> None:
+    data = _base(tmp_path)
+    data["robots"][0]["mapping"] = {"Wave!": "left"}
+    assert _errors(data, tmp_path) == [
+        "robots.0.mapping: posture name 'Wave!' must be lower-case letters, digits and _, starting with a letter "
+        "(e.g. climb, yaw_left)"]
 
 
 def test_model_nodes_not_worn_are_named(tmp_path: Path, tiny_model: Path) -> None:

@@ -7,6 +7,7 @@ Relative paths resolve against the config file's folder.
 from __future__ import annotations
 
 import ipaddress
+from collections.abc import Iterable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
@@ -305,17 +306,23 @@ class Config:
         self.robots = robots
         self.path = path
 
-    def effective(self, model: ModelInfo | None = None) -> dict[str, Any]:
+    def effective(self, model: ModelInfo | None = None, long_hold: Iterable[str] | None = None) -> dict[str, Any]:
         """The config as the daemon will run it: the model file it loads (and, given the loaded
-        ``model``, the nodes it reads), each robot's mapping merged over its backend's defaults,
-        and secrets masked (it is printed)."""
+        ``model``, the nodes it reads), each robot's mapping merged over its backend's defaults
+        for the model's classes (and its confirmation holds), the classes given the long hold
+        (``long_hold``: the debouncer's), and secrets masked (it is printed)."""
         from uwbposed.model import DEFAULT_MODEL
 
         d = self.root.model_dump(mode="json")
         d["model"] = str(model.path if model is not None else self.root.model or DEFAULT_MODEL)
         if model is not None and self.root.nodes is None:
             d["nodes"] = list(model.nodes)
-        d["robots"] = [cfg.model_dump(mode="json") | {"mapping": cls.validate_mapping(cfg)} for cls, cfg in self.robots]
+        if long_hold is not None:
+            d["posture"]["long_hold"] = sorted(long_hold)
+        classes = model.classes if model is not None else None
+        d["robots"] = [cfg.model_dump(mode="json") | {"mapping": cls.validate_mapping(cfg, classes),
+                                                      "confirm_s": cls.confirm_holds(cfg)}
+                       for cls, cfg in self.robots]
         masked: dict[str, Any] = _masked(d)
         return masked
 
@@ -388,6 +395,10 @@ def parse_config(data: Any, base_dir: Path | None = None, path: Path | None = No
             cls.validate_mapping(cfg)
         except ValueError as e:
             errors.append(f"robots.{i}.mapping: {e}")
+        try:
+            cls.confirm_holds(cfg)
+        except ValueError as e:
+            errors.append(f"robots.{i}.confirm_s: {e}")
         if cfg.name in names:
             errors.append(f"robots.{i}.name: duplicate robot name {cfg.name!r}")
         names.add(cfg.name)

@@ -1,7 +1,7 @@
 """Posture state: debounced classifier output.
 
 A posture is entered when it wins ``k`` of the last ``n`` confident predictions and keeps
-winning for ``hold_s`` (``long_hold_s`` for the costly ones, takeoff and land). It is kept while
+winning for ``hold_s`` (``long_hold_s`` for the costly ones: ``Debouncer.long_hold``). It is kept while
 it has at least ``k_exit`` of the last ``n`` (hysteresis); below that the state is None (unsure)
 and robots hold still. A gap in the frames starts over from unsure. All on frame time.
 """
@@ -43,7 +43,11 @@ class Debouncer:
         # Votes per label among the last n, labels with none left out (a plain dict: a Counter's
         # item access is a Python call, and this runs once per frame).
         self._counts: dict[str | None, int] = {}
-        self._long = frozenset(self.config.long_hold)
+        # The classes that need long_hold_s: the config's long_hold. Left unset in the daemon's
+        # config, the service puts here the classes its robots map to a manoeuvre (a ONCE action:
+        # takeoff, land, a flip...); the default (takeoff, land) is what the built-in mappings
+        # make of the nine postures, for a debouncer that drives no robot.
+        self.long_hold = frozenset(self.config.long_hold)
         self.state: str | None = None
         self._candidate: str | None = None
         self._candidate_since = 0.0
@@ -83,7 +87,7 @@ class Debouncer:
         if leader is not None and votes >= c.k and leader != self.state:
             if leader != self._candidate:
                 self._candidate, self._candidate_since = leader, t
-            hold = c.long_hold_s if leader in self._long else c.hold_s
+            hold = c.long_hold_s if leader in self.long_hold else c.hold_s
             if t - self._candidate_since >= hold - 1e-9:
                 self._enter(leader)
         else:

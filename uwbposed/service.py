@@ -28,11 +28,11 @@ import structlog
 
 from uwbposed import __version__, plugins
 from uwbposed.clock import Clock, VirtualClock, WallClock, settle
-from uwbposed.config import Config
+from uwbposed.config import Config, ConfigError
 from uwbposed.frames import FrameAssembler
-from uwbposed.model import PostureModel, check_classes, check_nodes, resolve_wearer
+from uwbposed.model import PostureModel, check_nodes, resolve_wearer
 from uwbposed.posture import Debouncer
-from uwbposed.robots.base import PostureMailbox, Robot, RobotConfig, RobotRunner
+from uwbposed.robots.base import PostureMailbox, Robot, RobotConfig, RobotRunner, known_classes, manoeuvre_classes
 from uwbposed.sources.base import LineFormat, LineFormatConfig
 from uwbposed.sources.zenoh import Lost, ZenohSource
 from uwbposed.types import Frame, Line, LineBlock, Posture, Prediction, RangeSample
@@ -244,8 +244,25 @@ class Service:
         self.commands: Counter[str] = Counter()
         # Called for every command a robot puts on the wire: (clock time, robot name, command).
         self.command_listeners: list[Callable[[float, str, str], None]] = []
+        classes = model.info.classes if model is not None else None
+        mismatched = []
+        for i, (cls, rcfg) in enumerate(config.robots):
+            try:
+                cls.validate_mapping(rcfg, classes)
+            except ValueError as e:
+                mismatched.append(f"robots.{i}.mapping: {e}" + (f"; model {model.info.path.name}" if model else ""))
+        explicit = "long_hold" in root.posture.model_fields_set
+        if model is not None and explicit and (missing := [c for c in root.posture.long_hold
+                                                              if c not in model.info.classes]):
+            mismatched.append(f"posture.long_hold: names posture(s) {', '.join(missing)} the model "
+                              f"{model.info.path.name} cannot recognise (it knows {', '.join(model.info.classes)})")
+        if mismatched:
+            raise ConfigError(mismatched)
         for cls, rcfg in config.robots:
             self._add_robot(cls, rcfg)
+        if config.robots and model is not None and "long_hold" not in root.posture.model_fields_set:
+            # The long hold follows what a class does: the classes a robot maps to a manoeuvre.
+            self.pipeline.debouncer.long_hold = frozenset(self.long_hold_classes())
         self.stop_event = asyncio.Event()  # a stop was asked for (signal, UI, tests)
         self.stopping = asyncio.Event()  # the shutdown has begun, for whatever reason
         self.started = time.monotonic()
@@ -264,9 +281,30 @@ class Service:
         self._rate_mark = (time.monotonic(), 0)
         self._frame_rate = 0.0
 
-    def _add_robot(self, cls: type[Robot], rcfg: RobotConfig) -> None:
+    def vocabulary(self) -> tuple[str, ...]:
+        """The posture classes here: the model's; following a remote wearer's postures (no model
+        here), the classes the robots' mappings name."""
         if self.model is not None:
-            check_classes(self.model.info, set(cls.validate_mapping(rcfg)))
+            return self.model.info.classes
+        return tuple(dict.fromkeys(c for _, rcfg in self.config.robots for c in known_classes(rcfg, None)))
+
+    def long_hold_classes(self) -> set[str]:
+        """The classes that need the debouncer's long hold (config ``posture.long_hold`` unset):
+        those a robot maps to a manoeuvre (a ONCE action), and for a posture relay (the
+        ``zenoh`` robot), the default long_hold ones it passes on."""
+        classes = self.vocabulary()
+        relayed = [c for c in self.config.root.posture.long_hold if c in classes]
+        return manoeuvre_classes(self.config.robots, classes, relayed)
+
+    def unmapped_classes(self) -> list[str]:
+        """The model's classes that no robot maps to an action: they hold every robot still."""
+        if self.model is None or not self.config.robots:
+            return []
+        classes = self.model.info.classes
+        mapped = {c for cls, rcfg in self.config.robots for c in cls.validate_mapping(rcfg, classes)}
+        return [c for c in classes if c not in mapped]
+
+    def _add_robot(self, cls: type[Robot], rcfg: RobotConfig) -> None:
         name = rcfg.name
 
         def emit(command: str, name: str = name) -> None:
@@ -287,7 +325,7 @@ class Service:
             return
         mb = PostureMailbox()
         self.pipeline.mailboxes.append(mb)
-        runner = RobotRunner(robot, self.clock, mb)
+        runner = RobotRunner(robot, self.clock, mb, self.model.info.classes if self.model is not None else None)
         if self.replay is None and self.remote is None:
             runner.grid_hz = self.config.root.frames.rate_hz  # re-sends ride the paced read's wakes
         self.runners.append(runner)
@@ -411,6 +449,8 @@ class Service:
                 loop.add_signal_handler(sig, on_signal)
         log.info("starting", version=__version__, model=self.model_status(), wearer=self.pipeline.wearer,
                  robots=[r.robot.name for r in self.runners], replay=str(self.replay) if self.replay else None)
+        if unmapped := self.unmapped_classes():
+            log.warning("unmapped_classes", classes=unmapped, detail="no robot maps them: they hold every robot still")
         try:
             return await self._supervise()
         finally:

@@ -39,7 +39,7 @@ def add_commands(sub: Any) -> None:
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    from uwbposed.config import parse_config
+    from uwbposed.config import ConfigError, parse_config
     from uwbposed.model import ModelError, PostureModel
     from uwbposed.service import Service
     from uwbposed.uwblog import UwblogError, open_uwblog
@@ -71,6 +71,10 @@ def cmd_replay(args: argparse.Namespace) -> int:
         service = Service(cfg, replay=args.log, speed=speed, jsonl=out, model=model, use_model=not args.no_model)
     except ModelError as e:
         print(f"error: model: {e}", file=sys.stderr)
+        return EX_CONFIG
+    except ConfigError as e:  # a mapping of a class the model lacks
+        for error in e.errors:
+            print(f"config error: {error}", file=sys.stderr)
         return EX_CONFIG
     refusal = service.replay_refusal()
     if refusal is not None:

@@ -27,7 +27,9 @@ def add_commands(sub: Any) -> None:
     p = sub.add_parser("check-config", help="validate a config and print the effective one",
                        description="Validate a config without opening anything and print it as the daemon will "
                                    "run it: every default filled in, the model file it loads, each robot's "
-                                   "mapping merged over its backend's defaults, secrets masked.",
+                                   "mapping merged over its backend's defaults for the model's classes, the "
+                                   "classes given the long hold, secrets masked. A mapping naming a class the "
+                                   "model lacks is an error; a class no robot maps is warned about.",
                        epilog=examples("uwbposed check-config --config etc/tello.yaml",
                                        "uwbposed check-config --config robots.yaml --replay rec.uwblog"))
     p.add_argument("--config", required=True, type=Path, help="the YAML config")
@@ -39,6 +41,7 @@ def add_commands(sub: Any) -> None:
 
 def _service(cfg: Any) -> Service:
     """The service of ``cfg`` (nothing opened yet), or exit 78 naming what the config cannot do."""
+    from uwbposed.config import ConfigError
     from uwbposed.model import ModelError
     from uwbposed.service import Service
 
@@ -46,6 +49,10 @@ def _service(cfg: Any) -> Service:
         service = Service(cfg)
     except ModelError as e:
         print(f"config error: model: {e}", file=sys.stderr)
+        raise SystemExit(EX_CONFIG) from None
+    except ConfigError as e:  # what the config asks of the model (a mapping of a class it lacks)
+        for err in e.errors:
+            print(f"config error: {err}", file=sys.stderr)
         raise SystemExit(EX_CONFIG) from None
     if (refusal := service.replay_refusal()) is not None:
         print(f"config error: source.replay.speed: {refusal}", file=sys.stderr)
@@ -58,7 +65,11 @@ def cmd_check_config(args: argparse.Namespace) -> int:
 
     cfg = load_config(args.config, replay=args.replay)
     service = _service(cfg)  # the model contract and the replay checks, without opening anything
-    print(yaml.safe_dump(cfg.effective(service.model.info if service.model else None), sort_keys=False), end="")
+    if unmapped := service.unmapped_classes():
+        print(f"warning: no robot maps the model's class(es) {', '.join(unmapped)}: they hold every robot still "
+              "(map them in a robot's mapping:)", file=sys.stderr)
+    effective = cfg.effective(service.model.info if service.model else None, service.pipeline.debouncer.long_hold)
+    print(yaml.safe_dump(effective, sort_keys=False), end="")
     return 0
 
 

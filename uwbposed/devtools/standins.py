@@ -8,12 +8,13 @@
         drone.commands("takeoff")                  # every "takeoff" datagram received
         drone.received                             # [Received(t, text, addr, t_kernel)]
 
-It answers ``ok`` to ``command``, ``takeoff``, ``land``, ``emergency``, ``stop``, ``speed x`` and
-the moves, a value to the read commands (``battery?`` -> ``87``), and nothing to ``rc``, like the
-drone. ``answers={"takeoff": "error"}`` overrides the answer of one command word (``None``: no
-answer at all; ``answers={"rc": "ok"}`` answers every rc, as the SDK 2.0 table lists and some
-firmwares and emulators do), ``respond=False`` makes it mute, ``delay_s`` delays every answer and
-``delays={"takeoff": 0.5}`` the answers of one command word (a manoeuvre takes its time).
+It answers ``ok`` to ``command``, ``takeoff``, ``land``, ``emergency``, ``stop``, ``speed x``,
+the moves and (in the air) ``flip x``, a value to the read commands (``battery?`` -> ``87``), and
+nothing to ``rc``, like the drone. ``answers={"takeoff": "error"}`` overrides the answer of one
+command word (``None``: no answer at all; ``answers={"rc": "ok"}`` answers every rc, as the SDK
+2.0 table lists and some firmwares and emulators do), ``respond=False`` makes it mute,
+``delay_s`` delays every answer and ``delays={"takeoff": 0.5}`` the answers of one command word
+(a manoeuvre takes its time).
 ``state_port=P`` streams state datagrams (SDK 1.3, or 2.0 EDU with ``edu=True``) at
 ``state_rate_hz`` to the sender's address on port ``P`` once it has seen ``command``, as the drone
 does; the height follows the flight (0 cm landed, ``flying_height_cm`` in the air);
@@ -373,6 +374,8 @@ class StandInTello(asyncio.DatagramProtocol):
             return self.answers[word]
         if word == "rc":
             return None  # the SDK: rc gets no answer
+        if word == "flip" and not self._flight.flying:
+            return "error Not flying"  # a flip is for the air
         if word in _OK_WORDS:
             return "ok"
         reads = {"battery?": str(self.battery), "speed?": "100.0", "time?": f"{int(self._motor_time())}s",

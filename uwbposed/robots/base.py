@@ -10,6 +10,11 @@ live, each re-send waits for the next frame tick, so the daemon wakes once per f
 rate on average), ``ONCE`` actions are sent once when entered and never re-sent blindly (takeoff,
 land); after a ``ONCE`` action the runner streams the safe action, which also keeps the link alive.
 A new action is sent at once, and the safe action exactly ``stall_s`` after the last posture.
+
+A robot's ``mapping`` maps any class of the model (``validate_mapping`` with the model's classes)
+to one of the backend's actions; its defaults are for the paper's nine postures, and those the
+model lacks are left out. An action with a confirmation hold (``confirm_s``: the Tello's
+``emergency``) is sent only once its posture has been held, sure and unbroken, that long.
 """
 
 from __future__ import annotations
@@ -21,7 +26,7 @@ import functools
 import math
 import types
 from abc import ABC, abstractmethod
-from collections.abc import Callable, Coroutine, Generator
+from collections.abc import Callable, Coroutine, Generator, Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
@@ -30,7 +35,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from uwbposed.backoff import Backoff
 from uwbposed.clock import Clock, Wakeup
-from uwbposed.types import POSTURES, Frame, Posture
+from uwbposed.types import POSTURES, Frame, Posture, check_class_name
 
 log = structlog.get_logger("uwbposed.robot")
 
@@ -111,8 +116,12 @@ class RobotConfig(BaseModel):
     name: str = Field(min_length=1)
     type: str
     mapping: dict[str, str] = Field(
-        default_factory=dict, description="posture -> action; merged over the backend's defaults"
+        default_factory=dict, description="posture (any class of the model) -> action; merged over the backend's "
+        "defaults"
     )
+    confirm_s: dict[str, float] = Field(
+        default_factory=dict, description="action -> how long its posture must be held, sure and unbroken, before "
+        "it is sent (s); merged over the backend's defaults (tello: emergency 1.5)")
     rate_hz: float = Field(10.0, gt=0.0, le=100.0, description="stream rate of setpoints (Hz)")
     stall_s: float = Field(0.5, gt=0.0, description="no fresh posture for this long -> safe action (s)")
     unsure_s: float = Field(
@@ -137,6 +146,12 @@ class Robot(ABC):
     DEFAULT_MAPPING: ClassVar[dict[str, str]] = {}
     SAFE_ACTION: ClassVar[str] = "stop"
     LAND_ACTION: ClassVar[str | None] = None  # what `ctl land` sends, if the robot can land
+    # Actions sent only once their posture was held this long (s), on top of the debouncer's hold
+    # (config confirm_s may lengthen, not drop them); never a fail-safe (stall or shutdown action).
+    CONFIRM_S: ClassVar[dict[str, float]] = {}
+    # True: a backend that passes postures on (the Zenoh posture stream) rather than acting on
+    # them; what they cost is for the robots at the other end (Service.long_hold_classes).
+    RELAYS_POSTURES: ClassVar[bool] = False
     clock: Clock | None = None  # the daemon's clock (log time in a replay), set by the robot's runner
     # True: a device (or an emulator of one) that takes commands at their real rate only, over a
     # network: a replay faster than real time would send it bursts (a Tello emulator missed
@@ -173,17 +188,77 @@ class Robot(ABC):
         return None
 
     @classmethod
-    def validate_mapping(cls, config: RobotConfig) -> dict[str, str]:
-        """The effective mapping; raises ValueError naming unknown postures or actions."""
-        mapping = {**cls.DEFAULT_MAPPING, **config.mapping}
-        bad_postures = sorted(set(mapping) - set(POSTURES))
-        if bad_postures:
-            raise ValueError(f"unknown posture(s) {', '.join(bad_postures)}; postures are {', '.join(POSTURES)}")
-        actions = set(mapping.values()) | {a for a in (config.stall_action, config.shutdown_action) if a}
-        bad = sorted(actions - set(cls.ACTIONS))
+    def actions(cls, classes: Sequence[str]) -> dict[str, ActionKind]:
+        """The backend's actions and their kinds, for a model of these classes (most: ACTIONS)."""
+        return cls.ACTIONS
+
+    @classmethod
+    def default_mapping(cls, classes: Sequence[str]) -> dict[str, str]:
+        """The backend's default mapping of these classes (DEFAULT_MAPPING's entries for them)."""
+        return {c: a for c, a in cls.DEFAULT_MAPPING.items() if c in classes}
+
+    @classmethod
+    def validate_mapping(cls, config: RobotConfig, classes: Sequence[str] | None = None) -> dict[str, str]:
+        """The effective mapping for a model of ``classes`` (None: no model here, a daemon that
+        follows a remote wearer's postures, whose classes are the mapping's own and the nine).
+        Raises ValueError naming a posture that is no class name or that the model lacks, an
+        unknown action, or an action needing confirmation as a fail-safe."""
+        for posture in config.mapping:
+            check_class_name(posture)
+        if classes is not None:
+            missing = [p for p in config.mapping if p not in classes]
+            if missing:
+                raise ValueError(f"names posture(s) {', '.join(missing)} the model cannot recognise "
+                                 f"(it knows {', '.join(classes)})")
+        known = known_classes(config, classes)
+        mapping = {**cls.default_mapping(known), **config.mapping}
+        kinds = cls.actions(known)
+        safeties = {a for a in (config.stall_action, config.shutdown_action) if a}
+        bad = sorted((set(mapping.values()) | safeties | set(config.confirm_s)) - set(kinds))
         if bad:
-            raise ValueError(f"unknown action(s) {', '.join(bad)}; {config.type} knows {', '.join(cls.ACTIONS)}")
+            raise ValueError(f"unknown action(s) {', '.join(bad)}; {config.type} knows {', '.join(kinds)}")
+        confirmed = {*cls.CONFIRM_S, *config.confirm_s}
+        if safeties & confirmed:
+            raise ValueError(f"{', '.join(sorted(safeties & confirmed))} needs a confirmation hold, so it "
+                             "cannot be a stall_action or shutdown_action")
         return mapping
+
+    @classmethod
+    def confirm_holds(cls, config: RobotConfig) -> dict[str, float]:
+        """action -> its confirmation hold (s): the backend's, with the config's on top; ValueError
+        if the config would shorten one the backend asks for."""
+        holds = {**cls.CONFIRM_S, **config.confirm_s}
+        short = [f"{a} ({config.confirm_s[a]:g} s)" for a in config.confirm_s
+                 if a in cls.CONFIRM_S and config.confirm_s[a] < cls.CONFIRM_S[a]]
+        if short:
+            raise ValueError(f"{', '.join(short)} below the backend's least "
+                             f"({', '.join(f'{a} {s:g} s' for a, s in cls.CONFIRM_S.items())})")
+        if any(v < 0 for v in holds.values()):
+            raise ValueError("a confirmation hold is seconds >= 0")
+        return holds
+
+
+def known_classes(config: RobotConfig, classes: Sequence[str] | None) -> tuple[str, ...]:
+    """The classes a robot's mapping is for: the model's; with no model here (a daemon that
+    follows a remote wearer's postures), the nine of the built-in mappings and the mapping's own."""
+    if classes is not None:
+        return tuple(classes)
+    return tuple(dict.fromkeys((*POSTURES, *config.mapping)))
+
+
+def manoeuvre_classes(robots: Iterable[tuple[type[Robot], RobotConfig]], classes: Sequence[str],
+                      relayed: Iterable[str]) -> set[str]:
+    """The classes that are costly to get wrong: those a robot maps to a ``ONCE`` action (a
+    manoeuvre: takeoff, land, flip, dock), and ``relayed`` ones a posture relay passes on (the
+    robots at the other end decide; RELAYS_POSTURES)."""
+    out: set[str] = set()
+    relay = set(relayed)
+    for cls, cfg in robots:
+        kinds = cls.actions(known_classes(cfg, classes))
+        for posture, action in cls.validate_mapping(cfg, classes).items():
+            if kinds[action] is ActionKind.ONCE or (cls.RELAYS_POSTURES and posture in relay):
+                out.add(posture)
+    return out
 
 
 class RobotConfigCheck(BaseModel):
@@ -206,6 +281,7 @@ class PostureMailbox:
     def __init__(self) -> None:
         self.posture: Posture | None = None
         self.received = float("-inf")  # clock time of the last frame's posture
+        self.since = float("-inf")  # clock time the posture's state last changed (to unsure too)
         self.override: str | None = None  # "hover" | "land" from the operator, until "resume"
         self.changed = Wakeup()
         self.stopping = False
@@ -214,6 +290,7 @@ class PostureMailbox:
         old = self.posture
         self.posture, self.received = posture, now
         if old is None or old.state != posture.state:
+            self.since = now
             self.changed.set()
 
     def set_override(self, override: str | None) -> None:
@@ -246,15 +323,23 @@ class RunnerStats:
 class RobotRunner:
     """Drives one robot from its mailbox, on the given clock. One task per robot."""
 
-    def __init__(self, robot: Robot, clock: Clock, mailbox: PostureMailbox) -> None:
+    def __init__(self, robot: Robot, clock: Clock, mailbox: PostureMailbox,
+                 classes: Sequence[str] | None = None) -> None:
+        """``classes``: the model's (None: no model here, see Robot.validate_mapping)."""
         self.robot = robot
         self.clock = clock
         robot.clock = clock
         self.mailbox = mailbox
         self.config = robot.config
-        self.mapping = type(robot).validate_mapping(robot.config)
-        self._kinds = type(robot).ACTIONS
-        self._safe = type(robot).SAFE_ACTION
+        cls = type(robot)
+        self.mapping = cls.validate_mapping(robot.config, classes)
+        self._kinds = cls.actions(known_classes(robot.config, classes))
+        self._confirm = cls.confirm_holds(robot.config)
+        # A confirmation hold counts from the later of the state's start and the end of the last
+        # fail-safe, unsure spell or override: never across one of them.
+        self._confirm_from = float("-inf")
+        self._confirm_due = math.inf  # when the action being confirmed is due
+        self._safe = cls.SAFE_ACTION
         self._working = clock.working  # what a command that waits is under (bounded)
         self.stats = RunnerStats()
         self._backoff = Backoff(self.config.reconnect_min_s, self.config.reconnect_max_s)
@@ -284,13 +369,26 @@ class RobotRunner:
         if (mb.override is None and posture is not None and posture.state is not None
                 and self._stall_since is None and now - mb.received <= self.config.stall_s):
             self._unsure_since = None
-            return self.mapping.get(posture.state, self._safe)
+            action = self.mapping.get(posture.state, self._safe)
+            return action if action not in self._confirm else self._confirmed(action, now)
+        self._confirm_from = now
         return self._desired(now)
 
+    def _confirmed(self, action: str, now: float) -> str:
+        """``action`` once its posture has been held for its confirmation hold, else the safe
+        action (and the time it is due, for the runner to wake)."""
+        due = max(self.mailbox.since, self._confirm_from) + self._confirm[action]
+        if now >= due - 1e-9:
+            self._confirm_due = math.inf
+            return action
+        self._confirm_due = due
+        return self._safe
+
     def _desired(self, now: float) -> str:
-        """desired(), every case (tested against it on the common one)."""
+        """desired(), every case but a confirmation hold (tested against it on the common one)."""
         robot = type(self.robot)
         mb = self.mailbox
+        self._confirm_due = math.inf
         if mb.override == "land" and robot.LAND_ACTION:
             return robot.LAND_ACTION
         if mb.override is not None:
@@ -325,7 +423,9 @@ class RobotRunner:
         state = mb.posture.state
         if state is None:
             return robot.SAFE_ACTION
-        return self.mapping.get(state, robot.SAFE_ACTION)
+        # A fresh, sure posture again, after the spell: a confirmation hold starts now.
+        action = self.mapping.get(state, robot.SAFE_ACTION)
+        return action if action not in self._confirm else self._confirmed(action, now)
 
     async def run(self) -> None:
         clock, mb, stats, kinds = self.clock, self.mailbox, self.stats, self._kinds
@@ -353,7 +453,7 @@ class RobotRunner:
                 next_tick = max(next_tick + self._period, clock.now())
             mb.changed.clear()
             wake = next_tick if self.grid_hz is None else self._on_grid(next_tick)
-            await clock.wait_event(mb.changed, min(wake, self._stall_deadline()))
+            await clock.wait_event(mb.changed, min(wake, self._stall_deadline(), self._confirm_due))
 
     def _on_grid(self, t: float) -> float:
         """The first frame tick at or after ``t`` (see grid_hz); ``t`` itself without a grid, or
@@ -408,7 +508,7 @@ class RobotRunner:
         self.stats.connected = False
         # Once the link is back, re-enter a setpoint or a land (harmless if already landed:
         # the robot refuses it); never re-send another ONCE action (takeoff) blindly.
-        if type(self.robot).ACTIONS[action] is ActionKind.STREAM or action == type(self.robot).LAND_ACTION:
+        if self._kinds[action] is ActionKind.STREAM or action == type(self.robot).LAND_ACTION:
             self._action = None
 
     async def _close(self) -> None:

@@ -18,11 +18,17 @@ Answers carry no id, so we keep one command outstanding at a time, drop whatever
 none is (a stale or unsolicited answer), and treat a missing answer as a lost link: the runner
 then closes this socket and reconnects on a fresh one, so a late answer can never reach the
 next command. An ``rc``'s answer could still be taken for a manoeuvre's (an emulator answered
-``rc`` within 1 ms and ``takeoff`` after 500 ms), so before ``takeoff``/``land``/``emergency``
-the rc stream pauses ``rc_drain_s`` after its last setpoint, and answers arriving meanwhile are
+``rc`` within 1 ms and ``takeoff`` after 500 ms), so before a manoeuvre (``takeoff``, ``land``,
+``flip``, ``emergency``) the rc stream pauses ``rc_drain_s`` after its last setpoint, and answers arriving meanwhile are
 dropped; and once the state stream runs, a ``takeoff``/``land`` is believed only when the drone's
 height shows it (up to ``FLYING_MIN_HEIGHT_CM`` after takeoff, down to 0 after land), within the
 manoeuvre's own timeout. An answer is ``ok`` when it contains ``ok`` in any case (djitellopy's rule).
+
+Beyond the nine postures' actions: ``yaw_left``/``yaw_right`` (rc yaw, ``speed_yaw``), the
+flips ``flip_left``/``flip_right``/``flip_forward``/``flip_back`` (SDK ``flip l|r|f|b``, only
+in the air; a flip is a manoeuvre, sent once), and ``emergency`` (the motors stop at once, in the
+air too): never mapped by default, sent only once its posture was held ``confirm_s.emergency``
+(1.5 s at least) after the debouncer's own hold, and never a fail-safe.
 """
 
 from __future__ import annotations
@@ -48,6 +54,8 @@ STATE_FRESH_S = 1.0  # a state datagram younger than this tells the drone's heig
 STALE_ANSWER_LOG_LIMIT = 20  # stale answers are logged one by one up to this many
 
 FlightState = Literal["landed", "flying", "unknown"]
+FLIPS = {"left": "l", "right": "r", "forward": "f", "back": "b"}  # action flip_<way> -> SDK `flip <x>`
+EMERGENCY_CONFIRM_S = 1.5  # emergency's least confirmation hold (s): the motors stop in the air
 
 
 class TelloConfig(RobotConfig):
@@ -68,6 +76,7 @@ class TelloConfig(RobotConfig):
         0.3, ge=0.0, description="before takeoff/land, no rc for this long: rc answers still in flight are dropped (s)")
     takeoff_timeout_s: float = Field(20.0, gt=0.0, description="wait this long for takeoff's answer (s)")
     land_timeout_s: float = Field(15.0, gt=0.0, description="wait this long for land's answer (s)")
+    flip_timeout_s: float = Field(7.0, gt=0.0, description="wait this long for a flip's answer (s)")
     # The runner bounds every perform() by command_timeout_s: it must outlast a takeoff.
     command_timeout_s: float = Field(25.0, gt=0.0, description="the runner's bound on one command (s)")
     # A drone left hovering on a dead posture source should come down rather than hover until
@@ -77,12 +86,14 @@ class TelloConfig(RobotConfig):
     @model_validator(mode="after")
     def _timeouts_fit(self) -> TelloConfig:
         # A manoeuvre: the rc drain, its answer, then the state stream showing it.
-        longest = self.rc_drain_s + max(self.takeoff_timeout_s, self.land_timeout_s) + STATE_CONFIRM_GRACE_S
+        longest = (self.rc_drain_s + max(self.takeoff_timeout_s, self.land_timeout_s, self.flip_timeout_s)
+                   + STATE_CONFIRM_GRACE_S)
         longest = max(longest, self.answer_timeout_s)
         if self.command_timeout_s <= longest:
             raise ValueError(
-                f"command_timeout_s ({self.command_timeout_s:g}) must exceed rc_drain_s + the longer of "
-                f"takeoff_timeout_s and land_timeout_s + {STATE_CONFIRM_GRACE_S:g} s to see it in the state stream, "
+                f"command_timeout_s ({self.command_timeout_s:g}) must exceed rc_drain_s + the longest of "
+                f"takeoff_timeout_s, land_timeout_s and flip_timeout_s + {STATE_CONFIRM_GRACE_S:g} s to see it in "
+                "the state stream, "
                 f"and answer_timeout_s ({longest:g} s in all): the runner would cut the wait short"
             )
         return self
@@ -156,8 +167,10 @@ class TelloRobot(Robot):
         "yaw_right": ActionKind.STREAM,
         "takeoff": ActionKind.ONCE,
         "land": ActionKind.ONCE,
+        **{f"flip_{way}": ActionKind.ONCE for way in FLIPS},
         "emergency": ActionKind.ONCE,  # stops the motors in the air; never mapped by default
     }
+    CONFIRM_S: ClassVar[dict[str, float]] = {"emergency": EMERGENCY_CONFIRM_S}
     DEFAULT_MAPPING: ClassVar[dict[str, str]] = {
         "standby": "hover",
         "takeoff": "takeoff",
@@ -342,14 +355,19 @@ class TelloRobot(Robot):
                 self._log.info("tello_land_skipped", flight=self.flight)
                 return
             await self._manoeuvre("land", self.config.land_timeout_s, after_ok="landed")
+        elif action.startswith("flip_") and action[5:] in FLIPS:
+            if self.flight == "landed":
+                self._log.info("tello_flip_skipped", flight=self.flight)  # the drone flips in the air only
+                return
+            await self._manoeuvre(f"flip {FLIPS[action[5:]]}", self.config.flip_timeout_s, after_ok="flying")
         elif action == "emergency":
             await self._manoeuvre("emergency", self.config.answer_timeout_s, after_ok="landed")
         else:
             raise RobotError(f"unknown tello action {action!r}")
 
     async def _manoeuvre(self, command: str, timeout_s: float, after_ok: FlightState) -> None:
-        """Send takeoff/land once, wait for its answer and (takeoff/land, with a live state
-        stream) for the height to show it; never re-sent here."""
+        """Send a manoeuvre (takeoff, land, a flip, emergency) once, wait for its answer and
+        (takeoff/land, with a live state stream) for the height to show it; never re-sent here."""
         loop = asyncio.get_running_loop()
         # No rc for rc_drain_s before it: an answer to an rc still in flight arrives meanwhile,
         # with nothing outstanding, and is dropped, rather than taken for this command's.

@@ -19,15 +19,15 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
-from typing import Any, ClassVar, Literal
+from collections.abc import Callable, Sequence
+from typing import Any, Literal
 
 import structlog
 from pydantic import Field, field_validator
 
 from uwbposed.bus import ALIVE_ANY, RangesEncoder, alive_wearer, encode_posture, wearer_key
 from uwbposed.robots.base import ActionKind, Robot
-from uwbposed.types import POSTURES, Frame, Posture
+from uwbposed.types import Frame, Posture
 from uwbposed.zenoh_session import ZenohLink, ZenohRobotConfig, check_chunk, check_key
 
 log = structlog.get_logger("uwbposed.robot")
@@ -63,12 +63,19 @@ class ZenohPostureConfig(ZenohRobotConfig):
 class ZenohPostureRobot(Robot):
     Config = ZenohPostureConfig
     config: ZenohPostureConfig
-    ACTIONS: ClassVar[dict[str, ActionKind]] = {**{p: ActionKind.STREAM for p in POSTURES},
-                                                UNSURE: ActionKind.STREAM}
-    DEFAULT_MAPPING: ClassVar[dict[str, str]] = {p: p for p in POSTURES}
     SAFE_ACTION = UNSURE
     LAND_ACTION = None
     REAL_RATE = True
+    RELAYS_POSTURES = True
+
+    # Its actions are the classes themselves (each published as it is), and unsure.
+    @classmethod
+    def actions(cls, classes: Sequence[str]) -> dict[str, ActionKind]:
+        return {**{c: ActionKind.STREAM for c in classes}, UNSURE: ActionKind.STREAM}
+
+    @classmethod
+    def default_mapping(cls, classes: Sequence[str]) -> dict[str, str]:
+        return {c: c for c in classes}
 
     def __init__(self, config: ZenohPostureConfig, emit: Callable[[str], None]) -> None:
         super().__init__(config, emit)

@@ -53,7 +53,7 @@ from aiohttp import web
 from uwbposed.components.control import ControlError, prepare_dir, server_path
 from uwbposed.components.listen import Doorman, fd_limit, raise_fd_limit
 from uwbposed.config import UiConfig, is_loopback, parse_listen
-from uwbposed.types import POSTURES, Frame, Posture, Prediction
+from uwbposed.types import Frame, Posture, Prediction
 
 if TYPE_CHECKING:
     from uwbposed.service import Service
@@ -165,7 +165,7 @@ class UiServer:
         # The hello's unchanging part, encoded once; its history rows are each encoded once.
         self._hello_head = _json({
             "nodes": list(a.nodes), "pairs": [list(pair) for pair in a.pairs], "rate_hz": a.rate_hz,
-            "stale_s": a.stale_s, "postures": list(POSTURES), "model": service.model is not None,
+            "stale_s": a.stale_s, "postures": list(service.vocabulary()), "model": service.model is not None,
             "history_s": HISTORY_S})[:-1] + b',"history":['
         self._history: deque[tuple[float, _Lazy]] = deque(maxlen=math.ceil(HISTORY_S * a.rate_hz) + 1)
         self._history_version = 0  # frames taken: the hello built for a version is shared
