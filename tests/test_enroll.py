@@ -26,7 +26,6 @@ from uwbposed.features import FeaturePipeline
 from uwbposed.model import PostureModel
 from uwbposed.training.bags import read_uwblog_recording
 from uwbposed.training.dataset import frames_dataset
-from uwbposed.training.enrollment import EnrollError, check_recordings
 from uwbposed.types import POSTURES
 from uwbposed.uwblog import UwblogWriter, open_uwblog
 
@@ -86,36 +85,39 @@ def test_wearer_option_overrides_the_header(tmp_path: Path, tiny_model: Path, en
     assert PostureModel.load(out).info.metadata["uwbposed.wearer"] == "ann"
 
 
-def test_missing_posture_is_refused(
+def test_the_recordings_labels_are_the_enrolled_classes(
     tmp_path: Path, tiny_model: Path, enroll_logs: list[Path], capsys: pytest.CaptureFixture[str]
 ) -> None:
+    """Fewer postures than the base model (for a child, a patient) and one of the wearer's own
+    (``jump``, the project never heard of): the enrolled model knows exactly the recordings' labels,
+    the base model's in its order first; both differences are told."""
     some = [p for p in enroll_logs if p.stem not in ("takeoff", "left")]
-    out = tmp_path / "x.onnx"
-    assert main(["enroll", "--base", str(tiny_model), "--output", str(out), *map(str, some)]) == EX_DATAERR
-    err = capsys.readouterr().err
-    assert "no recording of posture(s) takeoff, left" in err
-    assert not out.exists()
-
-
-def test_unknown_label_is_refused(
-    tmp_path: Path, tiny_model: Path, enroll_logs: list[Path], capsys: pytest.CaptureFixture[str]
-) -> None:
-    bad = tmp_path / "jump.uwblog"
-    lines = list(open_uwblog(enroll_logs[0]).lines())
-    with UwblogWriter(bad, {"label": "jump", "wearer": "zoe"}) as w:
-        for ln in lines:
+    jump = tmp_path / "jump.uwblog"
+    up = next(p for p in enroll_logs if p.stem == "up")
+    with UwblogWriter(jump, {"label": "jump", "wearer": "zoe"}) as w:
+        for ln in open_uwblog(up).lines():
             w.write(ln.t, ln.text)
-    rc = main(["enroll", "--base", str(tiny_model), "--output", str(tmp_path / "x.onnx"),
-               *map(str, enroll_logs), str(bad)])
+    out = tmp_path / "x.onnx"
+    assert main(["enroll", "--base", str(tiny_model), "--output", str(out), *map(str, some), str(jump)]) == 0
+    err = capsys.readouterr().err
+    assert "note: no recording of the base model's takeoff, left: the enrolled model does not know them" in err
+    assert "note: jump (not the base model's) is a class of the enrolled model" in err
+    want = (*(c for c in POSTURES if c not in ("takeoff", "left")), "jump")
+    assert PostureModel.load(out).info.classes == want
+
+
+def test_one_posture_is_not_a_model(tmp_path: Path, tiny_model: Path, enroll_logs: list[Path],
+                                    capsys: pytest.CaptureFixture[str]) -> None:
+    rc = main(["enroll", "--base", str(tiny_model), "--output", str(tmp_path / "x.onnx"), str(enroll_logs[0])])
     assert rc == EX_DATAERR
-    assert "unknown posture 'jump'" in capsys.readouterr().err
+    assert "recordings of one posture only" in capsys.readouterr().err
 
 
 def test_every_unlabelled_recording_is_named(
     tmp_path: Path, tiny_model: Path, enroll_logs: list[Path], capsys: pytest.CaptureFixture[str]
 ) -> None:
     lines = list(open_uwblog(enroll_logs[0]).lines())
-    bad = {"a.uwblog": {"wearer": "zoe"}, "b.uwblog": {}, "c.uwblog": {"label": "jump", "wearer": "zoe"}}
+    bad = {"a.uwblog": {"wearer": "zoe"}, "b.uwblog": {}, "c.uwblog": {"label": "Jump!", "wearer": "zoe"}}
     for name, header in bad.items():
         with UwblogWriter(tmp_path / name, header) as w:
             for ln in lines:
@@ -126,7 +128,7 @@ def test_every_unlabelled_recording_is_named(
     err = capsys.readouterr().err
     assert f"{tmp_path / 'a.uwblog'}: no '# label:' header" in err
     assert f"{tmp_path / 'b.uwblog'}: no '# label:' header" in err
-    assert f"{tmp_path / 'c.uwblog'}: unknown posture 'jump'" in err
+    assert f"{tmp_path / 'c.uwblog'}: posture name 'Jump!' must be lower-case letters" in err
     assert not (tmp_path / "x.onnx").exists()
 
 
@@ -154,16 +156,13 @@ def test_simulate_writes_one_labelled_recording(tmp_path: Path, capsys: pytest.C
     rec = read_uwblog_recording(out)
     assert (rec.label, rec.wearer) == ("up", "zoe") and rec.samples
     assert main(["simulate", "up:2,down:2", "--label", "up", "--output", str(out)]) == 64
-    assert "the script also has down" in capsys.readouterr().err
+    assert "a labelled recording holds one posture; the script has down, up" in capsys.readouterr().err
+    assert main(["simulate", "up:2", "--label", "climb", "--output", str(out)]) == 0  # up's geometry, a name of ours
+    assert read_uwblog_recording(out).label == "climb"
+    assert main(["simulate", "up:2", "--label", "Climb", "--output", str(out)]) == 64
+    assert "--label: posture name 'Climb' must be lower-case" in capsys.readouterr().err
     assert main(["simulate", "up:2", "--body", "nobody", "--output", str(out)]) == 64
     assert "the measured bodies are person1, person2, person3, person4" in capsys.readouterr().err
-
-
-def test_label_the_model_does_not_know_is_refused(tiny_model: Path, enroll_logs: list[Path]) -> None:
-    info = PostureModel.load(tiny_model).info
-    eight = dataclasses.replace(info, classes=info.classes[:-1])  # a model without "backward"
-    with pytest.raises(EnrollError, match=r"backward.uwblog: label 'backward' is not a posture of the model"):
-        check_recordings(eight, [read_uwblog_recording(p) for p in enroll_logs])
 
 
 def test_missing_node_is_refused(

@@ -14,25 +14,21 @@ from uwbposed.config import ConfigError, serial_options
 from uwbposed.exits import EX_UNAVAILABLE, EX_USAGE
 from uwbposed.sources.serial import SerialSource, SourceLost
 from uwbposed.sources.tiers import TiersFormat
+from uwbposed.types import check_class_name
 from uwbposed.uwblog import UwblogWriter
 
 REDRAW_S = 0.25  # the live count's redraw period: readable, and no terminal output at the line rate
 
 
-async def record(args: argparse.Namespace, out: TextIO = sys.stderr) -> int:
+async def open_serial(args: argparse.Namespace, out: TextIO) -> tuple[SerialSource, WallClock] | int:
+    """The serial port of a command line's options (``uwbposed.cli.common.add_serial_args``),
+    opened, and the clock it reads on; or the exit code, the error printed on ``out``."""
     try:
         cfg = serial_options(args)
     except ConfigError as e:
         for err in e.errors:
             print(f"error: {err}", file=out)
         return EX_USAGE
-    header = {"port": args.port}
-    if args.gate_port:
-        header["gate"] = args.gate_port
-    if args.label:
-        header["label"] = args.label
-    if args.wearer:
-        header["wearer"] = args.wearer
     clock = WallClock()
     port = SerialSource(cfg, clock, settings_from="cli")
     try:
@@ -40,6 +36,27 @@ async def record(args: argparse.Namespace, out: TextIO = sys.stderr) -> int:
     except SourceLost as e:
         print(f"error: {e}", file=out)
         return EX_UNAVAILABLE
+    return port, clock
+
+
+async def record(args: argparse.Namespace, out: TextIO = sys.stderr) -> int:
+    if args.label:
+        try:
+            check_class_name(args.label)
+        except ValueError as e:
+            print(f"error: --label: {e}", file=out)
+            return EX_USAGE
+    header = {"port": args.port}
+    if args.gate_port:
+        header["gate"] = args.gate_port
+    if args.label:
+        header["label"] = args.label
+    if args.wearer:
+        header["wearer"] = args.wearer
+    opened = await open_serial(args, out)
+    if isinstance(opened, int):
+        return opened
+    port, clock = opened
     fmt = TiersFormat()
     pairs: dict[tuple[int, int], int] = {}
     stop = asyncio.Event()
