@@ -475,3 +475,86 @@ def test_example_config_tello_and_turtlebot4_is_valid() -> None:
 
     config = load_config(ETC / "tello_turtlebot4.yaml")
     assert [cfg.type for _, cfg in config.robots] == ["tello", "turtlebot4", "zenoh"]
+
+
+# -- dock / undock: the Create 3's ROS 2 actions, as the bridge serves them (Zenoh queryables) -----
+
+DOCK = "robot1/dock/_action"
+ACCEPTED = b"\x00\x01\x00\x00" + b"\x01\x00\x00\x00" + bytes(8)  # accepted, (pad), stamp 0
+DOCKED = b"\x00\x01\x00\x00" + b"\x04\x01"  # status succeeded (4), is_docked
+
+
+def dock_bus(port: int, send_goal: bytes | None = ACCEPTED, result: bytes | None = DOCKED) -> Bus:
+    b = Bus(port, [CMD_VEL])
+    b.answers = {f"{DOCK}/send_goal": lambda _q: send_goal, f"{DOCK}/get_result": lambda _q: result,
+                 f"{DOCK}/cancel_goal": lambda _q: None}
+    return b
+
+
+async def test_dock_sends_the_goal_and_waits_for_its_result() -> None:
+    """A posture of the wearer's own mapped to dock: the robot is stopped, the goal sent to the
+    bridge's send_goal queryable (its UUID, then the empty goal's byte), its result asked for with
+    the same UUID; a ONCE action (a manoeuvre: the long hold)."""
+    b = dock_bus(free_port())
+    await b.open()
+    emitted: list[str] = []
+    try:
+        robot = make_robot(tb4_config(b.endpoint, mapping={"home": "dock"}), emitted)
+        assert TurtleBot4Robot.validate_mapping(robot.config, ("standby", "home"))["home"] == "dock"
+        await robot.connect()
+        await robot.perform("forward", None, repeat=False)
+        await robot.perform("dock", None, repeat=False)
+        await b.wait_for(lambda: len(b.received[CMD_VEL]) >= 3)
+        await robot.close()
+    finally:
+        await b.close()
+    (goal,) = b.queries[f"{DOCK}/send_goal"]
+    (asked,) = b.queries[f"{DOCK}/get_result"]
+    assert len(goal) == 4 + 16 + 1 and goal[:4] == b"\x00\x01\x00\x00" and goal[-1] == 0
+    assert asked == goal[:20]  # the same goal's result
+    assert b.twists()[-1] == (0.0, 0.0)  # stopped before the goal
+    assert emitted[-2:] == ["robot1/cmd_vel linear.x=0.00 angular.z=0.00", f"{DOCK}/send_goal"]
+
+
+@pytest.mark.parametrize(("send_goal", "result", "words"), [
+    (None, DOCKED, "no action server answered on robot1/dock/_action/send_goal"),
+    (b"\x00\x01\x00\x00" + bytes(12), DOCKED, "the robot refused the goal"),
+    (ACCEPTED, b"\x00\x01\x00\x00\x06\x00", "dock: aborted"),
+])
+async def test_a_dock_that_fails_is_refused(send_goal: bytes | None, result: bytes, words: str) -> None:
+    from uwbposed.robots.base import RobotError
+
+    b = dock_bus(free_port(), send_goal, result)
+    await b.open()
+    try:
+        robot = make_robot(tb4_config(b.endpoint, goal_timeout_s=0.3))
+        await robot.connect()
+        with pytest.raises(RobotError, match=words):
+            await robot.perform("dock", None, repeat=False)
+        await robot.close()
+    finally:
+        await b.close()
+
+
+async def test_a_dock_under_way_when_the_daemon_stops_is_cancelled() -> None:
+    b = dock_bus(free_port(), result=None)  # the robot never finishes
+    await b.open()
+    try:
+        robot = make_robot(tb4_config(b.endpoint, dock_timeout_s=3.0))
+        await robot.connect()
+        task = asyncio.create_task(robot.perform("dock", None, repeat=False))
+        await eventually(lambda: bool(b.queries[f"{DOCK}/get_result"]))
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
+        await eventually(lambda: bool(b.queries[f"{DOCK}/cancel_goal"]))
+        (cancel,) = b.queries[f"{DOCK}/cancel_goal"]
+        assert cancel[4:20] == b.queries[f"{DOCK}/send_goal"][0][4:20]  # that goal
+        await robot.close()
+    finally:
+        await b.close()
+
+
+def test_command_timeout_must_outlast_a_dock() -> None:
+    with pytest.raises(ConfigError, match=r"command_timeout_s \(30\) must exceed goal_timeout_s \+ dock_timeout_s"):
+        make_robot(tb4_config("tcp/127.0.0.1:7447", command_timeout_s=30))

@@ -383,6 +383,28 @@ class ZenohLink:
         except zenoh.ZError as e:
             raise ConnectionError(f"zenoh: put on {key} failed: {e}") from None
 
+    async def query(self, key: str, payload: bytes, timeout_s: float, max_bytes: int = 65536) -> list[bytes]:
+        """Ask the queryables of ``key`` (a ROS 2 service, or a part of an action, through
+        zenoh-bridge-ros2dds) and return their answers' payloads within ``timeout_s`` (error
+        replies and payloads over ``max_bytes`` left out; none: nobody answered).
+        ConnectionError when not connected."""
+        import zenoh
+
+        self.check()
+        session = self.session
+
+        def ask() -> list[bytes]:
+            answers = []
+            for reply in session.get(key, payload=payload, timeout=timeout_s):
+                if reply.ok is not None and len(data := bytes(reply.ok.payload.to_bytes())) <= max_bytes:
+                    answers.append(data)
+            return answers
+
+        try:
+            return await _in_thread(ask)
+        except zenoh.ZError as e:
+            raise ConnectionError(f"zenoh: query on {key} failed: {e}") from None
+
     def matching(self, key: str) -> bool | None:
         """Whether a subscriber of ``key`` is known (the bridge subscribes once ROS does)."""
         pub = self.publishers.get(key)

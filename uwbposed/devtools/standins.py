@@ -53,7 +53,7 @@ import struct
 import time
 import tty
 from collections import defaultdict
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -436,14 +436,22 @@ class StandInZenohPeer:
 
     ``received[key]``: the payloads that came on each concrete key, in order; ``on_sample(key,
     payload)`` is called for each, on the event loop. ``lease_ms``: the lease it announces (how
-    soon a robot finds it silent after it vanished)."""
+    soon a robot finds it silent after it vanished). ``answers={key: answer}``: a queryable on
+    each key (a ROS service or action part, as the bridge serves one), answering a query's
+    payload with ``answer(payload)`` (None: no reply yet, the query held open until the peer
+    closes, as the bridge holds one until the robot answers), on a Zenoh thread; ``queries[key]``:
+    the payloads asked."""
 
     def __init__(self, endpoint: str, keys: Sequence[str] = ("**",), lease_ms: int | None = None,
-                 on_sample: Callable[[str, bytes], None] | None = None) -> None:
+                 on_sample: Callable[[str, bytes], None] | None = None,
+                 answers: Mapping[str, Callable[[bytes], bytes | None]] | None = None) -> None:
         self.endpoint = endpoint
         self.keys = list(keys)
         self.lease_ms = lease_ms
         self.on_sample = on_sample
+        self.answers = dict(answers or {})
+        self.queries: defaultdict[str, list[bytes]] = defaultdict(list)
+        self._unanswered: list[Any] = []
         self.received: defaultdict[str, list[bytes]] = defaultdict(list)
         self.arrived = asyncio.Event()  # set at each sample; clear it to wait for the next
         self._session: Any = None
@@ -457,6 +465,16 @@ class StandInZenohPeer:
         def on_sample(sample: Any) -> None:  # a Zenoh thread: hand it to the loop
             loop.call_soon_threadsafe(self._got, str(sample.key_expr), bytes(sample.payload.to_bytes()))
 
+        def on_query(key: str, answer: Callable[[bytes], bytes | None]) -> Callable[[Any], None]:
+            def reply(query: Any) -> None:  # a Zenoh thread
+                payload = bytes(query.payload.to_bytes()) if query.payload is not None else b""
+                self.queries[key].append(payload)
+                if (data := answer(payload)) is not None:
+                    query.reply(query.key_expr, data)
+                else:
+                    self._unanswered.append(query)  # held open: the asker waits, as on a goal under way
+            return reply
+
         def open_blocking() -> None:
             cfg = zenoh.Config()
             cfg.insert_json5("mode", '"peer"')
@@ -466,6 +484,8 @@ class StandInZenohPeer:
                 cfg.insert_json5("transport/link/tx/lease", str(self.lease_ms))
             self._session = zenoh.open(cfg)
             self._subs = [self._session.declare_subscriber(k, on_sample) for k in self.keys]
+            self._subs += [self._session.declare_queryable(k, on_query(k, answer))
+                           for k, answer in self.answers.items()]
 
         await asyncio.to_thread(open_blocking)
         return self
@@ -480,6 +500,7 @@ class StandInZenohPeer:
     async def close(self) -> None:
         session, subs = self._session, self._subs
         self._session, self._subs = None, []
+        self._unanswered.clear()
 
         def close_blocking() -> None:
             for sub in subs:

@@ -7,27 +7,42 @@ checking the type, so ``message`` must match the robot's ROS distribution: ``Twi
 ``TwistStamped`` on Jazzy (TurtleBot 4 image 2.x). Messages are made by
 ``rosbags`` (Twist: 52 bytes, TwistStamped with an empty frame_id: 68 bytes).
 
-Every action is a velocity setpoint streamed at ``rate_hz`` (the Create 3 stops by itself when
-``cmd_vel`` goes quiet), and ``stop`` (zero twist) is the safe action, sent first after every
-(re)connect.
+The motions are velocity setpoints streamed at ``rate_hz`` (the Create 3 stops by itself when
+``cmd_vel`` goes quiet): ``forward``/``backward``, and ``turn_left``/``turn_right``, a rotation
+in place at ``angular_speed`` (within the robot's 1.9 rad/s); ``stop`` (zero twist) is the safe
+action, sent first after every (re)connect.
+
+``dock`` and ``undock`` (ONCE, never mapped by default) are the Create 3's ROS 2 actions
+(``irobot_create_msgs/action/Dock``, ``Undock``), reached without ROS: the bridge serves a ROS
+action as Zenoh queryables ``<key>/_action/send_goal``, ``.../get_result`` and
+``.../cancel_goal`` (zenoh-plugin-ros2dds' ``route_action_srv.rs``; the bridge must see the
+robot's action server), each taking the request's CDR (with its encapsulation header) as the
+query's payload and answering the response's. The backend stops the robot, sends the goal,
+then waits up to ``dock_timeout_s`` for the result; the robot drives itself meanwhile, and a
+goal still running when the daemon stops is cancelled.
 """
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
+import struct
 import time
+import uuid
 from collections.abc import Callable
 from functools import cache
 from typing import Any, ClassVar, Literal
 
-from pydantic import Field, field_validator
+from pydantic import Field, field_validator, model_validator
 
-from uwbposed.robots.base import ActionKind, Robot
+from uwbposed.robots.base import ActionKind, Robot, RobotError
 from uwbposed.types import Posture
 from uwbposed.zenoh_session import ZenohLink, ZenohRobotConfig, check_key
 
 # The robot's limits (Create 3: 0.31 m/s with its safety on, 0.46 m/s with it overridden).
 MAX_LINEAR_M_S = 0.46
 MAX_ANGULAR_RAD_S = 1.9
+CANCEL_TIMEOUT_S = 0.3  # a goal's cancel, on the way out (inside the daemon's shutdown budget)
 
 # action -> (sign of linear.x, sign of angular.z); ROS: +x ahead, +z turns left (counter-clockwise).
 MOTIONS: dict[str, tuple[int, int]] = {
@@ -48,6 +63,12 @@ class TurtleBot4Config(ZenohRobotConfig):
     frame_id: str = Field("", description="header.frame_id of TwistStamped")
     linear_speed: float = Field(0.2, gt=0.0, description=f"forward/backward speed (m/s, at most {MAX_LINEAR_M_S})")
     angular_speed: float = Field(0.5, gt=0.0, description=f"turn rate (rad/s, at most {MAX_ANGULAR_RAD_S})")
+    dock_action: str = Field("dock", description="the dock action's name under namespace (ROS /dock)")
+    undock_action: str = Field("undock", description="the undock action's name under namespace (ROS /undock)")
+    goal_timeout_s: float = Field(3.0, gt=0.0, description="wait this long for the robot to accept a goal (s)")
+    dock_timeout_s: float = Field(60.0, gt=0.0, description="wait this long for a dock or undock to end (s)")
+    # The runner bounds every perform() by command_timeout_s: it must outlast a dock.
+    command_timeout_s: float = Field(70.0, gt=0.0, description="the runner's bound on one command (s)")
 
     @field_validator("linear_speed")
     @classmethod
@@ -74,9 +95,57 @@ class TurtleBot4Config(ZenohRobotConfig):
     def _topic(cls, v: str) -> str:
         return check_key(v, "topic")
 
+    @field_validator("dock_action", "undock_action")
+    @classmethod
+    def _action_name(cls, v: str) -> str:
+        return check_key(v, "action")
+
+    @model_validator(mode="after")
+    def _timeouts_fit(self) -> TurtleBot4Config:
+        if self.command_timeout_s <= self.goal_timeout_s + self.dock_timeout_s:
+            raise ValueError(f"command_timeout_s ({self.command_timeout_s:g}) must exceed goal_timeout_s + "
+                             f"dock_timeout_s ({self.goal_timeout_s + self.dock_timeout_s:g} s): the runner "
+                             "would cut a dock short")
+        return self
+
     @property
     def key(self) -> str:
-        return f"{self.namespace}/{self.topic}" if self.namespace else self.topic
+        return self.under_namespace(self.topic)
+
+    def under_namespace(self, name: str) -> str:
+        return f"{self.namespace}/{name}" if self.namespace else name
+
+
+# A ROS 2 action over the bridge (CDR, little-endian; the structs of action_msgs and of Dock,
+# whose goal is empty: rosidl gives an empty struct one uint8 placeholder).
+CDR_LE = b"\x00\x01\x00\x00"
+GOAL_SUCCEEDED = 4  # action_msgs/msg/GoalStatus
+GOAL_STATUS = {1: "accepted", 2: "executing", 3: "canceling", 4: "succeeded", 5: "canceled", 6: "aborted"}
+
+
+def send_goal_request(goal_id: bytes) -> bytes:
+    """``<Action>_SendGoal_Request``: the goal's UUID (16 bytes), then the empty goal."""
+    return CDR_LE + goal_id + b"\x00"
+
+
+def get_result_request(goal_id: bytes) -> bytes:
+    """``<Action>_GetResult_Request``: the goal's UUID."""
+    return CDR_LE + goal_id
+
+
+def cancel_goal_request(goal_id: bytes) -> bytes:
+    """``action_msgs/srv/CancelGoal_Request``: GoalInfo(goal_id, stamp 0: that goal, whenever)."""
+    return CDR_LE + goal_id + struct.pack("<iI", 0, 0)
+
+
+def goal_accepted(reply: bytes) -> bool:
+    """``<Action>_SendGoal_Response``: ``bool accepted`` first (then the stamp)."""
+    return len(reply) >= 5 and reply[:4] == CDR_LE and reply[4] == 1
+
+
+def goal_status(reply: bytes) -> int | None:
+    """``<Action>_GetResult_Response``: ``int8 status`` first (then the result); None if unreadable."""
+    return struct.unpack_from("<b", reply, 4)[0] if len(reply) >= 5 and reply[:4] == CDR_LE else None
 
 
 @cache
@@ -111,7 +180,8 @@ def decode_twist(message: str, payload: bytes) -> Any:
 class TurtleBot4Robot(Robot):
     Config = TurtleBot4Config
     config: TurtleBot4Config
-    ACTIONS: ClassVar[dict[str, ActionKind]] = {name: ActionKind.STREAM for name in MOTIONS}
+    ACTIONS: ClassVar[dict[str, ActionKind]] = {**{name: ActionKind.STREAM for name in MOTIONS},
+                                                "dock": ActionKind.ONCE, "undock": ActionKind.ONCE}
     # The paper's ground robot: drive and turn; standby stops; other postures are not its business
     # (the runner sends the safe action for a posture the mapping does not name).
     DEFAULT_MAPPING: ClassVar[dict[str, str]] = {
@@ -141,7 +211,39 @@ class TurtleBot4Robot(Robot):
         self._send("stop")
 
     async def perform(self, action: str, posture: Posture | None, repeat: bool) -> None:
-        self._send(action)
+        if action in MOTIONS:
+            self._send(action)
+        elif action in ("dock", "undock"):
+            self._send("stop")
+            await self._run_action(action, getattr(self.config, f"{action}_action"))
+        else:
+            raise RobotError(f"unknown turtlebot4 action {action!r}")
+
+    async def _run_action(self, action: str, name: str) -> None:
+        """Send the goal of the robot's ROS action ``name``, then wait for its end (see above)."""
+        c = self.config
+        base = c.under_namespace(name) + "/_action"
+        goal_id = uuid.uuid4().bytes
+        self.emit(f"{base}/send_goal")
+        replies = await self.link.query(f"{base}/send_goal", send_goal_request(goal_id), c.goal_timeout_s)
+        if not replies:
+            raise RobotError(f"{action}: no action server answered on {base}/send_goal (is the robot's "
+                             f"/{name} action up, and seen by zenoh-bridge-ros2dds?)")
+        if not goal_accepted(replies[0]):
+            raise RobotError(f"{action}: the robot refused the goal")
+        try:
+            replies = await self.link.query(f"{base}/get_result", get_result_request(goal_id), c.dock_timeout_s)
+        except BaseException:
+            # Cancelled (the daemon stops) or the link failed: the robot must not go on alone.
+            self.emit(f"{base}/cancel_goal")
+            with contextlib.suppress(Exception):
+                async with asyncio.timeout(CANCEL_TIMEOUT_S):
+                    await self.link.query(f"{base}/cancel_goal", cancel_goal_request(goal_id), CANCEL_TIMEOUT_S)
+            raise
+        status = goal_status(replies[0]) if replies else None
+        if status != GOAL_SUCCEEDED:
+            why = "no result" if status is None else GOAL_STATUS.get(status, f"status {status}")
+            raise RobotError(f"{action}: {why} within {c.dock_timeout_s:g} s")
 
     def _send(self, action: str) -> None:
         lin, ang = self.velocity(action)
