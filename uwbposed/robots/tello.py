@@ -76,7 +76,8 @@ class TelloConfig(RobotConfig):
         0.3, ge=0.0, description="before takeoff/land, no rc for this long: rc answers still in flight are dropped (s)")
     takeoff_timeout_s: float = Field(20.0, gt=0.0, description="wait this long for takeoff's answer (s)")
     land_timeout_s: float = Field(15.0, gt=0.0, description="wait this long for land's answer (s)")
-    flip_timeout_s: float = Field(7.0, gt=0.0, description="wait this long for a flip's answer (s)")
+    flip_timeout_s: float | None = Field(
+        None, gt=0.0, description="wait this long for a flip's answer (s; default: land_timeout_s)")
     # The runner bounds every perform() by command_timeout_s: it must outlast a takeoff.
     command_timeout_s: float = Field(25.0, gt=0.0, description="the runner's bound on one command (s)")
     # A drone left hovering on a dead posture source should come down rather than hover until
@@ -86,7 +87,7 @@ class TelloConfig(RobotConfig):
     @model_validator(mode="after")
     def _timeouts_fit(self) -> TelloConfig:
         # A manoeuvre: the rc drain, its answer, then the state stream showing it.
-        longest = (self.rc_drain_s + max(self.takeoff_timeout_s, self.land_timeout_s, self.flip_timeout_s)
+        longest = (self.rc_drain_s + max(self.takeoff_timeout_s, self.land_timeout_s, self.flip_timeout_s or 0.0)
                    + STATE_CONFIRM_GRACE_S)
         longest = max(longest, self.answer_timeout_s)
         if self.command_timeout_s <= longest:
@@ -359,7 +360,8 @@ class TelloRobot(Robot):
             if self.flight == "landed":
                 self._log.info("tello_flip_skipped", flight=self.flight)  # the drone flips in the air only
                 return
-            await self._manoeuvre(f"flip {FLIPS[action[5:]]}", self.config.flip_timeout_s, after_ok="flying")
+            c = self.config
+            await self._manoeuvre(f"flip {FLIPS[action[5:]]}", c.flip_timeout_s or c.land_timeout_s, after_ok="flying")
         elif action == "emergency":
             await self._manoeuvre("emergency", self.config.answer_timeout_s, after_ok="landed")
         else:
