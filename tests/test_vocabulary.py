@@ -241,3 +241,17 @@ async def test_a_flip_waits_for_the_air_and_pauses_the_rc_stream() -> None:
             assert robot.flight == "flying"
         finally:
             await robot.close()
+
+
+@pytest.mark.parametrize(("classes", "words"), [
+    (["standby", "Climb"], "uwbposed.classes: posture name 'Climb' must be lower-case"),
+    (["standby", "climb", "climb"], "uwbposed.classes names a class twice"),
+])
+def test_a_model_whose_classes_are_no_class_names_is_refused(tmp_path: Path, model: Path, classes: list[str],
+                                                             words: str) -> None:
+    from tests.test_config import _relabelled
+    from uwbposed.model import ModelError
+
+    bad = _relabelled(model, tmp_path / "bad.onnx", "uwbposed.classes", classes)
+    with pytest.raises(ModelError, match=words):
+        PostureModel.load(bad)

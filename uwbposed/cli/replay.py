@@ -4,13 +4,15 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import errno
 import json
+import os
 import sys
 from pathlib import Path
 from typing import Any
 
-from uwbposed.cli.common import examples, load_config, setup_logs, stdout_closed
-from uwbposed.exits import EX_CONFIG, EX_NOINPUT, EX_USAGE
+from uwbposed.cli.common import examples, load_config, setup_logs, speed, stdout_closed
+from uwbposed.exits import EX_CANTCREAT, EX_CONFIG, EX_IOERR, EX_NOINPUT, EX_UNAVAILABLE, EX_USAGE
 
 
 def add_commands(sub: Any) -> None:
@@ -28,7 +30,7 @@ def add_commands(sub: Any) -> None:
                         "the source) (default: no robots, the bundled model)")
     p.add_argument("--model", type=Path, default=None, help="ONNX model (default: the config's, else the bundled one)")
     p.add_argument("--no-model", action="store_true", help="frames only, no classifier")
-    p.add_argument("--speed", type=float, default=None,
+    p.add_argument("--speed", type=speed, default=None,
                    help="1 = real time, 0 = as fast as possible (default 0; 1 with --ui)")
     p.add_argument("--jsonl", default=None, metavar="FILE",
                    help="write frames and commands as JSON lines to FILE, or - for stdout (default: off)")
@@ -65,7 +67,11 @@ def cmd_replay(args: argparse.Namespace) -> int:
             return EX_USAGE
     speed = args.speed if args.speed is not None else (1.0 if ui_cfg is not None else 0.0)
     setup_logs(args, cfg.root.log.format, "warning")
-    out = sys.stdout if args.jsonl == "-" else (open(args.jsonl, "w", encoding="utf-8") if args.jsonl else None)  # noqa: SIM115
+    try:
+        out = sys.stdout if args.jsonl == "-" else (open(args.jsonl, "w", encoding="utf-8") if args.jsonl else None)  # noqa: SIM115
+    except OSError as e:
+        print(f"error: --jsonl {args.jsonl}: {e.strerror or e}", file=sys.stderr)
+        return EX_CANTCREAT
     try:
         model = None if args.no_model else PostureModel.load(args.model or cfg.root.model)
         service = Service(cfg, replay=args.log, speed=speed, jsonl=out, model=model, use_model=not args.no_model)
@@ -84,12 +90,22 @@ def cmd_replay(args: argparse.Namespace) -> int:
         if ui_cfg is not None:
             from uwbposed.components.ui.server import replay_with_ui
 
-            rc = asyncio.run(replay_with_ui(service, ui_cfg))
+            try:
+                rc = asyncio.run(replay_with_ui(service, ui_cfg))
+            except OSError as e:
+                if e.errno not in (errno.EADDRINUSE, errno.EADDRNOTAVAIL, errno.EACCES):
+                    raise
+                print(f"error: --ui {ui_cfg.listen}: cannot listen ({os.strerror(e.errno)})", file=sys.stderr)
+                return EX_UNAVAILABLE
         else:
             rc = asyncio.run(service.run())
     finally:
         if out is not None and out is not sys.stdout:
-            out.close()
+            try:
+                out.close()
+            except OSError as e:  # the last lines, flushed at close
+                if service.jsonl is not None and service.jsonl.error is None:
+                    service.jsonl.error = e
     if service.jsonl is not None and service.jsonl.closed:
         return stdout_closed()
     s = service.status()
@@ -97,4 +113,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     if service.model is not None:
         summary["postures_entered"] = dict(service.pipeline.postures)
     print(json.dumps({"summary": summary}), file=sys.stderr)
+    if service.jsonl is not None and service.jsonl.error is not None:
+        print(f"error: --jsonl {args.jsonl}: {service.jsonl.error.strerror or service.jsonl.error}", file=sys.stderr)
+        return EX_IOERR
     return rc

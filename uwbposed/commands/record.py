@@ -11,11 +11,11 @@ from typing import TextIO
 
 from uwbposed.clock import WallClock
 from uwbposed.config import ConfigError, serial_options
-from uwbposed.exits import EX_UNAVAILABLE, EX_USAGE
+from uwbposed.exits import EX_CANTCREAT, EX_IOERR, EX_UNAVAILABLE, EX_USAGE
 from uwbposed.sources.serial import SerialSource, SourceLost
 from uwbposed.sources.tiers import TiersFormat
 from uwbposed.types import check_class_name
-from uwbposed.uwblog import UwblogWriter
+from uwbposed.uwblog import UwblogWriter, header_problem
 
 REDRAW_S = 0.25  # the live count's redraw period: readable, and no terminal output at the line rate
 
@@ -26,8 +26,7 @@ async def open_serial(args: argparse.Namespace, out: TextIO) -> tuple[SerialSour
     try:
         cfg = serial_options(args)
     except ConfigError as e:
-        for err in e.errors:
-            print(f"error: {err}", file=out)
+        print("\n".join(f"error: {err}" for err in e.errors), file=out)
         return EX_USAGE
     clock = WallClock()
     port = SerialSource(cfg, clock, settings_from="cli")
@@ -39,13 +38,8 @@ async def open_serial(args: argparse.Namespace, out: TextIO) -> tuple[SerialSour
     return port, clock
 
 
-async def record(args: argparse.Namespace, out: TextIO = sys.stderr) -> int:
-    if args.label:
-        try:
-            check_class_name(args.label)
-        except ValueError as e:
-            print(f"error: --label: {e}", file=out)
-            return EX_USAGE
+async def record(args: argparse.Namespace, out: TextIO | None = None) -> int:
+    out = out or sys.stderr  # (looked up now: the one of the call, not of the import)
     header = {"port": args.port}
     if args.gate_port:
         header["gate"] = args.gate_port
@@ -53,10 +47,26 @@ async def record(args: argparse.Namespace, out: TextIO = sys.stderr) -> int:
         header["label"] = args.label
     if args.wearer:
         header["wearer"] = args.wearer
+    for key, value in header.items():  # before anything is opened
+        problem = header_problem(key, value)
+        if problem is None and key == "label":
+            try:
+                check_class_name(value)  # what train and enroll will take
+            except ValueError as e:
+                problem = str(e)
+        if problem is not None:
+            print(f"error: --{key}: {problem}", file=out)
+            return EX_USAGE
     opened = await open_serial(args, out)
     if isinstance(opened, int):
         return opened
     port, clock = opened
+    try:
+        writer = UwblogWriter(args.output, header)
+    except OSError as e:
+        await port.close()
+        print(f"error: --output {args.output}: {e.strerror or e}", file=out)
+        return EX_CANTCREAT
     fmt = TiersFormat()
     pairs: dict[tuple[int, int], int] = {}
     stop = asyncio.Event()
@@ -67,7 +77,7 @@ async def record(args: argparse.Namespace, out: TextIO = sys.stderr) -> int:
     start = clock.now()
     end = start + args.duration if args.duration else None
     rc = 0
-    with UwblogWriter(args.output, header) as w:
+    with writer as w:
 
         def draw() -> None:
             print(f"\r{clock.now() - start:6.1f} s  lines {w.lines}  pairs {len(pairs)}  "
@@ -97,8 +107,10 @@ async def record(args: argparse.Namespace, out: TextIO = sys.stderr) -> int:
         if isinstance(results[0], SourceLost | OSError):
             # The port went away, or writing the file failed (disk full): say so, exit non-zero;
             # what was written so far is kept.
-            print(f"\nerror: {results[0]}", file=out)
-            rc = 74  # EX_IOERR
+            error = results[0]
+            where = "" if isinstance(error, SourceLost) else f"--output {args.output}: "
+            print(f"\nerror: {where}{error.strerror or error}", file=out)
+            rc = EX_IOERR
         await port.close()
         gate = f"; gate {port.gate.name}: {port.gate.stats.releases} cycles released" if port.gate else ""
         print(f"\nwrote {args.output}: {w.lines} lines, pairs {sorted(pairs)}{gate}", file=out)

@@ -5,7 +5,7 @@
 every wearer's liveliness token (:mod:`uwbposed.bus`). What it yields goes through the same
 pipeline, runners, fail-safe, override, ``ctl`` and live view as lines from a serial port.
 
-Everything received is untrusted: a message that does not decode, names an unknown posture or
+Everything received is untrusted: a message that does not decode, whose posture is no class name or names
 another wearer, arrives while the wearer's token is absent, goes back in time, or lies more than
 ``max_ahead_s`` ahead of our clock is refused and counted by reason (``status()["refused"]``);
 the first of each reason is logged. The wearer's token going away (their daemon died or lost the
