@@ -337,7 +337,6 @@ async def test_router_lost_without_a_close_is_found_by_its_lease() -> None:
         ("connect", [], "a client needs an endpoint"),
         ("tls", {"root_ca_certificate": "/nonexistent/ca.pem"}, "no such file"),
         ("tls", {"no_such_setting": True}, "unknown key"),
-        ("connect_timeout_s", 5.0, "below command_timeout_s"),
     ],
 )
 def test_bad_settings_name_the_field(field: str, value: Any, words: str) -> None:
@@ -553,6 +552,14 @@ async def test_a_dock_under_way_when_the_daemon_stops_is_cancelled() -> None:
         await robot.close()
     finally:
         await b.close()
+
+
+def test_connect_timeout_is_below_the_command_timeout() -> None:
+    robot = tb4_config("tcp/127.0.0.1:7447", command_timeout_s=10, dock_timeout_s=5, connect_timeout_s=10)
+    with pytest.raises(ConfigError) as e:
+        parse_config({"source": {"serial": {"port": "/dev/null"}}, "robots": [robot]})
+    assert [err.split(" (")[0] for err in e.value.errors] == ["robots.0.connect_timeout_s: connect_timeout_s"]
+    assert "below command_timeout_s" in e.value.errors[0]
 
 
 def test_command_timeout_must_outlast_a_dock() -> None:
