@@ -88,6 +88,10 @@ def test_check_config_maps_the_new_classes_and_gives_manoeuvres_the_long_hold(tm
     r = _run("check-config", "--config", str(_write(tmp_path, explicit)))
     assert r.returncode == 0, r.stderr
     assert yaml.safe_load(r.stdout)["posture"]["long_hold"] == ["land"]  # the config's own, when given
+    r = _run("check-config", "--config", str(_write(tmp_path, explicit | {"posture": {"long_hold": ["up"]}})))
+    assert r.returncode == 78
+    assert r.stderr.startswith("config error: posture.long_hold: names posture(s) up the model mine.onnx cannot "
+                               "recognise"), r.stderr
 
 
 def test_a_mapping_of_a_class_the_model_lacks_is_refused(tmp_path: Path, model: Path) -> None:

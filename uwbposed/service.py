@@ -247,20 +247,8 @@ class Service:
         self.commands: Counter[str] = Counter()
         # Called for every command a robot puts on the wire: (clock time, robot name, command).
         self.command_listeners: list[Callable[[float, str, str], None]] = []
-        classes = model.info.classes if model is not None else None
-        mismatched = []
-        for i, (cls, rcfg) in enumerate(config.robots):
-            try:
-                cls.validate_mapping(rcfg, classes)
-            except ValueError as e:
-                mismatched.append(f"robots.{i}.mapping: {e}" + (f"; model {model.info.path.name}" if model else ""))
-        explicit = "long_hold" in root.posture.model_fields_set
-        if model is not None and explicit and (missing := [c for c in root.posture.long_hold
-                                                              if c not in model.info.classes]):
-            mismatched.append(f"posture.long_hold: names posture(s) {', '.join(missing)} the model "
-                              f"{model.info.path.name} cannot recognise (it knows {', '.join(model.info.classes)})")
-        if mismatched:
-            raise ConfigError(mismatched)
+        if model is not None:
+            self._check_classes(model)
         for cls, rcfg in config.robots:
             self._add_robot(cls, rcfg)
         if config.robots and model is not None and "long_hold" not in root.posture.model_fields_set:
@@ -283,6 +271,23 @@ class Service:
         self._runner_tasks: list[asyncio.Task[None]] = []
         self._rate_mark = (time.monotonic(), 0)
         self._frame_rate = 0.0
+
+    def _check_classes(self, model: PostureModel) -> None:
+        """ConfigError naming every field that names a class the model lacks (a robot's mapping,
+        posture.long_hold)."""
+        classes, name = model.info.classes, model.info.path.name
+        errors = []
+        for i, (cls, rcfg) in enumerate(self.config.robots):
+            try:
+                cls.validate_mapping(rcfg, classes)
+            except ValueError as e:
+                errors.append(f"robots.{i}.mapping: {e}; model {name}")
+        posture = self.config.root.posture
+        if "long_hold" in posture.model_fields_set and (missing := [c for c in posture.long_hold if c not in classes]):
+            errors.append(f"posture.long_hold: names posture(s) {', '.join(missing)} the model {name} cannot "
+                          f"recognise (it knows {', '.join(classes)})")
+        if errors:
+            raise ConfigError(errors)
 
     def vocabulary(self) -> tuple[str, ...]:
         """The posture classes here: the model's; following a remote wearer's postures (no model
