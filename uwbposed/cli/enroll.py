@@ -89,9 +89,10 @@ def cmd_evaluate_enrollment(args: argparse.Namespace) -> int:
 def add_commands(sub: Any) -> None:
     p = sub.add_parser(
         "enroll", help="adapt a model to a new wearer (from recordings, or a guided session)",
-        description="Fit the wearer's own classifier in the base model's contract (classes, nodes, rate), from "
-                    "labelled recordings (one or more per posture), or from a guided session on the live port "
-                    "that records each posture in turn. Needs the train extra.",
+        description="Fit the wearer's own classifier in the base model's contract (nodes, rate), its classes the "
+                    "recordings' labels, from labelled recordings (one or more per posture), or from a guided "
+                    "session on the live port that records each posture of the base model in turn. Needs the "
+                    "train extra.",
         epilog=examples("uwbposed enroll --output models/alice.onnx rec/*.uwblog",
                         "uwbposed enroll --port /dev/ttyACM0 --wearer alice --output models/alice.onnx",
                         "uwbposed simulate --enrollment 3 --wearer zoe --output rec/ && "

@@ -98,8 +98,9 @@ def enroll_from_files(base: Path | None, paths: Sequence[Path], output: Path, we
         print(f"note: no recording of the base model's {', '.join(left_out)}: the enrolled model does not know "
               f"{'it' if len(left_out) == 1 else 'them'}", file=out)
     if new := [c for c in res.classes if c not in res.base_classes]:
-        print(f"note: {', '.join(new)} (not the base model's) {'is a class' if len(new) == 1 else 'are classes'} "
-              "of the enrolled model; map it in the robots' mapping:", file=out)
+        one = len(new) == 1
+        print(f"note: {', '.join(new)} (not the base model's) {'is a class' if one else 'are classes'} of the "
+              f"enrolled model; map {'it' if one else 'them'} in a robot's mapping:", file=out)
     print(f"wrote {res.path} in {res.wall_s:.2f} s; run it with `model: {res.path}` in the config", file=out)
     return 0
 
