@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from uwbposed.model import DEFAULT_MODEL, ModelError, PostureModel, check_classes, check_nodes
+from uwbposed.model import DEFAULT_MODEL, ModelError, PostureModel, check_nodes
 from uwbposed.training import export, models
 from uwbposed.training.dataset import BODY_NODES, Dataset
 from uwbposed.training.train import train
@@ -134,14 +134,11 @@ def test_onnx_without_contract_is_refused(tmp_path: Path) -> None:
         PostureModel.load(path)
 
 
-def test_wrong_nodes_and_postures_are_named(trained: tuple[Path, Dataset]) -> None:
+def test_wrong_nodes_are_named(trained: tuple[Path, Dataset]) -> None:
     info = PostureModel.load(trained[0]).info
     check_nodes(info, [1, 2, 3, 4, 5, 6])
     with pytest.raises(ModelError, match=r"needs nodes 2,3,4,5,6 but node\(s\) 5,6 are not configured"):
         check_nodes(info, [2, 3, 4])
-    check_classes(info, {"up", "land"})
-    with pytest.raises(ModelError, match=r"cannot recognise posture\(s\) dance, wave"):
-        check_classes(info, {"up", "wave", "dance"})
 
 
 def test_frame_of_wrong_width_is_refused(trained: tuple[Path, Dataset]) -> None:

@@ -20,7 +20,7 @@ import numpy as np
 import numpy.typing as npt
 
 from uwbposed.features import FeaturePipeline, FeatureSpec
-from uwbposed.types import MAX_NODES, NODE_ID_MAX, Frame, Prediction, pairs_of
+from uwbposed.types import MAX_NODES, NODE_ID_MAX, Frame, Prediction, check_class_name, pairs_of
 
 _F32 = np.dtype(np.float32)
 _I64 = np.dtype(np.int64)
@@ -126,6 +126,13 @@ def parse_metadata(path: Path, meta: dict[str, str]) -> ModelInfo:
     spec = _feature_spec(path, _json(path, meta, "feature_spec"))
     if not classes:
         raise ModelError(f"{path}: the model names no classes")
+    try:
+        for c in classes:
+            check_class_name(c)
+    except ValueError as exc:
+        raise ModelError(f"{path}: {META_PREFIX}classes: {exc}") from None
+    if len(set(classes)) != len(classes):
+        raise ModelError(f"{path}: {META_PREFIX}classes names a class twice ({', '.join(classes)})")
     if pairs != pairs_of(nodes):
         raise ModelError(f"{path}: pair order {pairs} does not match nodes {nodes} (expected sorted pairs)")
     if spec.n_pairs != len(pairs):
@@ -378,16 +385,6 @@ def check_nodes(info: ModelInfo, available_nodes: Iterable[int]) -> None:
     if missing:
         raise ModelError(
             f"model {info.path.name} needs nodes {_ids(info.nodes)} but node(s) {_ids(missing)} are not configured"
-        )
-
-
-def check_classes(info: ModelInfo, mapped_postures: Iterable[str]) -> None:
-    """Refuse a posture mapping that names postures this model can never output."""
-    unknown = sorted(set(mapped_postures) - set(info.classes))
-    if unknown:
-        raise ModelError(
-            f"model {info.path.name} cannot recognise posture(s) {', '.join(unknown)} "
-            f"(it knows {', '.join(info.classes)})"
         )
 
 

@@ -14,18 +14,32 @@ from uwbposed.config import ConfigError, serial_options
 from uwbposed.exits import EX_CANTCREAT, EX_IOERR, EX_UNAVAILABLE, EX_USAGE
 from uwbposed.sources.serial import SerialSource, SourceLost
 from uwbposed.sources.tiers import TiersFormat
+from uwbposed.types import check_class_name
 from uwbposed.uwblog import UwblogWriter, header_problem
 
 REDRAW_S = 0.25  # the live count's redraw period: readable, and no terminal output at the line rate
 
 
-async def record(args: argparse.Namespace, out: TextIO | None = None) -> int:
-    out = out or sys.stderr  # (looked up now: the one of the call, not of the import)
+async def open_serial(args: argparse.Namespace, out: TextIO) -> tuple[SerialSource, WallClock] | int:
+    """The serial port of a command line's options (``uwbposed.cli.common.add_serial_args``),
+    opened, and the clock it reads on; or the exit code, the error printed on ``out``."""
     try:
         cfg = serial_options(args)
     except ConfigError as e:
         print("\n".join(f"error: {err}" for err in e.errors), file=out)
         return EX_USAGE
+    clock = WallClock()
+    port = SerialSource(cfg, clock, settings_from="cli")
+    try:
+        await port.open()
+    except SourceLost as e:
+        print(f"error: {e}", file=out)
+        return EX_UNAVAILABLE
+    return port, clock
+
+
+async def record(args: argparse.Namespace, out: TextIO | None = None) -> int:
+    out = out or sys.stderr  # (looked up now: the one of the call, not of the import)
     header = {"port": args.port}
     if args.gate_port:
         header["gate"] = args.gate_port
@@ -35,16 +49,18 @@ async def record(args: argparse.Namespace, out: TextIO | None = None) -> int:
         header["wearer"] = args.wearer
     for key, value in header.items():  # before anything is opened
         problem = header_problem(key, value)
+        if problem is None and key == "label":
+            try:
+                check_class_name(value)  # what train and enroll will take
+            except ValueError as e:
+                problem = str(e)
         if problem is not None:
             print(f"error: --{key}: {problem}", file=out)
             return EX_USAGE
-    clock = WallClock()
-    port = SerialSource(cfg, clock, settings_from="cli")
-    try:
-        await port.open()
-    except SourceLost as e:
-        print(f"error: {e}", file=out)
-        return EX_UNAVAILABLE
+    opened = await open_serial(args, out)
+    if isinstance(opened, int):
+        return opened
+    port, clock = opened
     try:
         writer = UwblogWriter(args.output, header)
     except OSError as e:
