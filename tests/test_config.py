@@ -248,7 +248,10 @@ def test_every_float_in_the_config_is_finite_and_every_time_bounded() -> None:
         for name, field in model.model_fields.items():
             todo += _models_in(field.annotation)
             floats = field.annotation is float or float in typing.get_args(field.annotation)
-            bounded = any(isinstance(m, annotated_types.Le | annotated_types.Lt) for m in field.metadata)
+            # the field's own bounds, or those of its values (dict[str, Annotated[float, Field(le=…)]])
+            inner = [m for a in typing.get_args(field.annotation) for m in getattr(a, "__metadata__", ())]
+            inner += [m for i in inner for m in getattr(i, "metadata", ())]
+            bounded = any(isinstance(m, annotated_types.Le | annotated_types.Lt) for m in [*field.metadata, *inner])
             if floats and name.endswith("_s") and not bounded:
                 unbounded.append(f"{model.__name__}.{name}")
     assert not unbounded, f"times with no upper bound: {unbounded}"

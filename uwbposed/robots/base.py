@@ -28,7 +28,7 @@ import types
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Coroutine, Generator, Iterable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, ClassVar
+from typing import Annotated, Any, ClassVar
 
 import structlog
 from pydantic import BaseModel, ConfigDict, Field, model_validator
@@ -121,7 +121,7 @@ class RobotConfig(BaseModel):
         default_factory=dict, description="posture (any class of the model) -> action; merged over the backend's "
         "defaults"
     )
-    confirm_s: dict[str, float] = Field(
+    confirm_s: dict[str, Annotated[float, Field(gt=0.0, le=60.0)]] = Field(
         default_factory=dict, description="action -> how long its posture must be held, sure and unbroken, before "
         "it is sent (s); merged over the backend's defaults (tello: emergency 1.5)")
     rate_hz: float = Field(10.0, gt=0.0, le=100.0, description="stream rate of setpoints (Hz)")

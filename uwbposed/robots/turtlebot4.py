@@ -65,10 +65,10 @@ class TurtleBot4Config(ZenohRobotConfig):
     angular_speed: float = Field(0.5, gt=0.0, description=f"turn rate (rad/s, at most {MAX_ANGULAR_RAD_S})")
     dock_action: str = Field("dock", description="the dock action's name under namespace (ROS /dock)")
     undock_action: str = Field("undock", description="the undock action's name under namespace (ROS /undock)")
-    goal_timeout_s: float = Field(3.0, gt=0.0, description="wait this long for the robot to accept a goal (s)")
-    dock_timeout_s: float = Field(60.0, gt=0.0, description="wait this long for a dock or undock to end (s)")
+    goal_timeout_s: float = Field(3.0, gt=0.0, le=60.0, description="wait this long for the robot to accept a goal (s)")
+    dock_timeout_s: float = Field(60.0, gt=0.0, le=600.0, description="wait this long for a dock or undock to end (s)")
     # The runner bounds every perform() by command_timeout_s: it must outlast a dock.
-    command_timeout_s: float = Field(70.0, gt=0.0, description="the runner's bound on one command (s)")
+    command_timeout_s: float = Field(70.0, gt=0.0, le=720.0, description="the runner's bound on one command (s)")
 
     @field_validator("linear_speed")
     @classmethod
