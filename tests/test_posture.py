@@ -240,3 +240,19 @@ def test_two_short_bursts_with_the_state_winning_between_them_never_add_up() -> 
     labels = ["standby"] * 12 + ["takeoff"] * 4 + ["standby"] * 7 + ["takeoff"] * 4
     frames = [(i * DT, lab, 1.0 if lab == "takeoff" else 0.0) for i, lab in enumerate(labels)]
     assert "takeoff" not in run(cfg, frames)
+
+
+def test_the_threshold_is_the_models_unless_the_config_sets_one() -> None:
+    """min_confidence unset (the default): the model's own threshold, else 0.6; a config value wins."""
+    from uwbposed.posture import DEFAULT_MIN_CONFIDENCE
+
+    assert PostureConfig().min_confidence is None
+    assert Debouncer().config.min_confidence == DEFAULT_MIN_CONFIDENCE == 0.6
+    assert Debouncer(PostureConfig(), 0.35).config.min_confidence == 0.35
+    assert Debouncer(PostureConfig(min_confidence=0.8), 0.35).config.min_confidence == 0.8
+    assert Debouncer(PostureConfig(min_confidence=0.0), 0.35).config.min_confidence == 0.0
+    frames = frames_of(["up"] * 20, conf=0.5)
+    assert run(PostureConfig(hold_s=0.0), frames)[-1] is None  # 0.6: these do not vote
+    low, high = Debouncer(PostureConfig(hold_s=0.0), 0.4), Debouncer(PostureConfig(hold_s=0.0), 0.6)
+    assert [low.push(t, Prediction(t, lab, c)).state for t, lab, c in frames if lab][-1] == "up"
+    assert {high.push(t, Prediction(t, lab, c)).state for t, lab, c in frames if lab} == {None}

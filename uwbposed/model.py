@@ -41,6 +41,9 @@ class ModelInfo:
     pairs: tuple[tuple[int, int], ...]
     spec: FeatureSpec
     metadata: dict[str, str]
+    min_confidence: float | None = None
+    """The model's own debouncer threshold (``uwbposed.min_confidence``), used when the config
+    leaves ``posture.min_confidence`` unset; None: the model carries none."""
 
 
 def parse_metadata(path: Path, meta: dict[str, str]) -> ModelInfo:
@@ -67,7 +70,16 @@ def parse_metadata(path: Path, meta: dict[str, str]) -> ModelInfo:
         FeaturePipeline(spec)
     except ValueError as exc:
         raise ModelError(f"{path}: {exc}") from None
-    return ModelInfo(path, classes, nodes, pairs, spec, dict(meta))
+    threshold: float | None = None
+    if META_PREFIX + "min_confidence" in meta:
+        try:
+            threshold = float(meta[META_PREFIX + "min_confidence"])
+        except ValueError:
+            threshold = float("nan")
+        if not 0.0 <= threshold <= 1.0:
+            raise ModelError(f"{path}: {META_PREFIX}min_confidence must be a number in [0, 1], "
+                             f"not {meta[META_PREFIX + 'min_confidence']!r}")
+    return ModelInfo(path, classes, nodes, pairs, spec, dict(meta), threshold)
 
 
 def _session_options() -> Any:

@@ -4,6 +4,11 @@ A posture is entered when it wins ``k`` of the last ``n`` confident predictions 
 winning for ``hold_s`` (``long_hold_s`` for the costly ones, takeoff and land). It is kept while
 it has at least ``k_exit`` of the last ``n`` (hysteresis); below that the state is None (unsure)
 and robots hold still. A gap in the frames starts over from unsure. All on frame time.
+
+*Confident* means a confidence of at least ``min_confidence``. Left unset (null, the default),
+the threshold is the model's own (``uwbposed.min_confidence`` in its metadata, chosen with the
+model on held-out wearers, so that it means the same for every model), else
+``DEFAULT_MIN_CONFIDENCE``. A value in the config overrides the model's.
 """
 
 from __future__ import annotations
@@ -14,6 +19,9 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from uwbposed.types import Posture, Prediction
 
+DEFAULT_MIN_CONFIDENCE = 0.6
+"""The threshold for a model that carries none (and a config that sets none)."""
+
 
 class PostureConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
@@ -21,7 +29,10 @@ class PostureConfig(BaseModel):
     n: int = Field(8, ge=1, le=200, description="window of recent predictions (frames)")
     k: int = Field(6, ge=1, description="votes of n needed to enter a posture")
     k_exit: int = Field(3, ge=0, description="votes of n below which the posture is left (unsure)")
-    min_confidence: float = Field(0.6, ge=0.0, le=1.0, description="predictions below this do not vote")
+    min_confidence: float | None = Field(
+        None, ge=0.0, le=1.0,
+        description="predictions below this do not vote; null: the model's own threshold (its metadata), "
+        f"else {DEFAULT_MIN_CONFIDENCE}")
     hold_s: float = Field(0.2, ge=0.0, description="how long a posture must win before it is entered (s)")
     long_hold_s: float = Field(1.0, ge=0.0, description="the same for long_hold postures (s)")
     long_hold: list[str] = Field(default_factory=lambda: ["takeoff", "land"])
@@ -37,8 +48,15 @@ class PostureConfig(BaseModel):
 
 
 class Debouncer:
-    def __init__(self, config: PostureConfig | None = None) -> None:
-        self.config = config or PostureConfig()
+    def __init__(self, config: PostureConfig | None = None, model_min_confidence: float | None = None) -> None:
+        """``model_min_confidence``: the model's own threshold (``ModelInfo.min_confidence``),
+        used when the config leaves ``min_confidence`` unset. ``self.config`` is the config with
+        the threshold in use filled in."""
+        config = config or PostureConfig()
+        if config.min_confidence is None:
+            threshold = DEFAULT_MIN_CONFIDENCE if model_min_confidence is None else model_min_confidence
+            config = config.model_copy(update={"min_confidence": float(threshold)})
+        self.config = config
         self._votes: deque[str | None] = deque(maxlen=self.config.n)
         # Votes per label among the last n, labels with none left out (a plain dict: a Counter's
         # item access is a Python call, and this runs once per frame).
@@ -65,7 +83,7 @@ class Debouncer:
         self._last_t = t
         if pred is not None:
             label, conf = pred.label, pred.confidence
-            vote = label if conf >= c.min_confidence else None
+            vote = label if conf >= (c.min_confidence or 0.0) else None  # never None here: set in __init__
         else:
             label, conf, vote = None, 0.0, None
         ballots, counts = self._votes, self._counts

@@ -193,7 +193,7 @@ class Service:
         assert src is not None
         fmt = make_format(src.format, min_m=src.min_m, max_m=src.max_m)
         self.pipeline = Pipeline(fmt, model, nodes, root.frames.rate_hz, root.frames.stale_s,
-                                 Debouncer(root.posture), self.clock)
+                                 Debouncer(root.posture, model.info.min_confidence if model else None), self.clock)
         # config wearer:, else the name a per-wearer model was enrolled for (uwbposed enroll)
         from uwbposed.enroll import resolve_wearer
 
