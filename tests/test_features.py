@@ -12,11 +12,12 @@ from hypothesis import strategies as st
 
 from uwbposed.features import FEATURE_SETS, ONE_WINDOW, FeaturePipeline, FeatureSpec
 from uwbposed.training.dataset import Dataset
-from uwbposed.training.ours import OURS_WINDOW, build_ours, fit_ours, ours_spec
+from uwbposed.training.ours import OURS_WINDOW, build_ours, fit_ours, ours_spec, stance_column
 from uwbposed.types import POSTURES
 
 RATE_HZ = 15.0
 N_PAIRS = 10
+WINDOW = 30  # a window long enough for outliers at several places in it
 
 
 def frames_with_breaks(seed: int = 0) -> tuple[
@@ -79,11 +80,11 @@ def test_windows_restart_at_gaps_and_segments() -> None:
 
 @pytest.mark.parametrize("name", ["median", "quantile_ranks"])
 def test_median_and_quantile_remove_one_sided_outliers(name: str) -> None:
-    X = np.full((OURS_WINDOW, N_PAIRS), 1.0, np.float32)
+    X = np.full((WINDOW, N_PAIRS), 1.0, np.float32)
     X[3] += 2.0
     X[9, 4] += 3.0
-    spec = FeatureSpec(name=name, n_pairs=N_PAIRS, window=OURS_WINDOW)
-    feats, _ = FeaturePipeline(spec).transform(X, np.arange(OURS_WINDOW) / RATE_HZ)
+    spec = FeatureSpec(name=name, n_pairs=N_PAIRS, window=WINDOW)
+    feats, _ = FeaturePipeline(spec).transform(X, np.arange(WINDOW) / RATE_HZ)
     np.testing.assert_array_equal(feats[:, :N_PAIRS], np.ones((1, N_PAIRS), np.float32))
 
 
@@ -157,11 +158,14 @@ def synthetic_dataset(seed: int = 0) -> Dataset:
 
 def test_fit_ours_learns_a_synthetic_task() -> None:
     ds = synthetic_dataset()
-    spec, est = fit_ours(ds, seed=0)
-    assert spec == ours_spec(N_PAIRS)
-    feats, keep = FeaturePipeline(spec).transform(ds.X, ds.t, ds.segment)
+    spec, est, choice = fit_ours(ds, seed=0)  # recordings too short for sessions: the defaults
+    assert choice.inner == {} and spec == ours_spec(N_PAIRS, OURS_WINDOW, stance_column(ds.pairs))
+    assert spec.baseline == (ds.pairs.index((4, 5)),)
+    from uwbposed.training.ours import features
+
+    feats, keep = features(ds, spec)
     assert (est.predict(feats) == ds.y[keep]).mean() > 0.95
-    _, est2 = fit_ours(ds, seed=0)
+    _, est2, _ = fit_ours(ds, seed=0)
     np.testing.assert_array_equal(est.predict_proba(feats), est2.predict_proba(feats))
 
 
@@ -170,7 +174,7 @@ def test_fit_ours_refuses_too_little_data() -> None:
     with pytest.raises(ValueError, match="at least two postures"):
         fit_ours(ds.subset(ds.y == 0))
     with pytest.raises(ValueError, match=f"no run of {OURS_WINDOW}"):
-        fit_ours(ds.subset(np.arange(len(ds.y)) % 2 == 0))
+        fit_ours(ds.subset(np.arange(len(ds.y)) % (OURS_WINDOW - 1) == 0))
 
 
 def test_build_ours_is_a_fresh_estimator() -> None:
@@ -241,3 +245,72 @@ def test_one_window_path_gives_the_batch_bits(name: str, window: int, n_pairs: i
     batch = FEATURE_SETS[name](w[None])[0]
     assert one.dtype == np.float32 and one.shape == batch.shape
     assert one.tobytes() == batch.astype(np.float32).tobytes()
+
+
+BASELINE_SPEC = FeatureSpec(name="quantile_ranks", n_pairs=N_PAIRS, window=3, baseline=(7,), baseline_scale=4.0,
+                            baseline_leak=0.01)
+
+
+def test_baseline_is_the_least_value_so_far_with_its_leak() -> None:
+    """Column c becomes scale * (f_c - b_c), b the least f_c so far rising at most leak per second;
+    the ranks and the other columns are those of the raw features."""
+    X, t, seg = frames_with_breaks()
+    pipe = FeaturePipeline(BASELINE_SPEC)
+    raw, keep = pipe.raw_transform(X, t, seg)
+    got, keep2 = pipe.transform(X, t, seg)
+    assert np.array_equal(keep, keep2)
+    others = [c for c in range(pipe.n_features) if c != 7]
+    assert np.array_equal(got[:, others], raw[:, others])
+    for s in np.unique(seg[keep]):
+        m = seg[keep] == s
+        f, tt = raw[m, 7].astype(np.float64), t[keep][m]
+        b, expected = f[0], []
+        for i in range(len(f)):
+            if i:
+                b = min(f[i], b + 0.01 * (tt[i] - tt[i - 1]))
+            expected.append(4.0 * (f[i] - b))
+        np.testing.assert_allclose(got[m, 7], expected, atol=1e-5)
+        assert got[m, 7].min() >= -1e-6
+    # Given baselines instead of the running one: a wearer's own.
+    given = np.full((len(X), 1), 0.5)
+    fixed, _ = pipe.transform(X, t, seg, given)
+    np.testing.assert_allclose(fixed[:, 7], 4.0 * (raw[:, 7] - 0.5), rtol=1e-6)
+
+
+@given(steps=st.lists(st.sampled_from([1 / 15, 0.1, 0.3, 2.0]), min_size=1, max_size=120),
+       sizes=st.lists(st.integers(0, 40), min_size=1, max_size=8).filter(any))
+@settings(max_examples=100, deadline=None)
+def test_baseline_streaming_equals_batch_in_any_chunks(steps: list[float], sizes: list[int]) -> None:
+    """push(), push_many() in any chunks and transform() give the same bits; gaps restart the
+    window but not the baseline, reset() restarts both."""
+    t = 1750000000.0 + np.cumsum(steps)
+    X = np.random.default_rng(len(steps)).uniform(0.3, 3.0, (len(t), N_PAIRS)).astype(np.float32)
+    pipe = FeaturePipeline(BASELINE_SPEC)
+    one = pipe.stream()
+    expected = [(i, f) for i in range(len(t)) if (f := one.push(float(t[i]), X[i])) is not None]
+    many = pipe.stream()
+    got: list[tuple[int, np.ndarray]] = []
+    i = 0
+    for size in itertools.cycle(sizes):
+        if i >= len(t):
+            break
+        F, keep = many.push_many([float(x) for x in t[i : i + size]], X[i : i + size])
+        got.extend((i + k, F[j]) for j, k in enumerate(keep))
+        i += size
+    batch, keep = pipe.transform(X, t)
+    assert [k for k, _ in got] == [k for k, _ in expected] == keep.tolist()
+    assert all(np.array_equal(a, b) for (_, a), (_, b) in zip(got, expected, strict=True))
+    assert all(np.array_equal(a, batch[j]) for j, (_, a) in enumerate(expected))
+    one.reset()
+    first = next((f for i in range(len(t)) if (f := one.push(float(t[i]), X[i])) is not None), None)
+    if first is not None:
+        assert first[7] == 0.0  # a fresh baseline: the first value is its own least
+
+
+def test_spec_without_a_baseline_reads_as_before() -> None:
+    old = '{"gap_factor": 1.5, "n_pairs": 10, "name": "quantile_ranks", "rate_hz": 15.0, "version": 1, "window": 30}'
+    spec = FeatureSpec.from_json(old)
+    assert spec.baseline == () and spec.to_json() == old
+    assert FeatureSpec.from_json(BASELINE_SPEC.to_json()) == BASELINE_SPEC
+    with pytest.raises(ValueError, match="baseline columns"):
+        FeaturePipeline(FeatureSpec(name="raw", n_pairs=N_PAIRS, baseline=(10,)))

@@ -20,10 +20,23 @@ Feature sets (``FeatureSpec.name``), each a function of the (m, window, n_pairs)
   among the pairs in that frame, scaled to [0, 1]. The ranks are the body's shape with its size
   and any common offset taken out (invariant to every increasing transform of the ranges), which
   is part of what differs between wearers. 2 x n_pairs features.
+
+A *baseline* (``FeatureSpec.baseline``, column indices) makes those feature columns relative to
+the wearer: column ``c`` becomes ``baseline_scale * (f_c - b_c)``, where ``b_c`` is the least
+value of ``f_c`` seen so far in the stream, rising by at most ``baseline_leak`` per second
+(``b_i = min(f_i, b_{i-1} + leak * (t_i - t_{i-1}))``, computed as ``min_j (f_j - leak t_j) +
+leak t_i``). For the ankle pair this is the wearer's own stance: with the feet together its
+range is the least it gets, and stepping forward or back widens it by 0.2-0.4 m, while stances
+differ by as much between wearers. UWB ranges are only ever lengthened by the body, so the least
+value is the trustworthy one. The baseline is state of the stream: it restarts at a new segment
+(batch) and at ``reset()`` (a reconnected source, streaming), not at short gaps, and it uses
+only the past. Training may give it instead (``transform(..., baseline=)``: a wearer's own least
+value over all their recordings, which is what a stream's converges to).
 """
 
 from __future__ import annotations
 
+import itertools
 import json
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
@@ -130,13 +143,25 @@ class FeatureSpec:
     window: int = 1
     rate_hz: float = 15.0
     gap_factor: float = 1.5
+    baseline: tuple[int, ...] = ()  # feature columns made relative to their running least value
+    baseline_scale: float = 1.0
+    baseline_leak: float = 0.0  # how fast a baseline may rise (units per second)
 
     def to_json(self) -> str:
-        return json.dumps(asdict(self), sort_keys=True)
+        d = asdict(self)
+        if not self.baseline:  # a spec without a baseline reads as it always did
+            for k in ("baseline", "baseline_scale", "baseline_leak"):
+                del d[k]
+        else:
+            d["baseline"] = list(self.baseline)
+        return json.dumps(d, sort_keys=True)
 
     @classmethod
     def from_json(cls, text: str) -> FeatureSpec:
-        return cls(**json.loads(text))
+        d = json.loads(text)
+        if "baseline" in d:
+            d["baseline"] = tuple(int(c) for c in d["baseline"])
+        return cls(**d)
 
 
 class FeatureStream:
@@ -154,10 +179,12 @@ class FeatureStream:
         self._count = 0  # frames in the current run, capped at window
         self._last_t: float | None = None
         self._max_step = spec.gap_factor / spec.rate_hz
+        self._base = np.full(len(spec.baseline), np.inf)  # min of (f - leak t) so far
 
     def reset(self) -> None:
         self._count = 0
         self._last_t = None
+        self._base[:] = np.inf
 
     def push(self, t: float, values: Array) -> Array | None:
         """The feature row of the window ending at this frame, or None while the window fills."""
@@ -176,7 +203,10 @@ class FeatureStream:
         if self._count < w:
             return None
         # Slots i+1 .. i+w hold the last w frames, oldest first.
-        return self.pipeline.features_one(self._ring[i + 1 : i + 1 + w])
+        f = self.pipeline.features_one(self._ring[i + 1 : i + 1 + w])
+        if len(self._base):
+            self._base = self.pipeline.apply_baseline(f[None], np.array([t]), self._base)[0]
+        return f
 
     def push_many(self, ts: Sequence[float], rows: Array) -> tuple[Array, list[int]]:
         """``push`` for a chunk of frames at once, with one feature computation for all their
@@ -207,6 +237,8 @@ class FeatureStream:
             else:
                 windows = X[(np.asarray(keep) + h)[:, None] + np.arange(-w + 1, 1)[None, :]]
             features = self.pipeline.features(windows)
+            if len(self._base):
+                self._base = self.pipeline.apply_baseline(features, np.asarray(ts, np.float64)[keep], self._base)[0]
         else:
             features = np.zeros((0, self.pipeline.n_features), np.float32)
         # Leave the ring as push() would have: the run's last `count` frames end at slot w-1.
@@ -232,6 +264,11 @@ class FeaturePipeline:
         maker = ONE_WINDOW.get(spec.name)
         self._one = maker(spec.window, spec.n_pairs) if maker is not None else None
         self._n_features = int(self.features(np.ones((1, spec.window, spec.n_pairs), np.float32)).shape[1])
+        bad = [c for c in spec.baseline if not 0 <= c < self._n_features]
+        if bad or len(set(spec.baseline)) != len(spec.baseline) or spec.baseline_leak < 0:
+            raise ValueError(f"feature baseline columns {list(spec.baseline)} must be distinct columns of the "
+                             f"{self._n_features} features, and its leak ({spec.baseline_leak}) >= 0")
+        self._cols = np.array(spec.baseline, np.intp)
 
     @property
     def n_features(self) -> int:
@@ -258,6 +295,22 @@ class FeaturePipeline:
 
     def stream(self) -> FeatureStream:
         return FeatureStream(self)
+
+    def apply_baseline(self, F: Array, t: npt.NDArray[np.float64], base: npt.NDArray[np.float64],
+                       given: npt.NDArray[np.float64] | None = None
+                       ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+        """Make the baseline columns of rows ``F`` (times ``t``, one run, in order) relative, in
+        place. ``base``: the run's ``min (f - leak t)`` before these rows (inf at its start).
+        ``given``: (rows, columns) baselines to use instead of the running one. Returns the
+        running state after the rows and the baselines used."""
+        spec, cols = self.spec, self._cols
+        leak = spec.baseline_leak
+        raw = F[:, cols].astype(np.float64)
+        lt = leak * t[:, None]
+        running = np.minimum.accumulate(np.concatenate([base[None, :], raw - lt]), axis=0)[1:]
+        used = running + lt if given is None else np.asarray(given, np.float64).reshape(raw.shape)
+        F[:, cols] = (spec.baseline_scale * (raw - used)).astype(np.float32)
+        return (running[-1] if len(running) else base), used
 
     def windows(
         self,
@@ -293,8 +346,36 @@ class FeaturePipeline:
         X: Array,
         t: npt.NDArray[np.float64],
         segment: npt.NDArray[np.int64] | None = None,
+        baseline: npt.NDArray[np.float64] | None = None,
     ) -> tuple[Array, npt.NDArray[np.intp]]:
-        """Features of every frame that has a full window; also the indices of those frames."""
+        """Features of every frame that has a full window; also the indices of those frames.
+
+        With a baseline in the spec, each segment's baselines run from its first row, as a
+        stream's do from its start; ``baseline`` (n frames, baseline columns) gives them instead.
+        """
+        windows, keep = self.windows(X, t, segment)
+        if len(keep) == 0:
+            return np.zeros((0, self.n_features), np.float32), keep
+        F = self.features(windows)
+        if len(self._cols):
+            seg = np.zeros(len(X), np.int64) if segment is None else segment
+            sk, tk = seg[keep], np.asarray(t, np.float64)[keep]
+            cuts = np.r_[0, np.nonzero(np.diff(sk))[0] + 1, len(keep)]
+            start = np.full(len(self._cols), np.inf)
+            for lo, hi in itertools.pairwise(cuts.tolist()):
+                part = F[lo:hi]
+                self.apply_baseline(part, tk[lo:hi], start.copy(),
+                                    None if baseline is None else np.asarray(baseline)[keep[lo:hi]])
+                F[lo:hi] = part
+        return F, keep
+
+    def raw_transform(
+        self,
+        X: Array,
+        t: npt.NDArray[np.float64],
+        segment: npt.NDArray[np.int64] | None = None,
+    ) -> tuple[Array, npt.NDArray[np.intp]]:
+        """``transform`` before any baseline: the columns a baseline is taken of, as they are."""
         windows, keep = self.windows(X, t, segment)
         if len(keep) == 0:
             return np.zeros((0, self.n_features), np.float32), keep
