@@ -76,6 +76,43 @@ def test_metadata_round_trip(trained: tuple[Path, Dataset]) -> None:
     assert "Intended use" in path.with_suffix(".md").read_text()
 
 
+def test_a_model_carries_its_own_threshold(tmp_path: Path) -> None:
+    """``uwbposed.min_confidence`` in the metadata: ModelInfo.min_confidence, which the Service's
+    debouncer uses when the config sets none, and a config value overrides; a bad one is refused."""
+    import onnx
+
+    from uwbposed.config import parse_config
+    from uwbposed.service import Service
+
+    ds = synthetic_dataset(seed=4)
+    fitted = models.fit("ours", ds)
+    F, _ = models.features(ds, fitted.spec)
+    onx = export.to_onnx(fitted.estimator, F.shape[1])
+    meta = export.contract_metadata(ds.classes, ds.nodes, fitted.spec, wearers=["w1"], source="t", estimator="ours",
+                                    min_confidence=0.37)
+    export.set_metadata(onx, meta)
+    path = export.save(onx, tmp_path / "t.onnx")
+    model = PostureModel.load(path)
+    assert model.info.min_confidence == 0.37
+    log = tmp_path / "empty.uwblog"
+    log.write_text("# uwbposed-log 1\n1750000000.000000\t-\n")
+    for posture, want in (({}, 0.37), ({"min_confidence": 0.8}, 0.8)):
+        cfg = parse_config({"source": {"replay": str(log)}, "posture": posture,
+                            "robots": [{"name": "c", "type": "console"}]})
+        assert Service(cfg, model=model).pipeline.debouncer.config.min_confidence == want
+    bare = export.to_onnx(fitted.estimator, F.shape[1])
+    export.set_metadata(bare, {k: v for k, v in meta.items() if k != "uwbposed.min_confidence"})
+    assert PostureModel.load(export.save(bare, tmp_path / "bare.onnx")).info.min_confidence is None
+    for bad in ("1.5", "nan", "high"):
+        m = onnx.load(str(path))
+        for p in m.metadata_props:
+            if p.key == "uwbposed.min_confidence":
+                p.value = bad
+        onnx.save(m, str(tmp_path / "bad.onnx"))
+        with pytest.raises(ModelError, match="min_confidence must be a number"):
+            PostureModel.load(tmp_path / "bad.onnx")
+
+
 def test_push_many_equals_push(trained: tuple[Path, Dataset]) -> None:
     path, ds = trained
     model = PostureModel.load(path)

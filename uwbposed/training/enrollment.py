@@ -44,6 +44,9 @@ METHOD = "wearer-trees"
 N_TREES = 100
 MIN_SAMPLES_LEAF = 1
 SHARPEN_POWER = 2.0
+MIN_CONFIDENCE = 0.5
+"""The enrolled model's own debouncer threshold (metadata ``uwbposed.min_confidence``) on its
+sharpened votes; chosen on the whole chain (``uwbposed evaluate``, docs/enrollment.md)."""
 # Below this many complete frames a posture is not enrolled (about 0.7 s at 15 Hz).
 MIN_FRAMES_PER_POSTURE = 10
 MIN_ONNX_AGREEMENT = 0.999
@@ -273,6 +276,7 @@ def enrollment_metadata(
         source=f"enrollment of {wearer}: {len(sources)} recording(s)",
         estimator=f"{METHOD}: {figures['estimator']}",
         lowo={},
+        min_confidence=MIN_CONFIDENCE,
     )
     enrollment = dict(figures)
     enrollment["base_model"] = {

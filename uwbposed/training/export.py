@@ -95,9 +95,13 @@ def contract_metadata(
     source: str,
     estimator: str,
     lowo: Mapping[str, Any] | None = None,
+    min_confidence: float | None = None,
 ) -> dict[str, str]:
-    """The ``uwbposed.*`` metadata of a model (string values; JSON where structured)."""
-    return {
+    """The ``uwbposed.*`` metadata of a model (string values; JSON where structured).
+    ``min_confidence``: the model's own debouncer threshold (``uwbposed.min_confidence``), which
+    the daemon uses when its config leaves ``posture.min_confidence`` unset."""
+    extra = {} if min_confidence is None else {META_PREFIX + "min_confidence": repr(float(min_confidence))}
+    return extra | {
         META_PREFIX + "classes": json.dumps(list(classes)),
         META_PREFIX + "nodes": json.dumps(list(nodes)),
         META_PREFIX + "pairs": json.dumps([list(p) for p in pairs_of(nodes)]),

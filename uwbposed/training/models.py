@@ -7,7 +7,8 @@ serving pipeline), labels from the kept frames.
 - ``knn``, ``svm``, ``mlp``: the paper's three model families on raw frames, tuned on inner folds
   that leave one training wearer out (KNN: k by the elbow method; SVM: grid over C and gamma).
 - ``knn-paper``, ``svm-paper``, ``mlp-paper``: exactly as the dataset README configures them.
-- ``ours``: from :mod:`uwbposed.training.ours`.
+- ``ours``: from :mod:`uwbposed.training.ours` (its choices nested on the whole chain; it
+  carries its own debouncer threshold, ``Fitted.min_confidence``).
 """
 
 from __future__ import annotations
@@ -52,6 +53,8 @@ class Fitted:
     params: dict[str, Any] = field(default_factory=dict)
     # Diagnostics of the tuning (the KNN elbow curve, the SVM grid), for the report.
     tuning: dict[str, Any] = field(default_factory=dict)
+    # The model's own debouncer threshold (ONNX metadata uwbposed.min_confidence); None: none.
+    min_confidence: float | None = None
 
 
 @dataclass(frozen=True)
@@ -68,8 +71,13 @@ def raw_spec(n_pairs: int) -> FeatureSpec:
 
 
 def features(ds: Dataset, spec: FeatureSpec) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.int64]]:
-    """Serving-pipeline features of a dataset and the labels of the frames they belong to."""
-    F, keep = FeaturePipeline(spec).transform(ds.X, ds.t, ds.segment)
+    """Serving-pipeline features of a dataset and the labels of the frames they belong to. A
+    feature baseline (ours' stance) is each wearer's own over all their frames, what a stream
+    of that wearer comes to (the recordings hold one posture each, so a running one would be
+    that posture's)."""
+    from uwbposed.training.ours import wearer_baseline
+
+    F, keep = FeaturePipeline(spec).transform(ds.X, ds.t, ds.segment, wearer_baseline(ds, spec))
     return F, ds.y[keep]
 
 
@@ -246,13 +254,9 @@ def _fit_mlp_paper(ds: Dataset, opt: FitOptions) -> Fitted:
 def _fit_ours(ds: Dataset, opt: FitOptions) -> Fitted:
     from uwbposed.training import ours
 
-    fit_ours = getattr(ours, "fit_ours", None)
-    if callable(fit_ours):
-        spec, est = fit_ours(ds, opt.seed)
-        return Fitted(spec, est, {})
-    spec = ours.ours_spec(len(ds.pairs))
-    F, y = features(ds, spec)
-    return Fitted(spec, ours.build_ours(opt.seed).fit(F, y), {})
+    spec, est, choice = ours.fit_ours(ds, opt.seed, params=opt.params, quick=opt.quick)
+    tuning = {"selection": choice.inner} if choice.inner else {}
+    return Fitted(spec, est, choice.params(), tuning, min_confidence=choice.min_confidence)
 
 
 REGISTRY: dict[str, ModelKind] = {
@@ -275,7 +279,7 @@ def window_of(name: str, n_pairs: int) -> int:
     if name == "ours":
         from uwbposed.training import ours
 
-        return int(ours.ours_spec(n_pairs).window)
+        return max(ours.WINDOWS)
     return 1
 
 

@@ -1,56 +1,121 @@
-"""Our model: the feature pipeline and estimator that generalise best to unseen wearers.
+"""Our model: features and estimator for unseen wearers, chosen by the whole chain.
 
-Design (chosen by leave-one-wearer-out research, see ``docs/model-research.md``):
+Design (``docs/model-research.md``):
 
-- Features (``ours_spec``, feature set ``quantile_ranks``): the per-pair **40th percentile over
-  the last 30 frames** (2 s at 15 Hz), plus each pair's **rank among the ten pairs**. UWB ranges
-  jump up, never down, when the body blocks the line of sight; a low quantile removes those jumps
-  (a little better than the median: it sits nearer the unblocked range). The ranks describe the
-  body's shape independently of its size and of any common offset. The window is causal and
-  restarts at gaps and new recordings (``FeaturePipeline``).
+- Features (feature set ``quantile_ranks``): the per-pair **40th percentile over a short window**
+  (3-9 frames, 0.2-0.6 s at 15 Hz: a new posture shows in the features within a few frames)
+  plus each pair's **rank among the ten pairs**. UWB ranges jump up, never down, when the body
+  blocks the line of sight; a low quantile removes those jumps. The ranks describe the body's
+  shape independently of its size and of any common offset.
+- Optionally a **stance baseline** on the ankle pair (``FeatureSpec.baseline``): its quantile
+  minus the least value seen in the stream, times ``STANCE_SCALE``. Forward and backward widen
+  the ankle range by 0.2-0.4 m; wearers' stances differ by as much, so the widening from the
+  wearer's own narrowest stance is what generalises. It assumes the stream has seen the feet
+  together (standby, as a session starts) before a step forward or back.
 - Estimator (``build_ours``): centring, then a **strongly regularised multinomial logistic
-  regression on ranges in metres** (C = 0.1, no per-feature scaling). With only three or four
-  training wearers a flexible model learns each wearer's body; a nearly linear, shrunk one learns
-  the postures. In ONNX it is a subtraction and one small matrix product (a few us per frame).
-- No augmentation: offset, noise, body-size and synthetic-wearer augmentation all made unseen
-  wearers worse (see the research notes).
+  regression on ranges in metres** (no per-feature scaling), its logits divided by a
+  **temperature** fitted on inner leave-one-wearer-out folds, so its probabilities are those
+  of a wearer it has not seen. In ONNX it is one small matrix product.
+- The model's **own debouncer threshold** (``Fitted.min_confidence``, ONNX metadata
+  ``uwbposed.min_confidence``).
 
-How to train: ``spec, est = fit_ours(ds, seed)``, which is exactly::
-
-    spec = ours_spec(ds.X.shape[1])
-    features, keep = FeaturePipeline(spec).transform(ds.X, ds.t, ds.segment)
-    est = build_ours(seed).fit(features, ds.y[keep])
-
-How to predict: ``features, keep = FeaturePipeline(spec).transform(X, t, segment)`` then
-``est.predict(features)`` (labels for rows ``keep``; the first 29 frames of every run have no
-prediction). Live: ``stream = FeaturePipeline(spec).stream()``; ``f = stream.push(t, values)``
-gives ``None`` until the window is full, then the feature row for ``est`` or its ONNX export.
-ONNX export: the final step is ``est[-1]`` (a ``LogisticRegression``); pass
-``options={id(est[-1]): {"zipmap": False}}`` to skl2onnx (outputs ``label``, ``probabilities``).
+All of it is chosen by **nested selection on the whole chain** (:func:`select`): with three or
+more training wearers, each candidate (window, C, stance baseline or not) is fitted on all but
+one training wearer and that wearer's sessions (``uwbposed.training.chain``) go through the
+debouncer; the temperature is fitted on those held-out probabilities; then the candidate,
+threshold and debouncer settings with the best :func:`utility` over the held-out wearers win,
+and the winner is refitted on all training wearers. The held-out wearer of an outer fold never
+influences a choice. With fewer wearers, or recordings too short for sessions, the defaults below.
 """
 
 from __future__ import annotations
 
+import itertools
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+import numpy.typing as npt
 
 from uwbposed.features import FeaturePipeline, FeatureSpec
+from uwbposed.posture import PostureConfig
 
 if TYPE_CHECKING:
+    from uwbposed.training.chain import ChainScore, Session
     from uwbposed.training.dataset import Dataset
 
-OURS_WINDOW = 30
-"""Frames in the quantile window (2 s at 15 Hz): a new posture shows after about 1 s."""
+OURS_WINDOW = 5
+"""Frames in the quantile window (0.33 s at 15 Hz) when no selection is made."""
 OURS_C = 0.1
-"""Inverse regularisation strength of the logistic regression."""
+"""Inverse regularisation strength of the logistic regression when no selection is made."""
+OURS_MIN_CONFIDENCE = 0.4
+OURS_TEMPERATURE = 1.0
+STANCE_PAIR = (4, 5)
+STANCE_SCALE = 4.0
+"""The stance feature in metres times this: a weight the L2 penalty (per metre) lets it have."""
+STANCE_PERCENTILE = 1.0
+"""Training: a wearer's stance baseline is this percentile of their ankle feature, over all their
+recordings: what a stream's least value comes to."""
+
+WINDOWS = (3, 5, 9)
+CS = (0.1, 0.3)
+STANCE = (True, False)
+THRESHOLDS = (0.3, 0.4, 0.5, 0.6)
+TEMPERATURES = tuple(float(x) for x in np.round(np.geomspace(0.2, 2.0, 15), 3))
+REFERENCE_POSTURE = PostureConfig(n=8, k=6, k_exit=3, hold_s=0.0, long_hold_s=0.8)
+"""The debouncer the candidates are compared with, before the debouncer's own selection."""
+POSTURE_GRID = tuple(
+    PostureConfig(n=n, k=k, k_exit=ke, hold_s=h, long_hold_s=lh)
+    for (n, k), ke, h, lh in itertools.product(((6, 4), (8, 5), (8, 6), (10, 6)), (2, 3), (0.0, 0.1), (0.6, 0.7, 0.8))
+)
+"""Debouncer settings tried. k at most 6 frames (0.4 s at 15 Hz) and takeoff/land's hold at most
+0.8 s: the latency targets (a move within 0.4 s, takeoff/land within 1.2 s of the change) bound
+the grid; selection picks the most accurate and safe setting inside it."""
+INNER_ORDERS = 2
+MIN_SELECTION_WEARERS = 3
 
 
-def ours_spec(n_pairs: int) -> FeatureSpec:
-    return FeatureSpec(name="quantile_ranks", n_pairs=n_pairs, window=OURS_WINDOW)
+@dataclass
+class Choice:
+    window: int = OURS_WINDOW
+    c: float = OURS_C
+    stance: bool = True
+    temperature: float = OURS_TEMPERATURE
+    min_confidence: float = OURS_MIN_CONFIDENCE
+    posture: dict[str, Any] = field(default_factory=lambda: REFERENCE_POSTURE.model_dump(exclude={"min_confidence"}))
+    inner: dict[str, Any] = field(default_factory=dict)  # the selection's figures
+
+    def params(self) -> dict[str, Any]:
+        return {"window": self.window, "C": self.c, "stance": self.stance, "temperature": self.temperature,
+                "min_confidence": self.min_confidence, "posture": dict(self.posture)}
+
+    @classmethod
+    def from_params(cls, p: dict[str, Any]) -> Choice:
+        return cls(int(p.get("window", OURS_WINDOW)), float(p.get("C", OURS_C)), bool(p.get("stance", True)),
+                   float(p.get("temperature", OURS_TEMPERATURE)),
+                   float(p.get("min_confidence", OURS_MIN_CONFIDENCE)),
+                   dict(p.get("posture") or REFERENCE_POSTURE.model_dump(exclude={"min_confidence"})))
 
 
-def build_ours(seed: int = 0) -> Any:
+def ours_spec(n_pairs: int, window: int = OURS_WINDOW, stance_column: int | None = None) -> FeatureSpec:
+    """The feature spec; ``stance_column``: the ankle pair's column, to give it a stance baseline."""
+    if stance_column is None:
+        return FeatureSpec(name="quantile_ranks", n_pairs=n_pairs, window=window)
+    return FeatureSpec(name="quantile_ranks", n_pairs=n_pairs, window=window, baseline=(stance_column,),
+                       baseline_scale=STANCE_SCALE)
+
+
+def stance_column(pairs: Sequence[tuple[int, int]]) -> int | None:
+    return list(pairs).index(STANCE_PAIR) if STANCE_PAIR in pairs else None
+
+
+def spec_for(ds: Dataset, choice: Choice) -> FeatureSpec:
+    return ours_spec(len(ds.pairs), choice.window, stance_column(ds.pairs) if choice.stance else None)
+
+
+def build_ours(seed: int = 0, c: float = OURS_C) -> Any:
     """A fresh, unfitted estimator for ``ours_spec`` features (a scikit-learn Pipeline)."""
     from sklearn.linear_model import LogisticRegression
     from sklearn.pipeline import make_pipeline
@@ -61,18 +126,228 @@ def build_ours(seed: int = 0) -> Any:
     # mostly one wearer's stance, not the posture. Centring changes nothing but the solver's speed.
     # The rank features are unitless in [0, 1]: a step of one rank (1/9) moves its feature as much
     # as 11 cm moves a range, so the same penalty suits both.
-    return make_pipeline(
-        StandardScaler(with_std=False), LogisticRegression(C=OURS_C, max_iter=5000, random_state=seed)
-    )
+    return make_pipeline(StandardScaler(with_std=False), LogisticRegression(C=c, max_iter=5000, random_state=seed))
 
 
-def fit_ours(ds: Dataset, seed: int = 0) -> tuple[FeatureSpec, Any]:
-    """Features and fit on every frame of ``ds``: the spec and the fitted estimator."""
-    spec = ours_spec(ds.X.shape[1])
-    features, keep = FeaturePipeline(spec).transform(ds.X, ds.t, ds.segment)
+def wearer_baseline(ds: Dataset, spec: FeatureSpec) -> npt.NDArray[np.float64] | None:
+    """Per frame, its wearer's stance baseline (``STANCE_PERCENTILE`` of their baseline columns
+    over all their frames): the baseline a stream of that wearer comes to. None without one."""
+    if not spec.baseline:
+        return None
+    pipe = FeaturePipeline(spec)
+    raw, keep = pipe.raw_transform(ds.X, ds.t, ds.segment)
+    out = np.zeros((len(ds.X), len(spec.baseline)))
+    cols = list(spec.baseline)
+    for w in ds.wearers:
+        m = ds.wearer[keep] == w
+        if m.any():
+            out[ds.wearer == w] = np.percentile(raw[m][:, cols].astype(np.float64), STANCE_PERCENTILE, axis=0)
+    return out
+
+
+def features(ds: Dataset, spec: FeatureSpec) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.intp]]:
+    """Training (and recording-level test) features: a stance baseline is the wearer's own."""
+    return FeaturePipeline(spec).transform(ds.X, ds.t, ds.segment, wearer_baseline(ds, spec))
+
+
+def _fit(ds: Dataset, choice: Choice, seed: int) -> tuple[FeatureSpec, Any]:
+    spec = spec_for(ds, choice)
+    F, keep = features(ds, spec)
     if len(keep) == 0:
         raise ValueError(f"no run of {spec.window} consecutive frames in this dataset to train on")
     y = ds.y[keep]
     if len(np.unique(y)) < 2:
         raise ValueError("training needs frames of at least two postures")
-    return spec, build_ours(seed).fit(features, y)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # convergence chatter on tiny data
+        est = build_ours(seed, choice.c).fit(F, y)
+    temper(est, choice.temperature)
+    return spec, est
+
+
+def temper(est: Any, temperature: float) -> None:
+    """Divide the logistic regression's logits by ``temperature`` (its coefficients and
+    intercepts): the same labels, probabilities of the calibrated confidence."""
+    lr = est[-1]
+    lr.coef_ = lr.coef_ / temperature
+    lr.intercept_ = lr.intercept_ / temperature
+
+
+def fit_ours(ds: Dataset, seed: int = 0, params: dict[str, Any] | None = None,
+             quick: bool = False) -> tuple[FeatureSpec, Any, Choice]:
+    """Choose (nested, :func:`select`; or ``params`` as given) and fit on every frame of ``ds``:
+    the spec, the fitted estimator and the choice."""
+    choice = Choice.from_params(params) if params is not None else select(ds, seed, quick)
+    if choice.stance and stance_column(ds.pairs) is None:
+        choice.stance = False
+    spec, est = _fit(ds, choice, seed)
+    return spec, est, choice
+
+
+# ---- selection on the whole chain ------------------------------------------------------------
+
+
+def utility(summary: dict[str, Any], sessions_n: int) -> float:
+    """One wearer's chain figures as one number, what the user feels: the state right, minus a
+    spurious takeoff/land (the costly mistake: 0.05 each per session), minus postures shown and
+    never entered (0.02 per missed segment per session), minus latency over the targets (a move
+    0.4 s, takeoff/land 1.2 s from the change: 0.1 per second over)."""
+    per = max(sessions_n, 1)
+    move = summary["move_latency_median_s"] if summary["move_latency_median_s"] is not None else 5.0
+    costly = summary["costly_latency_median_s"] if summary["costly_latency_median_s"] is not None else 5.0
+    return float(summary["state_accuracy"]
+                 - 0.05 * summary["spurious_costly"] / per
+                 - 0.02 * summary["segments_missed"] / per
+                 - 0.1 * max(0.0, move - 0.4)
+                 - 0.1 * max(0.0, costly - 1.2))
+
+
+def robust(values: Sequence[float]) -> float:
+    """Across held-out wearers: half the mean and half the worst (one bad wearer counts)."""
+    return 0.5 * float(np.mean(values)) + 0.5 * float(np.min(values))
+
+
+@dataclass
+class _Held:
+    """One inner held-out wearer: sessions, frames and, per candidate, log-probabilities."""
+
+    sessions: list[Session]
+    frames: list[Any]
+    X: list[npt.NDArray[np.float32]]
+    t: list[npt.NDArray[np.float64]]
+    logp: dict[int, list[tuple[npt.NDArray[np.float64], npt.NDArray[np.intp]]]] = field(default_factory=dict)
+
+
+def session_features(spec: FeatureSpec, X: npt.NDArray[np.float32],
+                     t: npt.NDArray[np.float64]) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.intp]]:
+    """A session's features as the daemon's stream makes them (one run, running baseline)."""
+    return FeaturePipeline(spec).transform(X, t)
+
+
+def _softmax(logp: npt.NDArray[np.float64], temperature: float) -> npt.NDArray[np.float64]:
+    z = logp / temperature
+    z -= z.max(axis=1, keepdims=True)
+    e = np.exp(z)
+    out: npt.NDArray[np.float64] = e / e.sum(axis=1, keepdims=True)
+    return out
+
+
+def chain_scores(held: _Held, cand: int, temperature: float, cfg: PostureConfig,
+                 classes: Sequence[str]) -> list[ChainScore]:
+    """The candidate's probabilities through the debouncer and the runner's rule, per session."""
+    from uwbposed.training import chain
+    from uwbposed.types import Prediction
+
+    out = []
+    for sess, frames, t, (logp, keep) in zip(held.sessions, held.frames, held.t, held.logp[cand], strict=True):
+        P = _softmax(logp, temperature)
+        lab = P.argmax(axis=1)
+        conf = P[np.arange(len(P)), lab]
+        preds: list[Prediction | None] = [None] * len(frames)
+        for i, j, c in zip(keep.tolist(), lab.tolist(), conf.tolist(), strict=True):
+            preds[i] = Prediction(float(t[i]), classes[j], float(c))
+        states = chain.debounce(frames, preds, cfg)
+        times = t.tolist()
+        run = chain.ChainRun(times, [p.label if p else None for p in preds],
+                             [p.confidence if p else None for p in preds], states,
+                             chain.changes(chain.runner_commands(float(sess.t[0]), times, states)))
+        out.append(chain.score(sess, run))
+    return out
+
+
+def _temperature(helds: Sequence[_Held], cand: int, classes: Sequence[str]) -> float:
+    """The temperature of least log-loss on the held-out wearers' settled session frames."""
+    rows, labels = [], []
+    for h in helds:
+        for sess, t, (logp, keep) in zip(h.sessions, h.t, h.logp[cand], strict=True):
+            since = sess.since_change(t[keep].tolist())
+            truth = sess.truth(t[keep].tolist())
+            ok = (since >= 1.0) & np.array([w is not None for w in truth])
+            rows.append(logp[ok])
+            labels.append(np.array([classes.index(w) for w, o in zip(truth, ok, strict=True) if o], np.intp))
+    L = np.concatenate(rows)
+    y = np.concatenate(labels)
+    best, best_nll = OURS_TEMPERATURE, np.inf
+    for temp in TEMPERATURES:
+        P = _softmax(L, temp)
+        nll = float(-np.mean(np.log(np.clip(P[np.arange(len(y)), y], 1e-12, 1.0))))
+        if nll < best_nll:
+            best, best_nll = temp, nll
+    return best
+
+
+def can_select(ds: Dataset) -> bool:
+    """Enough wearers for inner folds, and recordings long enough for sessions."""
+    from uwbposed.training import chain
+
+    if len(ds.wearers) < MIN_SELECTION_WEARERS:
+        return False
+    for s in np.unique(ds.segment).tolist():
+        t = ds.t[ds.segment == s]
+        if t[-1] - t[0] < chain.SKIP_S + chain.SECONDS:
+            return False
+    return True
+
+
+def select(ds: Dataset, seed: int = 0, quick: bool = False) -> Choice:
+    """Nested choice on ``ds``'s wearers alone (inner leave-one-wearer-out on the whole chain).
+    ``quick``: the default window and C only (stance baseline or not)."""
+    from uwbposed.training import chain
+
+    if not can_select(ds):
+        return Choice()
+    grid = ((OURS_WINDOW,), (OURS_C,), STANCE) if quick else (WINDOWS, CS, STANCE)
+    cands = [Choice(w, c, s) for w, c, s in itertools.product(*grid)]
+    if stance_column(ds.pairs) is None:
+        cands = [c for c in cands if not c.stance]
+    classes = list(ds.classes)
+    helds: dict[str, _Held] = {}
+    for w in ds.wearers:
+        sess = chain.sessions(ds, w, orders=INNER_ORDERS, seed=seed)
+        frames = [s.frames() for s in sess]
+        h = _Held(sess, frames, [np.array([f.values for f in fr], np.float32) for fr in frames],
+                  [np.array([f.t for f in fr], np.float64) for fr in frames])
+        rest = ds.subset(ds.wearer != w)
+        for i, cand in enumerate(cands):
+            spec, est = _fit(rest, Choice(cand.window, cand.c, cand.stance), seed)
+            per = []
+            for X, t in zip(h.X, h.t, strict=True):
+                F, keep = session_features(spec, X, t)
+                # log-probabilities at temperature 1 (the fit's own): any temperature from them
+                per.append((np.asarray(est.predict_log_proba(F), np.float64), keep))
+            h.logp[i] = per
+        helds[w] = h
+    held = list(helds.values())
+    table: list[dict[str, Any]] = []
+    best: tuple[float, int, float, float] | None = None
+    for i, cand in enumerate(cands):
+        temp = _temperature(held, i, classes)
+        for thr in THRESHOLDS:
+            cfg = REFERENCE_POSTURE.model_copy(update={"min_confidence": thr})
+            u = [utility(chain.summarise(h.sessions, chain_scores(h, i, temp, cfg, classes)), len(h.sessions))
+                 for h in held]
+            r = robust(u)
+            table.append({"window": cand.window, "C": cand.c, "stance": cand.stance, "temperature": temp,
+                          "min_confidence": thr, "utility": {w: round(x, 4) for w, x in zip(helds, u, strict=True)},
+                          "robust": round(r, 4)})
+            if best is None or r > best[0] + 1e-12:
+                best = (r, i, temp, thr)
+    assert best is not None
+    _, i, temp, thr = best
+    posture_table = []
+    best_p: tuple[float, PostureConfig] | None = None
+    for cfg in POSTURE_GRID:
+        cfg = cfg.model_copy(update={"min_confidence": thr})
+        u = [utility(chain.summarise(h.sessions, chain_scores(h, i, temp, cfg, classes)), len(h.sessions))
+             for h in held]
+        r = robust(u)
+        posture_table.append({"posture": cfg.model_dump(exclude={"min_confidence", "long_hold", "gap_s"}),
+                              "robust": round(r, 4)})
+        if best_p is None or r > best_p[0] + 1e-12:
+            best_p = (r, cfg)
+    assert best_p is not None
+    chosen = cands[i]
+    return Choice(chosen.window, chosen.c, chosen.stance, temp, thr,
+                  best_p[1].model_dump(exclude={"min_confidence"}),
+                  {"wearers": list(helds), "candidates": table, "posture": posture_table,
+                   "robust": round(best_p[0], 4)})

@@ -128,6 +128,7 @@ def train(
         source=source,
         estimator=estimator_desc,
         lowo=lowo_summary,
+        min_confidence=final.min_confidence,
     )
     export.set_metadata(onx, meta)
     path = export.save(onx, output)
@@ -146,6 +147,7 @@ def train(
         "nodes": list(ds.nodes),
         "pairs": [list(p) for p in ds.pairs],
         "feature_spec": json.loads(final.spec.to_json()),
+        "min_confidence": final.min_confidence,
         "lowo": lowo_summary,
         "onnx_agreement": {k: round(v, 5) for k, v in checks.items()},
         "latency_us": latency,
