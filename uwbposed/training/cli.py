@@ -118,7 +118,12 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         ablation=not args.no_ablation,
         latency=not args.no_latency,
         n_jobs=args.jobs,
+        chain=not args.no_chain,
+        chain_orders=args.chain_orders,
     )
+    from uwbposed.logs import setup_logging
+
+    setup_logging("console", "error")  # the chain's replays run the daemon: no log line per posture
     try:
         for name in names:
             models.get(name)
@@ -184,4 +189,7 @@ def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
     ev.add_argument("--no-noise", action="store_true")
     ev.add_argument("--no-ablation", action="store_true")
     ev.add_argument("--no-latency", action="store_true")
+    ev.add_argument("--no-chain", action="store_true", help="skip the whole-chain replays of each left-out wearer")
+    ev.add_argument("--chain-orders", type=int, default=3,
+                    help="sessions (shuffled orders) per left-out wearer in the whole chain (default 3)")
     ev.set_defaults(func=cmd_evaluate)

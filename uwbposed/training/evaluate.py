@@ -233,6 +233,10 @@ def measure_latency(fitted: models.Fitted, F: npt.NDArray[np.float32], ds: Datas
 # ---- the whole evaluation -------------------------------------------------------------------
 
 
+CHAIN_SKIP = ("svm", "svm-paper")
+"""Left out of the whole chain: an SVM's probabilities need Platt scaling, five fits more."""
+
+
 @dataclass(frozen=True)
 class EvalConfig:
     models: tuple[str, ...] = ("knn", "svm", "mlp", "ours")
@@ -243,6 +247,12 @@ class EvalConfig:
     ablation: bool = True
     latency: bool = True
     n_jobs: int = N_JOBS
+    chain: bool = True
+    chain_orders: int = 3
+
+    @property
+    def chain_models(self) -> list[str]:
+        return [m for m in self.main_models if m not in CHAIN_SKIP]
 
     @property
     def noise_levels_cm(self) -> tuple[int, ...]:
@@ -321,6 +331,8 @@ def evaluate(ds: Dataset, cfg: EvalConfig, log: Callable[[str], None] | None = N
         )
     if cfg.latency:
         total += len(main_models)
+    if cfg.chain:
+        total += (len(cfg.chain_models) + 1) * len(wearers)
     bar = tqdm(total=total, desc="evaluate", unit="fit", file=sys.stderr, dynamic_ncols=True)
     started = time.time()
     results: dict[str, Any] = {
@@ -345,8 +357,10 @@ def evaluate(ds: Dataset, cfg: EvalConfig, log: Callable[[str], None] | None = N
     tasks: list[tuple[Any, Callable[[], Any]]] = [((m, w), _Fold(m, ds, w, opt)) for m in main_models for w in wearers]
     folds: dict[str, dict[str, FoldResult]] = {m: {} for m in main_models}
     last_fit: dict[str, tuple[models.Fitted, npt.NDArray[np.float32]]] = {}
+    fits: dict[str, dict[str, models.Fitted]] = {m: {} for m in main_models}
     for (m, w), (res, fitted, F) in _run_tasks(tasks, cfg.n_jobs, bar):
         folds[m][w] = res
+        fits[m][w] = fitted
         if w == wearers[-1]:
             last_fit[m] = (fitted, F)
         bar.set_postfix_str(f"{m} {w} {res.accuracy:.3f}")
@@ -466,6 +480,82 @@ def evaluate(ds: Dataset, cfg: EvalConfig, log: Callable[[str], None] | None = N
             results["lowo"][m]["onnx_agreement"] = lat[m]["onnx_agreement"]
             bar.update(1)
         results["latency"] = lat
+    # 5. The whole chain: each fold's model, exported, on its left-out wearer's sessions.
+    if cfg.chain:
+        results["chain"] = chain_evaluation(ds, fits, cfg, bar)
     bar.close()
     results["meta"]["duration_s"] = round(time.time() - started, 1)
     return results
+
+
+def chain_evaluation(ds: Dataset, fits: dict[str, dict[str, models.Fitted]], cfg: EvalConfig,
+                     bar: Any = None) -> dict[str, Any]:
+    """Every chain model's fold on its left-out wearer's sessions through the real Service (and
+    offline, which must agree), with the shipped debouncer (``PostureConfig()``: the model's own
+    threshold); ours also with its fold's own nested choice of debouncer; and each wearer
+    enrolled (``uwbposed enroll``'s method on the first ``enroll_s`` of each recording) on top of
+    ours' fold model, with both debouncers."""
+    from uwbposed.posture import PostureConfig
+    from uwbposed.training import chain
+
+    ccfg = chain.ChainConfig(orders=cfg.chain_orders, seed=cfg.seed)
+    shortest = chain.shortest_recording_s(ds)
+    if shortest < ccfg.skip_s + ccfg.seconds:
+        seconds = shortest - ccfg.skip_s
+        if seconds < chain.MIN_SECONDS:
+            return {"skipped": f"recordings of {shortest:.1f} s: sessions need {ccfg.skip_s + chain.MIN_SECONDS:g} s "
+                    "of each"}
+        ccfg = chain.ChainConfig(orders=cfg.chain_orders, seed=cfg.seed, seconds=seconds)
+    wearers = ds.wearers
+    names = [m for m in cfg.chain_models if m in fits]
+    shipped = PostureConfig()
+    out: dict[str, Any] = {
+        "setup": {
+            "orders": ccfg.orders, "repeats": ccfg.repeats, "seconds": ccfg.seconds, "skip_s": ccfg.skip_s,
+            "enroll_s": ccfg.enroll_s, "settle_s": chain.SETTLE_S, "frame_settle_s": chain.FRAME_SETTLE_S,
+            "robot": chain.ROBOT, "shipped_posture": shipped.model_dump(), "seed": ccfg.seed,
+        },
+        "models": {}, "enrolled": {}, "service_matches_offline": True,
+    }
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = Path(tmp)
+        sessions = {w: chain.sessions(ds, w, orders=ccfg.orders, repeats=ccfg.repeats, seconds=ccfg.seconds,
+                                      skip_s=ccfg.skip_s, seed=ccfg.seed) for w in wearers}
+        bases: dict[str, Any] = {}
+        for m in names:
+            per: dict[str, Any] = {"shipped": {}, "nested": {}, "min_confidence": {}}
+            for w in wearers:
+                fitted = fits[m][w]
+                train = ds.subset(ds.wearer != w)
+                model = chain.export_model(fitted, train, folder / f"{m}-{w}.onnx", f"{m} (fold without {w})")
+                run = chain.run_sessions(model, sessions[w], shipped, folder, ccfg.service)
+                per["shipped"][w] = run.summary
+                per["min_confidence"][w] = model.info.min_confidence
+                out["service_matches_offline"] &= run.service_matches_offline is not False
+                posture = fitted.params.get("posture") if isinstance(fitted.params, dict) else None
+                if posture:
+                    nested = PostureConfig(**posture)
+                    per["nested"][w] = chain.run_sessions(model, sessions[w], nested, folder, ccfg.service).summary
+                    per.setdefault("nested_posture", {})[w] = nested.model_dump()
+                if m == "ours":
+                    bases[w] = (model, PostureConfig(**posture) if posture else None)
+                if bar is not None:
+                    bar.update(1)
+                    bar.set_postfix_str(f"chain {m} {w} {run.summary['state_accuracy']:.3f}")
+            if not per["nested"]:
+                del per["nested"]
+            out["models"][m] = per
+        for w in wearers:
+            if w not in bases:
+                continue
+            base, nested_cfg = bases[w]
+            enrolled = chain.enrolled_model(base, ds, w, ccfg.enroll_s, folder / f"enrolled-{w}.onnx", cfg.seed)
+            first = chain.run_sessions(enrolled, sessions[w], shipped, folder, ccfg.service)
+            out["service_matches_offline"] &= first.service_matches_offline is not False
+            row = {"shipped": first.summary, "min_confidence": enrolled.info.min_confidence}
+            if nested_cfg is not None:
+                row["nested"] = chain.run_sessions(enrolled, sessions[w], nested_cfg, folder, ccfg.service).summary
+            out["enrolled"][w] = row
+            if bar is not None:
+                bar.update(1)
+    return out

@@ -48,6 +48,104 @@ def headline_table(results: dict[str, Any], models: Sequence[str] | None = None)
     return "\n".join(rows)
 
 
+def _lat(r: dict[str, Any], a: str, b: str) -> str:
+    x, y = r.get(a), r.get(b)
+    return "–" if x is None else f"{x:.2f} / {y:.2f}"
+
+
+CHAIN_HEAD = (
+    "| {what} | wearer | state = truth ≥ 1.5 s in | frame acc. ≥ 1 s in | change → state median / p95 (s) | "
+    "moves / takeoff-land median (s) | change → command median / p95 (s) | segments never entered | "
+    "postures never entered | spurious takeoff/land | wrong postures entered |"
+)
+
+
+def chain_rows(name: str, per_wearer: dict[str, dict[str, Any]]) -> list[str]:
+    """Rows of one variant (one per wearer and a summary): the whole chain's figures."""
+    rows = []
+    for i, (w, r) in enumerate(per_wearer.items()):
+        never = ", ".join(r["never_entered"]) or "none"
+        moves = "–" if r["move_latency_median_s"] is None else f"{r['move_latency_median_s']:.2f}"
+        costly = "–" if r["costly_latency_median_s"] is None else f"{r['costly_latency_median_s']:.2f}"
+        rows.append(
+            f"| {name if i == 0 else ''} | {w} | {r['state_accuracy']:.3f} | {r['frame_accuracy']:.3f} | "
+            f"{_lat(r, 'state_latency_median_s', 'state_latency_p95_s')} | {moves} / {costly} | "
+            f"{_lat(r, 'command_latency_median_s', 'command_latency_p95_s')} | "
+            f"{r['segments_missed']} of {r['segments']} | {never} | {r['spurious_costly']} | {r['wrong_entries']} |")
+    vals = list(per_wearer.values())
+    acc = [r["state_accuracy"] for r in vals]
+    fr = [r["frame_accuracy"] for r in vals]
+    rows.append(
+        f"| | **mean / worst** | **{np.mean(acc):.3f} / {np.min(acc):.3f}** | "
+        f"{np.mean(fr):.3f} / {np.min(fr):.3f} | | | | "
+        f"{sum(r['segments_missed'] for r in vals)} of {sum(r['segments'] for r in vals)} | "
+        f"{sum(len(r['never_entered']) for r in vals)} | {sum(r['spurious_costly'] for r in vals)} | "
+        f"{sum(r['wrong_entries'] for r in vals)} |")
+    return rows
+
+
+def chain_markdown(results: dict[str, Any]) -> list[str]:
+    """The whole-chain section: every chain model zero-shot with the shipped debouncer, ours with
+    its folds' own (nested) choices, and the wearers enrolled."""
+    ch = results.get("chain")
+    if not ch:
+        return []
+    if "skipped" in ch:
+        return ["## The whole chain", "", f"Not run: {ch['skipped']}.", ""]
+    st = ch["setup"]
+    sep = "|---" * 11 + "|"
+    md = [
+        "## The whole chain: what a new wearer gets",
+        "",
+        f"Each left-out wearer's recordings as {st['orders']} sessions of {st['repeats']} × 9 postures of "
+        f"{st['seconds']:g} s in shuffled orders (standby first, no posture twice in a row; stretches from "
+        f"{st['skip_s']:g} s into each recording), as the listener's lines with non-range lines mixed in, "
+        "replayed flat out through the daemon (`Service`: parser, frame assembler, the fold's model "
+        f"exported to ONNX, debouncer, robot runner) to a console robot with the Tello's fail-safe. "
+        "The same sessions run offline (the chain's deterministic parts) gave the same states and commands: "
+        f"**{ch['service_matches_offline']}**. State accuracy counts unsure as wrong. Latency: from the "
+        "posture change in the log to the first frame in the right state, and to the first command of its "
+        "action (standby's command is the same as unsure's, so it has none). Spurious takeoff/land: those "
+        "commands (from the posture or the fail-safe's land) while another posture was shown.",
+        "",
+        f"*Shipped*: the default debouncer (`PostureConfig()`: {_posture_text(st['shipped_posture'])}) with the "
+        "model's own threshold (`uwbposed.min_confidence`, 0.6 for a model without one). The shipped defaults "
+        "and ours' recipe were chosen looking at all four wearers, so these rows are fixed-choice. *Nested*: "
+        "each fold's model with its own inner choice (window, C, stance baseline, temperature, threshold and "
+        "debouncer, by leave-one-wearer-out on its three training wearers): the honest estimate.",
+        "",
+        CHAIN_HEAD.format(what="model (zero-shot)"),
+        sep,
+    ]
+    for m, per in ch["models"].items():
+        md += chain_rows(f"{m}, shipped", per["shipped"])
+    for m, per in ch["models"].items():
+        if "nested" in per:
+            md += chain_rows(f"{m}, nested", per["nested"])
+    if ch.get("enrolled"):
+        md += [
+            "",
+            f"Enrolled: each wearer through `uwbposed enroll`'s method on the first {st['enroll_s']:g} s of each "
+            "recording (on top of ours' fold model), the same sessions (which start later in each recording):",
+            "",
+            CHAIN_HEAD.format(what="enrolled"),
+            sep,
+        ]
+        md += chain_rows("shipped", {w: r["shipped"] for w, r in ch["enrolled"].items()})
+        nested = {w: r["nested"] for w, r in ch["enrolled"].items() if "nested" in r}
+        if nested:
+            md += chain_rows("nested", nested)
+    thr = {m: per.get("min_confidence", {}) for m, per in ch["models"].items()}
+    md += ["", "Thresholds carried by the fold models: " + "; ".join(
+        f"{m} " + ", ".join(f"{w} {v}" for w, v in t.items()) for m, t in thr.items()), ""]
+    return md
+
+
+def _posture_text(p: dict[str, Any]) -> str:
+    return (f"n {p['n']}, k {p['k']}, k_exit {p['k_exit']}, hold {p['hold_s']:g} s, takeoff/land hold "
+            f"{p['long_hold_s']:g} s")
+
+
 def write_model_card(model_path: Path, card: dict[str, Any], evaluation: dict[str, Any] | None = None) -> None:
     """``<model>.md`` and ``<model>.json`` beside the model."""
     if evaluation is not None:
@@ -118,17 +216,23 @@ def write_model_card(model_path: Path, card: dict[str, Any], evaluation: dict[st
             "evaluate output folder; a copy of the one for this model is in `models/evaluation/`.",
             "",
         ]
+        if ev.get("chain"):
+            lines += [ev["chain"].replace("## The whole chain", "### The whole chain", 1), ""]
     lines += ["## Limits", "", *[f"- {x}" for x in LIMITS], ""]
     model_path.with_suffix(".md").write_text("\n".join(lines))
 
 
 def _evaluation_summary(results: dict[str, Any]) -> dict[str, Any]:
-    return {
+    out = {
         "command": results["meta"].get("command", ""),
         "table": headline_table(results),
         "models": results["meta"].get("models", {}),
         "mean_accuracy": {m: r["mean_accuracy"] for m, r in results["lowo"].items()},
     }
+    if results.get("chain") and "skipped" not in results["chain"]:
+        out["chain"] = "\n".join(chain_markdown(results))
+        out["chain_figures"] = {k: v for k, v in results["chain"].items() if k != "setup"}
+    return out
 
 
 # ---- evaluation report -----------------------------------------------------------------------
@@ -440,6 +544,7 @@ def write_report(results: dict[str, Any], out_dir: str | Path) -> Path:
                 f"{r['stream_us']['median']:.1f} / {r['stream_us']['p99']:.1f} | {r['onnx_agreement']:.4f} |"
             )
         md += ["", f"![latency]({plot_latency(results, out)})", ""]
+    md += chain_markdown(results)
     md += ["Every figure is in `results.json`.", ""]
     path = out / "report.md"
     path.write_text("\n".join(md))
