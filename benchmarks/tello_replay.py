@@ -2,7 +2,8 @@
 
 For each held-out wearer: a leave-one-wearer-out model (``uwbposed.training.train`` on the other
 three wearers' frames), a .uwblog made of that wearer's own recordings (one recording per
-posture, cut to ``--seconds`` and put one after the other in a scripted order, TIERS lines), and
+posture, cut to ``--seconds`` and put one after the other in a scripted order, TIERS lines, by
+``uwbposed.training.chain``'s session builder, the one ``uwbposed evaluate`` replays), and
 a replay of it through the daemon's ``Service`` at ``--speed`` (1 = real time) to a
 ``StandInTello`` on 127.0.0.1. Then, offline on the same predictions (the runner sends a command
 on the very frame the posture state changes, so this gives the same command times), a sweep of
@@ -53,6 +54,7 @@ from uwbposed.service import Service
 from uwbposed.simulate import truth_at
 from uwbposed.sources.tiers import TiersFormat
 from uwbposed.standins import StandInTello, free_udp_port
+from uwbposed.training import chain
 from uwbposed.training.bags import read_bag
 from uwbposed.training.dataset import Dataset, normalise_label
 from uwbposed.types import Prediction
@@ -70,32 +72,25 @@ COMMAND_OF = {  # the Tello's default mapping, as SDK text
 
 
 # -- the log -------------------------------------------------------------------------------
-def build_log(data: Path, wearer: str, path: Path, seconds: float, skip_s: float,
-              start: float = 1_750_000_000.0) -> list[dict[str, Any]]:
-    """Write the wearer's recordings in SCRIPT order as one .uwblog; return the truth segments."""
-    folders = {normalise_label(f.name): f for f in (data / wearer).iterdir() if (f / "metadata.yaml").is_file()}
-    samples = {label: read_bag(folder) for label, folder in folders.items()}
-    used: dict[str, int] = {}
-    truth: list[dict[str, Any]] = []
-    t = start
-    header = {"wearer": wearer, "script": ",".join(f"{p}:{seconds:g}" for p in SCRIPT), "start": f"{start:.6f}",
-              "made": "benchmarks/tello_replay.py from the uwb-posture recordings"}
-    with UwblogWriter(path, header) as w:
-        for posture in SCRIPT:
-            rec = samples[posture]
-            t_first, t_last = rec[0].t, rec[-1].t
-            # A posture used again takes the next stretch of its recording (wrapping around).
-            room = max(0.0, (t_last - t_first) - skip_s - seconds)
-            offset = skip_s + ((used.get(posture, 0) * seconds) % room if room > 0 else 0.0)
-            used[posture] = used.get(posture, 0) + 1
-            lo = t_first + offset
-            for s in rec:
-                if lo <= s.t < lo + seconds:
-                    # The listener prints responder;sender;d_sr;d_rs;tdoa;tdoa.
-                    w.write(t + (s.t - lo), f"{s.b};{s.a};{s.metres:.2f};{s.metres:.2f};0.00;0.00")
-            truth.append({"posture": posture, "start": t, "end": t + seconds})
-            t += seconds
-    return truth
+def build_log(cache: Path, wearer: str, path: Path, seconds: float, skip_s: float) -> list[dict[str, Any]]:
+    """The wearer's recordings in SCRIPT order as one .uwblog, by the session builder that
+    ``uwbposed evaluate`` replays (``uwbposed.training.chain``: each stretch the recording's own
+    frames, as the listener's lines with non-range lines mixed in); return the truth segments."""
+    sess = chain.build_session(load_cache(cache), wearer, SCRIPT, seconds=seconds, skip_s=skip_s)
+    sess.write(path)
+    return [{"posture": g.posture, "start": g.start, "end": g.end} for g in sess.segments]
+
+
+def load_cache(cache: Path, data: Path | None = None) -> Dataset:
+    """The body frames of the dataset (made from the bags and saved at ``cache`` if not there)."""
+    if not cache.is_file():
+        if data is None:
+            raise SystemExit(f"{cache}: no frames cache; give --data to make it")
+        from uwbposed.training.bags import iter_dataset_dir
+        from uwbposed.training.dataset import frames_dataset
+
+        frames_dataset(iter_dataset_dir(data)).save(cache)
+    return Dataset.load(cache)
 
 
 def write_enrollment(data: Path, wearer: str, folder: Path, seconds: float) -> list[Path]:
@@ -337,13 +332,14 @@ def prepare(args: argparse.Namespace) -> Prepared:
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
     wearers = args.wearers or sorted(p.name for p in args.data.iterdir() if p.is_dir())
+    load_cache(args.cache, args.data)
     p = Prepared(wearers, {}, {}, {"zero-shot": {}})
     enrolled = f"enrolled {args.enroll_seconds:g} s" if args.enroll_seconds else None
     if enrolled:
         p.variants[enrolled] = {}
     for w in wearers:
         p.logs[w] = out / f"{w}.uwblog"
-        p.truths[w] = build_log(args.data, w, p.logs[w], args.seconds, args.skip)
+        p.truths[w] = build_log(args.cache, w, p.logs[w], args.seconds, args.skip)
         base = lowo_model(args.cache, w, out / f"lowo-{args.model}-{w}.onnx", args.model, args.reuse_models)
         p.variants["zero-shot"][w] = base
         if enrolled:
