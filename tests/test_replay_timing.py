@@ -18,6 +18,10 @@ async def _commands(log: Path, model: Path, speed: float) -> list[tuple[float, s
     async with StandInTello(delay_s=0.15) as drone:  # every answer takes 150 ms of wall time
         cfg = parse_config({
             "source": {"replay": str(log)},
+            # Pinned: which frames change the state must not move with the debouncer's defaults.
+            # With n 6, k 4, hold 0 one change of this log is stamped 0.2 us apart in the two
+            # replays (8.1333332 flat out, 8.1333334 paced), the re-sends after it with it.
+            "posture": {"n": 8, "k": 6, "k_exit": 3, "hold_s": 0.2, "long_hold_s": 1.0},
             "robots": [{"name": "t", "type": "tello", "host": "127.0.0.1", "port": drone.port, "state_port": None}],
         })
         out = io.StringIO()

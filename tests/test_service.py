@@ -266,6 +266,7 @@ async def test_signal_during_motion_sends_safe_state_and_exits_0(
     try:
         async with asyncio.timeout(30):
             await _wait_line(proc.stdout, "[c] up", seen)  # in motion
+        await asyncio.sleep(0.6)  # still in motion (up for 8 s), and past the first stats line (0.5 s)
         sent = time.monotonic()
         proc.send_signal(sig)
         async with asyncio.timeout(15):

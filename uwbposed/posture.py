@@ -26,15 +26,18 @@ DEFAULT_MIN_CONFIDENCE = 0.6
 class PostureConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    n: int = Field(8, ge=1, le=200, description="window of recent predictions (frames)")
-    k: int = Field(6, ge=1, description="votes of n needed to enter a posture")
-    k_exit: int = Field(3, ge=0, description="votes of n below which the posture is left (unsure)")
+    # The defaults: chosen on the whole chain (uwbposed evaluate: held-out wearers' sessions through
+    # the daemon), with the bundled model, inside the latency targets (k at most 0.4 s of frames,
+    # takeoff/land within 1.2 s of the change); docs/model-research.md.
+    n: int = Field(6, ge=1, le=200, description="window of recent predictions (frames)")
+    k: int = Field(4, ge=1, description="votes of n needed to enter a posture")
+    k_exit: int = Field(2, ge=0, description="votes of n below which the posture is left (unsure)")
     min_confidence: float | None = Field(
         None, ge=0.0, le=1.0,
         description="predictions below this do not vote; null: the model's own threshold (its metadata), "
         f"else {DEFAULT_MIN_CONFIDENCE}")
-    hold_s: float = Field(0.2, ge=0.0, description="how long a posture must win before it is entered (s)")
-    long_hold_s: float = Field(1.0, ge=0.0, description="the same for long_hold postures (s)")
+    hold_s: float = Field(0.0, ge=0.0, description="how long a posture must win before it is entered (s)")
+    long_hold_s: float = Field(0.8, ge=0.0, description="the same for long_hold postures (s)")
     long_hold: list[str] = Field(default_factory=lambda: ["takeoff", "land"])
     gap_s: float = Field(0.5, gt=0.0, description="a gap between frames longer than this resets the state (s)")
 

@@ -322,13 +322,15 @@ def debounced_accuracy(
     y: npt.NDArray[np.int64],
     probs: Array,
     config: PostureConfig | None = None,
+    model_min_confidence: float | None = None,
 ) -> tuple[float, float]:
-    """Each recording through a fresh Debouncer: accuracy of the state where it is not None,
-    and the fraction of frames where it is None (unsure: robots hold still)."""
+    """Each recording through a fresh Debouncer (the model's own threshold unless the config
+    sets one): accuracy of the state where it is not None, and the fraction of frames where it
+    is None (unsure: robots hold still)."""
     right = decided = unsure = 0
     for s in np.unique(segment):
         rows = np.nonzero(segment == s)[0]
-        deb = Debouncer(config or PostureConfig())
+        deb = Debouncer(config or PostureConfig(), model_min_confidence)
         best = probs[rows].argmax(axis=1)
         for r, b in zip(rows, best, strict=True):
             state = deb.push(float(t[r]), Prediction(float(t[r]), classes[int(b)], float(probs[r, b]))).state
@@ -363,7 +365,11 @@ have features, and the indices of those frames; None if the method cannot fit on
 
 
 def _features(ds: Dataset, spec: FeatureSpec) -> tuple[Array, npt.NDArray[np.intp]]:
-    return FeaturePipeline(spec).transform(ds.X, ds.t, ds.segment)
+    """A recording's features; a feature baseline (the base model's stance) is the wearer's own
+    over all their frames, what a stream of theirs comes to (see ``models.features``)."""
+    from uwbposed.training.ours import wearer_baseline
+
+    return FeaturePipeline(spec).transform(ds.X, ds.t, ds.segment, wearer_baseline(ds, spec))
 
 
 def _alt_wearer(build: Callable[[], Any], power: float = 1.0, base_features: bool = False) -> Callable[..., Scorer]:
@@ -496,7 +502,8 @@ def experiment(
             test = ds.subset(test_mask)
             Ft, kt = _features(test, fitted.spec)
             P0 = np.asarray(fitted.estimator.predict_proba(Ft), np.float32)
-            row: dict[str, Any] = {"test_frames": len(kt), "zero_shot": _scores(test, kt, P0)}
+            row: dict[str, Any] = {"test_frames": len(kt),
+                                   "zero_shot": _scores(test, kt, P0, fitted.min_confidence)}
             log(
                 f"{w}: zero-shot frame {row['zero_shot']['frame_accuracy']:.3f} "
                 f"debounced {row['zero_shot']['debounced_accuracy']:.3f}"
@@ -528,7 +535,7 @@ def experiment(
                 model = PostureModel.load(path)
                 Fe, ke = _features(test, model.info.spec)
                 _, P = model.predict_features(Fe)
-                sc = _scores(test, ke, P) | {
+                sc = _scores(test, ke, P, model.info.min_confidence) | {
                     "enroll_frames": len(enrol.X),
                     "adapt_export_s": round(wall, 3),
                     "model_bytes": path.stat().st_size,
@@ -543,7 +550,8 @@ def experiment(
                     with warnings.catch_warnings():
                         warnings.simplefilter("ignore")
                         got = alts[a](fitted.spec, adapted.spec, base_model)(base_ds, enrol, test, seed)
-                    row["alternatives"][a][f"{b:g}"] = None if got is None else _scores(test, got[1], got[0])
+                    row["alternatives"][a][f"{b:g}"] = None if got is None else _scores(test, got[1], got[0],
+                                                                                         MIN_CONFIDENCE)
             results["wearers"][w] = row
     finally:
         if tmp is not None:
@@ -552,9 +560,10 @@ def experiment(
     return results
 
 
-def _scores(test: Dataset, keep: npt.NDArray[np.intp], probs: Array) -> dict[str, float]:
+def _scores(test: Dataset, keep: npt.NDArray[np.intp], probs: Array,
+            min_confidence: float | None) -> dict[str, float]:
     y = test.y[keep]
-    deb, unsure = debounced_accuracy(test.classes, test.t[keep], test.segment[keep], y, probs)
+    deb, unsure = debounced_accuracy(test.classes, test.t[keep], test.segment[keep], y, probs, None, min_confidence)
     return {
         "frame_accuracy": round(float(np.mean(probs.argmax(axis=1) == y)), 4),
         "debounced_accuracy": round(deb, 4),

@@ -50,8 +50,11 @@ OURS_WINDOW = 5
 """Frames in the quantile window (0.33 s at 15 Hz) when no selection is made."""
 OURS_C = 0.1
 """Inverse regularisation strength of the logistic regression when no selection is made."""
-OURS_MIN_CONFIDENCE = 0.4
-OURS_TEMPERATURE = 1.0
+OURS_MIN_CONFIDENCE = 0.3
+OURS_TEMPERATURE = 0.879
+"""Window 5, C 0.1, stance baseline, temperature 0.879 and threshold 0.3: what :func:`select`
+chose on the four wearers of the dataset (the bundled model's choice), used when no selection
+can be made (too few wearers, short recordings) or as the fixed choice (``params``)."""
 STANCE_PAIR = (4, 5)
 STANCE_SCALE = 4.0
 """The stance feature in metres times this: a weight the L2 penalty (per metre) lets it have."""
@@ -190,14 +193,16 @@ def fit_ours(ds: Dataset, seed: int = 0, params: dict[str, Any] | None = None,
 def utility(summary: dict[str, Any], sessions_n: int) -> float:
     """One wearer's chain figures as one number, what the user feels: the state right, minus a
     spurious takeoff/land (the costly mistake: 0.05 each per session), minus postures shown and
-    never entered (0.02 per missed segment per session), minus latency over the targets (a move
-    0.4 s, takeoff/land 1.2 s from the change: 0.1 per second over)."""
+    never entered (0.02 per missed segment per session), minus wrong postures entered, each a
+    command the wearer did not give (0.002 each per session), minus latency over the targets (a
+    move 0.4 s, takeoff/land 1.2 s from the change: 0.1 per second over)."""
     per = max(sessions_n, 1)
     move = summary["move_latency_median_s"] if summary["move_latency_median_s"] is not None else 5.0
     costly = summary["costly_latency_median_s"] if summary["costly_latency_median_s"] is not None else 5.0
     return float(summary["state_accuracy"]
                  - 0.05 * summary["spurious_costly"] / per
                  - 0.02 * summary["segments_missed"] / per
+                 - 0.002 * summary["wrong_entries"] / per
                  - 0.1 * max(0.0, move - 0.4)
                  - 0.1 * max(0.0, costly - 1.2))
 
