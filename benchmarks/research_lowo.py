@@ -7,7 +7,10 @@ Reads the dataset (never needed by the tests). Prints one Markdown table row per
 every fold's accuracy. "nested" rows choose inside each outer fold by an inner leave-one-wearer-out over
 the training wearers only, so the held-out wearer never influences a choice: the first round's
 (median features; window, C, per-feature scaling) and the second round's (feature set median or
-quantile_ranks; window; C). "ours (fixed)" is the shipped design.
+quantile_ranks; window; C), and ours' own (window, C, stance baseline, temperature, threshold,
+debouncer on the whole chain, ``uwbposed.training.ours.select``). "ours (fixed)" is the shipped
+design. Frame accuracy on the recordings (a stance baseline is the wearer's own); the whole
+chain's figures are ``uwbposed evaluate``'s.
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ import numpy as np
 import numpy.typing as npt
 
 from uwbposed.features import FeaturePipeline, FeatureSpec
+from uwbposed.training import ours
 from uwbposed.training.bags import iter_dataset_dir
 from uwbposed.training.dataset import Dataset, frames_dataset
 from uwbposed.training.ours import build_ours, fit_ours
@@ -55,7 +59,7 @@ def fit_median_lr(
 
 
 def accuracy(ds: Dataset, spec: FeatureSpec, est: Any) -> float:
-    feats, keep = FeaturePipeline(spec).transform(ds.X, ds.t, ds.segment)
+    feats, keep = ours.features(ds, spec)  # a stance baseline: the wearer's own (what a stream comes to)
     return float((est.predict(feats) == ds.y[keep]).mean())
 
 
@@ -111,7 +115,10 @@ def main() -> None:
             ("SVM RBF C=1 gamma=0.1, raw", fit_raw(lambda: SVC(C=1, gamma=0.1))),
             ("MLP (100,), raw", fit_raw(lambda: MLPClassifier((100,), max_iter=1000, random_state=0))),
         ]
-    models.append(("ours (fixed): fit_ours", lambda d: fit_ours(d, 0)))
+    models.append(("ours (fixed): fit_ours with the shipped choice",
+                   lambda d: fit_ours(d, 0, params=ours.Choice().params())[:2]))
+    if not (args.skip_nested or args.only_nested2):
+        models.append(("ours (nested on the whole chain): fit_ours", lambda d: fit_ours(d, 0)[:2]))
     if not args.only_nested2:
         models.append(("round 1 shipped: median 30, C 0.1", functools.partial(fit_median_lr, window=30, c=0.1)))
     if not (args.skip_nested or args.only_nested2):
