@@ -19,13 +19,14 @@ source:
 
 posture:
   # A posture is entered when it wins k of the last n frames (15 Hz) for hold_s;
-  # takeoff and land need long_hold_s. Below min_confidence a frame does not vote.
-  n: 8
-  k: 6
-  k_exit: 3
-  min_confidence: 0.6
-  hold_s: 0.2
-  long_hold_s: 1.0
+  # takeoff and land need long_hold_s. Below min_confidence a frame does not vote
+  # (null: the model's own threshold, from its metadata).
+  n: 6
+  k: 4
+  k_exit: 2
+  min_confidence: null
+  hold_s: 0.0
+  long_hold_s: 0.8
 
 robots:
   - name: tello

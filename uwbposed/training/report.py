@@ -19,8 +19,12 @@ INTENDED_USE = (
 )
 LIMITS = [
     "Trained on four wearers only; accuracy on a new wearer varies a lot between people "
-    "(see the leave-one-wearer-out folds). Record a few minutes of your own postures and train on "
-    "them (`uwbposed record --label`, `uwbposed train`) before relying on it.",
+    "(see the leave-one-wearer-out folds and the whole chain). Enroll each new wearer first "
+    "(`uwbposed enroll`: 3 s of each posture, under a minute): the enrolled model is that "
+    "wearer's own and is the one to fly with.",
+    "A model with a stance baseline (`feature_spec.baseline`) takes the wearer's stance as the "
+    "narrowest ankle range seen since the stream started: stand in standby (feet together) for a "
+    "few seconds after the nodes are on, before stepping forward or back.",
     "Postures were held still while recording; transitions between postures are not in the data "
     "and are misclassified for a moment.",
     "The node ids and their placement must match the training (nodes 2,3 wrists; 4,5 ankles; 6 belly).",
