@@ -3,7 +3,7 @@
 For each held-out wearer: a leave-one-wearer-out model (``uwbposed.training.train`` on the other
 three wearers' frames), a .uwblog made of that wearer's own recordings (one recording per
 posture, cut to ``--seconds`` and put one after the other in a scripted order, TIERS lines, by
-``uwbposed.training.chain``'s session builder, the one ``uwbposed evaluate`` replays), and
+``uwbposed.training.chain``'s log builder, the one ``uwbposed evaluate`` replays), and
 a replay of it through the daemon's ``Service`` at ``--speed`` (1 = real time) to a
 ``StandInTello`` on 127.0.0.1. Then, offline on the same predictions (the runner sends a command
 on the very frame the posture state changes, so this gives the same command times), a sweep of
@@ -73,12 +73,12 @@ COMMAND_OF = {  # the Tello's default mapping, as SDK text
 
 # -- the log -------------------------------------------------------------------------------
 def build_log(cache: Path, wearer: str, path: Path, seconds: float, skip_s: float) -> list[dict[str, Any]]:
-    """The wearer's recordings in SCRIPT order as one .uwblog, by the session builder that
+    """The wearer's recordings in SCRIPT order as one .uwblog, by the log builder that
     ``uwbposed evaluate`` replays (``uwbposed.training.chain``: each stretch the recording's own
     frames, as the listener's lines with non-range lines mixed in); return the truth segments."""
-    sess = chain.build_session(load_cache(cache), wearer, SCRIPT, seconds=seconds, skip_s=skip_s)
-    sess.write(path)
-    return [{"posture": g.posture, "start": g.start, "end": g.end} for g in sess.segments]
+    lg = chain.build_log(load_cache(cache), wearer, SCRIPT, seconds=seconds, skip_s=skip_s)
+    lg.write(path)
+    return [{"posture": g.posture, "start": g.start, "end": g.end} for g in lg.segments]
 
 
 def load_cache(cache: Path, data: Path | None = None) -> Dataset:

@@ -1,4 +1,4 @@
-"""The whole chain as the yardstick: sessions, the runner's rule, offline = Service, the scores.
+"""The whole chain as the yardstick: logs, the runner's rule, offline = Service, the scores.
 
 Simulated wearers only (``uwbposed.simulate`` with each measured wearer's geometry): no ../shared.
 """
@@ -23,14 +23,14 @@ from uwbposed.robots.base import PostureMailbox, RobotRunner
 from uwbposed.robots.console import ConsoleConfig, ConsoleRobot
 from uwbposed.simulate import Segment, SimOptions, simulate
 from uwbposed.sources.tiers import TiersFormat
-from uwbposed.training import chain, models
+from uwbposed.training import chain, models, ours
 from uwbposed.training.bags import read_uwblog_recording
 from uwbposed.training.dataset import BODY_NODES, Dataset, frames_dataset
 from uwbposed.types import POSTURES, Posture
 from uwbposed.uwblog import open_uwblog
 
 SIM_WEARERS = ("person1", "person2", "person3")
-RECORDING_S = 17.0  # a session's stretch (12 s) from 4 s in, and a little room
+RECORDING_S = 17.0  # a log's stretch (12 s) from 4 s in, and a little room
 
 
 def sim_dataset(folder: Path, wearers: Sequence[str] = SIM_WEARERS, seconds: float = RECORDING_S) -> Dataset:
@@ -62,58 +62,58 @@ def fold_model(sim: Dataset, tmp_path_factory: pytest.TempPathFactory) -> Postur
     return chain.export_model(fitted, train, tmp_path_factory.mktemp("m") / "fold.onnx", "ours (test fold)")
 
 
-def test_sessions_are_the_wearers_frames_in_shuffled_orders(sim: Dataset, tmp_path: Path) -> None:
-    sessions = chain.sessions(sim, "person2", orders=3)
-    assert len(sessions) == 3
-    orders = [[s.posture for s in sess.segments] for sess in sessions]
+def test_logs_are_the_wearers_frames_in_shuffled_orders(sim: Dataset, tmp_path: Path) -> None:
+    logs = chain.logs(sim, "person2", orders=3)
+    assert len(logs) == 3
+    orders = [[s.posture for s in lg.segments] for lg in logs]
     assert len({tuple(o) for o in orders}) == 3  # three different orders
     for o in orders:
         assert o[0] == "standby" and sorted(o) == sorted(list(POSTURES) * chain.REPEATS)
         assert all(a != b for a, b in itertools.pairwise(o))
-    sess = sessions[0]
-    frames = sess.frames()
-    # One frame a tick, the whole session (the last tick's closes with a later line, as live), each
+    lg = logs[0]
+    frames = lg.frames()
+    # One frame a tick, the whole log (the last tick's closes with a later line, as live), each
     # segment its recording's own frames from skip_s on.
-    assert len(frames) == round(sess.duration_s * sim.rate_hz) - 1
-    for seg in sess.segments:
+    assert len(frames) == round(lg.duration_s * sim.rate_hz) - 1
+    for seg in lg.segments:
         rec = sim.subset(sim.segment == seg.recording)
         assert sim.classes[int(rec.y[0])] == seg.posture and seg.offset_s >= chain.SKIP_S
         got = np.array([f.values for f in frames if seg.start <= f.t < seg.end - 1e-9])
         lo = rec.t[0] + seg.offset_s
         want = rec.X[(rec.t >= lo - 1e-9) & (rec.t < lo + chain.SECONDS - 1e-9)]
-        assert len(got) == len(want) - (seg is sess.segments[-1])
+        assert len(got) == len(want) - (seg is lg.segments[-1])
         np.testing.assert_array_equal(got, np.round(want[: len(got)].astype(np.float64), 4).astype(np.float32))
-    assert sess.truth([sess.segments[3].start + 0.1]) == [sess.segments[3].posture]
-    assert sess.truth([sess.segments[-1].end + 1]) == [None]
+    assert lg.truth([lg.segments[3].start + 0.1]) == [lg.segments[3].posture]
+    assert lg.truth([lg.segments[-1].end + 1]) == [None]
     # The log: the listener's lines and garbage; the parser makes the same samples of it.
-    log = sess.write(tmp_path / "s.uwblog")
+    log = lg.write(tmp_path / "s.uwblog")
     fmt = TiersFormat()
     samples = [s for ln in open_uwblog(log).lines() if (s := fmt.parse(ln.t, ln.text)) is not None]
     assert sum(fmt.skipped.values()) > 0 and len(set(fmt.skipped)) >= 4
-    assert samples == sess.samples()
+    assert samples == lg.samples()
 
 
 def test_offline_chain_equals_the_service_replay(sim: Dataset, fold_model: PostureModel, tmp_path: Path) -> None:
     """The daemon (lines -> parser -> assembler -> ONNX -> debouncer -> runner -> console robot)
     and the chain's deterministic parts offline give the same labels, states and commands."""
-    sess = chain.sessions(sim, "person3", orders=1)[0]
+    lg = chain.logs(sim, "person3", orders=1)[0]
     for cfg in (PostureConfig(), PostureConfig(n=4, k=2, k_exit=1, hold_s=0.0, long_hold_s=0.3, min_confidence=0.9)):
-        off = chain.offline(sess, fold_model, cfg)
-        svc = chain.service_replay(sess, fold_model, cfg, tmp_path)
+        off = chain.offline(lg, fold_model, cfg)
+        svc = chain.service_replay(lg, fold_model, cfg, tmp_path)
         assert len(svc.t) == len(off.t) > 0
         assert chain.same(off, svc)
         assert any(c not in (chain.SAFE_ACTION,) for _, c in svc.commands)
-    sc = chain.score(sess, svc)
+    sc = chain.score(lg, svc)
     assert 0 <= sc.state_accuracy <= 1 and sc.settled_frames > 0
 
 
 def test_the_model_threshold_is_the_chains_when_the_config_sets_none(sim: Dataset, fold_model: PostureModel) -> None:
-    sess = chain.sessions(sim, "person3", orders=1)[0]
+    lg = chain.logs(sim, "person3", orders=1)[0]
     thr = fold_model.info.min_confidence
     assert thr is not None
-    a = chain.offline(sess, fold_model, PostureConfig())
-    b = chain.offline(sess, fold_model, PostureConfig(min_confidence=thr))
-    c = chain.offline(sess, fold_model, PostureConfig(min_confidence=1.0))
+    a = chain.offline(lg, fold_model, PostureConfig())
+    b = chain.offline(lg, fold_model, PostureConfig(min_confidence=thr))
+    c = chain.offline(lg, fold_model, PostureConfig(min_confidence=1.0))
     assert a.state == b.state and a.state != c.state and set(c.state) == {None}
 
 
@@ -174,10 +174,10 @@ def test_fail_safe_land_is_counted_as_spurious() -> None:
     assert 12.0 <= t_land - times[30] <= 12.2  # unsure 2 s, then 10 s of stall
     real = chain.changes(asyncio.run(_real_runner(start, times, states)))
     assert [(round(t, 6), c) for t, c in real] == [(round(t, 6), c) for t, c in cmds]
-    sess = chain.Session("w", 0, [chain.Segment("up", start, start + 20.0, 0, 0.0)], np.array([start]),
+    lg = chain.ChainLog("w", 0, [chain.Segment("up", start, start + 20.0, 0, 0.0)], np.array([start]),
                          np.zeros(1, np.int64), np.zeros(1, np.int64), np.zeros(1), BODY_NODES, 15.0)
     run = chain.ChainRun(times, ["up"] * len(times), [0.9] * len(times), states, cmds)
-    sc = chain.score(sess, run)
+    sc = chain.score(lg, run)
     assert sc.spurious_costly == 1 and sc.command_latency == {0: 0.0} and sc.state_latency == {0: 0.0}
     assert sc.missed == [] and sc.wrong_entries == 0
     # From 1.5 s in (frame 23 on): 'up' up to frame 29, then unsure.
@@ -192,13 +192,16 @@ def test_evaluate_runs_the_whole_chain(sim: Dataset, tmp_path: Path) -> None:
     results = evaluate.evaluate(sim, cfg)
     ch = results["chain"]
     assert ch["service_matches_offline"] is True
-    assert set(ch["models"]) == {"ours", "mlp"} and set(ch["enrolled"]) == set(SIM_WEARERS)
+    assert set(ch["models"]) == {"ours, fixed", "ours, nested", "mlp, defaults"}
+    assert set(ch["enrolled"]) == set(SIM_WEARERS)
     for w in SIM_WEARERS:
-        r = ch["models"]["ours"]["shipped"][w]
+        r = ch["models"]["ours, fixed"]["runs"][w]
         assert 0 <= r["state_accuracy"] <= 1 and r["segments"] == 18
+        assert ch["models"]["ours, fixed"]["min_confidence"][w] == ours.OURS_MIN_CONFIDENCE
         assert ch["enrolled"][w]["min_confidence"] is not None
-        assert ch["models"]["mlp"]["min_confidence"][w] is None  # no threshold of its own: 0.6
+        assert ch["models"]["mlp, defaults"]["min_confidence"][w] is None  # no threshold of its own: 0.6
+        assert ch["differing"]["ours, nested"][w] == {"frames": 0, "commands": 0}
     results["meta"]["command"] = "uwbposed evaluate (test)"
     text = report.write_report(results, tmp_path / "rep").read_text()
-    assert "## The whole chain" in text and "| ours, shipped | person1 |" in text
+    assert "## The whole chain" in text and "| ours, fixed | person1 |" in text
     json.dumps(results)

@@ -1,15 +1,15 @@
-"""The whole chain as the yardstick: a wearer's recordings replayed as one session, through the
+"""The whole chain as the yardstick: a wearer's recordings replayed as one log, through the
 daemon's frame assembler, model, debouncer and robot runner, scored on what the user feels.
 
-A *session* is one wearer's recordings cut into stretches and put one after the other, each
+A *log* is one wearer's recordings cut into stretches and put one after the other, each
 posture ``repeats`` times in a shuffled order (no posture twice in a row, standby first), as
 the TIERS listener would print them: ten range lines per 15 Hz frame, with the non-range lines
-a real port carries mixed in. :func:`sessions` builds them from a :class:`Dataset` (the frames
+a real port carries mixed in. :func:`logs` builds them from a :class:`Dataset` (the frames
 of the recordings, made by the daemon's ``FrameAssembler``), so the same frames come out again.
 
-Two ways to run a session through the chain, with the same states and commands:
+Two ways to run a log through the chain, with the same states and commands:
 
-- :func:`service_replay`: the real ``Service`` replaying the session's ``.uwblog`` flat out
+- :func:`service_replay`: the real ``Service`` replaying the log's ``.uwblog`` flat out
   (``uwbposed replay --speed 0 --jsonl``) to a console robot with the Tello's fail-safe
   (``stall_action: land``): every part of the daemon, lines to commands.
 - :func:`offline`: its deterministic parts without the event loop, for sweeps: the same
@@ -18,7 +18,7 @@ Two ways to run a session through the chain, with the same states and commands:
   land after ``unsure_s + stall_action_after_s`` of unsure). ``tests/test_chain.py`` checks that
   the two give the same states and commands.
 
-Figures (:func:`score`), per session and pooled per wearer (:func:`summarise`):
+Figures (:func:`score`), per log and pooled per wearer (:func:`summarise`):
 
 - *state accuracy*: the debounced state equals the truth, on frames from ``SETTLE_S`` (1.5 s)
   into each posture to its end; unsure (None) counts as wrong (the robot does nothing);
@@ -54,18 +54,18 @@ from uwbposed.types import Frame, Prediction, RangeSample
 from uwbposed.uwblog import UwblogWriter
 
 SECONDS = 12.0
-"""Length of each posture in a session: the issue's check on a new wearer used 12 s."""
+"""Length of each posture in a log: the issue's check on a new wearer used 12 s."""
 REPEATS = 2
-"""Each posture this many times per session (18 segments for nine postures)."""
+"""Each posture this many times per log (18 segments for nine postures)."""
 ORDERS = 3
-"""Sessions per wearer, each its own shuffled order and its own stretches of the recordings."""
+"""Logs per wearer, each its own shuffled order and its own stretches of the recordings."""
 SKIP_S = 4.0
 """Stretches start this far into each recording: after an enrollment slice of 3 s and a 1 s gap,
-so one session serves the zero-shot and the enrolled model alike."""
+so one log serves the zero-shot and the enrolled model alike."""
 SETTLE_S = 1.5
 FRAME_SETTLE_S = 1.0
 MIN_SECONDS = 3.0
-"""The shortest posture a session may have (with shorter recordings the chain is not run)."""
+"""The shortest posture a log may have (with shorter recordings the chain is not run)."""
 COSTLY = ("takeoff", "land")
 START = 1_750_000_000.0
 GOLDEN = 0.6180339887498949
@@ -73,7 +73,7 @@ GOLDEN = 0.6180339887498949
 # The console robot's mapping (uwbposed.robots.console): posture -> action; standby and unsure hold.
 SAFE_ACTION = "hold"
 ROBOT = {"name": "robot", "type": "console", "stall_action": "land", "stream": "stderr"}
-"""The robot of a session's replay: console, with the Tello's fail-safe (land after 10 s of stall)."""
+"""The robot of a log's replay: console, with the Tello's fail-safe (land after 10 s of stall)."""
 GARBAGE = (
     "RESET 1 2, ori 1 des 2 pos 3",
     "-",
@@ -102,8 +102,8 @@ class Segment:
 
 
 @dataclass
-class Session:
-    """One replayable session: range samples on the 15 Hz grid and the truth segments."""
+class ChainLog:
+    """One replayable log: range samples on the 15 Hz grid and the truth segments."""
 
     wearer: str
     order: int
@@ -125,7 +125,7 @@ class Session:
                 zip(self.t.tolist(), self.a.tolist(), self.b.tolist(), self.metres.tolist(), strict=True)]
 
     def frames(self, stale_s: float = DEFAULT_STALE_S) -> list[Frame]:
-        """The frames the daemon's assembler makes of the session's samples."""
+        """The frames the daemon's assembler makes of the log's samples."""
         return list(FrameAssembler(self.nodes, self.rate_hz, stale_s).push_many(self.samples()))
 
     def truth(self, times: Sequence[float]) -> list[str | None]:
@@ -145,7 +145,7 @@ class Session:
         return out
 
     def write(self, path: str | Path, garbage: bool = True) -> Path:
-        """The session as the listener's lines in a .uwblog (TIERS format)."""
+        """The log as the listener's lines in a .uwblog (TIERS format)."""
         rng = np.random.default_rng((self.seed, self.order, 7))
         junk = rng.random(len(self.t)) < (1.0 / GARBAGE_EVERY if garbage else 0.0)
         which = rng.integers(0, len(GARBAGE), len(self.t))
@@ -166,7 +166,7 @@ class Session:
 
 
 def shortest_recording_s(ds: Dataset) -> float:
-    """The shortest recording's length (s): sessions need ``skip_s + seconds`` of each."""
+    """The shortest recording's length (s): logs need ``skip_s + seconds`` of each."""
     out = np.inf
     for seg in np.unique(ds.segment).tolist():
         t = ds.t[ds.segment == seg]
@@ -194,12 +194,12 @@ def _recordings(ds: Dataset, wearer: str) -> dict[str, list[int]]:
     return out
 
 
-def build_session(ds: Dataset, wearer: str, script: Sequence[str], *, seconds: float = SECONDS,
+def build_log(ds: Dataset, wearer: str, script: Sequence[str], *, seconds: float = SECONDS,
                   skip_s: float = SKIP_S, order: int = 0, seed: int = 0, start: float = START,
-                  used: dict[str, int] | None = None) -> Session:
+                  used: dict[str, int] | None = None) -> ChainLog:
     """The wearer's recordings in ``script`` order, ``seconds`` each, every stretch at least
     ``skip_s`` into its recording. A posture used again takes another stretch of its recording
-    (spread by the golden ratio over the room there is; ``used`` counts uses across sessions)."""
+    (spread by the golden ratio over the room there is; ``used`` counts uses across logs)."""
     recs = _recordings(ds, wearer)
     missing = sorted(set(script) - set(recs))
     if missing:
@@ -240,19 +240,19 @@ def build_session(ds: Dataset, wearer: str, script: Sequence[str], *, seconds: f
     b = np.tile(np.array([p[1] for p in pairs], np.int64), len(frame_t))
     # Whole centimetres as the listener prints them; finer (simulated mean of two one-way ranges) to 0.1 mm.
     metres = np.round(V.astype(np.float64).ravel(), 4)
-    return Session(wearer, order, segments, st, a, b, metres, ds.nodes, rate, seed)
+    return ChainLog(wearer, order, segments, st, a, b, metres, ds.nodes, rate, seed)
 
 
-def sessions(ds: Dataset, wearer: str, *, orders: int = ORDERS, repeats: int = REPEATS,
-             seconds: float = SECONDS, skip_s: float = SKIP_S, seed: int = 0) -> list[Session]:
-    """``orders`` shuffled sessions of the wearer (each posture ``repeats`` times, standby first)."""
+def logs(ds: Dataset, wearer: str, *, orders: int = ORDERS, repeats: int = REPEATS,
+             seconds: float = SECONDS, skip_s: float = SKIP_S, seed: int = 0) -> list[ChainLog]:
+    """``orders`` shuffled logs of the wearer (each posture ``repeats`` times, standby first)."""
     postures = [c for c in ds.classes if c in _recordings(ds, wearer)]
     used: dict[str, int] = {}
     out = []
     for i in range(orders):
         rng = np.random.default_rng((seed, i))
         script = posture_orders(postures, repeats, rng)
-        out.append(build_session(ds, wearer, script, seconds=seconds, skip_s=skip_s, order=i, seed=seed,
+        out.append(build_log(ds, wearer, script, seconds=seconds, skip_s=skip_s, order=i, seed=seed,
                                  used=used))
     return out
 
@@ -262,7 +262,7 @@ def sessions(ds: Dataset, wearer: str, *, orders: int = ORDERS, repeats: int = R
 
 @dataclass
 class ChainRun:
-    """One session through the chain: per frame, its time, label, confidence and state; the
+    """One log through the chain: per frame, its time, label, confidence and state; the
     robot's commands as (time, action) at each change of action."""
 
     t: list[float]
@@ -351,16 +351,16 @@ def runner_commands(start: float, times: Sequence[float], states: Sequence[str |
     return out
 
 
-def offline(session: Session, model: PostureModel, cfg: PostureConfig,
+def offline(log: ChainLog, model: PostureModel, cfg: PostureConfig,
             frames: Sequence[Frame] | None = None,
             preds: Sequence[Prediction | None] | None = None) -> ChainRun:
-    """The session through the chain's deterministic parts (assembler, model, debouncer, the
+    """The log through the chain's deterministic parts (assembler, model, debouncer, the
     runner's rule), as :func:`service_replay` runs it through the daemon."""
-    fr = session.frames() if frames is None else frames
+    fr = log.frames() if frames is None else frames
     pr = predict(model, fr) if preds is None else preds
     states = debounce(fr, pr, cfg, model.info.min_confidence)
     times = [f.t for f in fr]
-    commands = runner_commands(float(session.t[0]), times, states)
+    commands = runner_commands(float(log.t[0]), times, states)
     return ChainRun(times, [p.label if p else None for p in pr], [p.confidence if p else None for p in pr],
                     states, changes(commands))
 
@@ -392,10 +392,10 @@ async def service_replay_async(log: Path, model: PostureModel, cfg: PostureConfi
                     [r["confidence"] for r in frames], [r["posture"] for r in frames], changes(cmds))
 
 
-def service_replay(session: Session, model: PostureModel, cfg: PostureConfig, workdir: str | Path) -> ChainRun:
-    """The session's .uwblog through the real ``Service``, flat out, to the console robot."""
-    log = session.write(Path(workdir) / f"{session.wearer}-{session.order}.uwblog")
-    return asyncio.run(service_replay_async(log, model, cfg))
+def service_replay(chain_log: ChainLog, model: PostureModel, cfg: PostureConfig, workdir: str | Path) -> ChainRun:
+    """The log's .uwblog through the real ``Service``, flat out, to the console robot."""
+    path = chain_log.write(Path(workdir) / f"{chain_log.wearer}-{chain_log.order}.uwblog")
+    return asyncio.run(service_replay_async(path, model, cfg))
 
 
 # ---- scoring -----------------------------------------------------------------------------------
@@ -414,15 +414,15 @@ class ChainScore:
     unsure_fraction: float = 0.0
 
 
-def score(session: Session, run: ChainRun) -> ChainScore:
+def score(log: ChainLog, run: ChainRun) -> ChainScore:
     times = run.t
-    truth = session.truth(times)
-    since = session.since_change(times)
+    truth = log.truth(times)
+    since = log.since_change(times)
     settled = since >= SETTLE_S - 1e-9
     right = np.array([s == w for s, w in zip(run.state, truth, strict=True)])
     framed = since >= FRAME_SETTLE_S - 1e-9
     label_ok = np.array([lab == w for lab, w in zip(run.label, truth, strict=True)])
-    segs = session.segments
+    segs = log.segments
     starts = np.array([s.start for s in segs])
     seg_of = np.searchsorted(starts, np.asarray(times), side="right") - 1
     st_lat: dict[int, float] = {}
@@ -437,7 +437,7 @@ def score(session: Session, run: ChainRun) -> ChainScore:
         prev = s
     cmd_lat: dict[int, float] = {}
     spurious = 0
-    cmd_truth = session.truth([t for t, _ in run.commands])
+    cmd_truth = log.truth([t for t, _ in run.commands])
     for (t, c), w in zip(run.commands, cmd_truth, strict=True):
         if c in COSTLY and w != c:
             spurious += 1
@@ -462,8 +462,8 @@ def _median(xs: Sequence[float]) -> float | None:
     return round(float(statistics.median(xs)), 3) if xs else None
 
 
-def summarise(sessions_: Sequence[Session], scores: Sequence[ChainScore]) -> dict[str, Any]:
-    """One wearer's figures over their sessions (frame-weighted accuracies, pooled latencies)."""
+def summarise(logs_: Sequence[ChainLog], scores: Sequence[ChainScore]) -> dict[str, Any]:
+    """One wearer's figures over their logs (frame-weighted accuracies, pooled latencies)."""
     n = sum(s.settled_frames for s in scores)
     acc = sum(s.state_accuracy * s.settled_frames for s in scores) / n if n else float("nan")
     fr = float(np.mean([s.frame_accuracy for s in scores]))
@@ -473,8 +473,8 @@ def summarise(sessions_: Sequence[Session], scores: Sequence[ChainScore]) -> dic
     cmd_costly: list[float] = []
     entered: dict[str, bool] = {}
     missed = 0
-    for sess, sc in zip(sessions_, scores, strict=True):
-        for j, seg in enumerate(sess.segments):
+    for lg, sc in zip(logs_, scores, strict=True):
+        for j, seg in enumerate(lg.segments):
             entered.setdefault(seg.posture, False)
             if j in sc.state_latency:
                 entered[seg.posture] = True
@@ -493,7 +493,7 @@ def summarise(sessions_: Sequence[Session], scores: Sequence[ChainScore]) -> dic
         "command_latency_median_s": _median(all_cmd), "command_latency_p95_s": _pct(all_cmd, 95),
         "command_move_latency_median_s": _median(cmd_moves),
         "command_costly_latency_median_s": _median(cmd_costly),
-        "segments": sum(len(s.segments) for s in sessions_),
+        "segments": sum(len(s.segments) for s in logs_),
         "segments_missed": missed,
         "never_entered": sorted(p for p, e in entered.items() if not e),
         "wrong_entries": sum(s.wrong_entries for s in scores),
@@ -503,7 +503,7 @@ def summarise(sessions_: Sequence[Session], scores: Sequence[ChainScore]) -> dic
 
 
 def same(a: ChainRun, b: ChainRun) -> bool:
-    """Two runs of one session agree: frame times, labels, states, and commands (to 1 µs)."""
+    """Two runs of one log agree: frame times, labels, states, and commands (to 1 µs)."""
     def r(x: float) -> float:
         return round(x, 6)
 
@@ -521,31 +521,54 @@ class ChainConfig:
     seconds: float = SECONDS
     skip_s: float = SKIP_S
     enroll_s: float = 3.0
-    service: bool = True  # every session through the real Service (and checked against offline)
+    service: bool = True  # every log through the real Service (and checked against offline)
     seed: int = 0
 
 
 @dataclass
 class WearerRun:
     summary: dict[str, Any]
-    sessions: int
-    service_matches_offline: bool | None  # None: not replayed through the Service
+    logs: int
+    # Frames whose label or state, and commands that, differ between the Service and offline
+    # (None: not replayed through the Service).
+    frames_differing: int | None
+    commands_differing: int | None
+
+    @property
+    def service_matches_offline(self) -> bool | None:
+        if self.frames_differing is None:
+            return None
+        return self.frames_differing == 0 and self.commands_differing == 0
 
 
-def run_sessions(model: PostureModel, sessions_: Sequence[Session], cfg: PostureConfig, workdir: Path,
-                 service: bool = True) -> WearerRun:
-    """The sessions through the chain; with ``service`` through the real Service (figures from
-    its replay) and offline as well, which must agree."""
+def differences(a: ChainRun, b: ChainRun) -> tuple[int, int]:
+    """Frames whose label or state differ, and commands (to 1 µs) in one run and not the other."""
+    from collections import Counter
+
+    frames = sum(1 for x, y, u, v in zip(a.label, b.label, a.state, b.state, strict=False) if x != y or u != v)
+    frames += abs(len(a.t) - len(b.t))
+    ca = Counter((round(t, 6), c) for t, c in a.commands)
+    cb = Counter((round(t, 6), c) for t, c in b.commands)
+    return frames, sum(((ca - cb) + (cb - ca)).values())
+
+
+def run_logs(model: PostureModel, logs_: Sequence[ChainLog], cfg: PostureConfig, workdir: Path,
+             service: bool = True) -> WearerRun:
+    """The logs through the chain; with ``service`` through the real Service (its figures) and
+    offline as well, counting where they differ."""
     scores = []
-    match: bool | None = True if service else None
-    for s in sessions_:
-        off = offline(s, model, cfg)
+    frames_diff: int | None = 0 if service else None
+    cmds_diff: int | None = 0 if service else None
+    for lg in logs_:
+        off = offline(lg, model, cfg)
         run = off
         if service:
-            run = service_replay(s, model, cfg, workdir)
-            match = bool(match and same(off, run))
-        scores.append(score(s, run))
-    return WearerRun(summarise(sessions_, scores), len(sessions_), match)
+            run = service_replay(lg, model, cfg, workdir)
+            f, c = differences(off, run)
+            frames_diff = (frames_diff or 0) + f
+            cmds_diff = (cmds_diff or 0) + c
+        scores.append(score(lg, run))
+    return WearerRun(summarise(logs_, scores), len(logs_), frames_diff, cmds_diff)
 
 
 def export_model(fitted: Any, train: Dataset, path: Path, estimator: str) -> PostureModel:

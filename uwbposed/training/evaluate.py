@@ -480,7 +480,7 @@ def evaluate(ds: Dataset, cfg: EvalConfig, log: Callable[[str], None] | None = N
             results["lowo"][m]["onnx_agreement"] = lat[m]["onnx_agreement"]
             bar.update(1)
         results["latency"] = lat
-    # 5. The whole chain: each fold's model, exported, on its left-out wearer's sessions.
+    # 5. The whole chain: each fold's model, exported, on its left-out wearer's logs.
     if cfg.chain:
         results["chain"] = chain_evaluation(ds, fits, cfg, bar)
     bar.close()
@@ -490,72 +490,95 @@ def evaluate(ds: Dataset, cfg: EvalConfig, log: Callable[[str], None] | None = N
 
 def chain_evaluation(ds: Dataset, fits: dict[str, dict[str, models.Fitted]], cfg: EvalConfig,
                      bar: Any = None) -> dict[str, Any]:
-    """Every chain model's fold on its left-out wearer's sessions through the real Service (and
-    offline, which must agree), with the shipped debouncer (``PostureConfig()``: the model's own
-    threshold); ours also with its fold's own nested choice of debouncer; and each wearer
-    enrolled (``uwbposed enroll``'s method on the first ``enroll_s`` of each recording) on top of
-    ours' fold model, with both debouncers."""
+    """Every chain model's fold on its left-out wearer's logs through the real Service (and
+    offline, which must agree), with the default debouncer (``PostureConfig()``: the model's own
+    threshold, 0.6 for a model without one). Ours twice: *fixed*, the fold refitted with the
+    shipped choice (``ours.Choice()``) and the default debouncer; *nested*, the fold as it chose
+    itself (window, C, stance, temperature, threshold) with its own debouncer. And each wearer
+    enrolled (``uwbposed enroll``'s method on the first ``enroll_s`` of each recording), with the
+    default debouncer and with the ours fold's nested one."""
     from uwbposed.posture import PostureConfig
-    from uwbposed.training import chain
+    from uwbposed.training import chain, ours
 
     ccfg = chain.ChainConfig(orders=cfg.chain_orders, seed=cfg.seed)
     shortest = chain.shortest_recording_s(ds)
     if shortest < ccfg.skip_s + ccfg.seconds:
         seconds = shortest - ccfg.skip_s
         if seconds < chain.MIN_SECONDS:
-            return {"skipped": f"recordings of {shortest:.1f} s: sessions need {ccfg.skip_s + chain.MIN_SECONDS:g} s "
+            return {"skipped": f"recordings of {shortest:.1f} s: logs need {ccfg.skip_s + chain.MIN_SECONDS:g} s "
                     "of each"}
         ccfg = chain.ChainConfig(orders=cfg.chain_orders, seed=cfg.seed, seconds=seconds)
     wearers = ds.wearers
     names = [m for m in cfg.chain_models if m in fits]
-    shipped = PostureConfig()
+    defaults = PostureConfig()
     out: dict[str, Any] = {
         "setup": {
             "orders": ccfg.orders, "repeats": ccfg.repeats, "seconds": ccfg.seconds, "skip_s": ccfg.skip_s,
             "enroll_s": ccfg.enroll_s, "settle_s": chain.SETTLE_S, "frame_settle_s": chain.FRAME_SETTLE_S,
-            "robot": chain.ROBOT, "shipped_posture": shipped.model_dump(), "seed": ccfg.seed,
+            "robot": chain.ROBOT, "default_posture": defaults.model_dump(), "seed": ccfg.seed,
+            "fixed_choice": ours.Choice().params(),
         },
-        "models": {}, "enrolled": {}, "service_matches_offline": True,
+        "models": {}, "enrolled": {}, "differing": {},
     }
+
+    def note(name: str, w: str, run: chain.WearerRun) -> None:
+        if run.frames_differing is not None:
+            out["differing"].setdefault(name, {})[w] = {"frames": run.frames_differing,
+                                                        "commands": run.commands_differing}
+
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
-        sessions = {w: chain.sessions(ds, w, orders=ccfg.orders, repeats=ccfg.repeats, seconds=ccfg.seconds,
-                                      skip_s=ccfg.skip_s, seed=ccfg.seed) for w in wearers}
+        logs = {w: chain.logs(ds, w, orders=ccfg.orders, repeats=ccfg.repeats, seconds=ccfg.seconds,
+                              skip_s=ccfg.skip_s, seed=ccfg.seed) for w in wearers}
         bases: dict[str, Any] = {}
         for m in names:
-            per: dict[str, Any] = {"shipped": {}, "nested": {}, "min_confidence": {}}
+            variants: dict[str, Any] = {}
             for w in wearers:
-                fitted = fits[m][w]
                 train = ds.subset(ds.wearer != w)
-                model = chain.export_model(fitted, train, folder / f"{m}-{w}.onnx", f"{m} (fold without {w})")
-                run = chain.run_sessions(model, sessions[w], shipped, folder, ccfg.service)
-                per["shipped"][w] = run.summary
-                per["min_confidence"][w] = model.info.min_confidence
-                out["service_matches_offline"] &= run.service_matches_offline is not False
+                fitted = fits[m][w]
                 posture = fitted.params.get("posture") if isinstance(fitted.params, dict) else None
-                if posture:
-                    nested = PostureConfig(**posture)
-                    per["nested"][w] = chain.run_sessions(model, sessions[w], nested, folder, ccfg.service).summary
-                    per.setdefault("nested_posture", {})[w] = nested.model_dump()
                 if m == "ours":
-                    bases[w] = (model, PostureConfig(**posture) if posture else None)
+                    fixed = models.fit("ours", train, models.FitOptions(seed=cfg.seed, params=ours.Choice().params()))
+                    fmodel = chain.export_model(fixed, train, folder / f"ours-fixed-{w}.onnx",
+                                                f"ours, fixed choice (fold without {w})")
+                    run = chain.run_logs(fmodel, logs[w], defaults, folder, ccfg.service)
+                    note("ours, fixed", w, run)
+                    variants.setdefault("ours, fixed", {"runs": {}, "min_confidence": {}})
+                    variants["ours, fixed"]["runs"][w] = run.summary
+                    variants["ours, fixed"]["min_confidence"][w] = fmodel.info.min_confidence
+                    model = chain.export_model(fitted, train, folder / f"{m}-{w}.onnx", f"{m} (fold without {w})")
+                    nested = PostureConfig(**posture) if posture else defaults
+                    run = chain.run_logs(model, logs[w], nested, folder, ccfg.service)
+                    note("ours, nested", w, run)
+                    v = variants.setdefault("ours, nested", {"runs": {}, "min_confidence": {}, "posture": {}})
+                    v["runs"][w] = run.summary
+                    v["min_confidence"][w] = model.info.min_confidence
+                    v["posture"][w] = nested.model_dump()
+                    bases[w] = (model, nested)
+                else:
+                    model = chain.export_model(fitted, train, folder / f"{m}-{w}.onnx", f"{m} (fold without {w})")
+                    run = chain.run_logs(model, logs[w], defaults, folder, ccfg.service)
+                    note(m, w, run)
+                    v = variants.setdefault(f"{m}, defaults", {"runs": {}, "min_confidence": {}})
+                    v["runs"][w] = run.summary
+                    v["min_confidence"][w] = model.info.min_confidence
                 if bar is not None:
                     bar.update(1)
                     bar.set_postfix_str(f"chain {m} {w} {run.summary['state_accuracy']:.3f}")
-            if not per["nested"]:
-                del per["nested"]
-            out["models"][m] = per
+            out["models"].update(variants)
         for w in wearers:
             if w not in bases:
                 continue
             base, nested_cfg = bases[w]
             enrolled = chain.enrolled_model(base, ds, w, ccfg.enroll_s, folder / f"enrolled-{w}.onnx", cfg.seed)
-            first = chain.run_sessions(enrolled, sessions[w], shipped, folder, ccfg.service)
-            out["service_matches_offline"] &= first.service_matches_offline is not False
-            row = {"shipped": first.summary, "min_confidence": enrolled.info.min_confidence}
-            if nested_cfg is not None:
-                row["nested"] = chain.run_sessions(enrolled, sessions[w], nested_cfg, folder, ccfg.service).summary
+            row: dict[str, Any] = {"min_confidence": enrolled.info.min_confidence}
+            for name, pc in (("defaults", defaults), ("nested", nested_cfg)):
+                run = chain.run_logs(enrolled, logs[w], pc, folder, ccfg.service)
+                note(f"enrolled, {name}", w, run)
+                row[name] = run.summary
             out["enrolled"][w] = row
             if bar is not None:
                 bar.update(1)
+    out["service_matches_offline"] = all(d["frames"] == 0 and d["commands"] == 0
+                                         for per in out["differing"].values() for d in per.values())
     return out

@@ -11,7 +11,7 @@ Design (``docs/model-research.md``):
   minus the least value seen in the stream, times ``STANCE_SCALE``. Forward and backward widen
   the ankle range by 0.2-0.4 m; wearers' stances differ by as much, so the widening from the
   wearer's own narrowest stance is what generalises. It assumes the stream has seen the feet
-  together (standby, as a session starts) before a step forward or back.
+  together (standby, as a log starts) before a step forward or back.
 - Estimator (``build_ours``): centring, then a **strongly regularised multinomial logistic
   regression on ranges in metres** (no per-feature scaling), its logits divided by a
   **temperature** fitted on inner leave-one-wearer-out folds, so its probabilities are those
@@ -21,11 +21,11 @@ Design (``docs/model-research.md``):
 
 All of it is chosen by **nested selection on the whole chain** (:func:`select`): with three or
 more training wearers, each candidate (window, C, stance baseline or not) is fitted on all but
-one training wearer and that wearer's sessions (``uwbposed.training.chain``) go through the
+one training wearer and that wearer's logs (``uwbposed.training.chain``) go through the
 debouncer; the temperature is fitted on those held-out probabilities; then the candidate,
 threshold and debouncer settings with the best :func:`utility` over the held-out wearers win,
 and the winner is refitted on all training wearers. The held-out wearer of an outer fold never
-influences a choice. With fewer wearers, or recordings too short for sessions, the defaults below.
+influences a choice. With fewer wearers, or recordings too short for logs, the defaults below.
 """
 
 from __future__ import annotations
@@ -43,7 +43,7 @@ from uwbposed.features import FeaturePipeline, FeatureSpec
 from uwbposed.posture import PostureConfig
 
 if TYPE_CHECKING:
-    from uwbposed.training.chain import ChainScore, Session
+    from uwbposed.training.chain import ChainLog, ChainScore
     from uwbposed.training.dataset import Dataset
 
 OURS_WINDOW = 5
@@ -190,13 +190,13 @@ def fit_ours(ds: Dataset, seed: int = 0, params: dict[str, Any] | None = None,
 # ---- selection on the whole chain ------------------------------------------------------------
 
 
-def utility(summary: dict[str, Any], sessions_n: int) -> float:
+def utility(summary: dict[str, Any], logs_n: int) -> float:
     """One wearer's chain figures as one number, what the user feels: the state right, minus a
-    spurious takeoff/land (the costly mistake: 0.05 each per session), minus postures shown and
-    never entered (0.02 per missed segment per session), minus wrong postures entered, each a
-    command the wearer did not give (0.002 each per session), minus latency over the targets (a
+    spurious takeoff/land (the costly mistake: 0.05 each per log), minus postures shown and
+    never entered (0.02 per missed segment per log), minus wrong postures entered, each a
+    command the wearer did not give (0.002 each per log), minus latency over the targets (a
     move 0.4 s, takeoff/land 1.2 s from the change: 0.1 per second over)."""
-    per = max(sessions_n, 1)
+    per = max(logs_n, 1)
     move = summary["move_latency_median_s"] if summary["move_latency_median_s"] is not None else 5.0
     costly = summary["costly_latency_median_s"] if summary["costly_latency_median_s"] is not None else 5.0
     return float(summary["state_accuracy"]
@@ -214,18 +214,18 @@ def robust(values: Sequence[float]) -> float:
 
 @dataclass
 class _Held:
-    """One inner held-out wearer: sessions, frames and, per candidate, log-probabilities."""
+    """One inner held-out wearer: logs, frames and, per candidate, log-probabilities."""
 
-    sessions: list[Session]
+    logs: list[ChainLog]
     frames: list[Any]
     X: list[npt.NDArray[np.float32]]
     t: list[npt.NDArray[np.float64]]
     logp: dict[int, list[tuple[npt.NDArray[np.float64], npt.NDArray[np.intp]]]] = field(default_factory=dict)
 
 
-def session_features(spec: FeatureSpec, X: npt.NDArray[np.float32],
+def log_features(spec: FeatureSpec, X: npt.NDArray[np.float32],
                      t: npt.NDArray[np.float64]) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.intp]]:
-    """A session's features as the daemon's stream makes them (one run, running baseline)."""
+    """A log's features as the daemon's stream makes them (one run, running baseline)."""
     return FeaturePipeline(spec).transform(X, t)
 
 
@@ -239,12 +239,12 @@ def _softmax(logp: npt.NDArray[np.float64], temperature: float) -> npt.NDArray[n
 
 def chain_scores(held: _Held, cand: int, temperature: float, cfg: PostureConfig,
                  classes: Sequence[str]) -> list[ChainScore]:
-    """The candidate's probabilities through the debouncer and the runner's rule, per session."""
+    """The candidate's probabilities through the debouncer and the runner's rule, per log."""
     from uwbposed.training import chain
     from uwbposed.types import Prediction
 
     out = []
-    for sess, frames, t, (logp, keep) in zip(held.sessions, held.frames, held.t, held.logp[cand], strict=True):
+    for lg, frames, t, (logp, keep) in zip(held.logs, held.frames, held.t, held.logp[cand], strict=True):
         P = _softmax(logp, temperature)
         lab = P.argmax(axis=1)
         conf = P[np.arange(len(P)), lab]
@@ -255,18 +255,18 @@ def chain_scores(held: _Held, cand: int, temperature: float, cfg: PostureConfig,
         times = t.tolist()
         run = chain.ChainRun(times, [p.label if p else None for p in preds],
                              [p.confidence if p else None for p in preds], states,
-                             chain.changes(chain.runner_commands(float(sess.t[0]), times, states)))
-        out.append(chain.score(sess, run))
+                             chain.changes(chain.runner_commands(float(lg.t[0]), times, states)))
+        out.append(chain.score(lg, run))
     return out
 
 
 def _temperature(helds: Sequence[_Held], cand: int, classes: Sequence[str]) -> float:
-    """The temperature of least log-loss on the held-out wearers' settled session frames."""
+    """The temperature of least log-loss on the held-out wearers' settled log frames."""
     rows, labels = [], []
     for h in helds:
-        for sess, t, (logp, keep) in zip(h.sessions, h.t, h.logp[cand], strict=True):
-            since = sess.since_change(t[keep].tolist())
-            truth = sess.truth(t[keep].tolist())
+        for lg, t, (logp, keep) in zip(h.logs, h.t, h.logp[cand], strict=True):
+            since = lg.since_change(t[keep].tolist())
+            truth = lg.truth(t[keep].tolist())
             ok = (since >= 1.0) & np.array([w is not None for w in truth])
             rows.append(logp[ok])
             labels.append(np.array([classes.index(w) for w, o in zip(truth, ok, strict=True) if o], np.intp))
@@ -282,7 +282,7 @@ def _temperature(helds: Sequence[_Held], cand: int, classes: Sequence[str]) -> f
 
 
 def can_select(ds: Dataset) -> bool:
-    """Enough wearers for inner folds, and recordings long enough for sessions."""
+    """Enough wearers for inner folds, and recordings long enough for logs."""
     from uwbposed.training import chain
 
     if len(ds.wearers) < MIN_SELECTION_WEARERS:
@@ -308,16 +308,16 @@ def select(ds: Dataset, seed: int = 0, quick: bool = False) -> Choice:
     classes = list(ds.classes)
     helds: dict[str, _Held] = {}
     for w in ds.wearers:
-        sess = chain.sessions(ds, w, orders=INNER_ORDERS, seed=seed)
-        frames = [s.frames() for s in sess]
-        h = _Held(sess, frames, [np.array([f.values for f in fr], np.float32) for fr in frames],
+        lg = chain.logs(ds, w, orders=INNER_ORDERS, seed=seed)
+        frames = [s.frames() for s in lg]
+        h = _Held(lg, frames, [np.array([f.values for f in fr], np.float32) for fr in frames],
                   [np.array([f.t for f in fr], np.float64) for fr in frames])
         rest = ds.subset(ds.wearer != w)
         for i, cand in enumerate(cands):
             spec, est = _fit(rest, Choice(cand.window, cand.c, cand.stance), seed)
             per = []
             for X, t in zip(h.X, h.t, strict=True):
-                F, keep = session_features(spec, X, t)
+                F, keep = log_features(spec, X, t)
                 # log-probabilities at temperature 1 (the fit's own): any temperature from them
                 per.append((np.asarray(est.predict_log_proba(F), np.float64), keep))
             h.logp[i] = per
@@ -329,7 +329,7 @@ def select(ds: Dataset, seed: int = 0, quick: bool = False) -> Choice:
         temp = _temperature(held, i, classes)
         for thr in THRESHOLDS:
             cfg = REFERENCE_POSTURE.model_copy(update={"min_confidence": thr})
-            u = [utility(chain.summarise(h.sessions, chain_scores(h, i, temp, cfg, classes)), len(h.sessions))
+            u = [utility(chain.summarise(h.logs, chain_scores(h, i, temp, cfg, classes)), len(h.logs))
                  for h in held]
             r = robust(u)
             table.append({"window": cand.window, "C": cand.c, "stance": cand.stance, "temperature": temp,
@@ -343,7 +343,7 @@ def select(ds: Dataset, seed: int = 0, quick: bool = False) -> Choice:
     best_p: tuple[float, PostureConfig] | None = None
     for cfg in POSTURE_GRID:
         cfg = cfg.model_copy(update={"min_confidence": thr})
-        u = [utility(chain.summarise(h.sessions, chain_scores(h, i, temp, cfg, classes)), len(h.sessions))
+        u = [utility(chain.summarise(h.logs, chain_scores(h, i, temp, cfg, classes)), len(h.logs))
              for h in held]
         r = robust(u)
         posture_table.append({"posture": cfg.model_dump(exclude={"min_confidence", "long_hold", "gap_s"}),

@@ -89,8 +89,8 @@ def chain_rows(name: str, per_wearer: dict[str, dict[str, Any]]) -> list[str]:
 
 
 def chain_markdown(results: dict[str, Any]) -> list[str]:
-    """The whole-chain section: every chain model zero-shot with the shipped debouncer, ours with
-    its folds' own (nested) choices, and the wearers enrolled."""
+    """The whole-chain section: every chain model zero-shot with the default debouncer, ours with
+    the shipped choice (fixed) and with its folds' own (nested) choices, the wearers enrolled."""
     ch = results.get("chain")
     if not ch:
         return []
@@ -98,50 +98,63 @@ def chain_markdown(results: dict[str, Any]) -> list[str]:
         return ["## The whole chain", "", f"Not run: {ch['skipped']}.", ""]
     st = ch["setup"]
     sep = "|---" * 11 + "|"
+    fixed = st["fixed_choice"]
+    differing = {name: (sum(d["frames"] for d in per.values()), sum(d["commands"] for d in per.values()))
+                 for name, per in ch.get("differing", {}).items()}
+    agree = [n for n, (f, c) in differing.items() if f == 0 and c == 0]
+    disagree = [f"{n} ({f} frames, {c} commands)" for n, (f, c) in differing.items() if f or c]
     md = [
         "## The whole chain: what a new wearer gets",
         "",
-        f"Each left-out wearer's recordings as {st['orders']} sessions of {st['repeats']} × 9 postures of "
+        f"Each left-out wearer's recordings as {st['orders']} logs of {st['repeats']} × 9 postures of "
         f"{st['seconds']:g} s in shuffled orders (standby first, no posture twice in a row; stretches from "
         f"{st['skip_s']:g} s into each recording), as the listener's lines with non-range lines mixed in, "
         "replayed flat out through the daemon (`Service`: parser, frame assembler, the fold's model "
-        f"exported to ONNX, debouncer, robot runner) to a console robot with the Tello's fail-safe. "
-        "The same sessions run offline (the chain's deterministic parts) gave the same states and commands: "
-        f"**{ch['service_matches_offline']}**. State accuracy counts unsure as wrong. Latency: from the "
-        "posture change in the log to the first frame in the right state, and to the first command of its "
-        "action (standby's command is the same as unsure's, so it has none). Spurious takeoff/land: those "
-        "commands (from the posture or the fail-safe's land) while another posture was shown.",
+        "exported to ONNX, debouncer, robot runner) to a console robot with the Tello's fail-safe (land after "
+        "10 s of stall). State accuracy counts unsure as wrong. Latency: from the posture change in the log to "
+        "the first frame in the right state, and to the first command of its action (standby's command is the "
+        "same as unsure's, so it has none). Spurious takeoff/land: those commands (from the posture or the "
+        "fail-safe's land) while another posture was shown.",
         "",
-        f"*Shipped*: the default debouncer (`PostureConfig()`: {_posture_text(st['shipped_posture'])}) with the "
-        "model's own threshold (`uwbposed.min_confidence`, 0.6 for a model without one). The shipped defaults "
-        "and ours' recipe were chosen looking at all four wearers, so these rows are fixed-choice. *Nested*: "
-        "each fold's model with its own inner choice (window, C, stance baseline, temperature, threshold and "
-        "debouncer, by leave-one-wearer-out on its three training wearers): the honest estimate.",
+        "The same logs run offline (the chain's deterministic parts) gave the Service's labels, states and "
+        f"commands for {', '.join(agree) or 'none'}"
+        + (f"; not for {', '.join(disagree)}: a tie of the k = 2 neighbours' votes, which onnxruntime breaks "
+           "differently in the Service's chunks and offline's one batch" if disagree else "") + ".",
+        "",
+        f"*defaults*: the default debouncer (`PostureConfig()`: {_posture_text(st['default_posture'])}) with the "
+        "model's own threshold (`uwbposed.min_confidence`; 0.6 for a model without one). *ours, fixed*: each fold "
+        f"refitted with the shipped choice (window {fixed['window']}, C {fixed['C']}, stance baseline "
+        f"{'on' if fixed['stance'] else 'off'}, temperature {fixed['temperature']}, threshold "
+        f"{fixed['min_confidence']}) and the default debouncer; that choice and the defaults were made on all "
+        "four wearers, so this row is fixed-choice (optimistic). *ours, nested*: each fold's model as it chose "
+        "itself by leave-one-wearer-out on its three training wearers (window, C, stance baseline, temperature, "
+        "threshold) with the debouncer it chose there: the honest estimate.",
         "",
         CHAIN_HEAD.format(what="model (zero-shot)"),
         sep,
     ]
-    for m, per in ch["models"].items():
-        md += chain_rows(f"{m}, shipped", per["shipped"])
-    for m, per in ch["models"].items():
-        if "nested" in per:
-            md += chain_rows(f"{m}, nested", per["nested"])
+    for name, v in ch["models"].items():
+        md += chain_rows(name, v["runs"])
     if ch.get("enrolled"):
         md += [
             "",
             f"Enrolled: each wearer through `uwbposed enroll`'s method on the first {st['enroll_s']:g} s of each "
-            "recording (on top of ours' fold model), the same sessions (which start later in each recording):",
+            "recording, the same logs (which start later in each recording); *defaults* as above, *nested* with "
+            "the debouncer the wearer's ours fold chose:",
             "",
             CHAIN_HEAD.format(what="enrolled"),
             sep,
         ]
-        md += chain_rows("shipped", {w: r["shipped"] for w, r in ch["enrolled"].items()})
-        nested = {w: r["nested"] for w, r in ch["enrolled"].items() if "nested" in r}
-        if nested:
-            md += chain_rows("nested", nested)
-    thr = {m: per.get("min_confidence", {}) for m, per in ch["models"].items()}
-    md += ["", "Thresholds carried by the fold models: " + "; ".join(
-        f"{m} " + ", ".join(f"{w} {v}" for w, v in t.items()) for m, t in thr.items()), ""]
+        md += chain_rows("defaults", {w: r["defaults"] for w, r in ch["enrolled"].items()})
+        md += chain_rows("nested", {w: r["nested"] for w, r in ch["enrolled"].items()})
+    thr = {m: v.get("min_confidence", {}) for m, v in ch["models"].items()}
+    md += ["", "Thresholds carried by the fold models (none: 0.6): " + "; ".join(
+        f"{m} " + ", ".join(f"{w} {'none' if t is None else t}" for w, t in per.items()) for m, per in thr.items())]
+    nested = ch["models"].get("ours, nested", {}).get("posture", {})
+    if nested:
+        md += ["", "Debouncers the ours folds chose: " + "; ".join(
+            f"{w} {_posture_text(p)}" for w, p in nested.items())]
+    md.append("")
     return md
 
 
