@@ -205,3 +205,22 @@ def test_evaluate_runs_the_whole_chain(sim: Dataset, tmp_path: Path) -> None:
     text = report.write_report(results, tmp_path / "rep").read_text()
     assert "## The whole chain" in text and "| ours, fixed | person1 |" in text
     json.dumps(results)
+
+
+def test_ours_selects_on_the_whole_chain(sim: Dataset) -> None:
+    """Nested choice on simulated wearers: from the grids, the temperature fitted on untempered
+    inner fits, the final fit's probabilities those logits divided by it."""
+    import dataclasses
+
+    choice = ours.select(sim, quick=True)
+    assert (choice.window, choice.c) == (ours.OURS_WINDOW, ours.OURS_C)
+    assert choice.temperature in ours.TEMPERATURES and choice.min_confidence in ours.THRESHOLDS
+    grid = [p.model_dump(exclude={"min_confidence"}) for p in ours.POSTURE_GRID]
+    assert PostureConfig(**choice.posture).model_dump(exclude={"min_confidence"}) in grid
+    assert choice.inner["wearers"] == list(SIM_WEARERS) and len(choice.inner["candidates"]) == 2 * 4
+    spec, est = ours._fit(sim, choice, 0)
+    _, raw = ours._fit(sim, dataclasses.replace(choice, temperature=1.0), 0)
+    F, _ = ours.features(sim, spec)
+    z = raw.decision_function(F) / choice.temperature
+    p = np.exp(z - z.max(axis=1, keepdims=True))
+    np.testing.assert_allclose(est.predict_proba(F), p / p.sum(axis=1, keepdims=True), rtol=1e-4, atol=1e-7)

@@ -314,7 +314,8 @@ def select(ds: Dataset, seed: int = 0, quick: bool = False) -> Choice:
                   [np.array([f.t for f in fr], np.float64) for fr in frames])
         rest = ds.subset(ds.wearer != w)
         for i, cand in enumerate(cands):
-            spec, est = _fit(rest, Choice(cand.window, cand.c, cand.stance), seed)
+            # Untempered (temperature 1): the temperature is fitted on these logits below.
+            spec, est = _fit(rest, Choice(cand.window, cand.c, cand.stance, temperature=1.0), seed)
             per = []
             for X, t in zip(h.X, h.t, strict=True):
                 F, keep = log_features(spec, X, t)

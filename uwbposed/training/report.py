@@ -118,8 +118,9 @@ def chain_markdown(results: dict[str, Any]) -> list[str]:
         "",
         "The same logs run offline (the chain's deterministic parts) gave the Service's labels, states and "
         f"commands for {', '.join(agree) or 'none'}"
-        + (f"; not for {', '.join(disagree)}: a tie of the k = 2 neighbours' votes, which onnxruntime breaks "
-           "differently in the Service's chunks and offline's one batch" if disagree else "") + ".",
+        + (f"; not for {', '.join(disagree)}: ties of the neighbours' votes (two classes with as many), which "
+           "onnxruntime breaks differently in the Service's chunks and in offline's one batch" if disagree else "")
+        + ".",
         "",
         f"*defaults*: the default debouncer (`PostureConfig()`: {_posture_text(st['default_posture'])}) with the "
         "model's own threshold (`uwbposed.min_confidence`; 0.6 for a model without one). *ours, fixed*: each fold "
