@@ -180,6 +180,7 @@ class FeatureStream:
         self._last_t: float | None = None
         self._max_step = spec.gap_factor / spec.rate_hz
         self._base = np.full(len(spec.baseline), np.inf)  # min of (f - leak t) so far
+        self._cols = tuple(spec.baseline)
 
     def reset(self) -> None:
         self._count = 0
@@ -204,8 +205,16 @@ class FeatureStream:
             return None
         # Slots i+1 .. i+w hold the last w frames, oldest first.
         f = self.pipeline.features_one(self._ring[i + 1 : i + 1 + w])
-        if len(self._base):
-            self._base = self.pipeline.apply_baseline(f[None], np.array([t]), self._base)[0]
+        if self._cols:
+            # apply_baseline for one row in Python floats (the same float64 steps, the same bits):
+            # a live frame's numpy calls would cost 25 µs here.
+            lt = spec.baseline_leak * t
+            base, scale = self._base, spec.baseline_scale
+            for j, c in enumerate(self._cols):
+                raw = float(f[c])
+                least = min(float(base[j]), raw - lt)
+                base[j] = least
+                f[c] = scale * (raw - (least + lt))
         return f
 
     def push_many(self, ts: Sequence[float], rows: Array) -> tuple[Array, list[int]]:
