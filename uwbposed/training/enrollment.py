@@ -603,8 +603,10 @@ def report_markdown(results: dict[str, Any], command: str = "") -> str:
         f"(method `{meta['method']}`, exported to ONNX and run by onnxruntime) and everything is tested "
         f"on the same frames: from {meta['test_from_s']:g} s after each recording's start to its end "
         f"(at least {meta['gap_s']:g} s after the largest enrollment budget; windows never span the gap).",
-        "Debounced: each test recording through `Debouncer(PostureConfig())`, the state compared with "
-        "the truth where it is not None; *unsure* is the fraction of frames where it is None.",
+        "Debounced: each test recording through `Debouncer(PostureConfig())` (the default debouncer, with "
+        "each model's own threshold: its `uwbposed.min_confidence`), the state compared with the truth where "
+        "it is not None; *unsure* is the fraction of frames where it is None. The whole chain (logs of "
+        "shuffled postures through the daemon) is in `report.md`.",
         "",
     ]
     if command:
