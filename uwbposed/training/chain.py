@@ -375,14 +375,25 @@ def changes(commands: Sequence[tuple[float, str]]) -> list[tuple[float, str]]:
 
 
 async def service_replay_async(log: Path, model: PostureModel, cfg: PostureConfig) -> ChainRun:
+    import logging
+
+    import structlog
+
     from uwbposed.config import parse_config
     from uwbposed.service import Service
 
     config = parse_config({"source": {"replay": str(log)}, "posture": cfg.model_dump(), "robots": [dict(ROBOT)]})
     out = io.StringIO()
     svc = Service(config, jsonl=out, model=model, speed=0.0)
-    with contextlib.redirect_stderr(io.StringIO()):
-        await svc.run()
+    # The daemon logs each posture and fail-safe; dozens of replays would bury the evaluation's
+    # output: errors only while it replays, then the logging as it was.
+    before = structlog.get_config()
+    structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.ERROR))
+    try:
+        with contextlib.redirect_stderr(io.StringIO()):  # the console robot's own lines
+            await svc.run()
+    finally:
+        structlog.configure(**before)
     rows = [json.loads(x) for x in out.getvalue().splitlines()]
     frames = [r for r in rows if "posture" in r]
     last = float(frames[-1]["t"]) if frames else float("-inf")

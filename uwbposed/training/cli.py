@@ -121,9 +121,6 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         chain=not args.no_chain,
         chain_orders=args.chain_orders,
     )
-    from uwbposed.logs import setup_logging
-
-    setup_logging("console", "error")  # the chain's replays run the daemon: no log line per posture
     try:
         for name in names:
             models.get(name)
