@@ -158,7 +158,7 @@ def synthetic_dataset(seed: int = 0) -> Dataset:
 
 def test_fit_ours_learns_a_synthetic_task() -> None:
     ds = synthetic_dataset()
-    spec, est, choice = fit_ours(ds, seed=0)  # recordings too short for sessions: the defaults
+    spec, est, choice = fit_ours(ds, seed=0)  # recordings too short for replayed logs: the defaults
     assert choice.inner == {} and spec == ours_spec(N_PAIRS, OURS_WINDOW, stance_column(ds.pairs))
     assert spec.baseline == (ds.pairs.index((4, 5)),)
     from uwbposed.training.ours import features

@@ -26,7 +26,7 @@ DEFAULT_MIN_CONFIDENCE = 0.6
 class PostureConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    # The defaults: chosen on the whole chain (uwbposed evaluate: held-out wearers' sessions through
+    # The defaults: chosen on the whole chain (uwbposed evaluate: held-out wearers' replayed logs through
     # the daemon), with the bundled model, inside the latency targets (k at most 0.4 s of frames,
     # takeoff/land within 1.2 s of the change); docs/model-research.md.
     n: int = Field(6, ge=1, le=200, description="window of recent predictions (frames)")

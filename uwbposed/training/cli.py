@@ -188,5 +188,5 @@ def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
     ev.add_argument("--no-latency", action="store_true")
     ev.add_argument("--no-chain", action="store_true", help="skip the whole-chain replays of each left-out wearer")
     ev.add_argument("--chain-orders", type=int, default=3,
-                    help="sessions (shuffled orders) per left-out wearer in the whole chain (default 3)")
+                    help="replayed logs (shuffled orders) per left-out wearer in the whole chain (default 3)")
     ev.set_defaults(func=cmd_evaluate)
