@@ -140,7 +140,8 @@ def test_model_info_of_the_bundled_model() -> None:
     assert ", ".join(json.loads(info.metadata["uwbposed.training_wearers"])) in r.stdout
     assert f"mean {lowo['mean_accuracy']:.3f}" in r.stdout
     d = json.loads(_run("model", "info", "--json").stdout)
-    assert d["sha256"] == sha and d["classes"] == list(info.classes) and d["features"]["window_frames"] == 30
+    assert d["sha256"] == sha and d["classes"] == list(info.classes)
+    assert d["features"]["window_frames"] == info.spec.window
     assert d["leave_one_wearer_out"]["mean_accuracy"] > 0.5
 
 

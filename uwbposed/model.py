@@ -54,6 +54,9 @@ class ModelInfo:
     pairs: tuple[tuple[int, int], ...]
     spec: FeatureSpec
     metadata: dict[str, str]
+    min_confidence: float | None = None
+    """The model's own debouncer threshold (``uwbposed.min_confidence``), used when the config
+    leaves ``posture.min_confidence`` unset; None: the model carries none."""
     sha256: str | None = None  # of the file, once loaded (PostureModel.load)
 
 
@@ -68,6 +71,12 @@ _SPEC_FIELDS: dict[str, tuple[type, float, float]] = {
     "rate_hz": (float, 0.0, 200.0),  # (numbers: above the least, as frames.rate_hz)
     "gap_factor": (float, 1.0, 100.0),  # (a gap is more than one frame period)
 }
+# ... and those it may have: the stance baseline (features.FeatureSpec), absent from older specs.
+_SPEC_OPTIONAL: dict[str, tuple[type, float, float]] = {
+    "baseline_scale": (float, 0.0, 1000.0),
+    "baseline_leak": (float, -1.0, 1000.0),  # (0, no leak, is in range)
+}
+MAX_BASELINE_COLUMNS = 1000
 
 
 def _json(path: Path, meta: dict[str, str], key: str) -> Any:
@@ -90,9 +99,17 @@ def _node_ids(path: Path, value: Any, key: str) -> list[int]:
 
 def _feature_spec(path: Path, value: Any) -> FeatureSpec:
     where = f"{path}: metadata {META_PREFIX}feature_spec"
-    if not isinstance(value, dict) or set(value) != set(_SPEC_FIELDS):
-        raise ModelError(f"{where}: want an object of {', '.join(_SPEC_FIELDS)}, not {json.dumps(value)[:80]}")
-    for name, (kind, lo, hi) in _SPEC_FIELDS.items():
+    allowed = {*_SPEC_FIELDS, *_SPEC_OPTIONAL, "baseline"}
+    if not isinstance(value, dict) or not set(_SPEC_FIELDS) <= set(value) <= allowed:
+        raise ModelError(f"{where}: want an object of {', '.join(_SPEC_FIELDS)} (and optionally "
+                         f"baseline, {', '.join(_SPEC_OPTIONAL)}), not {json.dumps(value)[:80]}")
+    columns = value.get("baseline", [])
+    if not (isinstance(columns, list) and len(columns) <= MAX_BASELINE_COLUMNS
+            and all(_is_int(c) and 0 <= c < MAX_BASELINE_COLUMNS for c in columns)):
+        raise ModelError(f"{where}: baseline must be a list of feature columns, not {json.dumps(columns)[:40]}")
+    for name, (kind, lo, hi) in (_SPEC_FIELDS | _SPEC_OPTIONAL).items():
+        if name not in value:
+            continue
         x = value[name]
         if kind is str:
             ok, want = isinstance(x, str), "a string"
@@ -102,7 +119,7 @@ def _feature_spec(path: Path, value: Any) -> FeatureSpec:
             ok, want = (_is_int(x) or isinstance(x, float)) and lo < x <= hi, f"a number above {lo:g}, at most {hi:g}"
         if not ok:
             raise ModelError(f"{where}: {name} must be {want}, not {json.dumps(x)[:40]}")
-    return FeatureSpec(**value)
+    return FeatureSpec(**{**value, "baseline": tuple(columns)})
 
 
 def parse_metadata(path: Path, meta: dict[str, str]) -> ModelInfo:
@@ -141,7 +158,16 @@ def parse_metadata(path: Path, meta: dict[str, str]) -> ModelInfo:
         FeaturePipeline(spec)
     except ValueError as exc:
         raise ModelError(f"{path}: {exc}") from None
-    return ModelInfo(path, tuple(classes), nodes, pairs, spec, dict(meta))
+    threshold: float | None = None
+    if META_PREFIX + "min_confidence" in meta:
+        try:
+            threshold = float(meta[META_PREFIX + "min_confidence"])
+        except ValueError:
+            threshold = float("nan")
+        if not 0.0 <= threshold <= 1.0:
+            raise ModelError(f"{path}: {META_PREFIX}min_confidence must be a number in [0, 1], "
+                             f"not {meta[META_PREFIX + 'min_confidence']!r}")
+    return ModelInfo(path, tuple(classes), nodes, pairs, spec, dict(meta), threshold)
 
 
 def _first_line(exc: BaseException) -> str:

@@ -233,7 +233,7 @@ class Service:
         fmt = (make_format(src.format, min_m=src.min_m, max_m=src.max_m, max_one_way_diff_m=src.max_one_way_diff_m)
                if src is not None else make_format("tiers"))
         self.pipeline = Pipeline(fmt, model, nodes, root.frames.rate_hz, root.frames.stale_s,
-                                 Debouncer(root.posture), self.clock)
+                                 Debouncer(root.posture, model.info.min_confidence if model else None), self.clock)
         # config wearer:, else the name a per-wearer model was enrolled for (uwbposed enroll)
         self.pipeline.wearer, mismatch = resolve_wearer(root.wearer, model.info if model else None)
         if mismatch:

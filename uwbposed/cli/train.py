@@ -111,6 +111,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         ablation=not args.no_ablation,
         latency=not args.no_latency,
         n_jobs=args.jobs,
+        chain=not args.no_chain,
+        chain_orders=args.chain_orders,
     )
     try:
         for name in names:
@@ -196,4 +198,7 @@ def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
     ev.add_argument("--no-noise", action="store_true", help="skip the noise-robustness section")
     ev.add_argument("--no-ablation", action="store_true", help="skip the node-ablation section")
     ev.add_argument("--no-latency", action="store_true", help="skip the latency section")
+    ev.add_argument("--no-chain", action="store_true", help="skip the whole-chain replays of each left-out wearer")
+    ev.add_argument("--chain-orders", type=int, default=3,
+                    help="replayed logs (shuffled orders) per left-out wearer in the whole chain (default 3)")
     ev.set_defaults(func=cmd_evaluate)

@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from uwbposed.model import PostureModel
 from uwbposed.training import models
 from uwbposed.training.dataset import Dataset
 
@@ -233,6 +234,10 @@ def measure_latency(fitted: models.Fitted, F: npt.NDArray[np.float32], ds: Datas
 # ---- the whole evaluation -------------------------------------------------------------------
 
 
+CHAIN_SKIP = ("svm", "svm-paper")
+"""Left out of the whole chain: an SVM's probabilities need Platt scaling, five fits more."""
+
+
 @dataclass(frozen=True)
 class EvalConfig:
     models: tuple[str, ...] = ("knn", "svm", "mlp", "ours")
@@ -243,6 +248,12 @@ class EvalConfig:
     ablation: bool = True
     latency: bool = True
     n_jobs: int = N_JOBS
+    chain: bool = True
+    chain_orders: int = 3
+
+    @property
+    def chain_models(self) -> list[str]:
+        return [m for m in self.main_models if m not in CHAIN_SKIP]
 
     @property
     def noise_levels_cm(self) -> tuple[int, ...]:
@@ -321,6 +332,8 @@ def evaluate(ds: Dataset, cfg: EvalConfig, log: Callable[[str], None] | None = N
         )
     if cfg.latency:
         total += len(main_models)
+    if cfg.chain:
+        total += (len(cfg.chain_models) + 1) * len(wearers)
     bar = tqdm(total=total, desc="evaluate", unit="fit", file=sys.stderr, dynamic_ncols=True)
     started = time.time()
     results: dict[str, Any] = {
@@ -345,8 +358,10 @@ def evaluate(ds: Dataset, cfg: EvalConfig, log: Callable[[str], None] | None = N
     tasks: list[tuple[Any, Callable[[], Any]]] = [((m, w), _Fold(m, ds, w, opt)) for m in main_models for w in wearers]
     folds: dict[str, dict[str, FoldResult]] = {m: {} for m in main_models}
     last_fit: dict[str, tuple[models.Fitted, npt.NDArray[np.float32]]] = {}
+    fits: dict[str, dict[str, models.Fitted]] = {m: {} for m in main_models}
     for (m, w), (res, fitted, F) in _run_tasks(tasks, cfg.n_jobs, bar):
         folds[m][w] = res
+        fits[m][w] = fitted
         if w == wearers[-1]:
             last_fit[m] = (fitted, F)
         bar.set_postfix_str(f"{m} {w} {res.accuracy:.3f}")
@@ -466,6 +481,131 @@ def evaluate(ds: Dataset, cfg: EvalConfig, log: Callable[[str], None] | None = N
             results["lowo"][m]["onnx_agreement"] = lat[m]["onnx_agreement"]
             bar.update(1)
         results["latency"] = lat
+    # 5. The whole chain: each fold's model, exported, on its left-out wearer's logs.
+    if cfg.chain:
+        results["chain"] = chain_evaluation(ds, fits, cfg, bar)
     bar.close()
     results["meta"]["duration_s"] = round(time.time() - started, 1)
     return results
+
+
+def chain_evaluation(ds: Dataset, fits: dict[str, dict[str, models.Fitted]], cfg: EvalConfig,
+                     bar: Any = None) -> dict[str, Any]:
+    """Every chain model's fold on its left-out wearer's logs through the real Service (and
+    offline, which must agree), with the default debouncer (``PostureConfig()``: the model's own
+    threshold, 0.6 for a model without one). Ours twice: *fixed*, the fold refitted with the
+    shipped choice (``ours.Choice()``) and the default debouncer; *nested*, the fold as it chose
+    itself (window, C, stance, temperature, threshold) with its own debouncer. And each wearer
+    enrolled (``uwbposed enroll``'s method on the first ``enroll_s`` of each recording), with the
+    default debouncer and with the ours fold's nested one."""
+    from uwbposed.posture import PostureConfig
+    from uwbposed.training import chain, ours
+
+    ccfg = chain.ChainConfig(orders=cfg.chain_orders, seed=cfg.seed)
+    shortest = chain.shortest_recording_s(ds)
+    if shortest < ccfg.skip_s + ccfg.seconds:
+        seconds = shortest - ccfg.skip_s
+        if seconds < chain.MIN_SECONDS:
+            return {"skipped": f"recordings of {shortest:.1f} s: logs need {ccfg.skip_s + chain.MIN_SECONDS:g} s "
+                    "of each"}
+        ccfg = chain.ChainConfig(orders=cfg.chain_orders, seed=cfg.seed, seconds=seconds)
+    wearers = ds.wearers
+    names = [m for m in cfg.chain_models if m in fits]
+    defaults = PostureConfig()
+    out: dict[str, Any] = {
+        "setup": {
+            "orders": ccfg.orders, "repeats": ccfg.repeats, "seconds": ccfg.seconds, "skip_s": ccfg.skip_s,
+            "enroll_s": ccfg.enroll_s, "settle_s": chain.SETTLE_S, "frame_settle_s": chain.FRAME_SETTLE_S,
+            "robot": chain.ROBOT, "default_posture": defaults.model_dump(), "seed": ccfg.seed,
+            "fixed_choice": ours.Choice().params(),
+        },
+        "models": {}, "enrolled": {}, "differing": {},
+    }
+
+    def note(name: str, w: str, run: chain.WearerRun) -> None:
+        if run.frames_differing is not None:
+            out["differing"].setdefault(name, {})[w] = {"frames": run.frames_differing,
+                                                        "commands": run.commands_differing}
+
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = Path(tmp)
+        logs = {w: chain.logs(ds, w, orders=ccfg.orders, repeats=ccfg.repeats, seconds=ccfg.seconds,
+                              skip_s=ccfg.skip_s, seed=ccfg.seed) for w in wearers}
+        bases: dict[str, Any] = {}
+        for m in names:
+            variants: dict[str, Any] = {}
+            for w in wearers:
+                train = ds.subset(ds.wearer != w)
+                fitted = fits[m][w]
+                posture = fitted.params.get("posture") if isinstance(fitted.params, dict) else None
+                if m == "ours":
+                    fixed = models.fit("ours", train, models.FitOptions(seed=cfg.seed, params=ours.Choice().params()))
+                    fmodel = export_model(fixed, train, folder / f"ours-fixed-{w}.onnx",
+                                                f"ours, fixed choice (fold without {w})")
+                    run = chain.run_logs(fmodel, logs[w], defaults, folder, ccfg.service)
+                    note("ours, fixed", w, run)
+                    variants.setdefault("ours, fixed", {"runs": {}, "min_confidence": {}})
+                    variants["ours, fixed"]["runs"][w] = run.summary
+                    variants["ours, fixed"]["min_confidence"][w] = fmodel.info.min_confidence
+                    model = export_model(fitted, train, folder / f"{m}-{w}.onnx", f"{m} (fold without {w})")
+                    nested = PostureConfig(**posture) if posture else defaults
+                    run = chain.run_logs(model, logs[w], nested, folder, ccfg.service)
+                    note("ours, nested", w, run)
+                    v = variants.setdefault("ours, nested", {"runs": {}, "min_confidence": {}, "posture": {}})
+                    v["runs"][w] = run.summary
+                    v["min_confidence"][w] = model.info.min_confidence
+                    v["posture"][w] = nested.model_dump()
+                    bases[w] = (model, nested)
+                else:
+                    model = export_model(fitted, train, folder / f"{m}-{w}.onnx", f"{m} (fold without {w})")
+                    run = chain.run_logs(model, logs[w], defaults, folder, ccfg.service)
+                    note(m, w, run)
+                    v = variants.setdefault(f"{m}, defaults", {"runs": {}, "min_confidence": {}})
+                    v["runs"][w] = run.summary
+                    v["min_confidence"][w] = model.info.min_confidence
+                if bar is not None:
+                    bar.update(1)
+                    bar.set_postfix_str(f"chain {m} {w} {run.summary['state_accuracy']:.3f}")
+            out["models"].update(variants)
+        for w in wearers:
+            if w not in bases:
+                continue
+            base, nested_cfg = bases[w]
+            enrolled = enrolled_model(base, ds, w, ccfg.enroll_s, folder / f"enrolled-{w}.onnx", cfg.seed)
+            row: dict[str, Any] = {"min_confidence": enrolled.info.min_confidence}
+            for name, pc in (("defaults", defaults), ("nested", nested_cfg)):
+                run = chain.run_logs(enrolled, logs[w], pc, folder, ccfg.service)
+                note(f"enrolled, {name}", w, run)
+                row[name] = run.summary
+            out["enrolled"][w] = row
+            if bar is not None:
+                bar.update(1)
+    out["service_matches_offline"] = all(d["frames"] == 0 and d["commands"] == 0
+                                         for per in out["differing"].values() for d in per.values())
+    return out
+
+
+def export_model(fitted: Any, train: Dataset, path: Path, estimator: str) -> PostureModel:
+    """A fitted registry model (a fold's) as the ONNX file the daemon would load."""
+    from uwbposed.features import FeaturePipeline
+    from uwbposed.training import export
+
+    onx = export.to_onnx(fitted.estimator, FeaturePipeline(fitted.spec).n_features)
+    export.set_metadata(onx, export.contract_metadata(
+        train.classes, train.nodes, fitted.spec, wearers=train.wearers, source="uwbposed evaluate (fold)",
+        estimator=estimator, min_confidence=fitted.min_confidence))
+    return PostureModel.load(export.save(onx, path))
+
+
+def enrolled_model(base: PostureModel, ds: Dataset, wearer: str, seconds: float, path: Path,
+                   seed: int = 0) -> PostureModel:
+    """``uwbposed enroll``'s model of the wearer from the first ``seconds`` of each of their
+    recordings (adapt, export with the enrollment metadata, load the file)."""
+    from uwbposed.training import enrollment, export
+
+    enrol_mask, _ = enrollment.split_wearer(ds, wearer, seconds, seconds)
+    enrol = ds.subset(enrol_mask)
+    adapted = enrollment.adapt(base.info, enrol, seed, self_check=False)
+    export.set_metadata(adapted.onnx, enrollment.enrollment_metadata(base.info, adapted.spec, wearer,
+                                                                     adapted.figures, []))
+    return PostureModel.load(export.save(adapted.onnx, path))

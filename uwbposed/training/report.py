@@ -19,8 +19,12 @@ INTENDED_USE = (
 )
 LIMITS = [
     "Trained on four wearers only; accuracy on a new wearer varies a lot between people "
-    "(see the leave-one-wearer-out folds). Record a few minutes of your own postures and train on "
-    "them (`uwbposed record --label`, `uwbposed train`) before relying on it.",
+    "(see the leave-one-wearer-out folds and the whole chain). Enroll each new wearer first "
+    "(`uwbposed enroll`: 3 s of each posture, under a minute): the enrolled model is that "
+    "wearer's own and is the one to fly with.",
+    "A model with a stance baseline (`feature_spec.baseline`) takes the wearer's stance as the "
+    "narrowest ankle range seen since the stream started: stand in standby (feet together) for a "
+    "few seconds after the nodes are on, before stepping forward or back.",
     "Postures were held still while recording; transitions between postures are not in the data "
     "and are misclassified for a moment.",
     "The node ids and their placement must match the training (nodes 2,3 wrists; 4,5 ankles; 6 belly).",
@@ -46,6 +50,118 @@ def headline_table(results: dict[str, Any], models: Sequence[str] | None = None)
             f"{r['mean_balanced_accuracy']:.3f} |"
         )
     return "\n".join(rows)
+
+
+def _lat(r: dict[str, Any], a: str, b: str) -> str:
+    x, y = r.get(a), r.get(b)
+    return "–" if x is None else f"{x:.2f} / {y:.2f}"
+
+
+CHAIN_HEAD = (
+    "| {what} | wearer | state = truth ≥ 1.5 s in | frame acc. ≥ 1 s in | change → state median / p95 (s) | "
+    "moves / takeoff-land median (s) | change → command median / p95 (s) | segments never entered | "
+    "postures never entered | spurious takeoff/land | wrong postures entered |"
+)
+
+
+def chain_rows(name: str, per_wearer: dict[str, dict[str, Any]]) -> list[str]:
+    """Rows of one variant (one per wearer and a summary): the whole chain's figures."""
+    rows = []
+    for i, (w, r) in enumerate(per_wearer.items()):
+        never = ", ".join(r["never_entered"]) or "none"
+        moves = "–" if r["move_latency_median_s"] is None else f"{r['move_latency_median_s']:.2f}"
+        costly = "–" if r["costly_latency_median_s"] is None else f"{r['costly_latency_median_s']:.2f}"
+        rows.append(
+            f"| {name if i == 0 else ''} | {w} | {r['state_accuracy']:.3f} | {r['frame_accuracy']:.3f} | "
+            f"{_lat(r, 'state_latency_median_s', 'state_latency_p95_s')} | {moves} / {costly} | "
+            f"{_lat(r, 'command_latency_median_s', 'command_latency_p95_s')} | "
+            f"{r['segments_missed']} of {r['segments']} | {never} | {r['spurious_costly']} | {r['wrong_entries']} |")
+    vals = list(per_wearer.values())
+    acc = [r["state_accuracy"] for r in vals]
+    fr = [r["frame_accuracy"] for r in vals]
+    rows.append(
+        f"| | **mean / worst** | **{np.mean(acc):.3f} / {np.min(acc):.3f}** | "
+        f"{np.mean(fr):.3f} / {np.min(fr):.3f} | | | | "
+        f"{sum(r['segments_missed'] for r in vals)} of {sum(r['segments'] for r in vals)} | "
+        f"{sum(len(r['never_entered']) for r in vals)} | {sum(r['spurious_costly'] for r in vals)} | "
+        f"{sum(r['wrong_entries'] for r in vals)} |")
+    return rows
+
+
+def chain_markdown(results: dict[str, Any]) -> list[str]:
+    """The whole-chain section: every chain model zero-shot with the default debouncer, ours with
+    the shipped choice (fixed) and with its folds' own (nested) choices, the wearers enrolled."""
+    ch = results.get("chain")
+    if not ch:
+        return []
+    if "skipped" in ch:
+        return ["## The whole chain", "", f"Not run: {ch['skipped']}.", ""]
+    st = ch["setup"]
+    sep = "|---" * 11 + "|"
+    fixed = st["fixed_choice"]
+    differing = {name: (sum(d["frames"] for d in per.values()), sum(d["commands"] for d in per.values()))
+                 for name, per in ch.get("differing", {}).items()}
+    agree = [n for n, (f, c) in differing.items() if f == 0 and c == 0]
+    disagree = [f"{n} ({f} frames, {c} commands)" for n, (f, c) in differing.items() if f or c]
+    md = [
+        "## The whole chain: what a new wearer gets",
+        "",
+        f"Each left-out wearer's recordings as {st['orders']} logs of {st['repeats']} × 9 postures of "
+        f"{st['seconds']:g} s in shuffled orders (standby first, no posture twice in a row; stretches from "
+        f"{st['skip_s']:g} s into each recording), as the listener's lines with non-range lines mixed in, "
+        "replayed flat out through the daemon (`Service`: parser, frame assembler, the fold's model "
+        "exported to ONNX, debouncer, robot runner) to a console robot with the Tello's fail-safe (land after "
+        "10 s of stall). State accuracy counts unsure as wrong. Latency: from the posture change in the log to "
+        "the first frame in the right state, and to the first command of its action (standby's command is the "
+        "same as unsure's, so it has none). Spurious takeoff/land: those commands (from the posture or the "
+        "fail-safe's land) while another posture was shown.",
+        "",
+        "The same logs run offline (the chain's deterministic parts) gave the Service's labels, states and "
+        f"commands for {', '.join(agree) or 'none'}"
+        + (f"; not for {', '.join(disagree)}: ties of the neighbours' votes (two classes with as many), which "
+           "onnxruntime breaks differently in the Service's chunks and in offline's one batch" if disagree else "")
+        + ".",
+        "",
+        f"*defaults*: the default debouncer (`PostureConfig()`: {_posture_text(st['default_posture'])}) with the "
+        "model's own threshold (`uwbposed.min_confidence`; 0.6 for a model without one). *ours, fixed*: each fold "
+        f"refitted with the shipped choice (window {fixed['window']}, C {fixed['C']}, stance baseline "
+        f"{'on' if fixed['stance'] else 'off'}, temperature {fixed['temperature']}, threshold "
+        f"{fixed['min_confidence']}) and the default debouncer; that choice and the defaults were made on all "
+        "four wearers, so this row is fixed-choice (optimistic). *ours, nested*: each fold's model as it chose "
+        "itself by leave-one-wearer-out on its three training wearers (window, C, stance baseline, temperature, "
+        "threshold) with the debouncer it chose there: the honest estimate.",
+        "",
+        CHAIN_HEAD.format(what="model (zero-shot)"),
+        sep,
+    ]
+    for name, v in ch["models"].items():
+        md += chain_rows(name, v["runs"])
+    if ch.get("enrolled"):
+        md += [
+            "",
+            f"Enrolled: each wearer through `uwbposed enroll`'s method on the first {st['enroll_s']:g} s of each "
+            "recording, the same logs (which start later in each recording); *defaults* as above, *nested* with "
+            "the debouncer the wearer's ours fold chose:",
+            "",
+            CHAIN_HEAD.format(what="enrolled"),
+            sep,
+        ]
+        md += chain_rows("defaults", {w: r["defaults"] for w, r in ch["enrolled"].items()})
+        md += chain_rows("nested", {w: r["nested"] for w, r in ch["enrolled"].items()})
+    thr = {m: v.get("min_confidence", {}) for m, v in ch["models"].items()}
+    md += ["", "Thresholds carried by the fold models (none: 0.6): " + "; ".join(
+        f"{m} " + ", ".join(f"{w} {'none' if t is None else t}" for w, t in per.items()) for m, per in thr.items())]
+    nested = ch["models"].get("ours, nested", {}).get("posture", {})
+    if nested:
+        md += ["", "Debouncers the ours folds chose: " + "; ".join(
+            f"{w} {_posture_text(p)}" for w, p in nested.items())]
+    md.append("")
+    return md
+
+
+def _posture_text(p: dict[str, Any]) -> str:
+    return (f"n {p['n']}, k {p['k']}, k_exit {p['k_exit']}, hold {p['hold_s']:g} s, takeoff/land hold "
+            f"{p['long_hold_s']:g} s")
 
 
 def write_model_card(model_path: Path, card: dict[str, Any], evaluation: dict[str, Any] | None = None) -> None:
@@ -118,17 +234,23 @@ def write_model_card(model_path: Path, card: dict[str, Any], evaluation: dict[st
             "evaluate output folder; a copy of the one for this model is in `models/evaluation/`.",
             "",
         ]
+        if ev.get("chain"):
+            lines += [ev["chain"].replace("## The whole chain", "### The whole chain", 1), ""]
     lines += ["## Limits", "", *[f"- {x}" for x in LIMITS], ""]
     model_path.with_suffix(".md").write_text("\n".join(lines))
 
 
 def _evaluation_summary(results: dict[str, Any]) -> dict[str, Any]:
-    return {
+    out = {
         "command": results["meta"].get("command", ""),
         "table": headline_table(results),
         "models": results["meta"].get("models", {}),
         "mean_accuracy": {m: r["mean_accuracy"] for m, r in results["lowo"].items()},
     }
+    if results.get("chain") and "skipped" not in results["chain"]:
+        out["chain"] = "\n".join(chain_markdown(results))
+        out["chain_figures"] = {k: v for k, v in results["chain"].items() if k != "setup"}
+    return out
 
 
 # ---- evaluation report -----------------------------------------------------------------------
@@ -440,6 +562,7 @@ def write_report(results: dict[str, Any], out_dir: str | Path) -> Path:
                 f"{r['stream_us']['median']:.1f} / {r['stream_us']['p99']:.1f} | {r['onnx_agreement']:.4f} |"
             )
         md += ["", f"![latency]({plot_latency(results, out)})", ""]
+    md += chain_markdown(results)
     md += ["Every figure is in `results.json`.", ""]
     path = out / "report.md"
     path.write_text("\n".join(md))
