@@ -322,6 +322,10 @@ async def test_guided_session_through_a_pty(tmp_path: Path, tiny_model: Path, mo
         holds = part.count(f"hold {posture}!")
         assert holds == incomplete + (2 if posture == "up" else 1), (posture, part)
     assert parts["up"].count("r + Enter to re-record") == 2  # re-recorded once on request, then accepted
+    # One Enter a posture: the first is asked for, after that the Enter that keeps a take starts
+    # the next posture (so nine postures fit in a minute).
+    assert text.count("then press Enter") == 1
+    assert "Enter to accept and take the 'up' posture" in parts["standby"]
     # The dead node: nothing complete, and the hint names its pairs.
     m = re.search(r"only 0 of 18 expected frames \(0%\); weak pairs: ([\d\- ]+)\.", parts["down"])
     assert m and {"2-6", "3-6", "4-6", "5-6"} <= set(m.group(1).split()), parts["down"]

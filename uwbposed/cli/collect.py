@@ -30,7 +30,7 @@ def add_commands(sub: Any) -> None:
     p.add_argument("--postures", required=True, help="comma-separated posture names, in the order to record them")
     p.add_argument("--seconds", type=float, default=5.0, help="seconds of each take")
     p.add_argument("--takes", type=int, default=1, help="rounds through the postures (each posture this many takes)")
-    p.add_argument("--countdown", type=float, default=3.0, help="countdown before each take (s)")
+    p.add_argument("--countdown", type=float, default=2.0, help="countdown before each take (s)")
     p.add_argument("--wearer", required=True, help="who wears the nodes (# wearer: header, and their folder)")
     p.add_argument("--output", required=True, type=Path, help="the folder of recordings (made if missing)")
     body = ",".join(map(str, BODY_NODES))

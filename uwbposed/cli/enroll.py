@@ -108,7 +108,8 @@ def add_commands(sub: Any) -> None:
     p.add_argument("--output", required=True, type=Path, help="the wearer's model (.onnx)")
     p.add_argument("--wearer", default=None, help="the wearer's name (default: the recordings' wearer header)")
     p.add_argument("--seconds", type=float, default=3.0, help="guided session: seconds per posture")
-    p.add_argument("--countdown", type=float, default=3.0, help="guided session: countdown before each (s)")
+    p.add_argument("--countdown", type=float, default=2.0,
+                   help="guided session: countdown before each posture, time to move into it (s)")
     add_serial_args(p, required=False, port_help="guided session on this serial device (e.g. /dev/ttyACM0)")
     p.set_defaults(func=cmd_enroll)
 

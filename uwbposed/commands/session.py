@@ -1,8 +1,9 @@
 """A guided recording session on the live port: the wearer is prompted for each posture in turn.
 
-For each take: a prompt (Enter when ready), a countdown, a recording of ``seconds`` with a
-progress bar of the complete frames it got, a check of that count (too few: re-record, naming
-the weak pairs), and a re-record on request; a kept take is written as a labelled ``.uwblog``
+For each take: a countdown, a recording of ``seconds`` with a progress bar of the complete frames
+it got, a check of that count (too few: re-record, naming the weak pairs), and one prompt: Enter
+keeps the take and starts the next (r + Enter records it again), so a posture costs one Enter
+and nine postures of 3 s with the 2 s countdown take under a minute. A kept take is written as a labelled ``.uwblog``
 (``# label:``, ``# wearer:``), as ``uwbposed record --label`` writes one. Before the first, a
 check that the link delivers complete frames of every pair. ``uwbposed enroll --port`` walks the
 wearer through a model's classes with it, ``uwbposed collect`` through a new vocabulary.
@@ -48,7 +49,7 @@ class LinkError(Exception):
 class SessionOptions:
     wearer: str
     seconds: float = 3.0
-    countdown_s: float = 3.0
+    countdown_s: float = 2.0
     min_fraction: float = MIN_COMPLETE_FRACTION
     link_timeout_s: float = LINK_TIMEOUT_S
 
@@ -250,10 +251,14 @@ class Session:
                 w.write(ln.t, ln.text)
         return take.path
 
-    async def _take(self, buf: _PortBuffer, take: Take) -> Path:
-        """Record one take until it is kept (enough frames and accepted, or kept anyway)."""
+    async def _take(self, buf: _PortBuffer, take: Take, asked: bool, then: str | None) -> tuple[Path, bool]:
+        """Record one take until it is kept (enough frames and accepted, or kept anyway). ``asked``:
+        the wearer has already said they are ready (the Enter that accepted the take before).
+        ``then``: the next take's posture, which the Enter that accepts this one also starts, so
+        a posture costs one Enter. Returns the file and whether that Enter started the next."""
         posture = take.posture
-        await self.ask(f"  take the '{posture}' posture, then press Enter: ")
+        if not asked:
+            await self.ask(f"  take the '{posture}' posture, then press Enter: ")
         expected = round(self.o.seconds * self.rate_hz)
         while True:
             lines, frames = await self.record(buf, posture)
@@ -269,15 +274,14 @@ class Session:
                 if answer != "a":
                     self.say("  again:")
                     continue
-            else:
-                answer = await self.ask(
-                    f"  {frames} of {expected} expected frames ({share:.0%}). "
-                    "Enter to accept, r + Enter to re-record: "
-                )
-                if answer == "r":
-                    self.say("  again:")
-                    continue
-            return self.save(take, lines)
+                return self.save(take, lines), False
+            accept = "Enter to accept" if then is None else f"Enter to accept and take the '{then}' posture"
+            answer = await self.ask(
+                f"  {frames} of {expected} expected frames ({share:.0%}). {accept}, r + Enter to re-record: ")
+            if answer == "r":
+                self.say("  again:")
+                continue
+            return self.save(take, lines), then is not None
 
     async def run(self, takes: Sequence[Take], intro: str) -> list[Path]:
         """Every take in turn, after ``intro`` and the link check; the files written."""
@@ -286,10 +290,13 @@ class Session:
         saved: list[Path] = []
         async with _PortBuffer(self.port) as buf:
             await self.check_link(buf)
+            asked = False
             for i, take in enumerate(takes, 1):
                 which = f" (take {take.number} of {take.of})" if take.of > 1 else ""
                 self.say(f"\n[{i}/{len(takes)}] {take.posture}{which}")
-                saved.append(await self._take(buf, take))
+                then = takes[i].posture if i < len(takes) else None
+                path, asked = await self._take(buf, take, asked, then)
+                saved.append(path)
         return saved
 
 
