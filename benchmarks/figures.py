@@ -1,7 +1,10 @@
-"""Run ``uwbposed bench --json`` a few times and write the figures, with the machine they ran on.
+"""Run ``uwbposed bench --json`` a few times and write the figures, with the machine they ran on;
+and put the whole-chain recognition figures of ``uwbposed evaluate`` in the README.
 
     .venv/bin/python benchmarks/figures.py --runs 3            # writes docs/figures.md and README's table
     .venv/bin/python benchmarks/figures.py --from runs.jsonl   # the same from saved runs (one JSON a line)
+    .venv/bin/python benchmarks/figures.py --chain-only        # README's recognition table from
+                                                               # models/evaluation/results.json (make evaluate)
 
 Runs are sequential, each a fresh ``uwbposed bench`` process. The table gives each figure's range
 over the runs and in how many runs it met its target; the README's table (between its
@@ -118,6 +121,47 @@ def readme_table(runs: list[dict[str, Any]], host: dict[str, Any]) -> str:
     return "\n".join(rows)
 
 
+CHAIN_ROWS = (  # (results.json's chain row, what the README calls it)
+    ("knn-paper, defaults", "KNN k=2 Manhattan (the paper's), zero-shot"),
+    ("mlp-paper, defaults", "MLP (100,) (the paper's), zero-shot"),
+    ("ours, nested", "**ours**, zero-shot (nested selection)"),
+    ("enrolled, defaults", "**ours enrolled**, 3 s a posture"),
+)
+
+
+def chain_table(results: dict[str, Any]) -> str:
+    """Per held-out wearer, through the whole chain: posture state = truth >= 1.5 s into each
+    posture; and over the wearers the spurious takeoffs and lands, the postures never entered,
+    and the median latency from a change to the right state."""
+    chain = results["chain"]
+    rows = {**{k: v["runs"] for k, v in chain["models"].items()},
+            "enrolled, defaults": {w: e["defaults"] for w, e in chain["enrolled"].items()}}
+    wearers = sorted(next(iter(rows.values())))
+    head = ("| model | " + " | ".join(wearers) + " | mean / worst | spurious takeoff/land | postures never entered "
+            "| change → state, median: moves / takeoff, land |")
+    out = [head, "|---|" + "---:|" * (len(wearers) + 4)]
+    for key, name in CHAIN_ROWS:
+        runs = rows.get(key)
+        if runs is None:
+            continue
+        acc = [runs[w]["state_accuracy"] for w in wearers]
+        spurious = sum(runs[w]["spurious_costly"] for w in wearers)
+        never = sum(len(runs[w]["never_entered"]) for w in wearers)
+        moves = statistics.median(runs[w]["move_latency_median_s"] for w in wearers)
+        costly = statistics.median(runs[w]["costly_latency_median_s"] for w in wearers)
+        cells = [*(f"{a:.3f}" for a in acc), f"{statistics.mean(acc):.3f} / {min(acc):.3f}", str(spurious), str(never),
+                 f"{moves:.2f} / {costly:.2f} s"]
+        out.append(f"| {name} | " + " | ".join(cells) + " |")
+    setup = chain["setup"]
+    out.append("")
+    out.append(f"Posture state = truth from {setup['settle_s']:g} s into each posture, through the whole chain: each "
+               f"held-out wearer's recordings replayed as {setup['orders']} logs of {9 * setup['repeats']} postures of "
+               f"{setup['seconds']:g} s in shuffled orders, through the daemon's `Service` (parser, frames, model, "
+               f"debouncer, robot runner). `make evaluate` (`{results['meta']['command']}`) writes them with every "
+               "model and per-wearer latencies in [`models/evaluation/report.md`](models/evaluation/report.md).")
+    return "\n".join(out)
+
+
 def replace_between(text: str, begin: str, end: str, body: str) -> str:
     i, j = text.index(begin) + len(begin), text.index(end)
     return text[:i] + "\n" + body + "\n" + text[j:]
@@ -131,7 +175,17 @@ def main() -> int:
     ap.add_argument("--quick", action="store_true", help="bench --quick (a smoke run; do not publish)")
     ap.add_argument("--output", type=Path, default=ROOT / "docs" / "figures.md")
     ap.add_argument("--readme", type=Path, default=ROOT / "README.md")
+    ap.add_argument("--results", type=Path, default=ROOT / "models" / "evaluation" / "results.json",
+                    help="uwbposed evaluate's results.json, for the README's recognition table")
+    ap.add_argument("--chain-only", action="store_true", help="only the recognition table; no bench runs")
     args = ap.parse_args()
+    if args.results.is_file() and args.readme.is_file() and "<!-- chain:begin -->" in args.readme.read_text():
+        table = chain_table(json.loads(args.results.read_text()))
+        args.readme.write_text(replace_between(args.readme.read_text(), "<!-- chain:begin -->", "<!-- chain:end -->",
+                                               table))
+        print(f"updated {args.readme}'s recognition table from {args.results}", file=sys.stderr)
+    if args.chain_only:
+        return 0
     if args.source:
         runs = [json.loads(line) for line in args.source.read_text().splitlines() if line.strip()]
     else:
