@@ -154,11 +154,10 @@ def chain_table(results: dict[str, Any]) -> str:
         out.append(f"| {name} | " + " | ".join(cells) + " |")
     setup = chain["setup"]
     out.append("")
-    out.append(f"Posture state = truth from {setup['settle_s']:g} s into each posture, through the whole chain: each "
-               f"held-out wearer's recordings replayed as {setup['orders']} logs of {9 * setup['repeats']} postures of "
-               f"{setup['seconds']:g} s in shuffled orders, through the daemon's `Service` (parser, frames, model, "
-               f"debouncer, robot runner). `make evaluate` (`{results['meta']['command']}`) writes them with every "
-               "model and per-wearer latencies in [`models/evaluation/report.md`](models/evaluation/report.md).")
+    out.append(f"Posture state = truth from {setup['settle_s']:g} s into each posture: each held-out wearer's "
+               f"recordings as {setup['orders']} shuffled logs of {9 * setup['repeats']} postures of "
+               f"{setup['seconds']:g} s through the daemon's `Service`. `make evaluate` writes it, with every "
+               "model and latency, in [`models/evaluation/report.md`](models/evaluation/report.md).")
     return "\n".join(out)
 
 
