@@ -58,7 +58,7 @@ def test_a_model_needing_nodes_the_config_lacks_is_refused(demo_log: Path, tiny_
 
 
 async def test_lines_at_13_hz_per_pair_give_15_frames_per_second_of_log_time(tmp_path: Path) -> None:
-    """The issue's measure: a log at the firmware's ~13 Hz per pair, garbage mixed in."""
+    """A log at the firmware's ~13 Hz per pair, garbage mixed in."""
     from uwbposed.devtools.simulate import SimOptions, parse_script, simulate
 
     log = tmp_path / "rate.uwblog"

@@ -375,7 +375,7 @@ def _hovered_after_moving(texts: list[str]) -> bool:
     return bool(moving) and "rc 0 0 0 0" in texts[moving[-1]:]
 
 
-# -- the "done when": `uwbposed run`, a pty source, the stand-in Tello on 127.0.0.1 ---------
+# -- `uwbposed run`, a pty source, the stand-in Tello on 127.0.0.1 ------------------------------------------
 @pytest.mark.parametrize("shutdown_action", [None])  # land at shutdown: the test-local UDP robot
 async def test_run_with_standin_tello_stall_hovers_and_sigterm_leaves_it_safe(
         tmp_path: Path, tiny_model: Path, shutdown_action: str | None) -> None:

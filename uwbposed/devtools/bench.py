@@ -42,7 +42,7 @@ from uwbposed.types import POSTURES, Frame
 if TYPE_CHECKING:
     from uwbposed.devtools.standins import Received, StandInTello
 
-# What the issue asks of this machine (2 cores): figure -> (limit, "max" | "min").
+# The targets on a 2-core machine: figure -> (limit, "max" | "min").
 TARGETS: dict[str, tuple[float, str]] = {
     "inference_us_p50": (20.0, "max"),
     "onnx_vs_sklearn_speedup": (20.0, "min"),

@@ -54,7 +54,7 @@ from uwbposed.types import Frame, Prediction, RangeSample
 from uwbposed.uwblog import UwblogWriter
 
 SECONDS = 12.0
-"""Length of each posture in a log: the issue's check on a new wearer used 12 s."""
+"""Length of each posture in a log (12 s: long enough to enter, hold and leave each posture)."""
 REPEATS = 2
 """Each posture this many times per log (18 segments for nine postures)."""
 ORDERS = 3
