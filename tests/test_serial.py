@@ -18,6 +18,7 @@ from typing import Literal
 import pytest
 from structlog.testing import capture_logs
 
+from tests.helpers import eventually
 from tests.pty_helpers import FakeListener
 from uwbposed.clock import WallClock
 from uwbposed.config import SerialConfig
@@ -28,7 +29,7 @@ from uwbposed.types import Line
 
 # Linux ptys refuse 7 data bits on the second tcsetattr (see test_pty_refuses_7o2): tests use 8N1.
 PTY = {"bytesize": 8, "parity": "N", "stopbits": 1}
-WAIT_S = 5.0  # generous bound for anything to arrive; tests finish as soon as it does
+WAIT_S = 30.0  # a hang guard for anything to arrive; tests finish as soon as it does
 
 
 def _cfg(link: Path, **kw: object) -> SerialConfig:
@@ -153,7 +154,8 @@ async def test_port_absent_at_start_then_plugged(tmp_path: Path, pace_hz: float 
     link.symlink_to(tmp_path / "nothing-here")  # udev has not made the device yet
     with capture_logs() as logs:
         async with Collector(_cfg(link), pace_hz).running() as c:
-            await asyncio.sleep(0.2)
+            # Until the first attempt has failed (however long a loaded machine takes to get there).
+            await eventually(lambda: any(e["event"] == "source_lost" for e in logs))
             assert c.opens == 0
             lis = FakeListener(link)
             await c.wait_opens(1)

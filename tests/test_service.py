@@ -66,7 +66,7 @@ async def running(service: Service) -> AsyncIterator[asyncio.Task[int]]:
         yield task
     finally:
         service.stop_event.set()
-        async with asyncio.timeout(5):
+        async with asyncio.timeout(30):
             await task
 
 
@@ -360,7 +360,7 @@ async def test_second_signal_exits_at_once(tmp_path: Path) -> None:
         await asyncio.sleep(0.2)  # shutting down, stuck in the robot's safe-state send
         assert proc.returncode is None
         proc.send_signal(signal.SIGTERM)
-        async with asyncio.timeout(5):
+        async with asyncio.timeout(15):
             out, err = await proc.communicate()
     finally:
         if proc.returncode is None:

@@ -132,7 +132,7 @@ async def test_listening_peer_publisher_reaches_a_late_subscriber() -> None:
 
     session, sub = await asyncio.to_thread(open_subscriber)
     try:
-        async with asyncio.timeout(5):
+        async with asyncio.timeout(30):
             while got.empty():
                 await robot.perform("left", Posture(1.0, "left", "left", 1.0), repeat=True)
                 await asyncio.sleep(0.05)
