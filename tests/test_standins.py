@@ -35,7 +35,8 @@ def _command(*args: str) -> Iterator[subprocess.Popen[str]]:
     finally:
         proc.send_signal(signal.SIGINT)
         try:
-            proc.wait(timeout=WAIT_S)
+            # Read what is left while it stops: a stand-in blocked on a full pipe never would.
+            proc.communicate(timeout=WAIT_S)
         finally:
             proc.kill()
 
