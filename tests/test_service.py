@@ -103,9 +103,12 @@ async def test_replug_resumes_and_needs_a_fresh_confident_posture(tmp_path: Path
         await asyncio.sleep(1.2)
         lis.plug()
         replugged_at = svc.clock.now()
-        await asyncio.sleep(0.3)  # the source's backoff (at most 0.2 s here) before it reopens
-        await feed(lis, up, speed=3.0)
-        await asyncio.sleep(0.3)
+        # After the source's backoff (at most 0.2 s here) it reopens; lines written before that are
+        # not all read, so the posture is fed again until it moved (a hang guard of 10 feeds).
+        for _ in range(10):
+            await feed(lis, up, speed=3.0)
+            if any(c == "up" and t > replugged_at for t, c in _commands(out)):
+                break
     lis.unplug()
     cmds = _commands(out)
     first_leg = [c for t, c in cmds if t < unplugged_at]
