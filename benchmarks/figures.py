@@ -30,9 +30,9 @@ ROOT = Path(__file__).resolve().parent.parent
 FIGURES = (
     ("cpu_percent", "daemon CPU at the live rate (237 lines/s, Tello streaming)", "% of a core"),
     ("line_to_command_ms_p50", "frame complete → setpoint datagram at a stand-in Tello, p50", "ms"),
-    ("line_to_command_ms_p99", "the same, p99", "ms"),
+    ("line_to_command_ms_p99", "frame complete → setpoint datagram at a stand-in Tello, p99", "ms"),
     ("zenoh_line_to_command_ms_p50", "over Zenoh: daemon A's frame complete → daemon B's datagram, p50", "ms"),
-    ("zenoh_line_to_command_ms_p99", "the same, p99", "ms"),
+    ("zenoh_line_to_command_ms_p99", "over Zenoh: daemon A's frame complete → daemon B's datagram, p99", "ms"),
     ("inference_us_p50", "onnxruntime, one frame, p50", "µs"),
     ("ort_floor_us_p50", "onnxruntime's own floor (an Identity graph), p50", "µs"),
     ("sklearn_us_p50", "scikit-learn `predict`, one frame, same model, p50", "µs"),
@@ -114,7 +114,7 @@ def readme_table(runs: list[dict[str, Any]], host: dict[str, Any]) -> str:
         if not values or not runs[0].get("targets", {}).get(key):
             continue
         target, _ = target_text(runs, key)
-        rows.append(f"| {what} | {fmt(statistics.median(values))} {unit} | {target} |")
+        rows.append(f"| {what} | {fmt(statistics.median(values))} {unit} | {target} {unit} |")
     rows.append("")
     rows.append(f"`uwbposed bench --json`, median of {len(runs)} runs on {host['cpu']} ({host['cpus']} CPUs), "
                 f"Python {host['python']}, {host['date']}; ranges in [`docs/figures.md`](docs/figures.md).")
