@@ -277,15 +277,41 @@ def test_baseline_is_the_least_value_so_far_with_its_leak() -> None:
     np.testing.assert_allclose(fixed[:, 7], 4.0 * (raw[:, 7] - 0.5), rtol=1e-6)
 
 
+ANCHORED_SPEC = FeatureSpec(name="quantile_ranks", n_pairs=N_PAIRS, window=3, baseline=(7,), baseline_scale=4.0,
+                            baseline_s=3.0)
+
+
+def test_anchored_baseline_is_the_least_value_of_the_first_seconds() -> None:
+    """With baseline_s, only the rows of each run's first baseline_s seconds (from its first
+    frame, not its first full window) lower the baseline; a run whose first window comes later
+    takes that row's value."""
+    X, t, seg = frames_with_breaks()
+    pipe = FeaturePipeline(ANCHORED_SPEC)
+    raw, keep = pipe.raw_transform(X, t, seg)
+    got, _ = pipe.transform(X, t, seg)
+    for s in np.unique(seg[keep]):
+        m = seg[keep] == s
+        f, tt = raw[m, 7].astype(np.float64), t[keep][m]
+        start = t[seg == s][0]
+        early = tt - start <= 3.0
+        early[0] = True
+        b = np.minimum.accumulate(np.where(early, f, np.inf))
+        np.testing.assert_allclose(got[m, 7], 4.0 * (f - b), atol=1e-5)
+    assert FeatureSpec.from_json(ANCHORED_SPEC.to_json()) == ANCHORED_SPEC
+    assert '"baseline_s"' not in BASELINE_SPEC.to_json()
+
+
+@pytest.mark.parametrize("spec", [BASELINE_SPEC, ANCHORED_SPEC], ids=["running", "anchored"])
 @given(steps=st.lists(st.sampled_from([1 / 15, 0.1, 0.3, 2.0]), min_size=1, max_size=120),
        sizes=st.lists(st.integers(0, 40), min_size=1, max_size=8).filter(any))
 @settings(max_examples=100, deadline=None)
-def test_baseline_streaming_equals_batch_in_any_chunks(steps: list[float], sizes: list[int]) -> None:
+def test_baseline_streaming_equals_batch_in_any_chunks(spec: FeatureSpec, steps: list[float],
+                                                       sizes: list[int]) -> None:
     """push(), push_many() in any chunks and transform() give the same bits; gaps restart the
     window but not the baseline, reset() restarts both."""
     t = 1750000000.0 + np.cumsum(steps)
     X = np.random.default_rng(len(steps)).uniform(0.3, 3.0, (len(t), N_PAIRS)).astype(np.float32)
-    pipe = FeaturePipeline(BASELINE_SPEC)
+    pipe = FeaturePipeline(spec)
     one = pipe.stream()
     expected = [(i, f) for i in range(len(t)) if (f := one.push(float(t[i]), X[i])) is not None]
     many = pipe.stream()

@@ -28,16 +28,20 @@ value of ``f_c`` seen so far in the stream, rising by at most ``baseline_leak`` 
 leak t_i``). For the ankle pair this is the wearer's own stance: with the feet together its
 range is the least it gets, and stepping forward or back widens it by 0.2-0.4 m, while stances
 differ by as much between wearers. UWB ranges are only ever lengthened by the body, so the least
-value is the trustworthy one. The baseline is state of the stream: it restarts at a new segment
-(batch) and at ``reset()`` (a reconnected source, streaming), not at short gaps, and it uses
-only the past. Training may give it instead (``transform(..., baseline=)``: a wearer's own least
-value over all their recordings, which is what a stream's converges to).
+value is the trustworthy one. With ``baseline_s`` > 0 the baseline is *anchored*: only the rows
+of the run's first ``baseline_s`` seconds (from its first frame) lower it, then it stays (the
+daemon starts with the wearer in standby: the anchor is the wearer's own standby stance, and a
+posture held narrower later, or a long session, does not move it). The baseline is state of the
+stream: it restarts at a new segment (batch) and at ``reset()`` (a reconnected source,
+streaming), not at short gaps, and it uses only the past. Training may give it instead
+(``transform(..., baseline=)``: a wearer's own least value, which is what a stream's comes to).
 """
 
 from __future__ import annotations
 
 import itertools
 import json
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 
@@ -146,14 +150,17 @@ class FeatureSpec:
     baseline: tuple[int, ...] = ()  # feature columns made relative to their running least value
     baseline_scale: float = 1.0
     baseline_leak: float = 0.0  # how fast a baseline may rise (units per second)
+    baseline_s: float = 0.0  # > 0: only the run's first baseline_s seconds set the baseline (anchored)
 
     def to_json(self) -> str:
         d = asdict(self)
         if not self.baseline:  # a spec without a baseline reads as it always did
-            for k in ("baseline", "baseline_scale", "baseline_leak"):
+            for k in ("baseline", "baseline_scale", "baseline_leak", "baseline_s"):
                 del d[k]
         else:
             d["baseline"] = list(self.baseline)
+            if not self.baseline_s:  # a running baseline reads as it always did
+                del d["baseline_s"]
         return json.dumps(d, sort_keys=True)
 
     @classmethod
@@ -181,11 +188,13 @@ class FeatureStream:
         self._max_step = spec.gap_factor / spec.rate_hz
         self._base = np.full(len(spec.baseline), np.inf)  # min of (f - leak t) so far
         self._cols = tuple(spec.baseline)
+        self._t0: float | None = None  # the run's first frame (an anchored baseline's start)
 
     def reset(self) -> None:
         self._count = 0
         self._last_t = None
         self._base[:] = np.inf
+        self._t0 = None
 
     def push(self, t: float, values: Array) -> Array | None:
         """The feature row of the window ending at this frame, or None while the window fills."""
@@ -196,6 +205,7 @@ class FeatureStream:
         if self._last_t is not None and t - self._last_t > self._max_step:
             self._count = 0
         self._last_t = t
+        t0 = self._t0 = t if self._t0 is None else self._t0
         w, i = spec.window, self._next
         self._ring[i] = row
         self._ring[i + w] = row
@@ -210,9 +220,12 @@ class FeatureStream:
             # a live frame's numpy calls would cost 25 µs here.
             lt = spec.baseline_leak * t
             base, scale = self._base, spec.baseline_scale
+            # the same test as apply_baseline's
+            # (the columns are set together: an empty baseline is inf in its first)
+            counts = not spec.baseline_s or t - t0 <= spec.baseline_s or float(base[0]) == math.inf
             for j, c in enumerate(self._cols):
                 raw = float(f[c])
-                least = min(float(base[j]), raw - lt)
+                least = min(float(base[j]), raw - lt) if counts else float(base[j])
                 base[j] = least
                 f[c] = scale * (raw - (least + lt))
         return f
@@ -225,6 +238,8 @@ class FeatureStream:
         if n == 0:
             return np.zeros((0, self.pipeline.n_features), np.float32), []
         rows = np.asarray(rows, dtype=np.float32).reshape(n, spec.n_pairs)
+        if self._t0 is None:
+            self._t0 = float(ts[0])
         # The current run's last w-1 frames, oldest first, then the new ones.
         h = min(self._count, w - 1)
         start = (self._next - h) % w
@@ -247,7 +262,8 @@ class FeatureStream:
                 windows = X[(np.asarray(keep) + h)[:, None] + np.arange(-w + 1, 1)[None, :]]
             features = self.pipeline.features(windows)
             if len(self._base):
-                self._base = self.pipeline.apply_baseline(features, np.asarray(ts, np.float64)[keep], self._base)[0]
+                self._base = self.pipeline.apply_baseline(features, np.asarray(ts, np.float64)[keep], self._base,
+                                                          t0=self._t0)[0]
         else:
             features = np.zeros((0, self.pipeline.n_features), np.float32)
         # Leave the ring as push() would have: the run's last `count` frames end at slot w-1.
@@ -274,9 +290,10 @@ class FeaturePipeline:
         self._one = maker(spec.window, spec.n_pairs) if maker is not None else None
         self._n_features = int(self.features(np.ones((1, spec.window, spec.n_pairs), np.float32)).shape[1])
         bad = [c for c in spec.baseline if not 0 <= c < self._n_features]
-        if bad or len(set(spec.baseline)) != len(spec.baseline) or spec.baseline_leak < 0:
+        if bad or len(set(spec.baseline)) != len(spec.baseline) or spec.baseline_leak < 0 or spec.baseline_s < 0:
             raise ValueError(f"feature baseline columns {list(spec.baseline)} must be distinct columns of the "
-                             f"{self._n_features} features, and its leak ({spec.baseline_leak}) >= 0")
+                             f"{self._n_features} features, its leak ({spec.baseline_leak}) and anchor "
+                             f"({spec.baseline_s} s) >= 0")
         self._cols = np.array(spec.baseline, np.intp)
 
     @property
@@ -306,17 +323,24 @@ class FeaturePipeline:
         return FeatureStream(self)
 
     def apply_baseline(self, F: Array, t: npt.NDArray[np.float64], base: npt.NDArray[np.float64],
-                       given: npt.NDArray[np.float64] | None = None
+                       given: npt.NDArray[np.float64] | None = None, t0: float | None = None
                        ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
         """Make the baseline columns of rows ``F`` (times ``t``, one run, in order) relative, in
         place. ``base``: the run's ``min (f - leak t)`` before these rows (inf at its start).
-        ``given``: (rows, columns) baselines to use instead of the running one. Returns the
-        running state after the rows and the baselines used."""
+        ``given``: (rows, columns) baselines to use instead of the running one. ``t0``: the run's
+        first frame (an anchored baseline counts rows up to ``baseline_s`` after it, and the
+        run's first row). Returns the running state after the rows and the baselines used."""
         spec, cols = self.spec, self._cols
         leak = spec.baseline_leak
         raw = F[:, cols].astype(np.float64)
         lt = leak * t[:, None]
-        running = np.minimum.accumulate(np.concatenate([base[None, :], raw - lt]), axis=0)[1:]
+        counts = np.ones(len(t), bool)
+        if spec.baseline_s:
+            counts = t - (t[0] if t0 is None else t0) <= spec.baseline_s
+            if len(t) and np.isinf(base).all():
+                counts[0] = True  # the first row always sets it
+        vals = np.where(counts[:, None], raw - lt, np.inf)
+        running = np.minimum.accumulate(np.concatenate([base[None, :], vals]), axis=0)[1:]
         used = running + lt if given is None else np.asarray(given, np.float64).reshape(raw.shape)
         F[:, cols] = (spec.baseline_scale * (raw - used)).astype(np.float32)
         return (running[-1] if len(running) else base), used
@@ -368,13 +392,17 @@ class FeaturePipeline:
         F = self.features(windows)
         if len(self._cols):
             seg = np.zeros(len(X), np.int64) if segment is None else segment
-            sk, tk = seg[keep], np.asarray(t, np.float64)[keep]
+            tt = np.asarray(t, np.float64)
+            sk, tk = seg[keep], tt[keep]
+            # each segment's first frame: where its run starts
+            first = np.maximum.accumulate(np.where(np.r_[True, np.diff(seg) != 0], np.arange(len(seg)), 0))
             cuts = np.r_[0, np.nonzero(np.diff(sk))[0] + 1, len(keep)]
             start = np.full(len(self._cols), np.inf)
             for lo, hi in itertools.pairwise(cuts.tolist()):
                 part = F[lo:hi]
                 self.apply_baseline(part, tk[lo:hi], start.copy(),
-                                    None if baseline is None else np.asarray(baseline)[keep[lo:hi]])
+                                    None if baseline is None else np.asarray(baseline)[keep[lo:hi]],
+                                    t0=float(tt[first[keep[lo]]]))
                 F[lo:hi] = part
         return F, keep
 

@@ -75,6 +75,7 @@ _SPEC_FIELDS: dict[str, tuple[type, float, float]] = {
 _SPEC_OPTIONAL: dict[str, tuple[type, float, float]] = {
     "baseline_scale": (float, 0.0, 1000.0),
     "baseline_leak": (float, -1.0, 1000.0),  # (0, no leak, is in range)
+    "baseline_s": (float, -1.0, 3600.0),  # (0, a running baseline, is in range)
 }
 MAX_BASELINE_COLUMNS = 1000
 
