@@ -217,7 +217,8 @@ def test_ours_selects_on_the_whole_chain(sim: Dataset) -> None:
     assert choice.temperature in ours.TEMPERATURES and choice.min_confidence in ours.THRESHOLDS
     grid = [p.model_dump(exclude={"min_confidence"}) for p in ours.POSTURE_GRID]
     assert PostureConfig(**choice.posture).model_dump(exclude={"min_confidence"}) in grid
-    assert choice.inner["wearers"] == list(SIM_WEARERS) and len(choice.inner["candidates"]) == 2 * 4
+    assert choice.inner["wearers"] == list(SIM_WEARERS)
+    assert len(choice.inner["candidates"]) == (len(ours.VETOES) + 1) * 4
     spec, est = ours._fit(sim, choice, 0)
     _, raw = ours._fit(sim, dataclasses.replace(choice, temperature=1.0), 0)
     F, _ = ours.features(sim, spec)

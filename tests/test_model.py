@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from uwbposed.model import DEFAULT_MODEL, ModelError, PostureModel, check_nodes
-from uwbposed.training import export, models
+from uwbposed.training import export, models, ours
 from uwbposed.training.dataset import BODY_NODES, Dataset
 from uwbposed.training.train import train
 from uwbposed.types import POSTURES, Frame, pairs_of
@@ -205,7 +205,7 @@ def test_ours_exports_as_one_folded_linear_node_with_sklearns_answers(tmp_path: 
     """StandardScaler + LogisticRegression goes to ONNX as one LinearClassifier (scaling folded
     in, the softmax's L1 renormalisation dropped): scikit-learn's labels and probabilities."""
     ds = synthetic_dataset(seed=4)
-    fitted = models.fit("ours", ds)
+    fitted = models.fit("ours", ds, models.FitOptions(params={**ours.Choice().params(), "veto": None}))
     F, _y = models.features(ds, fitted.spec)
     onx = export.to_onnx(fitted.estimator, F.shape[1])
     assert [n.op_type for n in onx.graph.node] == ["LinearClassifier"]
@@ -214,6 +214,28 @@ def test_ours_exports_as_one_folded_linear_node_with_sklearns_answers(tmp_path: 
     labels, probs = sess.run(None, {export.INPUT_NAME: noisy})
     assert np.mean(labels == fitted.estimator.predict(noisy)) >= 0.999
     np.testing.assert_allclose(probs, fitted.estimator.predict_proba(noisy), atol=1e-5)
+
+
+def test_ours_stance_veto_stops_takeoff_and_land_in_onnx_too() -> None:
+    """With the stance veto, takeoff and land get no probability on rows whose stance feature is
+    over the threshold, the other rows keep the linear model's; ONNX gives scikit-learn's answers."""
+    ds = synthetic_dataset(seed=4)
+    fitted = models.fit("ours", ds, models.FitOptions(params={**ours.Choice().params(), "veto": 0.15}))
+    est = fitted.estimator
+    assert isinstance(est, ours.StanceVeto) and est.column == ds.pairs.index((4, 5))
+    F, _y = models.features(ds, fitted.spec)
+    rows = np.repeat(F[:40], 2, axis=0)
+    rows[1::2, est.column] = ours.STANCE_SCALE * 0.3  # 0.3 m wider than standby: a step
+    rows[0::2, est.column] = ours.STANCE_SCALE * 0.05
+    vetoed = [ds.classes.index(c) for c in ours.VETOED]
+    p = est.predict_proba(rows)
+    assert p[1::2][:, vetoed].max() < 1e-12 and set(est.predict(rows[1::2]).tolist()).isdisjoint(vetoed)
+    np.testing.assert_allclose(p[0::2], est.estimator.predict_proba(rows[0::2]), rtol=1e-6, atol=1e-9)
+    onx = export.to_onnx(est, F.shape[1])
+    assert next(n.op_type for n in onx.graph.node) == "LinearClassifier"
+    labels, probs = export.session(onx).run(None, {export.INPUT_NAME: rows})
+    assert labels.dtype == np.int64 and np.array_equal(labels, est.predict(rows))
+    np.testing.assert_allclose(probs, p, atol=1e-5)
 
 
 def test_other_graphs_are_not_folded() -> None:

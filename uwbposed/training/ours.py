@@ -8,10 +8,14 @@ Design (``docs/model-research.md``):
   blocks the line of sight; a low quantile removes those jumps. The ranks describe the body's
   shape independently of its size and of any common offset.
 - Optionally a **stance baseline** on the ankle pair (``FeatureSpec.baseline``): its quantile
-  minus the least value seen in the stream, times ``STANCE_SCALE``. Forward and backward widen
-  the ankle range by 0.2-0.4 m; wearers' stances differ by as much, so the widening from the
-  wearer's own narrowest stance is what generalises. It assumes the stream has seen the feet
-  together (standby, as a log starts) before a step forward or back.
+  minus the least value of the stream's first ``STANCE_ANCHOR_S`` seconds, times
+  ``STANCE_SCALE``. Forward and backward widen the ankle range by 0.2-0.4 m; wearers' stances
+  differ by as much, so the widening from the wearer's own standby stance is what generalises.
+  It assumes the stream starts with the wearer in standby (as the daemon and a log start).
+- With the stance baseline, optionally a **stance veto** (``StanceVeto``): takeoff and land are
+  impossible while the ankles are more than ``veto`` metres wider than in standby (their
+  probability goes to the other postures). Both are held with the feet together; a body that
+  holds a step forward like another wearer's land no longer lands the drone.
 - Estimator (``build_ours``): centring, then a **strongly regularised multinomial logistic
   regression on ranges in metres** (no per-feature scaling), its logits divided by a
   **temperature** fitted on inner leave-one-wearer-out folds, so its probabilities are those
@@ -20,7 +24,7 @@ Design (``docs/model-research.md``):
   ``uwbposed.min_confidence``).
 
 All of it is chosen by **nested selection on the whole chain** (:func:`select`): with three or
-more training wearers, each candidate (window, C, stance baseline or not) is fitted on all but
+more training wearers, each candidate (window, C, stance baseline or not, veto) is fitted on all but
 one training wearer and that wearer's logs (``uwbposed.training.chain``) go through the
 debouncer; the temperature is fitted on those held-out probabilities; then the candidate,
 threshold and debouncer settings with the best :func:`utility` over the held-out wearers win,
@@ -46,25 +50,35 @@ if TYPE_CHECKING:
     from uwbposed.training.chain import ChainLog, ChainScore
     from uwbposed.training.dataset import Dataset
 
-OURS_WINDOW = 5
-"""Frames in the quantile window (0.33 s at 15 Hz) when no selection is made."""
+OURS_WINDOW = 3
+"""Frames in the quantile window (0.2 s at 15 Hz) when no selection is made."""
 OURS_C = 0.1
 """Inverse regularisation strength of the logistic regression when no selection is made."""
 OURS_MIN_CONFIDENCE = 0.3
 OURS_TEMPERATURE = 0.879
-"""Window 5, C 0.1, stance baseline, temperature 0.879 and threshold 0.3: what :func:`select`
-chose on the four wearers of the dataset (the bundled model's choice), used when no selection
-can be made (too few wearers, short recordings) or as the fixed choice (``params``)."""
+OURS_VETO: float | None = 0.15
+"""Window 3, C 0.1, stance baseline, veto 0.15 m, temperature 0.879 and threshold 0.3: what
+:func:`select` chose on the four wearers of the dataset (the bundled model's choice), used when
+no selection can be made (too few wearers, short recordings) or as the fixed choice (``params``)."""
 STANCE_PAIR = (4, 5)
 STANCE_SCALE = 4.0
 """The stance feature in metres times this: a weight the L2 penalty (per metre) lets it have."""
-STANCE_PERCENTILE = 1.0
-"""Training: a wearer's stance baseline is this percentile of their ankle feature, over all their
-recordings: what a stream's least value comes to."""
+STANCE_ANCHOR_S = 3.0
+"""The stance baseline is the least ankle feature of the stream's first 3 s: the wearer in standby."""
+STANCE_PERCENTILE = 2.0
+"""Training: a wearer's stance baseline is this percentile of their ankle feature over their
+standby recording: what the least of a stream's first 3 s (45 rows of standby) comes to."""
+VETOED = ("takeoff", "land")
+"""The postures the stance veto stops: the manoeuvres, held with the feet together."""
+VETO_PENALTY = 50.0
+"""Subtracted from a vetoed posture's logit: its probability becomes nil (e^-50)."""
 
 WINDOWS = (3, 5, 9)
 CS = (0.1, 0.3)
 STANCE = (True, False)
+VETOES: tuple[float | None, ...] = (None, 0.15, 0.2)
+"""Stance vetoes tried with the stance baseline (m wider than standby; None: no veto). Forward and
+backward widen the ankles by 0.2-0.4 m; takeoff and land by under 0.1 m."""
 THRESHOLDS = (0.3, 0.4, 0.5, 0.6)
 TEMPERATURES = tuple(float(x) for x in np.round(np.geomspace(0.2, 2.0, 15), 3))
 REFERENCE_POSTURE = PostureConfig(n=8, k=6, k_exit=3, hold_s=0.0, long_hold_s=0.8)
@@ -89,17 +103,21 @@ class Choice:
     min_confidence: float = OURS_MIN_CONFIDENCE
     posture: dict[str, Any] = field(default_factory=lambda: REFERENCE_POSTURE.model_dump(exclude={"min_confidence"}))
     inner: dict[str, Any] = field(default_factory=dict)  # the selection's figures
+    veto: float | None = OURS_VETO  # with the stance baseline only
 
     def params(self) -> dict[str, Any]:
-        return {"window": self.window, "C": self.c, "stance": self.stance, "temperature": self.temperature,
-                "min_confidence": self.min_confidence, "posture": dict(self.posture)}
+        return {"window": self.window, "C": self.c, "stance": self.stance, "veto": self.veto,
+                "temperature": self.temperature, "min_confidence": self.min_confidence,
+                "posture": dict(self.posture)}
 
     @classmethod
     def from_params(cls, p: dict[str, Any]) -> Choice:
+        veto = p.get("veto", OURS_VETO)
         return cls(int(p.get("window", OURS_WINDOW)), float(p.get("C", OURS_C)), bool(p.get("stance", True)),
                    float(p.get("temperature", OURS_TEMPERATURE)),
                    float(p.get("min_confidence", OURS_MIN_CONFIDENCE)),
-                   dict(p.get("posture") or REFERENCE_POSTURE.model_dump(exclude={"min_confidence"})))
+                   dict(p.get("posture") or REFERENCE_POSTURE.model_dump(exclude={"min_confidence"})),
+                   veto=None if veto is None else float(veto))
 
 
 def ours_spec(n_pairs: int, window: int = OURS_WINDOW, stance_column: int | None = None) -> FeatureSpec:
@@ -107,7 +125,7 @@ def ours_spec(n_pairs: int, window: int = OURS_WINDOW, stance_column: int | None
     if stance_column is None:
         return FeatureSpec(name="quantile_ranks", n_pairs=n_pairs, window=window)
     return FeatureSpec(name="quantile_ranks", n_pairs=n_pairs, window=window, baseline=(stance_column,),
-                       baseline_scale=STANCE_SCALE)
+                       baseline_scale=STANCE_SCALE, baseline_s=STANCE_ANCHOR_S)
 
 
 def stance_column(pairs: Sequence[tuple[int, int]]) -> int | None:
@@ -134,15 +152,19 @@ def build_ours(seed: int = 0, c: float = OURS_C) -> Any:
 
 def wearer_baseline(ds: Dataset, spec: FeatureSpec) -> npt.NDArray[np.float64] | None:
     """Per frame, its wearer's stance baseline (``STANCE_PERCENTILE`` of their baseline columns
-    over all their frames): the baseline a stream of that wearer comes to. None without one."""
+    over their standby frames if the baseline is anchored and they have some, else over all
+    their frames): the baseline a stream of that wearer comes to. None without one."""
     if not spec.baseline:
         return None
     pipe = FeaturePipeline(spec)
     raw, keep = pipe.raw_transform(ds.X, ds.t, ds.segment)
     out = np.zeros((len(ds.X), len(spec.baseline)))
     cols = list(spec.baseline)
+    standby = ds.y[keep] == ds.classes.index("standby") if "standby" in ds.classes else np.zeros(len(keep), bool)
     for w in ds.wearers:
         m = ds.wearer[keep] == w
+        if spec.baseline_s and (m & standby).any():
+            m &= standby
         if m.any():
             out[ds.wearer == w] = np.percentile(raw[m][:, cols].astype(np.float64), STANCE_PERCENTILE, axis=0)
     return out
@@ -165,7 +187,7 @@ def _fit(ds: Dataset, choice: Choice, seed: int) -> tuple[FeatureSpec, Any]:
         warnings.simplefilter("ignore")  # convergence chatter on tiny data
         est = build_ours(seed, choice.c).fit(F, y)
     temper(est, choice.temperature)
-    return spec, est
+    return spec, vetoed(est, spec, ds.classes, choice.veto)
 
 
 def temper(est: Any, temperature: float) -> None:
@@ -176,6 +198,94 @@ def temper(est: Any, temperature: float) -> None:
     lr.intercept_ = lr.intercept_ / temperature
 
 
+class StanceVeto:
+    """A fitted ``build_ours`` pipeline whose takeoff and land (``VETOED``) are impossible while
+    the stance feature (column ``column``, ``STANCE_SCALE`` per metre) is above ``threshold``:
+    ``VETO_PENALTY`` off their logits. In ONNX, a few nodes after the linear one (:func:`to_onnx`)."""
+
+    def __init__(self, estimator: Any, column: int, threshold: float, vetoed: Sequence[int]) -> None:
+        self.estimator = estimator
+        self.column = column
+        self.threshold = np.float32(threshold)
+        self.vetoed = np.asarray(vetoed, np.intp)  # indices into classes_
+        self.classes_ = estimator.classes_
+
+    def decision_function(self, F: npt.NDArray[np.float32]) -> npt.NDArray[np.float64]:
+        z = np.asarray(self.estimator.decision_function(F), np.float64)
+        wide = np.asarray(F, np.float32)[:, self.column] > self.threshold
+        z[np.ix_(wide, self.vetoed)] -= VETO_PENALTY
+        return z
+
+    def predict_log_proba(self, F: npt.NDArray[np.float32]) -> npt.NDArray[np.float64]:
+        z = self.decision_function(F)
+        z -= z.max(axis=1, keepdims=True)
+        out: npt.NDArray[np.float64] = z - np.log(np.exp(z).sum(axis=1, keepdims=True))
+        return out
+
+    def predict_proba(self, F: npt.NDArray[np.float32]) -> npt.NDArray[np.float64]:
+        out: npt.NDArray[np.float64] = np.exp(self.predict_log_proba(F))
+        return out
+
+    def predict(self, F: npt.NDArray[np.float32]) -> npt.NDArray[Any]:
+        out: npt.NDArray[Any] = self.classes_[self.decision_function(F).argmax(axis=1)]
+        return out
+
+
+def vetoed(est: Any, spec: FeatureSpec, classes: Sequence[str], veto: float | None) -> Any:
+    """``est`` with the stance veto at ``veto`` metres (as it is without a veto or a stance baseline)."""
+    codes = [classes.index(c) for c in VETOED if c in classes]
+    idx = [i for i, c in enumerate(est.classes_.tolist()) if c in codes]
+    if veto is None or not spec.baseline or not idx:
+        return est
+    return StanceVeto(est, spec.baseline[0], STANCE_SCALE * veto, idx)
+
+
+def owns(estimator: Any) -> bool:
+    """The estimators :func:`to_onnx` converts (``export.to_onnx`` asks)."""
+    return isinstance(estimator, StanceVeto)
+
+
+def to_onnx(estimator: StanceVeto, n_features: int) -> Any:
+    """The vetoed pipeline as ONNX: its one linear node's logits, less ``VETO_PENALTY`` on the
+    vetoed classes where the stance column is above the threshold (Gather, Greater, Where, Add),
+    then Softmax (the probabilities) and ArgMax (the label)."""
+    from onnx import helper, numpy_helper
+
+    from uwbposed.training import export
+
+    onx = export.to_onnx(estimator.estimator, n_features)
+    graph = onx.graph
+    nodes = list(graph.node)
+    if [n.op_type for n in nodes] != ["LinearClassifier"]:
+        raise ValueError(f"the stance veto needs one linear node, not {[n.op_type for n in nodes]}")
+    linear = nodes[0]
+    labels = next(a for a in linear.attribute if a.name == "classlabels_ints").ints
+    if list(labels) != list(range(len(labels))):
+        raise ValueError("the stance veto needs the classes as 0..n-1")
+    for a in linear.attribute:
+        if a.name == "post_transform":
+            a.s = b"NONE"
+    label_out, prob_out = linear.output
+    linear.output[0], linear.output[1] = "linear_label", "logits"
+    penalty = np.zeros((1, len(labels)), np.float32)
+    penalty[0, estimator.vetoed] = -VETO_PENALTY
+    graph.initializer.extend([
+        numpy_helper.from_array(np.array([estimator.column], np.int64), "stance_column"),
+        numpy_helper.from_array(np.array(estimator.threshold, np.float32), "stance_veto"),
+        numpy_helper.from_array(penalty, "veto_penalty"),
+        numpy_helper.from_array(np.zeros_like(penalty), "no_penalty"),
+    ])
+    graph.node.extend([
+        helper.make_node("Gather", [linear.input[0], "stance_column"], ["stance"], axis=1),
+        helper.make_node("Greater", ["stance", "stance_veto"], ["wide"]),
+        helper.make_node("Where", ["wide", "veto_penalty", "no_penalty"], ["penalty"]),
+        helper.make_node("Add", ["logits", "penalty"], ["vetoed_logits"]),
+        helper.make_node("Softmax", ["vetoed_logits"], [prob_out], axis=1),
+        helper.make_node("ArgMax", ["vetoed_logits"], [label_out], axis=1, keepdims=0),
+    ])
+    return onx
+
+
 def fit_ours(ds: Dataset, seed: int = 0, params: dict[str, Any] | None = None,
              quick: bool = False) -> tuple[FeatureSpec, Any, Choice]:
     """Choose (nested, :func:`select`; or ``params`` as given) and fit on every frame of ``ds``:
@@ -183,6 +293,8 @@ def fit_ours(ds: Dataset, seed: int = 0, params: dict[str, Any] | None = None,
     choice = Choice.from_params(params) if params is not None else select(ds, seed, quick)
     if choice.stance and stance_column(ds.pairs) is None:
         choice.stance = False
+    if not choice.stance:
+        choice.veto = None
     spec, est = _fit(ds, choice, seed)
     return spec, est, choice
 
@@ -302,7 +414,7 @@ def select(ds: Dataset, seed: int = 0, quick: bool = False) -> Choice:
     if not can_select(ds):
         return Choice()
     grid = ((OURS_WINDOW,), (OURS_C,), STANCE) if quick else (WINDOWS, CS, STANCE)
-    cands = [Choice(w, c, s) for w, c, s in itertools.product(*grid)]
+    cands = [Choice(w, c, s, veto=v) for w, c, s in itertools.product(*grid) for v in (VETOES if s else (None,))]
     if stance_column(ds.pairs) is None:
         cands = [c for c in cands if not c.stance]
     classes = list(ds.classes)
@@ -313,9 +425,14 @@ def select(ds: Dataset, seed: int = 0, quick: bool = False) -> Choice:
         h = _Held(lg, frames, [np.array([f.values for f in fr], np.float32) for fr in frames],
                   [np.array([f.t for f in fr], np.float64) for fr in frames])
         rest = ds.subset(ds.wearer != w)
+        fits: dict[tuple[int, float, bool], tuple[FeatureSpec, Any]] = {}
         for i, cand in enumerate(cands):
             # Untempered (temperature 1): the temperature is fitted on these logits below.
-            spec, est = _fit(rest, Choice(cand.window, cand.c, cand.stance, temperature=1.0), seed)
+            key = (cand.window, cand.c, cand.stance)
+            if key not in fits:
+                fits[key] = _fit(rest, Choice(cand.window, cand.c, cand.stance, temperature=1.0, veto=None), seed)
+            spec, est = fits[key]
+            est = vetoed(est, spec, classes, cand.veto)
             per = []
             for X, t in zip(h.X, h.t, strict=True):
                 F, keep = log_features(spec, X, t)
@@ -333,7 +450,8 @@ def select(ds: Dataset, seed: int = 0, quick: bool = False) -> Choice:
             u = [utility(chain.summarise(h.logs, chain_scores(h, i, temp, cfg, classes)), len(h.logs))
                  for h in held]
             r = robust(u)
-            table.append({"window": cand.window, "C": cand.c, "stance": cand.stance, "temperature": temp,
+            table.append({"window": cand.window, "C": cand.c, "stance": cand.stance, "veto": cand.veto,
+                          "temperature": temp,
                           "min_confidence": thr, "utility": {w: round(x, 4) for w, x in zip(helds, u, strict=True)},
                           "robust": round(r, 4)})
             if best is None or r > best[0] + 1e-12:
@@ -356,4 +474,4 @@ def select(ds: Dataset, seed: int = 0, quick: bool = False) -> Choice:
     return Choice(chosen.window, chosen.c, chosen.stance, temp, thr,
                   best_p[1].model_dump(exclude={"min_confidence"}),
                   {"wearers": list(helds), "candidates": table, "posture": posture_table,
-                   "robust": round(best_p[0], 4)})
+                   "robust": round(best_p[0], 4)}, chosen.veto)

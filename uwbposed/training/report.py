@@ -22,9 +22,11 @@ LIMITS = [
     "(see the leave-one-wearer-out folds and the whole chain). Enroll each new wearer first "
     "(`uwbposed enroll`: 3 s of each posture, under a minute): the enrolled model is that "
     "wearer's own and is the one to fly with.",
-    "A model with a stance baseline (`feature_spec.baseline`) takes the wearer's stance as the "
-    "narrowest ankle range seen since the stream started: stand in standby (feet together) for a "
-    "few seconds after the nodes are on, before stepping forward or back.",
+    "A model with a stance baseline (`feature_spec.baseline`) takes the wearer's stance from the "
+    "first seconds of the stream (`baseline_s`; with none, the narrowest ankle range seen since it "
+    "started): stand in standby (feet together) when the daemon starts or the nodes reconnect, "
+    "for a few seconds, before any other posture. Its stance veto makes takeoff and land "
+    "impossible while the ankles are wider apart than in standby: do them with the feet together.",
     "Postures were held still while recording; transitions between postures are not in the data "
     "and are misclassified for a moment.",
     "The node ids and their placement must match the training (nodes 2,3 wrists; 4,5 ankles; 6 belly).",
@@ -125,11 +127,12 @@ def chain_markdown(results: dict[str, Any]) -> list[str]:
         f"*defaults*: the default debouncer (`PostureConfig()`: {_posture_text(st['default_posture'])}) with the "
         "model's own threshold (`uwbposed.min_confidence`; 0.6 for a model without one). *ours, fixed*: each fold "
         f"refitted with the shipped choice (window {fixed['window']}, C {fixed['C']}, stance baseline "
-        f"{'on' if fixed['stance'] else 'off'}, temperature {fixed['temperature']}, threshold "
+        f"{'on' if fixed['stance'] else 'off'}, stance veto {_veto_text(fixed.get('veto'))}, temperature "
+        f"{fixed['temperature']}, threshold "
         f"{fixed['min_confidence']}) and the default debouncer; that choice and the defaults were made on all "
         "four wearers, so this row is fixed-choice (optimistic). *ours, nested*: each fold's model as it chose "
-        "itself by leave-one-wearer-out on its three training wearers (window, C, stance baseline, temperature, "
-        "threshold) with the debouncer it chose there: the honest estimate.",
+        "itself by leave-one-wearer-out on its three training wearers (window, C, stance baseline, stance veto, "
+        "temperature, threshold) with the debouncer it chose there: the honest estimate.",
         "",
         CHAIN_HEAD.format(what="model (zero-shot)"),
         sep,
@@ -162,6 +165,10 @@ def chain_markdown(results: dict[str, Any]) -> list[str]:
 def _posture_text(p: dict[str, Any]) -> str:
     return (f"n {p['n']}, k {p['k']}, k_exit {p['k_exit']}, hold {p['hold_s']:g} s, takeoff/land hold "
             f"{p['long_hold_s']:g} s")
+
+
+def _veto_text(veto: float | None) -> str:
+    return "off" if veto is None else f"{veto:g} m"
 
 
 def write_model_card(model_path: Path, card: dict[str, Any], evaluation: dict[str, Any] | None = None) -> None:
