@@ -28,10 +28,11 @@ def to_onnx(estimator: Any, n_features: int) -> Any:
 
     from uwbposed.training import ours
 
-    # ours may bring its own converter (custom transformers need one registered).
+    # ours may bring its own converter (custom transformers need one registered); it is given
+    # this function for the parts it wraps.
     custom = getattr(ours, "to_onnx", None)
     if callable(custom) and getattr(ours, "owns", lambda _e: False)(estimator):
-        return custom(estimator, n_features)
+        return custom(estimator, n_features, to_onnx)
     with warnings.catch_warnings():
         # skl2onnx reads SVC.probA_/probB_, which scikit-learn >= 1.9 flags as deprecated.
         warnings.simplefilter("ignore", FutureWarning)

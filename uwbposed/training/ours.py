@@ -36,7 +36,7 @@ from __future__ import annotations
 
 import itertools
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
@@ -245,15 +245,14 @@ def owns(estimator: Any) -> bool:
     return isinstance(estimator, StanceVeto)
 
 
-def to_onnx(estimator: StanceVeto, n_features: int) -> Any:
-    """The vetoed pipeline as ONNX: its one linear node's logits, less ``VETO_PENALTY`` on the
-    vetoed classes where the stance column is above the threshold (Gather, Greater, Where, Add),
-    then Softmax (the probabilities) and ArgMax (the label)."""
+def to_onnx(estimator: StanceVeto, n_features: int, convert: Callable[[Any, int], Any]) -> Any:
+    """The vetoed pipeline as ONNX (``convert``: ``export.to_onnx``, for the pipeline): its one
+    linear node's logits, less ``VETO_PENALTY`` on the vetoed classes where the stance column is
+    above the threshold (Gather, Greater, Where, Add), then Softmax (the probabilities) and
+    ArgMax (the label)."""
     from onnx import helper, numpy_helper
 
-    from uwbposed.training import export
-
-    onx = export.to_onnx(estimator.estimator, n_features)
+    onx = convert(estimator.estimator, n_features)
     graph = onx.graph
     nodes = list(graph.node)
     if [n.op_type for n in nodes] != ["LinearClassifier"]:

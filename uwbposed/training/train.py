@@ -170,10 +170,10 @@ def _describe(estimator: Any) -> str:
     """Step names with their main hyperparameters, e.g. ``StandardScaler -> LogisticRegression(C=0.1)``."""
     from sklearn.pipeline import Pipeline
 
-    from uwbposed.training.ours import StanceVeto
+    from uwbposed.training.ours import STANCE_SCALE, StanceVeto
 
     if isinstance(estimator, StanceVeto):
-        return f"{_describe(estimator.estimator)} -> StanceVeto(threshold={float(estimator.threshold):g})"
+        return f"{_describe(estimator.estimator)} -> StanceVeto({float(estimator.threshold) / STANCE_SCALE:.3g} m)"
     steps = [s for _, s in estimator.steps] if isinstance(estimator, Pipeline) else [estimator]
     keys = ("C", "gamma", "n_neighbors", "metric", "hidden_layer_sizes", "kernel")
     parts = []
