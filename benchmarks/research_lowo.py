@@ -5,8 +5,8 @@
 
 Reads the dataset (never needed by the tests). Prints one Markdown table row per model with
 every fold's accuracy. "nested" rows choose inside each outer fold by an inner leave-one-wearer-out over
-the training wearers only, so the held-out wearer never influences a choice: the first round's
-(median features; window, C, per-feature scaling) and the second round's (feature set median or
+the training wearers only, so the held-out wearer never influences a choice: the median
+features' (window, C, per-feature scaling) and the quantile ranks' (feature set median or
 quantile_ranks; window; C), and ours' own (window, C, stance baseline, temperature, threshold,
 debouncer on the whole chain, ``uwbposed.training.ours.select``). "ours (fixed)" is the shipped
 design. Frame accuracy on the recordings (a stance baseline is the wearer's own); the whole
@@ -100,7 +100,7 @@ def main() -> None:
     parser.add_argument("--cache", type=Path, default=Path("/tmp/ds_body.npz"))
     parser.add_argument("--skip-baselines", action="store_true")
     parser.add_argument("--skip-nested", action="store_true")
-    parser.add_argument("--only-nested2", action="store_true", help="just the fixed and round-2 nested rows")
+    parser.add_argument("--only-nested2", action="store_true", help="the fixed row and the nested quantile ranks")
     args = parser.parse_args()
 
     from sklearn.neighbors import KNeighborsClassifier
@@ -120,11 +120,11 @@ def main() -> None:
     if not (args.skip_nested or args.only_nested2):
         models.append(("ours (nested on the whole chain): fit_ours", lambda d: fit_ours(d, 0)[:2]))
     if not args.only_nested2:
-        models.append(("round 1 shipped: median 30, C 0.1", functools.partial(fit_median_lr, window=30, c=0.1)))
+        models.append(("median 30, C 0.1", functools.partial(fit_median_lr, window=30, c=0.1)))
     if not (args.skip_nested or args.only_nested2):
-        models.append(("round 1 nested (median; window, C, scaling)", fit_nested))
+        models.append(("median nested (window, C, scaling by inner LOWO)", fit_nested))
     if not args.skip_nested:
-        models.append(("round 2 nested (feature set, window, C)", fit_nested2))
+        models.append(("quantile ranks nested (feature set, window, C by inner LOWO)", fit_nested2))
     print(f"| model | {' | '.join(ds.wearers)} | mean | worst |\n|---|{'---|' * (len(ds.wearers) + 2)}")
     for name, fit in models:
         start = time.perf_counter()
