@@ -102,7 +102,8 @@ def simulate(segments: list[Segment], output: str | Path, options: SimOptions | 
     def centre(posture: str) -> np.ndarray:
         p = g["postures"][posture]
         med = p["wearer_medians"][o.body] if o.body else p["median"]
-        return np.asarray(med, float) * o.body_scale
+        out: np.ndarray = np.asarray(med, float) * o.body_scale
+        return out
 
     spread = {k: np.asarray(v["within_wearer_std"], float) for k, v in g["postures"].items()}
     truth = []
