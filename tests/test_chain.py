@@ -218,7 +218,7 @@ def test_ours_selects_on_the_whole_chain(sim: Dataset) -> None:
     grid = [p.model_dump(exclude={"min_confidence"}) for p in ours.POSTURE_GRID]
     assert PostureConfig(**choice.posture).model_dump(exclude={"min_confidence"}) in grid
     assert choice.inner["wearers"] == list(SIM_WEARERS)
-    assert len(choice.inner["candidates"]) == (len(ours.VETOES) + 1) * 4
+    assert len(choice.inner["candidates"]) == (len(ours.VETOES) + 1) * len(ours.HANDS) * 4
     spec, est = ours._fit(sim, choice, 0)
     _, raw = ours._fit(sim, dataclasses.replace(choice, temperature=1.0), 0)
     F, _ = ours.features(sim, spec)

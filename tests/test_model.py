@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+import numpy.typing as npt
 import pytest
 
 from uwbposed.model import DEFAULT_MODEL, ModelError, PostureModel, check_nodes
@@ -201,11 +202,53 @@ def test_bundled_default_model() -> None:
     assert preds[-1] is not None and preds[-1].label in POSTURES
 
 
+@pytest.mark.skipif(not DEFAULT_MODEL.is_file(), reason="no bundled models/default.onnx")
+@pytest.mark.parametrize("body", ["person1", "person2", "person3", "person4"])
+def test_bundled_model_never_lands_with_the_hands_apart(body: str) -> None:
+    """Each recorded body's own land (its median ranges, after 3 s of its standby for the stance
+    anchor) reads as land through the bundled ONNX model; the same land with the wrists apart
+    (wrist-wrist over the two wrist-belly ranges at 1.2: `down`'s shape, hands near the belly)
+    is never takeoff or land once the window holds it."""
+    from uwbposed.devtools.simulate import geometry
+
+    g = geometry()
+    cols = [g["pairs"].index(f"{a}-{b}") for a, b in pairs_of((2, 3, 4, 5, 6))]
+
+    def ranges(posture: str) -> npt.NDArray[np.float32]:
+        return np.asarray(g["postures"][posture]["wearer_medians"][body], np.float32)[cols]
+
+    model = PostureModel.load()
+    stream = model.stream()
+    t = 0.0
+    for _ in range(int(3 * RATE)):
+        stream.push(Frame(t, ranges("standby")))
+        t += 1 / RATE
+    land = ranges("land")
+    labels = []
+    for _ in range(int(2 * RATE)):
+        pred = stream.push(Frame(t, land))
+        t += 1 / RATE
+        labels.append(pred.label if pred else None)
+    assert labels[-1] == "land"
+    pairs = pairs_of((2, 3, 4, 5, 6))
+    wrists, belly = pairs.index((2, 3)), [pairs.index(p) for p in ((2, 6), (3, 6))]
+    apart = land.copy()
+    apart[wrists] = 1.2 * (land[belly[0]] + land[belly[1]])
+    after = []
+    for _ in range(int(2 * RATE)):
+        pred = stream.push(Frame(t, apart))
+        t += 1 / RATE
+        after.append(pred.label if pred else None)
+    held = after[model.info.spec.window:]  # the window holds the new shape only
+    assert None not in held and not {"takeoff", "land"} & set(held), after
+
+
 def test_ours_exports_as_one_folded_linear_node_with_sklearns_answers(tmp_path: Path) -> None:
     """StandardScaler + LogisticRegression goes to ONNX as one LinearClassifier (scaling folded
     in, the softmax's L1 renormalisation dropped): scikit-learn's labels and probabilities."""
     ds = synthetic_dataset(seed=4)
-    fitted = models.fit("ours", ds, models.FitOptions(params={**ours.Choice().params(), "veto": None}))
+    fitted = models.fit("ours", ds, models.FitOptions(params={**ours.Choice().params(), "veto": None,
+                                                                  "hands": False}))
     F, _y = models.features(ds, fitted.spec)
     onx = export.to_onnx(fitted.estimator, F.shape[1])
     assert [n.op_type for n in onx.graph.node] == ["LinearClassifier"]
@@ -220,13 +263,16 @@ def test_ours_stance_veto_stops_takeoff_and_land_in_onnx_too() -> None:
     """With the stance veto, takeoff and land get no probability on rows whose stance feature is
     over the threshold, the other rows keep the linear model's; ONNX gives scikit-learn's answers."""
     ds = synthetic_dataset(seed=4)
-    fitted = models.fit("ours", ds, models.FitOptions(params={**ours.Choice().params(), "veto": 0.15}))
+    fitted = models.fit("ours", ds, models.FitOptions(params={**ours.Choice().params(), "veto": 0.15,
+                                                                  "hands": False}))
     est = fitted.estimator
-    assert isinstance(est, ours.StanceVeto) and est.column == ds.pairs.index((4, 5))
+    assert isinstance(est, ours.StanceVeto) and [g.name for g in est.gates] == ["stance"]
+    column = est.gates[0].num
+    assert column == ds.pairs.index((4, 5))
     F, _y = models.features(ds, fitted.spec)
     rows = np.repeat(F[:40], 2, axis=0)
-    rows[1::2, est.column] = ours.STANCE_SCALE * 0.3  # 0.3 m wider than standby: a step
-    rows[0::2, est.column] = ours.STANCE_SCALE * 0.05
+    rows[1::2, column] = ours.STANCE_SCALE * 0.3  # 0.3 m wider than standby: a step
+    rows[0::2, column] = ours.STANCE_SCALE * 0.05
     vetoed = [ds.classes.index(c) for c in ours.VETOED]
     p = est.predict_proba(rows)
     assert p[1::2][:, vetoed].max() < 1e-12 and set(est.predict(rows[1::2]).tolist()).isdisjoint(vetoed)
@@ -235,6 +281,45 @@ def test_ours_stance_veto_stops_takeoff_and_land_in_onnx_too() -> None:
     assert next(n.op_type for n in onx.graph.node) == "LinearClassifier"
     labels, probs = export.session(onx).run(None, {export.INPUT_NAME: rows})
     assert labels.dtype == np.int64 and np.array_equal(labels, est.predict(rows))
+    np.testing.assert_allclose(probs, p, atol=1e-5)
+
+
+def test_ours_hands_veto_stops_takeoff_and_land_while_the_wrists_are_apart_in_onnx_too() -> None:
+    """The hands veto's threshold lies above every training wearer's own takeoff and land (their
+    99th percentile of wrist-wrist over the wrist-belly sum, plus a margin). Rows over it lose
+    takeoff and land, with the stance veto or alone; rows under both keep the linear model's
+    answer; a zero wrist-belly range gives no NaN; ONNX gives the same labels and probabilities."""
+    ds = synthetic_dataset(seed=4)
+    fitted = models.fit("ours", ds, models.FitOptions(params={**ours.Choice().params(), "veto": 0.15,
+                                                                  "hands": True}))
+    est = fitted.estimator
+    assert isinstance(est, ours.StanceVeto)
+    hands, stance = est.gate("hands"), est.gate("stance")
+    assert hands is not None and stance is not None
+    a, (b, c) = hands.num, hands.den
+    assert (a, b, c) == tuple(ds.pairs.index(p) for p in ours.SPREAD_PAIRS)
+    F, y = models.features(ds, fitted.spec)
+    ratio = ours.spread_ratio(F, (a, b, c))
+    codes = [ds.classes.index(p) for p in ours.VETOED]
+    manoeuvres = np.isin(y, codes)
+    assert manoeuvres.any() and hands.threshold > float(np.percentile(ratio[manoeuvres], 99))
+    assert fitted.params["spread"] == pytest.approx(hands.threshold) and fitted.params["hands"]
+    thr = hands.threshold
+    rows = np.repeat(F[:40], 4, axis=0)
+    den = rows[:, b] + rows[:, c]
+    rows[:, a] = np.where(np.arange(len(rows)) % 2 == 1, (thr + 0.3) * den, (thr - 0.3) * den).clip(0.0)
+    rows[:, stance.num] = np.where(np.arange(len(rows)) % 4 >= 2, ours.STANCE_SCALE * 0.3, ours.STANCE_SCALE * 0.05)
+    rows[3, b] = rows[3, c] = 0.0  # a zero range: the floor, no NaN
+    kept = np.arange(len(rows)) % 4 == 0  # hands together, feet together
+    p = est.predict_proba(rows)
+    assert np.isfinite(p).all()
+    assert p[~kept][:, codes].max() < 1e-12 and set(est.predict(rows[~kept]).tolist()).isdisjoint(codes)
+    np.testing.assert_allclose(p[kept], est.estimator.predict_proba(rows[kept]), rtol=1e-5, atol=1e-9)
+    onx = export.to_onnx(est, F.shape[1])
+    assert [n.op_type for n in onx.graph.node] == ["LinearClassifier", "MatMul", "Add", "Greater", "Cast", "MatMul",
+                                                   "Add", "Softmax", "ArgMax"]
+    labels, probs = export.session(onx).run(None, {export.INPUT_NAME: rows})
+    assert np.array_equal(labels, est.predict(rows))
     np.testing.assert_allclose(probs, p, atol=1e-5)
 
 

@@ -16,6 +16,14 @@ Design (``docs/model-research.md``):
   impossible while the ankles are more than ``veto`` metres wider than in standby (their
   probability goes to the other postures). Both are held with the feet together; a body that
   holds a step forward like another wearer's land no longer lands the drone.
+- A **hands veto** (``hands``): takeoff and land are impossible while the wrists are apart: the
+  wrist-wrist range over the sum of the two wrist-belly ranges (a ratio, the same for every body
+  size) above ``spread``, which is fitted on the training wearers' own takeoff and land frames
+  (the highest of their ``SPREAD_PERCENTILE`` th percentiles, plus ``SPREAD_MARGIN``). Both are
+  held with the hands together; a body that holds ``down`` with its hands nearer than others do
+  no longer lands the drone.
+- The gates are linear tests on the features: in ONNX one matrix product for all of them after
+  the linear node, and one for their penalties (:func:`to_onnx`).
 - Estimator (``build_ours``): centring, then a **strongly regularised multinomial logistic
   regression on ranges in metres** (no per-feature scaling), its logits divided by a
   **temperature** fitted on inner leave-one-wearer-out folds, so its probabilities are those
@@ -54,10 +62,10 @@ OURS_WINDOW = 3
 """Frames in the quantile window (0.2 s at 15 Hz) when no selection is made."""
 OURS_C = 0.1
 """Inverse regularisation strength of the logistic regression when no selection is made."""
-OURS_MIN_CONFIDENCE = 0.3
-OURS_TEMPERATURE = 0.879
+OURS_MIN_CONFIDENCE = 0.4
+OURS_TEMPERATURE = 0.746
 OURS_VETO: float | None = 0.15
-"""Window 3, C 0.1, stance baseline, veto 0.15 m, temperature 0.879 and threshold 0.3: what
+"""Window 3, C 0.1, stance baseline, veto 0.15 m, hands veto, temperature 0.746 and threshold 0.4: what
 :func:`select` chose on the four wearers of the dataset (the bundled model's choice), used when
 no selection can be made (too few wearers, short recordings) or as the fixed choice (``params``)."""
 STANCE_PAIR = (4, 5)
@@ -70,6 +78,15 @@ STANCE_PERCENTILE = 2.0
 standby recording: what the least of a stream's first 3 s (45 rows of standby) comes to."""
 VETOED = ("takeoff", "land")
 """The postures the stance veto stops: the manoeuvres, held with the feet together."""
+SPREAD_PAIRS = ((2, 3), (2, 6), (3, 6))
+"""The hands veto's ranges: wrist-wrist, over the sum of wrist-belly (left, right)."""
+SPREAD_PERCENTILE = 99.0
+SPREAD_MARGIN = 0.05
+"""The hands veto's threshold: the highest training wearer's 99th percentile of the ratio over
+their takeoff and land frames, plus 0.05: no training wearer's manoeuvre is stopped by it."""
+SPREAD_FLOOR = 0.05
+"""The least wrist-belly sum the fitted ratio divides by (m): no ratio blows up on a bad range.
+(The gate itself tests wrist-wrist > threshold x the sum: no division at all.)"""
 VETO_PENALTY = 50.0
 """Subtracted from a vetoed posture's logit: its probability becomes nil (e^-50)."""
 
@@ -79,6 +96,8 @@ STANCE = (True, False)
 VETOES: tuple[float | None, ...] = (None, 0.15, 0.2)
 """Stance vetoes tried with the stance baseline (m wider than standby; None: no veto). Forward and
 backward widen the ankles by 0.2-0.4 m; takeoff and land by under 0.1 m."""
+HANDS: tuple[bool, ...] = (True,)
+"""Hands veto on or off, tried in the selection."""
 THRESHOLDS = (0.3, 0.4, 0.5, 0.6)
 TEMPERATURES = tuple(float(x) for x in np.round(np.geomspace(0.2, 2.0, 15), 3))
 REFERENCE_POSTURE = PostureConfig(n=8, k=6, k_exit=3, hold_s=0.0, long_hold_s=0.8)
@@ -92,6 +111,9 @@ POSTURE_GRID = tuple(
 the grid; selection picks the most accurate and safe setting inside it."""
 INNER_ORDERS = 2
 MIN_SELECTION_WEARERS = 3
+MOVE_LATENCY_WEIGHT = 0.1
+COSTLY_LATENCY_WEIGHT = 0.1
+"""The utility's cost per second of median latency over the targets (a move 0.4 s, takeoff/land 1.2 s)."""
 
 
 @dataclass
@@ -104,20 +126,25 @@ class Choice:
     posture: dict[str, Any] = field(default_factory=lambda: REFERENCE_POSTURE.model_dump(exclude={"min_confidence"}))
     inner: dict[str, Any] = field(default_factory=dict)  # the selection's figures
     veto: float | None = OURS_VETO  # with the stance baseline only
+    hands: bool = True
+    spread: float | None = None  # the hands veto's threshold: fitted when None
 
     def params(self) -> dict[str, Any]:
         return {"window": self.window, "C": self.c, "stance": self.stance, "veto": self.veto,
-                "temperature": self.temperature, "min_confidence": self.min_confidence,
-                "posture": dict(self.posture)}
+                "hands": self.hands, "spread": self.spread, "temperature": self.temperature,
+                "min_confidence": self.min_confidence, "posture": dict(self.posture)}
 
     @classmethod
     def from_params(cls, p: dict[str, Any]) -> Choice:
         veto = p.get("veto", OURS_VETO)
+        spread = p.get("spread")
         return cls(int(p.get("window", OURS_WINDOW)), float(p.get("C", OURS_C)), bool(p.get("stance", True)),
                    float(p.get("temperature", OURS_TEMPERATURE)),
                    float(p.get("min_confidence", OURS_MIN_CONFIDENCE)),
                    dict(p.get("posture") or REFERENCE_POSTURE.model_dump(exclude={"min_confidence"})),
-                   veto=None if veto is None else float(veto))
+                   veto=None if veto is None else float(veto), hands=bool(p.get("hands", spread is not None)),
+                   spread=None if spread is None else float(spread))
+
 
 
 def ours_spec(n_pairs: int, window: int = OURS_WINDOW, stance_column: int | None = None) -> FeatureSpec:
@@ -130,6 +157,16 @@ def ours_spec(n_pairs: int, window: int = OURS_WINDOW, stance_column: int | None
 
 def stance_column(pairs: Sequence[tuple[int, int]]) -> int | None:
     return list(pairs).index(STANCE_PAIR) if STANCE_PAIR in pairs else None
+
+
+def spread_columns(pairs: Sequence[tuple[int, int]]) -> tuple[int, int, int] | None:
+    """The hands veto's feature columns (wrist-wrist, wrist-belly, wrist-belly: the quantiles come
+    first, in pair order), or None without those pairs."""
+    if not all(p in pairs for p in SPREAD_PAIRS):
+        return None
+    a, b, c = (list(pairs).index(p) for p in SPREAD_PAIRS)
+    return a, b, c
+
 
 
 def spec_for(ds: Dataset, choice: Choice) -> FeatureSpec:
@@ -187,7 +224,34 @@ def _fit(ds: Dataset, choice: Choice, seed: int) -> tuple[FeatureSpec, Any]:
         warnings.simplefilter("ignore")  # convergence chatter on tiny data
         est = build_ours(seed, choice.c).fit(F, y)
     temper(est, choice.temperature)
-    return spec, vetoed(est, spec, ds.classes, choice.veto)
+    if choice.hands and choice.spread is None:
+        choice.spread = hands_threshold(ds, spec, F, keep)
+    return spec, vetoed(est, spec, ds.classes, choice.veto, choice.spread if choice.hands else None, ds.pairs)
+
+
+def spread_ratio(F: npt.NDArray[np.float32], cols: tuple[int, int, int]) -> npt.NDArray[np.float32]:
+    """The hands veto's ratio per feature row: wrist-wrist over the sum of the wrist-belly ranges."""
+    a, b, c = cols
+    F = np.asarray(F, np.float32)
+    den = np.maximum(F[:, b] + F[:, c], np.float32(SPREAD_FLOOR))
+    out: npt.NDArray[np.float32] = (F[:, a] / den).astype(np.float32)
+    return out
+
+
+def hands_threshold(ds: Dataset, spec: FeatureSpec, F: npt.NDArray[np.float32],
+                    keep: npt.NDArray[np.intp]) -> float | None:
+    """The hands veto's threshold from training rows ``F`` (``ds``'s frames ``keep``): the highest
+    wearer's ``SPREAD_PERCENTILE`` of the ratio over their takeoff and land rows, plus
+    ``SPREAD_MARGIN``. None without those pairs or those postures."""
+    cols = spread_columns(ds.pairs)
+    codes = [ds.classes.index(c) for c in VETOED if c in ds.classes]
+    if cols is None or not codes or spec.name != "quantile_ranks":
+        return None
+    r = spread_ratio(F, cols)
+    manoeuvre = np.isin(ds.y[keep], codes)
+    per = [float(np.percentile(r[manoeuvre & (ds.wearer[keep] == w)], SPREAD_PERCENTILE))
+           for w in ds.wearers if (manoeuvre & (ds.wearer[keep] == w)).any()]
+    return round(max(per) + SPREAD_MARGIN, 3) if per else None
 
 
 def temper(est: Any, temperature: float) -> None:
@@ -198,23 +262,69 @@ def temper(est: Any, temperature: float) -> None:
     lr.intercept_ = lr.intercept_ / temperature
 
 
-class StanceVeto:
-    """A fitted ``build_ours`` pipeline whose takeoff and land (``VETOED``) are impossible while
-    the stance feature (column ``column``, ``STANCE_SCALE`` per metre) is above ``threshold``:
-    ``VETO_PENALTY`` off their logits. In ONNX, a few nodes after the linear one (:func:`to_onnx`)."""
+@dataclass(frozen=True)
+class Gate:
+    """Postures ``classes`` (indices into the estimator's ``classes_``) are impossible while
+    feature column ``num`` is over ``threshold`` times the sum of columns ``den`` (with no
+    ``den``: over ``threshold`` itself). A linear test, ``F @ weights + bias > 0``: one matrix
+    product serves every gate, in numpy and in ONNX."""
 
-    def __init__(self, estimator: Any, column: int, threshold: float, vetoed: Sequence[int]) -> None:
+    name: str
+    classes: tuple[int, ...]
+    num: int
+    den: tuple[int, ...] = ()
+    threshold: float = 0.0
+
+    def weights(self, n_features: int) -> tuple[npt.NDArray[np.float32], float]:
+        w = np.zeros(n_features, np.float32)
+        w[self.num] = 1.0
+        for d in self.den:
+            w[d] -= np.float32(self.threshold)
+        return w, 0.0 if self.den else -float(self.threshold)
+
+    def barred(self, F: npt.NDArray[np.float32]) -> npt.NDArray[np.bool_]:
+        return StanceVeto(None, [self]).barred(F)[:, 0]
+
+
+class StanceVeto:
+    """A fitted ``build_ours`` pipeline with gates (:class:`Gate`): while a gate's test holds, its
+    postures lose ``VETO_PENALTY`` off their logits. The stance gate stops takeoff and land while
+    the stance feature says the ankles are wider than in standby, the hands gate while the wrists
+    are apart. In ONNX, after the linear node, one matrix product for all the gates' tests and
+    one for their penalties (:func:`to_onnx`)."""
+
+    def __init__(self, estimator: Any, gates: Sequence[Gate]) -> None:
         self.estimator = estimator
-        self.column = column
-        self.threshold = np.float32(threshold)
-        self.vetoed = np.asarray(vetoed, np.intp)  # indices into classes_
-        self.classes_ = estimator.classes_
+        self.gates = tuple(gates)
+        self.classes_ = estimator.classes_ if estimator is not None else np.arange(
+            1 + max((c for g in self.gates for c in g.classes), default=0))
+
+    def gate(self, name: str) -> Gate | None:
+        return next((g for g in self.gates if g.name == name), None)
+
+    def matrices(self, n_features: int) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32],
+                                                   npt.NDArray[np.float32]]:
+        """The gates' weights (features x gates), biases (gates) and penalties (gates x classes)."""
+        W = np.zeros((n_features, len(self.gates)), np.float32)
+        b = np.zeros(len(self.gates), np.float32)
+        P = np.zeros((len(self.gates), len(self.classes_)), np.float32)
+        for k, g in enumerate(self.gates):
+            W[:, k], b[k] = g.weights(n_features)
+            P[k, list(g.classes)] = -VETO_PENALTY
+        return W, b, P
+
+    def barred(self, F: npt.NDArray[np.float32]) -> npt.NDArray[np.bool_]:
+        """Per row and gate: does the gate's test hold (float32, as in ONNX)?"""
+        F = np.asarray(F, np.float32)
+        W, b, _ = self.matrices(F.shape[1])
+        out: npt.NDArray[np.bool_] = (F @ W + b) > np.float32(0.0)
+        return out
 
     def decision_function(self, F: npt.NDArray[np.float32]) -> npt.NDArray[np.float64]:
         z = np.asarray(self.estimator.decision_function(F), np.float64)
-        wide = np.asarray(F, np.float32)[:, self.column] > self.threshold
-        z[np.ix_(wide, self.vetoed)] -= VETO_PENALTY
-        return z
+        _, _, P = self.matrices(np.asarray(F).shape[1])
+        out: npt.NDArray[np.float64] = z + self.barred(F).astype(np.float64) @ P.astype(np.float64)
+        return out
 
     def predict_log_proba(self, F: npt.NDArray[np.float32]) -> npt.NDArray[np.float64]:
         z = self.decision_function(F)
@@ -231,13 +341,21 @@ class StanceVeto:
         return out
 
 
-def vetoed(est: Any, spec: FeatureSpec, classes: Sequence[str], veto: float | None) -> Any:
-    """``est`` with the stance veto at ``veto`` metres (as it is without a veto or a stance baseline)."""
-    codes = [classes.index(c) for c in VETOED if c in classes]
-    idx = [i for i, c in enumerate(est.classes_.tolist()) if c in codes]
-    if veto is None or not spec.baseline or not idx:
-        return est
-    return StanceVeto(est, spec.baseline[0], STANCE_SCALE * veto, idx)
+def vetoed(est: Any, spec: FeatureSpec, classes: Sequence[str], veto: float | None,
+           spread: float | None = None, pairs: Sequence[tuple[int, int]] = ()) -> Any:
+    """``est`` with its gates: the stance veto at ``veto`` metres (with a stance baseline) and the
+    hands veto at ratio ``spread`` (with the wrist and belly pairs among ``pairs``); as it is
+    without either."""
+    index = {c: i for i, c in enumerate(est.classes_.tolist())}
+    idx = tuple(index[classes.index(c)] for c in VETOED if c in classes and classes.index(c) in index)
+    gates: list[Gate] = []
+    ours_features = spec.name == "quantile_ranks"
+    if veto is not None and spec.baseline and idx:
+        gates.append(Gate("stance", idx, spec.baseline[0], (), STANCE_SCALE * veto))
+    cols = spread_columns(pairs)
+    if spread is not None and cols is not None and ours_features and idx:
+        gates.append(Gate("hands", idx, cols[0], (cols[1], cols[2]), spread))
+    return StanceVeto(est, gates) if gates else est
 
 
 def owns(estimator: Any) -> bool:
@@ -246,41 +364,41 @@ def owns(estimator: Any) -> bool:
 
 
 def to_onnx(estimator: StanceVeto, n_features: int, convert: Callable[[Any, int], Any]) -> Any:
-    """The vetoed pipeline as ONNX (``convert``: ``export.to_onnx``, for the pipeline): its one
-    linear node's logits, less ``VETO_PENALTY`` on the vetoed classes where the stance column is
-    above the threshold (Gather, Greater, Where, Add), then Softmax (the probabilities) and
-    ArgMax (the label)."""
-    from onnx import helper, numpy_helper
+    """The gated pipeline as ONNX (``convert``: ``export.to_onnx``, for the pipeline): its one
+    linear node's logits; the gates' tests (MatMul, Add, Greater, Cast) and their penalties
+    (MatMul) added to the logits; then Softmax (the probabilities) and ArgMax (the label)."""
+    from onnx import TensorProto, helper, numpy_helper
 
     onx = convert(estimator.estimator, n_features)
     graph = onx.graph
     nodes = list(graph.node)
     if [n.op_type for n in nodes] != ["LinearClassifier"]:
-        raise ValueError(f"the stance veto needs one linear node, not {[n.op_type for n in nodes]}")
+        raise ValueError(f"the gates need one linear node, not {[n.op_type for n in nodes]}")
+    if not estimator.gates:
+        raise ValueError("a gated model needs at least one gate")
     linear = nodes[0]
     labels = next(a for a in linear.attribute if a.name == "classlabels_ints").ints
     if list(labels) != list(range(len(labels))):
-        raise ValueError("the stance veto needs the classes as 0..n-1")
+        raise ValueError("the gates need the classes as 0..n-1")
     for a in linear.attribute:
         if a.name == "post_transform":
             a.s = b"NONE"
     label_out, prob_out = linear.output
     linear.output[0], linear.output[1] = "linear_label", "logits"
-    penalty = np.zeros((1, len(labels)), np.float32)
-    penalty[0, estimator.vetoed] = -VETO_PENALTY
+    W, b, P = estimator.matrices(n_features)
     graph.initializer.extend([
-        numpy_helper.from_array(np.array([estimator.column], np.int64), "stance_column"),
-        numpy_helper.from_array(np.array(estimator.threshold, np.float32), "stance_veto"),
-        numpy_helper.from_array(penalty, "veto_penalty"),
-        numpy_helper.from_array(np.zeros_like(penalty), "no_penalty"),
+        numpy_helper.from_array(W, "gate_weights"), numpy_helper.from_array(b, "gate_bias"),
+        numpy_helper.from_array(np.array(0.0, np.float32), "gate_zero"), numpy_helper.from_array(P, "gate_penalty"),
     ])
     graph.node.extend([
-        helper.make_node("Gather", [linear.input[0], "stance_column"], ["stance"], axis=1),
-        helper.make_node("Greater", ["stance", "stance_veto"], ["wide"]),
-        helper.make_node("Where", ["wide", "veto_penalty", "no_penalty"], ["penalty"]),
-        helper.make_node("Add", ["logits", "penalty"], ["vetoed_logits"]),
-        helper.make_node("Softmax", ["vetoed_logits"], [prob_out], axis=1),
-        helper.make_node("ArgMax", ["vetoed_logits"], [label_out], axis=1, keepdims=0),
+        helper.make_node("MatMul", [linear.input[0], "gate_weights"], ["gate_product"]),
+        helper.make_node("Add", ["gate_product", "gate_bias"], ["gate_value"]),
+        helper.make_node("Greater", ["gate_value", "gate_zero"], ["gate_on"]),
+        helper.make_node("Cast", ["gate_on"], ["gate_onf"], to=TensorProto.FLOAT),
+        helper.make_node("MatMul", ["gate_onf", "gate_penalty"], ["gate_cost"]),
+        helper.make_node("Add", ["logits", "gate_cost"], ["gated_logits"]),
+        helper.make_node("Softmax", ["gated_logits"], [prob_out], axis=1),
+        helper.make_node("ArgMax", ["gated_logits"], [label_out], axis=1, keepdims=0),
     ])
     return onx
 
@@ -294,6 +412,8 @@ def fit_ours(ds: Dataset, seed: int = 0, params: dict[str, Any] | None = None,
         choice.stance = False
     if not choice.stance:
         choice.veto = None
+    if spread_columns(ds.pairs) is None:
+        choice.hands, choice.spread = False, None
     spec, est = _fit(ds, choice, seed)
     return spec, est, choice
 
@@ -314,8 +434,8 @@ def utility(summary: dict[str, Any], logs_n: int) -> float:
                  - 0.05 * summary["spurious_costly"] / per
                  - 0.02 * summary["segments_missed"] / per
                  - 0.002 * summary["wrong_entries"] / per
-                 - 0.1 * max(0.0, move - 0.4)
-                 - 0.1 * max(0.0, costly - 1.2))
+                 - MOVE_LATENCY_WEIGHT * max(0.0, move - 0.4)
+                 - COSTLY_LATENCY_WEIGHT * max(0.0, costly - 1.2))
 
 
 def robust(values: Sequence[float]) -> float:
@@ -413,7 +533,9 @@ def select(ds: Dataset, seed: int = 0, quick: bool = False) -> Choice:
     if not can_select(ds):
         return Choice()
     grid = ((OURS_WINDOW,), (OURS_C,), STANCE) if quick else (WINDOWS, CS, STANCE)
-    cands = [Choice(w, c, s, veto=v) for w, c, s in itertools.product(*grid) for v in (VETOES if s else (None,))]
+    hands = HANDS if spread_columns(ds.pairs) is not None else (False,)
+    cands = [Choice(w, c, s, veto=v, hands=h) for w, c, s in itertools.product(*grid)
+             for v in (VETOES if s else (None,)) for h in hands]
     if stance_column(ds.pairs) is None:
         cands = [c for c in cands if not c.stance]
     classes = list(ds.classes)
@@ -424,14 +546,17 @@ def select(ds: Dataset, seed: int = 0, quick: bool = False) -> Choice:
         h = _Held(lg, frames, [np.array([f.values for f in fr], np.float32) for fr in frames],
                   [np.array([f.t for f in fr], np.float64) for fr in frames])
         rest = ds.subset(ds.wearer != w)
-        fits: dict[tuple[int, float, bool], tuple[FeatureSpec, Any]] = {}
+        fits: dict[tuple[int, float, bool], tuple[FeatureSpec, Any, float | None]] = {}
         for i, cand in enumerate(cands):
             # Untempered (temperature 1): the temperature is fitted on these logits below.
             key = (cand.window, cand.c, cand.stance)
             if key not in fits:
-                fits[key] = _fit(rest, Choice(cand.window, cand.c, cand.stance, temperature=1.0, veto=None), seed)
-            spec, est = fits[key]
-            est = vetoed(est, spec, classes, cand.veto)
+                bare = Choice(cand.window, cand.c, cand.stance, temperature=1.0, veto=None, hands=False)
+                spec, est = _fit(rest, bare, seed)
+                F, keep = features(rest, spec)
+                fits[key] = spec, est, hands_threshold(rest, spec, F, keep)
+            spec, est, spread = fits[key]
+            est = vetoed(est, spec, classes, cand.veto, spread if cand.hands else None, ds.pairs)
             per = []
             for X, t in zip(h.X, h.t, strict=True):
                 F, keep = log_features(spec, X, t)
@@ -450,7 +575,7 @@ def select(ds: Dataset, seed: int = 0, quick: bool = False) -> Choice:
                  for h in held]
             r = robust(u)
             table.append({"window": cand.window, "C": cand.c, "stance": cand.stance, "veto": cand.veto,
-                          "temperature": temp,
+                          "hands": cand.hands, "temperature": temp,
                           "min_confidence": thr, "utility": {w: round(x, 4) for w, x in zip(helds, u, strict=True)},
                           "robust": round(r, 4)})
             if best is None or r > best[0] + 1e-12:
@@ -473,4 +598,4 @@ def select(ds: Dataset, seed: int = 0, quick: bool = False) -> Choice:
     return Choice(chosen.window, chosen.c, chosen.stance, temp, thr,
                   best_p[1].model_dump(exclude={"min_confidence"}),
                   {"wearers": list(helds), "candidates": table, "posture": posture_table,
-                   "robust": round(best_p[0], 4)}, chosen.veto)
+                   "robust": round(best_p[0], 4)}, chosen.veto, chosen.hands)

@@ -26,7 +26,10 @@ LIMITS = [
     "first seconds of the stream (`baseline_s`; with none, the narrowest ankle range seen since it "
     "started): stand in standby (feet together) when the daemon starts or the nodes reconnect, "
     "for a few seconds, before any other posture. Its stance veto makes takeoff and land "
-    "impossible while the ankles are wider apart than in standby: do them with the feet together.",
+    "impossible while the ankles are wider apart than in standby: do them with the feet together. "
+    "Its hands veto makes them impossible while the wrists are apart (wrist-wrist over the two "
+    "wrist-belly ranges above a threshold fitted on the training wearers' own takeoff and land): "
+    "do them with the hands together.",
     "Postures were held still while recording; transitions between postures are not in the data "
     "and are misclassified for a moment.",
     "The node ids and their placement must match the training (nodes 2,3 wrists; 4,5 ankles; 6 belly).",
@@ -127,7 +130,8 @@ def chain_markdown(results: dict[str, Any]) -> list[str]:
         f"*defaults*: the default debouncer (`PostureConfig()`: {_posture_text(st['default_posture'])}) with the "
         "model's own threshold (`uwbposed.min_confidence`; 0.6 for a model without one). *ours, fixed*: each fold "
         f"refitted with the shipped choice (window {fixed['window']}, C {fixed['C']}, stance baseline "
-        f"{'on' if fixed['stance'] else 'off'}, stance veto {_veto_text(fixed.get('veto'))}, temperature "
+        f"{'on' if fixed['stance'] else 'off'}, stance veto {_veto_text(fixed.get('veto'))}, hands veto "
+        f"{'on, its threshold fitted per fold' if fixed.get('hands') else 'off'}, temperature "
         f"{fixed['temperature']}, threshold "
         f"{fixed['min_confidence']}) and the default debouncer; that choice and the defaults were made on all "
         "four wearers, so this row is fixed-choice (optimistic). *ours, nested*: each fold's model as it chose "

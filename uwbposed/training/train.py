@@ -173,7 +173,15 @@ def _describe(estimator: Any) -> str:
     from uwbposed.training.ours import STANCE_SCALE, StanceVeto
 
     if isinstance(estimator, StanceVeto):
-        return f"{_describe(estimator.estimator)} -> StanceVeto({float(estimator.threshold) / STANCE_SCALE:.3g} m)"
+        tests = []
+        for g in estimator.gates:
+            if g.name == "stance":
+                tests.append(f"stance {g.threshold / STANCE_SCALE:.3g} m")
+            elif g.name == "hands":
+                tests.append(f"hands {g.threshold:.3g}")
+            else:
+                tests.append(f"{g.name} {g.threshold:.3g}")
+        return f"{_describe(estimator.estimator)} -> gates({', '.join(tests)})"
     steps = [s for _, s in estimator.steps] if isinstance(estimator, Pipeline) else [estimator]
     keys = ("C", "gamma", "n_neighbors", "metric", "hidden_layer_sizes", "kernel")
     parts = []
