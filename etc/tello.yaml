@@ -32,7 +32,7 @@ posture:
   k_exit: 2
   min_confidence: null
   hold_s: 0.0
-  long_hold_s: 0.8
+  long_hold_s: 0.7
 
 robots:
   - name: tello

@@ -37,7 +37,7 @@ class PostureConfig(BaseModel):
         description="predictions below this do not vote; null: the model's own threshold (its metadata), "
         f"else {DEFAULT_MIN_CONFIDENCE}")
     hold_s: float = Field(0.0, ge=0.0, le=10.0, description="how long a posture must win before it is entered (s)")
-    long_hold_s: float = Field(0.8, ge=0.0, le=10.0, description="the same for long_hold postures (s)")
+    long_hold_s: float = Field(0.7, ge=0.0, le=10.0, description="the same for long_hold postures (s)")
     long_hold: list[str] = Field(default_factory=lambda: ["takeoff", "land"])
     gap_s: float = Field(0.5, gt=0.0, le=10.0, description="a gap between frames longer than this resets the state (s)")
 
