@@ -77,7 +77,7 @@ STANCE_PERCENTILE = 2.0
 """Training: a wearer's stance baseline is this percentile of their ankle feature over their
 standby recording: what the least of a stream's first 3 s (45 rows of standby) comes to."""
 VETOED = ("takeoff", "land")
-"""The postures the stance veto stops: the manoeuvres, held with the feet together."""
+"""The postures the stance and hands vetoes stop: the manoeuvres, held with feet and hands together."""
 SPREAD_PAIRS = ((2, 3), (2, 6), (3, 6))
 """The hands veto's ranges: wrist-wrist, over the sum of wrist-belly (left, right)."""
 SPREAD_PERCENTILE = 99.0
@@ -97,7 +97,9 @@ VETOES: tuple[float | None, ...] = (None, 0.15, 0.2)
 """Stance vetoes tried with the stance baseline (m wider than standby; None: no veto). Forward and
 backward widen the ankles by 0.2-0.4 m; takeoff and land by under 0.1 m."""
 HANDS: tuple[bool, ...] = (True,)
-"""Hands veto on or off, tried in the selection."""
+"""The hands veto's settings the selection tries: on only (its threshold is fitted, not chosen:
+chosen per fold, no veto won where no training wearer's mistakes showed it; see
+docs/model-research.md)."""
 THRESHOLDS = (0.3, 0.4, 0.5, 0.6)
 TEMPERATURES = tuple(float(x) for x in np.round(np.geomspace(0.2, 2.0, 15), 3))
 REFERENCE_POSTURE = PostureConfig(n=8, k=6, k_exit=3, hold_s=0.0, long_hold_s=0.8)
@@ -142,7 +144,7 @@ class Choice:
                    float(p.get("temperature", OURS_TEMPERATURE)),
                    float(p.get("min_confidence", OURS_MIN_CONFIDENCE)),
                    dict(p.get("posture") or REFERENCE_POSTURE.model_dump(exclude={"min_confidence"})),
-                   veto=None if veto is None else float(veto), hands=bool(p.get("hands", spread is not None)),
+                   veto=None if veto is None else float(veto), hands=bool(p.get("hands", True)),
                    spread=None if spread is None else float(spread))
 
 
@@ -226,6 +228,7 @@ def _fit(ds: Dataset, choice: Choice, seed: int) -> tuple[FeatureSpec, Any]:
     temper(est, choice.temperature)
     if choice.hands and choice.spread is None:
         choice.spread = hands_threshold(ds, spec, F, keep)
+        choice.hands = choice.spread is not None  # no wrist or belly pairs, or no takeoff and land
     return spec, vetoed(est, spec, ds.classes, choice.veto, choice.spread if choice.hands else None, ds.pairs)
 
 
@@ -314,7 +317,9 @@ class StanceVeto:
         return W, b, P
 
     def barred(self, F: npt.NDArray[np.float32]) -> npt.NDArray[np.bool_]:
-        """Per row and gate: does the gate's test hold (float32, as in ONNX)?"""
+        """Per row and gate: does the gate's test hold (float32, as in ONNX)? Every column enters
+        the product (times 0 for most): the features must be finite, as the parser's bounded
+        ranges make them; a NaN would lift every gate of its row (and spoil the logits too)."""
         F = np.asarray(F, np.float32)
         W, b, _ = self.matrices(F.shape[1])
         out: npt.NDArray[np.bool_] = (F @ W + b) > np.float32(0.0)
