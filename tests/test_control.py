@@ -125,6 +125,46 @@ async def test_hover_land_resume_status(tmp_path: Path, tiny_model: Path) -> Non
     assert not sock.exists()
 
 
+async def test_stance_is_taken_anew_on_request(tmp_path: Path, tiny_model: Path) -> None:
+    """`ctl stance` makes the bundled model's stance baseline start over: the answer shows it
+    being taken (no anchor yet), status shows the new anchor once its 3 s of frames are in. A
+    model without a stance baseline refuses it with a clear error, and `ctl` exits 1."""
+    log = tmp_path / "standby.uwblog"
+    simulate(parse_script("standby:120"), log, SimOptions(seed=5))
+    sock = tmp_path / "ctl" / "control.sock"
+    cfg = parse_config({"source": {"replay": {"file": str(log), "speed": 1.0}},
+                        "control": {"socket": str(sock)}, "robots": [{"name": "c", "type": "console"}]})
+    out = io.StringIO()
+    svc = Service(cfg, jsonl=out, model=PostureModel.load())
+    svc.components.append(control_component)
+    run = asyncio.create_task(svc.run())
+    try:
+        await eventually(lambda: (svc.status()["stance"] or {}).get("anchor_m") is not None
+                         and not svc.status()["stance"]["taking"], 30)
+        first = svc.status()["stance"]["anchor_m"]
+        answer = await asyncio.to_thread(request, sock, "stance")
+        assert answer == {"ok": True, "stance": {"taking": True, "anchor_s": 3.0, "anchor_m": None}}
+        await eventually(lambda: not svc.status()["stance"]["taking"], 30)
+        again = svc.status()["stance"]["anchor_m"]
+        assert again is not None and abs(again - first) < 0.1  # the same wearer, still in standby
+        rc, text, err = await _ctl("stance", "--socket", str(sock))
+        assert rc == 0 and "stance: taken anew from the next 3 s" in text, err
+    finally:
+        svc.stop_event.set()
+        await run
+    svc2 = Service(cfg, jsonl=io.StringIO(), model=PostureModel.load(tiny_model))
+    svc2.components.append(control_component)
+    run2 = asyncio.create_task(svc2.run())
+    try:
+        await eventually(sock.exists, 30)
+        rc, text, err = await _ctl("stance", "--socket", str(sock))
+        assert rc == 1 and "no stance baseline" in err
+        assert svc2.status()["stance"] is None
+    finally:
+        svc2.stop_event.set()
+        await run2
+
+
 async def test_override_reaches_robots_at_once_not_at_their_next_tick(tmp_path: Path, tiny_model: Path) -> None:
     """The runner wakes on the mailbox change. With a robot ticking every 10 s of log time, a hold
     that came from its tick would be 10 s after its previous command; the override's comes at once."""

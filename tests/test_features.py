@@ -333,6 +333,43 @@ def test_baseline_streaming_equals_batch_in_any_chunks(spec: FeatureSpec, steps:
         assert first[7] == 0.0  # a fresh baseline: the first value is its own least
 
 
+def test_reanchor_takes_the_stance_anew_from_the_next_seconds_in_push_and_push_many() -> None:
+    """A stream anchored while the wearer stood wide reads standby as narrower than its anchor;
+    after reanchor() the next baseline_s seconds (the wearer in standby) set the anchor anew, the
+    window kept. push() and push_many() agree; baseline_state() tells the anchor and whether it
+    is being taken."""
+    rate = 15.0
+    wide, narrow = np.full(N_PAIRS, 1.0, np.float32), np.full(N_PAIRS, 1.0, np.float32)
+    wide[7], narrow[7] = 0.7, 0.4  # the ankle pair: 0.3 m wider in the first seconds
+    pipe = FeaturePipeline(ANCHORED_SPEC)
+    streams = [pipe.stream(), pipe.stream()]
+    t = 100.0
+    frames = [(t + i / rate, wide) for i in range(int(4 * rate))] + [(t + 4 + i / rate, narrow) for i in range(30)]
+    for one in streams:
+        assert one.baseline_state() == {"values": None, "taking": True, "anchor_s": 3.0}
+    outs: list[list[float]] = [[], []]
+    for tt, row in frames:
+        f = streams[0].push(tt, row)
+        if f is not None:
+            outs[0].append(float(f[7]))
+    F, _ = streams[1].push_many([tt for tt, _ in frames], np.stack([r for _, r in frames]))
+    outs[1] = [float(x) for x in F[:, 7]]
+    assert outs[0] == outs[1] and outs[0][-1] == pytest.approx(4.0 * (0.4 - 0.7))
+    for one in streams:
+        assert one.baseline_state() == {"values": [pytest.approx(0.7)], "taking": False, "anchor_s": 3.0}
+        one.reanchor()
+        assert one.baseline_state() == {"values": None, "taking": True, "anchor_s": 3.0}
+    later = [(frames[-1][0] + (i + 1) / rate, narrow) for i in range(int(4 * rate))]  # no gap
+    got0 = [float(f[7]) for tt, row in later if (f := streams[0].push(tt, row)) is not None]
+    F, keep = streams[1].push_many([tt for tt, _ in later], np.stack([r for _, r in later]))
+    assert got0 == [float(x) for x in F[:, 7]] and len(keep) == len(later)  # the window was kept
+    assert got0[-1] == pytest.approx(0.0)  # standby is the anchor again
+    for one in streams:
+        assert one.baseline_state() == {"values": [pytest.approx(0.4)], "taking": False, "anchor_s": 3.0}
+    assert pipe.stream().baseline_state() is not None and FeaturePipeline(
+        FeatureSpec(name="quantile_ranks", n_pairs=N_PAIRS, window=3)).stream().baseline_state() is None
+
+
 def test_spec_without_a_baseline_reads_as_before() -> None:
     old = '{"gap_factor": 1.5, "n_pairs": 10, "name": "quantile_ranks", "rate_hz": 15.0, "version": 1, "window": 30}'
     spec = FeatureSpec.from_json(old)

@@ -44,6 +44,7 @@ import json
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -193,8 +194,24 @@ class FeatureStream:
     def reset(self) -> None:
         self._count = 0
         self._last_t = None
+        self.reanchor()
+
+    def reanchor(self) -> None:
+        """Take the baseline anew from the next frame on (an anchored one: from its first
+        ``baseline_s`` seconds), keeping the window: the wearer stands in standby now."""
         self._base[:] = np.inf
         self._t0 = None
+
+    def baseline_state(self) -> dict[str, Any] | None:
+        """The baseline now: its values (raw feature units; None until a row counted), and whether
+        an anchored one is still being taken. None without a baseline."""
+        spec = self.pipeline.spec
+        if not self._cols:
+            return None
+        taking = bool(spec.baseline_s) and (self._t0 is None or self._last_t is None
+                                            or self._last_t - self._t0 <= spec.baseline_s)
+        values = None if math.isinf(float(self._base[0])) else [round(float(b), 4) for b in self._base]
+        return {"values": values, "taking": taking, "anchor_s": spec.baseline_s}
 
     def push(self, t: float, values: Array) -> Array | None:
         """The feature row of the window ending at this frame, or None while the window fills."""

@@ -318,6 +318,22 @@ class ModelStream:
     def reset(self) -> None:
         self._features.reset()
 
+    def reanchor(self) -> bool:
+        """Take the stance baseline anew from the next frames (False: the model has none)."""
+        if self._features.baseline_state() is None:
+            return False
+        self._features.reanchor()
+        return True
+
+    def stance(self) -> dict[str, Any] | None:
+        """The stance baseline now, in metres (``baseline_state``), or None without one."""
+        state = self._features.baseline_state()
+        if state is None:
+            return None
+        values = state.pop("values")
+        state["anchor_m"] = None if values is None else round(values[0], 3)
+        return state
+
     def _feature(self, frame: Frame) -> npt.NDArray[np.float32] | None:
         if len(frame.values) != self._n_pairs:
             raise ModelError(

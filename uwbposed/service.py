@@ -371,6 +371,16 @@ class Service:
         for r in self.runners:
             r.mailbox.set_override(value)
 
+    def reanchor(self) -> dict[str, Any] | None:
+        """Take the wearer's stance anew from the next frames (the model's anchored stance
+        baseline, its first seconds): the wearer stands in standby now. None: the model has no
+        stance baseline (or there is no model)."""
+        stream = self.pipeline.stream
+        if stream is None or not stream.reanchor():
+            return None
+        log.warning("stance_reanchor", anchor_s=(stream.stance() or {}).get("anchor_s"))
+        return stream.stance()
+
     def frame_rate(self) -> float:
         """Complete frames per second of wall time, over the last second or more."""
         now, frames = time.monotonic(), self.pipeline.assembler.stats.frames
@@ -423,6 +433,7 @@ class Service:
             "frames_per_s": round(self.frame_rate(), 2),
             "label": p.posture.label if p.posture else None,
             "confidence": p.posture.confidence if p.posture else None,
+            "stance": p.stream.stance() if p.stream is not None else None,
             "lines": p.fmt.lines,
             "samples": p.fmt.samples,
             "skipped": dict(p.fmt.skipped),

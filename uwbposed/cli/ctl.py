@@ -1,5 +1,5 @@
-"""``uwbposed ctl hover|land|resume|status|ui-url``: the operator override, through the daemon's
-control socket (:mod:`uwbposed.components.control`)."""
+"""``uwbposed ctl hover|land|resume|stance|status|ui-url``: the operator override, through the
+daemon's control socket (:mod:`uwbposed.components.control`)."""
 
 from __future__ import annotations
 
@@ -42,19 +42,25 @@ def cmd_ctl(args: argparse.Namespace) -> int:
         print(json.dumps(answer["status"], indent=2))
     elif args.action == "ui-url":
         print(answer["url"])
+    elif args.action == "stance":
+        print(f"stance: taken anew from the next {answer['stance']['anchor_s']:g} s: stand in standby, "
+              "feet together, until then")
     else:
         print(f"override: {answer['override'] or 'none (robots follow the wearer)'}")
     return 0
 
 
 def add_commands(sub: Any) -> None:
-    p = sub.add_parser("ctl", help="operator override: hover, land or resume every robot; status; "
+    p = sub.add_parser("ctl", help="operator override: hover, land or resume every robot; stance; status; "
                                    "ui-url (the live view's URL with its token)",
                        description="Talk to the running daemon over its control socket: hover or land holds "
-                                   "every robot until resume; status prints the daemon's state as JSON (version, "
-                                   "model, posture, robots, counters); ui-url prints the live view's URL with "
-                                   "the token its override buttons need.",
-                       epilog=examples("uwbposed ctl hover", "uwbposed ctl resume", "uwbposed ctl ui-url",
+                                   "every robot until resume; stance takes the wearer's stance anew from the next "
+                                   "seconds (the model's stance baseline: the wearer stands in standby, feet "
+                                   "together); status prints the daemon's state as JSON (version, model, posture, "
+                                   "stance, robots, counters); ui-url prints the live view's URL with the token "
+                                   "its override buttons need.",
+                       epilog=examples("uwbposed ctl hover", "uwbposed ctl resume", "uwbposed ctl stance",
+                                       "uwbposed ctl ui-url",
                                        "sudo -u uwbposed uwbposed ctl status --config /etc/uwbposed/config.yaml"))
     p.add_argument("action", choices=COMMANDS, help="what to do: " + ", ".join(COMMANDS))
     p.add_argument("--socket", type=Path, default=None, help="the daemon's control socket (default: found)")

@@ -1,12 +1,14 @@
 """The operator override: a local Unix socket (the daemon's side, and the client's ``request``
-that ``uwbposed ctl hover|land|resume|status`` uses).
+that ``uwbposed ctl hover|land|resume|stance|status`` uses).
 
 Someone standing by can stop every robot without the wearer. ``hover`` and ``land`` hold every
 robot (in its safe state, or landed) until ``resume``; the runners wake on the mailbox change,
-so the command reaches the robots at once, not at their next tick.
+so the command reaches the robots at once, not at their next tick. ``stance`` takes the wearer's
+stance anew (the model's anchored stance baseline, from the next seconds): for a daemon that
+started while the wearer was not standing in standby.
 
 Wire protocol (one request per connection): the client sends one line, ``hover``, ``land``,
-``resume``, ``status`` or ``ui-url``; the server answers one JSON object and closes::
+``resume``, ``stance``, ``status`` or ``ui-url``; the server answers one JSON object and closes::
 
     {"ok": true, "override": "hover"}            {"ok": false, "error": "unknown command 'fly'"}
 
@@ -51,7 +53,7 @@ MAX_CONNECTIONS = 8  # clients at once
 ACCEPT_RATE_PER_S = 200.0
 FD_RESERVE_FRACTION = 16  # stops accepting with fewer than limit/16 descriptors left (the view stops at 1/4)
 BUSY = b'{"ok": false, "error": "busy: too many control connections at once"}\n'
-COMMANDS = ("hover", "land", "resume", "status", "ui-url")
+COMMANDS = ("hover", "land", "resume", "stance", "status", "ui-url")
 
 
 class ControlError(Exception):
@@ -210,6 +212,11 @@ def handle_request(service: Service, text: str) -> dict[str, Any]:
     if command in ("hover", "land", "resume"):
         service.override(command)
         return {"ok": True, "override": None if command == "resume" else command}
+    if command == "stance":
+        stance = service.reanchor()
+        if stance is None:
+            return {"ok": False, "error": "the model has no stance baseline: nothing to take anew"}
+        return {"ok": True, "stance": stance}
     if command == "ui-url":
         if service.ui_url is None:
             return {"ok": False, "error": "the live view is not running (no ui: section in the config, or it failed)"}
