@@ -25,8 +25,9 @@ LIMITS = [
     "A model with a stance baseline (`feature_spec.baseline`) takes the wearer's stance from the "
     "first seconds of the stream (`baseline_s`; with none, the narrowest ankle range seen since it "
     "started): stand in standby (feet together) when the daemon starts or the nodes reconnect, "
-    "for a few seconds, before any other posture. Its stance veto makes takeoff and land "
-    "impossible while the ankles are wider apart than in standby: do them with the feet together. "
+    "for a few seconds, before any other posture (`uwbposed ctl stance` takes it anew). Its stance "
+    "veto makes takeoff and land impossible while the ankles are wider apart than in standby: do "
+    "them with the feet together. "
     "Its hands veto makes them impossible while the wrists are apart (wrist-wrist over the two "
     "wrist-belly ranges above a threshold fitted on the training wearers' own takeoff and land): "
     "do them with the hands together.",
@@ -136,7 +137,8 @@ def chain_markdown(results: dict[str, Any]) -> list[str]:
         f"{fixed['min_confidence']}) and the default debouncer; that choice and the defaults were made on all "
         "four wearers, so this row is fixed-choice (optimistic). *ours, nested*: each fold's model as it chose "
         "itself by leave-one-wearer-out on its three training wearers (window, C, stance baseline, stance veto, "
-        "temperature, threshold) with the debouncer it chose there: the honest estimate.",
+        "temperature, threshold; the hands veto's threshold fitted on them) with the debouncer it chose there: "
+        "the honest estimate.",
         "",
         CHAIN_HEAD.format(what="model (zero-shot)"),
         sep,
