@@ -168,6 +168,27 @@ async def test_override_reaches_the_service(demo_log: Path, tiny_model: Path) ->
         assert mb.override == "hover"
 
 
+async def test_stance_button_takes_the_stance_anew(demo_log: Path, tiny_model: Path) -> None:
+    """POST api/stance (with the token) makes the bundled model's stance baseline start over, and
+    the status shows it being taken; a model without a stance baseline answers 409."""
+    svc = Service(parse_config({"source": {"replay": str(demo_log)}, "robots": [{"name": "c", "type": "console"}]}),
+                  model=PostureModel.load())
+    async with UiServer(svc, "127.0.0.1:0", override_token=TOKEN) as ui, aiohttp.ClientSession() as http:
+        async with http.post(f"{ui.url}api/stance") as r:
+            assert r.status == 401
+        async with http.get(f"{ui.url}api/status", headers={"Authorization": f"Bearer {TOKEN}"}) as r:
+            assert (await r.json())["stance"] == {"taking": True, "anchor_s": 3.0, "anchor_m": None}
+        async with http.post(f"{ui.url}api/stance", headers={"Authorization": f"Bearer {TOKEN}"}) as r:
+            assert r.status == 200
+            assert await r.json() == {"ok": True, "stance": {"taking": True, "anchor_s": 3.0, "anchor_m": None}}
+    plain = _service(demo_log, tiny_model)
+    async with UiServer(plain, "127.0.0.1:0", override_token=TOKEN) as ui, aiohttp.ClientSession() as http:
+        async with http.post(f"{ui.url}api/stance", headers={"Authorization": f"Bearer {TOKEN}"}) as r:
+            assert r.status == 409 and "no stance baseline" in await r.text()
+        async with http.get(f"{ui.url}api/status", headers={"Authorization": f"Bearer {TOKEN}"}) as r:
+            assert (await r.json())["stance"] is None
+
+
 async def test_an_event_per_frame_while_replaying(demo_log: Path, tiny_model: Path) -> None:
     out = io.StringIO()
     svc = _service(demo_log, tiny_model, speed=20.0, jsonl=out)

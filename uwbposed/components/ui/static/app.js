@@ -180,6 +180,15 @@ function showStatus(s) {
   ov.hidden = !s.override;
   if (s.override) text(ov, `Override: ${s.override.toUpperCase()} — robots held until resume`);
   for (const c of ["hover", "land"]) $(`btn-${c}`).classList.toggle("active", s.override === c);
+  // The model's stance baseline (its ankle range in standby), if it has one.
+  const st = s.stance;
+  $("stance").hidden = !st;
+  $("btn-stance").hidden = !st;
+  if (st) {
+    text($("stance"), st.taking
+      ? `Stance: being taken — stand in standby, feet together (${st.anchor_s} s)`
+      : `Stance: ankles ${st.anchor_m === null ? "—" : st.anchor_m.toFixed(2)} m apart in standby`);
+  }
 
   const counters = [
     ["lines", s.lines], ["samples", s.samples], ["frames", s.frames],
@@ -419,5 +428,17 @@ for (const btn of document.querySelectorAll("button[data-command]")) {
     }
   });
 }
+
+$("btn-stance").addEventListener("click", async () => {
+  const out = $("override-result");
+  try {
+    const r = await fetch("api/stance", {method: "POST", headers: token ? {Authorization: `Bearer ${token}`} : {}});
+    if (!r.ok) throw new Error(await r.text());
+    const st = (await r.json()).stance;
+    text(out, `Stance: taken anew from the next ${st.anchor_s} s — stand in standby, feet together.`);
+  } catch (err) {
+    text(out, `Failed: ${err.message}`);
+  }
+});
 
 connect();
