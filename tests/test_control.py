@@ -12,6 +12,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import pytest
+from structlog.testing import capture_logs
 
 from uwbposed.components.control import ControlError, bind_socket, client_path, control_component, request
 from uwbposed.config import parse_config
@@ -137,21 +138,27 @@ async def test_stance_is_taken_anew_on_request(tmp_path: Path, tiny_model: Path)
     out = io.StringIO()
     svc = Service(cfg, jsonl=out, model=PostureModel.load())
     svc.components.append(control_component)
-    run = asyncio.create_task(svc.run())
-    try:
-        await eventually(lambda: (svc.status()["stance"] or {}).get("anchor_m") is not None
-                         and not svc.status()["stance"]["taking"], 30)
-        first = svc.status()["stance"]["anchor_m"]
-        answer = await asyncio.to_thread(request, sock, "stance")
-        assert answer == {"ok": True, "stance": {"taking": True, "anchor_s": 3.0, "anchor_m": None}}
-        await eventually(lambda: not svc.status()["stance"]["taking"], 30)
-        again = svc.status()["stance"]["anchor_m"]
-        assert again is not None and abs(again - first) < 0.1  # the same wearer, still in standby
-        rc, text, err = await _ctl("stance", "--socket", str(sock))
-        assert rc == 0 and "stance: taken anew from the next 3 s" in text, err
-    finally:
-        svc.stop_event.set()
-        await run
+    with capture_logs() as logs:
+        run = asyncio.create_task(svc.run())
+        try:
+            await eventually(lambda: (svc.status()["stance"] or {}).get("anchor_m") is not None
+                             and not svc.status()["stance"]["taking"], 30)
+            first = svc.status()["stance"]["anchor_m"]
+            answer = await asyncio.to_thread(request, sock, "stance")
+            assert answer == {"ok": True, "stance": {"taking": True, "anchor_s": 3.0, "anchor_m": None}}
+            await eventually(lambda: not svc.status()["stance"]["taking"], 30)
+            again = svc.status()["stance"]["anchor_m"]
+            assert again is not None and abs(again - first) < 0.1  # the same wearer, still in standby
+            rc, text, err = await _ctl("stance", "--socket", str(sock))
+            assert rc == 0 and "stance: taken anew from the next 3 s" in text, err
+        finally:
+            svc.stop_event.set()
+            await run
+    events = [e["event"] for e in logs if e["event"].startswith("stance")]
+    # taken, asked for anew and taken again, asked for once more (the replay may end before it is in)
+    assert events[:4] == ["stance_anchored", "stance_reanchor", "stance_anchored", "stance_reanchor"], events
+    anchored = [e for e in logs if e["event"] == "stance_anchored"]
+    assert anchored[0]["anchor_m"] == first and anchored[1]["anchor_m"] == again
     svc2 = Service(cfg, jsonl=io.StringIO(), model=PostureModel.load(tiny_model))
     svc2.components.append(control_component)
     run2 = asyncio.create_task(svc2.run())

@@ -123,6 +123,8 @@ class Pipeline:
         self.last_frame_t: float | None = None
         self.postures: Counter[str] = Counter()
         self.wearer: str | None = None
+        # The model's stance anchor is being taken (logged once it is: `stance_anchored`).
+        self.stance_pending = self.stream is not None and self.stream.stance() is not None
 
     def reset(self) -> None:
         """Forget everything built from earlier samples (the source reconnected): stale ranges
@@ -130,6 +132,7 @@ class Pipeline:
         self.assembler.reset()
         if self.stream is not None:
             self.stream.reset()
+            self.stance_pending = self.stream.stance() is not None
         self.debouncer.reset()
 
     async def feed(self, lines: Sequence[Line], read_until: float | None = None) -> None:
@@ -159,6 +162,11 @@ class Pipeline:
         preds: Sequence[Prediction | None] = (
             self.stream.push_many(frames) if self.stream is not None else [None] * len(frames)
         )
+        if self.stance_pending and frames and self.stream is not None:
+            stance = self.stream.stance()
+            if stance is not None and not stance["taking"]:
+                self.stance_pending = False
+                log.info("stance_anchored", anchor_m=stance["anchor_m"], wearer=self.wearer)
         clock = self.clock if isinstance(self.clock, VirtualClock) else None  # a replay's
         for frame, pred in zip(frames, preds, strict=True):
             if clock is not None and not clock.advance_nowait(frame.t):
@@ -378,6 +386,7 @@ class Service:
         stream = self.pipeline.stream
         if stream is None or not stream.reanchor():
             return None
+        self.pipeline.stance_pending = True
         log.warning("stance_reanchor", anchor_s=(stream.stance() or {}).get("anchor_s"))
         return stream.stance()
 
@@ -470,6 +479,11 @@ class Service:
                  robots=[r.robot.name for r in self.runners], replay=str(self.replay) if self.replay else None)
         if unmapped := self.unmapped_classes():
             log.warning("unmapped_classes", classes=unmapped, detail="no robot maps them: they hold every robot still")
+        if self.pipeline.stance_pending and self.replay is None:
+            stance = self.pipeline.stream.stance() if self.pipeline.stream is not None else None
+            log.info("stance_taking", seconds=(stance or {}).get("anchor_s"),
+                     detail="the model takes the wearer's stance from the first seconds of frames: stand in "
+                            "standby, feet together (`uwbposed ctl stance` takes it anew later)")
         try:
             return await self._supervise()
         finally:
