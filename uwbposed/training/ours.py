@@ -62,10 +62,10 @@ OURS_WINDOW = 3
 """Frames in the quantile window (0.2 s at 15 Hz) when no selection is made."""
 OURS_C = 0.1
 """Inverse regularisation strength of the logistic regression when no selection is made."""
-OURS_MIN_CONFIDENCE = 0.4
+OURS_MIN_CONFIDENCE = 0.3
 OURS_TEMPERATURE = 0.746
 OURS_VETO: float | None = 0.15
-"""Window 3, C 0.1, stance baseline, veto 0.15 m, hands veto, temperature 0.746 and threshold 0.4: what
+"""Window 3, C 0.1, stance baseline, veto 0.15 m, hands veto, temperature 0.746 and threshold 0.3: what
 :func:`select` chose on the four wearers of the dataset (the bundled model's choice), used when
 no selection can be made (too few wearers, short recordings) or as the fixed choice (``params``)."""
 STANCE_PAIR = (4, 5)
@@ -113,6 +113,10 @@ POSTURE_GRID = tuple(
 the grid; selection picks the most accurate and safe setting inside it."""
 INNER_ORDERS = 2
 MIN_SELECTION_WEARERS = 3
+SELECTION_TOLERANCE = 0.01
+"""Candidates whose robust utility is within this of the best count as equal (a wearer's figures
+move in steps of about 0.02 when one posture flips): among them the most regularised model wins,
+and the safest debouncer (fewest spurious takeoff/land), then the fastest."""
 MOVE_LATENCY_WEIGHT = 0.1
 COSTLY_LATENCY_WEIGHT = 0.1
 """The utility's cost per second of median latency over the targets (a move 0.4 s, takeoff/land 1.2 s)."""
@@ -571,7 +575,7 @@ def select(ds: Dataset, seed: int = 0, quick: bool = False) -> Choice:
         helds[w] = h
     held = list(helds.values())
     table: list[dict[str, Any]] = []
-    best: tuple[float, int, float, float] | None = None
+    scored: list[tuple[float, int, float, float]] = []
     for i, cand in enumerate(cands):
         temp = _temperature(held, i, classes)
         for thr in THRESHOLDS:
@@ -583,24 +587,30 @@ def select(ds: Dataset, seed: int = 0, quick: bool = False) -> Choice:
                           "hands": cand.hands, "temperature": temp,
                           "min_confidence": thr, "utility": {w: round(x, 4) for w, x in zip(helds, u, strict=True)},
                           "robust": round(r, 4)})
-            if best is None or r > best[0] + 1e-12:
-                best = (r, i, temp, thr)
-    assert best is not None
-    _, i, temp, thr = best
+            scored.append((r, i, temp, thr))
+    top = max(r for r, *_ in scored)
+    # Within the tolerance of the best, the most regularised and the fastest: smaller C, shorter
+    # window, the veto, a lower threshold (the order below), so noise among near-equal
+    # candidates does not decide.
+    _, i, temp, thr = min((x for x in scored if x[0] >= top - SELECTION_TOLERANCE),
+                          key=lambda x: (cands[x[1]].c, cands[x[1]].window, cands[x[1]].veto is None, x[3], x[1]))
     posture_table = []
-    best_p: tuple[float, PostureConfig] | None = None
+    pscored: list[tuple[float, int, PostureConfig]] = []  # robust utility, spurious takeoff/land, setting
     for cfg in POSTURE_GRID:
         cfg = cfg.model_copy(update={"min_confidence": thr})
-        u = [utility(chain.summarise(h.logs, chain_scores(h, i, temp, cfg, classes)), len(h.logs))
-             for h in held]
+        sums = [chain.summarise(h.logs, chain_scores(h, i, temp, cfg, classes)) for h in held]
+        u = [utility(sm, len(h.logs)) for sm, h in zip(sums, held, strict=True)]
         r = robust(u)
         posture_table.append({"posture": cfg.model_dump(exclude={"min_confidence", "long_hold", "gap_s"}),
                               "robust": round(r, 4)})
-        if best_p is None or r > best_p[0] + 1e-12:
-            best_p = (r, cfg)
-    assert best_p is not None
+        pscored.append((r, sum(int(sm["spurious_costly"]) for sm in sums), cfg))
+    ptop = max(r for r, *_ in pscored)
+    # Within the tolerance, the safest (fewest spurious takeoff/land), then the fastest: fewer
+    # votes, a shorter takeoff/land hold, hold, window.
+    best_p = min(((r, n, cfg) for r, n, cfg in pscored if r >= ptop - SELECTION_TOLERANCE),
+                 key=lambda x: (x[1], x[2].k, x[2].long_hold_s, x[2].hold_s, x[2].n, x[2].k_exit))
     chosen = cands[i]
     return Choice(chosen.window, chosen.c, chosen.stance, temp, thr,
-                  best_p[1].model_dump(exclude={"min_confidence"}),
+                  best_p[2].model_dump(exclude={"min_confidence"}),
                   {"wearers": list(helds), "candidates": table, "posture": posture_table,
                    "robust": round(best_p[0], 4)}, chosen.veto, chosen.hands)
