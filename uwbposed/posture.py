@@ -29,8 +29,8 @@ class PostureConfig(BaseModel):
     # The defaults: chosen on the whole chain (uwbposed evaluate: held-out wearers' replayed logs through
     # the daemon), with the bundled model, inside the latency targets (k at most 0.4 s of frames,
     # takeoff/land within 1.2 s of the change); docs/model-research.md.
-    n: int = Field(6, ge=1, le=200, description="window of recent predictions (frames)")
-    k: int = Field(4, ge=1, description="votes of n needed to enter a posture")
+    n: int = Field(8, ge=1, le=200, description="window of recent predictions (frames)")
+    k: int = Field(6, ge=1, description="votes of n needed to enter a posture")
     k_exit: int = Field(2, ge=0, description="votes of n below which the posture is left (unsure)")
     min_confidence: float | None = Field(
         None, ge=0.0, le=1.0,
