@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/chain_gates.py [--data ../shared/datasets/uwb-posture]
         [--cache /tmp/ds_body.npz] [--no-hands] [--fixed [--temperature T] [--threshold P]
-        [--long-hold S]]
+        [--long-hold S] [--n N] [--k K]]
 
 Leave one wearer out. Nested (the default): per outer fold ``ours.select`` on the three training
 wearers (inner logs, its whole grid), the fold refitted with that choice and the debouncer it
@@ -55,6 +55,8 @@ def main() -> None:
     ap.add_argument("--temperature", type=float, default=ours.OURS_TEMPERATURE)
     ap.add_argument("--threshold", type=float, default=ours.OURS_MIN_CONFIDENCE)
     ap.add_argument("--long-hold", type=float, default=PostureConfig().long_hold_s)
+    ap.add_argument("--n", type=int, default=PostureConfig().n, help="--fixed: the debouncer's window")
+    ap.add_argument("--k", type=int, default=PostureConfig().k, help="--fixed: the debouncer's votes to enter")
     a = ap.parse_args()
     if a.no_hands:
         ours.HANDS = (False,)
@@ -66,7 +68,7 @@ def main() -> None:
         train = ds.subset(ds.wearer != w)
         if a.fixed:
             choice = ours.Choice(temperature=a.temperature, min_confidence=a.threshold, hands=not a.no_hands)
-            cfg = PostureConfig(long_hold_s=a.long_hold, min_confidence=a.threshold)
+            cfg = PostureConfig(n=a.n, k=a.k, long_hold_s=a.long_hold, min_confidence=a.threshold)
         else:
             choice = ours.select(train)
             cfg = PostureConfig(**choice.posture, min_confidence=choice.min_confidence)

@@ -129,6 +129,11 @@ CHAIN_ROWS = (  # (results.json's chain row, what the README calls it)
 )
 
 
+def _median_of(values: Any) -> str:
+    known = [v for v in values if v is not None]
+    return f"{statistics.median(known):.2f}" if known else "–"
+
+
 def chain_table(results: dict[str, Any]) -> str:
     """Per held-out wearer, through the whole chain: posture state = truth >= 1.5 s into each
     posture; and over the wearers the spurious takeoffs and lands, the postures never entered,
@@ -147,10 +152,11 @@ def chain_table(results: dict[str, Any]) -> str:
         acc = [runs[w]["state_accuracy"] for w in wearers]
         spurious = sum(runs[w]["spurious_costly"] for w in wearers)
         never = sum(len(runs[w]["never_entered"]) for w in wearers)
-        moves = statistics.median(runs[w]["move_latency_median_s"] for w in wearers)
-        costly = statistics.median(runs[w]["costly_latency_median_s"] for w in wearers)
+        # A wearer who never entered a takeoff or land has no latency for it: the others' median.
+        moves = _median_of(runs[w]["move_latency_median_s"] for w in wearers)
+        costly = _median_of(runs[w]["costly_latency_median_s"] for w in wearers)
         cells = [*(f"{a:.3f}" for a in acc), f"{statistics.mean(acc):.3f} / {min(acc):.3f}", str(spurious), str(never),
-                 f"{moves:.2f} / {costly:.2f} s"]
+                 f"{moves} / {costly} s"]
         out.append(f"| {name} | " + " | ".join(cells) + " |")
     setup = chain["setup"]
     out.append("")
