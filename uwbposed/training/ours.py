@@ -289,9 +289,6 @@ class Gate:
             w[d] -= np.float32(self.threshold)
         return w, 0.0 if self.den else -float(self.threshold)
 
-    def barred(self, F: npt.NDArray[np.float32]) -> npt.NDArray[np.bool_]:
-        return StanceVeto(None, [self]).barred(F)[:, 0]
-
 
 class StanceVeto:
     """A fitted ``build_ours`` pipeline with gates (:class:`Gate`): while a gate's test holds, its
@@ -303,8 +300,7 @@ class StanceVeto:
     def __init__(self, estimator: Any, gates: Sequence[Gate]) -> None:
         self.estimator = estimator
         self.gates = tuple(gates)
-        self.classes_ = estimator.classes_ if estimator is not None else np.arange(
-            1 + max((c for g in self.gates for c in g.classes), default=0))
+        self.classes_ = estimator.classes_
 
     def gate(self, name: str) -> Gate | None:
         return next((g for g in self.gates if g.name == name), None)
