@@ -387,8 +387,9 @@ class Service:
         if stream is None or not stream.reanchor():
             return None
         self.pipeline.stance_pending = True
-        log.warning("stance_reanchor", anchor_s=(stream.stance() or {}).get("anchor_s"))
-        return stream.stance()
+        stance = stream.stance()
+        log.warning("stance_reanchor", anchor_s=(stance or {}).get("anchor_s"))
+        return stance
 
     def frame_rate(self) -> float:
         """Complete frames per second of wall time, over the last second or more."""
