@@ -145,7 +145,9 @@ async def test_stance_is_taken_anew_on_request(tmp_path: Path, tiny_model: Path)
                              and not svc.status()["stance"]["taking"], 30)
             first = svc.status()["stance"]["anchor_m"]
             answer = await asyncio.to_thread(request, sock, "stance")
-            assert answer == {"ok": True, "stance": {"taking": True, "anchor_s": 3.0, "anchor_m": None}}
+            # the wearer's standby confirmed the first anchor; a stance asked for keeps that
+            assert answer == {"ok": True, "stance": {"taking": True, "anchor_s": 3.0, "anchor_m": None,
+                                                     "confirmed": True, "reanchors": 0}}
             await eventually(lambda: not svc.status()["stance"]["taking"], 30)
             again = svc.status()["stance"]["anchor_m"]
             assert again is not None and abs(again - first) < 0.1  # the same wearer, still in standby
@@ -154,9 +156,12 @@ async def test_stance_is_taken_anew_on_request(tmp_path: Path, tiny_model: Path)
         finally:
             svc.stop_event.set()
             await run
-    events = [e["event"] for e in logs if e["event"].startswith("stance")]
+    events = [e["event"] for e in logs if e["event"] in ("stance_anchored", "stance_reanchor")]
     # taken, asked for anew and taken again, asked for once more (the replay may end before it is in)
     assert events[:4] == ["stance_anchored", "stance_reanchor", "stance_anchored", "stance_reanchor"], events
+    # the model recognised the standby once: confirmed, never moved (the same wearer, in standby)
+    assert [e["event"] for e in logs if e["event"] in ("stance_confirmed", "stance_reanchored")] == \
+        ["stance_confirmed"]
     anchored = [e for e in logs if e["event"] == "stance_anchored"]
     assert anchored[0]["anchor_m"] == first and anchored[1]["anchor_m"] == again
     svc2 = Service(cfg, jsonl=io.StringIO(), model=PostureModel.load(tiny_model))

@@ -9,6 +9,7 @@ import numpy as np
 import numpy.typing as npt
 import pytest
 
+from uwbposed.features import FeaturePipeline
 from uwbposed.model import DEFAULT_MODEL, ModelError, PostureModel, check_nodes
 from uwbposed.training import export, models, ours
 from uwbposed.training.dataset import BODY_NODES, Dataset
@@ -197,9 +198,12 @@ def test_bundled_default_model() -> None:
     lowo = json.loads(info.metadata["uwbposed.lowo"])
     assert len(lowo["fold_accuracy"]) == 4
     assert DEFAULT_MODEL.with_suffix(".md").is_file()
+    labels, probs = model.predict_features(np.zeros((2, FeaturePipeline(info.spec).n_features), np.float32))
+    assert labels.shape == (2,) and probs.shape == (2, len(POSTURES))
+    # a shape nobody holds in standby: until a standby confirms the stance, no prediction
     stream = model.stream()
     preds = [stream.push(Frame(i / RATE, np.full(10, 1.0, np.float32))) for i in range(info.spec.window + 2)]
-    assert preds[-1] is not None and preds[-1].label in POSTURES
+    assert preds[-1] is None or preds[-1].label == "standby"
 
 
 @pytest.mark.skipif(not DEFAULT_MODEL.is_file(), reason="no bundled models/default.onnx")

@@ -177,10 +177,12 @@ async def test_stance_button_takes_the_stance_anew(demo_log: Path, tiny_model: P
         async with http.post(f"{ui.url}api/stance") as r:
             assert r.status == 401
         async with http.get(f"{ui.url}api/status", headers={"Authorization": f"Bearer {TOKEN}"}) as r:
-            assert (await r.json())["stance"] == {"taking": True, "anchor_s": 3.0, "anchor_m": None}
+            assert (await r.json())["stance"] == {"taking": True, "anchor_s": 3.0, "anchor_m": None,
+                                                  "confirmed": False, "reanchors": 0}
         async with http.post(f"{ui.url}api/stance", headers={"Authorization": f"Bearer {TOKEN}"}) as r:
             assert r.status == 200
-            assert await r.json() == {"ok": True, "stance": {"taking": True, "anchor_s": 3.0, "anchor_m": None}}
+            assert await r.json() == {"ok": True, "stance": {"taking": True, "anchor_s": 3.0, "anchor_m": None,
+                                                             "confirmed": False, "reanchors": 0}}
     plain = _service(demo_log, tiny_model)
     async with UiServer(plain, "127.0.0.1:0", override_token=TOKEN) as ui, aiohttp.ClientSession() as http:
         async with http.post(f"{ui.url}api/stance", headers={"Authorization": f"Bearer {TOKEN}"}) as r:

@@ -190,6 +190,10 @@ class FeatureStream:
         self._base = np.full(len(spec.baseline), np.inf)  # min of (f - leak t) so far
         self._cols = tuple(spec.baseline)
         self._t0: float | None = None  # the run's first frame (an anchored baseline's start)
+        # The last push's (or push_many's) rows: their baseline columns before the baseline (raw
+        # feature units), and whether each row counted to the baseline (an anchor being taken).
+        self.last_raw = np.zeros((0, len(spec.baseline)), np.float64)
+        self.last_taking = np.zeros(0, bool)
 
     def reset(self) -> None:
         self._count = 0
@@ -201,6 +205,19 @@ class FeatureStream:
         ``baseline_s`` seconds), keeping the window: the wearer stands in standby now."""
         self._base[:] = np.inf
         self._t0 = None
+
+    def set_anchor(self, values: Sequence[float]) -> None:
+        """Fix an anchored baseline at ``values`` (raw feature units, one per baseline column)
+        from the next frame on, as if its first seconds had read them."""
+        spec = self.pipeline.spec
+        if not spec.baseline_s or spec.baseline_leak:
+            raise ValueError("only an anchored baseline without a leak can be set")
+        self._base = np.asarray(values, np.float64).reshape(len(self._cols)).copy()
+        self._t0 = -math.inf  # taken: no later row counts to it
+
+    def anchor(self) -> float:
+        """The first baseline column's value now, exact (raw feature units; inf before any row)."""
+        return float(self._base[0]) if len(self._base) else math.inf
 
     def baseline_state(self) -> dict[str, Any] | None:
         """The baseline now: its values (raw feature units; None until a row counted), and whether
@@ -240,11 +257,15 @@ class FeatureStream:
             # the same test as apply_baseline's
             # (the columns are set together: an empty baseline is inf in its first)
             counts = not spec.baseline_s or t - t0 <= spec.baseline_s or float(base[0]) == math.inf
+            raws = []
             for j, c in enumerate(self._cols):
                 raw = float(f[c])
+                raws.append(raw)
                 least = min(float(base[j]), raw - lt) if counts else float(base[j])
                 base[j] = least
                 f[c] = scale * (raw - (least + lt))
+            self.last_raw = np.array([raws], np.float64)
+            self.last_taking = np.array([counts])
         return f
 
     def push_many(self, ts: Sequence[float], rows: Array) -> tuple[Array, list[int]]:
@@ -279,10 +300,12 @@ class FeatureStream:
                 windows = X[(np.asarray(keep) + h)[:, None] + np.arange(-w + 1, 1)[None, :]]
             features = self.pipeline.features(windows)
             if len(self._base):
-                self._base = self.pipeline.apply_baseline(features, np.asarray(ts, np.float64)[keep], self._base,
-                                                          t0=self._t0)[0]
+                self.last_raw = features[:, self._cols].astype(np.float64)
+                self._base, _, self.last_taking = self.pipeline.apply_baseline(
+                    features, np.asarray(ts, np.float64)[keep], self._base, t0=self._t0)
         else:
             features = np.zeros((0, self.pipeline.n_features), np.float32)
+            self.last_raw, self.last_taking = self.last_raw[:0], self.last_taking[:0]
         # Leave the ring as push() would have: the run's last `count` frames end at slot w-1.
         tail = X[len(X) - min(count, len(X)) :]
         self._ring[w - len(tail) : w] = tail
@@ -341,12 +364,13 @@ class FeaturePipeline:
 
     def apply_baseline(self, F: Array, t: npt.NDArray[np.float64], base: npt.NDArray[np.float64],
                        given: npt.NDArray[np.float64] | None = None, t0: float | None = None
-                       ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+                       ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], npt.NDArray[np.bool_]]:
         """Make the baseline columns of rows ``F`` (times ``t``, one run, in order) relative, in
         place. ``base``: the run's ``min (f - leak t)`` before these rows (inf at its start).
         ``given``: (rows, columns) baselines to use instead of the running one. ``t0``: the run's
         first frame (an anchored baseline counts rows up to ``baseline_s`` after it, and the
-        run's first row). Returns the running state after the rows and the baselines used."""
+        run's first row). Returns the running state after the rows, the baselines used and
+        which rows counted to them."""
         spec, cols = self.spec, self._cols
         leak = spec.baseline_leak
         raw = F[:, cols].astype(np.float64)
@@ -360,7 +384,7 @@ class FeaturePipeline:
         running = np.minimum.accumulate(np.concatenate([base[None, :], vals]), axis=0)[1:]
         used = running + lt if given is None else np.asarray(given, np.float64).reshape(raw.shape)
         F[:, cols] = (spec.baseline_scale * (raw - used)).astype(np.float32)
-        return (running[-1] if len(running) else base), used
+        return (running[-1] if len(running) else base), used, counts
 
     def windows(
         self,

@@ -20,6 +20,8 @@ import numpy as np
 import numpy.typing as npt
 
 from uwbposed.features import FeaturePipeline, FeatureSpec
+from uwbposed.posture import DEFAULT_MIN_CONFIDENCE
+from uwbposed.stance import STANDBY, StanceWatch
 from uwbposed.types import MAX_NODES, NODE_ID_MAX, Frame, Prediction, check_class_name, pairs_of
 
 _F32 = np.dtype(np.float32)
@@ -308,31 +310,79 @@ class PostureModel:
 
 
 class ModelStream:
-    """The model applied to one live stream of frames (its own feature window)."""
+    """The model applied to one live stream of frames (its own feature window). A model with an
+    anchored stance baseline gets a :class:`~uwbposed.stance.StanceWatch`: until a recognised
+    standby confirms the anchor, only standby predictions come out (the others are None, as
+    while the window fills), and a recognised standby far from the anchor takes it anew."""
 
     def __init__(self, model: PostureModel) -> None:
         self.model = model
-        self._features = FeaturePipeline(model.info.spec).stream()
+        spec = model.info.spec
+        self._features = FeaturePipeline(spec).stream()
         self._n_pairs = len(model.info.pairs)
+        classes = model.info.classes
+        watched = (spec.baseline_s > 0 and not spec.baseline_leak and len(spec.baseline) == 1
+                   and STANDBY in classes)
+        self._standby = classes.index(STANDBY) if watched else -1
+        self._threshold = DEFAULT_MIN_CONFIDENCE if model.info.min_confidence is None else model.info.min_confidence
+        self.watch = StanceWatch.for_rate(spec.rate_hz, self._threshold) if watched else None
 
     def reset(self) -> None:
+        """A new stream (the source reconnected): the anchor and its confirmation start over."""
         self._features.reset()
+        if self.watch is not None:
+            self.watch = StanceWatch.for_rate(self.model.info.spec.rate_hz, self._threshold)
 
     def reanchor(self) -> bool:
         """Take the stance baseline anew from the next frames (False: the model has none)."""
         if self._features.baseline_state() is None:
             return False
         self._features.reanchor()
+        if self.watch is not None:
+            self.watch.clear()
         return True
 
     def stance(self) -> dict[str, Any] | None:
-        """The stance baseline now, in metres (``baseline_state``), or None without one."""
+        """The stance baseline now, in metres (``baseline_state``), or None without one; with a
+        watch, whether a recognised standby confirmed it and how often one moved it."""
         state = self._features.baseline_state()
         if state is None:
             return None
         values = state.pop("values")
         state["anchor_m"] = None if values is None else round(values[0], 3)
+        if self.watch is not None:
+            state["confirmed"] = self.watch.confirmed
+            state["reanchors"] = self.watch.reanchors
         return state
+
+    def _watched(self, features: npt.NDArray[np.float32], labels: npt.NDArray[np.int64],
+                 probs: npt.NDArray[np.float32], ts: Sequence[float]
+                 ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float32], int]:
+        """The watch's steps over a batch of rows, in order (a new anchor re-reads the rows after
+        it). Also returns how many of the first rows came before the confirmation: of those,
+        only standby is a prediction."""
+        watch = self.watch
+        assert watch is not None
+        raw, taking = self._features.last_raw[:, 0].tolist(), self._features.last_taking.tolist()
+        anchor = self._features.anchor()
+        spec = self.model.info.spec
+        col, standby = spec.baseline[0], self._standby
+        unconfirmed = 0
+        for i, t in enumerate(ts):
+            label = int(labels[i])
+            if not watch.confirmed:
+                unconfirmed = i + 1
+            new = watch.step(t, label == standby, float(probs[i, label]), raw[i], taking[i], anchor)
+            if new is not None:
+                anchor = new
+                self._features.set_anchor([new])
+                if i + 1 < len(ts):
+                    rest = features[i + 1 :].copy()
+                    rest[:, col] = (spec.baseline_scale * (np.asarray(raw[i + 1 :]) - new)).astype(np.float32)
+                    more_labels, more_probs = self.model.predict_features(rest)
+                    labels = np.concatenate([labels[: i + 1], more_labels])
+                    probs = np.concatenate([probs[: i + 1], more_probs])
+        return labels, probs, unconfirmed
 
     def _feature(self, frame: Frame) -> npt.NDArray[np.float32] | None:
         if len(frame.values) != self._n_pairs:
@@ -347,6 +397,10 @@ class ModelStream:
         if f is None:
             return None
         labels, probs = self.model.predict_features(f[None, :])
+        if self.watch is not None:
+            labels, probs, unconfirmed = self._watched(f[None, :], labels, probs, (frame.t,))
+            if unconfirmed and labels[0] != self._standby:
+                return None
         return self.model.prediction(frame.t, int(labels[0]), probs[0])
 
     def push_many(self, frames: Sequence[Frame]) -> list[Prediction | None]:
@@ -367,12 +421,18 @@ class ModelStream:
         features, where = self._features.push_many([f.t for f in frames], rows)
         if where:
             labels, probs = self.model.predict_features(features)
+            unconfirmed = 0
+            if self.watch is not None:
+                labels, probs, unconfirmed = self._watched(features, labels, probs, [frames[i].t for i in where])
             # prediction() for each, in whole-array steps: the same floats (float32 -> Python
             # float either way), no numpy scalar per frame.
             confidence = probs[np.arange(len(where)), labels].tolist()
             classes, new = self.model.info.classes, tuple.__new__
             for i, label, c in zip(where, labels.tolist(), confidence, strict=True):
                 out[i] = new(Prediction, (frames[i].t, classes[label], c))
+            for j in range(unconfirmed):  # before the stance is confirmed: standby or nothing
+                if labels[j] != self._standby:
+                    out[where[j]] = None
         return out
 
 

@@ -11,12 +11,10 @@ place of lines, or postures straight to the mailboxes.
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import functools
 import itertools
 import json
 import os
-import signal
 import sys
 import time
 from collections import Counter
@@ -33,6 +31,7 @@ from uwbposed.frames import FrameAssembler
 from uwbposed.model import PostureModel, check_nodes, resolve_wearer
 from uwbposed.posture import Debouncer
 from uwbposed.robots.base import PostureMailbox, Robot, RobotConfig, RobotRunner, known_classes, manoeuvre_classes
+from uwbposed.signals import on_stop_signals
 from uwbposed.sources.base import LineFormat, LineFormatConfig
 from uwbposed.sources.zenoh import Lost, ZenohSource
 from uwbposed.types import Frame, Line, LineBlock, Posture, Prediction, RangeSample
@@ -166,7 +165,18 @@ class Pipeline:
             stance = self.stream.stance()
             if stance is not None and not stance["taking"]:
                 self.stance_pending = False
-                log.info("stance_anchored", anchor_m=stance["anchor_m"], wearer=self.wearer)
+                log.info("stance_anchored", anchor_m=stance["anchor_m"], wearer=self.wearer,
+                         confirmed=stance.get("confirmed"))
+        watch = self.stream.watch if self.stream is not None else None
+        if watch is not None and watch.events:
+            for ev in watch.events:
+                if ev.kind == "reanchored":
+                    log.warning("stance_reanchored", t=round(ev.t, 3), anchor_m=round(ev.anchor, 3),
+                                to_m=round(ev.to or 0.0, 3), wearer=self.wearer,
+                                detail="a recognised standby lies far from the stance anchor: it is the anchor now")
+                else:
+                    log.info("stance_confirmed", t=round(ev.t, 3), anchor_m=round(ev.anchor, 3), wearer=self.wearer)
+            watch.events.clear()
         clock = self.clock if isinstance(self.clock, VirtualClock) else None  # a replay's
         for frame, pred in zip(frames, preds, strict=True):
             if clock is not None and not clock.advance_nowait(frame.t):
@@ -473,9 +483,6 @@ class Service:
             log.info("stopping")
             self.stop_event.set()
 
-        with contextlib.suppress(NotImplementedError, RuntimeError):
-            for sig in (signal.SIGTERM, signal.SIGINT):
-                loop.add_signal_handler(sig, on_signal)
         log.info("starting", version=__version__, model=self.model_status(), wearer=self.pipeline.wearer,
                  robots=[r.robot.name for r in self.runners], replay=str(self.replay) if self.replay else None)
         if unmapped := self.unmapped_classes():
@@ -484,13 +491,10 @@ class Service:
             stance = self.pipeline.stream.stance() if self.pipeline.stream is not None else None
             log.info("stance_taking", seconds=(stance or {}).get("anchor_s"),
                      detail="the model takes the wearer's stance from the first seconds of frames: stand in "
-                            "standby, feet together (`uwbposed ctl stance` takes it anew later)")
-        try:
+                            "standby, feet together; the robots wait until it recognises standby "
+                            "(`uwbposed ctl stance` takes the stance anew later)")
+        with on_stop_signals(on_signal, loop):
             return await self._supervise()
-        finally:
-            with contextlib.suppress(NotImplementedError, RuntimeError):
-                for sig in (signal.SIGTERM, signal.SIGINT):
-                    loop.remove_signal_handler(sig)
 
     async def _supervise(self) -> int:
         runner_tasks = [asyncio.create_task(r.run(), name=f"robot:{r.robot.name}") for r in self.runners]

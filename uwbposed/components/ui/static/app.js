@@ -185,9 +185,12 @@ function showStatus(s) {
   $("stance").hidden = !st;
   $("btn-stance").hidden = !st;
   if (st) {
+    const ankles = `ankles ${st.anchor_m === null ? "—" : st.anchor_m.toFixed(2)} m apart in standby`;
     text($("stance"), st.taking
       ? `Stance: being taken — stand in standby, feet together (${st.anchor_s} s)`
-      : `Stance: ankles ${st.anchor_m === null ? "—" : st.anchor_m.toFixed(2)} m apart in standby`);
+      : st.confirmed === false
+        ? `Stance: ${ankles}, not yet confirmed — robots wait until the wearer stands in standby`
+        : `Stance: ${ankles}`);
   }
 
   const counters = [

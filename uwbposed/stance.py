@@ -1,0 +1,120 @@
+"""Watching the stance anchor: confirm it on a recognised standby, take it anew when it was wrong.
+
+A model with an anchored stance baseline (``FeatureSpec.baseline_s``) reads the ankle range
+relative to the stream's first seconds, which are meant to be the wearer's standby. Nothing makes
+them so: the daemon may start while the wearer is stepping into place, holding ``forward``, or
+before the nodes are on. Anchored on ``forward``, the wearer's later ``forward`` reads as feet
+together, which the model takes for ``land``.
+
+So the stance is *unconfirmed* until the model itself has recognised standby: at least
+``CONFIRM_FRACTION`` of ``CONFIRM_S`` seconds of predictions say ``standby`` at the model's own
+confidence, after the anchor is taken. Until then only standby comes out of the model (any other
+class is no prediction, as while the feature window fills): the robots hold still, and no drone
+takes off or lands on an anchor nobody vouched for. Started in standby, as the daemon asks, the
+anchor's own seconds confirm it. Each such standby stretch (one check per ``CONFIRM_S``) also
+checks the anchor: if the least ankle range over the stretch's standby frames lies more than
+``REANCHOR_M`` from the anchor, that least value becomes the anchor, from the next frame on.
+Ankles held far closer than the anchor (``NARROW_M`` for ``NARROW_S``) move it too, without the
+model: its standby may not read as standby on an anchor taken wide. ``uwbposed ctl stance``
+remains the operator's way to take it anew; docs/model-research.md has the figures.
+
+The watch runs on frame time only, so a replay and the live daemon, frame by frame or in chunks,
+take the same steps.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field
+
+CONFIRM_S = 3.0
+"""Seconds of recognised standby that confirm (or re-take) the stance anchor."""
+CONFIRM_FRACTION = 0.9
+"""The share of those seconds' predictions that must say standby."""
+REANCHOR_M = 0.05
+"""A recognised standby whose least ankle range lies further than this from the anchor moves it
+(metres; the stance veto acts at 0.15 m)."""
+NARROW_M = 0.15
+NARROW_S = 1.0
+"""Ankles held closer than the anchor by more than NARROW_M for NARROW_S: the anchor was taken
+wide (no posture is held with the feet that much closer than standby), and the widest of those
+frames becomes it, whatever the model says."""
+STANDBY = "standby"
+
+
+@dataclass
+class StanceEvent:
+    """``kind``: ``confirmed`` (the anchor stands) or ``reanchored`` (``anchor`` moved to ``to``)."""
+
+    kind: str
+    t: float
+    anchor: float
+    to: float | None = None
+
+
+@dataclass
+class StanceWatch:
+    """Per prediction (``step``), in order: whether the stance is confirmed, and a new anchor
+    when a recognised standby says the old one was wrong."""
+
+    frames: int  # CONFIRM_S of frames
+    min_confidence: float  # a standby prediction below this does not count
+    narrow_frames: int = 15  # NARROW_S of frames
+    confirmed: bool = False
+    events: list[StanceEvent] = field(default_factory=list)
+    reanchors: int = 0
+
+    def __post_init__(self) -> None:
+        self._need = math.ceil(CONFIRM_FRACTION * self.frames - 1e-9)
+        self._rows: deque[tuple[bool, float]] = deque(maxlen=self.frames)  # (standby, raw ankle range)
+        self._count = 0  # standby rows among them
+        self._cool = 0  # rows until the next check
+        self._narrow = 0  # rows in a row held narrower than the anchor by NARROW_M
+        self._narrow_widest = -math.inf
+
+    @classmethod
+    def for_rate(cls, rate_hz: float, min_confidence: float) -> StanceWatch:
+        return cls(max(1, round(CONFIRM_S * rate_hz)), min_confidence, max(1, round(NARROW_S * rate_hz)))
+
+    def clear(self) -> None:
+        """Forget the recent rows (the anchor is being taken anew); keep the confirmation."""
+        self._rows.clear()
+        self._count = self._cool = self._narrow = 0
+
+    def step(self, t: float, standby: bool, confidence: float, raw: float, taking: bool,
+             anchor: float) -> float | None:
+        """One prediction: is it a confident standby, the row's raw ankle range, is the anchor
+        still being taken, the anchor now. Returns the new anchor, or None to keep it."""
+        ok = standby and confidence >= self.min_confidence
+        rows = self._rows
+        if len(rows) == self.frames:
+            self._count -= rows[0][0]
+        rows.append((ok, raw))
+        self._count += ok
+        if taking or raw >= anchor - NARROW_M:
+            self._narrow = 0
+        else:
+            self._narrow_widest = raw if not self._narrow else max(self._narrow_widest, raw)
+            self._narrow += 1
+            if self._narrow >= self.narrow_frames:
+                self._narrow = 0
+                self.reanchors += 1
+                self.events.append(StanceEvent("reanchored", t, anchor, self._narrow_widest))
+                return self._narrow_widest
+        if self._cool:
+            self._cool -= 1
+            return None
+        if taking or len(rows) < self.frames or self._count < self._need:
+            return None
+        self._cool = self.frames - 1
+        least = min(r for s, r in rows if s)
+        moved = abs(least - anchor) > REANCHOR_M
+        self._narrow = 0
+        if moved:
+            self.reanchors += 1
+            self.events.append(StanceEvent("reanchored", t, anchor, least))
+        if not self.confirmed:
+            self.confirmed = True
+            self.events.append(StanceEvent("confirmed", t, least if moved else anchor))
+        return least if moved else None
