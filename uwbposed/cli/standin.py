@@ -5,14 +5,13 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import contextlib
-import signal
 import sys
 import time
 from typing import Any
 
 from uwbposed.cli.common import examples
 from uwbposed.exits import EX_UNAVAILABLE
+from uwbposed.signals import on_stop_signals
 
 
 def add_commands(sub: Any) -> None:
@@ -60,11 +59,8 @@ def _now() -> str:
 
 async def _until_stopped() -> None:
     stop = asyncio.Event()
-    loop = asyncio.get_running_loop()
-    with contextlib.suppress(NotImplementedError):
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            loop.add_signal_handler(sig, stop.set)
-    await stop.wait()
+    with on_stop_signals(stop.set):
+        await stop.wait()
 
 
 def cmd_standin_tello(args: argparse.Namespace) -> int:

@@ -4,14 +4,13 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import contextlib
-import signal
 import sys
 from typing import TextIO
 
 from uwbposed.clock import WallClock
 from uwbposed.config import ConfigError, serial_options
 from uwbposed.exits import EX_CANTCREAT, EX_IOERR, EX_UNAVAILABLE, EX_USAGE
+from uwbposed.signals import on_stop_signals
 from uwbposed.sources.serial import SerialSource, SourceLost
 from uwbposed.sources.tiers import TiersFormat
 from uwbposed.types import check_class_name
@@ -70,14 +69,10 @@ async def record(args: argparse.Namespace, out: TextIO | None = None) -> int:
     fmt = TiersFormat()
     pairs: dict[tuple[int, int], int] = {}
     stop = asyncio.Event()
-    loop = asyncio.get_running_loop()
-    with contextlib.suppress(NotImplementedError):
-        loop.add_signal_handler(signal.SIGINT, stop.set)
-        loop.add_signal_handler(signal.SIGTERM, stop.set)
     start = clock.now()
     end = start + args.duration if args.duration else None
     rc = 0
-    with writer as w:
+    with writer as w, on_stop_signals(stop.set):
 
         def draw() -> None:
             print(f"\r{clock.now() - start:6.1f} s  lines {w.lines}  pairs {len(pairs)}  "

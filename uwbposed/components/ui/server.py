@@ -35,7 +35,6 @@ import json
 import math
 import os
 import secrets
-import signal
 import socket
 import stat
 import sys
@@ -54,6 +53,7 @@ from aiohttp import web
 from uwbposed.components.control import ControlError, prepare_dir, server_path
 from uwbposed.components.listen import Doorman, fd_limit, raise_fd_limit
 from uwbposed.config import UiConfig, is_loopback, parse_listen
+from uwbposed.signals import on_stop_signals
 from uwbposed.types import Frame, Posture, Prediction
 
 if TYPE_CHECKING:
@@ -551,13 +551,6 @@ async def replay_with_ui(service: Service, cfg: UiConfig) -> int:
 
 
 async def _until_signal() -> None:
-    loop = asyncio.get_running_loop()
     stop = asyncio.Event()
-    sigs = (signal.SIGINT, signal.SIGTERM)
-    for sig in sigs:
-        loop.add_signal_handler(sig, stop.set)
-    try:
+    with on_stop_signals(stop.set):
         await stop.wait()
-    finally:
-        for sig in sigs:
-            loop.remove_signal_handler(sig)

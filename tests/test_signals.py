@@ -1,0 +1,52 @@
+"""Stop signals reach the loop even when its self-pipe is full (uwbposed.signals)."""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import signal
+import threading
+
+from uwbposed.signals import on_stop_signals
+
+
+async def test_a_signal_is_not_lost_while_the_loop_is_held_and_other_threads_call_in() -> None:
+    """The loop is held up (a blocking call on its thread) while another thread calls into it
+    thousands of times, as Zenoh's callbacks do: the self-pipe fills and asyncio's own signal
+    handling would drop the signal. Ours still stops, and the former handler is back after."""
+    loop = asyncio.get_running_loop()
+    stopped = asyncio.Event()
+    before = signal.getsignal(signal.SIGTERM)
+    with on_stop_signals(stopped.set) as handled:
+        assert handled
+
+        def flood() -> None:
+            for _ in range(20_000):
+                loop.call_soon_threadsafe(lambda: None)
+
+        def held() -> None:  # runs on the loop's thread, holding it
+            t = threading.Thread(target=flood)
+            t.start()
+            t.join()  # the pipe is full by now: nobody read it
+            os.kill(os.getpid(), signal.SIGTERM)
+
+        loop.call_soon(held)
+        await asyncio.wait_for(stopped.wait(), 60)  # a hang guard, not a timing
+    assert signal.getsignal(signal.SIGTERM) is before
+
+
+def test_off_the_main_thread_it_runs_without_signals() -> None:
+    """Signals can only be handled on the main thread: elsewhere the block runs, told so."""
+    seen: list[bool] = []
+
+    def run() -> None:
+        async def main() -> None:
+            with on_stop_signals(lambda: None) as handled:
+                seen.append(handled)
+
+        asyncio.run(main())
+
+    t = threading.Thread(target=run)
+    t.start()
+    t.join()
+    assert seen == [False]
