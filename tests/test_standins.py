@@ -36,15 +36,8 @@ def _command(*args: str) -> Iterator[subprocess.Popen[str]]:
         proc.send_signal(signal.SIGINT)
         try:
             # Read what is left while it stops: a stand-in blocked on a full pipe never would.
-            # A busy loop can lose the signal (its wakeup pipe full): Ctrl-C again, as a user would.
-            for _ in range(2):
-                try:
-                    proc.communicate(timeout=WAIT_S / 3)
-                    break
-                except subprocess.TimeoutExpired:
-                    proc.send_signal(signal.SIGINT)
-            else:
-                proc.communicate(timeout=WAIT_S / 3)
+            # One Ctrl-C, even sent while it is blocked so (uwbposed.signals: never lost).
+            proc.communicate(timeout=WAIT_S)
         finally:
             proc.kill()
 
