@@ -216,10 +216,12 @@ def measure_latency(fitted: models.Fitted, F: npt.NDArray[np.float32], ds: Datas
         period = 1.0 / ds.rate_hz
         frames = [Frame(i * period, ds.X[i]) for i in range(len(rows) + fitted.spec.window)]
         st: list[float] = []
-        for fr in frames:
+        for i, fr in enumerate(frames):
             t0 = time.perf_counter()
-            pred = stream.push(fr)
-            if pred is not None:
+            stream.push(fr)
+            # once the window is full: a frame the model runs on (its stance watch may still
+            # hold the prediction back, which costs the same)
+            if i >= fitted.spec.window - 1:
                 st.append((time.perf_counter() - t0) * 1e6)
     return {
         "frames": len(rows),
