@@ -50,3 +50,25 @@ def test_off_the_main_thread_it_runs_without_signals() -> None:
     t.start()
     t.join()
     assert seen == [False]
+
+
+async def test_the_second_signal_is_handled_even_while_the_loop_is_stuck() -> None:
+    """The daemon's second Ctrl-C must end it however stuck its loop is: ``on_second`` runs in
+    the handler itself, while the loop's own callback (the first signal's) still waits."""
+    stopped = asyncio.Event()
+    during: list[tuple[bool, int]] = []
+    seconds: list[int] = []
+    with on_stop_signals(stopped.set, on_second=lambda: seconds.append(1)):
+
+        def stuck() -> None:  # on the loop's thread: nothing the loop queued runs meanwhile
+            os.kill(os.getpid(), signal.SIGINT)
+            os.kill(os.getpid(), signal.SIGINT)
+            for _ in range(1000):  # the handlers run between these steps
+                if seconds:
+                    break
+                os.sched_yield()
+            during.append((stopped.is_set(), len(seconds)))
+
+        asyncio.get_running_loop().call_soon(stuck)
+        await asyncio.wait_for(stopped.wait(), 60)  # a hang guard, not a timing
+    assert during == [(False, 1)]

@@ -14,8 +14,6 @@ import asyncio
 import functools
 import itertools
 import json
-import os
-import sys
 import time
 from collections import Counter
 from collections.abc import AsyncIterator, Callable, Coroutine, Iterator, Sequence
@@ -31,7 +29,7 @@ from uwbposed.frames import FrameAssembler
 from uwbposed.model import PostureModel, check_nodes, resolve_wearer
 from uwbposed.posture import Debouncer
 from uwbposed.robots.base import PostureMailbox, Robot, RobotConfig, RobotRunner, known_classes, manoeuvre_classes
-from uwbposed.signals import on_stop_signals
+from uwbposed.signals import exit_now, on_stop_signals
 from uwbposed.sources.base import LineFormat, LineFormatConfig
 from uwbposed.sources.zenoh import Lost, ZenohSource
 from uwbposed.types import Frame, Line, LineBlock, Posture, Prediction, RangeSample
@@ -171,9 +169,11 @@ class Pipeline:
         if watch is not None and watch.events:
             for ev in watch.events:
                 if ev.kind == "reanchored":
+                    why = ("a recognised standby lies far from the stance anchor" if ev.because == "standby"
+                           else "the ankles were held far closer than the stance anchor")
                     log.warning("stance_reanchored", t=round(ev.t, 3), anchor_m=round(ev.anchor, 3),
-                                to_m=round(ev.to or 0.0, 3), wearer=self.wearer,
-                                detail="a recognised standby lies far from the stance anchor: it is the anchor now")
+                                to_m=round(ev.to or 0.0, 3), because=ev.because, wearer=self.wearer,
+                                detail=f"{why}: the anchor is taken from them now")
                 else:
                     log.info("stance_confirmed", t=round(ev.t, 3), anchor_m=round(ev.anchor, 3), wearer=self.wearer)
             watch.events.clear()
@@ -469,19 +469,16 @@ class Service:
     # -- the supervisor -------------------------------------------------------------------
     async def run(self) -> int:
         loop = asyncio.get_running_loop()
-        signals = 0
 
         def on_signal() -> None:
-            nonlocal signals
-            signals += 1
-            if signals > 1:
-                # Exit at once: not even the safe-state sends get to finish (Home Assistant does
-                # the same). os._exit, because SystemExit would wait on the tasks' cleanups.
-                log.warning("second_signal_exit")
-                sys.stderr.flush()
-                os._exit(1)
             log.info("stopping")
             self.stop_event.set()
+
+        def on_second() -> None:
+            # Exit at once: not even the safe-state sends get to finish (Home Assistant does the
+            # same). os._exit, because SystemExit would wait on the tasks' cleanups; from the
+            # signal handler itself, because the loop may be what is stuck.
+            exit_now("second_signal_exit")
 
         log.info("starting", version=__version__, model=self.model_status(), wearer=self.pipeline.wearer,
                  robots=[r.robot.name for r in self.runners], replay=str(self.replay) if self.replay else None)
@@ -493,7 +490,7 @@ class Service:
                      detail="the model takes the wearer's stance from the first seconds of frames: stand in "
                             "standby, feet together; the robots wait until it recognises standby "
                             "(`uwbposed ctl stance` takes the stance anew later)")
-        with on_stop_signals(on_signal, loop):
+        with on_stop_signals(on_signal, loop, on_second):
             return await self._supervise()
 
     async def _supervise(self) -> int:

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import os
 import signal
 from collections.abc import Callable, Iterator
 from types import FrameType
@@ -23,27 +24,49 @@ STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 
 @contextlib.contextmanager
-def on_stop_signals(callback: Callable[[], None], loop: asyncio.AbstractEventLoop | None = None) -> Iterator[bool]:
+def on_stop_signals(callback: Callable[[], None], loop: asyncio.AbstractEventLoop | None = None,
+                    on_second: Callable[[], None] | None = None) -> Iterator[bool]:
     """Call ``callback`` in the loop on each SIGINT or SIGTERM while the block runs, then put the
-    former handlers back. Yields False where signals cannot be handled here (not the main thread,
-    no such signals): the block runs without them."""
+    former handlers back. ``on_second``: called in the handler itself on the second signal, so
+    it runs however stuck the loop is (it should exit the process). Yields False where signals
+    cannot be handled here (not the main thread, no such signals): the block runs without them."""
     loop = loop or asyncio.get_running_loop()
+    seen = 0
 
     def handler(signum: int, frame: FrameType | None) -> None:
+        nonlocal seen
+        seen += 1
+        if seen > 1 and on_second is not None:
+            on_second()
+            return
         with contextlib.suppress(RuntimeError):  # the loop is closed: nobody left to stop
             loop.call_soon_threadsafe(callback)
 
     before: dict[signal.Signals, Any] = {}
+    handled = True
     try:
         for sig in STOP_SIGNALS:
             before[sig] = signal.signal(sig, handler)
     except (ValueError, OSError, AttributeError):  # not the main thread, or no such signal here
-        for sig, old in before.items():
-            signal.signal(sig, old)
-        yield False
-        return
+        handled = False
+        _restore(before)
+        before = {}
     try:
-        yield True
+        yield handled
     finally:
-        for sig, old in before.items():
+        _restore(before)
+
+
+def _restore(handlers: dict[signal.Signals, Any]) -> None:
+    for sig, old in handlers.items():
+        if old is not None:  # None: a handler not set from Python, which cannot be put back
             signal.signal(sig, old)
+
+
+def exit_now(event: str) -> None:
+    """Leave the process at once with status 1 (a second signal), saying ``event`` on stderr if
+    it can without waiting: the stuck thing may well be that very pipe."""
+    with contextlib.suppress(OSError):
+        os.set_blocking(2, False)
+        os.write(2, f"{event}: a second signal, exiting at once\n".encode())
+    os._exit(1)

@@ -18,8 +18,8 @@ Ankles held far closer than the anchor (``NARROW_M`` for ``NARROW_S``) move it t
 model: its standby may not read as standby on an anchor taken wide. ``uwbposed ctl stance``
 remains the operator's way to take it anew; docs/model-research.md has the figures.
 
-The watch runs on frame time only, so a replay and the live daemon, frame by frame or in chunks,
-take the same steps.
+The watch counts predictions (``CONFIRM_S`` and ``NARROW_S`` at the model's frame rate), not
+clock time, so a replay and the live daemon, frame by frame or in chunks, take the same steps.
 """
 
 from __future__ import annotations
@@ -45,12 +45,14 @@ STANDBY = "standby"
 
 @dataclass
 class StanceEvent:
-    """``kind``: ``confirmed`` (the anchor stands) or ``reanchored`` (``anchor`` moved to ``to``)."""
+    """``kind``: ``confirmed`` (the anchor stands) or ``reanchored`` (``anchor`` moved to ``to``,
+    ``because`` a recognised ``standby`` or ``narrow`` ankles said so)."""
 
     kind: str
     t: float
     anchor: float
     to: float | None = None
+    because: str | None = None
 
 
 @dataclass
@@ -98,9 +100,9 @@ class StanceWatch:
             self._narrow_widest = raw if not self._narrow else max(self._narrow_widest, raw)
             self._narrow += 1
             if self._narrow >= self.narrow_frames:
-                self._narrow = 0
+                self.clear()  # the rows before were read on the old anchor
                 self.reanchors += 1
-                self.events.append(StanceEvent("reanchored", t, anchor, self._narrow_widest))
+                self.events.append(StanceEvent("reanchored", t, anchor, self._narrow_widest, "narrow"))
                 return self._narrow_widest
         if self._cool:
             self._cool -= 1
@@ -113,7 +115,7 @@ class StanceWatch:
         self._narrow = 0
         if moved:
             self.reanchors += 1
-            self.events.append(StanceEvent("reanchored", t, anchor, least))
+            self.events.append(StanceEvent("reanchored", t, anchor, least, "standby"))
         if not self.confirmed:
             self.confirmed = True
             self.events.append(StanceEvent("confirmed", t, least if moved else anchor))
