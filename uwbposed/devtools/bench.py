@@ -60,6 +60,7 @@ LIVE_CPU_S = 6.0  # seconds of real-rate input for the CPU figure (quick: 3)
 ZENOH_TRIALS_S = 10.0  # the Zenoh path's trials (quick: 2 s), about as many as the live path's
 DAEMON_START_TIMEOUT_S = 20.0
 TICK_MARGIN_S = 0.010  # write this long after a frame tick, well clear of the boundary
+STANCE_SETTLE_S = 4.0  # standby first: the stance anchor's 3 s and the model's confirmation of it
 WRITE_LEAD_S = 0.003  # a timed trial writes its frame's lines this long before the tick
 
 
@@ -651,6 +652,11 @@ async def _drive(proc: asyncio.subprocess.Process, master: int, drone: StandInTe
             raise TimeoutError("daemon did not start")
         await asyncio.sleep(0.05)
     await asyncio.sleep(0.3)  # the serial source opens concurrently with the robot
+    # The wearer stands in standby first, as the daemon asks: the model's stance anchor is taken,
+    # and confirmed, from it (until then the robots wait: uwbposed.stance).
+    for _ in range(round(STANCE_SETTLE_S * 15)):
+        await _next_tick()
+        write(lines["standby"])
 
     async def settle_on(posture: str, other: str | None = None) -> str:
         """Feed ``posture`` until its command streams (a full feature window of it, then a few
