@@ -22,21 +22,11 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
+from chain_gates import load  # this folder's (run as a script)
 
 from uwbposed.posture import PostureConfig
 from uwbposed.training import chain, models, ours
-from uwbposed.training.bags import iter_dataset_dir
-from uwbposed.training.dataset import Dataset, frames_dataset
 from uwbposed.training.evaluate import export_model
-
-
-def load(data: Path, cache: Path | None) -> Dataset:
-    if cache is not None and cache.exists():
-        return Dataset.load(cache)
-    ds = frames_dataset(iter_dataset_dir(data))
-    if cache is not None:
-        ds.save(cache)
-    return ds
 
 
 def main() -> None:
