@@ -187,3 +187,22 @@ async def test_the_service_started_in_forward_never_lands_it(tmp_path: Path) -> 
     lands = [t for t, c in cmds if c == "land"]
     assert lands and all(segments[3]["start"] <= t < segments[3]["end"] + 1.0 for t in lands), (lands, segments)
     assert any(c == "forward" and t > standby_end for t, c in cmds)
+
+
+@bundled
+async def test_a_wearer_never_in_standby_holds_every_robot_and_is_told(tmp_path: Path) -> None:
+    """No standby at all (the daemon started, and stayed, with the wearer in forward): every
+    robot holds the whole time, and the log says every 30 s of frames what it waits for."""
+    log = tmp_path / "forward-only.uwblog"
+    simulate(parse_script("forward:70"), log, SimOptions(seed=4, body="person2"))
+    cfg = parse_config({"source": {"replay": {"file": str(log), "speed": 0}},
+                        "robots": [{"name": "c", "type": "console"}]})
+    out = io.StringIO()
+    with capture_logs() as logs:
+        svc = Service(cfg, jsonl=out, model=PostureModel.load())
+        assert await asyncio.wait_for(svc.run(), 120) == 0
+    assert {c for _, c in _commands(out)} == {"hold"}
+    waiting = [e for e in logs if e["event"] == "stance_unconfirmed"]
+    assert [round(e["waited_s"]) for e in waiting] == [30, 60], waiting
+    assert "ctl stance" in waiting[0]["detail"]
+    assert svc.pipeline.stream is not None and svc.pipeline.stream.stance()["confirmed"] is False  # type: ignore[index]

@@ -174,6 +174,11 @@ class Pipeline:
                     log.warning("stance_reanchored", t=round(ev.t, 3), anchor_m=round(ev.anchor, 3),
                                 to_m=round(ev.to or 0.0, 3), because=ev.because, wearer=self.wearer,
                                 detail=f"{why}: the anchor is taken from them now")
+                elif ev.kind == "waiting":
+                    log.warning("stance_unconfirmed", t=round(ev.t, 3), waited_s=round(ev.waited_s or 0.0, 1),
+                                wearer=self.wearer,
+                                detail="the robots wait until the model recognises the wearer's standby: stand in "
+                                       "standby, feet together, or take the stance anew (`uwbposed ctl stance`)")
                 else:
                     log.info("stance_confirmed", t=round(ev.t, 3), anchor_m=round(ev.anchor, 3), wearer=self.wearer)
             watch.events.clear()

@@ -40,19 +40,24 @@ NARROW_S = 1.0
 """Ankles held closer than the anchor by more than NARROW_M for NARROW_S: the anchor was taken
 wide (no posture is held with the feet that much closer than standby), and the widest of those
 frames becomes it, whatever the model says."""
+WAITING_WARN_S = 30.0
+"""While unconfirmed, a ``waiting`` event every this many seconds of frames (the daemon warns:
+the robots are waiting for a standby)."""
 STANDBY = "standby"
 
 
 @dataclass
 class StanceEvent:
-    """``kind``: ``confirmed`` (the anchor stands) or ``reanchored`` (``anchor`` moved to ``to``,
-    ``because`` a recognised ``standby`` or ``narrow`` ankles said so)."""
+    """``kind``: ``confirmed`` (the anchor stands), ``reanchored`` (``anchor`` moved to ``to``,
+    ``because`` a recognised ``standby`` or ``narrow`` ankles said so) or ``waiting`` (still
+    unconfirmed after ``waited_s`` of frames)."""
 
     kind: str
     t: float
     anchor: float
     to: float | None = None
     because: str | None = None
+    waited_s: float | None = None
 
 
 @dataclass
@@ -74,6 +79,8 @@ class StanceWatch:
         self._cool = 0  # rows until the next check
         self._narrow = 0  # rows in a row held narrower than the anchor by NARROW_M
         self._narrow_widest = -math.inf
+        self._since: float | None = None  # the first prediction watched
+        self._warn_at = WAITING_WARN_S
 
     @classmethod
     def for_rate(cls, rate_hz: float, min_confidence: float) -> StanceWatch:
@@ -89,6 +96,11 @@ class StanceWatch:
         """One prediction: is it a confident standby, the row's raw ankle range, is the anchor
         still being taken, the anchor now. Returns the new anchor, or None to keep it."""
         ok = standby and confidence >= self.min_confidence
+        if not self.confirmed:
+            self._since = t if self._since is None else self._since
+            if t - self._since >= self._warn_at - 1e-9:
+                self.events.append(StanceEvent("waiting", t, anchor, waited_s=t - self._since))
+                self._warn_at += WAITING_WARN_S
         rows = self._rows
         if len(rows) == self.frames:
             self._count -= rows[0][0]
