@@ -7,8 +7,8 @@ before the nodes are on. Anchored on ``forward``, the wearer's later ``forward``
 together, which the model takes for ``land``.
 
 So the stance is *unconfirmed* until the model itself has recognised standby: at least
-``CONFIRM_FRACTION`` of ``CONFIRM_S`` seconds of predictions say ``standby`` at the model's own
-confidence, after the anchor is taken. Until then only standby comes out of the model (any other
+``CONFIRM_FRACTION`` of the last ``CONFIRM_S`` seconds of predictions say ``standby`` at the
+model's own confidence, checked once the anchor is taken. Until then only standby comes out of the model (any other
 class is no prediction, as while the feature window fills): the robots hold still, and no drone
 takes off or lands on an anchor nobody vouched for. Started in standby, as the daemon asks, the
 anchor's own seconds confirm it. Each such standby stretch (one check per ``CONFIRM_S``) also
@@ -18,8 +18,9 @@ Ankles held far closer than the anchor (``NARROW_M`` for ``NARROW_S``) move it t
 model: its standby may not read as standby on an anchor taken wide. ``uwbposed ctl stance``
 remains the operator's way to take it anew; docs/model-research.md has the figures.
 
-The watch counts predictions (``CONFIRM_S`` and ``NARROW_S`` at the model's frame rate), not
-clock time, so a replay and the live daemon, frame by frame or in chunks, take the same steps.
+The watch counts predictions (``CONFIRM_S`` and ``NARROW_S`` at the model's frame rate) and
+warns on frame time, never the wall clock, so a replay and the live daemon, frame by frame or in
+chunks, take the same steps.
 """
 
 from __future__ import annotations
