@@ -10,6 +10,7 @@ import asyncio
 import io
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -161,20 +162,28 @@ def _commands(out: io.StringIO) -> list[tuple[float, str]]:
     return [(r["t"], r["command"]) for r in map(json.loads, out.getvalue().splitlines()) if "command" in r]
 
 
-@bundled
-async def test_the_service_started_in_forward_never_lands_it(tmp_path: Path) -> None:
-    """The whole daemon on a replayed log that starts in forward: the robot holds until the
-    wearer's standby is recognised (logged: the anchor moved, then confirmed), then flies the
-    wearer's postures; its forward is never a land."""
-    log = tmp_path / "start-forward.uwblog"
-    info = simulate(parse_script("forward:5,standby:5,forward:5,land:5,forward:5"), log,
-                    SimOptions(seed=2, body="person3"))
+async def _replay(tmp_path: Path, script: str, options: SimOptions
+                  ) -> tuple[dict[str, Any], Service, io.StringIO, list[dict[str, Any]]]:
+    """A simulated log of ``script`` through the whole daemon, flat out, to a console robot: the
+    log's summary, the service, its JSONL and its log lines."""
+    log = tmp_path / "replay.uwblog"
+    info = simulate(parse_script(script), log, options)
     cfg = parse_config({"source": {"replay": {"file": str(log), "speed": 0}},
                         "robots": [{"name": "c", "type": "console"}]})
     out = io.StringIO()
     with capture_logs() as logs:
         svc = Service(cfg, jsonl=out, model=PostureModel.load())
         assert await asyncio.wait_for(svc.run(), 120) == 0
+    return info, svc, out, logs
+
+
+@bundled
+async def test_the_service_started_in_forward_never_lands_it(tmp_path: Path) -> None:
+    """The whole daemon on a replayed log that starts in forward: the robot holds until the
+    wearer's standby is recognised (logged: the anchor moved, then confirmed), then flies the
+    wearer's postures; its forward is never a land."""
+    info, _, out, logs = await _replay(tmp_path, "forward:5,standby:5,forward:5,land:5,forward:5",
+                                       SimOptions(seed=2, body="person3"))
     events = [e for e in logs if e["event"] in ("stance_reanchored", "stance_confirmed")]
     # moved (by the narrow ankles, then by the recognised standby, or at once), then confirmed
     assert {e["event"] for e in events[:-1]} == {"stance_reanchored"} and events[-1]["event"] == "stance_confirmed"
@@ -193,14 +202,7 @@ async def test_the_service_started_in_forward_never_lands_it(tmp_path: Path) -> 
 async def test_a_wearer_never_in_standby_holds_every_robot_and_is_told(tmp_path: Path) -> None:
     """No standby at all (the daemon started, and stayed, with the wearer in forward): every
     robot holds the whole time, and the log says every 30 s of frames what it waits for."""
-    log = tmp_path / "forward-only.uwblog"
-    simulate(parse_script("forward:70"), log, SimOptions(seed=4, body="person2"))
-    cfg = parse_config({"source": {"replay": {"file": str(log), "speed": 0}},
-                        "robots": [{"name": "c", "type": "console"}]})
-    out = io.StringIO()
-    with capture_logs() as logs:
-        svc = Service(cfg, jsonl=out, model=PostureModel.load())
-        assert await asyncio.wait_for(svc.run(), 120) == 0
+    _, svc, out, logs = await _replay(tmp_path, "forward:70", SimOptions(seed=4, body="person2"))
     assert {c for _, c in _commands(out)} == {"hold"}
     waiting = [e for e in logs if e["event"] == "stance_unconfirmed"]
     assert [round(e["waited_s"]) for e in waiting] == [30, 60], waiting
