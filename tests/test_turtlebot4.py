@@ -114,8 +114,9 @@ async def test_cmd_vel_decodes_to_the_expected_twist(message: str) -> None:
         for action in ("forward", "backward", "turn_left", "turn_right", "stop"):
             await robot.perform(action, None, repeat=False)
         await b.wait_for(lambda: len(b.received[CMD_VEL]) >= 6)
-        status = robot.status()
-        assert status["subscribed"] is True and len(status["peers"]) == 1 and status["sent"] == 6
+        assert robot.status()["sent"] == 6
+        # What Zenoh knows of the bridge's subscriber and transport it learns on its own threads.
+        await eventually(lambda: robot.status()["subscribed"] is True and len(robot.status()["peers"]) == 1)
         await robot.close()
         assert robot.link.session is None
     v, w = 0.2, 0.5  # the defaults
@@ -199,6 +200,24 @@ async def _feed(mailbox: PostureMailbox, clock: WallClock, state: str, stop: asy
         mailbox.put(Posture(clock.now(), state, state, 0.9), clock.now())
         with contextlib.suppress(TimeoutError):
             await asyncio.wait_for(stop.wait(), 0.05)
+
+
+async def test_a_repeated_close_event_does_not_lose_a_bridge_still_connected() -> None:
+    """Zenoh may report one transport's close twice, or the close of a duplicate transport to the
+    same node: the link keeps the node while the session still lists a transport to it."""
+    async with bus() as b:
+        robot = make_robot(tb4_config(b.endpoint), [])
+        await robot.connect()
+        link = robot.link
+        (zid,) = link.peers()
+        link._on_transport(link._generation, zid, False)  # the event Zenoh sends twice
+        assert link.connected and link.peers() == [zid]
+        await robot.perform("forward", None, repeat=False)
+        await b.wait_for(lambda: len(b.received[CMD_VEL]) >= 2)
+    # The bridge really gone: its close leaves no transport, and the link has none.
+    await eventually(lambda: not link.connected)
+    assert link.peers() == []
+    await robot.close()
 
 
 async def test_late_router_is_joined_and_lost_router_gets_zero_velocity_first() -> None:

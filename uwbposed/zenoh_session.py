@@ -340,6 +340,11 @@ class ZenohLink:
         if generation != self._generation:
             return
         n = self._transports.get(zid, 0) + (1 if opened else -1)
+        if not opened and self.session is not None:
+            # Zenoh can report one close twice, or close a duplicate transport while another to
+            # the same node stays: by now a closed transport is gone from the session's list,
+            # so the list says whether the node is still there.
+            n = max(n, 1) if zid in self._open_zids() else 0
         if n > 0:
             self._transports[zid] = n
         else:
@@ -347,6 +352,12 @@ class ZenohLink:
         if not opened and not self._transports and self.session is not None:
             self._log.warning("zenoh_no_route", lost=zid)
         self._changed.set()
+
+    def _open_zids(self) -> set[str]:
+        try:
+            return {str(t.zid) for t in self.session.info.transports()}
+        except Exception:  # noqa: BLE001 - a closing session lists nothing
+            return set()
 
     async def _wait_for_peer(self, deadline: float) -> None:
         loop = asyncio.get_running_loop()
