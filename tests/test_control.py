@@ -178,14 +178,15 @@ async def test_stance_is_taken_anew_on_request(tmp_path: Path, tiny_model: Path)
 
 
 async def test_override_reaches_robots_at_once_not_at_their_next_tick(tmp_path: Path, tiny_model: Path) -> None:
-    """The runner wakes on the mailbox change. With a robot ticking every 10 s of log time, a hold
-    that came from its tick would be 10 s after its previous command; the override's comes at once."""
+    """The runner wakes on the mailbox change. With a robot ticking every 100 s of log time, a
+    hold that came from its tick would be 100 s after its previous command; the override's comes
+    at once (the bounds here are far below the tick, and far above any loaded machine's delay)."""
     log = tmp_path / "up.uwblog"
     simulate(parse_script("up:60"), log, SimOptions(seed=5))  # outlasts the test, which stops it
     sock = tmp_path / "c.sock"
     cfg = parse_config({"source": {"replay": {"file": str(log), "speed": 1.0}},
                         "control": {"socket": str(sock)},
-                        "robots": [{"name": "c", "type": "console", "rate_hz": 0.1}]})
+                        "robots": [{"name": "c", "type": "console", "rate_hz": 0.01}]})
     out = io.StringIO()
     svc = Service(cfg, jsonl=out, model=PostureModel.load(tiny_model))
     svc.components.append(control_component)
@@ -194,13 +195,13 @@ async def test_override_reaches_robots_at_once_not_at_their_next_tick(tmp_path: 
         await eventually(lambda: "up" in _commands(out), 10)
         before = len(_commands(out))
         await asyncio.to_thread(request, sock, "hover")
-        await eventually(lambda: len(_commands(out)) > before, 5)
+        await eventually(lambda: len(_commands(out)) > before, 30)
     finally:
         svc.stop_event.set()
         await run
     rows = [r for r in map(json.loads, out.getvalue().splitlines()) if "command" in r]
     assert rows[before]["command"] == "hold" and rows[before - 1]["command"] == "up"
-    assert rows[before]["t"] - rows[before - 1]["t"] < 5.0  # not the robot's 10 s tick: the mailbox woke it
+    assert rows[before]["t"] - rows[before - 1]["t"] < 50.0  # not the robot's 100 s tick: the mailbox woke it
 
 
 async def test_status_without_robots_and_a_stale_client(tmp_path: Path) -> None:

@@ -128,6 +128,7 @@ async def test_idle_and_half_sent_requests_are_closed(demo_log: Path, tiny_model
             w.close()
         assert ui.doorman.refusals.total["no_request"] == 2
         # A client that asks in time is served as before.
+        monkeypatch.setattr(ui_server, "REQUEST_TIMEOUT_S", 5.0)  # in time on a loaded machine too
         async with aiohttp.ClientSession() as http_, http_.get(ui.url + "api/status") as r:
             assert r.status == 200
 
@@ -200,10 +201,10 @@ async def test_a_flood_of_idle_connections_never_locks_the_operator_out(tmp_path
                 flood.append(s)
             await eventually(lambda: any(e.get("kind") == "descriptors" for e in _log(err_path)), 30)
             assert len(os.listdir(f"/proc/{proc.pid}/fd")) < limit
-            n = len(drone.received)
             rc, text, err_text = await _ctl("hover", sock)
             assert rc == 0, err_text
             assert "override: hover" in text
+            n = len(drone.received)  # from the override on (before it, an unsure frame may hover)
             await eventually(lambda: HOVER in [r.text for r in drone.received[n:]], 10)
             first_hover = n + [r.text for r in drone.received[n:]].index(HOVER)
             assert MOVING not in [r.text for r in drone.received[first_hover:]]  # held from then on

@@ -122,9 +122,9 @@ async def test_no_watchdog_ping_when_a_robot_task_died(
     systemd.listen()
     task = asyncio.create_task(svc.run())
     await eventually(lambda: "robot:d" in (svc.health() or ""))  # the runner dies at its first command
-    systemd.drain()  # any ping from before the death was noticed
+    before = len(systemd.drain())  # any ping from before the death was noticed
     await asyncio.sleep(0.5)
-    pings = len([m for m in systemd.drain() if "WATCHDOG" in m])
+    pings = len([m for m in systemd.drain()[before:] if "WATCHDOG" in m])
     svc.stop_event.set()
     assert await task == 0
     assert pings == 0

@@ -67,6 +67,17 @@ class Collector:
                 self._new.clear()
                 await self._new.wait()
 
+    async def feed(self, lis: FakeListener, line: bytes) -> None:
+        """Write ``line`` until it is read, as a real listener keeps ranging: bytes written while
+        the port is being (re)opened may be lost, as they are on a real USB port."""
+        text = line.decode().strip()
+        async with asyncio.timeout(WAIT_S):
+            while not any(ln.text == text for ln in self.lines):
+                lis.write(line)
+                self._new.clear()
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(self._new.wait(), 0.25)
+
     async def wait_opens(self, n: int) -> None:
         async with asyncio.timeout(WAIT_S):
             while self.opens < n:
@@ -132,14 +143,12 @@ async def test_unplug_and_replug_resumes_by_itself(tmp_path: Path, pace_hz: floa
     with capture_logs() as logs:
         async with Collector(_cfg(lis.link), pace_hz).running() as c:
             await c.wait_opens(1)
-            lis.write(b"3;2;1.55;1.55;0.00;0.00\r\n")
-            await c.wait_for("3;2;1.55;1.55;0.00;0.00")
+            await c.feed(lis, b"3;2;1.55;1.55;0.00;0.00\r\n")
             lis.unplug()  # USB gone: reads fail, the link dangles, reopening fails for a while
-            await asyncio.sleep(0.3)  # several retries at the test's short backoff
+            await eventually(lambda: any(e["event"] == "source_retry" for e in logs))  # it retries
             lis.plug()
             await c.wait_opens(2)
-            lis.write(b"4;5;0.90;0.90;0.00;0.00\r\n")
-            await c.wait_for("4;5;0.90;0.90;0.00;0.00")
+            await c.feed(lis, b"4;5;0.90;0.90;0.00;0.00\r\n")
     lis.unplug()
     events = [(e["log_level"], e["event"]) for e in logs]
     assert events.count(("warning", "source_lost")) == 1
@@ -159,8 +168,7 @@ async def test_port_absent_at_start_then_plugged(tmp_path: Path, pace_hz: float 
             assert c.opens == 0
             lis = FakeListener(link)
             await c.wait_opens(1)
-            lis.write(b"3;2;1.55;1.55;0.00;0.00\r\n")
-            await c.wait_for("3;2;1.55;1.55;0.00;0.00")
+            await c.feed(lis, b"3;2;1.55;1.55;0.00;0.00\r\n")
     lis.unplug()
     levels = [(e["log_level"], e["event"]) for e in logs]
     assert levels.count(("warning", "source_lost")) == 1
@@ -173,8 +181,7 @@ async def test_silent_port_is_reopened_and_logs_back_only_on_data(tmp_path: Path
     with capture_logs() as logs:
         async with Collector(_cfg(lis.link, stall_timeout_s=0.1), pace_hz).running() as c:
             await c.wait_opens(3)  # no byte for stall_timeout_s: the port is reopened, repeatedly
-            lis.write(b"3;2;1.55;1.55;0.00;0.00\r\n")
-            await c.wait_for("3;2;1.55;1.55;0.00;0.00")
+            await c.feed(lis, b"3;2;1.55;1.55;0.00;0.00\r\n")
     lis.unplug()
     events = [(e["log_level"], e["event"]) for e in logs]
     assert events.count(("warning", "source_lost")) == 1

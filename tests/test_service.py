@@ -261,18 +261,22 @@ async def test_signal_during_motion_sends_safe_state_and_exits_0(
     config = _write_config(tmp_path, lis.link, tiny_model, **extra)
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     fmt = "json" if sig == signal.SIGTERM else "console"  # JSON as under systemd; readable lines otherwise
-    proc = await asyncio.create_subprocess_exec(*UWBPOSED, "--log-format", fmt, "run", "--config", str(config), env=env,
-                                                stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE)
+    err_path = tmp_path / "stderr"  # the log, read as it grows
+    with err_path.open("wb") as err_file:
+        proc = await asyncio.create_subprocess_exec(*UWBPOSED, "--log-format", fmt, "run", "--config", str(config),
+                                                    env=env, stdout=asyncio.subprocess.PIPE, stderr=err_file)
     assert proc.stdout is not None
     seen: list[str] = []
     feeder = asyncio.create_task(feed(lis, tiers_lines("up:8"), speed=1.0))
     try:
         async with asyncio.timeout(30):
-            await _wait_line(proc.stdout, "[c] up", seen)  # in motion
-        await asyncio.sleep(0.6)  # still in motion (up for 8 s), and past the first stats line (0.5 s)
+            await _wait_line(proc.stdout, "[c] up", seen)  # in motion (up for 8 s)
+        # ... and past the first stats line (0.5 s)
+        await eventually(lambda: re.search(rb"\bstats\b", err_path.read_bytes()) is not None)
         proc.send_signal(sig)
         async with asyncio.timeout(15):  # a hang guard; SIGTERM → exit is benchmarks/service_latency.py's
-            out, err = await proc.communicate()
+            out, _ = await proc.communicate()
+        err = err_path.read_bytes()
     finally:
         feeder.cancel()
         with contextlib.suppress(asyncio.CancelledError):
@@ -336,7 +340,7 @@ async def test_a_stuck_robot_does_not_hold_up_shutdown(tmp_path: Path) -> None:
 
 
 SECOND_SIGNAL_SCRIPT = """
-import asyncio, sys
+import asyncio, signal, sys
 from tests.helpers import StuckConfig, StuckRobot
 from uwbposed.config import Config, parse_config
 from uwbposed.service import Service
@@ -345,8 +349,16 @@ from uwbposed.devtools.simulate import SimOptions, parse_script, simulate
 StuckRobot.stuck = True  # every command hangs: the first signal's shutdown takes its full time
 base = parse_config({"source": {"serial": {"port": sys.argv[1]}}})
 svc = Service(Config(base.root, [(StuckRobot, StuckConfig(name="s", command_timeout_s=30))], None), use_model=False)
-print("ready", flush=True)
-sys.exit(asyncio.run(svc.run()))
+
+
+async def main() -> int:
+    task = asyncio.create_task(svc.run())
+    while signal.getsignal(signal.SIGTERM) is signal.SIG_DFL:  # until the daemon's handler is in
+        await asyncio.sleep(0.01)
+    print("ready", flush=True)
+    return await task
+
+sys.exit(asyncio.run(main()))
 """
 
 
@@ -357,8 +369,8 @@ async def test_second_signal_exits_at_once(tmp_path: Path) -> None:
     assert proc.stdout is not None
     try:
         async with asyncio.timeout(30):
-            assert (await proc.stdout.readline()).strip() == b"ready"
-        await asyncio.sleep(0.5)
+            while (line := await proc.stdout.readline()).strip() != b"ready":  # its signal handler is in
+                assert line, "stdout ended before ready"  # (structlog's default logger prints here too)
         proc.send_signal(signal.SIGTERM)
         await asyncio.sleep(0.2)  # shutting down, stuck in the robot's safe-state send
         assert proc.returncode is None

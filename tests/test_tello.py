@@ -171,13 +171,13 @@ async def test_state_stream_shows_in_the_status(short_log: Path, tiny_model: Pat
 async def test_silent_state_stream_means_the_link_is_lost() -> None:
     port = free_udp_port()
     async with StandInTello(state_port=port, state_rate_hz=50) as drone:
-        cfg = TelloConfig(name="t", host=drone.host, port=drone.port, state_port=port, state_timeout_s=0.1)
+        cfg = TelloConfig(name="t", host=drone.host, port=drone.port, state_port=port, state_timeout_s=1.0)
         robot = TelloRobot(cfg, lambda _: None)
         await robot.connect()
         await eventually(lambda: robot.state_packets >= 2)  # the stand-in streams at 50 Hz
         await robot.perform("hover", None, True)
         drone.send_state = False
-        await asyncio.sleep(0.2)
+        await asyncio.sleep(1.5)  # longer than state_timeout_s, however loaded the machine
         # rc gets no answer: only the silence of the state stream tells the drone is gone.
         with pytest.raises(ConnectionError, match="no state from the drone"):
             await robot.perform("hover", None, True)
@@ -381,7 +381,7 @@ async def test_an_rc_answer_later_than_the_drain_is_caught_by_the_height() -> No
 async def test_an_ok_the_height_does_not_bear_out_leaves_the_flight_unknown() -> None:
     port = free_udp_port()
     async with StandInTello(state_port=port, state_rate_hz=20, flying_height_cm=0) as drone:
-        robot = await flying_with_state(drone, port, takeoff_timeout_s=0.1)
+        robot = await flying_with_state(drone, port, takeoff_timeout_s=1.0)
         with pytest.raises(RobotError, match=r"answered ok to 'takeoff' but its height is 0 cm"):
             await robot.perform("takeoff", None, False)
         assert robot.flight == "unknown"  # no second takeoff; land allowed

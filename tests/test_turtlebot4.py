@@ -10,7 +10,6 @@ import asyncio
 import contextlib
 import io
 import json
-import socket
 import threading
 import time
 from collections.abc import AsyncIterator, Callable
@@ -22,7 +21,7 @@ import pytest
 from uwbposed.clock import WallClock
 from uwbposed.config import ConfigError, parse_config
 from uwbposed.devtools.simulate import truth_from_header
-from uwbposed.devtools.standins import StandInZenohPeer
+from uwbposed.devtools.standins import StandInZenohPeer, free_port
 from uwbposed.model import PostureModel
 from uwbposed.robots.base import PostureMailbox, RobotRunner
 from uwbposed.robots.turtlebot4 import MAX_ANGULAR_RAD_S, MAX_LINEAR_M_S, TurtleBot4Robot, decode_twist
@@ -33,13 +32,6 @@ from uwbposed.uwblog import open_uwblog
 CMD_VEL = "robot1/cmd_vel"
 POSTURE_KEY = "uwbposed/sim/posture"  # the zenoh robot of wearer "sim"
 FAST_RECONNECT = {"reconnect_min_s": 0.05, "reconnect_max_s": 0.2, "connect_timeout_s": 0.2}
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port: int = s.getsockname()[1]
-        return port
 
 
 class Bus(StandInZenohPeer):
@@ -422,7 +414,8 @@ async def test_replay_drives_robot1_cmd_vel_and_publishes_postures(demo_log: Pat
         twists = b.twists()
         postures = [json.loads(p) for p in b.received[POSTURE_KEY]]
     await asyncio.get_running_loop().shutdown_default_executor()
-    assert set(threading.enumerate()) <= threads_before, "a thread was left behind"
+    # (a closing thread that has handed back its result may take a moment to end)
+    await eventually(lambda: set(threading.enumerate()) <= threads_before)  # no thread left behind
     assert svc.runners[0].robot.link.session is None  # type: ignore[attr-defined]
 
     # What was sent, at which log time (the jsonl has the values put on the wire).
@@ -545,7 +538,8 @@ async def test_a_dock_that_fails_is_refused(send_goal: bytes | None, result: byt
     b = dock_bus(free_port(), send_goal, result)
     await b.open()
     try:
-        robot = make_robot(tb4_config(b.endpoint, goal_timeout_s=0.3))
+        # Short where nobody answers; where the stand-in answers, long enough for a loaded machine.
+        robot = make_robot(tb4_config(b.endpoint, goal_timeout_s=0.3 if send_goal is None else 3.0))
         await robot.connect()
         with pytest.raises(RobotError, match=words):
             await robot.perform("dock", None, repeat=False)

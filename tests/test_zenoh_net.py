@@ -217,8 +217,12 @@ async def test_untrusted_postures_are_refused_and_counted_and_liveliness_decides
         def msg(t: float, posture: str | None, **extra: Any) -> str:
             return json.dumps({"t": t, "posture": posture, "confidence": 0.9, "wearer": "ann", **extra})
 
-        h.put(key, msg(now, "up"))  # before the token: not taken
-        await eventually(lambda: remote.refused["not_alive"] == 1)
+        # Before the token: not taken. (Put again until it arrives: the hub may not know the
+        # follower's subscriber yet when its session is up.)
+        async with asyncio.timeout(15):
+            while not remote.refused["not_alive"]:
+                h.put(key, msg(now, "up"))
+                await asyncio.sleep(0.1)
         h.token("uwbposed/ann/alive")
         await eventually(lambda: remote.alive)
         h.put(key, msg(now, "up"))
@@ -270,7 +274,7 @@ async def test_a_lost_bus_is_safe_at_once_and_reconnected_with_backoff() -> None
 
 async def test_a_wearer_gone_quiet_is_a_stall() -> None:
     async with hub() as h:
-        svc = Service(parse_config(follower(h.endpoint, "ann", [{"name": "c", "type": "console", "stall_s": 0.5}])))
+        svc = Service(parse_config(follower(h.endpoint, "ann", [{"name": "c", "type": "console", "stall_s": 2.0}])))
         task = asyncio.create_task(svc.run())
         remote, runner = svc.remote, svc.runners[0]
         assert remote is not None
@@ -280,7 +284,7 @@ async def test_a_wearer_gone_quiet_is_a_stall() -> None:
         await eventually(lambda: runner.stats.last_action == "up")
         # Nothing more: the token is still there, but the posture goes stale after stall_s.
         await eventually(lambda: runner.stats.fail_safe)
-        assert runner.stats.last_action == "hold" and remote.alive and remote.status()["silent_s"] >= 0.5
+        assert runner.stats.last_action == "hold" and remote.alive and remote.status()["silent_s"] >= 2.0
         await stop(svc, task)
 
 

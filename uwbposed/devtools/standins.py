@@ -48,6 +48,7 @@ import contextlib
 import fcntl
 import json
 import os
+import random
 import socket
 import struct
 import time
@@ -59,7 +60,7 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 __all__ = ["Received", "StandInListener", "StandInNode1", "StandInTello", "StandInToF", "StandInZenohPeer",
-           "describe_sample", "free_udp_port"]
+           "describe_sample", "free_port", "free_udp_port"]
 
 
 class StandInListener:
@@ -257,12 +258,43 @@ _OK_WORDS = frozenset(
 )
 
 
-def free_udp_port() -> int:
-    """A UDP port on 127.0.0.1 that was free a moment ago (for a listener a test must name)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        port: int = s.getsockname()[1]
+_handed_out: set[int] = set()
+
+
+def _ephemeral_low() -> int:
+    try:
+        return int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return 32768  # Linux's default
+
+
+def free_port(udp: bool = False) -> int:
+    """A port on 127.0.0.1 that was free a moment ago (for a listener a test must name), never
+    handed out before by this process. It lies below the kernel's ephemeral range, so no socket
+    bound to port 0 in the meantime (a stand-in's, a Zenoh session's) can take it first."""
+    kind = socket.SOCK_DGRAM if udp else socket.SOCK_STREAM
+    low = _ephemeral_low()
+    rng = random.Random(os.getpid() ^ time.monotonic_ns())
+    for _ in range(200 if low > 11000 else 0):
+        port = rng.randrange(10000, low)
+        if port in _handed_out:
+            continue
+        with socket.socket(socket.AF_INET, kind) as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+        _handed_out.add(port)
         return port
+    with socket.socket(socket.AF_INET, kind) as s:  # no room below the range: any free port
+        s.bind(("127.0.0.1", 0))
+        found: int = s.getsockname()[1]
+        return found
+
+
+def free_udp_port() -> int:
+    """:func:`free_port` for UDP."""
+    return free_port(udp=True)
 
 
 @dataclass
