@@ -272,6 +272,22 @@ async def test_a_lost_bus_is_safe_at_once_and_reconnected_with_backoff() -> None
     await stop(svc, task)
 
 
+async def test_a_token_reported_twice_is_still_lost_when_it_goes() -> None:
+    """Zenoh reports the tokens on one key as one (two daemons of one wearer: one put, and one
+    delete once both are gone); a put seen twice must not outlive the delete."""
+    async with hub() as h:
+        svc = Service(parse_config(follower(h.endpoint, "ann", [{"name": "c", "type": "console", "stall_s": 5.0}])))
+        task = asyncio.create_task(svc.run())
+        remote = svc.remote
+        assert remote is not None
+        h.token("uwbposed/ann/alive")
+        await eventually(lambda: remote.alive)
+        remote._on_alive("uwbposed/ann/alive", True)  # the history's put and the live one, both delivered
+        h.token("uwbposed/ann/alive", alive=False)
+        await eventually(lambda: not remote.alive)
+        await stop(svc, task)
+
+
 async def test_a_wearer_gone_quiet_is_a_stall() -> None:
     async with hub() as h:
         svc = Service(parse_config(follower(h.endpoint, "ann", [{"name": "c", "type": "console", "stall_s": 2.0}])))

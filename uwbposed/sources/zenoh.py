@@ -68,7 +68,6 @@ class ZenohSource:
         self.alive = False  # the followed wearer's token is there
         self.wearers_seen: set[str] = set()
         self.last_received: float | None = None  # our clock, at the last message taken
-        self._tokens = 0  # of the followed wearer (a restarted daemon's may overlap the old one's)
         self._last_t = -math.inf  # the time of the last message taken (theirs)
         self._events: deque[Event] = deque()
         self._wakeup = asyncio.Event()
@@ -132,7 +131,7 @@ class ZenohSource:
 
     def _forget(self) -> None:
         """The session is gone: its tokens and times with it."""
-        self.alive, self._tokens, self._last_t = False, 0, -math.inf
+        self.alive, self._last_t = False, -math.inf
         self.wearers_seen.clear()
         self._events.clear()
 
@@ -151,13 +150,15 @@ class ZenohSource:
         if wearer != self.wearer:
             (self.wearers_seen.add if alive else self.wearers_seen.discard)(wearer)
             return
-        self._tokens = self._tokens + 1 if alive else max(0, self._tokens - 1)
-        if self._tokens and not self.alive:
+        # Zenoh reports a key's tokens as one: a put when the first appears (a restarted daemon's
+        # overlapping the old one's is no second put), a delete when the last is gone. A put seen
+        # twice (the history and the live one) is still one token.
+        if alive and not self.alive:
             self.alive = True
             self._last_t = -math.inf  # a new session of theirs: its times may start over (a replay)
             self.wearers_seen.add(wearer)
             log.info("remote_wearer_alive", wearer=wearer)
-        elif not self._tokens and self.alive:
+        elif not alive and self.alive:
             self.alive = False
             self.wearers_seen.discard(wearer)
             log.warning("remote_wearer_lost", wearer=wearer)
