@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from structlog.testing import capture_logs
 
 from uwbposed.clock import WallClock
 from uwbposed.config import ConfigError, parse_config
@@ -210,6 +211,19 @@ async def test_a_repeated_close_event_does_not_lose_a_bridge_still_connected() -
     await eventually(lambda: not link.connected)
     assert link.peers() == []
     await robot.close()
+
+
+async def test_a_bridge_without_the_subscriber_is_joined_and_named() -> None:
+    """The bridge is up but nothing subscribes to cmd_vel yet (its ROS side is not): connect waits
+    for a subscriber within connect_timeout_s, then goes on and says so."""
+    with capture_logs() as logs:
+        async with bus(keys=("robot2/**",)) as b:
+            robot = make_robot(tb4_config(b.endpoint, **FAST_RECONNECT))
+            await robot.connect()
+            assert robot.status()["subscribed"] is False and len(robot.status()["peers"]) == 1
+            await robot.close()
+    (warned,) = [e for e in logs if e["event"] == "zenoh_no_subscriber"]
+    assert warned["keys"] == [CMD_VEL]
 
 
 async def test_late_router_is_joined_and_lost_router_gets_zero_velocity_first() -> None:

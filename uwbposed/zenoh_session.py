@@ -273,11 +273,14 @@ class ZenohLink:
 
     async def open(self, publish: Sequence[str] = (), *, subscribe: Mapping[str, SampleHandler] | None = None,
                    max_bytes: int = 65536, tokens: Sequence[str] = (),
-                   watch: Mapping[str, AliveHandler] | None = None) -> None:
+                   watch: Mapping[str, AliveHandler] | None = None, matched: Sequence[str] = ()) -> None:
         """Open the session; declare a publisher per key of ``publish``, a subscriber per key
         expression of ``subscribe`` (payloads over ``max_bytes`` dropped), a liveliness token per
         key of ``tokens`` and a liveliness subscriber (with history: the tokens already there
-        are reported too) per key expression of ``watch``. ConnectionError if nobody is there."""
+        are reported too) per key expression of ``watch``. ConnectionError if nobody is there.
+        ``matched``: published keys to wait for a subscriber of, within the same
+        ``connect_timeout_s`` (a put before Zenoh knows one is dropped at our end; nobody after
+        it is no error: ``matching`` says so)."""
         import zenoh
 
         if self.session is not None:
@@ -333,6 +336,11 @@ class ZenohLink:
         self._inboxes = [inbox for _, inbox in inboxes]
         if self.cfg.require_peer:
             await self._wait_for_peer(deadline)
+        unmatched = await self._wait_matching(matched, deadline)
+        if unmatched:
+            self._log.warning("zenoh_no_subscriber", keys=unmatched,
+                              detail=f"nobody subscribes to them within {self.cfg.connect_timeout_s} s: "
+                                     "what is put there reaches nobody until someone does")
         self._log.info("zenoh_open", mode=self.cfg.mode, peers=self.peers(), keys=[*publish, *(subscribe or {})],
                        tokens=list(tokens))
 
@@ -370,6 +378,15 @@ class ZenohLink:
             self._changed.clear()
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(self._changed.wait(), left)
+
+    async def _wait_matching(self, keys: Sequence[str], deadline: float) -> list[str]:
+        """Wait until each key's publisher knows a subscriber, or the deadline; the keys without."""
+        loop = asyncio.get_running_loop()
+        waiting = [k for k in keys if not self.matching(k)]
+        while waiting and loop.time() < deadline:
+            await asyncio.sleep(0.01)  # at connect only: a poll is simpler than a listener per key
+            waiting = [k for k in waiting if not self.matching(k)]
+        return waiting
 
     async def wait_lost(self) -> None:
         """Return once the session has no route to anybody (what :meth:`check` raises on)."""

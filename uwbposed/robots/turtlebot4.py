@@ -206,8 +206,9 @@ class TurtleBot4Robot(Robot):
         return lin * self.config.linear_speed, ang * self.config.angular_speed
 
     async def connect(self) -> None:
-        await self.link.open([self.key])
-        # The robot may have been left moving by a lost link: zero velocity before anything else.
+        await self.link.open([self.key], matched=[self.key])
+        # The robot may have been left moving by a lost link: zero velocity before anything else,
+        # once the bridge's subscriber is known (a put before that is dropped at our end).
         self._send("stop")
 
     async def perform(self, action: str, posture: Posture | None, repeat: bool) -> None:
