@@ -21,7 +21,7 @@ import numpy.typing as npt
 
 from uwbposed.features import FeaturePipeline, FeatureSpec
 from uwbposed.posture import DEFAULT_MIN_CONFIDENCE
-from uwbposed.stance import STANDBY, StanceWatch
+from uwbposed.stance import STANDBY, BodyCheck, StanceWatch
 from uwbposed.types import MAX_NODES, NODE_ID_MAX, Frame, Prediction, check_class_name, pairs_of
 
 _F32 = np.dtype(np.float32)
@@ -60,6 +60,9 @@ class ModelInfo:
     """The model's own debouncer threshold (``uwbposed.min_confidence``), used when the config
     leaves ``posture.min_confidence`` unset; None: the model carries none."""
     sha256: str | None = None  # of the file, once loaded (PostureModel.load)
+    body_floor: tuple[float, ...] | None = None
+    """Per pair, the least range a body gives (``uwbposed.body_floor_m``, metres; 0: none); a frame
+    under one is not a body's (``stance.BodyCheck``). None: the model carries none."""
 
 
 # The feature spec's fields a sound model has: (JSON type, least, greatest). A window of over a
@@ -80,6 +83,7 @@ _SPEC_OPTIONAL: dict[str, tuple[type, float, float]] = {
     "baseline_s": (float, -1.0, 3600.0),  # (0, a running baseline, is in range)
 }
 MAX_BASELINE_COLUMNS = 1000
+MAX_BODY_FLOOR_M = 10.0
 
 
 def _json(path: Path, meta: dict[str, str], key: str) -> Any:
@@ -170,7 +174,15 @@ def parse_metadata(path: Path, meta: dict[str, str]) -> ModelInfo:
         if not 0.0 <= threshold <= 1.0:
             raise ModelError(f"{path}: {META_PREFIX}min_confidence must be a number in [0, 1], "
                              f"not {meta[META_PREFIX + 'min_confidence']!r}")
-    return ModelInfo(path, tuple(classes), nodes, pairs, spec, dict(meta), threshold)
+    floor: tuple[float, ...] | None = None
+    if META_PREFIX + "body_floor_m" in meta:
+        value = _json(path, meta, "body_floor_m")
+        if not (isinstance(value, list) and len(value) == len(pairs)
+                and all((_is_int(x) or isinstance(x, float)) and 0 <= x <= MAX_BODY_FLOOR_M for x in value)):
+            raise ModelError(f"{path}: metadata {META_PREFIX}body_floor_m: want a list of {len(pairs)} ranges "
+                             f"from 0 to {MAX_BODY_FLOOR_M:g} m (one per pair), not {json.dumps(value)[:80]}")
+        floor = tuple(float(x) for x in value)
+    return ModelInfo(path, tuple(classes), nodes, pairs, spec, dict(meta), threshold, body_floor=floor)
 
 
 def _first_line(exc: BaseException) -> str:
@@ -326,12 +338,17 @@ class ModelStream:
         self._standby = classes.index(STANDBY) if watched else -1
         self._threshold = DEFAULT_MIN_CONFIDENCE if model.info.min_confidence is None else model.info.min_confidence
         self.watch = StanceWatch.for_rate(spec.rate_hz, self._threshold) if watched else None
+        floor = model.info.body_floor
+        self.body = (BodyCheck.for_rate(floor, [f"{a}-{b}" for a, b in model.info.pairs], spec.rate_hz)
+                     if floor and any(floor) else None)
 
     def reset(self) -> None:
         """A new stream (the source reconnected): the anchor and its confirmation start over."""
         self._features.reset()
         if self.watch is not None:
+            events = self.watch.events  # what the service has not read yet
             self.watch = StanceWatch.for_rate(self.model.info.spec.rate_hz, self._threshold)
+            self.watch.events = events
 
     def reanchor(self) -> bool:
         """Take the stance baseline anew from the next frames (False: the model has none)."""
@@ -354,6 +371,13 @@ class ModelStream:
             state["confirmed"] = self.watch.confirmed
             state["reanchors"] = self.watch.reanchors
         return state
+
+    def body_state(self) -> dict[str, Any] | None:
+        """Whether the frames are a body's (the model's body floors), and how many were not; None
+        for a model without floors."""
+        if self.body is None:
+            return None
+        return {"on_body": self.body.on_body, "off_frames": self.body.off_frames}
 
     def _watched(self, features: npt.NDArray[np.float32], labels: npt.NDArray[np.int64],
                  probs: npt.NDArray[np.float32], ts: Sequence[float]
@@ -384,15 +408,29 @@ class ModelStream:
                     probs = np.concatenate([probs[: i + 1], more_probs])
         return labels, probs, unconfirmed
 
-    def _feature(self, frame: Frame) -> npt.NDArray[np.float32] | None:
+    def _check_width(self, frame: Frame) -> None:
         if len(frame.values) != self._n_pairs:
             raise ModelError(
                 f"{self.model.info.path}: frame has {len(frame.values)} values, the model expects {self._n_pairs} pairs"
             )
+
+    def _feature(self, frame: Frame) -> npt.NDArray[np.float32] | None:
+        self._check_width(frame)
         return self._features.push(frame.t, frame.values)
 
     def push(self, frame: Frame) -> Prediction | None:
-        """The prediction for this frame, or None while the feature window fills."""
+        """The prediction for this frame, or None while the feature window fills (and for a
+        frame that is not a body's: it is not taken into the window)."""
+        if self.body is not None:
+            self._check_width(frame)
+            on, anew = self.body.step(frame.t, frame.values)
+            if not on:
+                return None
+            if anew:
+                self.reset()  # the nodes were put on: the stance is taken from here
+        return self._push(frame)
+
+    def _push(self, frame: Frame) -> Prediction | None:
         f = self._feature(frame)
         if f is None:
             return None
@@ -414,10 +452,34 @@ class ModelStream:
         # np.array, not np.stack: the same (n, pairs) array in a third of the time (np.stack is
         # Python code around a call per row); frames of unequal lengths raise ValueError in both.
         rows = np.array([f.values for f in frames], dtype=np.float32)
-        if rows.shape[1] != self._n_pairs:
+        if rows.ndim != 2 or rows.shape[1] != self._n_pairs:
             raise ModelError(
-                f"{self.model.info.path}: frame has {rows.shape[1]} values, the model expects {self._n_pairs} pairs"
+                f"{self.model.info.path}: frame has {rows.shape[-1]} values, the model expects {self._n_pairs} pairs"
             )
+        body = self.body
+        if body is None or (body.on_body and bool(body.mask(rows).all())):
+            if body is not None:
+                body.clear_run()
+            return self._push_many(frames, rows)
+        # Frames off the body: step through them as push() does, and take each run of body
+        # frames (in which nothing starts anew) as one chunk.
+        start = 0
+        for i, frame in enumerate(frames):
+            on, anew = body.step(frame.t, frame.values)
+            if anew or not on:
+                if i > start:
+                    out[start:i] = self._push_many(frames[start:i], rows[start:i])
+                if anew:
+                    self.reset()
+                start = i if on else i + 1
+        if start < len(frames):
+            out[start:] = self._push_many(frames[start:], rows[start:])
+        return out
+
+    def _push_many(self, frames: Sequence[Frame], rows: npt.NDArray[np.float32]) -> list[Prediction | None]:
+        if len(frames) == 1:
+            return [self._push(frames[0])]
+        out: list[Prediction | None] = [None] * len(frames)
         features, where = self._features.push_many([f.t for f in frames], rows)
         if where:
             labels, probs = self.model.predict_features(features)

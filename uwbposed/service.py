@@ -159,6 +159,18 @@ class Pipeline:
         preds: Sequence[Prediction | None] = (
             self.stream.push_many(frames) if self.stream is not None else [None] * len(frames)
         )
+        body = self.stream.body if self.stream is not None else None
+        if body is not None and body.events:
+            for bev in body.events:
+                if bev.kind == "off":
+                    log.warning("nodes_off_body", t=round(bev.t, 3), pairs=bev.pairs, wearer=self.wearer,
+                                detail="these ranges are shorter than any body of the model's gives: the nodes "
+                                       "are not worn (or not as trained); no posture is read until they are")
+                else:
+                    log.info("nodes_on_body", t=round(bev.t, 3), wearer=self.wearer,
+                             detail="the stance is taken anew: stand in standby, feet together")
+                    self.stance_pending = self.stream is not None and self.stream.stance() is not None
+            body.events.clear()
         if self.stance_pending and frames and self.stream is not None:
             stance = self.stream.stance()
             if stance is not None and not stance["taking"]:
@@ -459,6 +471,7 @@ class Service:
             "label": p.posture.label if p.posture else None,
             "confidence": p.posture.confidence if p.posture else None,
             "stance": p.stream.stance() if p.stream is not None else None,
+            "body": p.stream.body_state() if p.stream is not None else None,
             "lines": p.fmt.lines,
             "samples": p.fmt.samples,
             "skipped": dict(p.fmt.skipped),

@@ -18,6 +18,10 @@ Ankles held far closer than the anchor (``NARROW_M`` for ``NARROW_S``) move it t
 model: its standby may not read as standby on an anchor taken wide. ``uwbposed ctl stance``
 remains the operator's way to take it anew; docs/model-research.md has the figures.
 
+Before any of that, :class:`BodyCheck` keeps frames no body gives (a range under the model's
+body floors: nodes lying together) out of the model, the window and the anchor; when the nodes
+are put on after a second of such frames, the stream starts anew, as after a reconnect.
+
 The watch counts predictions (``CONFIRM_S`` and ``NARROW_S`` at the model's frame rate) and
 warns on frame time, never the wall clock, so a replay and the live daemon, frame by frame or in
 chunks, take the same steps.
@@ -27,7 +31,12 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
 
 CONFIRM_S = 3.0
 """Seconds of recognised standby that confirm (or re-take) the stance anchor."""
@@ -133,3 +142,80 @@ class StanceWatch:
             self.confirmed = True
             self.events.append(StanceEvent("confirmed", t, least if moved else anchor))
         return least if moved else None
+
+
+# -- the nodes on a body --------------------------------------------------------------------------
+BODY_FLOOR_QUANTILE = 0.001
+BODY_FLOOR_FRACTION = 0.5
+BODY_FLOOR_MIN_M = 0.3
+"""A model's body floors (``uwbposed.body_floor_m``, made by :func:`body_floors` from its training
+frames): per pair, half the 0.1th percentile of its training ranges; a floor under 0.3 m is none
+(wrist to belly, ankle to ankle: pairs that come close on a body). On the four recorded wearers
+the floors are wrist to ankle 0.40-0.64 m and belly to ankle 0.46-0.58 m, and the least range of
+each wearer left out of them is 1.5 times its floor or more. Nodes piled on a table range under
+all of them."""
+OFF_BODY_S = 1.0
+"""Frames below a floor this long in a row: the nodes are off the body (``off`` event). The next
+frame above every floor starts the stream anew (``on``): a new stance anchor, to be confirmed."""
+
+
+def body_floors(X: npt.NDArray[np.floating[Any]]) -> list[float]:
+    """The body floors of training frames ``X`` (frames, pairs), in metres; 0: no floor."""
+    if len(X) == 0:
+        return [0.0] * (X.shape[1] if X.ndim == 2 else 0)
+    q = BODY_FLOOR_FRACTION * np.nanquantile(np.asarray(X, np.float64), BODY_FLOOR_QUANTILE, axis=0)
+    return [round(float(f), 3) if f >= BODY_FLOOR_MIN_M else 0.0 for f in q]
+
+
+@dataclass
+class BodyEvent:
+    """``kind``: ``off`` (``pairs`` read under their floors for OFF_BODY_S) or ``on`` (back above)."""
+
+    kind: str
+    t: float
+    pairs: list[str] = field(default_factory=list)
+
+
+class BodyCheck:
+    """Per frame (``step``), in order: is it a body's, and does the stream start anew here."""
+
+    def __init__(self, floors: Sequence[float], pair_names: Sequence[str], frames: int) -> None:
+        self._checks = [(j, float(f)) for j, f in enumerate(floors) if f > 0]
+        self._cols = np.array([j for j, _ in self._checks], np.intp)
+        self._floors = np.array([f for _, f in self._checks], np.float32)
+        self._names = list(pair_names)
+        self.frames = frames
+        self.on_body = True
+        self.off_frames = 0  # frames below a floor, in all
+        self.events: list[BodyEvent] = []
+        self._off = 0  # in a row
+
+    @classmethod
+    def for_rate(cls, floors: Sequence[float], pair_names: Sequence[str], rate_hz: float) -> BodyCheck:
+        return cls(floors, pair_names, max(1, round(OFF_BODY_S * rate_hz)))
+
+    def mask(self, rows: npt.NDArray[np.float32]) -> npt.NDArray[np.bool_]:
+        """Which of ``rows`` (frames, pairs) are above every floor (NaN, a missing range, is)."""
+        below = np.asarray((rows[:, self._cols] < self._floors).any(axis=1), bool)
+        return ~below
+
+    def step(self, t: float, values: Sequence[float] | npt.NDArray[np.float32]) -> tuple[bool, bool]:
+        """One frame: (above every floor, the stream starts anew at it)."""
+        low = [j for j, f in self._checks if values[j] < f]
+        if low:
+            self.off_frames += 1
+            self._off += 1
+            if self._off >= self.frames and self.on_body:
+                self.on_body = False
+                self.events.append(BodyEvent("off", t, [self._names[j] for j in low]))
+            return False, False
+        self._off = 0
+        if self.on_body:
+            return True, False
+        self.on_body = True
+        self.events.append(BodyEvent("on", t))
+        return True, True
+
+    def clear_run(self) -> None:
+        """Frames of a chunk all above every floor, taken without ``step``."""
+        self._off = 0

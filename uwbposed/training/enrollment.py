@@ -270,12 +270,18 @@ class EnrollResult:
 
 def enrollment_metadata(
     info: ModelInfo, spec: FeatureSpec, wearer: str, figures: dict[str, Any], sources: list[str],
-    classes: Sequence[str] | None = None,
+    classes: Sequence[str] | None = None, X: npt.NDArray[np.float32] | None = None,
 ) -> dict[str, str]:
     """The base model's metadata with the enrollment on top: its contract (nodes, pairs, rate),
-    the enrolled ``classes`` (default: the base model's)."""
+    the enrolled ``classes`` (default: the base model's), its body floors lowered to the
+    wearer's own frames ``X``."""
+    from uwbposed.stance import body_floors
     from uwbposed.training import export
 
+    floor = info.body_floor
+    if floor is not None and X is not None and len(X):
+        own = body_floors(X)
+        floor = tuple(min(a, b) for a, b in zip(floor, own, strict=True))
     base = info.metadata
     meta = export.contract_metadata(
         info.classes if classes is None else tuple(classes),
@@ -286,6 +292,7 @@ def enrollment_metadata(
         estimator=f"{METHOD}: {figures['estimator']}",
         lowo={},
         min_confidence=MIN_CONFIDENCE,
+        body_floor=floor,
     )
     enrollment = dict(figures)
     enrollment["base_model"] = {
@@ -315,7 +322,7 @@ def enroll(
     ds = enrollment_frames(info, recordings)
     adapted = adapt(info, ds, seed)
     meta = enrollment_metadata(info, adapted.spec, wearer, adapted.figures, [Path(r.source).name for r in recordings],
-                               ds.classes)
+                               ds.classes, X=ds.X)
     export.set_metadata(adapted.onnx, meta)
     path = export.save(adapted.onnx, output)
     PostureModel.load(path)  # what the daemon will do: refuse to report success on a bad file
@@ -539,7 +546,8 @@ def experiment(
                 enrol = ds.subset(enrol_mask)
                 t0 = time.perf_counter()
                 adapted = adapt(info, enrol, seed, self_check=False)
-                export.set_metadata(adapted.onnx, enrollment_metadata(info, adapted.spec, w, adapted.figures, []))
+                export.set_metadata(adapted.onnx, enrollment_metadata(info, adapted.spec, w, adapted.figures, [],
+                                                                         X=enrol.X))
                 path = export.save(adapted.onnx, folder / f"{w}-{b:g}s.onnx")
                 wall = time.perf_counter() - t0
                 model = PostureModel.load(path)

@@ -590,12 +590,13 @@ def chain_evaluation(ds: Dataset, fits: dict[str, dict[str, models.Fitted]], cfg
 def export_model(fitted: Any, train: Dataset, path: Path, estimator: str) -> PostureModel:
     """A fitted registry model (a fold's) as the ONNX file the daemon would load."""
     from uwbposed.features import FeaturePipeline
+    from uwbposed.stance import body_floors
     from uwbposed.training import export
 
     onx = export.to_onnx(fitted.estimator, FeaturePipeline(fitted.spec).n_features)
     export.set_metadata(onx, export.contract_metadata(
         train.classes, train.nodes, fitted.spec, wearers=train.wearers, source="uwbposed evaluate (fold)",
-        estimator=estimator, min_confidence=fitted.min_confidence))
+        estimator=estimator, min_confidence=fitted.min_confidence, body_floor=body_floors(train.X)))
     return PostureModel.load(export.save(onx, path))
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import time
 import warnings
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -97,11 +97,15 @@ def contract_metadata(
     estimator: str,
     lowo: Mapping[str, Any] | None = None,
     min_confidence: float | None = None,
+    body_floor: Sequence[float] | None = None,
 ) -> dict[str, str]:
     """The ``uwbposed.*`` metadata of a model (string values; JSON where structured).
     ``min_confidence``: the model's own debouncer threshold (``uwbposed.min_confidence``), which
-    the daemon uses when its config leaves ``posture.min_confidence`` unset."""
+    the daemon uses when its config leaves ``posture.min_confidence`` unset. ``body_floor``: per
+    pair, the least range of a body (``stance.body_floors`` of the training frames)."""
     extra = {} if min_confidence is None else {META_PREFIX + "min_confidence": repr(float(min_confidence))}
+    if body_floor is not None:
+        extra[META_PREFIX + "body_floor_m"] = json.dumps([float(f) for f in body_floor])
     return extra | {
         META_PREFIX + "classes": json.dumps(list(classes)),
         META_PREFIX + "nodes": json.dumps(list(nodes)),

@@ -22,6 +22,9 @@ LIMITS = [
     "(see the leave-one-wearer-out folds and the whole chain). Enroll each new wearer first "
     "(`uwbposed enroll`: 3 s of each posture, under a minute): the enrolled model is that "
     "wearer's own and is the one to fly with.",
+    "A frame with a range under the model's body floors (`uwbposed.body_floor_m`: half the least "
+    "training range of each pair that never comes close on a body) is not read: nodes off the body "
+    "give no posture, and putting them on takes the stance anew.",
     "A model with a stance baseline (`feature_spec.baseline`) takes the wearer's stance from the "
     "first seconds of the stream (`baseline_s`; with none, the narrowest ankle range seen since it "
     "started): stand in standby (feet together) when the daemon starts or the nodes reconnect, "

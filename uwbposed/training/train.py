@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 
 from uwbposed.frames import DEFAULT_RATE_HZ
+from uwbposed.stance import body_floors
 from uwbposed.training import evaluate, export, models
 from uwbposed.training.bags import iter_dataset_dir, read_uwblog_recording
 from uwbposed.training.dataset import BODY_NODES, Dataset, frames_dataset
@@ -129,6 +130,7 @@ def train(
         estimator=estimator_desc,
         lowo=lowo_summary,
         min_confidence=final.min_confidence,
+        body_floor=body_floors(ds.X),
     )
     export.set_metadata(onx, meta)
     path = export.save(onx, output)

@@ -182,9 +182,12 @@ function showStatus(s) {
   for (const c of ["hover", "land"]) $(`btn-${c}`).classList.toggle("active", s.override === c);
   // The model's stance baseline (its ankle range in standby), if it has one.
   const st = s.stance;
-  $("stance").hidden = !st;
+  const off = s.body && !s.body.on_body;  // ranges shorter than any body gives
+  $("stance").hidden = !st && !off;
   $("btn-stance").hidden = !st;
-  if (st) {
+  if (off) {
+    text($("stance"), "Nodes: not on a body (ranges too short) — robots wait until they are worn");
+  } else if (st) {
     const ankles = `ankles ${st.anchor_m === null ? "—" : st.anchor_m.toFixed(2)} m apart in standby`;
     text($("stance"), st.taking
       ? `Stance: being taken — stand in standby, feet together (${st.anchor_s} s)`
