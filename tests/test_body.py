@@ -181,3 +181,19 @@ async def test_the_service_says_the_nodes_are_off_and_moves_no_robot_until_they_
     assert any(c == "forward" and t > forward_from for t, c in cmds), cmds[-5:]
     body = svc.status()["body"]
     assert body["on_body"] is True and body["off_frames"] >= 4 * RATE
+
+
+@bundled
+def test_an_enrolled_model_keeps_the_floors_lowered_to_the_wearers_own_frames() -> None:
+    """A wearer whose own postures bring a wrist near an ankle (a posture of their own): the
+    enrolled model's floor for that pair comes down to their frames; the others stay."""
+    from uwbposed.training.enrollment import enrollment_metadata
+
+    info = PostureModel.load(DEFAULT_MODEL).info
+    assert info.body_floor is not None
+    X = np.tile(_ranges("person1")["standby"], (500, 1))
+    X[:250, 1] = 0.6  # wrist 2 to ankle 4 at 0.6 m in half their frames
+    meta = enrollment_metadata(info, info.spec, "ann", {"estimator": "x"}, [], X=X)
+    floors = json.loads(meta["uwbposed.body_floor_m"])
+    assert floors[1] == pytest.approx(0.3) and floors[1] < info.body_floor[1]
+    assert [f for j, f in enumerate(floors) if j != 1] == [f for j, f in enumerate(info.body_floor) if j != 1]
