@@ -527,6 +527,8 @@ def describe(info: ModelInfo) -> dict[str, Any]:
         "features": {"name": spec.name, "version": spec.version, "window_frames": spec.window,
                      "window_s": round(spec.window / spec.rate_hz, 3), "rate_hz": spec.rate_hz,
                      "n_features": FeaturePipeline(spec).n_features},
+        "body_floor_m": dict(zip([f"{a}-{b}" for a, b in info.pairs], info.body_floor, strict=True))
+        if info.body_floor else None,
         "estimator": info.metadata.get(META_PREFIX + "estimator"),
         "created": info.metadata.get(META_PREFIX + "created"),
         "training_wearers": _meta_json(info, "training_wearers"),

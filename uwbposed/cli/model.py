@@ -64,6 +64,9 @@ def text_lines(d: dict[str, Any]) -> list[tuple[str, str]]:
         ("training wearers", ", ".join(d["training_wearers"] or []) or "(not recorded)"),
         ("source", d["source"] or "(not recorded)"),
     ]
+    floors = d["body_floor_m"]
+    out.append(("body floors", " ".join(f"{p} {f:.2f}" for p, f in floors.items() if f) + " m"
+                if floors else "(none: every frame is read)"))
     if d["wearer"]:
         out.append(("enrolled for", d["wearer"]))
     lowo = d["leave_one_wearer_out"]
