@@ -213,6 +213,30 @@ async def test_a_repeated_close_event_does_not_lose_a_bridge_still_connected() -
     await robot.close()
 
 
+async def test_a_close_seen_while_the_node_is_still_listed_is_believed_on_a_second_look() -> None:
+    """A closing transport may linger in the session's list a moment after its close event: the
+    link looks again, and the bridge gone is gone."""
+    async with bus() as b:
+        robot = make_robot(tb4_config(b.endpoint), [])
+        await robot.connect()
+        link = robot.link
+        (zid,) = link.peers()
+        listed = link._open_zids
+        lingering = [True]
+
+        def first_look_lingers() -> set[str]:
+            if lingering[0]:
+                lingering[0] = False
+                return listed() | {zid}
+            return listed()
+
+        link._open_zids = first_look_lingers  # type: ignore[method-assign]
+    await eventually(lambda: not lingering[0])  # the close event came, and found it listed
+    await eventually(lambda: not link.connected)  # the second look did not
+    assert link.peers() == []
+    await robot.close()
+
+
 async def test_a_bridge_without_the_subscriber_is_joined_and_named() -> None:
     """The bridge is up but nothing subscribes to cmd_vel yet (its ROS side is not): connect waits
     for a subscriber within connect_timeout_s, then goes on and says so."""

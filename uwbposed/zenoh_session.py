@@ -55,6 +55,7 @@ _TLS_FILE_KEYS = ("root_ca_certificate", "listen_private_key", "listen_certifica
                   "connect_private_key", "connect_certificate")
 _KEY_FORBIDDEN = ("*", "$", "?", "#")  # wildcard and selector characters: not a publishable key
 INBOX_SAMPLES = 256  # samples of one subscriber waiting for the loop; older ones are dropped
+CLOSE_RECHECK_S = (0.25, 2.0)  # after a close event, when to look again at a node still listed
 
 
 def check_key(key: str, what: str = "key") -> str:
@@ -344,15 +345,22 @@ class ZenohLink:
         self._log.info("zenoh_open", mode=self.cfg.mode, peers=self.peers(), keys=[*publish, *(subscribe or {})],
                        tokens=list(tokens))
 
-    def _on_transport(self, generation: int, zid: str, opened: bool) -> None:
-        if generation != self._generation:
+    def _on_transport(self, generation: int, zid: str, opened: bool, recheck: int = 0) -> None:
+        if generation != self._generation or (recheck and zid not in self._transports):
             return
-        n = self._transports.get(zid, 0) + (1 if opened else -1)
+        n = self._transports.get(zid, 0) + (1 if opened else 0 if recheck else -1)
         if not opened and self.session is not None:
             # Zenoh can report one close twice, or close a duplicate transport while another to
-            # the same node stays: by now a closed transport is gone from the session's list,
-            # so the list says whether the node is still there.
-            n = max(n, 1) if zid in self._open_zids() else 0
+            # the same node stays: the session's list says whether the node is still there. A
+            # closing transport may linger in it a moment after its event, so a node still
+            # listed is looked at again before it is believed.
+            if zid not in self._open_zids():
+                n = 0
+            else:
+                n = max(n, 1)
+                if recheck < len(CLOSE_RECHECK_S):
+                    asyncio.get_running_loop().call_later(CLOSE_RECHECK_S[recheck], self._on_transport,
+                                                          generation, zid, False, recheck + 1)
         if n > 0:
             self._transports[zid] = n
         else:
