@@ -11,6 +11,7 @@ import io
 import json
 import re
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -150,35 +151,51 @@ def test_body_floors_in_a_model_are_checked_and_named(tmp_path: Path, tiny_model
             PostureModel.load(path)
 
 
-@bundled
-async def test_the_service_says_the_nodes_are_off_and_moves_no_robot_until_they_are_on(tmp_path: Path) -> None:
-    """A log that starts with the nodes lying together (the listener's lines, every range 0.2 m),
-    then a wearer: no posture while they lie there, the log says so, and once they are worn the
-    stance is taken there and the robot follows the wearer."""
-    table, worn = tmp_path / "table.uwblog", tmp_path / "worn.uwblog"
-    simulate(parse_script("standby:5"), table, SimOptions(seed=3, banner=False))
-    info = simulate(parse_script("standby:6,forward:5"), worn, SimOptions(seed=4, body="person4", banner=False))
-    lines = [(ln.t, re.sub(r"^(\d+;\d+);[-0-9.]+;[-0-9.]+;", r"\1;0.20;0.20;", ln.text))
-             for ln in open_uwblog(table).lines()]
-    shift = lines[-1][0] + 1 / RATE - next(open_uwblog(worn).lines()).t
-    lines += [(ln.t + shift, ln.text) for ln in open_uwblog(worn).lines()]
-    log = tmp_path / "both.uwblog"
+def _log_of(tmp_path: Path, parts: list[tuple[str, str, int]]) -> tuple[Path, list[float]]:
+    """A log of simulated parts, one after the other: (script, body, seed); body "table": the
+    listener's lines with every range 0.2 m (nodes lying together). Also each part's start."""
+    lines: list[tuple[float, str]] = []
+    starts = []
+    for i, (script, body, seed) in enumerate(parts):
+        part = tmp_path / f"part{i}.uwblog"
+        simulate(parse_script(script), part, SimOptions(seed=seed, banner=False,
+                                                        **({} if body == "table" else {"body": body})))
+        got = [(ln.t, ln.text) for ln in open_uwblog(part).lines()]
+        if body == "table":
+            got = [(t, re.sub(r"^(\d+;\d+);[-0-9.]+;[-0-9.]+;", r"\1;0.20;0.20;", x)) for t, x in got]
+        shift = (lines[-1][0] + 1 / RATE - got[0][0]) if lines else 0.0
+        starts.append(got[0][0] + shift)
+        lines += [(t + shift, x) for t, x in got]
+    log = tmp_path / "log.uwblog"
     with UwblogWriter(log) as w:
         for t, text in lines:
             w.write(t, text)
-    cfg = parse_config({"source": {"replay": {"file": str(log), "speed": 0}},
+    return log, starts
+
+
+async def _run(log: Path, **posture: int) -> tuple[Service, list[tuple[float, str]], list[dict[str, Any]]]:
+    cfg = parse_config({"source": {"replay": {"file": str(log), "speed": 0}}, "posture": posture,
                         "robots": [{"name": "c", "type": "console"}]})
     out = io.StringIO()
     with capture_logs() as logs:
         svc = Service(cfg, jsonl=out, model=PostureModel.load())
         assert await asyncio.wait_for(svc.run(), 120) == 0
+    cmds = [(r["t"], r["command"]) for r in map(json.loads, out.getvalue().splitlines()) if "command" in r]
+    return svc, cmds, logs
+
+
+@bundled
+async def test_the_service_says_the_nodes_are_off_and_moves_no_robot_until_they_are_on(tmp_path: Path) -> None:
+    """A log that starts with the nodes lying together, then a wearer: no posture while they lie
+    there, the log says so, and once they are worn the stance is taken there and the robot
+    follows the wearer."""
+    log, starts = _log_of(tmp_path, [("standby:5", "table", 3), ("standby:6,forward:5", "person4", 4)])
+    svc, cmds, logs = await _run(log)
     (off,) = [e for e in logs if e["event"] == "nodes_off_body"]
     (on,) = [e for e in logs if e["event"] == "nodes_on_body"]
     assert off["pairs"] and on["t"] > off["t"]
-    cmds = [(r["t"], r["command"]) for r in map(json.loads, out.getvalue().splitlines()) if "command" in r]
     assert {c for t, c in cmds if t < on["t"]} <= {"hold"}
-    forward_from = info["truth"][1]["start"] + shift
-    assert any(c == "forward" and t > forward_from for t, c in cmds), cmds[-5:]
+    assert any(c == "forward" and t > starts[1] + 6.0 for t, c in cmds), cmds[-5:]
     body = svc.status()["body"]
     assert body["on_body"] is True and body["off_frames"] >= 4 * RATE
 
@@ -197,3 +214,16 @@ def test_an_enrolled_model_keeps_the_floors_lowered_to_the_wearers_own_frames() 
     floors = json.loads(meta["uwbposed.body_floor_m"])
     assert floors[1] == pytest.approx(0.3) and floors[1] < info.body_floor[1]
     assert [f for j, f in enumerate(floors) if j != 1] == [f for j, f in enumerate(info.body_floor) if j != 1]
+
+
+@bundled
+async def test_nodes_taken_off_mid_motion_hold_the_robot_whatever_the_debouncer_remembers(tmp_path: Path) -> None:
+    """A long debouncer window (n 40) still holds votes for forward when the nodes come off: at the
+    off event its votes are void and the robot holds, until the nodes are worn again."""
+    log, starts = _log_of(tmp_path, [("standby:6,forward:4", "person2", 5), ("standby:2", "table", 6),
+                                     ("standby:6", "person2", 7)])
+    _, cmds, logs = await _run(log, n=40, k=6, k_exit=2)
+    (off,) = [e for e in logs if e["event"] == "nodes_off_body"]
+    (on,) = [e for e in logs if e["event"] == "nodes_on_body"]
+    assert any(c == "forward" for t, c in cmds if t < starts[1])  # it was moving
+    assert {c for t, c in cmds if off["t"] <= t < on["t"] + 1.0} == {"hold"}, cmds

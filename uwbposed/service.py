@@ -160,8 +160,10 @@ class Pipeline:
             self.stream.push_many(frames) if self.stream is not None else [None] * len(frames)
         )
         body = self.stream.body if self.stream is not None else None
+        votes_void: set[float] = set()  # frames where the nodes went off or came back on
         if body is not None and body.events:
             for bev in body.events:
+                votes_void.add(bev.t)
                 if bev.kind == "off":
                     log.warning("nodes_off_body", t=round(bev.t, 3), pairs=bev.pairs, wearer=self.wearer,
                                 detail="these ranges are shorter than any body of the model's gives: the nodes "
@@ -198,6 +200,8 @@ class Pipeline:
         for frame, pred in zip(frames, preds, strict=True):
             if clock is not None and not clock.advance_nowait(frame.t):
                 await clock.advance(frame.t)
+            if votes_void and frame.t in votes_void:
+                self.debouncer.reset()  # votes from before the nodes went off (or came on) decide nothing
             if self._publish(frame, pred):
                 # Let the robots act on the new posture now: at this frame's time in a replay;
                 # live, before the rest of this read's work (the woken runners go first).
