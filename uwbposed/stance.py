@@ -152,8 +152,8 @@ BODY_FLOOR_MIN_M = 0.3
 frames): per pair, half the 0.1th percentile of its training ranges; a floor under 0.3 m is none
 (wrist to belly, ankle to ankle: pairs that come close on a body). Fitted on the four recorded
 wearers, or on any three of them, the floors are wrist to ankle 0.40-0.64 m and belly to ankle
-0.46-0.58 m, and the least range of the wearer left out is 1.5 times its floor or more. Nodes piled on a table range under
-all of them."""
+0.46-0.58 m, and the least range of the wearer left out is 1.5 times its floor or more. Nodes
+piled on a table range under all of them."""
 OFF_BODY_S = 1.0
 """Frames below a floor this long in a row: the nodes are off the body (``off`` event). The next
 frame above every floor starts the stream anew (``on``): a new stance anchor, to be confirmed."""

@@ -66,7 +66,7 @@ def text_lines(d: dict[str, Any]) -> list[tuple[str, str]]:
     ]
     floors = d["body_floor_m"]
     out.append(("body floors", " ".join(f"{p} {f:.2f}" for p, f in floors.items() if f) + " m"
-                if floors else "(none: every frame is read)"))
+                if floors and any(floors.values()) else "(none: every frame is read)"))
     if d["wearer"]:
         out.append(("enrolled for", d["wearer"]))
     lowo = d["leave_one_wearer_out"]
