@@ -64,6 +64,21 @@ def test_floors_are_half_the_least_training_range_and_none_for_pairs_that_come_c
     assert BODY_FLOOR_MIN_M == 0.3
 
 
+@pytest.mark.parametrize("glitches", [1, 3])
+def test_a_few_glitched_ranges_in_an_enrollment_do_not_take_a_floor_away(glitches: int) -> None:
+    """Nine postures of 3 s are 405 frames, where the 0.1th percentile is the least range: a
+    glitch or three (a range the firmware got wrong) must not be the floor."""
+    rng = np.random.default_rng(1)
+    X = rng.uniform(1.0, 2.0, (405, 2)).astype(np.float32)
+    X[rng.choice(405, glitches, replace=False), 0] = 0.05
+    clean = body_floors(X[X[:, 0] > 0.5])
+    floors = body_floors(X)
+    assert floors[0] > 0.49 and floors[0] == pytest.approx(clean[0], abs=0.02)
+    assert floors[1] == pytest.approx(clean[1], abs=0.02)
+    X[rng.choice(405, 40, replace=False), 0] = 0.05  # 40 frames: ranges this wearer's body gives
+    assert body_floors(X)[0] == 0.0
+
+
 @bundled
 def test_the_bundled_model_knows_a_body_and_every_recorded_body_is_one() -> None:
     floors = PostureModel.load(DEFAULT_MODEL).info.body_floor

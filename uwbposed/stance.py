@@ -148,12 +148,15 @@ class StanceWatch:
 BODY_FLOOR_QUANTILE = 0.001
 BODY_FLOOR_FRACTION = 0.5
 BODY_FLOOR_MIN_M = 0.3
+BODY_FLOOR_SKIP = 3
 """A model's body floors (``uwbposed.body_floor_m``, made by :func:`body_floors` from its training
 frames): per pair, half the 0.1th percentile of its training ranges; a floor under 0.3 m is none
 (wrist to belly, ankle to ankle: pairs that come close on a body). Fitted on the four recorded
 wearers, or on any three of them, the floors are wrist to ankle 0.40-0.64 m and belly to ankle
 0.46-0.58 m, and the least range of the wearer left out is 1.5 times its floor or more. Nodes
-piled on a table range under all of them."""
+piled on a table range under all of them. Up to BODY_FLOOR_SKIP least ranges of a pair are never
+the floor's: in an enrollment's few hundred frames the 0.1th percentile is the least one, and one
+glitched range would otherwise take the floor (and the check) away."""
 OFF_BODY_S = 1.0
 """Frames below a floor this long in a row: the nodes are off the body (``off`` event). The next
 frame above every floor starts the stream anew (``on``): a new stance anchor, to be confirmed."""
@@ -163,8 +166,19 @@ def body_floors(X: npt.NDArray[np.floating[Any]]) -> list[float]:
     """The body floors of training frames ``X`` (frames, pairs), in metres; 0: no floor."""
     if len(X) == 0:
         return [0.0] * (X.shape[1] if X.ndim == 2 else 0)
-    q = BODY_FLOOR_FRACTION * np.nanquantile(np.asarray(X, np.float64), BODY_FLOOR_QUANTILE, axis=0)
-    return [round(float(f), 3) if f >= BODY_FLOOR_MIN_M else 0.0 for f in q]
+    X = np.asarray(X, np.float64)
+    ranked = np.sort(X, axis=0)  # NaN last
+    valid = (~np.isnan(X)).sum(axis=0)
+    floors = []
+    for j, n in enumerate(valid):
+        if n == 0:
+            floors.append(0.0)
+            continue
+        col = ranked[:n, j]
+        least = max(float(np.quantile(col, BODY_FLOOR_QUANTILE)), float(col[min(BODY_FLOOR_SKIP, n - 1)]))
+        f = BODY_FLOOR_FRACTION * least
+        floors.append(round(f, 3) if f >= BODY_FLOOR_MIN_M else 0.0)
+    return floors
 
 
 @dataclass
