@@ -44,7 +44,7 @@ async def run(minutes: float, replug_every: float) -> dict[str, Any]:
     cycle = bench._tiers_cycle(bench._posture_lines("standby"))
     async with StandInTello() as drone:
         cfg = work / "daemon.yaml"
-        bench._daemon_config(cfg, str(link), DEFAULT_MODEL.resolve(), drone.port)
+        bench._daemon_config(cfg, str(link), DEFAULT_MODEL.resolve(), bench._tello(drone.port))
         c = yaml.safe_load(cfg.read_text())
         c["source"]["serial"].update({"stall_timeout_s": 2.0, "reconnect_min_s": 0.2, "reconnect_max_s": 1.0})
         c["log"]["stats_interval_s"] = 60.0

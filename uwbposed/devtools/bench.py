@@ -489,6 +489,8 @@ def _daemon_config(path: Path, port: str, model_path: Path, robot: dict[str, Any
         "robots": [robot],
         # The defaults of a daemon under systemd: JSON lines, INFO (one line per posture change).
         "log": {"format": "json", "level": "info", "stats_interval_s": 3600.0},
+        # Its own control socket: a daemon the user runs by hand holds the default one.
+        "control": {"socket": str(path.parent / f"{path.stem}-ctl" / "control.sock")},
         **root,
     }
     path.write_text(yaml.safe_dump(cfg), encoding="utf-8")
