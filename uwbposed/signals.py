@@ -7,7 +7,9 @@ to the loop's self-pipe, the pipe ``call_soon_threadsafe`` also writes to. A loo
 Ctrl-C or systemd's stop does nothing. A Python handler (``signal.signal``) runs whatever
 happened to that byte (the interpreter flags the signal itself), at the main thread's next step,
 and hands the callback to the loop with ``call_soon_threadsafe``, which queues it even when the
-pipe is full.
+pipe is full. The kernel may hand the signal to any thread (onnxruntime's, Zenoh's) while the
+main one sleeps in the selector: a wakeup fd of our own (a socket pair the loop reads) wakes it,
+so the handler runs at once. A byte dropped there is harmless: a full socket is readable.
 """
 
 from __future__ import annotations
@@ -15,7 +17,9 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import os
+import select
 import signal
+import socket
 from collections.abc import Callable, Iterator
 from types import FrameType
 from typing import Any
@@ -51,10 +55,50 @@ def on_stop_signals(callback: Callable[[], None], loop: asyncio.AbstractEventLoo
         handled = False
         _restore(before)
         before = {}
+    wake = _Wakeup(loop) if handled else None
     try:
         yield handled
     finally:
+        if wake is not None:
+            wake.close()
         _restore(before)
+
+
+class _Wakeup:
+    """The process's signal wakeup fd, a socket the loop drains, while the block runs."""
+
+    def __init__(self, loop: asyncio.AbstractEventLoop) -> None:
+        self._loop = loop
+        self._r, self._w = socket.socketpair()
+        self._r.setblocking(False)
+        self._w.setblocking(False)
+        self._reading = False
+        self._before: int | None = None  # the wakeup fd ours replaced, once ours is set
+        try:
+            loop.add_reader(self._r.fileno(), self._drain)
+            self._reading = True
+            self._before = signal.set_wakeup_fd(self._w.fileno(), warn_on_full_buffer=False)
+        except (ValueError, OSError, NotImplementedError, RuntimeError):  # a loop without readers
+            self.close()
+
+    def _drain(self) -> None:
+        with contextlib.suppress(OSError):
+            while self._r.recv(4096):
+                pass
+
+    def close(self) -> None:
+        if self._before is not None:
+            with contextlib.suppress(ValueError, OSError):
+                now = signal.set_wakeup_fd(self._before)
+                if now != self._w.fileno():  # another one set since ours: it stays
+                    signal.set_wakeup_fd(now)
+            self._before = None
+        if self._reading:
+            with contextlib.suppress(RuntimeError, ValueError, OSError):  # the loop is closed
+                self._loop.remove_reader(self._r.fileno())
+            self._reading = False
+        self._r.close()
+        self._w.close()
 
 
 def _restore(handlers: dict[signal.Signals, Any]) -> None:
@@ -66,7 +110,8 @@ def _restore(handlers: dict[signal.Signals, Any]) -> None:
 def exit_now(event: str) -> None:
     """Leave the process at once with status 1 (a second signal), saying ``event`` on stderr if
     it can without waiting: the stuck thing may well be that very pipe."""
-    with contextlib.suppress(OSError):
-        os.set_blocking(2, False)
-        os.write(2, f"{event}: a second signal, exiting at once\n".encode())
+    with contextlib.suppress(OSError, ValueError):
+        # Only if stderr takes it now; its flags are left alone (the terminal shares them).
+        if select.select([], [2], [], 0)[1]:
+            os.write(2, f"{event}: a second signal, exiting at once\n".encode())
     os._exit(1)
