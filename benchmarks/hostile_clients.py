@@ -48,16 +48,9 @@ from service_latency import HOVER, PTY, Pty, eventually, feed, script_lines
 
 from uwbposed.components.control import request
 from uwbposed.devtools import bench
-from uwbposed.devtools.standins import StandInTello
+from uwbposed.devtools.standins import StandInTello, free_port
 
 MOVING = "rc 0 0 40 0"
-
-
-def free_tcp_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port: int = s.getsockname()[1]
-        return port
 
 
 def get_status(port: int) -> dict[str, Any]:
@@ -149,7 +142,7 @@ def log_lines(path: Path) -> int:
 async def run(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
     soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
     resource.setrlimit(resource.RLIMIT_NOFILE, (hard, hard))  # this process holds the flood
-    port = free_tcp_port()
+    port = free_port()
     async with StandInTello() as drone:
         link = tmp / "uwb"
         pty = Pty(link)

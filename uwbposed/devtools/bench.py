@@ -547,12 +547,12 @@ async def bench_live(model_path: Path, workdir: Path, *, quick: bool) -> dict[st
 async def bench_zenoh(model_path: Path, workdir: Path, *, quick: bool) -> dict[str, Any]:
     """bench_live's trials with two daemons: A reads the pty and publishes its wearer on Zenoh (a
     listening peer), B takes A's postures (a client of A) and drives the stand-in drone."""
-    from uwbposed.devtools.standins import StandInTello
+    from uwbposed.devtools.standins import StandInTello, free_port
 
     x, y = _choose_postures(model_path)
     lines = {p: _posture_lines(p) for p in (x, y, "standby")}
     master, slave = os.openpty()
-    endpoint = f"tcp/127.0.0.1:{_free_tcp_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     a_cfg, b_cfg = workdir / "zenoh-a.yaml", workdir / "zenoh-b.yaml"
     a_err, b_err = workdir / "zenoh-a.stderr", workdir / "zenoh-b.stderr"
     # Two daemons of one user: the default control socket is one path, so neither serves one.
@@ -591,13 +591,6 @@ async def bench_zenoh(model_path: Path, workdir: Path, *, quick: bool) -> dict[s
     return {f"zenoh_{k}": result[k] for k in keep}
 
 
-def _free_tcp_port() -> int:
-    import socket
-
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        port: int = sock.getsockname()[1]
-        return port
 
 
 async def _daemon(config: Path, err_path: Path) -> asyncio.subprocess.Process:
