@@ -175,7 +175,7 @@ async def run(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
         out: dict[str, Any] = {"nofile": args.nofile}
         try:
             await eventually(lambda: drone.commands("command") and sock.exists(), 30)
-            feeder = asyncio.create_task(feed(pty, script_lines("standby:1,takeoff:3,up:900"), stop_feed))
+            feeder = asyncio.create_task(feed(pty, script_lines("standby:6,takeoff:3,up:900"), stop_feed))
             await eventually(lambda: MOVING in drone.commands("rc"), 30)
             await asyncio.sleep(1.0)
 

@@ -112,7 +112,7 @@ async def one_run(model: Path | None, overrides: int, tmp: Path) -> dict[str, An
         feeder: asyncio.Task[None] | None = None
         try:
             await eventually(lambda: drone.commands("command") and sock.exists(), 30)
-            feeder = asyncio.create_task(feed(pty, script_lines("standby:1,takeoff:3,up:600"), stop_feed))
+            feeder = asyncio.create_task(feed(pty, script_lines("standby:6,takeoff:3,up:600"), stop_feed))
             moving = f"rc 0 0 {40} 0"
             await eventually(lambda: moving in drone.commands("rc"), 30)
             lat: list[float] = []
