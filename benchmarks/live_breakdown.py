@@ -61,7 +61,7 @@ def install() -> None:
 
 async def run(trials: int) -> None:
     x, y = "left", "right"
-    lines = {p: bench._posture_lines(p) for p in (x, y)}
+    lines = {p: bench._posture_lines(p) for p in (x, y, "standby")}
     master, slave = os.openpty()
     async with StandInTello() as drone:
         cfg = parse_config({
@@ -75,6 +75,9 @@ async def run(trials: int) -> None:
             if drone.received:
                 break
             await asyncio.sleep(0.05)
+        for _ in range(round(bench.STANCE_SETTLE_S * 15)):  # standby first: the robots wait for one
+            await bench._next_tick()
+            os.write(master, "".join(s + "\r\n" for s in lines["standby"]).encode())
         cmd: dict[str, str] = {}
         window = bench._feature_window(DEFAULT_MODEL)
         for p in (x, y):
