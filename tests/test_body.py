@@ -91,7 +91,7 @@ def test_the_bundled_model_knows_a_body_and_every_recorded_body_is_one() -> None
 @bundled
 def test_nodes_on_a_table_are_not_read_and_putting_them_on_takes_the_stance_there() -> None:
     stream = PostureModel.load(DEFAULT_MODEL).stream()
-    assert stream.body is not None and stream.watch is not None
+    assert stream.body is not None and stream.arming is not None
     table = _table(0.0, 5.0)
     worn, truth = _frames("person2", [("standby", 8.0), ("forward", 4.0), ("land", 4.0)])
     worn = _shift(worn, 5.0)
@@ -105,7 +105,7 @@ def test_nodes_on_a_table_are_not_read_and_putting_them_on_takes_the_stance_ther
     out = [stream.push(f) for f in worn]
     assert [e.kind for e in stream.body.events] == ["off", "on"]
     stance = stream.stance()
-    assert stance is not None and stance["confirmed"]
+    assert stance is not None and stream.arming.armed
     assert abs(stance["anchor_m"] - float(_ranges("person2")["standby"][7])) < 0.05  # 4-5: the ankles
     got = [p.label if p else None for p in out]
     held = {posture: [g for g, w in zip(got, truth, strict=True) if w == posture][-30:] for posture in set(truth)}

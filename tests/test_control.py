@@ -126,14 +126,14 @@ async def test_hover_land_resume_status(tmp_path: Path, tiny_model: Path) -> Non
     assert not sock.exists()
 
 
-async def test_stance_is_taken_anew_on_request(tmp_path: Path, tiny_model: Path) -> None:
-    """`ctl stance` makes the bundled model's stance baseline start over: the answer shows it
-    being taken (no anchor yet), status shows the new anchor once its 3 s of frames are in. A
-    model without a stance baseline refuses it with a clear error, and `ctl` exits 1."""
+async def test_the_operator_arms_and_disarms_the_wearer(tmp_path: Path, tiny_model: Path) -> None:
+    """`ctl arm` takes the next 3 s of the wearer's standby (a new anchor, the calibration) and
+    answers once they armed; `ctl disarm` holds the robots until the wearer is armed again, and
+    the status says why. A model with no arming refuses it with a clear error, and `ctl` exits 1."""
     log = tmp_path / "standby.uwblog"
     simulate(parse_script("standby:120"), log, SimOptions(seed=5))
     sock = tmp_path / "ctl" / "control.sock"
-    cfg = parse_config({"source": {"replay": {"file": str(log), "speed": 1.0}},
+    cfg = parse_config({"source": {"replay": {"file": str(log), "speed": 1.0}}, "arming": "operator",
                         "control": {"socket": str(sock)}, "robots": [{"name": "c", "type": "console"}]})
     out = io.StringIO()
     svc = Service(cfg, jsonl=out, model=PostureModel.load())
@@ -141,37 +141,31 @@ async def test_stance_is_taken_anew_on_request(tmp_path: Path, tiny_model: Path)
     with capture_logs() as logs:
         run = asyncio.create_task(svc.run())
         try:
-            await eventually(lambda: (svc.status()["stance"] or {}).get("anchor_m") is not None
-                             and not svc.status()["stance"]["taking"], 30)
-            first = svc.status()["stance"]["anchor_m"]
-            answer = await asyncio.to_thread(request, sock, "stance")
-            # the wearer's standby confirmed the first anchor; a stance asked for keeps that
-            assert answer == {"ok": True, "stance": {"taking": True, "anchor_s": 3.0, "anchor_m": None,
-                                                     "confirmed": True, "reanchors": 0}}
-            await eventually(lambda: not svc.status()["stance"]["taking"], 30)
-            again = svc.status()["stance"]["anchor_m"]
-            assert again is not None and abs(again - first) < 0.1  # the same wearer, still in standby
-            rc, text, err = await _ctl("stance", "--socket", str(sock))
-            assert rc == 0 and "stance: taken anew from the next 3 s" in text, err
+            await eventually(lambda: (svc.status()["stance"] or {}).get("anchor_m") is not None, 30)
+            await asyncio.sleep(4.0)  # well past where automatic arming would have armed
+            status = svc.status()
+            assert status["arming"]["armed"] is False and "ctl arm" in status["robots"]["c"]["waiting"]
+            answer = await asyncio.to_thread(request, sock, "arm", 12.0)
+            assert answer == {"ok": True, "armed": "operator", "calibration": {"standby": 0.0}}, answer
+            assert svc.status()["arming"]["armed"] and svc.status()["robots"]["c"]["waiting"] is None
+            rc, text, err = await _ctl("disarm", "--socket", str(sock))
+            assert rc == 0 and "disarmed" in text, err
+            assert svc.status()["arming"]["armed"] is False
+            rc, text, err = await _ctl("arm", "--socket", str(sock))
+            assert rc == 0 and "armed: the robots follow the wearer" in text, err
         finally:
             svc.stop_event.set()
             await run
-    events = [e["event"] for e in logs if e["event"] in ("stance_anchored", "stance_reanchor")]
-    # taken, asked for anew and taken again, asked for once more (the replay may end before it is in)
-    assert events[:4] == ["stance_anchored", "stance_reanchor", "stance_anchored", "stance_reanchor"], events
-    # the model recognised the standby once: confirmed, never moved (the same wearer, in standby)
-    assert [e["event"] for e in logs if e["event"] in ("stance_confirmed", "stance_reanchored")] == \
-        ["stance_confirmed"]
-    anchored = [e for e in logs if e["event"] == "stance_anchored"]
-    assert anchored[0]["anchor_m"] == first and anchored[1]["anchor_m"] == again
+    events = [e["event"] for e in logs if e["event"] in ("arm_requested", "armed", "disarmed")]
+    assert events == ["arm_requested", "armed", "disarmed", "arm_requested", "armed"], events
     svc2 = Service(cfg, jsonl=io.StringIO(), model=PostureModel.load(tiny_model))
     svc2.components.append(control_component)
     run2 = asyncio.create_task(svc2.run())
     try:
         await eventually(sock.exists, 30)
-        rc, text, err = await _ctl("stance", "--socket", str(sock))
-        assert rc == 1 and "no stance baseline" in err
-        assert svc2.status()["stance"] is None
+        rc, text, err = await _ctl("arm", "--socket", str(sock))
+        assert rc == 1 and "nothing gates the robots" in err
+        assert svc2.status()["arming"] is None
     finally:
         svc2.stop_event.set()
         await run2

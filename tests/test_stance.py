@@ -1,4 +1,4 @@
-"""The stance watch: robots wait for a recognised standby, and a wrong stance anchor is taken anew.
+"""Arming: robots wait for the wearer's standby, its calibration, and a wrong stance anchor taken anew.
 
 Real parts: the bundled ONNX model, frames of each recorded body's own median ranges, and a
 simulated .uwblog replayed through the Service to a console robot.
@@ -9,6 +9,7 @@ from __future__ import annotations
 import asyncio
 import io
 import json
+import math
 from pathlib import Path
 from typing import Any
 
@@ -21,42 +22,109 @@ from uwbposed.config import parse_config
 from uwbposed.devtools.simulate import SimOptions, geometry, parse_script, simulate
 from uwbposed.model import DEFAULT_MODEL, PostureModel
 from uwbposed.service import Service
-from uwbposed.stance import NARROW_M, REANCHOR_M, StanceWatch
+from uwbposed.stance import (
+    ARM_S,
+    AUTO_BIAS_MAX,
+    BIAS_MARGIN,
+    NARROW_M,
+    REANCHOR_M,
+    Arming,
+    calibrate,
+    least_bias,
+    log_probs,
+)
 from uwbposed.types import Frame, Prediction, pairs_of
 
 RATE = 15.0
 bundled = pytest.mark.skipif(not DEFAULT_MODEL.is_file(), reason="no bundled models/default.onnx")
 
 
-def test_watch_confirms_on_standby_and_moves_a_far_anchor() -> None:
-    """Three seconds of standby (nine in ten frames, at the model's confidence) confirm the anchor
-    once the anchor is taken; a standby whose least ankle range is far from the anchor moves it;
-    ankles held far narrower move it without any standby; clear() keeps the confirmation."""
-    w = StanceWatch.for_rate(RATE, 0.5)
-    assert w.frames == 45 and w.narrow_frames == 15
-    t = 0.0
-    for _ in range(60):  # standby while the anchor is being taken: no check yet
-        assert w.step(t, True, 0.9, 0.40, True, 0.40) is None
-        t += 1 / RATE
-    assert not w.confirmed
-    # the first row after the anchor: the last 45 rows were standby, near the anchor
-    assert w.step(t, True, 0.9, 0.42, False, 0.40) is None
-    assert w.confirmed and [e.kind for e in w.events] == ["confirmed"]
-    # a standby 0.1 m narrower than the anchor, for the next check (45 rows later)
-    moved = [w.step(t + i / RATE, i % 10 != 0, 0.9, 0.30, False, 0.40) for i in range(1, 46)]
-    assert moved[:-1] == [None] * 44 and moved[-1] == pytest.approx(0.30)
-    assert w.reanchors == 1 and w.events[-1].kind == "reanchored" and w.events[-1].anchor == 0.40
-    # low confidence does not count: no check fires on unsure standby
-    w2 = StanceWatch.for_rate(RATE, 0.5)
-    assert all(w2.step(i / RATE, True, 0.3, 0.40, False, 0.40) is None for i in range(100))
-    assert not w2.confirmed
-    # ankles held 0.2 m inside the anchor for a second move it to their widest, model or not
-    w3 = StanceWatch.for_rate(RATE, 0.5)
-    out = [w3.step(i / RATE, False, 0.9, 0.60 - NARROW_M - 0.05 + 0.001 * i, False, 0.60) for i in range(15)]
-    assert out[:-1] == [None] * 14 and out[-1] == pytest.approx(0.60 - NARROW_M - 0.05 + 0.014)
-    assert not w3.confirmed and w3.reanchors == 1
-    w.clear()
-    assert w.confirmed
+def _arming(probs: dict[str, float] | None = None) -> Arming:
+    """An Arming over three classes whose model reads every row with ``probs``."""
+    classes = ("standby", "takeoff", "land")
+    p = np.array([[probs.get(c, 0.0) for c in classes]] if probs else [[0.8, 0.1, 0.1]], np.float32)
+    return Arming.for_rate(RATE, classes, 0.5, lambda F: np.repeat(p, len(F), axis=0), 0, 1.0)
+
+
+def _steps(a: Arming, n: int, *, t0: float = 0.0, raw: float = 0.40, anchor: float = 0.40, taking: bool = False,
+           values: npt.NDArray[np.float32] | None = None, label: int = 0) -> list[float | None]:
+    v = np.full(10, 1.0, np.float32) if values is None else values
+    p = np.array([0.9, 0.05, 0.05], np.float32) if label == 0 else np.array([0.05, 0.9, 0.05], np.float32)
+    return [a.step(t0 + i / RATE, np.zeros(3, np.float32), raw, v, p, taking, anchor) for i in range(n)]
+
+
+def test_arming_on_a_steady_standby_and_its_calibration() -> None:
+    """Three steady seconds after the anchor is taken arm the wearer: with no calibration where
+    standby already reads right, and with the least standby shift (plus the margin) where the
+    model reads it as takeoff; never on unsteady ranges, never past the automatic cap."""
+    a = _arming()
+    assert a.frames == 45 and a.narrow_frames == 15
+    _steps(a, 44, taking=True)
+    assert not a.armed  # the anchor is still being taken
+    _steps(a, 1, t0=44 / RATE)
+    assert a.armed and a.how == "auto" and a.bias == 0.0 and [e.kind for e in a.events] == ["armed"]
+    # read as takeoff (0.6 against standby 0.3): armed with log(0.6/0.3) + margin
+    b = _arming({"standby": 0.3, "takeoff": 0.6, "land": 0.1})
+    _steps(b, 45)
+    assert b.armed and b.bias == pytest.approx(math.log(2) + BIAS_MARGIN, abs=1e-3)
+    # far down the model's classes: not a standby the automatic arming may take
+    c = _arming({"standby": 0.01, "takeoff": 0.98, "land": 0.01})
+    _steps(c, 200)
+    assert not c.armed and math.log(98) > AUTO_BIAS_MAX
+    # ranges that move (half the pairs by 0.5 m): no arming however standby reads
+    d = _arming()
+    rng = np.random.default_rng(0)
+    for i in range(100):
+        d.step(i / RATE, np.zeros(3, np.float32), 0.4, (1 + 0.5 * rng.random(10)).astype(np.float32),
+               np.array([0.9, 0.05, 0.05], np.float32), False, 0.4)
+    assert not d.armed
+
+
+def test_calibration_never_makes_another_class_more_likely() -> None:
+    rng = np.random.default_rng(1)
+    p = rng.dirichlet(np.ones(9), 200).astype(np.float32)
+    for bias in (0.0, 0.5, 3.0):
+        q = calibrate(p, 0, bias)
+        assert np.all(q[:, 1:] <= p[:, 1:] + 1e-7) and q.sum(axis=1) == pytest.approx(1.0, abs=1e-5)
+    assert least_bias(log_probs(p), 0) >= 0.0
+    # the least bias does what it says: ARM_SHARE of the rows read standby once added
+    b = least_bias(log_probs(p), 0)
+    assert np.mean(np.argmax(calibrate(p, 0, b), axis=1) == 0) >= 0.95
+
+
+def test_the_operator_arms_refuses_with_a_reason_and_disarms() -> None:
+    """``arm`` takes the next three seconds (a new anchor from them): armed at their end if steady;
+    refused, with the reason, when the ranges move or too few frames come; ``disarm`` and narrow
+    ankles take the arming back."""
+    a = _arming({"standby": 0.2, "takeoff": 0.7, "land": 0.1})
+    a.auto = False
+    _steps(a, 100)
+    assert not a.armed  # no automatic arming
+    a.request()
+    assert a.pending and a.begin(100 / RATE)
+    _steps(a, 46, t0=100 / RATE)
+    assert a.armed and a.how == "operator" and a.bias == pytest.approx(math.log(3.5) + BIAS_MARGIN, abs=1e-3)
+    a.disarm(10.0, "the operator disarmed")
+    assert not a.armed and a.bias == 0.0 and a.events[-1].kind == "disarmed"
+    a.request()
+    assert a.begin(200 / RATE)
+    _steps(a, 10, t0=200 / RATE)
+    _steps(a, 1, t0=203.1 / RATE + ARM_S)  # a gap: few frames came
+    assert not a.armed and a.events[-1].kind == "refused" and "frames" in (a.refusal or "")
+    a.request()
+    a.begin(400 / RATE)
+    rng = np.random.default_rng(0)
+    for i in range(46):
+        a.step(400 / RATE + i / RATE, np.zeros(3, np.float32), 0.4, (1 + 0.5 * rng.random(10)).astype(np.float32),
+               np.array([0.9, 0.05, 0.05], np.float32), False, 0.4)
+    assert not a.armed and "not steady" in (a.refusal or "")
+    # armed, then ankles held 0.2 m inside the anchor for a second: disarmed, the anchor moved
+    b = _arming()
+    _steps(b, 45)
+    assert b.armed
+    out = _steps(b, 15, t0=3.0, raw=0.40 - NARROW_M - 0.05, anchor=0.40)
+    assert out[-1] == pytest.approx(0.40 - NARROW_M - 0.05) and not b.armed
+    assert [e.kind for e in b.events][-2:] == ["reanchored", "disarmed"]
     assert REANCHOR_M < NARROW_M
 
 
@@ -95,16 +163,17 @@ def test_a_stream_started_in_forward_waits_for_standby_then_reads_forward_as_for
     script = [("forward", 4), ("standby", 4), ("land", 3), ("forward", 3), ("takeoff", 3)]
     frames, truth = _frames(body, script)
     preds = [stream.push(f) for f in frames]
-    assert stream.watch is not None
-    events = stream.watch.events
-    assert [e.kind for e in events] == ["reanchored", "confirmed"], events
+    assert stream.arming is not None
+    events = [e for e in stream.arming.events if e.kind != "reanchored" or e.because == "narrow"]
+    assert [e.kind for e in events] == ["reanchored", "armed"], events
     wide, own = events[0].anchor, events[0].to
     assert own is not None and wide - own > REANCHOR_M  # narrower: the wearer's standby
-    confirmed_at = events[1].t
-    before = {p.label for f, p in zip(frames, preds, strict=True) if p is not None and f.t <= confirmed_at}
+    armed_at = events[1].t
+    before = {p.label for f, p in zip(frames, preds, strict=True) if p is not None and f.t <= armed_at}
     assert before <= {"standby"}
-    assert stream.stance() == {"taking": False, "anchor_s": 3.0, "anchor_m": pytest.approx(own, abs=0.001),
-                               "confirmed": True, "reanchors": 1}
+    stance = stream.stance()
+    assert stance is not None and stance["anchor_m"] == pytest.approx(events[1].anchor, abs=0.001)
+    assert abs(events[1].anchor - own) <= 0.1
     window, start = model.info.spec.window, 0
     for posture, seconds in script:
         n = round(seconds * RATE)
@@ -136,26 +205,33 @@ def test_push_and_push_many_agree_through_a_reanchor() -> None:
         assert [(p.t, p.label) if p else None for p in out] == [(p.t, p.label) if p else None for p in single]
         assert [p.confidence if p else 0.0 for p in out] == pytest.approx(
             [p.confidence if p else 0.0 for p in single], abs=1e-5)
-        assert many.watch is not None and one.watch is not None
-        assert many.watch.events == one.watch.events and many.stance() == one.stance()
-    assert [e.kind for e in one.watch.events][:2] == ["reanchored", "confirmed"]
+        assert many.arming is not None and one.arming is not None
+        assert many.arming.events == one.arming.events and many.stance() == one.stance()
+        assert many.arming_state() == one.arming_state()
+    assert [e.kind for e in one.arming.events][:2] == ["reanchored", "armed"]
 
 
 @bundled
-def test_reset_starts_the_watch_over_and_a_requested_stance_keeps_it() -> None:
-    """A reconnected source (reset) needs a recognised standby again; `ctl stance` (reanchor)
-    takes the anchor anew but keeps the confirmation: the operator vouched for it."""
+def test_a_reset_disarms_and_the_operator_arms_on_the_next_seconds() -> None:
+    """A reconnected source (reset) disarms: only standby comes out until the wearer is armed
+    again; the operator's arming (``arm``, as ``ctl arm``) takes the anchor from the next seconds."""
     model = PostureModel.load()
     stream = model.stream()
     frames, _ = _frames("person4", [("standby", 5)])
     stream.push_many(frames)
-    assert stream.stance()["confirmed"]  # type: ignore[index]
-    stream.reanchor()
-    assert stream.stance()["confirmed"]  # type: ignore[index]
-    stream.reset()
-    assert not stream.stance()["confirmed"]  # type: ignore[index]
+    assert stream.arming_state()["armed"]  # type: ignore[index]
+    stream.reset(5.0, "the source reconnected")
+    assert not stream.arming_state()["armed"]  # type: ignore[index]
     land, _ = _frames("person4", [("land", 3)])
     assert all(p is None for p in stream.push_many([Frame(f.t + 10, f.values) for f in land]))
+    stream = model.stream(auto_arm=False)
+    stream.push_many(frames)
+    assert not stream.arming_state()["armed"]  # type: ignore[index]
+    assert stream.arm() and stream.arming_state()["pending"]  # type: ignore[index]
+    later, _ = _frames("person4", [("standby", 4)])
+    stream.push_many([Frame(f.t + 20, f.values) for f in later])
+    state = stream.arming_state()
+    assert state is not None and state["armed"] and state["how"] == "operator"
 
 
 def _commands(out: io.StringIO) -> list[tuple[float, str]]:
@@ -184,9 +260,9 @@ async def test_the_service_started_in_forward_never_lands_it(tmp_path: Path) -> 
     wearer's postures; its forward is never a land."""
     info, _, out, logs = await _replay(tmp_path, "forward:5,standby:5,forward:5,land:5,forward:5",
                                        SimOptions(seed=2, body="person3"))
-    events = [e for e in logs if e["event"] in ("stance_reanchored", "stance_confirmed")]
-    # moved (by the narrow ankles, then by the recognised standby, or at once), then confirmed
-    assert {e["event"] for e in events[:-1]} == {"stance_reanchored"} and events[-1]["event"] == "stance_confirmed"
+    events = [e for e in logs if e["event"] in ("stance_reanchored", "armed")]
+    # moved (by the narrow ankles, then by the recognised standby, or at once), then armed
+    assert {e["event"] for e in events[:-1]} == {"stance_reanchored"} and events[-1]["event"] == "armed"
     assert events[-1]["anchor_m"] < events[0]["anchor_m"] - REANCHOR_M, events
     segments = info["truth"]
     standby_end = segments[1]["end"]
@@ -204,7 +280,28 @@ async def test_a_wearer_never_in_standby_holds_every_robot_and_is_told(tmp_path:
     robot holds the whole time, and the log says every 30 s of frames what it waits for."""
     _, svc, out, logs = await _replay(tmp_path, "forward:70", SimOptions(seed=4, body="person2"))
     assert {c for _, c in _commands(out)} == {"hold"}
-    waiting = [e for e in logs if e["event"] == "stance_unconfirmed"]
+    waiting = [e for e in logs if e["event"] == "not_armed" and "waited_s" in e]
     assert [round(e["waited_s"]) for e in waiting] == [30, 60], waiting
-    assert "ctl stance" in waiting[0]["detail"]
-    assert svc.pipeline.stream is not None and svc.pipeline.stream.stance()["confirmed"] is False  # type: ignore[index]
+    assert "ctl arm" in waiting[0]["detail"]
+    assert svc.pipeline.stream is not None and svc.pipeline.stream.arming_state()["armed"] is False  # type: ignore[index]
+    assert "ctl arm" in (svc.status()["robots"]["c"]["waiting"] or "")
+
+
+@bundled
+async def test_a_wearer_whose_standby_reads_as_takeoff_is_armed_and_never_launches(tmp_path: Path) -> None:
+    """A simulated body whose standby lies half way to their takeoff (the bundled model reads
+    four in ten of its frames as takeoff): armed within 8 s on the calibration, every standby
+    holds the drone still, and the wearer's takeoff still takes off."""
+    info, svc, out, logs = await _replay(
+        tmp_path, "standby:12,takeoff:6,standby:8,left:6,standby:8,takeoff:6,standby:8",
+        SimOptions(seed=1, body="person1", standby_toward=("takeoff", 0.5)))
+    armed = [e for e in logs if e["event"] == "armed"]
+    assert armed and armed[0]["t"] - info["start"] <= 8.0, armed
+    assert armed[0]["calibration"] != "standby +0.00"
+    segments = info["truth"]
+    cmds = _commands(out)
+    takeoffs = [t for t, c in cmds if c == "takeoff"]
+    in_takeoff = [s for s in segments if s["posture"] == "takeoff"]
+    assert takeoffs and all(any(s["start"] <= t < s["end"] + 1.0 for s in in_takeoff) for t in takeoffs), (
+        takeoffs, segments)
+    assert svc.status()["arming"]["calibration"]["standby"] > 0

@@ -168,27 +168,27 @@ async def test_override_reaches_the_service(demo_log: Path, tiny_model: Path) ->
         assert mb.override == "hover"
 
 
-async def test_stance_button_takes_the_stance_anew(demo_log: Path, tiny_model: Path) -> None:
-    """POST api/stance (with the token) makes the bundled model's stance baseline start over, and
-    the status shows it being taken; a model without a stance baseline answers 409."""
+async def test_arm_and_disarm_buttons_need_the_token(demo_log: Path, tiny_model: Path) -> None:
+    """POST api/arm and api/disarm (with the token): the status shows the wearer disarmed and why
+    every robot waits; a model with no arming answers 409."""
     svc = Service(parse_config({"source": {"replay": str(demo_log)}, "robots": [{"name": "c", "type": "console"}]}),
                   model=PostureModel.load())
     async with UiServer(svc, "127.0.0.1:0", override_token=TOKEN) as ui, aiohttp.ClientSession() as http:
-        async with http.post(f"{ui.url}api/stance") as r:
-            assert r.status == 401
+        for path in ("api/arm", "api/disarm"):
+            async with http.post(f"{ui.url}{path}") as r:
+                assert r.status == 401
         async with http.get(f"{ui.url}api/status", headers={"Authorization": f"Bearer {TOKEN}"}) as r:
-            assert (await r.json())["stance"] == {"taking": True, "anchor_s": 3.0, "anchor_m": None,
-                                                  "confirmed": False, "reanchors": 0}
-        async with http.post(f"{ui.url}api/stance", headers={"Authorization": f"Bearer {TOKEN}"}) as r:
-            assert r.status == 200
-            assert await r.json() == {"ok": True, "stance": {"taking": True, "anchor_s": 3.0, "anchor_m": None,
-                                                             "confirmed": False, "reanchors": 0}}
+            status = await r.json()
+        assert status["arming"]["armed"] is False and "ctl arm" in status["waiting"]
+        assert status["robots"]["c"]["waiting"]  # (not started here: not connected)
+        async with http.post(f"{ui.url}api/disarm", headers={"Authorization": f"Bearer {TOKEN}"}) as r:
+            assert r.status == 200 and await r.json() == {"ok": True, "armed": False}
     plain = _service(demo_log, tiny_model)
     async with UiServer(plain, "127.0.0.1:0", override_token=TOKEN) as ui, aiohttp.ClientSession() as http:
-        async with http.post(f"{ui.url}api/stance", headers={"Authorization": f"Bearer {TOKEN}"}) as r:
-            assert r.status == 409 and "no stance baseline" in await r.text()
+        async with http.post(f"{ui.url}api/arm", headers={"Authorization": f"Bearer {TOKEN}"}) as r:
+            assert r.status == 409 and "nothing gates the robots" in (await r.json())["error"]
         async with http.get(f"{ui.url}api/status", headers={"Authorization": f"Bearer {TOKEN}"}) as r:
-            assert (await r.json())["stance"] is None
+            assert (await r.json())["arming"] is None
 
 
 async def test_an_event_per_frame_while_replaying(demo_log: Path, tiny_model: Path) -> None:

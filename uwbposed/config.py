@@ -273,6 +273,9 @@ class RootConfig(_Strict):
     )
     frames: FramesConfig = Field(default_factory=FramesConfig)
     posture: PostureConfig = Field(default_factory=PostureConfig)
+    arming: Literal["auto", "operator"] = Field(
+        "auto", description="how the wearer is armed on their standby before the robots follow them: auto (3 s "
+        "standing still in standby, or `uwbposed ctl arm`) or operator (only `uwbposed ctl arm`)")
     robots: list[dict[str, Any]] = Field(default_factory=list)
     control: ControlConfig = Field(default_factory=ControlConfig)
     ui: UiConfig | None = None

@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from importlib import resources
@@ -21,7 +22,7 @@ import numpy.typing as npt
 
 from uwbposed.features import FeaturePipeline, FeatureSpec
 from uwbposed.posture import DEFAULT_MIN_CONFIDENCE
-from uwbposed.stance import STANDBY, BodyCheck, StanceWatch
+from uwbposed.stance import STANDBY, Arming, BodyCheck, calibrate
 from uwbposed.types import MAX_NODES, NODE_ID_MAX, Frame, Prediction, check_class_name, pairs_of
 
 _F32 = np.dtype(np.float32)
@@ -267,8 +268,8 @@ class PostureModel:
     def n_features(self) -> int:
         return self._pipeline.n_features
 
-    def stream(self) -> ModelStream:
-        return ModelStream(self)
+    def stream(self, *, auto_arm: bool = True) -> ModelStream:
+        return ModelStream(self, auto=auto_arm)
 
     def predict_features(self, F: npt.NDArray[np.float32]) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float32]]:
         """Class indices and probabilities (n, n_classes) of a batch of feature rows, in one run."""
@@ -322,55 +323,96 @@ class PostureModel:
 
 
 class ModelStream:
-    """The model applied to one live stream of frames (its own feature window). A model with an
-    anchored stance baseline gets a :class:`~uwbposed.stance.StanceWatch`: until a recognised
-    standby confirms the anchor, only standby predictions come out (the others are None, as
-    while the window fills), and a recognised standby far from the anchor takes it anew."""
+    """The model applied to one live stream of frames (its own feature window). A model with a
+    standby class and an anchored stance baseline gets an :class:`~uwbposed.stance.Arming`: until the wearer is armed on their
+    standby, only standby predictions come out (the others are None, as while the window fills);
+    once armed, the predictions carry the calibration fitted on the arming seconds, and (a model
+    with an anchored stance baseline) a wrong anchor is taken anew. ``auto``: automatic arming
+    (else only :meth:`arm`)."""
 
-    def __init__(self, model: PostureModel) -> None:
+    def __init__(self, model: PostureModel, *, auto: bool = True) -> None:
         self.model = model
         spec = model.info.spec
         self._features = FeaturePipeline(spec).stream()
         self._n_pairs = len(model.info.pairs)
         classes = model.info.classes
-        watched = (spec.baseline_s > 0 and not spec.baseline_leak and len(spec.baseline) == 1
-                   and STANDBY in classes)
-        self._standby = classes.index(STANDBY) if watched else -1
+        self._anchored = spec.baseline_s > 0 and not spec.baseline_leak and len(spec.baseline) == 1
+        # Armed on the wearer's standby: a model with an anchored stance (the bundled one, ours);
+        # the paper's families read no stance and are not gated.
+        self._standby = classes.index(STANDBY) if STANDBY in classes and self._anchored else -1
         self._threshold = DEFAULT_MIN_CONFIDENCE if model.info.min_confidence is None else model.info.min_confidence
-        self.watch = StanceWatch.for_rate(spec.rate_hz, self._threshold) if watched else None
+        self._auto = auto
+        self.arming = self._new_arming() if self._standby >= 0 else None
         floor = model.info.body_floor
         self.body = (BodyCheck.for_rate(floor, [f"{a}-{b}" for a, b in model.info.pairs], spec.rate_hz)
                      if floor and any(floor) else None)
 
-    def reset(self) -> None:
-        """A new stream (the source reconnected): the anchor and its confirmation start over."""
+    def _new_arming(self) -> Arming:
+        spec = self.model.info.spec
+        return Arming.for_rate(spec.rate_hz, self.model.info.classes, self._threshold, self._probabilities,
+                               spec.baseline[0] if self._anchored else 0, spec.baseline_scale,
+                               auto=self._auto, anchored=self._anchored)
+
+    def _probabilities(self, F: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
+        return self.model.predict_features(F)[1]
+
+    def reset(self, t: float | None = None, reason: str = "the stream starts anew") -> None:
+        """A new stream (the source reconnected, the nodes were put on): the anchor, the arming
+        and its calibration start over."""
         self._features.reset()
-        if self.watch is not None:
-            events = self.watch.events  # what the service has not read yet
-            self.watch = StanceWatch.for_rate(self.model.info.spec.rate_hz, self._threshold)
-            self.watch.events = events
+        if self.arming is not None:
+            arming = self.arming
+            if t is not None:
+                arming.abandon(t, reason)
+            self.arming = self._new_arming()
+            self.arming.events = arming.events  # what the service has not read yet
+            self.arming.reanchors = arming.reanchors
+
+    def arm(self) -> bool:
+        """The operator: the wearer stands in standby now; the next seconds arm them (their
+        outcome is an ``armed`` or ``refused`` event). False: the model has no standby class."""
+        if self.arming is None:
+            return False
+        self.arming.request()
+        return True
+
+    def disarm(self, t: float, reason: str) -> bool:
+        if self.arming is None:
+            return False
+        self.arming.disarm(t, reason)
+        return True
 
     def reanchor(self) -> bool:
-        """Take the stance baseline anew from the next frames (False: the model has none)."""
+        """Take the stance baseline anew from the next frames: the operator's arming (False: the
+        model has no stance baseline)."""
         if self._features.baseline_state() is None:
             return False
-        self._features.reanchor()
-        if self.watch is not None:
-            self.watch.clear()
+        if self.arming is not None:
+            self.arming.request()
+        else:
+            self._features.reanchor()
         return True
 
     def stance(self) -> dict[str, Any] | None:
-        """The stance baseline now, in metres (``baseline_state``), or None without one; with a
-        watch, whether a recognised standby confirmed it and how often one moved it."""
+        """The stance baseline now, in metres (``baseline_state``), or None without one, and how
+        often the arming moved it."""
         state = self._features.baseline_state()
         if state is None:
             return None
         values = state.pop("values")
         state["anchor_m"] = None if values is None else round(values[0], 3)
-        if self.watch is not None:
-            state["confirmed"] = self.watch.confirmed
-            state["reanchors"] = self.watch.reanchors
+        if self.arming is not None:
+            state["reanchors"] = self.arming.reanchors
         return state
+
+    def arming_state(self) -> dict[str, Any] | None:
+        """Whether the wearer is armed, how, the calibration, an operator's arming under way and
+        the last refusal; None for a model without a standby class (nothing gates it)."""
+        a = self.arming
+        if a is None:
+            return None
+        return {"armed": a.armed, "how": a.how, "auto": a.auto, "pending": a.pending,
+                "calibration": {STANDBY: a.bias} if a.armed else None, "refusal": a.refusal}
 
     def body_state(self) -> dict[str, Any] | None:
         """Whether the frames are a body's (the model's body floors), and how many were not; None
@@ -379,34 +421,41 @@ class ModelStream:
             return None
         return {"on_body": self.body.on_body, "off_frames": self.body.off_frames}
 
-    def _watched(self, features: npt.NDArray[np.float32], labels: npt.NDArray[np.int64],
-                 probs: npt.NDArray[np.float32], ts: Sequence[float]
-                 ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float32], int]:
-        """The watch's steps over a batch of rows, in order (a new anchor re-reads the rows after
-        it). Also returns how many of the first rows came before the confirmation: of those,
-        only standby is a prediction."""
-        watch = self.watch
-        assert watch is not None
-        raw, taking = self._features.last_raw[:, 0].tolist(), self._features.last_taking.tolist()
-        anchor = self._features.anchor()
+    def _gated(self, features: npt.NDArray[np.float32], labels: npt.NDArray[np.int64],
+               probs: npt.NDArray[np.float32], ts: Sequence[float], values: npt.NDArray[np.float32]
+               ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float32], list[bool]]:
+        """The arming's steps over a batch of rows, in order: each row calibrated, a new anchor
+        re-reading the rows after it. Also returns which rows came while armed (of the others,
+        only standby is a prediction)."""
+        arming = self.arming
+        assert arming is not None
+        n = len(ts)
+        if self._anchored:
+            raw, taking = self._features.last_raw[:, 0].tolist(), self._features.last_taking.tolist()
+        else:
+            raw, taking = [math.nan] * n, [False] * n
+        anchor = self._features.anchor() if self._anchored else math.inf
         spec = self.model.info.spec
-        col, standby = spec.baseline[0], self._standby
-        unconfirmed = 0
+        standby = self._standby
+        armed = [False] * n
         for i, t in enumerate(ts):
-            label = int(labels[i])
-            if not watch.confirmed:
-                unconfirmed = i + 1
-            new = watch.step(t, label == standby, float(probs[i, label]), raw[i], taking[i], anchor)
+            new = arming.step(t, features[i].copy(), raw[i], values[i], probs[i], taking[i], anchor)
+            if arming.bias:
+                probs[i] = calibrate(probs[i : i + 1], standby, arming.bias)[0]
+                labels[i] = int(np.argmax(probs[i]))
+            armed[i] = arming.armed
             if new is not None:
                 anchor = new
                 self._features.set_anchor([new])
-                if i + 1 < len(ts):
+                if i + 1 < n:
                     rest = features[i + 1 :].copy()
-                    rest[:, col] = (spec.baseline_scale * (np.asarray(raw[i + 1 :]) - new)).astype(np.float32)
+                    rest[:, spec.baseline[0]] = (spec.baseline_scale * (np.asarray(raw[i + 1 :]) - new)
+                                                 ).astype(np.float32)
                     more_labels, more_probs = self.model.predict_features(rest)
+                    features = np.concatenate([features[: i + 1], rest])
                     labels = np.concatenate([labels[: i + 1], more_labels])
                     probs = np.concatenate([probs[: i + 1], more_probs])
-        return labels, probs, unconfirmed
+        return labels, probs, armed
 
     def _check_width(self, frame: Frame) -> None:
         if len(frame.values) != self._n_pairs:
@@ -416,6 +465,9 @@ class ModelStream:
 
     def _feature(self, frame: Frame) -> npt.NDArray[np.float32] | None:
         self._check_width(frame)
+        arming = self.arming
+        if arming is not None and arming.pending and arming.begin(frame.t) and self._anchored:
+            self._features.reanchor()  # the operator's arming takes the anchor from this frame on
         return self._features.push(frame.t, frame.values)
 
     def push(self, frame: Frame) -> Prediction | None:
@@ -427,7 +479,7 @@ class ModelStream:
             if not on:
                 return None
             if anew:
-                self.reset()  # the nodes were put on: the stance is taken from here
+                self.reset(frame.t, "the nodes were put on")  # the stance is taken from here
         return self._push(frame)
 
     def _push(self, frame: Frame) -> Prediction | None:
@@ -435,9 +487,10 @@ class ModelStream:
         if f is None:
             return None
         labels, probs = self.model.predict_features(f[None, :])
-        if self.watch is not None:
-            labels, probs, unconfirmed = self._watched(f[None, :], labels, probs, (frame.t,))
-            if unconfirmed and labels[0] != self._standby:
+        if self.arming is not None:
+            values = np.asarray(frame.values, np.float32)[None, :]
+            labels, probs, armed = self._gated(f[None, :], labels, probs, (frame.t,), values)
+            if not armed[0] and labels[0] != self._standby:
                 return None
         return self.model.prediction(frame.t, int(labels[0]), probs[0])
 
@@ -470,7 +523,7 @@ class ModelStream:
                 if i > start:
                     out[start:i] = self._push_many(frames[start:i], rows[start:i])
                 if anew:
-                    self.reset()
+                    self.reset(frame.t, "the nodes were put on")
                 start = i if on else i + 1
         if start < len(frames):
             out[start:] = self._push_many(frames[start:], rows[start:])
@@ -479,22 +532,27 @@ class ModelStream:
     def _push_many(self, frames: Sequence[Frame], rows: npt.NDArray[np.float32]) -> list[Prediction | None]:
         if len(frames) == 1:
             return [self._push(frames[0])]
+        if self.arming is not None and self.arming.pending:
+            # The operator's arming starts at the first frame (a new anchor from it): that one alone.
+            return [self._push(frames[0]), *self._push_many(frames[1:], rows[1:])]
         out: list[Prediction | None] = [None] * len(frames)
         features, where = self._features.push_many([f.t for f in frames], rows)
         if where:
             labels, probs = self.model.predict_features(features)
-            unconfirmed = 0
-            if self.watch is not None:
-                labels, probs, unconfirmed = self._watched(features, labels, probs, [frames[i].t for i in where])
+            armed: list[bool] | None = None
+            if self.arming is not None:
+                labels, probs, armed = self._gated(features, labels, probs, [frames[i].t for i in where],
+                                                   rows[where])
             # prediction() for each, in whole-array steps: the same floats (float32 -> Python
             # float either way), no numpy scalar per frame.
             confidence = probs[np.arange(len(where)), labels].tolist()
             classes, new = self.model.info.classes, tuple.__new__
             for i, label, c in zip(where, labels.tolist(), confidence, strict=True):
                 out[i] = new(Prediction, (frames[i].t, classes[label], c))
-            for j in range(unconfirmed):  # before the stance is confirmed: standby or nothing
-                if labels[j] != self._standby:
-                    out[where[j]] = None
+            if armed is not None:
+                for j, ok in enumerate(armed):  # disarmed: standby or nothing
+                    if not ok and labels[j] != self._standby:
+                        out[where[j]] = None
         return out
 
 

@@ -14,6 +14,7 @@ import asyncio
 import functools
 import itertools
 import json
+import math
 import time
 from collections import Counter
 from collections.abc import AsyncIterator, Callable, Coroutine, Iterator, Sequence
@@ -32,6 +33,7 @@ from uwbposed.robots.base import PostureMailbox, Robot, RobotConfig, RobotRunner
 from uwbposed.signals import exit_now, on_stop_signals
 from uwbposed.sources.base import LineFormat, LineFormatConfig
 from uwbposed.sources.zenoh import Lost, ZenohSource
+from uwbposed.stance import ARM_S, HOW_TO_ARM, STANDBY, ArmEvent
 from uwbposed.types import Frame, Line, LineBlock, Posture, Prediction, RangeSample
 from uwbposed.uwblog import open_uwblog
 
@@ -49,6 +51,7 @@ RUNNER_STOP_S = 0.3  # a runner finishing the command it is in, before the shutd
 REPLAY_CHUNK_LINES = 4096  # a flat-out replay's chunk: ~17 s of log, ~10 ms of work between turns of the loop
 REPLAY_TAIL_S = 1.0  # after the last line, let robots see the stall and go safe
 REPLAY_CONNECT_WAIT_S = 5.0  # a replay waits this long at most for every robot's first connect
+ARM_WAIT_S = 3.0  # ctl arm: past its seconds, how long to wait for the frames to come
 LIVE_FINAL_PAST_STAMP_S = 2e-5  # past a live chunk's last stamp (> the paced read's 1e-5 s lead)
 
 
@@ -107,10 +110,12 @@ class Pipeline:
     """Lines in, postures out to every mailbox. Synchronous work, on the samples' clock."""
 
     def __init__(self, fmt: LineFormat, model: PostureModel | None, nodes: tuple[int, ...],
-                 rate_hz: float, stale_s: float, debouncer: Debouncer, clock: Clock) -> None:
+                 rate_hz: float, stale_s: float, debouncer: Debouncer, clock: Clock, *, auto_arm: bool = True) -> None:
         self.fmt = fmt
         self.model = model
-        self.stream = model.stream() if model else None
+        self.stream = model.stream(auto_arm=auto_arm) if model else None
+        # The operator's armings under way: each resolved with its outcome (ctl arm, the live view).
+        self.arm_waiters: list[asyncio.Future[dict[str, Any]]] = []
         self.assembler = FrameAssembler(nodes, rate_hz, stale_s)
         self.debouncer = debouncer
         self.clock = clock
@@ -128,7 +133,8 @@ class Pipeline:
         must not fill the first frames after the gap, nor old votes decide the posture."""
         self.assembler.reset()
         if self.stream is not None:
-            self.stream.reset()
+            self.stream.reset(self.last_frame_t if self.last_frame_t is not None else 0.0,
+                              "the source reconnected")
             self.stance_pending = self.stream.stance() is not None
         self.debouncer.reset()
 
@@ -177,25 +183,11 @@ class Pipeline:
             stance = self.stream.stance()
             if stance is not None and not stance["taking"]:
                 self.stance_pending = False
-                log.info("stance_anchored", anchor_m=stance["anchor_m"], wearer=self.wearer,
-                         confirmed=stance.get("confirmed"))
-        watch = self.stream.watch if self.stream is not None else None
-        if watch is not None and watch.events:
-            for ev in watch.events:
-                if ev.kind == "reanchored":
-                    why = ("a recognised standby lies far from the stance anchor" if ev.because == "standby"
-                           else "the ankles were held far closer than the stance anchor")
-                    log.warning("stance_reanchored", t=round(ev.t, 3), anchor_m=round(ev.anchor, 3),
-                                to_m=round(ev.to or 0.0, 3), because=ev.because, wearer=self.wearer,
-                                detail=f"{why}: the anchor is taken from them now")
-                elif ev.kind == "waiting":
-                    log.warning("stance_unconfirmed", t=round(ev.t, 3), waited_s=round(ev.waited_s or 0.0, 1),
-                                wearer=self.wearer,
-                                detail="the robots wait until the model recognises the wearer's standby: stand in "
-                                       "standby, feet together, or take the stance anew (`uwbposed ctl stance`)")
-                else:
-                    log.info("stance_confirmed", t=round(ev.t, 3), anchor_m=round(ev.anchor, 3), wearer=self.wearer)
-            watch.events.clear()
+                log.info("stance_anchored", anchor_m=stance["anchor_m"], wearer=self.wearer)
+        arming = self.stream.arming if self.stream is not None else None
+        if arming is not None and arming.events:
+            self._arming_events(arming.events)
+            arming.events.clear()
         clock = self.clock if isinstance(self.clock, VirtualClock) else None  # a replay's
         for frame, pred in zip(frames, preds, strict=True):
             if clock is not None and not clock.advance_nowait(frame.t):
@@ -210,6 +202,38 @@ class Pipeline:
             # Not past the next frame's tick: that frame comes with a later line, and robots
             # must see it before any deadline after it, however the lines were chunked.
             await clock.advance(min(last_t, self.assembler.next_tick))
+
+    def _arming_events(self, events: Sequence[ArmEvent]) -> None:
+        for ev in events:
+            if ev.kind == "armed":
+                log.info("armed", t=round(ev.t, 3), how=ev.how, calibration=f"standby {ev.bias:+.2f}",
+                         anchor_m=None if math.isinf(ev.anchor) else round(ev.anchor, 3), wearer=self.wearer,
+                         detail="the robots follow the wearer's postures")
+                self._answer({"ok": True, "armed": ev.how, "calibration": {STANDBY: ev.bias}})
+            elif ev.kind == "refused":
+                log.warning("arm_refused", t=round(ev.t, 3), reason=ev.reason, wearer=self.wearer)
+                self._answer({"ok": False, "error": f"not armed: {ev.reason}"})
+            elif ev.kind == "calibrated":
+                log.info("calibrated", t=round(ev.t, 3), calibration=f"standby {ev.bias:+.2f}", wearer=self.wearer,
+                         detail="more of the wearer's standby: the calibration rises to what it needs")
+            elif ev.kind == "disarmed":
+                log.warning("disarmed", t=round(ev.t, 3), reason=ev.reason, wearer=self.wearer,
+                            detail="the robots hold their safe state until the wearer is armed again: " + HOW_TO_ARM)
+            elif ev.kind == "reanchored":
+                why = ("a recognised standby lies far from the stance anchor" if ev.because == "standby"
+                       else "the ankles were held far closer than the stance anchor")
+                log.warning("stance_reanchored", t=round(ev.t, 3), anchor_m=round(ev.anchor, 3),
+                            to_m=round(ev.to or 0.0, 3), because=ev.because, wearer=self.wearer,
+                            detail=f"{why}: the anchor is taken from them now")
+            elif ev.kind == "waiting":
+                log.warning("not_armed", t=round(ev.t, 3), waited_s=round(ev.waited_s or 0.0, 1), wearer=self.wearer,
+                            detail="the robots wait until the wearer is armed: " + HOW_TO_ARM)
+
+    def _answer(self, reply: dict[str, Any]) -> None:
+        for fut in self.arm_waiters:
+            if not fut.done():
+                fut.set_result(reply)
+        self.arm_waiters.clear()
 
     def _publish(self, frame: Frame, pred: Prediction | None) -> bool:
         """Hand the frame's posture to every robot; True if the posture state changed."""
@@ -272,7 +296,8 @@ class Service:
         fmt = (make_format(src.format, min_m=src.min_m, max_m=src.max_m, max_one_way_diff_m=src.max_one_way_diff_m)
                if src is not None else make_format("tiers"))
         self.pipeline = Pipeline(fmt, model, nodes, root.frames.rate_hz, root.frames.stale_s,
-                                 Debouncer(root.posture, model.info.min_confidence if model else None), self.clock)
+                                 Debouncer(root.posture, model.info.min_confidence if model else None), self.clock,
+                                 auto_arm=root.arming == "auto")
         # config wearer:, else the name a per-wearer model was enrolled for (uwbposed enroll)
         self.pipeline.wearer, mismatch = resolve_wearer(root.wearer, model.info if model else None)
         if mismatch:
@@ -410,17 +435,55 @@ class Service:
         for r in self.runners:
             r.mailbox.set_override(value)
 
-    def reanchor(self) -> dict[str, Any] | None:
-        """Take the wearer's stance anew from the next frames (the model's anchored stance
-        baseline, its first seconds): the wearer stands in standby now. None: the model has no
-        stance baseline (or there is no model)."""
+    async def arm(self) -> dict[str, Any]:
+        """The operator: the wearer stands in standby now. The next ARM_S seconds take the stance
+        anchor and the calibration, and arm the wearer; the reply says which, or why not."""
         stream = self.pipeline.stream
-        if stream is None or not stream.reanchor():
+        if stream is None or stream.arming is None:
+            return {"ok": False, "error": "this model has no arming (no standby class with a stance anchor): "
+                                          "nothing gates the robots, there is nothing to arm"}
+        fut: asyncio.Future[dict[str, Any]] = asyncio.get_running_loop().create_future()
+        self.pipeline.arm_waiters.append(fut)
+        stream.arm()
+        log.warning("arm_requested", seconds=ARM_S, wearer=self.pipeline.wearer,
+                    detail=f"the wearer stands still in standby for the next {ARM_S:g} s")
+        try:
+            return await asyncio.wait_for(asyncio.shield(fut), ARM_S + ARM_WAIT_S)
+        except TimeoutError:
+            return {"ok": False, "error": f"not armed: no frames came in {ARM_S + ARM_WAIT_S:g} s; is the listener "
+                                          "connected and are the nodes ranging? (`uwbposed ctl status`)"}
+
+    def disarm(self) -> dict[str, Any]:
+        """The operator takes the arming back: the robots go to their safe state."""
+        stream = self.pipeline.stream
+        t = self.pipeline.last_frame_t or 0.0
+        if stream is None or not stream.disarm(t, "the operator disarmed"):
+            return {"ok": False, "error": "this model has no arming (no standby class with a stance anchor): "
+                                          "nothing gates the robots"}
+        if stream.arming is not None and stream.arming.events:
+            self.pipeline._arming_events(stream.arming.events)
+            stream.arming.events.clear()
+        log.warning("disarm", wearer=self.pipeline.wearer)
+        return {"ok": True, "armed": False}
+
+    def waiting(self) -> str | None:
+        """Why every robot holds its safe state now, in words an operator acts on; None: the
+        robots follow the wearer."""
+        if self.override_state is not None:
+            return f"held by the operator ({self.override_state}): `uwbposed ctl resume` lets them go"
+        stream = self.pipeline.stream
+        arming = stream.arming if stream is not None else None
+        if arming is None or arming.armed:
             return None
-        self.pipeline.stance_pending = True
-        stance = stream.stance()
-        log.warning("stance_reanchor", anchor_s=(stance or {}).get("anchor_s"))
-        return stance
+        if self.source_state is not None and not self.source_state.status().get("connected", True):
+            return f"no listener: waiting for {self.source_state.status().get('port')}"
+        if stream is not None and stream.body is not None and not stream.body.on_body:
+            return "the nodes are not on a body: put them on, then arm the wearer"
+        if arming.pending:
+            return f"arming: the wearer stands still in standby for {ARM_S:g} s"
+        refused = f" (last arming refused: {arming.refusal})" if arming.refusal else ""
+        how = HOW_TO_ARM if arming.auto else "arm by hand while the wearer stands in standby (`uwbposed ctl arm`)"
+        return f"the wearer is not armed: {how}{refused}"
 
     def frame_rate(self) -> float:
         """Complete frames per second of wall time, over the last second or more."""
@@ -453,10 +516,12 @@ class Service:
 
     def status(self) -> dict[str, Any]:
         p = self.pipeline
+        waiting = self.waiting()
         robots = {
             r.robot.name: {
                 "connected": r.stats.connected, "action": r.stats.last_action, "errors": r.stats.errors,
-                "fail_safe": r.stats.fail_safe, "last_error": r.stats.last_error, **r.robot.status(),
+                "fail_safe": r.stats.fail_safe, "last_error": r.stats.last_error,
+                "waiting": _robot_waiting(r, waiting), **r.robot.status(),
             }
             for r in self.runners
         }
@@ -475,6 +540,8 @@ class Service:
             "label": p.posture.label if p.posture else None,
             "confidence": p.posture.confidence if p.posture else None,
             "stance": p.stream.stance() if p.stream is not None else None,
+            "arming": p.stream.arming_state() if p.stream is not None else None,
+            "waiting": waiting,
             "body": p.stream.body_state() if p.stream is not None else None,
             "lines": p.fmt.lines,
             "samples": p.fmt.samples,
@@ -506,12 +573,10 @@ class Service:
                  robots=[r.robot.name for r in self.runners], replay=str(self.replay) if self.replay else None)
         if unmapped := self.unmapped_classes():
             log.warning("unmapped_classes", classes=unmapped, detail="no robot maps them: they hold every robot still")
-        if self.pipeline.stance_pending and self.replay is None:
-            stance = self.pipeline.stream.stance() if self.pipeline.stream is not None else None
-            log.info("stance_taking", seconds=(stance or {}).get("anchor_s"),
-                     detail="the model takes the wearer's stance from the first seconds of frames: stand in "
-                            "standby, feet together; the robots wait until it recognises standby "
-                            "(`uwbposed ctl stance` takes the stance anew later)")
+        if self.waiting() is not None and self.replay is None:
+            log.info("not_armed", detail="the robots hold their safe state until the wearer is armed: " + (
+                HOW_TO_ARM if self.config.root.arming == "auto" else "`uwbposed ctl arm` while the wearer stands "
+                "in standby"))
         with on_stop_signals(on_signal, loop, on_second):
             return await self._supervise()
 
@@ -641,6 +706,18 @@ class Service:
         async for chunk in serial_forever(serial, self.clock, self.stop_event, on_open=self.pipeline.reset,
                                           pace_hz=self.config.root.frames.rate_hz, state=self.source_state):
             yield chunk
+
+
+def _robot_waiting(runner: RobotRunner, waiting: str | None) -> str | None:
+    """Why this robot holds its safe state now (None: it follows the wearer)."""
+    if not runner.stats.connected:
+        error = f": {runner.stats.last_error}" if runner.stats.last_error else ""
+        return f"not connected{error}; retrying"
+    if waiting is not None:
+        return waiting
+    if runner.stats.fail_safe:
+        return "fail-safe: no fresh, sure posture (the frames are late or the model is unsure)"
+    return None
 
 
 def _first_time(path: Path) -> float:

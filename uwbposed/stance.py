@@ -1,66 +1,110 @@
-"""Watching the stance anchor: confirm it on a recognised standby, take it anew when it was wrong.
+"""Arming: the robots' one gate, opened on the wearer's own standby, and the standby calibration.
 
 A model with an anchored stance baseline (``FeatureSpec.baseline_s``) reads the ankle range
-relative to the stream's first seconds, which are meant to be the wearer's standby. Nothing makes
-them so: the daemon may start while the wearer is stepping into place, holding ``forward``, or
-before the nodes are on. Anchored on ``forward``, the wearer's later ``forward`` reads as feet
-together, which the model takes for ``land``.
+relative to the stream's first seconds, which are meant to be the wearer's standby, and every
+model reads a new wearer's standby only as well as that body resembles the ones it was trained
+on. So the wearer is *disarmed* until their standby has been seen: until then only ``standby``
+comes out of the model (any other class is no prediction, as while the feature window fills),
+the robots hold their safe state, and no drone takes off or lands on a reading nobody vouched for.
 
-So the stance is *unconfirmed* until the model itself has recognised standby: at least
-``CONFIRM_FRACTION`` of the last ``CONFIRM_S`` seconds of predictions say ``standby`` at the
-model's own confidence, checked once the anchor is taken. Until then only standby comes out of the model (any other
-class is no prediction, as while the feature window fills): the robots hold still, and no drone
-takes off or lands on an anchor nobody vouched for. Started in standby, as the daemon asks, the
-anchor's own seconds confirm it. Each such standby stretch (one check per ``CONFIRM_S``) also
-checks the anchor: if the least ankle range over the stretch's standby frames lies more than
-``REANCHOR_M`` from the anchor, that least value becomes the anchor, from the next frame on.
-Ankles held far closer than the anchor (``NARROW_M`` for ``NARROW_S``) move it too, without the
-model: its standby may not read as standby on an anchor taken wide. ``uwbposed ctl stance``
-remains the operator's way to take it anew; docs/model-research.md has the figures.
+Arming takes ``ARM_S`` seconds of frames, and comes in two ways:
+
+- **automatic**: the last ``ARM_S`` seconds (once the anchor is taken) are steady (half the
+  pairs or more move less than ``STEADY_M``) and a standby *calibration* of at most
+  ``AUTO_BIAS_MAX`` makes ``ARM_SHARE`` of them read standby;
+- **the operator** (``arm()``: ``uwbposed ctl arm``, the live view's Arm button): "the wearer
+  stands in standby now". The anchor is taken anew from the next ``ARM_S`` seconds, and they
+  arm if they are steady, on the body, and a calibration of at most ``OPERATOR_BIAS_MAX`` makes
+  them read standby; else the arming is refused with one line that says why.
+
+The calibration (``bias``) is the least shift of standby's log-probability that makes
+``ARM_SHARE`` of the arming seconds read standby, plus ``BIAS_MARGIN`` (none when they already
+do). It only ever adds to standby, so it never makes takeoff, land or any other class more
+likely; it is reset with the arming. A standby that already reads right costs nothing: bias 0.
+
+While armed, a stretch of recognised standby (``CONFIRM_FRACTION`` of ``ARM_S``) whose least
+ankle range lies more than ``REANCHOR_M`` from the anchor moves the anchor (the arming itself
+does the same). Three seconds are a small sample of a standby: every later steady stretch whose
+ranges are the arming's again (each pair's median within ``SAME_M``) joins the calibration, which
+rises to what all of them need (the last ``MAX_CALIBRATION_S``), never down: brought down on a
+stretch that read well, it let half-misread standbys elsewhere through as takeoff
+(``benchmarks/stance_start.py``, docs/model-research.md). Ankles held
+``NARROW_M`` closer than the anchor for ``NARROW_S`` move it at once, model or not: no posture is
+held with the feet that much closer than standby, so the anchor (and the calibration on it) was
+taken on something else; that disarms, and the arming starts over on the new anchor. ``disarm()``
+and a new stream (a reconnect, the nodes put on) take the arming back too.
 
 Before any of that, :class:`BodyCheck` keeps frames no body gives (a range under the model's
 body floors: nodes lying together) out of the model, the window and the anchor; when the nodes
 are put on after a second of such frames, the stream starts anew, as after a reconnect.
 
-The watch counts predictions (``CONFIRM_S`` and ``NARROW_S`` at the model's frame rate) and
-warns on frame time, never the wall clock, so a replay and the live daemon, frame by frame or in
-chunks, take the same steps.
+Everything counts frames and frame time, never the wall clock, so a replay and the live daemon,
+frame by frame or in chunks, take the same steps.
 """
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
-CONFIRM_S = 3.0
-"""Seconds of recognised standby that confirm (or re-take) the stance anchor."""
+ARM_S = 3.0
+"""Seconds of frames that arm the wearer (and that the calibration is fitted on)."""
+ARM_SHARE = 0.95
+"""The share of those frames that must read standby once calibrated."""
+BIAS_MARGIN = 0.1
+"""Added to the least calibration that reads them standby (log-probability)."""
+AUTO_BIAS_MAX = 2.0
+"""The most calibration automatic arming may fit: a posture whose standby lies further down
+the model's classes than this is not taken for standby (log-probability)."""
+OPERATOR_BIAS_MAX = 4.0
+"""The most calibration the operator's arming may fit; past it the model cannot be trusted on
+this wearer's standby, and the arming is refused (enroll the wearer)."""
+STEADY_M = 0.15
+"""Steady: over the arming seconds, half the pairs or more span less than this between their
+10th and 90th percentile (metres). Still postures span 0.07-0.14 m (99th percentile over the
+recorded wearers' 3 s windows); a window across a change of posture 0.11-0.7 m."""
+MIN_FRAMES_SHARE = 0.8
+"""The arming seconds must hold at least this share of their frames (the rest: missing frames,
+frames off the body)."""
 CONFIRM_FRACTION = 0.9
-"""The share of those seconds' predictions that must say standby."""
+"""While armed: the share of a stretch's predictions that must say standby (at the model's own
+confidence) for it to check the anchor."""
 REANCHOR_M = 0.05
 """A recognised standby whose least ankle range lies further than this from the anchor moves it
 (metres; the stance veto acts at 0.15 m)."""
 NARROW_M = 0.15
 NARROW_S = 1.0
 """Ankles held closer than the anchor by more than NARROW_M for NARROW_S: the anchor was taken
-wide (no posture is held with the feet that much closer than standby), and the widest of those
-frames becomes it, whatever the model says."""
+wide, and the widest of those frames becomes it, whatever the model says."""
+SAME_M = 0.2
+SAME_FRAMES = 5
+"""While armed, a frame whose last SAME_FRAMES frames have every pair's median within SAME_M of
+the arming's (metres) is the wearer's standby again: it joins the calibration."""
+CALIBRATION_TELL = 0.25
+"""A risen calibration is told (a ``calibrated`` event) when it has risen this much since."""
+MAX_CALIBRATION_S = 30.0
+"""The calibration is fitted on at most this many seconds of the wearer's standby frames."""
 WAITING_WARN_S = 30.0
-"""While unconfirmed, a ``waiting`` event every this many seconds of frames (the daemon warns:
-the robots are waiting for a standby)."""
+"""While disarmed, a ``waiting`` event every this many seconds of frames."""
 STANDBY = "standby"
+HOW_TO_ARM = ("stand still in standby, feet together, for 3 s, or arm by hand while the wearer stands "
+              "in standby (`uwbposed ctl arm`, or Arm in the live view)")
 
 
 @dataclass
-class StanceEvent:
-    """``kind``: ``confirmed`` (the anchor stands), ``reanchored`` (``anchor`` moved to ``to``,
+class ArmEvent:
+    """``kind``: ``armed`` (``how``: auto or operator, with ``bias``), ``disarmed`` (``reason``),
+    ``refused`` (the operator's arming, ``reason``), ``calibrated`` (the calibration rose to
+    ``bias`` on more of the wearer's standby), ``reanchored`` (``anchor`` moved to ``to``,
     ``because`` a recognised ``standby`` or ``narrow`` ankles said so) or ``waiting`` (still
-    unconfirmed after ``waited_s`` of frames)."""
+    disarmed after ``waited_s`` of frames)."""
 
     kind: str
     t: float
@@ -68,80 +112,321 @@ class StanceEvent:
     to: float | None = None
     because: str | None = None
     waited_s: float | None = None
+    how: str | None = None
+    bias: float | None = None
+    reason: str | None = None
+
+
+def least_bias(logp: npt.NDArray[np.float64], standby: int, share: float = ARM_SHARE) -> float:
+    """The least shift of column ``standby`` of log-probabilities ``logp`` (rows, classes) that
+    makes ``share`` of the rows' argmax standby (ties go to standby only where it is the first
+    class, as argmax does); inf where no shift does (a row whose standby is impossible)."""
+    n = len(logp)
+    if n == 0:
+        return math.inf
+    others = np.delete(logp, standby, axis=1)
+    if others.shape[1] == 0:
+        return 0.0
+    need = np.max(others, axis=1) - logp[:, standby]
+    if standby > 0:
+        need = np.nextafter(need, np.inf)  # strictly above an earlier class
+    need = np.maximum(need, 0.0)
+    k = max(1, math.ceil(share * n - 1e-9))
+    return float(np.sort(need)[k - 1])
+
+
+def _frame_need(logp: npt.NDArray[np.float64], standby: int) -> float:
+    """The shift of standby's log-probability that makes one row's argmax standby."""
+    return least_bias(logp[None, :], standby, 1.0)
+
+
+def log_probs(probs: npt.NDArray[np.float32]) -> npt.NDArray[np.float64]:
+    with np.errstate(divide="ignore"):
+        out: npt.NDArray[np.float64] = np.log(np.asarray(probs, np.float64))
+    return out
+
+
+def calibrate(probs: npt.NDArray[np.float32], standby: int, bias: float) -> npt.NDArray[np.float32]:
+    """Probabilities (rows, classes) with standby's log-probability raised by ``bias`` (>= 0),
+    renormalised: every other class loses the same share."""
+    out = np.array(probs, np.float32, copy=True)
+    out[:, standby] *= np.float32(math.exp(bias))
+    out /= out.sum(axis=1, keepdims=True)
+    return out
+
+
+def steadiness(values: npt.NDArray[np.float32]) -> float:
+    """The median over pairs of each pair's 10th-90th percentile span of ``values`` (frames,
+    pairs), in metres (missing ranges left out)."""
+    with np.errstate(all="ignore"):
+        lo, hi = np.nanpercentile(values, [10, 90], axis=0)
+    spans = hi - lo
+    spans = spans[~np.isnan(spans)]
+    return float(np.median(spans)) if len(spans) else math.inf
+
+
+Predict = Callable[[npt.NDArray[np.float32]], npt.NDArray[np.float32]]
+"""Feature rows -> class probabilities (the model, for re-reading the arming seconds)."""
 
 
 @dataclass
-class StanceWatch:
-    """Per prediction (``step``), in order: whether the stance is confirmed, and a new anchor
-    when a recognised standby says the old one was wrong."""
+class _Row:
+    t: float
+    features: npt.NDArray[np.float32]
+    raw: float  # the anchored feature column before the anchor (the ankle range's)
+    values: npt.NDArray[np.float32]  # the frame's ranges
 
-    frames: int  # CONFIRM_S of frames
-    min_confidence: float  # a standby prediction below this does not count
+
+@dataclass
+class Arming:
+    """Per prediction (``step``), in order: whether the wearer is armed, the calibration, and a
+    new anchor when the ankles say the old one was wrong."""
+
+    frames: int  # ARM_S of frames
+    classes: tuple[str, ...]  # the model's
+    min_confidence: float  # a standby prediction below this does not count for the anchor check
+    predict: Predict
+    column: int  # the anchored feature column
+    scale: float  # its baseline_scale
     narrow_frames: int = 15  # NARROW_S of frames
-    confirmed: bool = False
-    events: list[StanceEvent] = field(default_factory=list)
+    auto: bool = True  # automatic arming (else only the operator's)
+    anchored: bool = True  # the model has a stance anchor (else the anchor rules do nothing)
+    armed: bool = False
+    how: str | None = None
+    bias: float = 0.0
+    events: list[ArmEvent] = field(default_factory=list)
     reanchors: int = 0
+    refusal: str | None = None  # the last refused arming's reason, until the next arming
 
     def __post_init__(self) -> None:
+        self.standby = self.classes.index(STANDBY)
         self._need = math.ceil(CONFIRM_FRACTION * self.frames - 1e-9)
-        self._rows: deque[tuple[bool, float]] = deque(maxlen=self.frames)  # (standby, raw ankle range)
-        self._count = 0  # standby rows among them
-        self._cool = 0  # rows until the next check
+        self._rows: deque[_Row] = deque(maxlen=self.frames)
+        self._standby_rows: deque[bool] = deque(maxlen=self.frames)  # while armed: recognised standby
+        self._count = 0  # True among them
+        self._cool = 0  # rows until the next anchor check
         self._narrow = 0  # rows in a row held narrower than the anchor by NARROW_M
         self._narrow_widest = -math.inf
-        self._since: float | None = None  # the first prediction watched
+        self._since: float | None = None  # the first prediction watched while disarmed
         self._warn_at = WAITING_WARN_S
+        self._requested = False  # the operator asked; the window starts at the next row
+        self._until: float | None = None  # the operator's window ends at this frame time
+        self._ref: npt.NDArray[np.float64] | None = None  # the arming's per-pair medians
+        # each calibration frame's need (the shift that reads it standby)
+        self._cal: deque[float] = deque(maxlen=max(1, round(MAX_CALIBRATION_S / ARM_S)) * self.frames)
+        self._told = 0.0  # the calibration last logged
 
     @classmethod
-    def for_rate(cls, rate_hz: float, min_confidence: float) -> StanceWatch:
-        return cls(max(1, round(CONFIRM_S * rate_hz)), min_confidence, max(1, round(NARROW_S * rate_hz)))
+    def for_rate(cls, rate_hz: float, classes: Sequence[str], min_confidence: float, predict: Predict, column: int,
+                 scale: float, *, auto: bool = True, anchored: bool = True) -> Arming:
+        return cls(max(1, round(ARM_S * rate_hz)), tuple(classes), min_confidence, predict, column, scale,
+                   max(1, round(NARROW_S * rate_hz)), auto, anchored)
 
-    def clear(self) -> None:
-        """Forget the recent rows (the anchor is being taken anew); keep the confirmation."""
+    # -- the operator ----------------------------------------------------------------------------
+    @property
+    def pending(self) -> bool:
+        """The operator's arming is under way (its seconds are being read)."""
+        return self._requested or self._until is not None
+
+    def request(self) -> None:
+        """The operator: the wearer stands in standby now; the next ARM_S seconds arm them."""
+        self._disarm(None, None)
+        self._requested = True
+
+    def begin(self, t: float) -> bool:
+        """At a row, before its features: True if the operator's window starts here (the
+        caller takes the anchor anew from this row on)."""
+        if not self._requested:
+            return False
+        self._requested = False
+        self._until = t + ARM_S
         self._rows.clear()
-        self._count = self._cool = self._narrow = 0
+        return True
 
-    def step(self, t: float, standby: bool, confidence: float, raw: float, taking: bool,
-             anchor: float) -> float | None:
-        """One prediction: is it a confident standby, the row's raw ankle range, is the anchor
-        still being taken, the anchor now. Returns the new anchor, or None to keep it."""
-        ok = standby and confidence >= self.min_confidence
-        if not self.confirmed:
-            self._since = t if self._since is None else self._since
-            if t - self._since >= self._warn_at - 1e-9:
-                self.events.append(StanceEvent("waiting", t, anchor, waited_s=t - self._since))
-                self._warn_at += WAITING_WARN_S
-        rows = self._rows
-        if len(rows) == self.frames:
-            self._count -= rows[0][0]
-        rows.append((ok, raw))
-        self._count += ok
+    def disarm(self, t: float, reason: str) -> None:
+        self._requested, self._until = False, None
+        self._disarm(t, reason)
+
+    def abandon(self, t: float, reason: str) -> None:
+        """The stream starts anew (a reconnect, the nodes put on): an operator's arming under way
+        is refused, and the arming is taken back."""
+        if self.pending:
+            self._refuse(t, reason)
+        self.disarm(t, reason)
+
+    def _disarm(self, t: float | None, reason: str | None) -> None:
+        was = self.armed
+        self.armed, self.how, self.bias = False, None, 0.0
+        self._ref = None
+        self._cal.clear()
+        self._standby_rows.clear()
+        self._count = self._cool = 0
+        self._since, self._warn_at = None, WAITING_WARN_S
+        if was and t is not None:
+            self.events.append(ArmEvent("disarmed", t, math.nan, reason=reason))
+
+    def _refuse(self, t: float, reason: str) -> None:
+        self._requested, self._until = False, None
+        self.refusal = reason
+        self.events.append(ArmEvent("refused", t, math.nan, how="operator", reason=reason))
+
+    # -- every row -------------------------------------------------------------------------------
+    def step(self, t: float, features: npt.NDArray[np.float32], raw: float, values: npt.NDArray[np.float32],
+             probs: npt.NDArray[np.float32], taking: bool, anchor: float) -> float | None:
+        """One prediction (its features, raw anchored column, the frame's ranges, the model's
+        probabilities, uncalibrated), whether the anchor is still being taken, the anchor now.
+        Returns a new anchor, or None to keep it. Calibrate the row with ``bias`` after it."""
+        self._rows.append(_Row(t, features, raw, values))
+        if self.armed:
+            self._recalibrate(values, log_probs(probs[None, :])[0])
+        if not self.armed:
+            self._waiting(t, anchor)
+        if self.anchored:
+            narrow = self._narrowed(t, raw, taking, anchor)
+            if narrow is not None:
+                return narrow
+        if self._until is not None:
+            return self._decide(t, anchor, "operator") if t >= self._until - 1e-9 and not taking else None
+        if not self.armed:
+            return self._decide(t, anchor, "auto") if self.auto and not taking and self._window_full(t) else None
+        p = calibrate(probs[None, :], self.standby, self.bias)[0] if self.bias else probs
+        label = int(np.argmax(p))
+        return self._check_stretch(t, label == self.standby and float(p[label]) >= self.min_confidence, anchor)
+
+    def _waiting(self, t: float, anchor: float) -> None:
+        self._since = t if self._since is None else self._since
+        if t - self._since >= self._warn_at - 1e-9:
+            self.events.append(ArmEvent("waiting", t, anchor, waited_s=t - self._since))
+            self._warn_at += WAITING_WARN_S
+
+    def _narrowed(self, t: float, raw: float, taking: bool, anchor: float) -> float | None:
         if taking or raw >= anchor - NARROW_M:
             self._narrow = 0
-        else:
-            self._narrow_widest = raw if not self._narrow else max(self._narrow_widest, raw)
-            self._narrow += 1
-            if self._narrow >= self.narrow_frames:
-                self.clear()  # the rows before were read on the old anchor
-                self.reanchors += 1
-                self.events.append(StanceEvent("reanchored", t, anchor, self._narrow_widest, "narrow"))
-                return self._narrow_widest
+            return None
+        self._narrow_widest = raw if not self._narrow else max(self._narrow_widest, raw)
+        self._narrow += 1
+        if self._narrow < self.narrow_frames:
+            return None
+        self._narrow = 0
+        self._rows.clear()  # the rows before were read on the old anchor
+        self.reanchors += 1
+        self.events.append(ArmEvent("reanchored", t, anchor, self._narrow_widest, "narrow"))
+        if self._until is not None:
+            self._refuse(t, "the ankles moved far closer than where the arming began: stand still in standby "
+                            "and arm again")
+        self._disarm(t, "the ankles were held far closer than the stance anchor: the anchor is taken from "
+                        "them, and the wearer is armed anew on it")
+        return self._narrow_widest
+
+    def _window_full(self, t: float) -> bool:
+        rows = self._rows
+        return len(rows) == self.frames and rows[-1].t - rows[0].t <= ARM_S * 1.25
+
+    def _decide(self, t: float, anchor: float, how: str) -> float | None:
+        """Arm on the window's rows, or (the operator's) refuse with the reason. Returns a new
+        anchor when the window's standby lies far from the one it was read on."""
+        self._until = None
+        rows = [r for r in self._rows if r.t > t - ARM_S - 1e-9]
+        operator = how == "operator"
+        if len(rows) < MIN_FRAMES_SHARE * self.frames:
+            if operator:
+                self._refuse(t, f"only {len(rows)} of {self.frames} frames in the {ARM_S:g} s: are the nodes on "
+                                "the body and ranging? Arm again")
+            return None
+        span = steadiness(np.array([r.values for r in rows], np.float32))
+        if span > STEADY_M:
+            if operator:
+                self._refuse(t, f"the ranges were not steady (half the pairs moved more than {span:.2f} m): "
+                                "stand still in standby and arm again")
+            return None
+        cap = OPERATOR_BIAS_MAX if operator else AUTO_BIAS_MAX
+        need, logp = self._fit(rows, anchor)
+        moved = None
+        if need <= cap and self.anchored:
+            # The window's standby, calibrated, far from the anchor it was read on: the anchor
+            # is theirs, and the window is read again on it.
+            standby = np.argmax(logp + np.where(np.arange(logp.shape[1]) == self.standby, need, 0.0), axis=1)
+            least = min(r.raw for r, c in zip(rows, standby.tolist(), strict=True) if c == self.standby)
+            if abs(least - anchor) > REANCHOR_M:
+                moved = least
+                need, logp = self._fit(rows, least)
+        if need > cap:
+            if operator:
+                counts = np.bincount(np.argmax(logp, axis=1), minlength=logp.shape[1])
+                counts[self.standby] = -1
+                most = self.classes[int(counts.argmax())]
+                self._refuse(t, f"the model does not read this wearer's standby as standby, even calibrated (it "
+                                f"reads {most} most): enroll the wearer (`uwbposed enroll`)")
+            return None
+        if moved is not None:
+            self.reanchors += 1
+            self.events.append(ArmEvent("reanchored", t, anchor, moved, "standby"))
+        logp_final = logp
+        self.armed, self.how = True, how
+        self.bias = 0.0 if need == 0 else round(need + BIAS_MARGIN, 3)
+        self.refusal = None
+        self._standby_rows.clear()
+        self._count, self._cool = 0, self.frames - 1
+        self._ref = np.nanmedian(np.array([r.values for r in rows], np.float64), axis=0)
+        self._cal.clear()
+        self._cal.extend(_frame_need(row, self.standby) for row in logp_final)
+        self._told = self.bias
+        self.events.append(ArmEvent("armed", t, anchor if moved is None else moved, how=how, bias=self.bias))
+        return moved
+
+    def _fit(self, rows: Sequence[_Row], anchor: float) -> tuple[float, npt.NDArray[np.float64]]:
+        """The least calibration that reads ``rows`` standby on ``anchor``, and their
+        log-probabilities."""
+        F = np.array([r.features for r in rows], np.float32)
+        if self.anchored and math.isfinite(anchor):
+            F[:, self.column] = (self.scale * (np.array([r.raw for r in rows]) - anchor)).astype(np.float32)
+        logp = log_probs(self.predict(F))
+        return least_bias(logp, self.standby), logp
+
+    def _recalibrate(self, values: npt.NDArray[np.float32], logp: npt.NDArray[np.float64]) -> None:
+        """While armed, every frame: one whose last SAME_FRAMES frames are the arming's standby
+        again (each pair's median within SAME_M of the arming's: its ranges, not the model's
+        reading) joins the calibration, which rises to what they all need; it never comes down
+        (a stretch that reads well says nothing of those that do not)."""
+        if self._ref is None:
+            return
+        recent = list(itertools.islice(reversed(self._rows), SAME_FRAMES))
+        with np.errstate(all="ignore"):
+            med = np.nanmedian(np.array([r.values for r in recent], np.float64), axis=0)
+            if bool((np.abs(med - self._ref) > SAME_M).any()):
+                return
+        self._cal.append(_frame_need(logp, self.standby))
+        need = float(np.quantile(np.fromiter(self._cal, np.float64), ARM_SHARE, method="higher"))
+        cap = OPERATOR_BIAS_MAX if self.how == "operator" else AUTO_BIAS_MAX
+        bias = round(need + BIAS_MARGIN, 3) if need > 0 else 0.0
+        if bias > self.bias and need <= cap:
+            self.bias = bias
+            if bias >= self._told + CALIBRATION_TELL:
+                self._told = bias
+                self.events.append(ArmEvent("calibrated", self._rows[-1].t, math.nan, bias=bias))
+
+    def _check_stretch(self, t: float, ok: bool, anchor: float) -> float | None:
+        """While armed: a recognised standby stretch far from the anchor moves it."""
+        rows = self._standby_rows
+        if len(rows) == self.frames:
+            self._count -= rows[0]
+        rows.append(ok)
+        self._count += ok
         if self._cool:
             self._cool -= 1
             return None
-        if taking or len(rows) < self.frames or self._count < self._need:
+        if len(rows) < self.frames or self._count < self._need:
             return None
         self._cool = self.frames - 1
-        least = min(r for s, r in rows if s)
-        moved = abs(least - anchor) > REANCHOR_M
-        self._narrow = 0
-        if moved:
-            self.reanchors += 1
-            self.events.append(StanceEvent("reanchored", t, anchor, least, "standby"))
-        if not self.confirmed:
-            self.confirmed = True
-            self.events.append(StanceEvent("confirmed", t, least if moved else anchor))
-        return least if moved else None
+        if not self.anchored:
+            return None
+        recent = list(self._rows)[-len(rows):]
+        least = min(r.raw for r, s in zip(recent, rows, strict=False) if s)
+        if abs(least - anchor) <= REANCHOR_M:
+            return None
+        self.reanchors += 1
+        self.events.append(ArmEvent("reanchored", t, anchor, least, "standby"))
+        return least
 
 
 # -- the nodes on a body --------------------------------------------------------------------------

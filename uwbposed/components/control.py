@@ -1,14 +1,15 @@
 """The operator override: a local Unix socket (the daemon's side, and the client's ``request``
-that ``uwbposed ctl hover|land|resume|stance|status`` uses).
+that ``uwbposed ctl arm|disarm|hover|land|resume|stance|status`` uses).
 
 Someone standing by can stop every robot without the wearer. ``hover`` and ``land`` hold every
 robot (in its safe state, or landed) until ``resume``; the runners wake on the mailbox change,
-so the command reaches the robots at once, not at their next tick. ``stance`` takes the wearer's
-stance anew (the model's anchored stance baseline, from the next seconds): for a daemon that
-started while the wearer was not standing in standby.
+so the command reaches the robots at once, not at their next tick. ``arm`` says "the wearer stands
+in standby now": the next seconds take the stance anchor and the standby calibration, and arm the
+wearer (the reply comes once they have, or says why not); ``disarm`` takes the arming back (the
+robots go to their safe state). ``stance`` is ``arm``.
 
-Wire protocol (one request per connection): the client sends one line, ``hover``, ``land``,
-``resume``, ``stance``, ``status`` or ``ui-url``; the server answers one JSON object and closes::
+Wire protocol (one request per connection): the client sends one line, ``arm``, ``disarm``,
+``hover``, ``land``, ``resume``, ``stance``, ``status`` or ``ui-url``; the server answers one JSON object and closes::
 
     {"ok": true, "override": "hover"}            {"ok": false, "error": "unknown command 'fly'"}
 
@@ -53,7 +54,7 @@ MAX_CONNECTIONS = 8  # clients at once
 ACCEPT_RATE_PER_S = 200.0
 FD_RESERVE_FRACTION = 16  # stops accepting with fewer than limit/16 descriptors left (the view stops at 1/4)
 BUSY = b'{"ok": false, "error": "busy: too many control connections at once"}\n'
-COMMANDS = ("hover", "land", "resume", "stance", "status", "ui-url")
+COMMANDS = ("arm", "disarm", "hover", "land", "resume", "stance", "status", "ui-url")
 
 
 class ControlError(Exception):
@@ -205,18 +206,17 @@ def bind_socket(path: Path) -> socket.socket:
     return sock
 
 
-def handle_request(service: Service, text: str) -> dict[str, Any]:
+async def handle_request(service: Service, text: str) -> dict[str, Any]:
     command = text.strip().lower()
     if command == "status":
         return {"ok": True, "status": service.status()}
     if command in ("hover", "land", "resume"):
         service.override(command)
         return {"ok": True, "override": None if command == "resume" else command}
-    if command == "stance":
-        stance = service.reanchor()
-        if stance is None:
-            return {"ok": False, "error": "the model has no stance baseline: nothing to take anew"}
-        return {"ok": True, "stance": stance}
+    if command in ("arm", "stance"):  # stance: the anchor taken anew, which is an arming
+        return await service.arm()
+    if command == "disarm":
+        return service.disarm()
     if command == "ui-url":
         if service.ui_url is None:
             return {"ok": False, "error": "the live view is not running (no ui: section in the config, or it failed)"}
@@ -246,7 +246,7 @@ async def control_component(service: Service) -> None:
             if len(data) > MAX_REQUEST_BYTES:
                 reply: dict[str, Any] = {"ok": False, "error": "request too long"}
             else:
-                reply = handle_request(service, text)
+                reply = await handle_request(service, text)
             # Overrides are state changes (INFO, and the service logs a WARNING); the rest are not.
             report = log.debug if text.strip() in ("status", "ui-url") else log.info
             report("control_request", command=text.strip()[:40], ok=reply["ok"])

@@ -100,6 +100,9 @@ def status_text(service: Service) -> str:
         posture = "none (no frames)"  # the last posture is stale: do not show it as current
     if s["override"]:
         posture = f"OVERRIDE {s['override']}"
+    arming = s.get("arming")
+    if arming is not None and not arming["armed"]:
+        posture = f"NOT ARMED ({'arming' if arming['pending'] else 'ctl arm, or stand still in standby'})"
     robots = s["robots"]
     connected = sum(1 for r in robots.values() if r["connected"])
     failed = len(s["failed_robots"])

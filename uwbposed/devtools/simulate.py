@@ -75,6 +75,9 @@ class SimOptions:
     garbage_rate: float = 0.005
     link_drop_rate: float = 0.0  # per second: a short silence of all pairs (0.4-1.2 s)
     banner: bool = True
+    # (posture, share): this body's standby lies share of the way to its posture, a wearer whose
+    # standby the model may read as that posture (``chain.misread_standby`` on recordings)
+    standby_toward: tuple[str, float] | None = None
 
 
 def _cycle(pairs: list[tuple[int, int]]) -> list[tuple[int, int]]:
@@ -103,6 +106,9 @@ def simulate(segments: list[Segment], output: str | Path, options: SimOptions | 
         p = g["postures"][posture]
         med = p["wearer_medians"][o.body] if o.body else p["median"]
         out: np.ndarray = np.asarray(med, float) * o.body_scale
+        if posture == "standby" and o.standby_toward is not None:
+            toward, share = o.standby_toward
+            out = out + share * (centre(toward) - out)
         return out
 
     spread = {k: np.asarray(v["within_wearer_std"], float) for k, v in g["postures"].items()}

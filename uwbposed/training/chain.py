@@ -257,6 +257,19 @@ def logs(ds: Dataset, wearer: str, *, orders: int = ORDERS, repeats: int = REPEA
     return out
 
 
+def misread_standby(ds: Dataset, wearer: str, toward: str = "takeoff", share: float = 0.6) -> Dataset:
+    """The dataset with ``wearer``'s standby frames moved ``share`` of the way from their standby's
+    median ranges to their ``toward`` median, pair by pair: a body whose standby the model reads
+    as ``toward`` (a wearer none of the recordings has). Every other frame is as recorded."""
+    X = ds.X.copy()
+    mine = ds.wearer == wearer
+    stand, other = ds.classes.index("standby"), ds.classes.index(toward)
+    rows = mine & (ds.y == stand)
+    shift = share * (np.nanmedian(ds.X[mine & (ds.y == other)], axis=0) - np.nanmedian(ds.X[rows], axis=0))
+    X[rows] = (X[rows] + shift).astype(X.dtype)
+    return Dataset(X, ds.y, ds.t, ds.wearer, ds.segment, ds.classes, ds.nodes, ds.rate_hz)
+
+
 # ---- running the chain -----------------------------------------------------------------------
 
 

@@ -4,7 +4,8 @@
     GET  /api/status           ``Service.status()`` plus what the page needs, as JSON
     GET  /api/events           Server-Sent Events: ``hello`` once, ``frame`` per frame, ``status`` at ~2 Hz
     POST /api/override/{hover|land|resume}   what ``uwbposed ctl`` does; always needs the token
-    POST /api/stance                         ``uwbposed ctl stance``: the stance taken anew; the token too
+    POST /api/arm, /api/disarm               ``uwbposed ctl arm`` (answers once armed, or why not), ``disarm``;
+                                             the token too (``/api/stance`` is ``/api/arm``)
 
 The pipeline is never slowed by a viewer: the frame listener only appends a reference to the
 frame to each client's bounded queue (the oldest is dropped when a client lags) and each client's
@@ -192,7 +193,8 @@ class UiServer:
         app.router.add_get("/api/status", self._status)
         app.router.add_get("/api/events", self._events)
         app.router.add_post("/api/override/{command:hover|land|resume}", self._override)
-        app.router.add_post("/api/stance", self._stance)
+        app.router.add_post("/api/{command:arm|stance}", self._arm)
+        app.router.add_post("/api/disarm", self._disarm)
         app.router.add_static("/static/", STATIC_DIR, follow_symlinks=False)
         runner = web.AppRunner(app, access_log=None, shutdown_timeout=SHUTDOWN_TIMEOUT_S,
                                keepalive_timeout=KEEPALIVE_TIMEOUT_S)
@@ -433,15 +435,22 @@ class UiServer:
         log.warning("ui_override", command=command, peer=request.remote)
         return web.json_response({"ok": True, "override": None if command == "resume" else command})
 
-    async def _stance(self, request: web.Request) -> web.Response:
+    async def _arm(self, request: web.Request) -> web.Response:
         if self.finished:
             raise web.HTTPConflict(text="409: the replay has ended\n")
-        stance = self.service.reanchor()
-        if stance is None:
-            raise web.HTTPConflict(text="409: the model has no stance baseline: nothing to take anew\n")
-        log.warning("ui_stance", peer=request.remote)
-        self._status_cache = None  # every viewer sees it being taken at the next status
-        return web.json_response({"ok": True, "stance": stance})
+        log.warning("ui_arm", peer=request.remote)
+        self._status_cache = None  # every viewer sees the arming under way at the next status
+        reply = await self.service.arm()
+        self._status_cache = None
+        return web.json_response(reply, status=200 if reply["ok"] else 409)
+
+    async def _disarm(self, request: web.Request) -> web.Response:
+        if self.finished:
+            raise web.HTTPConflict(text="409: the replay has ended\n")
+        log.warning("ui_disarm", peer=request.remote)
+        reply = self.service.disarm()
+        self._status_cache = None
+        return web.json_response(reply, status=200 if reply["ok"] else 409)
 
     async def _events(self, request: web.Request) -> web.StreamResponse:
         resp = web.StreamResponse(headers={"Content-Type": "text/event-stream", "Cache-Control": "no-cache",

@@ -180,20 +180,28 @@ function showStatus(s) {
   ov.hidden = !s.override;
   if (s.override) text(ov, `Override: ${s.override.toUpperCase()} — robots held until resume`);
   for (const c of ["hover", "land"]) $(`btn-${c}`).classList.toggle("active", s.override === c);
+  // Arming: the robots' gate. Disarmed, every robot holds its safe state and the card says what works.
+  const arm = s.arming;
+  $("arming").hidden = !arm;
+  $("btn-arm").hidden = !arm;
+  $("btn-disarm").hidden = !arm || !arm.armed;
+  if (arm) {
+    $("arming").classList.toggle("armed", arm.armed);
+    const cal = arm.calibration ? ` · calibration standby ${fmtSigned(arm.calibration.standby)}` : "";
+    text($("arming"), arm.armed
+      ? `Armed (${arm.how === "operator" ? "by the operator" : "on the wearer's standby"})${cal}`
+      : `Not armed — ${s.waiting || "robots hold their safe state"}`);
+  }
   // The model's stance baseline (its ankle range in standby), if it has one.
   const st = s.stance;
   const off = s.body && !s.body.on_body;  // ranges shorter than any body gives
-  $("stance").hidden = !st && !off;
-  $("btn-stance").hidden = !st;
+  const down = Boolean(src.fault);
+  $("stance").hidden = (!st && !off) || down;
   if (off) {
     text($("stance"), "Nodes: not on a body (ranges too short) — robots wait until they are worn");
   } else if (st) {
     const ankles = `ankles ${st.anchor_m === null ? "—" : st.anchor_m.toFixed(2)} m apart in standby`;
-    text($("stance"), st.taking
-      ? `Stance: being taken — stand in standby, feet together (${st.anchor_s} s)`
-      : st.confirmed === false
-        ? `Stance: ${ankles}, not yet confirmed — robots wait until the wearer stands in standby`
-        : `Stance: ${ankles}`);
+    text($("stance"), st.taking ? `Stance: being taken (${st.anchor_s} s)` : `Stance: ${ankles}`);
   }
 
   const counters = [
@@ -234,8 +242,12 @@ const ROBOT_FACTS = [
   ["flight", "flight", ""], ["battery", "battery", " %"], ["height_cm", "height", " cm"], ["height", "height", " cm"],
   ["tof_cm", "ToF", " cm"], ["state_age_s", "state age", " s"],
 ];
-const ROBOT_HIDDEN = new Set(["connected", "action", "errors", "fail_safe", "last_error", "state_packets", "motor_time_s",
+const ROBOT_HIDDEN = new Set(["connected", "action", "errors", "fail_safe", "last_error", "waiting", "state_packets", "motor_time_s",
                               ...ROBOT_FACTS.map(([k]) => k)]);
+
+function fmtSigned(x) {
+  return `${x >= 0 ? "+" : ""}${Number(x).toFixed(2)}`;
+}
 
 function fact(label, value) {
   return `<span>${escapeHtml(label)} <b>${escapeHtml(value)}</b></span>`;
@@ -251,7 +263,7 @@ function showRobots(s) {
   const now = s.t;
   const html = robots.map(([name, r]) => {
     const link = r.connected ? `<span class="pill pill-ok">link up</span>` : `<span class="pill pill-down">link down</span>`;
-    const safe = r.fail_safe ? `<span class="pill pill-warn">fail-safe</span>` : "";
+    const safe = r.waiting ? `<span class="pill pill-warn" title="${escapeHtml(r.waiting)}">waiting</span>` : "";
     const facts = [fact("commands", (s.commands || {})[name] ?? 0), fact("errors", r.errors)];
     for (const [key, label, unit] of ROBOT_FACTS) {
       if (r[key] !== undefined && r[key] !== null) facts.push(fact(label, `${r[key]}${unit}`));
@@ -265,6 +277,7 @@ function showRobots(s) {
     return `<div class="robot" data-robot="${escapeHtml(name)}">
       <div class="robot-head"><span class="robot-name">${escapeHtml(name)}</span>${safe}${link}</div>
       <div class="robot-action">${escapeHtml(r.action ?? "—")}</div>
+      ${r.waiting ? `<div class="robot-waiting">holds its safe state: ${escapeHtml(r.waiting)}</div>` : ""}
       <div class="facts">${facts.join("")}</div>
       ${r.last_error ? `<div class="error">${escapeHtml(r.last_error)}</div>` : ""}
       <ol>${recent}</ol></div>`;
@@ -435,16 +448,23 @@ for (const btn of document.querySelectorAll("button[data-command]")) {
   });
 }
 
-$("btn-stance").addEventListener("click", async () => {
-  const out = $("override-result");
-  try {
-    const r = await fetch("api/stance", {method: "POST", headers: token ? {Authorization: `Bearer ${token}`} : {}});
-    if (!r.ok) throw new Error(await r.text());
-    const st = (await r.json()).stance;
-    text(out, `Stance: taken anew from the next ${st.anchor_s} s — stand in standby, feet together.`);
-  } catch (err) {
-    text(out, `Failed: ${err.message}`);
-  }
-});
+for (const cmd of ["arm", "disarm"]) {
+  $(`btn-${cmd}`).addEventListener("click", async () => {
+    const out = $("override-result");
+    if (cmd === "arm") text(out, "Arming: the wearer stands still in standby for 3 s…");
+    try {
+      const r = await fetch(`api/${cmd}`, {method: "POST", headers: token ? {Authorization: `Bearer ${token}`} : {}});
+      const body = await r.text();
+      let reply;
+      try { reply = JSON.parse(body); } catch { throw new Error(body); }
+      if (!reply.ok) throw new Error(reply.error);
+      text(out, cmd === "arm"
+        ? `Armed: the robots follow the wearer (calibration standby ${fmtSigned(reply.calibration.standby)}).`
+        : "Disarmed: the robots hold their safe state until the wearer is armed again.");
+    } catch (err) {
+      text(out, `Failed: ${err.message}`);
+    }
+  });
+}
 
 connect();
