@@ -151,7 +151,7 @@ async def run(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
             "source": {"serial": {"port": str(link), **PTY}},
             "control": {"socket": str(sock)},
             "ui": {"listen": f"127.0.0.1:{port}"},
-            "robots": [{"name": "drone", "type": "tello", "host": "127.0.0.1", "port": drone.port,
+            "robots": [{"name": "drone", "type": "tello", "local_port": 0, "host": "127.0.0.1", "port": drone.port,
                         "state_port": None}],
             "log": {"format": "json", "level": "info", "stats_interval_s": 3600.0},
         }

@@ -67,7 +67,8 @@ async def run(trials: int) -> None:
         cfg = parse_config({
             "source": {"serial": {"port": os.ttyname(slave), "bytesize": 8, "parity": "N", "stopbits": 1}},
             "posture": {"n": 1, "k": 1, "k_exit": 1, "min_confidence": 0.0, "hold_s": 0.0, "long_hold_s": 0.0},
-            "robots": [{"name": "drone", "type": "tello", "host": "127.0.0.1", "port": drone.port, "state_port": None}],
+            "robots": [{"name": "drone", "type": "tello", "local_port": 0, "host": "127.0.0.1", "port": drone.port,
+                        "state_port": None}],
         })
         svc = Service(cfg, model=PostureModel.load(DEFAULT_MODEL))
         task = asyncio.create_task(svc.run())

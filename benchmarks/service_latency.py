@@ -98,7 +98,7 @@ async def one_run(model: Path | None, overrides: int, tmp: Path) -> dict[str, An
         cfg: dict[str, Any] = {
             "source": {"serial": {"port": str(link), **PTY}},
             "control": {"socket": str(sock)},
-            "robots": [{"name": "drone", "type": "tello", "host": "127.0.0.1", "port": drone.port,
+            "robots": [{"name": "drone", "type": "tello", "local_port": 0, "host": "127.0.0.1", "port": drone.port,
                         "state_port": None}],
             "log": {"level": "warning"},
         }

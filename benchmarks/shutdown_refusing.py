@@ -46,7 +46,8 @@ async def one_run(tmp: Path, wait_s: float) -> dict[str, Any]:
             "source": {"serial": {"port": str(link), **PTY}},
             "control": {"enabled": False},
             "robots": [
-                {"name": "drone", "type": "tello", "host": "127.0.0.1", "port": drone.port, "state_port": None},
+                {"name": "drone", "type": "tello", "local_port": 0, "host": "127.0.0.1", "port": drone.port,
+                 "state_port": None},
                 {"name": "postures", "type": "zenoh", "connect": [f"tcp/127.0.0.1:{closed_tcp_port()}"]},
             ],
         }

@@ -94,7 +94,8 @@ def robots_available(zenoh_port: int) -> list[dict[str, Any]]:
     have = plugins.available(plugins.ROBOTS)
     fast = {"reconnect_min_s": 0.05, "reconnect_max_s": 0.5}
     if "tello" in have:
-        out.append({"name": "tello", "type": "tello", "host": "127.0.0.1", "port": 0, "state_port": None, **fast})
+        out.append({"name": "tello", "type": "tello", "local_port": 0, "host": "127.0.0.1", "port": 0,
+                    "state_port": None, **fast})
     if "zenoh" in have:
         try:
             import zenoh  # noqa: F401

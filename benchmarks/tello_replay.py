@@ -209,7 +209,7 @@ async def fly(log: Path, model_path: Path, truth: list[dict[str, Any]], speed: f
     async with StandInTello(state_port=state_port, battery=76) as drone:
         cfg = parse_config({
             "source": {"replay": str(log)}, "posture": posture.model_dump(),
-            "robots": [{"name": "tello", "type": "tello", "host": drone.host, "port": drone.port,
+            "robots": [{"name": "tello", "type": "tello", "local_port": 0, "host": drone.host, "port": drone.port,
                         "state_port": state_port, "speed": TELLO_SPEED}],
         })
         out = io.StringIO()

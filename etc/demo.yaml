@@ -17,3 +17,4 @@ robots:
     type: tello
     host: 127.0.0.1   # `uwbposed standin tello` (a real drone is 192.168.10.1)
     port: 8889
+    local_port: 0     # the stand-in holds 8889 on this host; a real drone: leave the default 8889

@@ -39,7 +39,8 @@ robots:
     type: tello
     host: 192.168.10.1       # the drone
     port: 8889               # its SDK command port
-    local_port: 0            # ours: 0 = ephemeral (the drone answers to whatever port we use)
+    local_port: 8889         # ours, kept across reconnects: a Tello EDU answers only the first port it heard
+                             # from (djitellopy binds 8889 too); a second tello on this host needs another
     state_port: 8890         # where the drone sends its state (battery, height); null: do not listen
     rate_hz: 10              # rc setpoints per second; also the keepalive (the drone lands after 15 s of silence)
     speed: 40                # rc magnitude for moves, % of full (0-100)

@@ -173,7 +173,7 @@ async def test_a_flood_of_idle_connections_never_locks_the_operator_out(tmp_path
     async with StandInTello() as drone:
         cfg = {"source": {"serial": {"port": str(listener.link), **PTY}}, "model": str(tiny_model),
                "control": {"socket": str(sock)}, "ui": {"listen": "127.0.0.1:0", "max_connections": 1024},
-               "robots": [{"name": "drone", "type": "tello", "host": "127.0.0.1", "port": drone.port,
+               "robots": [{"name": "drone", "type": "tello", "local_port": 0, "host": "127.0.0.1", "port": drone.port,
                            "state_port": None}],
                "log": {"format": "json"}}
         (tmp_path / "c.yaml").write_text(json.dumps(cfg))

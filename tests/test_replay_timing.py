@@ -22,7 +22,8 @@ async def _commands(log: Path, model: Path, speed: float) -> list[tuple[float, s
             # With n 6, k 4, hold 0 one change of this log is stamped 0.2 us apart in the two
             # replays (8.1333332 flat out, 8.1333334 paced), the re-sends after it with it.
             "posture": {"n": 8, "k": 6, "k_exit": 3, "hold_s": 0.2, "long_hold_s": 1.0},
-            "robots": [{"name": "t", "type": "tello", "host": "127.0.0.1", "port": drone.port, "state_port": None}],
+            "robots": [{"name": "t", "type": "tello", "local_port": 0, "host": "127.0.0.1", "port": drone.port,
+                        "state_port": None}],
         })
         out = io.StringIO()
         svc = Service(cfg, jsonl=out, model=PostureModel.load(model), speed=speed)

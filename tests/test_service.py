@@ -399,7 +399,7 @@ async def test_run_with_standin_tello_stall_hovers_and_sigterm_leaves_it_safe(
     import yaml
 
     lis = FakeListener(tmp_path / "uwb")
-    robot: dict[str, Any] = {"name": "drone", "type": "tello", "host": "127.0.0.1", "state_port": None}
+    robot: dict[str, Any] = {"name": "drone", "type": "tello", "local_port": 0, "host": "127.0.0.1", "state_port": None}
     if shutdown_action:
         robot["shutdown_action"] = shutdown_action
     async with standins.StandInTello() as drone:

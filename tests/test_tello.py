@@ -30,7 +30,8 @@ FAST = {"answer_timeout_s": 0.2, "reconnect_min_s": 0.05, "reconnect_max_s": 0.2
 
 
 def tello(drone: StandInTello, name: str = "t", **extra: Any) -> dict[str, Any]:
-    return {"name": name, "type": "tello", "host": drone.host, "port": drone.port, "state_port": None, **extra}
+    return {"name": name, "type": "tello", "local_port": 0, "host": drone.host, "port": drone.port, "state_port": None,
+            **extra}
 
 
 async def replay(log: Path, model: Path, robots: list[dict[str, Any]],
@@ -196,6 +197,7 @@ def test_parse_state_sdk13_and_edu() -> None:
 
 # -- the backend on its own ------------------------------------------------------------------
 async def connected(drone: StandInTello, sent: list[str], **extra: Any) -> TelloRobot:
+    extra.setdefault("local_port", 0)  # not 8889: tests run side by side on one host
     cfg = TelloConfig(name="t", host=drone.host, port=drone.port, state_port=None, **extra)
     robot = TelloRobot(cfg, sent.append)
     await robot.connect()
@@ -233,11 +235,12 @@ async def test_late_answer_is_never_taken_for_the_next_command() -> None:
         drone.delay_s = 0.0
         await robot.perform("land", None, False)  # gets its own "ok", not the stale error
         assert robot.flight == "landed" and robot.stale_answers == 1
-        # After a timeout the runner reconnects: a fresh socket, where no late answer can land.
+        # After a timeout the runner reconnects: a fresh socket on the same port (an EDU answers
+        # only there); what waited on it meanwhile is dropped before the next command.
         first_port = drone.received[0].addr[1]
         await robot.close()
         await robot.connect()
-        assert drone.received[-1].text == "command" and drone.received[-1].addr[1] != first_port
+        assert drone.received[-1].text == "command" and drone.received[-1].addr[1] == first_port
         await robot.close()
 
 
@@ -271,7 +274,7 @@ def test_example_config_is_valid() -> None:
 
 def test_config_defaults_and_errors() -> None:
     cfg = TelloConfig(name="t")
-    assert (cfg.host, cfg.port, cfg.local_port, cfg.state_port) == ("192.168.10.1", 8889, 0, 8890)
+    assert (cfg.host, cfg.port, cfg.local_port, cfg.state_port) == ("192.168.10.1", 8889, 8889, 8890)
     mapping = TelloRobot.validate_mapping(cfg)
     assert mapping == {p: ("hover" if p == "standby" else p) for p in TelloRobot.DEFAULT_MAPPING}
     for bad, msg in (({"speed": 101}, "robots.0.speed: Input should be less than or equal to 100"),
@@ -309,7 +312,7 @@ async def test_stand_in_stamps_each_datagram_with_the_kernels_arrival_time() -> 
 @pytest.mark.parametrize(("speed", "refused"), [(0.0, True), (4.0, True), (1.0, False), (0.5, False)])
 def test_a_replay_faster_than_real_time_refuses_a_network_robot(demo_log: Path, speed: float, refused: bool) -> None:
     robots = [{"name": "console", "type": "console"},
-              {"name": "t", "type": "tello", "host": "127.0.0.1", "port": 9, "state_port": None}]
+              {"name": "t", "type": "tello", "local_port": 0, "host": "127.0.0.1", "port": 9, "state_port": None}]
     cfg = parse_config({"source": {"replay": str(demo_log)}, "robots": robots})
     why = Service(cfg, use_model=False, speed=speed).replay_refusal()
     assert (why is not None) == refused, why
@@ -401,3 +404,73 @@ async def test_an_upper_case_ok_is_accepted() -> None:
         await robot.perform("takeoff", None, False)
         assert robot.flight == "flying" and drone.flying
         await robot.close()
+
+
+async def test_a_reconnect_and_a_restart_keep_the_port_an_edu_answers() -> None:
+    """A Tello EDU answers only the first port it heard from (djitellopy's PRs #163 and #168): the
+    stand-in in that mode gets answers through a reconnect and a daemon restart on a fixed
+    local_port, and none to a new ephemeral port."""
+    port = free_udp_port()
+    async with StandInTello(first_port_only=True) as drone:
+        robot = await connected(drone, [], local_port=port)
+        await robot.close()
+        await robot.connect()  # the runner's reconnect
+        await robot.perform("takeoff", None, False)
+        await robot.close()
+        restarted = await connected(drone, [], local_port=port)  # a new daemon, same config
+        await restarted.perform("land", None, False)
+        await restarted.close()
+        assert {r.addr[1] for r in drone.received} == {port}
+        with pytest.raises(TimeoutError, match="'command'"):
+            await connected(drone, [], local_port=0)  # a new port: the EDU keeps quiet
+        assert drone.ignored == 1
+    async with StandInTello(first_port_only=True) as drone:  # 0: the first ephemeral port, then kept
+        robot = await connected(drone, [], local_port=0)
+        first = robot.local_port
+        await robot.close()
+        await robot.connect()
+        await robot.perform("takeoff", None, False)
+        await robot.close()
+        assert robot.local_port == first and drone.ignored == 0
+
+
+async def test_a_taken_local_port_is_one_clear_line() -> None:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as holder:
+        holder.bind(("0.0.0.0", 0))
+        taken = holder.getsockname()[1]
+        async with StandInTello() as drone:
+            with pytest.raises(ConnectionError) as e:
+                await connected(drone, [], local_port=taken)
+    assert str(e.value) == (f"UDP port {taken} (local_port) is taken: another program, a stand-in drone or another "
+                            "tello robot holds it; give each tello its own local_port (0: any)")
+
+
+def test_two_tellos_on_one_host_need_their_own_ports() -> None:
+    base = {"source": {"serial": {"port": "/dev/uwb"}}}
+    with pytest.raises(ConfigError) as e:
+        parse_config(base | {"robots": [{"name": "a", "type": "tello", "host": "192.168.1.41"},
+                                        {"name": "b", "type": "tello", "host": "192.168.1.42"}]})
+    assert e.value.errors == ["robots.1.local_port: 'b' and 'a' both use local UDP port 8889; give each its own "
+                              "local_port"]
+    parse_config(base | {"robots": [{"name": "a", "type": "tello", "host": "192.168.1.41"},
+                                    {"name": "b", "type": "tello", "host": "192.168.1.42", "local_port": 8888},
+                                    {"name": "c", "type": "tello", "host": "192.168.1.43", "local_port": 0},
+                                    {"name": "d", "type": "tello", "host": "192.168.1.44", "local_port": 0}]})
+
+
+async def test_emergency_goes_out_at_once_and_its_silence_is_no_lost_link() -> None:
+    """djitellopy sends emergency without waiting for an answer; the EDU may give none."""
+    sent: list[str] = []
+    async with StandInTello(answers={"emergency": None}) as drone:
+        robot = await connected(drone, sent, rc_drain_s=5.0, command_timeout_s=30.0)
+        await robot.perform("takeoff", None, False)
+        await robot.perform("up", None, True)
+        loop = asyncio.get_running_loop()
+        before = loop.time()
+        await robot.perform("emergency", None, False)  # no rc drain (5 s), no wait for an answer
+        assert loop.time() - before < 5.0
+        assert robot.flight == "landed"
+        await robot.perform("hover", None, True)  # the link is still up
+        await eventually(lambda: drone.commands()[-1:] == ["rc 0 0 0 0"])
+        await robot.close()
+    assert sent == ["command", "takeoff", "rc 0 0 40 0", "emergency", "rc 0 0 0 0"]

@@ -101,7 +101,7 @@ class LiveReplay(threading.Thread):
         self._loop, self._quit = asyncio.get_running_loop(), asyncio.Event()
         state_port = free_udp_port()
         async with StandInTello(state_port=state_port) as drone:
-            robot = {"name": "drone", "type": "tello", "host": drone.host, "port": drone.port,
+            robot = {"name": "drone", "type": "tello", "local_port": 0, "host": drone.host, "port": drone.port,
                      "state_port": state_port, "answer_timeout_s": 1.0, "takeoff_timeout_s": 2.0,
                      "land_timeout_s": 2.0, "command_timeout_s": 4.0}
             svc = Service(parse_config({"source": {"replay": str(self.log)}, "robots": [robot]}),

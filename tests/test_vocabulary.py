@@ -56,7 +56,7 @@ def model(recordings: Path) -> Path:
 
 
 def tello_config(tmp_path: Path, model: Path, mapping: dict[str, str], **extra: Any) -> Path:
-    robot = {"name": "t", "type": "tello", "host": "127.0.0.1", "port": 8889, "state_port": None,
+    robot = {"name": "t", "type": "tello", "local_port": 0, "host": "127.0.0.1", "port": 8889, "state_port": None,
              "mapping": mapping, **extra}
     log = tmp_path / "x.uwblog"
     log.write_text("# uwbposed-log 1\n")
@@ -115,8 +115,8 @@ async def test_the_new_classes_fly_the_stand_in_tello(tmp_path: Path, model: Pat
     simulate(parse_script(script), log, SimOptions(seed=99, body="person1"))
     truth = {s["posture"]: s for s in truth_from_header(open_uwblog(log).header)}
     async with StandInTello() as drone:
-        robot = {"name": "t", "type": "tello", "host": drone.host, "port": drone.port, "state_port": None,
-                 "mapping": MAPPING}
+        robot = {"name": "t", "type": "tello", "local_port": 0, "host": drone.host, "port": drone.port,
+                 "state_port": None, "mapping": MAPPING}
         cfg = parse_config({"source": {"replay": str(log)}, "model": str(model), "robots": [robot]})
         out = io.StringIO()
         svc = Service(cfg, jsonl=out, speed=20.0)

@@ -100,7 +100,7 @@ def follower(endpoint: str, wearer: str, robots: list[dict[str, Any]], take: str
 
 
 def tello(drone: StandInTello, name: str = "t", **extra: Any) -> dict[str, Any]:
-    return {"name": name, "type": "tello", "host": drone.host, "port": drone.port, "state_port": None,
+    return {"name": name, "type": "tello", "local_port": 0, "host": drone.host, "port": drone.port, "state_port": None,
             "answer_timeout_s": 0.5, "reconnect_min_s": 0.05, "reconnect_max_s": 0.2, **extra}
 
 

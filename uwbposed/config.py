@@ -427,6 +427,7 @@ def parse_config(data: Any, base_dir: Path | None = None, path: Path | None = No
     entries = data.get("robots") or []
     robots: list[tuple[type[Robot], RobotConfig]] = []
     names: set[str] = set()
+    local_ports: dict[int, str] = {}  # a robot's own fixed UDP port (a tello's local_port) -> its name
     for i, entry in enumerate(entries if isinstance(entries, list) else []):
         prefix = f"robots.{i}."
         if not isinstance(entry, dict):
@@ -456,6 +457,13 @@ def parse_config(data: Any, base_dir: Path | None = None, path: Path | None = No
         if cfg.name in names:
             errors.append(f"robots.{i}.name: duplicate robot name {cfg.name!r}")
         names.add(cfg.name)
+        port = getattr(cfg, "local_port", 0)
+        if isinstance(port, int) and port:
+            if port in local_ports:
+                # One socket per port: the second robot could never bind it (a drone answers only there).
+                errors.append(f"robots.{i}.local_port: {cfg.name!r} and {local_ports[port]!r} both use local "
+                              f"UDP port {port}; give each its own local_port")
+            local_ports.setdefault(port, cfg.name)
         if root is not None and cfg.stall_s < root.posture.gap_s:
             # Else a gap between the two would end the fail-safe on the debouncer's old votes.
             errors.append(f"robots.{i}.stall_s: must be at least posture.gap_s ({root.posture.gap_s} s)")

@@ -36,6 +36,9 @@ def add_commands(sub: Any) -> None:
                    help="the sender's port the state stream goes to (the robot's state_port)")
     t.add_argument("--no-state", action="store_true", help="send no state stream (a drone without one)")
     t.add_argument("--battery", type=int, default=87, help="battery percentage it reports")
+    t.add_argument("--first-port-only", action="store_true",
+                   help="answer only the port the first datagram came from, as a Tello EDU does (a client "
+                        "that reconnects from a new port gets no answers)")
     t.set_defaults(func=cmd_standin_tello)
 
     b = kinds.add_parser(
@@ -66,12 +69,18 @@ async def _until_stopped() -> None:
 def cmd_standin_tello(args: argparse.Namespace) -> int:
     from uwbposed.devtools.standins import Received, StandInTello
 
+    first: list[tuple[str, int]] = []
+
     def show(r: Received, answer: str | None) -> None:
+        first[:] = first or [r.addr]
         reply = f"  -> {answer}" if answer is not None else ""
+        if args.first_port_only and r.addr != first[0]:
+            reply = f"  (not answered: the first datagram came from port {first[0][1]})"
         print(f"{_now()}  {r.addr[0]}:{r.addr[1]}  {r.text}{reply}", flush=True)
 
     async def main() -> int:
         drone = StandInTello(host=args.host, port=args.port, battery=args.battery, on_datagram=show,
+                             first_port_only=args.first_port_only,
                              state_port=None if args.no_state else args.state_port)
         try:
             await drone.start()

@@ -38,7 +38,7 @@ async def run_demo(speed: float, log: Path) -> int:
         pass
     async with tello_cm as drone:
         if drone is not None:
-            robots.append({"name": "tello", "type": "tello", "host": "127.0.0.1", "port": drone.port,
+            robots.append({"name": "tello", "type": "tello", "local_port": 0, "host": "127.0.0.1", "port": drone.port,
                            "state_port": None})
         cfg = parse_config({"source": {"replay": str(log)}, "wearer": "simulated", "robots": robots})
         model = PostureModel.load(DEFAULT_MODEL)

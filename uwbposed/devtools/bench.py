@@ -472,8 +472,8 @@ def _choose_postures(model_path: Path) -> tuple[str, str]:
 
 
 def _tello(udp_port: int) -> dict[str, Any]:
-    return {"name": "drone", "type": "tello", "host": "127.0.0.1", "port": udp_port, "state_port": None,
-            "rate_hz": 10.0}
+    return {"name": "drone", "type": "tello", "local_port": 0, "host": "127.0.0.1", "port": udp_port,
+            "state_port": None, "rate_hz": 10.0}
 
 
 def _daemon_config(path: Path, port: str, model_path: Path, robot: dict[str, Any], **root: Any) -> None:

@@ -3,7 +3,7 @@
 :class:`StandInTello` is a UDP server that speaks the Tello SDK's side of the conversation::
 
     async with StandInTello() as drone:            # listens on 127.0.0.1, ephemeral port
-        cfg = {"type": "tello", "name": "t", "host": drone.host, "port": drone.port}
+        cfg = {"type": "tello", "name": "t", "host": drone.host, "port": drone.port, "local_port": 0}
         ...
         drone.commands("takeoff")                  # every "takeoff" datagram received
         drone.received                             # [Received(t, text, addr, t_kernel)]
@@ -18,7 +18,9 @@ command word (``None``: no answer at all; ``answers={"rc": "ok"}`` answers every
 ``state_port=P`` streams state datagrams (SDK 1.3, or 2.0 EDU with ``edu=True``) at
 ``state_rate_hz`` to the sender's address on port ``P`` once it has seen ``command``, as the drone
 does; the height follows the flight (0 cm landed, ``flying_height_cm`` in the air);
-``send_state = False`` pauses it (a drone gone from the Wi-Fi).
+``send_state = False`` pauses it (a drone gone from the Wi-Fi). ``first_port_only=True`` answers
+only the port it first heard from, as a Tello EDU does (djitellopy binds its command port for
+that reason, ``djitellopy/tello.py``).
 
 :class:`StandInListener` is a DWM1001 listener on a pseudo-terminal: the daemon opens the pty's
 slave by a stable symlink (what a udev rule gives a real listener), the caller writes TIERS lines
@@ -309,10 +311,12 @@ class StandInTello(asyncio.DatagramProtocol):
                  answers: dict[str, str | None] | None = None, delay_s: float = 0.0,
                  delays: dict[str, float] | None = None, battery: int = 87,
                  state_port: int | None = None, state_rate_hz: float = 10.0, edu: bool = False,
-                 flying_height_cm: int = 80,
+                 flying_height_cm: int = 80, first_port_only: bool = False,
                  on_datagram: Callable[[Received, str | None], None] | None = None) -> None:
         """``on_datagram(received, answer)``: called for each datagram, with the answer it gets
-        (None: none), e.g. to print the conversation (``uwbposed standin tello``)."""
+        (None: none), e.g. to print the conversation (``uwbposed standin tello``).
+        ``first_port_only``: answer (and stream state to) only the address and port the first
+        datagram came from, as a Tello EDU does; the others are counted in ``ignored``."""
         self.host = host
         self.port = port  # the bound port once started
         self.respond = respond
@@ -325,6 +329,9 @@ class StandInTello(asyncio.DatagramProtocol):
         self.edu = edu
         self.flying_height_cm = flying_height_cm
         self.on_datagram = on_datagram
+        self.first_port_only = first_port_only
+        self.first_peer: tuple[str, int] | None = None
+        self.ignored = 0  # datagrams left unanswered: not from the first peer (first_port_only)
         self.send_state = True
         self.received: list[Received] = []
         self._flight = _Flight()
@@ -387,6 +394,13 @@ class StandInTello(asyncio.DatagramProtocol):
         stamp = _kernel_stamp(self._fd) if self._fd is not None else None
         received = Received(time.monotonic(), text, (str(addr[0]), int(addr[1])), stamp)
         self.received.append(received)
+        if self.first_peer is None:
+            self.first_peer = received.addr
+        if self.first_port_only and received.addr != self.first_peer:
+            self.ignored += 1
+            if self.on_datagram is not None:
+                self.on_datagram(received, None)
+            return
         word = text.split(" ", 1)[0]
         if word == "command" and self.state_port is not None:
             self._state_to = (str(addr[0]), self.state_port)

@@ -1,7 +1,11 @@
 """The Tello backend: the Ryze/DJI Tello SDK (1.3 / 2.0) over a plain asyncio datagram endpoint.
 
 Protocol facts (``PROTOCOLS.md``): UTF-8 text datagrams to the drone's UDP 8889; it answers to
-the sender's source port, so ours is ephemeral by default. ``command`` enters SDK mode.
+the sender's source port. A Tello EDU keeps answering only the port it first heard from (a second
+run from a new port hangs on its first ``command``: djitellopy binds 8889 for that reason,
+``djitellopy/tello.py``), so ours is ``local_port`` (8889), bound again on every reconnect; with
+``local_port: 0`` the first ephemeral port the kernel gave is kept likewise. ``command`` enters
+SDK mode.
 ``takeoff``/``land`` answer ``ok`` (or an error text) only when the manoeuvre ends; ``rc a b c d``
 is a setpoint streamed at ``rate_hz``, sent without waiting for an answer (most drones give none,
 but the SDK 2.0 table lists ``ok``/``error`` for it, and some firmwares and emulators answer it).
@@ -16,25 +20,30 @@ answer to the next command; it also cannot talk to a stand-in drone on the same 
 
 Answers carry no id, so we keep one command outstanding at a time, drop whatever arrives while
 none is (a stale or unsolicited answer), and treat a missing answer as a lost link: the runner
-then closes this socket and reconnects on a fresh one, so a late answer can never reach the
-next command. An ``rc``'s answer could still be taken for a manoeuvre's (an emulator answered
-``rc`` within 1 ms and ``takeoff`` after 500 ms), so before a manoeuvre (``takeoff``, ``land``,
-``flip``, ``emergency``) the rc stream pauses ``rc_drain_s`` after its last setpoint, and answers arriving meanwhile are
-dropped; and once the state stream runs, a ``takeoff``/``land`` is believed only when the drone's
-height shows it (up to ``FLYING_MIN_HEIGHT_CM`` after takeoff, down to 0 after land), within the
-manoeuvre's own timeout. An answer is ``ok`` when it contains ``ok`` in any case (djitellopy's rule).
+then closes this socket and reconnects (on the same port, see above), and datagrams already
+waiting there are dropped before each command is sent. An ``rc``'s answer could still be taken
+for a manoeuvre's (an emulator answered ``rc`` within 1 ms and ``takeoff`` after 500 ms), so
+before a manoeuvre (``takeoff``, ``land``, ``flip``) the rc stream pauses ``rc_drain_s`` after its
+last setpoint, and answers arriving meanwhile are dropped; and once the state stream runs, a
+``takeoff``/``land`` is believed only when the drone's height shows it (up to
+``FLYING_MIN_HEIGHT_CM`` after takeoff, down to 0 after land), within the manoeuvre's own timeout.
+An answer is ``ok`` when it contains ``ok`` in any case (djitellopy's rule).
 
 Beyond the nine postures' actions: ``yaw_left``/``yaw_right`` (rc yaw, ``speed_yaw``), the
 flips ``flip_left``/``flip_right``/``flip_forward``/``flip_back`` (SDK ``flip l|r|f|b``, only
 in the air; a flip is a manoeuvre, sent once), and ``emergency`` (the motors stop at once, in the
 air too): never mapped by default, sent only once its posture was held ``confirm_s.emergency``
-(1.5 s at least) after the debouncer's own hold, and never a fail-safe.
+(1.5 s at least) after the debouncer's own hold, and never a fail-safe. It is sent at once, with
+no rc pause and no wait for an answer (the EDU may give none; djitellopy's ``emergency()`` uses
+``send_command_without_return``), and its silence is not a lost link.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import errno
+import socket
 import time
 from collections.abc import Callable
 from typing import Any, ClassVar, Literal
@@ -56,13 +65,17 @@ STALE_ANSWER_LOG_LIMIT = 20  # stale answers are logged one by one up to this ma
 FlightState = Literal["landed", "flying", "unknown"]
 FLIPS = {"left": "l", "right": "r", "forward": "f", "back": "b"}  # action flip_<way> -> SDK `flip <x>`
 EMERGENCY_CONFIRM_S = 1.5  # emergency's least confirmation hold (s): the motors stop in the air
+TELLO_LOCAL_PORT = 8889  # our command port by default, as djitellopy binds it
 
 
 class TelloConfig(RobotConfig):
     type: Literal["tello"] = "tello"
     host: str = Field("192.168.10.1", min_length=1, description="the drone's address")
     port: int = Field(8889, gt=0, lt=65536, description="the drone's command port")
-    local_port: int = Field(0, ge=0, lt=65536, description="our command port (0: ephemeral)")
+    local_port: int = Field(
+        TELLO_LOCAL_PORT, ge=0, lt=65536,
+        description="our command port, kept across reconnects (a Tello EDU answers only the first port it "
+                    "heard from); 0: an ephemeral one, then kept; two tellos on one host need two ports")
     state_port: int | None = Field(8890, ge=0, lt=65536, description="listen for the state stream here (null: off)")
     state_timeout_s: float | None = Field(
         3.0, gt=0.0, le=60.0,
@@ -218,6 +231,7 @@ class TelloRobot(Robot):
         self._state_since_connect = False
         self._last_rc_at = float("-inf")  # loop time of the last rc sent
         self._state_seen = asyncio.Event()  # set by each state datagram (a manoeuvre's confirmation waits on it)
+        self.local_port: int | None = None  # the command port bound first: bound again on each reconnect
 
     def _rc_table(self) -> dict[str, str]:
         c = self.config
@@ -240,10 +254,14 @@ class TelloRobot(Robot):
         loop = asyncio.get_running_loop()
         self._link_error = None
         self._state_since_connect = False
-        local = ("0.0.0.0", c.local_port) if c.local_port else None
-        transport, _ = await loop.create_datagram_endpoint(
-            lambda: _Endpoint(self._on_answer, self._on_link_error), local_addr=local, remote_addr=(c.host, c.port)
-        )
+        sock = self._bind_command_port()
+        try:
+            sock.connect((c.host, c.port))  # connected: ICMP errors come back to error_received
+            transport, _ = await loop.create_datagram_endpoint(
+                lambda: _Endpoint(self._on_answer, self._on_link_error), sock=sock)
+        except BaseException:
+            sock.close()
+            raise
         self._transport = transport
         self._peer_ip = transport.get_extra_info("peername")[0]
         if c.state_port is not None and self._state_transport is None:
@@ -251,6 +269,32 @@ class TelloRobot(Robot):
         answer = await self._request("command", c.answer_timeout_s)
         if not is_ok(answer):
             raise ConnectionError(f"the drone answered {answer!r} to 'command' (SDK mode refused)")
+
+    def _bind_command_port(self) -> socket.socket:
+        """Our command socket, on the port bound first (``local_port``, or the ephemeral one the
+        kernel gave at the first connect): the drone answers only there. No SO_REUSEADDR: a UDP
+        port is free again as soon as its socket closes, and with it a second process could bind
+        the same port and silently share the drone's answers."""
+        c = self.config
+        port = self.local_port if self.local_port is not None else c.local_port
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            sock.setblocking(False)
+            sock.bind(("0.0.0.0", port))
+        except OSError as e:
+            sock.close()
+            if e.errno != errno.EADDRINUSE:
+                raise
+            if c.local_port == 0 and port != 0:
+                # Ours was ephemeral and someone took it meanwhile: a new one is all we can do.
+                self._log.warning("tello_port_changed", was=port)
+                self.local_port = None
+                return self._bind_command_port()
+            raise ConnectionError(
+                f"UDP port {port} (local_port) is taken: another program, a stand-in drone or another tello "
+                "robot holds it; give each tello its own local_port (0: any)") from None
+        self.local_port = sock.getsockname()[1]
+        return sock
 
     async def _open_state_listener(self) -> None:
         assert self.config.state_port is not None
@@ -272,6 +316,9 @@ class TelloRobot(Robot):
         self._transport = self._state_transport = None
         if self._waiter is not None and not self._waiter.done():
             self._waiter.cancel()
+        # A transport closes its socket on the loop's next turn: let it, so a reconnect at once
+        # can bind the same port again.
+        await asyncio.sleep(0)
 
     def _check_state_stream(self) -> None:
         """rc gets no answer, so a drone gone from the Wi-Fi shows only as its state stream
@@ -365,12 +412,18 @@ class TelloRobot(Robot):
             c = self.config
             await self._manoeuvre(f"flip {FLIPS[action[5:]]}", c.flip_timeout_s or c.land_timeout_s, after_ok="flying")
         elif action == "emergency":
-            await self._manoeuvre("emergency", self.config.answer_timeout_s, after_ok="landed")
+            self._emergency()
         else:
             raise RobotError(f"unknown tello action {action!r}")
 
+    def _emergency(self) -> None:
+        """``emergency``: sent at once, with no rc pause, never awaited; an answer, if one comes,
+        is dropped as stale. The motors are off: the drone is on the ground."""
+        self._send("emergency")
+        self._set_flight("landed", "emergency sent")
+
     async def _manoeuvre(self, command: str, timeout_s: float, after_ok: FlightState) -> None:
-        """Send a manoeuvre (takeoff, land, a flip, emergency) once, wait for its answer and
+        """Send a manoeuvre (takeoff, land, a flip) once, wait for its answer and
         (takeoff/land, with a live state stream) for the height to show it; never re-sent here."""
         loop = asyncio.get_running_loop()
         # No rc for rc_drain_s before it: an answer to an rc still in flight arrives meanwhile,

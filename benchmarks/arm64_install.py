@@ -1,0 +1,239 @@
+"""The lean install on arm64 (a Raspberry Pi's 64-bit Debian), shown in an emulated Debian root.
+
+    sudo .venv/bin/python benchmarks/arm64_install.py --root ROOT [--suite bookworm] [--run-s 30]
+
+Outside CI (it needs root, debootstrap and qemu-user-static: ``apt-get install debootstrap
+qemu-user-static proot``, and takes long under emulation). It:
+
+1. builds an arm64 Debian root with ``debootstrap --foreign`` from the Debian mirror apt already
+   uses (``/etc/apt/sources.list*``; ``--mirror`` to choose), then runs its second stage under
+   ``qemu-aarch64-static``: by ``chroot`` where the kernel has a binfmt_misc entry for aarch64,
+   else by ``proot -q`` (no kernel change needed);
+2. builds this checkout's wheel (offline), and resolves it with its dependencies for
+   ``manylinux aarch64`` / the root's Python from PyPI through pip (``pip download --platform``,
+   binary wheels only: no compiler on the Pi), recording every wheel chosen;
+3. installs them into a venv inside the root (``--no-index``), and under emulation runs
+   ``uwbposed --version``, ``uwbposed model info``, the demo replay (``uwbposed demo``) and a
+   ``--run-s`` (30 s) ``uwbposed run`` reading a simulated recording written into a
+   pseudo-terminal in real time (console robot), taking the daemon's peak RSS (VmHWM).
+
+Prints the figures as JSON (wheel resolution, installed size per distribution, RSS); no timings,
+which under emulation say nothing of a Pi. The RSS is the emulator's process (qemu-user keeps
+the translated code in it too), so it is an upper bound of the Pi's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+from typing import Any
+
+REPO = Path(__file__).resolve().parent.parent
+QEMU = "/usr/bin/qemu-aarch64-static"
+PY_TAGS = {"bookworm": "3.11", "trixie": "3.13"}
+
+# Runs inside the root (python3 of the root's Debian): writes a simulated recording into a pty in
+# real time while `uwbposed run` reads it, then stops the daemon and reports its peak RSS.
+RUN_ON_PTY = r'''
+import json, os, signal, subprocess, sys, time, tty
+venv, seconds = sys.argv[1], float(sys.argv[2])
+rec = "/tmp/arm64-run.uwblog"
+subprocess.run([f"{venv}/bin/uwbposed", "simulate", "standby:6,up:6,down:6,left:6,right:6,standby:60",
+                "--output", rec], check=True, capture_output=True)
+master, slave = os.openpty()
+tty.setraw(slave)
+port = os.ttyname(slave)
+cfg = "/tmp/arm64-run.yaml"
+with open(cfg, "w") as f:
+    f.write(f"""source:
+  serial: {{port: {port}, bytesize: 8, parity: N, stopbits: 1}}
+robots:
+  - {{name: console, type: console}}
+control: {{enabled: false}}
+""")
+lines = []
+for raw in open(rec, encoding="utf-8"):
+    if raw.startswith("#") or not raw.strip():
+        continue
+    t, _, text = raw.rstrip("\n").partition("\t")
+    lines.append((float(t), text))
+log = open("/tmp/arm64-run.log", "w+")
+proc = subprocess.Popen([f"{venv}/bin/uwbposed", "run", "--config", cfg, "--log-format", "json"],
+                        stdout=subprocess.DEVNULL, stderr=log, text=True)
+t0, first = time.monotonic(), lines[0][0]
+for t, text in lines:
+    wait = t0 + (t - first) - time.monotonic()
+    if wait > 0:
+        time.sleep(wait)
+    os.write(master, text.encode() + b"\r\n")
+    if time.monotonic() - t0 >= seconds:
+        break
+    if proc.poll() is not None:
+        break
+for line in open(f"/proc/{proc.pid}/status"):
+    if line.startswith(("VmHWM:", "VmRSS:")):
+        key, value = line.split(":")
+        print(json.dumps({key: int(value.split()[0])}))
+proc.send_signal(signal.SIGTERM)
+proc.wait(timeout=120)
+log.seek(0)
+err = log.read()
+frames = sum(1 for l in err.splitlines() if "posture" in l)
+print(json.dumps({"exit": proc.returncode, "log_lines": len(err.splitlines()), "posture_lines": frames,
+                  "ran_s": round(time.monotonic() - t0, 1)}))
+'''
+
+
+def sh(*cmd: str | Path, check: bool = True, **kw: Any) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([str(c) for c in cmd], check=check, capture_output=True, text=True, **kw)
+
+
+def apt_mirror() -> str:
+    """The first Debian mirror of apt's own sources (deb822 URIs: or one-line deb)."""
+    for path in sorted(Path("/etc/apt").glob("sources.list*")) + sorted(Path("/etc/apt/sources.list.d").glob("*")):
+        if not path.is_file():
+            continue
+        text = path.read_text(errors="replace")
+        for m in re.finditer(r"^\s*(?:URIs:\s*(\S+)|deb\s+(?:\[[^\]]*\]\s+)?(\S+))", text, re.M):
+            uri = m.group(1) or m.group(2)
+            if "debian" in uri and "security" not in uri:
+                return uri
+    return "http://deb.debian.org/debian"
+
+
+def binfmt_aarch64() -> bool:
+    return Path("/proc/sys/fs/binfmt_misc/qemu-aarch64").exists()
+
+
+class Root:
+    """Runs commands inside the arm64 root: chroot (binfmt) or proot -q qemu."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.how = "chroot" if binfmt_aarch64() else "proot"
+
+    def run(self, *cmd: str, check: bool = True, timeout: float | None = None) -> subprocess.CompletedProcess[str]:
+        env = {"PATH": "/usr/local/bin:/usr/bin:/bin:/usr/sbin:/sbin", "HOME": "/root", "LANG": "C.UTF-8",
+               "DEBOOTSTRAP_DIR": "/debootstrap"}
+        if self.how == "chroot":
+            full = ["chroot", str(self.path), *cmd]
+        else:
+            full = ["proot", "-q", QEMU, "-0", "-r", str(self.path), "-b", "/dev", "-b", "/proc", "-b", "/sys",
+                    "-w", "/", *cmd]
+        done = subprocess.run(full, check=False, capture_output=True, text=True, env=env, timeout=timeout)
+        if check and done.returncode:
+            tail = "\n".join((done.stdout + done.stderr).strip().splitlines()[-15:])
+            raise SystemExit(f"error: {' '.join(cmd)} failed in the arm64 root (exit {done.returncode}):\n{tail}")
+        return done
+
+
+def dist_sizes(root: Root, venv: str) -> dict[str, int]:
+    code = ("import json, importlib.metadata as md\n"
+            "s = {}\n"
+            "for d in md.distributions():\n"
+            "    s[d.metadata['Name']] = sum((d.locate_file(f).stat().st_size for f in d.files or ()\n"
+            "                                 if d.locate_file(f).is_file()), 0)\n"
+            "print(json.dumps(s))\n")
+    out: dict[str, int] = json.loads(root.run(f"{venv}/bin/python", "-c", code).stdout)
+    return out
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--root", type=Path, required=True, help="where to build the arm64 root (made if missing)")
+    ap.add_argument("--suite", default="bookworm", choices=sorted(PY_TAGS))
+    ap.add_argument("--mirror", default=None, help="Debian mirror (default: the one apt uses here)")
+    ap.add_argument("--run-s", type=float, default=30.0, help="how long `uwbposed run` reads the pty (s)")
+    ap.add_argument("--keep", action="store_true", help="keep a root that is already built")
+    args = ap.parse_args()
+
+    for tool in ("debootstrap", QEMU):
+        if shutil.which(tool) is None:
+            print(f"error: {tool} not found: apt-get install debootstrap qemu-user-static proot", file=sys.stderr)
+            return 69
+    if not binfmt_aarch64() and shutil.which("proot") is None:
+        print("error: no binfmt_misc entry for aarch64 and no proot: apt-get install proot", file=sys.stderr)
+        return 69
+    mirror = args.mirror or apt_mirror()
+    report: dict[str, Any] = {"suite": args.suite, "mirror": mirror}
+    root = Root(args.root)
+    report["runner"] = f"{root.how} + qemu-aarch64-static"
+
+    if not (args.keep and (args.root / "usr/bin/python3").exists()):
+        if args.root.exists() and not (args.root / "debootstrap").exists():
+            shutil.rmtree(args.root)
+        if not (args.root / "debootstrap").exists():
+            print(f"debootstrap arm64 {args.suite} from {mirror} (first stage)", file=sys.stderr)
+            sh("debootstrap", "--arch=arm64", "--foreign", "--variant=minbase",
+               "--include=python3,python3-venv,ca-certificates", args.suite, args.root, mirror)
+        shutil.copy(QEMU, args.root / "usr/bin")
+        print("debootstrap second stage under emulation", file=sys.stderr)
+        root.run("/debootstrap/debootstrap", "--second-stage")
+    py = root.run("python3", "-c", "import platform, sys; print(platform.machine(), sys.version.split()[0])").stdout
+    report["root_python"] = py.strip()
+
+    with tempfile.TemporaryDirectory() as tmp:
+        wheels = Path(tmp) / "wheels"
+        sh(sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-w", wheels, REPO)
+        ours = next(wheels.glob("uwbposed-*.whl"))
+        print("resolving the aarch64 wheels", file=sys.stderr)
+        sh(sys.executable, "-m", "pip", "download", "-q", "--only-binary=:all:", "--platform", "manylinux2014_aarch64",
+           "--platform", "manylinux_2_28_aarch64", "--platform", "manylinux_2_17_aarch64", "--implementation", "cp",
+           "--python-version", PY_TAGS[args.suite], "-d", wheels, ours)
+        report["wheels"] = sorted(p.name for p in wheels.glob("*.whl"))
+        report["wheels_not_aarch64"] = [w for w in report["wheels"]
+                                        if not (w.endswith("-none-any.whl") or "aarch64" in w)]
+        inside = args.root / "opt/wheels"
+        if inside.exists():
+            shutil.rmtree(inside)
+        shutil.copytree(wheels, inside)
+
+    venv = "/opt/uwbposed"
+    print("installing into a venv in the root", file=sys.stderr)
+    root.run("rm", "-rf", venv)
+    root.run("python3", "-m", "venv", venv)
+    root.run(f"{venv}/bin/pip", "install", "-q", "--no-index", "--find-links", "/opt/wheels", "uwbposed")
+    sizes = dist_sizes(root, venv)
+    for skip in ("pip", "setuptools"):
+        sizes.pop(skip, None)
+    report["installed_mb"] = round(sum(sizes.values()) / 1e6, 1)
+    report["distributions"] = len(sizes)
+    report["largest_mb"] = {k: round(v / 1e6, 1) for k, v in sorted(sizes.items(), key=lambda kv: -kv[1])[:6]}
+
+    report["version"] = root.run(f"{venv}/bin/uwbposed", "--version").stdout.strip()
+    info = root.run(f"{venv}/bin/uwbposed", "model", "info", check=False)
+    report["model_info"] = {"exit": info.returncode, "first_lines": info.stdout.splitlines()[:3]}
+    demo = root.run(f"{venv}/bin/uwbposed", "demo", check=False, timeout=1800)
+    report["demo"] = {"exit": demo.returncode, "last_lines": demo.stdout.splitlines()[-3:]}
+
+    (args.root / "tmp/arm64_run.py").write_text(RUN_ON_PTY)
+    run = root.run(f"{venv}/bin/python", "/tmp/arm64_run.py", venv, str(args.run_s), check=False,
+                   timeout=args.run_s + 900)
+    figures: dict[str, Any] = {}
+    for line in run.stdout.splitlines():
+        with_json = line.strip()
+        if with_json.startswith("{"):
+            figures.update(json.loads(with_json))
+    if "VmHWM" in figures:
+        figures["peak_rss_mb"] = round(figures.pop("VmHWM") / 1024, 1)
+    if "VmRSS" in figures:
+        figures["rss_at_end_mb"] = round(figures.pop("VmRSS") / 1024, 1)
+    if run.returncode:
+        figures["error"] = run.stderr.strip().splitlines()[-3:]
+    report["run_on_pty"] = figures
+    print(json.dumps(report, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    if os.geteuid() != 0:
+        print("error: debootstrap needs root (sudo)", file=sys.stderr)
+        raise SystemExit(77)
+    raise SystemExit(main())
