@@ -605,6 +605,83 @@ async def test_a_dock_under_way_when_the_daemon_stops_is_cancelled() -> None:
         await b.close()
 
 
+CANCELING = b"\x00\x01\x00\x00" + b"\x00" + bytes(3) + b"\x00\x00\x00\x00"  # ERROR_NONE, no goals listed
+
+
+async def test_a_dock_that_times_out_is_cancelled_and_logged() -> None:
+    """zenoh answers a query that times out with an error reply: the goal is cancelled by its id,
+    the cancel logged with the server's answer, and the dock refused."""
+    from uwbposed.robots.base import RobotError
+
+    b = dock_bus(free_port(), result=None)  # the robot never finishes
+    b.answers[f"{DOCK}/cancel_goal"] = lambda _q: CANCELING
+    await b.open()
+    try:
+        robot = make_robot(tb4_config(b.endpoint, dock_timeout_s=0.5))
+        await robot.connect()
+        with capture_logs() as logs, pytest.raises(RobotError, match=r"dock: no result within 0.5 s \(Timeout\)"):
+            await robot.perform("dock", None, repeat=False)
+        (cancel,) = b.queries[f"{DOCK}/cancel_goal"]
+        goal = b.queries[f"{DOCK}/send_goal"][0][4:20]
+        assert cancel == b"\x00\x01\x00\x00" + goal + bytes(8)  # that goal, stamp 0
+        (entry,) = [e for e in logs if e["event"] == "turtlebot4_goal_cancelled"]
+        assert entry["goal_id"] == goal.hex() and entry["answer"] == "canceling"
+        assert entry["why"] == "no result within 0.5 s (Timeout)"
+        await robot.close()
+    finally:
+        await b.close()
+
+
+@pytest.mark.parametrize(("result", "cancelled"), [
+    (b"\x00\x01\x00\x00\x06\x00", False),  # aborted: over already
+    (b"\x00\x01\x00\x00\x05\x00", False),  # canceled
+    (b"\x00\x01", True),  # unreadable
+    (b"\x00\x01\x00\x00\x02\x00", True),  # executing, as a result: not over
+])
+async def test_a_goal_that_does_not_succeed_is_cancelled_unless_it_is_over(result: bytes, cancelled: bool) -> None:
+    from uwbposed.robots.base import RobotError
+
+    b = dock_bus(free_port(), result=result)
+    await b.open()
+    try:
+        robot = make_robot(tb4_config(b.endpoint, goal_timeout_s=3.0))
+        await robot.connect()
+        with pytest.raises(RobotError, match="dock: "):
+            await robot.perform("dock", None, repeat=False)
+        assert bool(b.queries[f"{DOCK}/cancel_goal"]) is cancelled
+        await robot.close()
+    finally:
+        await b.close()
+
+
+@pytest.mark.parametrize("header", [b"\x00\x01\x00\x00", b"\x00\x01\x00\x03", b"\x00\x00\x00\x00",
+                                    b"\x00\x00\x00\x02", b"\x00\x07\x00\x01"])
+def test_replies_are_judged_by_the_endianness_bit_alone(header: bytes) -> None:
+    """XTypes 1.3 writers put the padding count in the options bytes (cyclonedds #1805); the bridge
+    checks only ``header[1] & 1`` and passes the server's header through."""
+    from uwbposed.robots.turtlebot4 import cancel_return_code, cdr_order, goal_accepted, goal_status
+
+    assert cdr_order(header + b"\x01") == ("<" if header[1] & 1 else ">")
+    assert goal_accepted(header + b"\x01" + bytes(11)) and not goal_accepted(header + bytes(12))
+    assert goal_status(header + b"\x04\x01") == 4 and goal_status(header + b"\xfe") == -2
+    assert cancel_return_code(header + b"\x03" + bytes(7)) == 3
+    assert goal_status(header) is None and not goal_accepted(header[:3])
+
+
+async def test_an_xtypes_reply_over_the_bridge_is_understood() -> None:
+    b = dock_bus(free_port(), send_goal=b"\x00\x01\x00\x03" + b"\x01" + bytes(11),
+                 result=b"\x00\x00\x00\x02\x04\x01")  # padding count 3; a big-endian result
+    await b.open()
+    try:
+        robot = make_robot(tb4_config(b.endpoint, goal_timeout_s=3.0))
+        await robot.connect()
+        await robot.perform("dock", None, repeat=False)  # succeeded: no RobotError
+        assert not b.queries[f"{DOCK}/cancel_goal"]
+        await robot.close()
+    finally:
+        await b.close()
+
+
 def test_connect_timeout_is_below_the_command_timeout() -> None:
     robot = tb4_config("tcp/127.0.0.1:7447", command_timeout_s=10, dock_timeout_s=5, connect_timeout_s=10)
     with pytest.raises(ConfigError) as e:

@@ -419,11 +419,13 @@ class ZenohLink:
         except zenoh.ZError as e:
             raise ConnectionError(f"zenoh: put on {key} failed: {e}") from None
 
-    async def query(self, key: str, payload: bytes, timeout_s: float, max_bytes: int = 65536) -> list[bytes]:
+    async def query(self, key: str, payload: bytes, timeout_s: float, max_bytes: int = 65536,
+                    errors: list[str] | None = None) -> list[bytes]:
         """Ask the queryables of ``key`` (a ROS 2 service, or a part of an action, through
         zenoh-bridge-ros2dds) and return their answers' payloads within ``timeout_s`` (error
-        replies and payloads over ``max_bytes`` left out; none: nobody answered).
-        ConnectionError when not connected."""
+        replies and payloads over ``max_bytes`` left out; none: nobody answered). ``errors``
+        gets the text of each error reply (zenoh 1.x answers a query that times out with one,
+        ``Timeout``). ConnectionError when not connected."""
         import zenoh
 
         self.check()
@@ -434,6 +436,8 @@ class ZenohLink:
             for reply in session.get(key, payload=payload, timeout=timeout_s):
                 if reply.ok is not None and len(data := bytes(reply.ok.payload.to_bytes())) <= max_bytes:
                     answers.append(data)
+                elif reply.err is not None and errors is not None:
+                    errors.append(bytes(reply.err.payload.to_bytes())[:200].decode("utf-8", "replace"))
             return answers
 
         try:

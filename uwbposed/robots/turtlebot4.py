@@ -18,14 +18,22 @@ action as Zenoh queryables ``<key>/_action/send_goal``, ``.../get_result`` and
 ``.../cancel_goal`` (zenoh-plugin-ros2dds' ``route_action_srv.rs``; the bridge must see the
 robot's action server), each taking the request's CDR (with its encapsulation header) as the
 query's payload and answering the response's. The backend stops the robot, sends the goal,
-then waits up to ``dock_timeout_s`` for the result; the robot drives itself meanwhile, and a
-goal still running when the daemon stops is cancelled.
+then waits up to ``dock_timeout_s`` for the result; the robot drives itself meanwhile. A goal
+that was accepted and then does not succeed (no result in time: zenoh answers the query with a
+``Timeout`` error reply; an error reply; an unreadable result; the daemon stopping) is cancelled
+by its goal id (``action_msgs/srv/CancelGoal``, stamp 0: that goal whenever it was accepted, on
+``<key>/_action/cancel_goal``), and the cancel is logged (``turtlebot4_goal_cancelled``), so the
+robot never goes on docking while the runner streams ``cmd_vel`` again.
+
+Replies are CDR with the 4-byte encapsulation header passed through by the bridge as the server
+wrote it. Like the bridge (``is_cdr_little_endian`` in ``dds_utils.rs``), a reply is judged by
+its endianness bit alone (``header[1] & 1``): the options bytes may carry XTypes 1.3's padding
+count, and a big-endian server's reply is read big-endian.
 """
 
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import struct
 import time
 import uuid
@@ -33,6 +41,7 @@ from collections.abc import Callable
 from functools import cache
 from typing import Any, ClassVar, Literal
 
+import structlog
 from pydantic import Field, field_validator, model_validator
 
 from uwbposed.robots.base import ActionKind, Robot, RobotError
@@ -43,6 +52,8 @@ from uwbposed.zenoh_session import ZenohLink, ZenohRobotConfig, check_key
 MAX_LINEAR_M_S = 0.46
 MAX_ANGULAR_RAD_S = 1.9
 CANCEL_TIMEOUT_S = 0.3  # a goal's cancel, on the way out (inside the daemon's shutdown budget)
+
+log = structlog.get_logger("uwbposed.turtlebot4")
 
 # action -> (sign of linear.x, sign of angular.z); ROS: +x ahead, +z turns left (counter-clockwise).
 MOTIONS: dict[str, tuple[int, int]] = {
@@ -116,11 +127,13 @@ class TurtleBot4Config(ZenohRobotConfig):
         return f"{self.namespace}/{name}" if self.namespace else name
 
 
-# A ROS 2 action over the bridge (CDR, little-endian; the structs of action_msgs and of Dock,
-# whose goal is empty: rosidl gives an empty struct one uint8 placeholder).
+# A ROS 2 action over the bridge (our requests CDR little-endian; the structs of action_msgs and
+# of Dock, whose goal is empty: rosidl gives an empty struct one uint8 placeholder).
 CDR_LE = b"\x00\x01\x00\x00"
 GOAL_SUCCEEDED = 4  # action_msgs/msg/GoalStatus
 GOAL_STATUS = {1: "accepted", 2: "executing", 3: "canceling", 4: "succeeded", 5: "canceled", 6: "aborted"}
+# action_msgs/srv/CancelGoal_Response.return_code
+CANCEL_RETURN = {0: "canceling", 1: "rejected", 2: "unknown goal id", 3: "goal already terminated"}
 
 
 def send_goal_request(goal_id: bytes) -> bytes:
@@ -138,14 +151,29 @@ def cancel_goal_request(goal_id: bytes) -> bytes:
     return CDR_LE + goal_id + struct.pack("<iI", 0, 0)
 
 
+def cdr_order(reply: bytes) -> str | None:
+    """The byte order of a CDR reply (``<`` or ``>``) by its encapsulation header's endianness
+    bit, whatever its options bytes hold; None if it is shorter than a header and one byte."""
+    if len(reply) < 5:
+        return None
+    return "<" if reply[1] & 1 else ">"
+
+
 def goal_accepted(reply: bytes) -> bool:
     """``<Action>_SendGoal_Response``: ``bool accepted`` first (then the stamp)."""
-    return len(reply) >= 5 and reply[:4] == CDR_LE and reply[4] == 1
+    return cdr_order(reply) is not None and reply[4] == 1
 
 
 def goal_status(reply: bytes) -> int | None:
     """``<Action>_GetResult_Response``: ``int8 status`` first (then the result); None if unreadable."""
-    return struct.unpack_from("<b", reply, 4)[0] if len(reply) >= 5 and reply[:4] == CDR_LE else None
+    order = cdr_order(reply)
+    return struct.unpack_from(f"{order}b", reply, 4)[0] if order is not None else None
+
+
+def cancel_return_code(reply: bytes) -> int | None:
+    """``action_msgs/srv/CancelGoal_Response``: ``int8 return_code`` first; None if unreadable."""
+    order = cdr_order(reply)
+    return struct.unpack_from(f"{order}b", reply, 4)[0] if order is not None else None
 
 
 @cache
@@ -232,19 +260,47 @@ class TurtleBot4Robot(Robot):
                              f"/{name} action up, and seen by zenoh-bridge-ros2dds?)")
         if not goal_accepted(replies[0]):
             raise RobotError(f"{action}: the robot refused the goal")
+        errors: list[str] = []
         try:
-            replies = await self.link.query(f"{base}/get_result", get_result_request(goal_id), c.dock_timeout_s)
-        except BaseException:
-            # Cancelled (the daemon stops) or the link failed: the robot must not go on alone.
-            self.emit(f"{base}/cancel_goal")
-            with contextlib.suppress(Exception):
-                async with asyncio.timeout(CANCEL_TIMEOUT_S):
-                    await self.link.query(f"{base}/cancel_goal", cancel_goal_request(goal_id), CANCEL_TIMEOUT_S)
+            replies = await self.link.query(f"{base}/get_result", get_result_request(goal_id), c.dock_timeout_s,
+                                            errors=errors)
+        except asyncio.CancelledError:
+            # The daemon stops: the robot must not go on alone (within the shutdown budget).
+            await self._cancel_goal(base, goal_id, "the daemon stops", CANCEL_TIMEOUT_S)
+            raise
+        except Exception as e:
+            await self._cancel_goal(base, goal_id, f"get_result failed: {e}", c.goal_timeout_s)
             raise
         status = goal_status(replies[0]) if replies else None
-        if status != GOAL_SUCCEEDED:
-            why = "no result" if status is None else GOAL_STATUS.get(status, f"status {status}")
-            raise RobotError(f"{action}: {why} within {c.dock_timeout_s:g} s")
+        if status == GOAL_SUCCEEDED:
+            return
+        if status is None:
+            why = f"no result within {c.dock_timeout_s:g} s" if not replies else "an unreadable result"
+            if errors:
+                why += f" ({'; '.join(errors)})"
+        else:
+            why = GOAL_STATUS.get(status, f"status {status}")
+        if status not in (5, 6):  # canceled or aborted: over already, nothing to cancel
+            await self._cancel_goal(base, goal_id, why, c.goal_timeout_s)
+        raise RobotError(f"{action}: {why}")
+
+    async def _cancel_goal(self, base: str, goal_id: bytes, why: str, timeout_s: float) -> None:
+        """Ask the action server to cancel the goal ``goal_id``; log it (and its answer). Never raises
+        but for the task's own cancellation."""
+        self.emit(f"{base}/cancel_goal")
+        answer: str = "no answer"
+        try:
+            async with asyncio.timeout(timeout_s + 0.5):
+                replies = await self.link.query(f"{base}/cancel_goal", cancel_goal_request(goal_id), timeout_s)
+            code = cancel_return_code(replies[0]) if replies else None
+            if code is not None:
+                answer = CANCEL_RETURN.get(code, f"return code {code}")
+        except TimeoutError:
+            pass
+        except Exception as e:  # noqa: BLE001 - the cancel is the last resort: it is logged, whatever fails
+            answer = f"not sent: {e}"
+        log.warning("turtlebot4_goal_cancelled", robot=self.config.name, action=base, goal_id=goal_id.hex(),
+                    why=why, answer=answer)
 
     def _send(self, action: str) -> None:
         lin, ang = self.velocity(action)
