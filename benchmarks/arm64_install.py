@@ -17,6 +17,10 @@ qemu-user-static proot``, and takes long under emulation). It:
    ``--run-s`` (30 s) ``uwbposed run`` reading a simulated recording written into a
    pseudo-terminal in real time (console robot), taking the daemon's peak RSS (VmHWM).
 
+The emulated CPU is a Raspberry Pi 4's (``QEMU_CPU=cortex-a72``), and the root sees a Pi 4's
+``/proc/cpuinfo`` (bound over the host's under proot): user-mode emulation otherwise shows the
+x86 host's, and onnxruntime's CPU probe (cpuinfo) crashes on it at import (SIGSEGV).
+
 Prints the figures as JSON (wheel resolution, installed size per distribution, RSS); no timings,
 which under emulation say nothing of a Pi. The RSS is the emulator's process (qemu-user keeps
 the translated code in it too), so it is an upper bound of the Pi's.
@@ -38,6 +42,11 @@ from typing import Any
 REPO = Path(__file__).resolve().parent.parent
 QEMU = "/usr/bin/qemu-aarch64-static"
 PY_TAGS = {"bookworm": "3.11", "trixie": "3.13"}
+
+PI4_CPUINFO = "".join(
+    f"processor\t: {i}\nBogoMIPS\t: 108.00\nFeatures\t: fp asimd evtstrm crc32 cpuid\nCPU implementer\t: 0x41\n"
+    "CPU architecture: 8\nCPU variant\t: 0x0\nCPU part\t: 0xd08\nCPU revision\t: 3\n\n" for i in range(4)
+) + "Hardware\t: BCM2835\nModel\t\t: Raspberry Pi 4 Model B\n"
 
 # Runs inside the root (python3 of the root's Debian): writes a simulated recording into a pty in
 # real time while `uwbposed run` reads it, then stops the daemon and reports its peak RSS.
@@ -77,16 +86,21 @@ for t, text in lines:
         break
     if proc.poll() is not None:
         break
-for line in open(f"/proc/{proc.pid}/status"):
-    if line.startswith(("VmHWM:", "VmRSS:")):
-        key, value = line.split(":")
-        print(json.dumps({key: int(value.split()[0])}))
-proc.send_signal(signal.SIGTERM)
+try:
+    for line in open(f"/proc/{proc.pid}/status"):
+        if line.startswith(("VmHWM:", "VmRSS:")):
+            key, value = line.split(":")
+            print(json.dumps({key: int(value.split()[0])}))
+except OSError:
+    print(json.dumps({"note": "the daemon had exited"}))
+if proc.poll() is None:
+    proc.send_signal(signal.SIGTERM)
 proc.wait(timeout=120)
 log.seek(0)
 err = log.read()
 frames = sum(1 for l in err.splitlines() if "posture" in l)
 print(json.dumps({"exit": proc.returncode, "log_lines": len(err.splitlines()), "posture_lines": frames,
+                  "log_tail": err.splitlines()[-3:] if proc.returncode else [],
                   "ran_s": round(time.monotonic() - t0, 1)}))
 '''
 
@@ -118,15 +132,17 @@ class Root:
     def __init__(self, path: Path) -> None:
         self.path = path
         self.how = "chroot" if binfmt_aarch64() else "proot"
+        self.cpuinfo = path.parent / (path.name + ".cpuinfo")
+        self.cpuinfo.write_text(PI4_CPUINFO)
 
     def run(self, *cmd: str, check: bool = True, timeout: float | None = None) -> subprocess.CompletedProcess[str]:
         env = {"PATH": "/usr/local/bin:/usr/bin:/bin:/usr/sbin:/sbin", "HOME": "/root", "LANG": "C.UTF-8",
-               "DEBOOTSTRAP_DIR": "/debootstrap"}
+               "DEBOOTSTRAP_DIR": "/debootstrap", "QEMU_CPU": "cortex-a72"}
         if self.how == "chroot":
             full = ["chroot", str(self.path), *cmd]
         else:
             full = ["proot", "-q", QEMU, "-0", "-r", str(self.path), "-b", "/dev", "-b", "/proc", "-b", "/sys",
-                    "-w", "/", *cmd]
+                    "-b", f"{self.cpuinfo}:/proc/cpuinfo", "-w", "/", *cmd]
         done = subprocess.run(full, check=False, capture_output=True, text=True, env=env, timeout=timeout)
         if check and done.returncode:
             tail = "\n".join((done.stdout + done.stderr).strip().splitlines()[-15:])
@@ -209,9 +225,11 @@ def main() -> int:
 
     report["version"] = root.run(f"{venv}/bin/uwbposed", "--version").stdout.strip()
     info = root.run(f"{venv}/bin/uwbposed", "model", "info", check=False)
-    report["model_info"] = {"exit": info.returncode, "first_lines": info.stdout.splitlines()[:3]}
+    report["model_info"] = {"exit": info.returncode, "first_lines": info.stdout.splitlines()[:3],
+                            "stderr": info.stderr.strip().splitlines()[-2:] if info.returncode else []}
     demo = root.run(f"{venv}/bin/uwbposed", "demo", check=False, timeout=1800)
-    report["demo"] = {"exit": demo.returncode, "last_lines": demo.stdout.splitlines()[-3:]}
+    report["demo"] = {"exit": demo.returncode, "last_lines": demo.stdout.splitlines()[-3:],
+                      "stderr": demo.stderr.strip().splitlines()[-2:] if demo.returncode else []}
 
     (args.root / "tmp/arm64_run.py").write_text(RUN_ON_PTY)
     run = root.run(f"{venv}/bin/python", "/tmp/arm64_run.py", venv, str(args.run_s), check=False,

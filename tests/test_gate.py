@@ -201,3 +201,97 @@ def test_record_and_enroll_name_a_bad_gate_option() -> None:
                         "--output", "/nonexistent/x.uwblog"], capture_output=True, text=True, check=False)
     assert r.returncode == 64 and r.stderr.startswith("error: --gate-port: 'node1' is not a serial device path"), \
         r.stderr
+
+
+TIERS_LINE = {"bytesize": 7, "parity": "O", "stopbits": 2}  # what TIERS's uwb_controller opens node 1 with
+
+
+def opened_as_7o2(source: SerialSource) -> None:
+    """Make the gate's port 7O2 once open, as far as a pty holds it. pyserial-asyncio-fast cannot
+    open a pty 7O2 (its second tcsetattr asks again for CS7, which a pty refuses: EINVAL), so the
+    port opens 8N1 and is then set 7O2 by termios: a Linux pty keeps PARODD and CSTOPB, from
+    which the stand-in's node 1 takes the host's framing, and the gate sees a 7O2 config."""
+    import termios
+
+    from uwbposed.sources.serial import line_cflag
+
+    assert source.gate is not None
+    port = source.gate.port
+    opener = port.open
+
+    async def open_7o2() -> None:
+        await opener()
+        fd = port._tty_fd()  # type: ignore[attr-defined]
+        attrs = termios.tcgetattr(fd)
+        attrs[2] = line_cflag(attrs[2], 7, "O", 2)
+        termios.tcsetattr(fd, termios.TCSANOW, attrs)
+        port.config = port.config.model_copy(update=TIERS_LINE)
+
+    port.open = open_7o2  # type: ignore[method-assign]
+
+
+def test_what_an_8n1_uart_reads_of_each_framing() -> None:
+    """Under 7O2 the parity bit lands in bit 7: 's' (0x73, five ones) intact, 'r' (0x72) as 0xF2."""
+    from uwbposed.sources.gate import uart_reads
+
+    assert uart_reads(ord("s"), 7, "O") == 0x73 and uart_reads(ord("r"), 7, "O") == 0xF2
+    assert uart_reads(ord("r"), 7, "E") == 0x72 and uart_reads(ord("s"), 7, "E") == 0xF3
+    assert uart_reads(ord("r"), 7, "N") == 0xF2  # the stop bit in bit 7
+    assert all(uart_reads(b, 8, p) == b for b in range(256) for p in "NEO")
+
+
+async def test_the_reset_reaches_node_1_under_7o2_by_8n1(tmp_path: Path, cycles: list[Any]) -> None:
+    """TIERS's framing on node 1's port (7O2): the reset byte goes out under 8N1 and node 1 (an 8N1
+    UART, emulated on the pty) reads 'r' and resets; then 7O2 again, and 's' releases the cycles."""
+    async with boards(tmp_path, cycles, stop_after_last=False) as tof:
+        source = SerialSource(_cfg(tof), WallClock())
+        opened_as_7o2(source)
+        await source.open()
+        try:
+            await eventually(lambda: tof.released >= 3)
+        finally:
+            await source.close()
+    assert tof.resets == 1 and tof.ignored == 0
+    assert bytes(tof.node1.read[:2]) == b"rs" and bytes(tof.node1.seen[:2]) == b"rs"
+    assert source.gate is not None and source.gate.stats.reset_confirmed is True
+
+
+async def test_a_reset_under_7o2_alone_is_lost_and_said_so(tmp_path: Path, cycles: list[Any]) -> None:
+    """reset_line: null sends 'r' under the port's 7O2: node 1 reads 0xF2 and ignores it; the gate
+    says so and releases the cycles anyway."""
+    async with boards(tmp_path, cycles, stop_after_last=False) as tof:
+        gate = {"port": str(tof.node1.link), **PTY, "reset_line": None, "reset_confirm_s": 0.3}
+        source = SerialSource(_cfg(tof, gate=gate), WallClock())
+        opened_as_7o2(source)
+        with capture_logs() as logs:
+            await source.open()
+            try:
+                await eventually(lambda: tof.released >= 2)
+            finally:
+                await source.close()
+    assert tof.resets == 0 and tof.ignored == 1 and tof.node1.seen[0] == 0xF2
+    assert source.gate is not None and source.gate.stats.reset_confirmed is False
+    assert [e["event"] for e in logs].count("gate_reset_unconfirmed") == 1
+
+
+async def test_no_stray_start_byte_after_the_reset(tmp_path: Path, cycles: list[Any]) -> None:
+    """The first 's' goes out after node 1's '-' that follows its reset, so the '-' asks for no
+    second one: across opens node 1's UART never holds more than the one next cycle's byte."""
+    async with boards(tmp_path, cycles, stop_after_last=False) as tof:
+        most_pending = 0
+        for _ in range(4):
+            source = SerialSource(_cfg(tof), WallClock())
+            await source.open()
+            start = tof.released
+            try:
+                async with asyncio.timeout(60):
+                    async for _chunk in source.chunks():
+                        most_pending = max(most_pending, tof.node1.pending())
+                        if tof.released >= start + 4:
+                            break
+            finally:
+                await source.close()
+            gate = source.gate
+            assert gate is not None and gate.stats.reset_confirmed is True
+            assert gate.stats.written <= gate.stats.releases + 1
+    assert most_pending <= 1 and tof.resets == 4

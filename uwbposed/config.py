@@ -80,6 +80,14 @@ class GateConfig(_Strict):
     byte: str = Field("s", min_length=1, max_length=1, description="releases one ranging cycle")
     reset_byte: str | None = Field("r", min_length=1, max_length=1,
                                    description="restarts the sequence; sent on every (re)open (null: never)")
+    reset_line: str | None = Field(
+        "8N1", pattern=r"^[5-8][NEOMS](1|1\.5|2)$",
+        description="line settings the reset byte goes out with where the port's own would change it on the "
+                    "wire (node 1's nRF52 UART is 8N1: under 7O2 'r' arrives as 0xF2); null: the port's own")
+    reset_confirm_s: float = Field(
+        0.5, gt=0.0, le=10.0,
+        description="after the reset, wait this long for node 1's 'Transmission # : N' and '-' before the "
+                    "first start byte (s)")
 
     _port = field_validator("port")(_device_path)
     _stop = field_validator("stopbits")(_stopbits)

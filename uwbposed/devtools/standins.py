@@ -112,11 +112,31 @@ class StandInListener:
 
 class StandInNode1(StandInListener):
     """Node 1's USB port: a pty as the listener's, whose master is also read (what the host
-    writes to node 1's UART), one byte at a time as the firmware reads it."""
+    writes to node 1's UART), one byte at a time as the firmware reads it.
 
-    def __init__(self, link: Path) -> None:
-        self.read = bytearray()  # every byte read so far, in order
+    A pty has no wire, so the framing is emulated: each byte is turned into what node 1's 8N1
+    UART reads when the host sends it with its line settings (``sources.gate.uart_reads``:
+    under 7O2, ``r`` arrives as 0xF2). The host's settings are ``host_line`` (e.g. ``"7O2"``),
+    else taken from the pty when the byte is read: a Linux pty keeps only PARODD and CSTOPB of
+    them (not PARENB, nor CS7), so a host that set PARODD is taken as 7O (the TIERS setting),
+    any other as 8N."""
+
+    def __init__(self, link: Path, host_line: str | None = None) -> None:
+        self.read = bytearray()  # every byte the host wrote, in order
+        self.seen = bytearray()  # the same bytes as node 1's UART read them
+        self.host_line = host_line
         super().__init__(link)
+
+    def framing(self) -> tuple[int, str]:
+        """(data bits, parity) the host sends with now."""
+        if self.host_line is not None:
+            return int(self.host_line[0]), self.host_line[1]
+        import termios
+
+        if self._slave is None:
+            return 8, "N"
+        cflag = termios.tcgetattr(self._slave)[2]
+        return (7, "O") if cflag & termios.PARODD else (8, "N")
 
     def plug(self) -> None:
         super().plug()
@@ -135,8 +155,12 @@ class StandInNode1(StandInListener):
             return None
         if not data:
             return None
+        from uwbposed.sources.gate import uart_reads
+
         self.read += data
-        return data[0]
+        byte = uart_reads(data[0], *self.framing())
+        self.seen.append(byte)
+        return byte
 
     def pending(self) -> int:
         """Bytes the host wrote that node 1 has not read yet."""
@@ -156,9 +180,9 @@ class StandInToF:
 
     def __init__(self, listener_link: Path, node1_link: Path, cycles: Sequence[Sequence[tuple[float, str]]],
                  *, byte: bytes = b"s", reset_byte: bytes = b"r", wait_s: float = 0.1,
-                 stop_after_last: bool = True) -> None:
+                 stop_after_last: bool = True, host_line: str | None = None) -> None:
         self.listener = StandInListener(listener_link)
-        self.node1 = StandInNode1(node1_link)
+        self.node1 = StandInNode1(node1_link, host_line)
         self.cycles = [list(c) for c in cycles]
         self.byte, self.reset_byte, self.wait_s = byte[0], reset_byte[0], wait_s
         self.stop_after_last = stop_after_last
@@ -166,6 +190,8 @@ class StandInToF:
         self.resets = 0  # 'r' read at position 0
         self.waits = 0  # '-' printed
         self.counter = 0  # node 1's cycle counter (printed at each cycle's end)
+        self.transmissions = 1  # the reset broadcasts sent (one at boot), printed at each
+        self.ignored = 0  # bytes read at position 0 that were neither the start nor the reset byte
 
     def _say(self, text: bytes) -> None:
         if self.node1.master is not None:
@@ -174,7 +200,7 @@ class StandInToF:
     async def run(self) -> None:
         """Node 1's main loop: gate, range one cycle (the listener prints it), count; forever."""
         loop = asyncio.get_running_loop()
-        self._say(b"Singled Sided Two Way Ranging Responder Example \r\nNODE_ID 1\r\n")
+        self._say(b"Singled Sided Two Way Ranging Responder Example \r\nNODE_ID 1\r\nTransmission # : 1\r\n")
         while True:
             while True:  # position 0: one read per wait, as the firmware's loop
                 b = self.node1.read_byte()
@@ -183,6 +209,10 @@ class StandInToF:
                     break
                 if b == self.reset_byte:
                     self.resets += 1
+                    self.transmissions += 1
+                    self._say(f"Transmission # : {self.transmissions}\r\n".encode())  # ss_reset's broadcast
+                elif b is not None:
+                    self.ignored += 1
                 self._say(b"-")
                 self.waits += 1
                 await asyncio.sleep(self.wait_s)

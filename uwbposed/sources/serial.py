@@ -22,6 +22,15 @@ the first line after T, ~2 ms at the real rate). One wake-up per frame instead o
 ``add_reader`` + ``os.read`` 2.6-3.5 %) and 0.50-0.55 % paced (``benchmarks/serial_read_cpu.py``). The port
 cannot overflow meanwhile: at 115200 baud a frame period brings at most 768 bytes, and the tty
 layer keeps 4 KB. ``record`` and ``enroll`` read at every arrival, for the lines' own times.
+
+Framing: TIERS's own host code opens both boards 115200 7O2 (the ROS driver's
+``scripts/listener_interface`` the listener, ``Dynamic/Control/uwb_controller`` node 1), which
+are the defaults here; the boards' nRF52 UART is 8N1 (Decawave's DWM1001 examples,
+``UART/UART.c``). An 8N1 board's ASCII reads intact through 7O2: bit 7 (0) falls where the
+parity bit is expected, and parity is not checked (pyserial clears INPCK, and ``open`` makes sure
+of it: with INPCK a 7O2 reader turns every byte whose parity does not fit into a NUL). The other
+way, 7O2 delivers a byte intact only where its odd parity bit is 0 (``s``); the gate sends its
+reset byte under ``set_line`` (``sources/gate.py``).
 """
 
 from __future__ import annotations
@@ -93,6 +102,7 @@ class SerialLines:
         self._waiter: asyncio.Future[None] | None = None  # chunks() waiting for _on_readable
         self._last_data = 0.0  # loop.time() of the last read that returned bytes
         self._stall_timer: asyncio.TimerHandle | None = None
+        self._saved_line: list[Any] | None = None  # the port's own termios while set_line holds another
 
     async def open(self) -> None:
         import termios
@@ -122,7 +132,64 @@ class SerialLines:
         self._buf = b""
         transport = self._writer.transport
         if os.name == "posix" and isinstance(transport.get_extra_info("serial"), serial.Serial):
+            self._no_parity_check()
             await self._read_fd_directly(transport)
+
+    def _tty_fd(self) -> int | None:
+        """The open port's fd when it is a local tty (not socket://, rfc2217://, nor Windows)."""
+        import serial
+
+        ser = self._writer.transport.get_extra_info("serial") if self._writer is not None else None
+        if os.name != "posix" or not isinstance(ser, serial.Serial) or not ser.is_open:
+            return None
+        fd: int = ser.fileno()
+        return fd
+
+    def _no_parity_check(self) -> None:
+        """Input parity is never checked (INPCK, ISTRIP off): the boards send 8N1, whose bytes a
+        7O2 check would turn into NULs (see the module docstring). pyserial leaves them off."""
+        import termios
+
+        fd = self._tty_fd()
+        if fd is None:
+            return
+        attrs = termios.tcgetattr(fd)
+        if attrs[0] & (termios.INPCK | termios.ISTRIP):
+            attrs[0] &= ~(termios.INPCK | termios.ISTRIP)
+            termios.tcsetattr(fd, termios.TCSANOW, attrs)
+
+    async def set_line(self, bytesize: int, parity: str, stopbits: float) -> bool:
+        """Switch the open port's framing once what was written is out (TCSADRAIN); False where
+        the port is no local tty (nothing to switch). ``restore_line()`` goes back to the
+        port's own settings. SourceLost if the port refuses."""
+        import termios
+
+        fd = self._tty_fd()
+        if fd is None:
+            return False
+        try:
+            attrs = termios.tcgetattr(fd)
+            if self._saved_line is None:
+                self._saved_line = [list(a) if isinstance(a, list) else a for a in attrs]
+            attrs[2] = line_cflag(attrs[2], bytesize, parity, stopbits)
+            await asyncio.to_thread(termios.tcsetattr, fd, termios.TCSADRAIN, attrs)
+        except (termios.error, OSError) as e:
+            line = f"{bytesize}{parity}{stopbits:g}"
+            raise SourceLost(f"cannot switch {self.config.port} to {line}: {e.args[-1]}") from None
+        return True
+
+    async def restore_line(self) -> None:
+        """Back to the port's own line settings after ``set_line`` (once what was written is out)."""
+        import termios
+
+        saved, self._saved_line = self._saved_line, None
+        fd = self._tty_fd()
+        if saved is None or fd is None:
+            return
+        try:
+            await asyncio.to_thread(termios.tcsetattr, fd, termios.TCSADRAIN, saved)
+        except (termios.error, OSError) as e:
+            raise SourceLost(f"cannot switch {self.config.port} back to its line settings: {e.args[-1]}") from None
 
     async def _read_fd_directly(self, transport: Any) -> None:
         """Stop the transport reading the port, and read its fd from the loop ourselves."""
@@ -330,6 +397,23 @@ class SerialLines:
             parts.append(self._buf)
             self._buf = b""
         return [Line(t, decode_line(p)) for p in parts]
+
+
+CMSPAR = 0o10000000000  # Linux's "stick" parity flag (mark/space), as pyserial defines it
+
+
+def line_cflag(cflag: int, bytesize: int, parity: str, stopbits: float) -> int:
+    """``cflag`` with its character size, parity and stop bits set to these."""
+    import termios
+
+    sizes = {5: termios.CS5, 6: termios.CS6, 7: termios.CS7, 8: termios.CS8}
+    cflag &= ~(termios.CSIZE | termios.PARENB | termios.PARODD | CMSPAR | termios.CSTOPB)
+    cflag |= sizes[bytesize]
+    cflag |= {"N": 0, "E": termios.PARENB, "O": termios.PARENB | termios.PARODD,
+              "M": termios.PARENB | CMSPAR | termios.PARODD, "S": termios.PARENB | CMSPAR}[parity]
+    if stopbits > 1:
+        cflag |= termios.CSTOPB
+    return cflag
 
 
 def _hung_up(fd: int) -> bool:
