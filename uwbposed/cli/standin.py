@@ -6,20 +6,25 @@ from __future__ import annotations
 import argparse
 import asyncio
 import sys
+import tempfile
+import threading
 import time
+from pathlib import Path
 from typing import Any
 
 from uwbposed.cli.common import examples
-from uwbposed.exits import EX_UNAVAILABLE
+from uwbposed.exits import EX_CANTCREAT, EX_NOINPUT, EX_UNAVAILABLE, EX_USAGE
 from uwbposed.signals import on_stop_signals
 
 
 def add_commands(sub: Any) -> None:
-    p = sub.add_parser("standin", help="a stand-in Tello or TurtleBot 4 that prints what the daemon sends",
-                       description="Stand-in robots on this machine, to try a config with no drone or robot: "
-                                   "each prints every message it receives until Ctrl-C.",
-                       epilog=examples("uwbposed standin tello", "uwbposed standin turtlebot4"))
-    kinds = p.add_subparsers(dest="standin", required=True, metavar="ROBOT")
+    p = sub.add_parser("standin", help="a stand-in Tello, TurtleBot 4, or UWB listener with a simulated wearer",
+                       description="Stand-ins on this machine, to try a config or a guided session with no "
+                                   "hardware: the robots print every message they receive, the listener ranges "
+                                   "a simulated wearer on pseudo-terminals; until Ctrl-C.",
+                       epilog=examples("uwbposed standin tello", "uwbposed standin turtlebot4",
+                                       "uwbposed standin listener"))
+    kinds = p.add_subparsers(dest="standin", required=True, metavar="DEVICE")
 
     t = kinds.add_parser(
         "tello", help="a UDP server that answers like a Tello (SDK 1.3) and streams its state",
@@ -53,6 +58,31 @@ def add_commands(sub: Any) -> None:
     b.add_argument("--listen", default="tcp/127.0.0.1:7447", metavar="ENDPOINT", help="Zenoh endpoint to listen on")
     b.add_argument("--key", default="**", help="key expression to print (** is everything)")
     b.set_defaults(func=cmd_standin_turtlebot4)
+
+    w = kinds.add_parser(
+        "listener", help="the TIERS listener and node 1 on pseudo-terminals, ranging a simulated wearer",
+        description="Two pseudo-terminals that behave as the TIERS ToF boards: the listener prints the pair "
+                    "lines of a simulated wearer (body geometry measured on real recordings) holding whichever "
+                    "posture you type, or a recording's lines; node 1 gates every cycle as the firmware does "
+                    "(an 's' before each, 'r' resets, each byte read as its 8N1 UART would). It prints the "
+                    "device paths to give `uwbposed enroll`, `collect`, `record` or a config; ptys take 8N1 "
+                    "only (--bytesize 8 --parity N --stopbits 1).",
+        epilog=examples("uwbposed standin listener",
+                        "uwbposed standin listener --cycle standby:5,up:5,down:5",
+                        "uwbposed standin listener --no-gate --recording session.uwblog"))
+    w.add_argument("--dir", type=Path, default=None,
+                   help="where to put the two device links, uwb-listener and uwb-node1 (default: a new "
+                        "temporary folder)")
+    w.add_argument("--posture", default="standby", help="the posture the wearer holds at the start")
+    w.add_argument("--cycle", default=None, metavar="SCRIPT",
+                   help="hold each posture of SCRIPT (posture:seconds,...) in turn, over and over")
+    w.add_argument("--recording", type=Path, default=None, help="play this .uwblog's lines (looped) instead")
+    w.add_argument("--no-gate", action="store_true",
+                   help="no node 1: the listener ranges on its own (a cycle every 76 ms)")
+    w.add_argument("--body", default=None, help="the simulated wearer's body (person1 to person4; default: the "
+                   "median of all)")
+    w.add_argument("--seed", type=int, default=0, help="random seed of the simulation")
+    w.set_defaults(func=cmd_standin_listener)
 
 
 def _now() -> str:
@@ -118,6 +148,98 @@ def cmd_standin_turtlebot4(args: argparse.Namespace) -> int:
             await _until_stopped()
         finally:
             await peer.close()
+        return 0
+
+    return asyncio.run(main())
+
+
+def cmd_standin_listener(args: argparse.Namespace) -> int:
+    from uwbposed.devtools.simulate import SimOptions, bodies, parse_script
+    from uwbposed.devtools.standins import StandInWearer
+    from uwbposed.uwblog import UwblogError
+
+    if args.body is not None and args.body not in bodies():
+        print(f"error: --body: unknown body {args.body!r}; one of {', '.join(bodies())}", file=sys.stderr)
+        return EX_USAGE
+    script = None
+    if args.cycle is not None:
+        try:
+            script = parse_script(args.cycle)
+        except ValueError as e:
+            print(f"error: --cycle: {e}", file=sys.stderr)
+            return EX_USAGE
+    folder = args.dir
+    try:
+        if folder is None:
+            folder = Path(tempfile.mkdtemp(prefix="uwbposed-standin-"))
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        print(f"error: cannot make {folder}: {e.strerror or e}", file=sys.stderr)
+        return EX_CANTCREAT
+    listener, node1 = folder / "uwb-listener", None if args.no_gate else folder / "uwb-node1"
+    try:
+        wearer = StandInWearer(listener, node1, posture=args.posture, recording=args.recording,
+                               options=SimOptions(seed=args.seed, body=args.body, banner=False))
+        if script is not None and args.recording is None:
+            for seg in script:
+                wearer.hold(seg.posture)  # every posture of the script known before the first
+            wearer.hold(script[0].posture)
+    except (OSError, UwblogError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EX_NOINPUT
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EX_USAGE
+
+    def say(text: str) -> None:
+        print(f"{_now()}  {text}", flush=True)
+
+    def typed(text: str) -> None:
+        try:
+            wearer.hold(text)
+        except ValueError as e:
+            say(f"error: {e}")
+            return
+        say(f"holding {wearer.posture}")
+
+    async def main() -> int:
+        loop = asyncio.get_running_loop()
+        what = f"the lines of {args.recording}, looped" if args.recording else (
+            f"a simulated wearer ({args.body or 'the median body'}) holding {wearer.posture}")
+        print(f"stand-in TIERS boards: {what}", flush=True)
+        print(f"  listener: {listener}", flush=True)
+        gate = ""
+        if node1 is not None:
+            print(f"  node 1:   {node1}   (it gates every cycle: --gate-port, or source.serial.gate.port)", flush=True)
+            gate = f" --gate-port {node1}"
+        print("ptys take 8N1 only; for example:", flush=True)
+        print(f"  uwbposed collect --postures standby,up,left --wearer me --output my-postures --port {listener}"
+              f"{gate} --bytesize 8 --parity N --stopbits 1", flush=True)
+        if args.recording is None and script is None:
+            print(f"type a posture ({', '.join(wearer.postures)}) and Enter to hold it; Ctrl-C stops", flush=True)
+
+            def read_stdin() -> None:
+                for line in sys.stdin:
+                    if line.strip():
+                        loop.call_soon_threadsafe(typed, line.strip())
+
+            threading.Thread(target=read_stdin, name="standin-stdin", daemon=True).start()
+        tasks = [asyncio.create_task(wearer.run())]
+        if script is not None and args.recording is None:
+            async def cycle() -> None:
+                while True:
+                    for seg in script:
+                        typed(seg.posture)
+                        await asyncio.sleep(seg.seconds)
+
+            tasks.append(asyncio.create_task(cycle()))
+        try:
+            await _until_stopped()
+        finally:
+            for task in tasks:
+                task.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)
+            wearer.close()
         return 0
 
     return asyncio.run(main())

@@ -61,8 +61,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NamedTuple
 
-__all__ = ["Received", "StandInListener", "StandInNode1", "StandInTello", "StandInToF", "StandInZenohPeer",
-           "describe_sample", "free_port", "free_udp_port"]
+__all__ = ["Received", "StandInListener", "StandInNode1", "StandInTello", "StandInToF", "StandInWearer",
+           "StandInZenohPeer", "cut_cycles", "describe_sample", "free_port", "free_udp_port"]
 
 
 class StandInListener:
@@ -180,10 +180,14 @@ class StandInToF:
 
     def __init__(self, listener_link: Path, node1_link: Path, cycles: Sequence[Sequence[tuple[float, str]]],
                  *, byte: bytes = b"s", reset_byte: bytes = b"r", wait_s: float = 0.1,
-                 stop_after_last: bool = True, host_line: str | None = None) -> None:
+                 stop_after_last: bool = True, host_line: str | None = None,
+                 next_cycle: Callable[[], Sequence[tuple[float, str]]] | None = None) -> None:
+        """``next_cycle``: called for each released cycle's lines instead of ``cycles`` (a wearer
+        whose posture changes while the stand-in runs)."""
         self.listener = StandInListener(listener_link)
         self.node1 = StandInNode1(node1_link, host_line)
         self.cycles = [list(c) for c in cycles]
+        self.next_cycle = next_cycle
         self.byte, self.reset_byte, self.wait_s = byte[0], reset_byte[0], wait_s
         self.stop_after_last = stop_after_last
         self.released = 0  # cycles released (an 's' read at position 0)
@@ -220,14 +224,9 @@ class StandInToF:
             i = self.released - 1
             if i >= len(self.cycles) and not self.stop_after_last:
                 i %= len(self.cycles)
-            start = loop.time()
-            for offset, text in self.cycles[i] if i < len(self.cycles) else []:
-                delay = start + offset - loop.time()
-                if delay > 0:
-                    await asyncio.sleep(delay)
-                if self.listener.master is not None:
-                    self.listener.write(text.encode("utf-8", errors="replace") + b"\r\n")
-            if i >= len(self.cycles):
+            lines = self.next_cycle() if self.next_cycle is not None else self.cycles[i] if i < len(self.cycles) else []
+            await write_cycle(self.listener, lines, loop.time())
+            if not lines:
                 await asyncio.sleep(self.wait_s)  # no lines left: a cycle of nothing, not a spin
             self.counter += 1
             self._say(f"{self.counter}\r\n".encode())
@@ -235,6 +234,120 @@ class StandInToF:
     def close(self) -> None:
         self.listener.unplug()
         self.node1.unplug()
+
+
+async def write_cycle(listener: StandInListener, lines: Sequence[tuple[float, str]], start: float) -> None:
+    """The listener prints one cycle's lines, each at its offset from ``start`` (loop time)."""
+    loop = asyncio.get_running_loop()
+    for offset, text in lines:
+        delay = start + offset - loop.time()
+        if delay > 0:
+            await asyncio.sleep(delay)
+        if listener.master is not None:
+            listener.write(text.encode("utf-8", errors="replace") + b"\r\n")
+
+
+def cut_cycles(lines: Sequence[tuple[float, str]]) -> list[list[tuple[float, str]]]:
+    """Listener lines (time, text) cut into the firmware's ranging cycles (``CYCLE_S`` each), each
+    as (offset from the cycle's start, text)."""
+    from uwbposed.devtools.simulate import CYCLE_S
+
+    if not lines:
+        return []
+    t0 = lines[0][0]
+    cycles: dict[int, list[tuple[float, str]]] = {}
+    for t, text in lines:
+        k = int((t - t0) // CYCLE_S)
+        cycles.setdefault(k, []).append((t - t0 - k * CYCLE_S, text))
+    return [cycles[k] for k in sorted(cycles)]
+
+
+class StandInWearer:
+    """A wearer of the five nodes and the TIERS ToF boards on two ptys, for trying the guided
+    ``enroll`` and ``collect`` (and ``record``, ``run``) with no hardware: the listener prints
+    the lines of whichever posture the wearer holds now (``hold(name)``), simulated from the body
+    geometry of real recordings (``uwbposed.devtools.simulate``; a posture's lines are simulated
+    once, ``seconds`` long, and looped), or a recording's lines looped (``recording``); node 1
+    gates every cycle as the firmware does (``StandInToF``: an ``s`` before each, ``r`` resets,
+    each byte read as its 8N1 UART would). ``gate=False``: no node 1, the listener ranges on
+    its own, a cycle every ``CYCLE_S``. ``listener_link`` and ``node1_link`` name the ptys, as
+    udev symlinks would."""
+
+    def __init__(self, listener_link: Path, node1_link: Path | None, *, posture: str = "standby",
+                 options: Any = None, seconds: float = 8.0, recording: Path | None = None) -> None:
+        from uwbposed.devtools.simulate import SimOptions, geometry
+
+        self.postures = list(geometry()["postures"])
+        self.options = options or SimOptions(banner=False)
+        self.seconds = seconds
+        self.posture = ""
+        self._cycles: dict[str, list[list[tuple[float, str]]]] = {}
+        self._at = 0
+        self.recording = recording
+        if recording is not None:
+            from uwbposed.uwblog import open_uwblog
+
+            self._cycles[""] = cut_cycles([(ln.t, ln.text) for ln in open_uwblog(recording).lines()])
+            if not self._cycles[""]:
+                raise ValueError(f"{recording}: no lines to play")
+        else:
+            self.hold(posture)
+        self.tof = (StandInToF(listener_link, node1_link, [], next_cycle=self.next_cycle)
+                    if node1_link is not None else None)
+        self.listener = self.tof.listener if self.tof is not None else StandInListener(listener_link)
+        self.cycles_written = 0
+
+    def hold(self, posture: str) -> None:
+        """The wearer holds ``posture`` from the next cycle on; ValueError if it is no posture."""
+        if self.recording is not None:
+            raise ValueError("a recording is played as it is: no posture to hold")
+        if posture not in self.postures:
+            raise ValueError(f"unknown posture {posture!r}; one of {', '.join(self.postures)}")
+        if posture not in self._cycles:
+            self._cycles[posture] = self._simulate(posture)
+        if posture != self.posture:
+            self.posture, self._at = posture, 0
+
+    def _simulate(self, posture: str) -> list[list[tuple[float, str]]]:
+        import dataclasses
+        import tempfile
+
+        from uwbposed.devtools.simulate import Segment, simulate
+        from uwbposed.uwblog import open_uwblog
+
+        with tempfile.TemporaryDirectory() as d:
+            path = Path(d) / f"{posture}.uwblog"
+            seed = self.options.seed + self.postures.index(posture)
+            simulate([Segment(posture, self.seconds)], path, dataclasses.replace(self.options, seed=seed))
+            return cut_cycles([(ln.t, ln.text) for ln in open_uwblog(path).lines()])
+
+    def next_cycle(self) -> list[tuple[float, str]]:
+        cycles = self._cycles[self.posture if self.recording is None else ""]
+        lines = cycles[self._at % len(cycles)]
+        self._at += 1
+        self.cycles_written += 1
+        return lines
+
+    async def run(self) -> None:
+        """Range forever: through node 1's gate, or (no node 1) a cycle every ``CYCLE_S``."""
+        from uwbposed.devtools.simulate import CYCLE_S
+
+        self.listener.write(b"Singled Sided Two Way Ranging Listener Example\r\n")
+        if self.tof is not None:
+            await self.tof.run()
+            return
+        loop = asyncio.get_running_loop()
+        start = loop.time()
+        while True:
+            await write_cycle(self.listener, self.next_cycle(), start)
+            start += CYCLE_S
+            await asyncio.sleep(max(0.0, start - loop.time()))
+
+    def close(self) -> None:
+        if self.tof is not None:
+            self.tof.close()
+        else:
+            self.listener.unplug()
 
 
 class Received(NamedTuple):
