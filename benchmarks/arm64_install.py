@@ -98,8 +98,16 @@ if proc.poll() is None:
 proc.wait(timeout=120)
 log.seek(0)
 err = log.read()
-frames = sum(1 for l in err.splitlines() if "posture" in l)
-print(json.dumps({"exit": proc.returncode, "log_lines": len(err.splitlines()), "posture_lines": frames,
+events = []
+for l in err.splitlines():
+    try:
+        events.append(json.loads(l))
+    except ValueError:
+        pass
+postures = [e["state"] for e in events if e.get("event") == "posture" and e.get("state")]
+stopped = next((e for e in events if e.get("event") == "stopped"), {})
+print(json.dumps({"exit": proc.returncode, "postures_seen": postures, "lines": stopped.get("lines"),
+                  "frames": stopped.get("frames"), "commands": stopped.get("commands"),
                   "log_tail": err.splitlines()[-3:] if proc.returncode else [],
                   "ran_s": round(time.monotonic() - t0, 1)}))
 '''
