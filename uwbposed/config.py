@@ -80,6 +80,14 @@ class GateConfig(_Strict):
     byte: str = Field("s", min_length=1, max_length=1, description="releases one ranging cycle")
     reset_byte: str | None = Field("r", min_length=1, max_length=1,
                                    description="restarts the sequence; sent on every (re)open (null: never)")
+    reset_line: str | None = Field(
+        "8N1", pattern=r"^[5-8][NEOMS](1|1\.5|2)$",
+        description="line settings the reset byte goes out with where the port's own would change it on the "
+                    "wire (node 1's nRF52 UART is 8N1: under 7O2 'r' arrives as 0xF2); null: the port's own")
+    reset_confirm_s: float = Field(
+        0.5, gt=0.0, le=10.0,
+        description="after the reset, wait this long for node 1's 'Transmission # : N' and '-' before the "
+                    "first start byte (s)")
 
     _port = field_validator("port")(_device_path)
     _stop = field_validator("stopbits")(_stopbits)
@@ -430,6 +438,7 @@ def parse_config(data: Any, base_dir: Path | None = None, path: Path | None = No
     entries = data.get("robots") or []
     robots: list[tuple[type[Robot], RobotConfig]] = []
     names: set[str] = set()
+    local_ports: dict[int, str] = {}  # a robot's own fixed UDP port (a tello's local_port) -> its name
     for i, entry in enumerate(entries if isinstance(entries, list) else []):
         prefix = f"robots.{i}."
         if not isinstance(entry, dict):
@@ -459,6 +468,13 @@ def parse_config(data: Any, base_dir: Path | None = None, path: Path | None = No
         if cfg.name in names:
             errors.append(f"robots.{i}.name: duplicate robot name {cfg.name!r}")
         names.add(cfg.name)
+        port = getattr(cfg, "local_port", 0)
+        if isinstance(port, int) and port:
+            if port in local_ports:
+                # One socket per port: the second robot could never bind it (a drone answers only there).
+                errors.append(f"robots.{i}.local_port: {cfg.name!r} and {local_ports[port]!r} both use local "
+                              f"UDP port {port}; give each its own local_port")
+            local_ports.setdefault(port, cfg.name)
         if root is not None and cfg.stall_s < root.posture.gap_s:
             # Else a gap between the two would end the fail-safe on the debouncer's old votes.
             errors.append(f"robots.{i}.stall_s: must be at least posture.gap_s ({root.posture.gap_s} s)")

@@ -3,7 +3,7 @@
 :class:`StandInTello` is a UDP server that speaks the Tello SDK's side of the conversation::
 
     async with StandInTello() as drone:            # listens on 127.0.0.1, ephemeral port
-        cfg = {"type": "tello", "name": "t", "host": drone.host, "port": drone.port}
+        cfg = {"type": "tello", "name": "t", "host": drone.host, "port": drone.port, "local_port": 0}
         ...
         drone.commands("takeoff")                  # every "takeoff" datagram received
         drone.received                             # [Received(t, text, addr, t_kernel)]
@@ -18,7 +18,9 @@ command word (``None``: no answer at all; ``answers={"rc": "ok"}`` answers every
 ``state_port=P`` streams state datagrams (SDK 1.3, or 2.0 EDU with ``edu=True``) at
 ``state_rate_hz`` to the sender's address on port ``P`` once it has seen ``command``, as the drone
 does; the height follows the flight (0 cm landed, ``flying_height_cm`` in the air);
-``send_state = False`` pauses it (a drone gone from the Wi-Fi).
+``send_state = False`` pauses it (a drone gone from the Wi-Fi). ``first_port_only=True`` answers
+only the port it first heard from, as a Tello EDU does (djitellopy binds its command port for
+that reason, ``djitellopy/tello.py``).
 
 :class:`StandInListener` is a DWM1001 listener on a pseudo-terminal: the daemon opens the pty's
 slave by a stable symlink (what a udev rule gives a real listener), the caller writes TIERS lines
@@ -59,8 +61,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NamedTuple
 
-__all__ = ["Received", "StandInListener", "StandInNode1", "StandInTello", "StandInToF", "StandInZenohPeer",
-           "describe_sample", "free_port", "free_udp_port"]
+__all__ = ["Received", "StandInListener", "StandInNode1", "StandInTello", "StandInToF", "StandInWearer",
+           "StandInZenohPeer", "cut_cycles", "describe_sample", "free_port", "free_udp_port"]
 
 
 class StandInListener:
@@ -110,11 +112,31 @@ class StandInListener:
 
 class StandInNode1(StandInListener):
     """Node 1's USB port: a pty as the listener's, whose master is also read (what the host
-    writes to node 1's UART), one byte at a time as the firmware reads it."""
+    writes to node 1's UART), one byte at a time as the firmware reads it.
 
-    def __init__(self, link: Path) -> None:
-        self.read = bytearray()  # every byte read so far, in order
+    A pty has no wire, so the framing is emulated: each byte is turned into what node 1's 8N1
+    UART reads when the host sends it with its line settings (``sources.gate.uart_reads``:
+    under 7O2, ``r`` arrives as 0xF2). The host's settings are ``host_line`` (e.g. ``"7O2"``),
+    else taken from the pty when the byte is read: a Linux pty keeps only PARODD and CSTOPB of
+    them (not PARENB, nor CS7), so a host that set PARODD is taken as 7O (the TIERS setting),
+    any other as 8N."""
+
+    def __init__(self, link: Path, host_line: str | None = None) -> None:
+        self.read = bytearray()  # every byte the host wrote, in order
+        self.seen = bytearray()  # the same bytes as node 1's UART read them
+        self.host_line = host_line
         super().__init__(link)
+
+    def framing(self) -> tuple[int, str]:
+        """(data bits, parity) the host sends with now."""
+        if self.host_line is not None:
+            return int(self.host_line[0]), self.host_line[1]
+        import termios
+
+        if self._slave is None:
+            return 8, "N"
+        cflag = termios.tcgetattr(self._slave)[2]
+        return (7, "O") if cflag & termios.PARODD else (8, "N")
 
     def plug(self) -> None:
         super().plug()
@@ -133,8 +155,12 @@ class StandInNode1(StandInListener):
             return None
         if not data:
             return None
+        from uwbposed.sources.gate import uart_reads
+
         self.read += data
-        return data[0]
+        byte = uart_reads(data[0], *self.framing())
+        self.seen.append(byte)
+        return byte
 
     def pending(self) -> int:
         """Bytes the host wrote that node 1 has not read yet."""
@@ -154,16 +180,22 @@ class StandInToF:
 
     def __init__(self, listener_link: Path, node1_link: Path, cycles: Sequence[Sequence[tuple[float, str]]],
                  *, byte: bytes = b"s", reset_byte: bytes = b"r", wait_s: float = 0.1,
-                 stop_after_last: bool = True) -> None:
+                 stop_after_last: bool = True, host_line: str | None = None,
+                 next_cycle: Callable[[], Sequence[tuple[float, str]]] | None = None) -> None:
+        """``next_cycle``: called for each released cycle's lines instead of ``cycles`` (a wearer
+        whose posture changes while the stand-in runs)."""
         self.listener = StandInListener(listener_link)
-        self.node1 = StandInNode1(node1_link)
+        self.node1 = StandInNode1(node1_link, host_line)
         self.cycles = [list(c) for c in cycles]
+        self.next_cycle = next_cycle
         self.byte, self.reset_byte, self.wait_s = byte[0], reset_byte[0], wait_s
         self.stop_after_last = stop_after_last
         self.released = 0  # cycles released (an 's' read at position 0)
         self.resets = 0  # 'r' read at position 0
         self.waits = 0  # '-' printed
         self.counter = 0  # node 1's cycle counter (printed at each cycle's end)
+        self.transmissions = 1  # the reset broadcasts sent (one at boot), printed at each
+        self.ignored = 0  # bytes read at position 0 that were neither the start nor the reset byte
 
     def _say(self, text: bytes) -> None:
         if self.node1.master is not None:
@@ -172,7 +204,7 @@ class StandInToF:
     async def run(self) -> None:
         """Node 1's main loop: gate, range one cycle (the listener prints it), count; forever."""
         loop = asyncio.get_running_loop()
-        self._say(b"Singled Sided Two Way Ranging Responder Example \r\nNODE_ID 1\r\n")
+        self._say(b"Singled Sided Two Way Ranging Responder Example \r\nNODE_ID 1\r\nTransmission # : 1\r\n")
         while True:
             while True:  # position 0: one read per wait, as the firmware's loop
                 b = self.node1.read_byte()
@@ -181,6 +213,10 @@ class StandInToF:
                     break
                 if b == self.reset_byte:
                     self.resets += 1
+                    self.transmissions += 1
+                    self._say(f"Transmission # : {self.transmissions}\r\n".encode())  # ss_reset's broadcast
+                elif b is not None:
+                    self.ignored += 1
                 self._say(b"-")
                 self.waits += 1
                 await asyncio.sleep(self.wait_s)
@@ -188,14 +224,9 @@ class StandInToF:
             i = self.released - 1
             if i >= len(self.cycles) and not self.stop_after_last:
                 i %= len(self.cycles)
-            start = loop.time()
-            for offset, text in self.cycles[i] if i < len(self.cycles) else []:
-                delay = start + offset - loop.time()
-                if delay > 0:
-                    await asyncio.sleep(delay)
-                if self.listener.master is not None:
-                    self.listener.write(text.encode("utf-8", errors="replace") + b"\r\n")
-            if i >= len(self.cycles):
+            lines = self.next_cycle() if self.next_cycle is not None else self.cycles[i] if i < len(self.cycles) else []
+            await write_cycle(self.listener, lines, loop.time())
+            if not lines:
                 await asyncio.sleep(self.wait_s)  # no lines left: a cycle of nothing, not a spin
             self.counter += 1
             self._say(f"{self.counter}\r\n".encode())
@@ -203,6 +234,120 @@ class StandInToF:
     def close(self) -> None:
         self.listener.unplug()
         self.node1.unplug()
+
+
+async def write_cycle(listener: StandInListener, lines: Sequence[tuple[float, str]], start: float) -> None:
+    """The listener prints one cycle's lines, each at its offset from ``start`` (loop time)."""
+    loop = asyncio.get_running_loop()
+    for offset, text in lines:
+        delay = start + offset - loop.time()
+        if delay > 0:
+            await asyncio.sleep(delay)
+        if listener.master is not None:
+            listener.write(text.encode("utf-8", errors="replace") + b"\r\n")
+
+
+def cut_cycles(lines: Sequence[tuple[float, str]]) -> list[list[tuple[float, str]]]:
+    """Listener lines (time, text) cut into the firmware's ranging cycles (``CYCLE_S`` each), each
+    as (offset from the cycle's start, text)."""
+    from uwbposed.devtools.simulate import CYCLE_S
+
+    if not lines:
+        return []
+    t0 = lines[0][0]
+    cycles: dict[int, list[tuple[float, str]]] = {}
+    for t, text in lines:
+        k = int((t - t0) // CYCLE_S)
+        cycles.setdefault(k, []).append((t - t0 - k * CYCLE_S, text))
+    return [cycles[k] for k in sorted(cycles)]
+
+
+class StandInWearer:
+    """A wearer of the five nodes and the TIERS ToF boards on two ptys, for trying the guided
+    ``enroll`` and ``collect`` (and ``record``, ``run``) with no hardware: the listener prints
+    the lines of whichever posture the wearer holds now (``hold(name)``), simulated from the body
+    geometry of real recordings (``uwbposed.devtools.simulate``; a posture's lines are simulated
+    once, ``seconds`` long, and looped), or a recording's lines looped (``recording``); node 1
+    gates every cycle as the firmware does (``StandInToF``: an ``s`` before each, ``r`` resets,
+    each byte read as its 8N1 UART would). ``gate=False``: no node 1, the listener ranges on
+    its own, a cycle every ``CYCLE_S``. ``listener_link`` and ``node1_link`` name the ptys, as
+    udev symlinks would."""
+
+    def __init__(self, listener_link: Path, node1_link: Path | None, *, posture: str = "standby",
+                 options: Any = None, seconds: float = 8.0, recording: Path | None = None) -> None:
+        from uwbposed.devtools.simulate import SimOptions, geometry
+
+        self.postures = list(geometry()["postures"])
+        self.options = options or SimOptions(banner=False)
+        self.seconds = seconds
+        self.posture = ""
+        self._cycles: dict[str, list[list[tuple[float, str]]]] = {}
+        self._at = 0
+        self.recording = recording
+        if recording is not None:
+            from uwbposed.uwblog import open_uwblog
+
+            self._cycles[""] = cut_cycles([(ln.t, ln.text) for ln in open_uwblog(recording).lines()])
+            if not self._cycles[""]:
+                raise ValueError(f"{recording}: no lines to play")
+        else:
+            self.hold(posture)
+        self.tof = (StandInToF(listener_link, node1_link, [], next_cycle=self.next_cycle)
+                    if node1_link is not None else None)
+        self.listener = self.tof.listener if self.tof is not None else StandInListener(listener_link)
+        self.cycles_written = 0
+
+    def hold(self, posture: str) -> None:
+        """The wearer holds ``posture`` from the next cycle on; ValueError if it is no posture."""
+        if self.recording is not None:
+            raise ValueError("a recording is played as it is: no posture to hold")
+        if posture not in self.postures:
+            raise ValueError(f"unknown posture {posture!r}; one of {', '.join(self.postures)}")
+        if posture not in self._cycles:
+            self._cycles[posture] = self._simulate(posture)
+        if posture != self.posture:
+            self.posture, self._at = posture, 0
+
+    def _simulate(self, posture: str) -> list[list[tuple[float, str]]]:
+        import dataclasses
+        import tempfile
+
+        from uwbposed.devtools.simulate import Segment, simulate
+        from uwbposed.uwblog import open_uwblog
+
+        with tempfile.TemporaryDirectory() as d:
+            path = Path(d) / f"{posture}.uwblog"
+            seed = self.options.seed + self.postures.index(posture)
+            simulate([Segment(posture, self.seconds)], path, dataclasses.replace(self.options, seed=seed))
+            return cut_cycles([(ln.t, ln.text) for ln in open_uwblog(path).lines()])
+
+    def next_cycle(self) -> list[tuple[float, str]]:
+        cycles = self._cycles[self.posture if self.recording is None else ""]
+        lines = cycles[self._at % len(cycles)]
+        self._at += 1
+        self.cycles_written += 1
+        return lines
+
+    async def run(self) -> None:
+        """Range forever: through node 1's gate, or (no node 1) a cycle every ``CYCLE_S``."""
+        from uwbposed.devtools.simulate import CYCLE_S
+
+        self.listener.write(b"Singled Sided Two Way Ranging Listener Example\r\n")
+        if self.tof is not None:
+            await self.tof.run()
+            return
+        loop = asyncio.get_running_loop()
+        start = loop.time()
+        while True:
+            await write_cycle(self.listener, self.next_cycle(), start)
+            start += CYCLE_S
+            await asyncio.sleep(max(0.0, start - loop.time()))
+
+    def close(self) -> None:
+        if self.tof is not None:
+            self.tof.close()
+        else:
+            self.listener.unplug()
 
 
 class Received(NamedTuple):
@@ -309,10 +454,12 @@ class StandInTello(asyncio.DatagramProtocol):
                  answers: dict[str, str | None] | None = None, delay_s: float = 0.0,
                  delays: dict[str, float] | None = None, battery: int = 87,
                  state_port: int | None = None, state_rate_hz: float = 10.0, edu: bool = False,
-                 flying_height_cm: int = 80,
+                 flying_height_cm: int = 80, first_port_only: bool = False,
                  on_datagram: Callable[[Received, str | None], None] | None = None) -> None:
         """``on_datagram(received, answer)``: called for each datagram, with the answer it gets
-        (None: none), e.g. to print the conversation (``uwbposed standin tello``)."""
+        (None: none), e.g. to print the conversation (``uwbposed standin tello``).
+        ``first_port_only``: answer (and stream state to) only the address and port the first
+        datagram came from, as a Tello EDU does; the others are counted in ``ignored``."""
         self.host = host
         self.port = port  # the bound port once started
         self.respond = respond
@@ -325,6 +472,9 @@ class StandInTello(asyncio.DatagramProtocol):
         self.edu = edu
         self.flying_height_cm = flying_height_cm
         self.on_datagram = on_datagram
+        self.first_port_only = first_port_only
+        self.first_peer: tuple[str, int] | None = None
+        self.ignored = 0  # datagrams left unanswered: not from the first peer (first_port_only)
         self.send_state = True
         self.received: list[Received] = []
         self._flight = _Flight()
@@ -387,6 +537,13 @@ class StandInTello(asyncio.DatagramProtocol):
         stamp = _kernel_stamp(self._fd) if self._fd is not None else None
         received = Received(time.monotonic(), text, (str(addr[0]), int(addr[1])), stamp)
         self.received.append(received)
+        if self.first_peer is None:
+            self.first_peer = received.addr
+        if self.first_port_only and received.addr != self.first_peer:
+            self.ignored += 1
+            if self.on_datagram is not None:
+                self.on_datagram(received, None)
+            return
         word = text.split(" ", 1)[0]
         if word == "command" and self.state_port is not None:
             self._state_to = (str(addr[0]), self.state_port)
