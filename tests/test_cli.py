@@ -28,7 +28,7 @@ from uwbposed.cli import build_parser, main
 from uwbposed.cli.common import EX_PIPE
 from uwbposed.commands.record import REDRAW_S, record
 from uwbposed.config import parse_config
-from uwbposed.exits import EX_NOINPUT, EX_UNAVAILABLE
+from uwbposed.exits import EX_CONFIG, EX_NOINPUT, EX_UNAVAILABLE
 from uwbposed.model import DEFAULT_MODEL, PostureModel
 from uwbposed.service import Service
 from uwbposed.uwblog import open_uwblog
@@ -148,9 +148,10 @@ def test_model_info_of_the_bundled_model() -> None:
 def test_model_info_of_a_bad_file_is_one_line(tmp_path: Path) -> None:
     bad = tmp_path / "bad.onnx"
     bad.write_bytes(b"not onnx")
-    for path in (bad, tmp_path / "missing.onnx"):
+    # The one mapping of uwbposed.exits: a model that cannot run 78, one that is not there 66.
+    for path, code in ((bad, EX_CONFIG), (tmp_path / "missing.onnx", EX_NOINPUT)):
         r = _run("model", "info", str(path))
-        assert r.returncode == EX_NOINPUT and len(r.stderr.strip().splitlines()) == 1 and str(path) in r.stderr
+        assert r.returncode == code and len(r.stderr.strip().splitlines()) == 1 and str(path) in r.stderr
 
 
 def test_train_needs_an_output() -> None:

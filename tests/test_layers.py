@@ -11,22 +11,26 @@ from pathlib import Path
 
 PACKAGE = Path(__file__).resolve().parent.parent / "uwbposed"
 
-# From the bottom up. A module belongs to the first layer with a prefix that names it or a
-# package above it. A module may import its own layer and the layers below.
+# From the bottom up. A module belongs to the layer with the longest prefix that names it or a
+# package above it; the package itself (its __init__, the version) is named exactly and is no
+# prefix, so a module nobody placed has no layer. A module may import its own layer and the
+# layers below.
+PACKAGE_ITSELF = "uwbposed"
 LAYERS: list[tuple[str, tuple[str, ...]]] = [
-    ("base", ("uwbposed", "uwbposed.types", "uwbposed.clock", "uwbposed.ticker", "uwbposed.backoff",
-              "uwbposed.logs", "uwbposed.plugins", "uwbposed.exits")),
-    ("core", ("uwbposed.config", "uwbposed.uwblog", "uwbposed.frames", "uwbposed.features", "uwbposed.model",
-              "uwbposed.posture", "uwbposed.zenoh_session", "uwbposed.bus", "uwbposed.sources", "uwbposed.robots")),
+    ("base", (PACKAGE_ITSELF, "uwbposed.types", "uwbposed.clock", "uwbposed.ticker", "uwbposed.backoff",
+              "uwbposed.logs", "uwbposed.plugins", "uwbposed.exits", "uwbposed.signals")),
+    ("core", ("uwbposed.config", "uwbposed.uwblog", "uwbposed.frames", "uwbposed.features", "uwbposed.stance",
+              "uwbposed.model", "uwbposed.posture", "uwbposed.zenoh_session", "uwbposed.bus", "uwbposed.sources",
+              "uwbposed.robots")),
     ("service", ("uwbposed.service",)),
     ("components", ("uwbposed.components",)),
-    ("commands", ("uwbposed.commands", "uwbposed.training", "uwbposed.devtools")),
+    ("commands", ("uwbposed.commands", "uwbposed.training", "uwbposed.devtools", "uwbposed.testkit")),
     ("cli", ("uwbposed.cli", "uwbposed.__main__")),
 ]
 
 
-def module_name(path: Path) -> str:
-    parts = list(path.relative_to(PACKAGE.parent).with_suffix("").parts)
+def module_name(path: Path, package: Path = PACKAGE) -> str:
+    parts = list(path.relative_to(package.parent).with_suffix("").parts)
     if parts[-1] == "__init__":
         parts.pop()
     return ".".join(parts)
@@ -36,15 +40,16 @@ def layer_of(module: str) -> int:
     best, best_len = -1, -1
     for i, (_, prefixes) in enumerate(LAYERS):
         for p in prefixes:
-            if (module == p or module.startswith(p + ".")) and len(p) > best_len:
+            if (module == p or (p != PACKAGE_ITSELF and module.startswith(p + "."))) and len(p) > best_len:
                 best, best_len = i, len(p)
     return best
 
 
-def imports_of(path: Path) -> set[str]:
+def imports_of(path: Path, root: Path = PACKAGE) -> set[str]:
     """The uwbposed modules this file imports, anywhere in it."""
     tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
-    package = module_name(path) if path.name == "__init__.py" else module_name(path).rpartition(".")[0]
+    name = module_name(path, root)
+    package = name if path.name == "__init__.py" else name.rpartition(".")[0]
     found: set[str] = set()
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
@@ -58,17 +63,35 @@ def imports_of(path: Path) -> set[str]:
             found.add(mod)
             # `from uwbposed.x import y` may name the module uwbposed.x.y
             found.update(f"{mod}.{a.name}" for a in node.names)
-    modules = {module_name(p) for p in PACKAGE.rglob("*.py")}
+    modules = {module_name(p, root) for p in root.rglob("*.py")}
     return {m for m in found if m in modules}
 
 
-def graph() -> dict[str, set[str]]:
-    return {module_name(p): imports_of(p) for p in sorted(PACKAGE.rglob("*.py"))}
+def graph(root: Path = PACKAGE) -> dict[str, set[str]]:
+    return {module_name(p, root): imports_of(p, root) for p in sorted(root.rglob("*.py"))}
+
+
+def unplaced(root: Path = PACKAGE) -> list[str]:
+    return sorted(m for m in graph(root) if layer_of(m) < 0)
 
 
 def test_every_module_has_a_layer() -> None:
-    unplaced = sorted(m for m in graph() if layer_of(m) < 0)
-    assert not unplaced, f"give these modules a layer in tests/test_layers.py: {unplaced}"
+    missing = unplaced()
+    assert not missing, f"give these modules a layer in tests/test_layers.py: {missing}"
+
+
+def test_a_module_of_no_layer_is_found(tmp_path: Path) -> None:
+    """A copy of the package's layout with one module more, placed nowhere: the check names it,
+    and only it (a top-level module, and one in a placed package's sibling)."""
+    pkg = tmp_path / "uwbposed"
+    for rel in ("__init__.py", "types.py", "robots/__init__.py", "robots/base.py", "service.py"):
+        (pkg / rel).parent.mkdir(parents=True, exist_ok=True)
+        (pkg / rel).write_text("", encoding="utf-8")
+    assert unplaced(pkg) == []
+    (pkg / "newthing.py").write_text("from uwbposed import types\n", encoding="utf-8")
+    (pkg / "extras").mkdir()
+    (pkg / "extras" / "__init__.py").write_text("", encoding="utf-8")
+    assert unplaced(pkg) == ["uwbposed.extras", "uwbposed.newthing"]
 
 
 def test_no_import_runs_upward() -> None:

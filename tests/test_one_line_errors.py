@@ -33,7 +33,7 @@ from onnx import TensorProto, helper, numpy_helper
 
 from uwbposed.cli import main
 from uwbposed.devtools.simulate import SimOptions, parse_script, simulate
-from uwbposed.exits import EX_CANTCREAT, EX_CONFIG, EX_INTERRUPTED, EX_IOERR, EX_NOINPUT, EX_UNAVAILABLE, EX_USAGE
+from uwbposed.exits import EX_CANTCREAT, EX_CONFIG, EX_INTERRUPTED, EX_IOERR, EX_UNAVAILABLE, EX_USAGE
 from uwbposed.uwblog import UwblogWriter, open_uwblog
 
 REPO = Path(__file__).resolve().parent.parent
@@ -225,7 +225,7 @@ def test_a_crafted_base_model_of_enroll(tmp_path: Path, log: Path, crafted: tupl
     model, needle = crafted
     out = tmp_path / "zoe.onnx"
     rc, _, err = _cli("enroll", "--base", str(model), "--output", str(out), str(log))
-    assert rc == EX_NOINPUT and not out.exists()
+    assert rc == EX_CONFIG and not out.exists()  # a model that cannot run: 78 from every command
     line = _one_line(err)
     assert line.startswith("error: base model: ") and needle in line
 

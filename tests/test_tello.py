@@ -329,7 +329,7 @@ async def test_replay_command_refuses_a_flat_out_replay_to_a_tello(demo_log: Pat
             "--speed", "0", stderr=asyncio.subprocess.PIPE, stdout=asyncio.subprocess.DEVNULL)
         async with asyncio.timeout(60):
             _, err = await proc.communicate()
-    assert proc.returncode == 64, err.decode()
+    assert proc.returncode == 78, err.decode()  # EX_CONFIG, as from `run` (uwbposed.exits)
     assert "flat out" in err.decode() and "--speed 1" in err.decode()
     assert drone.received == []  # refused before anything was opened
 

@@ -16,6 +16,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from uwbposed import plugins
 from uwbposed.bus import wearer_key
+from uwbposed.exits import EX_CONFIG, EX_USAGE, UwbposedError
 from uwbposed.frames import DEFAULT_RATE_HZ, DEFAULT_STALE_S
 from uwbposed.posture import PostureConfig
 from uwbposed.robots.base import Robot, RobotConfig
@@ -26,10 +27,30 @@ if TYPE_CHECKING:
     from uwbposed.model import ModelInfo
 
 
-class ConfigError(Exception):
+class ConfigError(UwbposedError):
+    """A config that cannot run, one line a mistake, each naming its field."""
+
+    exit_code = EX_CONFIG
+    prefix = "config error"
+
     def __init__(self, errors: list[str]) -> None:
         super().__init__("\n".join(errors))
         self.errors = errors
+
+    def lines(self) -> list[str]:
+        return list(self.errors)
+
+
+class OptionsError(ConfigError):
+    """Command line options (``--port``, ``--gate-port``, ...) that cannot run: a usage error."""
+
+    exit_code = EX_USAGE
+    prefix = "error"
+
+
+class RefusedRun(ConfigError):
+    """A config and its run that must not go together (a faster than real time replay of a robot
+    that takes its commands only at their real rate)."""
 
 
 class _Strict(BaseModel):
@@ -145,7 +166,7 @@ def serial_options(args: Any) -> SerialConfig:
         for err in _errors(e):  # "gate.port: message" -> "--gate-port: message"
             path, sep, msg = err.partition(": ")
             errors.append(f"--{path.replace('.', '-').replace('_', '-')}{sep}{msg}" if sep else err)
-        raise ConfigError(errors) from None
+        raise OptionsError(errors) from None
 
 
 class ReplaySourceConfig(_RangeSourceConfig):

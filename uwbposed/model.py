@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from uwbposed.exits import EX_CONFIG, EX_NOINPUT, UwbposedError
 from uwbposed.features import FeaturePipeline, FeatureSpec
 from uwbposed.posture import DEFAULT_MIN_CONFIDENCE
 from uwbposed.stance import STANDBY, BodyCheck, StanceWatch
@@ -44,8 +45,18 @@ META_PREFIX = "uwbposed."
 REQUIRED_KEYS = ("classes", "nodes", "pairs", "feature_spec")
 
 
-class ModelError(Exception):
-    """A model file that is missing, corrupt or incompatible. The message is one clear sentence."""
+class ModelError(UwbposedError):
+    """A model file that is corrupt or incompatible. The message is one clear sentence. A model
+    the daemon cannot run is a configuration error wherever it is named (restarting cannot fix
+    it)."""
+
+    exit_code = EX_CONFIG
+
+
+class ModelNotFound(ModelError):
+    """A model file that is not there."""
+
+    exit_code = EX_NOINPUT
 
 
 @dataclass(frozen=True)
@@ -254,7 +265,7 @@ class PostureModel:
 
         p = Path(path) if path is not None else DEFAULT_MODEL
         if not p.is_file():
-            raise ModelError(f"{p}: model file not found")
+            raise ModelNotFound(f"{p}: model file not found")
         try:
             session = ort.InferenceSession(str(p), _session_options(), providers=["CPUExecutionProvider"])
         except Exception as exc:  # noqa: BLE001 - onnxruntime raises several private types

@@ -6,6 +6,8 @@ from functools import cache
 from importlib.metadata import EntryPoint, entry_points
 from typing import Any
 
+from uwbposed.exits import EX_CONFIG, UwbposedError
+
 ROBOTS = "uwbposed.robots"
 SOURCES = "uwbposed.sources"
 
@@ -21,8 +23,10 @@ _BUILTIN: dict[str, dict[str, str]] = {
 }
 
 
-class PluginError(Exception):
-    pass
+class PluginError(UwbposedError):
+    """A plugin that is not installed, does not load, or is not the kind its group names."""
+
+    exit_code = EX_CONFIG
 
 
 @cache

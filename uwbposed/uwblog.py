@@ -29,6 +29,7 @@ from typing import AnyStr, BinaryIO, TextIO
 import numpy as np
 import numpy.typing as npt
 
+from uwbposed.exits import DataError
 from uwbposed.types import Line, LineBlock, byte_rows
 
 _Offsets = npt.NDArray[np.intp]
@@ -40,7 +41,7 @@ READ_CHARS = 1 << 18  # a reader's read: some 6000 lines, checked and split at o
 READ_BYTES = 1 << 18  # the same for blocks(), which reads bytes
 
 
-class UwblogError(ValueError):
+class UwblogError(DataError, ValueError):
     """The file is not a .uwblog at all (its first line is not the magic line)."""
 
 

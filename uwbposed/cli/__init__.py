@@ -11,7 +11,7 @@ from collections.abc import Sequence
 from uwbposed import __version__
 from uwbposed.cli import bench, collect, ctl, demo, enroll, model, record, replay, run, simulate, standin, train
 from uwbposed.cli.common import Parser, examples, stdout_closed
-from uwbposed.exits import EX_INTERRUPTED
+from uwbposed.exits import EX_INTERRUPTED, UwbposedError, report
 
 COMMAND_MODULES = (run, replay, record, collect, simulate, enroll, train, model, ctl, standin, bench, demo)
 
@@ -31,7 +31,8 @@ def build_parser() -> Parser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line ``argv`` (default: the program's own, ``sys.argv``) and return its
-    exit code. A Ctrl-C no command handles (while loading; or a second one after the daemon has
+    exit code. A refusal (a :class:`UwbposedError`) a command lets through is printed and exits
+    with its class's code. A Ctrl-C no command handles (while loading; or a second one after the daemon has
     made its robots safe and stopped, while the command ends) is one line and exit 130, not a
     traceback. As the program itself (``argv`` None), Ctrl-C is then ignored: the interpreter's
     exit takes a tenth of a second, and a SIGINT in it killed the process (exit -2) or printed
@@ -40,6 +41,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         rc: int = args.func(args)
         sys.stdout.flush()
+    except UwbposedError as e:  # every refusal: its lines, and its class's exit code (uwbposed.exits)
+        rc = report(e)
     except BrokenPipeError:
         return stdout_closed()
     except KeyboardInterrupt:

@@ -13,7 +13,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any, get_args
 
-from uwbposed.exits import EX_CONFIG, EX_UNAVAILABLE
+from uwbposed.exits import EX_UNAVAILABLE, report
 
 EX_PIPE = 141  # what a shell reports for a command ended by SIGPIPE (128 + 13)
 
@@ -89,9 +89,7 @@ def load_config(path: Path, replay: Path | None = None) -> Any:
     try:
         return load(path, replay=replay)
     except ConfigError as e:
-        for err in e.errors:
-            print(f"config error: {err}", file=sys.stderr)
-        raise SystemExit(EX_CONFIG) from None
+        raise SystemExit(report(e)) from None
 
 
 def add_serial_args(p: argparse.ArgumentParser, required: bool,

@@ -4,12 +4,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 from typing import Any
 
 from uwbposed.cli.common import examples
-from uwbposed.exits import EX_NOINPUT
 
 
 def add_commands(sub: Any) -> None:
@@ -30,13 +28,9 @@ def add_commands(sub: Any) -> None:
 
 
 def cmd_model_info(args: argparse.Namespace) -> int:
-    from uwbposed.model import ModelError, PostureModel, describe
+    from uwbposed.model import PostureModel, describe
 
-    try:
-        d = describe(PostureModel.load(args.file).info)
-    except ModelError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return EX_NOINPUT
+    d = describe(PostureModel.load(args.file).info)  # ModelNotFound, ModelError: their exit codes
     if args.json:
         print(json.dumps(d, indent=2))
     else:

@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from uwbposed.cli.common import examples, load_config, setup_logs, speed, stdout_closed
-from uwbposed.exits import EX_CANTCREAT, EX_CONFIG, EX_IOERR, EX_NOINPUT, EX_UNAVAILABLE, EX_USAGE
+from uwbposed.exits import EX_CANTCREAT, EX_IOERR, EX_NOINPUT, EX_UNAVAILABLE, EX_USAGE
 
 
 def add_commands(sub: Any) -> None:
@@ -41,14 +41,14 @@ def add_commands(sub: Any) -> None:
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    from uwbposed.config import ConfigError, parse_config
-    from uwbposed.model import ModelError, PostureModel
+    from uwbposed.config import RefusedRun, parse_config
+    from uwbposed.model import PostureModel
     from uwbposed.service import Service
-    from uwbposed.uwblog import UwblogError, open_uwblog
+    from uwbposed.uwblog import open_uwblog
 
     try:
-        open_uwblog(args.log)
-    except (OSError, UwblogError) as e:
+        open_uwblog(args.log)  # a file that is no .uwblog: UwblogError
+    except OSError as e:
         print(f"error: {e}", file=sys.stderr)
         return EX_NOINPUT
     cfg = load_config(args.config, replay=args.log) if args.config else parse_config({}, replay=args.log)
@@ -72,20 +72,16 @@ def cmd_replay(args: argparse.Namespace) -> int:
     except OSError as e:
         print(f"error: --jsonl {args.jsonl}: {e.strerror or e}", file=sys.stderr)
         return EX_CANTCREAT
-    try:
+    try:  # a model that does not load (ModelError), a mapping of a class it lacks (ConfigError)
         model = None if args.no_model else PostureModel.load(args.model or cfg.root.model)
         service = Service(cfg, replay=args.log, speed=speed, jsonl=out, model=model, use_model=not args.no_model)
-    except ModelError as e:
-        print(f"error: model: {e}", file=sys.stderr)
-        return EX_CONFIG
-    except ConfigError as e:  # a mapping of a class the model lacks
-        for error in e.errors:
-            print(f"config error: {error}", file=sys.stderr)
-        return EX_CONFIG
-    refusal = service.replay_refusal()
-    if refusal is not None:
-        print(f"error: {refusal}", file=sys.stderr)
-        return EX_USAGE
+        refusal = service.replay_refusal()
+        if refusal is not None:
+            raise RefusedRun([refusal])
+    except BaseException:
+        if out is not None and out is not sys.stdout:
+            out.close()
+        raise
     try:
         if ui_cfg is not None:
             from uwbposed.components.ui.server import replay_with_ui

@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from uwbposed.cli.common import examples, load_config, setup_logs
-from uwbposed.exits import EX_CONFIG, EX_NOPERM
+from uwbposed.exits import EX_NOPERM
 
 if TYPE_CHECKING:
     from uwbposed.service import Service
@@ -40,23 +40,14 @@ def add_commands(sub: Any) -> None:
 
 
 def _service(cfg: Any) -> Service:
-    """The service of ``cfg`` (nothing opened yet), or exit 78 naming what the config cannot do."""
-    from uwbposed.config import ConfigError
-    from uwbposed.model import ModelError
+    """The service of ``cfg`` (nothing opened yet); a UwbposedError names what the config cannot
+    do (the model's, a mapping of a class it lacks, a replay it refuses)."""
+    from uwbposed.config import RefusedRun
     from uwbposed.service import Service
 
-    try:
-        service = Service(cfg)
-    except ModelError as e:
-        print(f"config error: model: {e}", file=sys.stderr)
-        raise SystemExit(EX_CONFIG) from None
-    except ConfigError as e:  # what the config asks of the model (a mapping of a class it lacks)
-        for err in e.errors:
-            print(f"config error: {err}", file=sys.stderr)
-        raise SystemExit(EX_CONFIG) from None
+    service = Service(cfg)
     if (refusal := service.replay_refusal()) is not None:
-        print(f"config error: source.replay.speed: {refusal}", file=sys.stderr)
-        raise SystemExit(EX_CONFIG)
+        raise RefusedRun([f"source.replay.speed: {refusal}"])
     return service
 
 
@@ -85,6 +76,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         try:
             preflight(cfg.root.control.socket)
         except (ControlError, OSError) as e:
+            # A socket the operator cannot hold the robots through is no place to start from:
+            # restarting cannot fix it (the unit does not restart on EX_NOPERM).
             print(f"error: control.socket: {e}; not starting: the operator could not hold the robots",
                   file=sys.stderr)
             return EX_NOPERM

@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 
 from uwbposed.cli.common import examples, rate_hz, require_extra
-from uwbposed.exits import EX_DATAERR, EX_SOFTWARE
+from uwbposed.exits import EX_DATAERR, exit_code
 from uwbposed.frames import DEFAULT_RATE_HZ
 from uwbposed.types import MAX_NODES, NODE_ID_MAX
 
@@ -86,7 +86,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         )
     except train.TrainError as exc:
         _err(str(exc))
-        return EX_SOFTWARE
+        return exit_code(exc)
     except (OSError, ValueError) as exc:
         _err(str(exc))
         return EX_DATAERR

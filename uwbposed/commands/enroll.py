@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any, TextIO
 
 from uwbposed.commands.session import LineInput, Session, SessionOptions, Take, ids, run_session
-from uwbposed.exits import EX_DATAERR, EX_NOINPUT, EX_USAGE
+from uwbposed.exits import EX_DATAERR, EX_NOINPUT, EX_USAGE, exit_code, report
 
 # ---- enrolling from recordings ------------------------------------------------------------------
 
@@ -61,8 +61,7 @@ def enroll_from_files(base: Path | None, paths: Sequence[Path], output: Path, we
     try:
         recordings, named = _read_recordings(paths)
     except UwblogError as e:
-        print(f"error: {e}", file=out)
-        return EX_DATAERR
+        return report(e, out)
     except ValueError as e:  # no label, or a label that cannot be a class name
         print(f"error: {e}", file=out)
         return EX_DATAERR
@@ -81,10 +80,9 @@ def enroll_from_files(base: Path | None, paths: Sequence[Path], output: Path, we
         res = enroll(base, recordings, output, wearer)
     except ModelError as e:
         print(f"error: base model: {e}", file=out)
-        return EX_NOINPUT
+        return exit_code(e)
     except EnrollError as e:
-        print(f"error: {e}", file=out)
-        return EX_DATAERR
+        return report(e, out)
     f = res.figures
     frames = ", ".join(f"{k} {v}" for k, v in f["frames"].items())
     check = f.get("self_check_accuracy")
@@ -115,7 +113,7 @@ async def guided(args: argparse.Namespace, inp: LineInput, out: TextIO) -> int:
         info = PostureModel.load(args.base).info
     except ModelError as e:
         print(f"error: base model: {e}", file=out)
-        return EX_NOINPUT
+        return exit_code(e)
     opened = await open_serial(args, out)
     if isinstance(opened, int):
         return opened

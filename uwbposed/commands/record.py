@@ -9,7 +9,7 @@ from typing import TextIO
 
 from uwbposed.clock import WallClock
 from uwbposed.config import ConfigError, serial_options
-from uwbposed.exits import EX_CANTCREAT, EX_IOERR, EX_UNAVAILABLE, EX_USAGE
+from uwbposed.exits import EX_CANTCREAT, EX_IOERR, EX_USAGE, report
 from uwbposed.signals import on_stop_signals
 from uwbposed.sources.serial import SerialSource, SourceLost
 from uwbposed.sources.tiers import TiersFormat
@@ -25,15 +25,13 @@ async def open_serial(args: argparse.Namespace, out: TextIO) -> tuple[SerialSour
     try:
         cfg = serial_options(args)
     except ConfigError as e:
-        print("\n".join(f"error: {err}" for err in e.errors), file=out)
-        return EX_USAGE
+        return report(e, out)
     clock = WallClock()
     port = SerialSource(cfg, clock, settings_from="cli")
     try:
         await port.open()
     except SourceLost as e:
-        print(f"error: {e}", file=out)
-        return EX_UNAVAILABLE
+        return report(e, out)
     return port, clock
 
 

@@ -23,6 +23,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol, TextIO
 
+from uwbposed.exits import UnavailableError
 from uwbposed.types import pairs_of
 
 BAR_WIDTH = 30
@@ -41,7 +42,7 @@ class SessionAborted(Exception):
     """The wearer quit, or the input closed. The message says which."""
 
 
-class LinkError(Exception):
+class LinkError(UnavailableError):
     """The port failed or delivered no usable frames. The message says why."""
 
 

@@ -39,6 +39,7 @@ from typing import TYPE_CHECKING, Any
 import structlog
 
 from uwbposed.components.listen import Doorman, fd_limit
+from uwbposed.exits import EX_NOPERM, UnavailableError
 
 if TYPE_CHECKING:
     from uwbposed.service import Service
@@ -56,12 +57,14 @@ BUSY = b'{"ok": false, "error": "busy: too many control connections at once"}\n'
 COMMANDS = ("hover", "land", "resume", "stance", "status", "ui-url")
 
 
-class ControlError(Exception):
-    pass
+class ControlError(UnavailableError):
+    """The control socket cannot be served or reached."""
 
 
 class UntrustedSocket(ControlError):
     """The socket, its directory or the process behind it could be another user's."""
+
+    exit_code = EX_NOPERM
 
 
 def _user_dir() -> Path:

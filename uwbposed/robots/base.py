@@ -35,6 +35,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from uwbposed.backoff import Backoff
 from uwbposed.clock import Clock, Wakeup
+from uwbposed.exits import UnavailableError
 from uwbposed.types import POSTURES, Frame, Posture, check_class_name
 
 log = structlog.get_logger("uwbposed.robot")
@@ -106,7 +107,7 @@ class ActionKind(enum.Enum):
 _STREAM = ActionKind.STREAM
 
 
-class RobotError(Exception):
+class RobotError(UnavailableError):
     """The robot refused a command (it answered, but not ``ok``). The link is still up."""
 
 

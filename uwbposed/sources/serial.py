@@ -40,6 +40,7 @@ import structlog
 from uwbposed.backoff import Backoff
 from uwbposed.clock import Clock
 from uwbposed.config import SerialConfig
+from uwbposed.exits import UnavailableError
 from uwbposed.sources.gate import Gate
 from uwbposed.ticker import Ticker
 from uwbposed.types import Line
@@ -56,8 +57,8 @@ PACE_LAG_S = 0.00002  # a paced read this long after its tick (the float error a
 PACE_STAMP_LEAD_S = 1e-5
 
 
-class SourceLost(ConnectionError):
-    pass
+class SourceLost(UnavailableError, ConnectionError):
+    """The port cannot be opened or read (it is not there, refuses its settings, or went quiet)."""
 
 
 # How the user changes the line settings, named in the error of a port that refuses them: the

@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from uwbposed.exits import DataError
 from uwbposed.features import FeaturePipeline, FeatureSpec
 from uwbposed.model import META_PREFIX, ModelInfo, PostureModel
 from uwbposed.posture import Debouncer, PostureConfig
@@ -57,7 +58,7 @@ DEFAULT_GAP_S = 1.0
 Array = npt.NDArray[np.float32]
 
 
-class EnrollError(ValueError):
+class EnrollError(DataError, ValueError):
     """Recordings that cannot enroll a wearer on this model. The message names them."""
 
 

@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 
+from uwbposed.exits import DataError
 from uwbposed.frames import DEFAULT_RATE_HZ
 from uwbposed.stance import body_floors
 from uwbposed.training import evaluate, export, models
@@ -24,7 +25,7 @@ MIN_AGREEMENT = 0.999
 CHECK_NOISE_M = 0.05
 
 
-class TrainError(Exception):
+class TrainError(DataError):
     """Training could not produce a trustworthy model (message says why)."""
 
 
