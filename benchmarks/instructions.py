@@ -42,8 +42,8 @@ def _counted(fn: Callable[[], object]) -> None:
 
 def _wake(n: int) -> None:
     from uwbposed.clock import VirtualClock, settle
-    from uwbposed.robots.base import PostureMailbox, RobotRunner
     from uwbposed.robots.console import ConsoleConfig, ConsoleRobot
+    from uwbposed.robots.runner import PostureMailbox, RobotRunner
     from uwbposed.types import Posture
 
     async def main() -> None:

@@ -28,7 +28,7 @@ from uwbposed.devtools.standins import StandInTello
 from uwbposed.logs import setup_logging
 from uwbposed.model import DEFAULT_MODEL, ModelStream, PostureModel
 from uwbposed.robots import tello
-from uwbposed.robots.base import PostureMailbox
+from uwbposed.robots.runner import PostureMailbox
 from uwbposed.service import Pipeline, Service
 from uwbposed.sources.serial import SerialLines
 

@@ -20,8 +20,8 @@ from uwbposed.clock import VirtualClock, settle
 from uwbposed.devtools.simulate import Segment, SimOptions, simulate
 from uwbposed.model import PostureModel
 from uwbposed.posture import PostureConfig
-from uwbposed.robots.base import PostureMailbox, RobotRunner
 from uwbposed.robots.console import ConsoleConfig, ConsoleRobot
+from uwbposed.robots.runner import PostureMailbox, RobotRunner
 from uwbposed.sources.tiers import TiersFormat
 from uwbposed.training import chain, evaluate, models, ours
 from uwbposed.training.bags import read_uwblog_recording

@@ -234,8 +234,9 @@ def test_every_float_in_the_config_is_finite_and_every_time_bounded() -> None:
 
     from uwbposed import plugins
     from uwbposed.config import RootConfig
+    from uwbposed.robots.base import Robot
 
-    robots = [plugins.load("uwbposed.robots", n).Config for n in plugins.available("uwbposed.robots")]
+    robots = [plugins.load(plugins.ROBOTS, n, Robot).Config for n in plugins.available(plugins.ROBOTS)]
     todo: list[type] = [RootConfig, *robots]
     seen: set[type] = set()
     unbounded = []

@@ -13,8 +13,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from uwbposed.clock import VirtualClock, WallClock, settle
-from uwbposed.robots.base import PostureMailbox, RobotRunner, bounded
 from uwbposed.robots.console import ConsoleConfig, ConsoleRobot
+from uwbposed.robots.runner import PostureMailbox, RobotRunner, bounded
 from uwbposed.types import Posture
 
 

@@ -24,7 +24,7 @@ from uwbposed.config import ConfigError, parse_config
 from uwbposed.devtools.simulate import truth_from_header
 from uwbposed.devtools.standins import StandInZenohPeer, free_port
 from uwbposed.model import PostureModel
-from uwbposed.robots.base import PostureMailbox, RobotRunner
+from uwbposed.robots.runner import PostureMailbox, RobotRunner
 from uwbposed.robots.turtlebot4 import MAX_ANGULAR_RAD_S, MAX_LINEAR_M_S, TurtleBot4Robot, decode_twist
 from uwbposed.service import Service
 from uwbposed.types import Posture

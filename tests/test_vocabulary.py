@@ -21,8 +21,9 @@ from uwbposed.config import ConfigError, parse_config
 from uwbposed.devtools.simulate import SimOptions, parse_script, simulate, truth_from_header
 from uwbposed.devtools.standins import StandInTello
 from uwbposed.model import PostureModel
-from uwbposed.robots.base import ActionKind, PostureMailbox, RobotRunner
+from uwbposed.robots.base import ActionKind
 from uwbposed.robots.console import ConsoleConfig, ConsoleRobot
+from uwbposed.robots.runner import PostureMailbox, RobotRunner
 from uwbposed.robots.tello import TelloRobot
 from uwbposed.robots.zenoh_posture import ZenohPostureConfig, ZenohPostureRobot
 from uwbposed.service import Service

@@ -11,7 +11,7 @@ import pytest
 from tests.test_turtlebot4 import FAST_RECONNECT, bus, eventually, free_port
 from uwbposed.clock import VirtualClock
 from uwbposed.config import ConfigError, parse_config
-from uwbposed.robots.base import PostureMailbox, RobotRunner
+from uwbposed.robots.runner import PostureMailbox, RobotRunner
 from uwbposed.robots.zenoh_posture import ZenohPostureRobot
 from uwbposed.types import POSTURES, Posture
 

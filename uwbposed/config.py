@@ -20,6 +20,7 @@ from uwbposed.exits import EX_CONFIG, EX_USAGE, UwbposedError
 from uwbposed.frames import DEFAULT_RATE_HZ, DEFAULT_STALE_S
 from uwbposed.posture import PostureConfig
 from uwbposed.robots.base import Robot, RobotConfig
+from uwbposed.sources.base import LineFormat, LineFormatConfig
 from uwbposed.types import MAX_NODES, NODE_ID_MAX
 from uwbposed.zenoh_session import ZenohConfig, check_chunk
 
@@ -60,20 +61,71 @@ class _Strict(BaseModel):
 STOPBITS = (1, 1.5, 2)
 
 
+DEFAULT_FORMAT = "tiers"
+# Options of the tiers format that a source may give beside `format:` (source.serial.max_m); a
+# format whose Config lacks one refuses it, naming the field.
+FORMAT_SHORTHANDS = ("min_m", "max_m", "max_one_way_diff_m")
+
+
+def format_spec(spec: str | dict[str, Any] | None, where: str,
+                shorthands: dict[str, Any] | None = None) -> tuple[type[LineFormat], LineFormatConfig]:
+    """A line format's class and its validated Config from ``spec``: a plugin name, or a mapping
+    ``{name: NAME, option: value, ...}`` (None: the default format); ``shorthands``: options
+    given beside the spec (``where``'s siblings). ConfigError names each mistake under ``where``."""
+    spec = DEFAULT_FORMAT if spec is None else spec
+    if isinstance(spec, str):
+        name, options = spec, {}
+    elif isinstance(spec, dict) and isinstance(spec.get("name"), str):
+        name, options = spec["name"], {k: v for k, v in spec.items() if k != "name"}
+    else:
+        raise ConfigError([f"{where}: a line format is a name (e.g. {DEFAULT_FORMAT}) or a mapping with a 'name' "
+                           "and the format's options"])
+    try:
+        cls = plugins.load(plugins.SOURCES, name, LineFormat)
+    except plugins.PluginError as e:
+        raise ConfigError([f"{where}: {e}"]) from None
+    errors = []
+    parent = where.rpartition(".")[0]
+    given = shorthands or {}
+    for key in given:
+        if key not in cls.Config.model_fields:
+            errors.append(f"{parent + '.' if parent else ''}{key}: the {name} format has no option {key} (its options: "
+                          f"{', '.join(cls.Config.model_fields) or 'none'})")
+        elif key in options:
+            errors.append(f"{parent + '.' if parent else ''}{key}: given twice, here and in {where}")
+    if errors:
+        raise ConfigError(errors)
+    try:
+        return cls, cls.Config.model_validate({**given, **options})
+    except ValidationError as e:
+        # Options given beside the name only: the errors are where they were written.
+        at = f"{parent}." if isinstance(spec, str) and parent else f"{where}."
+        raise ConfigError(_errors(e, at)) from None
+
+
 class _RangeSourceConfig(_Strict):
-    """What every source of ranging lines shares: the line format and the plausible distances."""
+    """What every source of ranging lines shares: the line format, with its options."""
 
-    format: str = "tiers"
-    max_m: float = Field(20.0, gt=0)
-    min_m: float = Field(0.05, ge=0)
-    max_one_way_diff_m: float = Field(
-        1.0, gt=0, description="a pair's two one-way distances further apart than this are not averaged (m)")
+    format: str | dict[str, Any] = Field(
+        DEFAULT_FORMAT, description="the line format: a uwbposed.sources plugin's name, or {name: NAME, "
+        "option: value, ...} (docs/formats.md)")
+    max_m: float | None = Field(None, gt=0, description="the tiers format's max_m (m)")
+    min_m: float | None = Field(None, ge=0, description="the tiers format's min_m (m)")
+    max_one_way_diff_m: float | None = Field(
+        None, gt=0, description="the tiers format's max_one_way_diff_m: a pair's two one-way distances further "
+        "apart than this are not averaged (m)")
 
-    @model_validator(mode="after")
-    def _range_order(self) -> _RangeSourceConfig:
-        if self.min_m >= self.max_m:
-            raise ValueError(f"min_m ({self.min_m:g}) must be below max_m ({self.max_m:g})")
-        return self
+    def format_spec(self, where: str = "format") -> tuple[type[LineFormat], LineFormatConfig]:
+        """The line format's class and validated Config (:func:`format_spec`); ``where``: this
+        source's ``format`` field, for the errors."""
+        given = {k: getattr(self, k) for k in FORMAT_SHORTHANDS if getattr(self, k) is not None}
+        return format_spec(self.format, where, given)
+
+    def line_format(self) -> LineFormat:
+        """A new parser of this source's lines (ConfigError if its format cannot be made)."""
+        cls, cfg = self.format_spec()
+        fmt: LineFormat = cls(cfg)
+        return fmt
 
 
 def _device_path(v: str) -> str:
@@ -158,15 +210,46 @@ def serial_options(args: Any) -> SerialConfig:
     ``--port``, ``--baudrate``, ``--bytesize``, ``--parity``, ``--stopbits``, ``--gate-port``);
     ConfigError naming the option of each mistake."""
     data = {"port": args.port, "baudrate": args.baudrate, "bytesize": args.bytesize, "parity": args.parity,
-            "stopbits": args.stopbits, "gate": {"port": args.gate_port} if args.gate_port else None}
+            "stopbits": args.stopbits, "gate": {"port": args.gate_port} if args.gate_port else None,
+            "format": format_option(getattr(args, "format", None))}
     try:
-        return SerialConfig.model_validate(data)
+        cfg = SerialConfig.model_validate(data)
+        cfg.format_spec("--format")
+        return cfg
+    except ConfigError as e:
+        raise OptionsError(e.errors) from None
     except ValidationError as e:
         errors = []
         for err in _errors(e):  # "gate.port: message" -> "--gate-port: message"
             path, sep, msg = err.partition(": ")
             errors.append(f"--{path.replace('.', '-').replace('_', '-')}{sep}{msg}" if sep else err)
         raise OptionsError(errors) from None
+
+
+def format_option(text: str | None) -> str | dict[str, Any]:
+    """A command line's ``--format``: a format's name, or a YAML mapping of its name and options
+    (``--format '{name: csv, unit: cm}'``); the default format if None."""
+    if text is None:
+        return DEFAULT_FORMAT
+    if not text.lstrip().startswith("{"):
+        return text
+    try:
+        value = yaml.safe_load(text)
+    except yaml.YAMLError:
+        value = None
+    if not isinstance(value, dict):
+        raise OptionsError([f"--format: {text!r} is neither a format's name nor a mapping {{name: NAME, ...}}"])
+    return value
+
+
+def line_format_option(text: str | None) -> LineFormat:
+    """A parser of the lines a command line's ``--format`` names; OptionsError if it cannot be."""
+    try:
+        cls, cfg = format_spec(format_option(text), "--format")
+    except ConfigError as e:
+        raise OptionsError(e.errors) from None
+    fmt: LineFormat = cls(cfg)
+    return fmt
 
 
 class ReplaySourceConfig(_RangeSourceConfig):
@@ -341,6 +424,14 @@ class Config:
         from uwbposed.model import DEFAULT_MODEL
 
         d = self.root.model_dump(mode="json")
+        for key in ("serial", "replay"):
+            src = getattr(self.root.source, key)
+            if src is not None:  # the format with every option, its own and its defaults
+                _, fmt = src.format_spec(f"source.{key}.format")
+                name = src.format if isinstance(src.format, str) else src.format["name"]
+                d["source"][key]["format"] = {"name": name, **fmt.model_dump(mode="json")}
+                for short in FORMAT_SHORTHANDS:
+                    d["source"][key].pop(short, None)
         d["model"] = str(model.path if model is not None else self.root.model or DEFAULT_MODEL)
         if model is not None and self.root.nodes is None:
             d["nodes"] = list(model.nodes)
@@ -457,7 +548,7 @@ def parse_config(data: Any, base_dir: Path | None = None, path: Path | None = No
             errors.append(f"robots.{i}.type: a robot needs a 'type' (e.g. console, tello, turtlebot4, zenoh)")
             continue
         try:
-            cls = plugins.load(plugins.ROBOTS, entry["type"])
+            cls = plugins.load(plugins.ROBOTS, entry["type"], Robot)
         except plugins.PluginError as e:
             errors.append(f"robots.{i}.type: {e}")
             continue
@@ -480,7 +571,7 @@ def parse_config(data: Any, base_dir: Path | None = None, path: Path | None = No
         if root is not None and cfg.stall_s < root.posture.gap_s:
             # Else a gap between the two would end the fail-safe on the debouncer's old votes.
             errors.append(f"robots.{i}.stall_s: must be at least posture.gap_s ({root.posture.gap_s} s)")
-        if root is not None and root.source.zenoh is not None and _republishes(cfg, root.source.zenoh):
+        if root is not None and root.source.zenoh is not None and _republishes(cls, cfg, root.source.zenoh):
             errors.append(f"robots.{i}: would publish as {root.source.zenoh.wearer!r}, whom source.zenoh "
                           "follows (a loop); give it a wearer: of its own")
         robots.append((cls, cfg))
@@ -497,9 +588,9 @@ def parse_config(data: Any, base_dir: Path | None = None, path: Path | None = No
         src = getattr(root.source, key)
         if src is not None:
             try:
-                plugins.load(plugins.SOURCES, src.format)
-            except plugins.PluginError as e:
-                errors.append(f"source.{key}.format: {e}")
+                src.format_spec(f"source.{key}.format")
+            except ConfigError as e:
+                errors.extend(e.errors)
     if root.model is not None and not _is_file(root.model):
         errors.append(f"model: no such model file {root.model}")
     if root.source.replay is not None and not _is_file(root.source.replay.file):
@@ -509,12 +600,13 @@ def parse_config(data: Any, base_dir: Path | None = None, path: Path | None = No
     return Config(root, robots, path)
 
 
-def _republishes(cfg: RobotConfig, remote: ZenohSourceConfig) -> bool:
-    """Whether a ``zenoh`` robot would publish as the wearer the source follows, or on its key."""
-    if cfg.type != "zenoh" or remote.wearer is None:
+def _republishes(cls: type[Robot], cfg: RobotConfig, remote: ZenohSourceConfig) -> bool:
+    """Whether a robot would publish on a key of the wearer the source follows (Robot.publishes;
+    the daemon's wearer is the one it follows)."""
+    if remote.wearer is None:
         return False
-    wearer = getattr(cfg, "wearer", None) or remote.wearer  # a robot's wearer defaults to the root's
-    return wearer == remote.wearer or getattr(cfg, "key", None) == wearer_key(remote.wearer, "posture")
+    theirs = {wearer_key(remote.wearer, kind) for kind in ("posture", "ranges", "alive")}
+    return bool(cls.publishes(cfg, remote.wearer) & theirs)
 
 
 

@@ -51,6 +51,7 @@ class ModelError(UwbposedError):
     it)."""
 
     exit_code = EX_CONFIG
+    prefix = "error: model"
 
 
 class ModelNotFound(ModelError):

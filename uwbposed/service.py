@@ -22,15 +22,16 @@ from typing import IO, TYPE_CHECKING, Any
 
 import structlog
 
-from uwbposed import __version__, plugins
+from uwbposed import __version__
 from uwbposed.clock import Clock, VirtualClock, WallClock, settle
-from uwbposed.config import Config, ConfigError
+from uwbposed.config import Config, ConfigError, line_format_option
 from uwbposed.frames import FrameAssembler
 from uwbposed.model import PostureModel, check_nodes, resolve_wearer
 from uwbposed.posture import Debouncer
-from uwbposed.robots.base import PostureMailbox, Robot, RobotConfig, RobotRunner, known_classes, manoeuvre_classes
+from uwbposed.robots.base import Robot, RobotConfig, known_classes
+from uwbposed.robots.runner import PostureMailbox, RobotRunner, manoeuvre_classes
 from uwbposed.signals import exit_now, on_stop_signals
-from uwbposed.sources.base import LineFormat, LineFormatConfig
+from uwbposed.sources.base import LineFormat
 from uwbposed.sources.zenoh import Lost, ZenohSource
 from uwbposed.types import Frame, Line, LineBlock, Posture, Prediction, RangeSample
 from uwbposed.uwblog import open_uwblog
@@ -56,13 +57,6 @@ FrameListener = Callable[[Frame, Prediction | None, Posture | None], None]
 Component = Callable[["Service"], Coroutine[Any, Any, None]]
 """A long-running part started with the service (notify, control socket, web UI): it runs until
 cancelled at shutdown, after the robots were sent their safe state."""
-
-
-def make_format(name: str, **options: Any) -> LineFormat:
-    cls = plugins.load(plugins.SOURCES, name)
-    cfg: LineFormatConfig = cls.Config(**options)
-    fmt: LineFormat = cls(cfg)
-    return fmt
 
 
 class JsonlSink:
@@ -269,8 +263,7 @@ class Service:
         nodes = model.info.nodes if model else tuple(root.nodes or (2, 3, 4, 5, 6))
         src = root.source.serial or root.source.replay
         # A Zenoh source brings no lines: the default format stands in, its counters left at 0.
-        fmt = (make_format(src.format, min_m=src.min_m, max_m=src.max_m, max_one_way_diff_m=src.max_one_way_diff_m)
-               if src is not None else make_format("tiers"))
+        fmt = src.line_format() if src is not None else line_format_option(None)
         self.pipeline = Pipeline(fmt, model, nodes, root.frames.rate_hz, root.frames.stale_s,
                                  Debouncer(root.posture, model.info.min_confidence if model else None), self.clock)
         # config wearer:, else the name a per-wearer model was enrolled for (uwbposed enroll)
@@ -362,10 +355,8 @@ class Service:
             for listener in self.command_listeners:
                 listener(now, name, command)
 
-        if getattr(rcfg, "wearer", "") is None and self.pipeline.wearer is not None:
-            rcfg = rcfg.model_copy(update={"wearer": self.pipeline.wearer})  # the posture stream names them
         try:
-            robot = cls(rcfg, emit)
+            robot = cls(cls.configure(rcfg, self.pipeline.wearer), emit)
         except Exception as e:  # noqa: BLE001 - one bad plugin is reported, the rest run
             self.failed_robots[name] = f"{type(e).__name__}: {e}"
             log.error("robot_failed_to_start", robot=name, error=self.failed_robots[name])
@@ -461,7 +452,7 @@ class Service:
             for r in self.runners
         }
         # Every wearer whose liveliness token a Zenoh session of this daemon sees.
-        seen = {w for r in robots.values() for w in r.get("wearers_seen", ())}
+        seen = {w for r in self.runners for w in r.robot.wearers()}
         if self.remote is not None:
             seen |= self.remote.wearers_seen
         return {

@@ -26,7 +26,7 @@ import structlog
 from pydantic import Field, field_validator
 
 from uwbposed.bus import ALIVE_ANY, RangesEncoder, alive_wearer, encode_posture, wearer_key
-from uwbposed.robots.base import ActionKind, Robot
+from uwbposed.robots.base import ActionKind, Robot, RobotConfig
 from uwbposed.types import Frame, Posture
 from uwbposed.zenoh_session import ZenohLink, ZenohRobotConfig, check_chunk, check_key
 
@@ -76,6 +76,25 @@ class ZenohPostureRobot(Robot):
     @classmethod
     def default_mapping(cls, classes: Sequence[str]) -> dict[str, str]:
         return {c: c for c in classes}
+
+    @classmethod
+    def configure(cls, config: RobotConfig, wearer: str | None) -> RobotConfig:
+        # The posture stream names the daemon's wearer unless the robot names its own.
+        if isinstance(config, ZenohPostureConfig) and config.wearer is None and wearer is not None:
+            return config.model_copy(update={"wearer": wearer})
+        return config
+
+    @classmethod
+    def publishes(cls, config: RobotConfig, wearer: str | None) -> set[str]:
+        cfg = cls.configure(config, wearer)
+        assert isinstance(cfg, ZenohPostureConfig)
+        keys = {cfg.posture_key}
+        if cfg.wearer:
+            keys |= {wearer_key(cfg.wearer, "alive"), *([wearer_key(cfg.wearer, "ranges")] if cfg.ranges else [])}
+        return keys
+
+    def wearers(self) -> set[str]:
+        return set(self.wearers_seen)
 
     def __init__(self, config: ZenohPostureConfig, emit: Callable[[str], None]) -> None:
         super().__init__(config, emit)

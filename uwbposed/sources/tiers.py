@@ -28,7 +28,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 import numpy.typing as npt
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from uwbposed.sources.base import LineFormat, LineFormatConfig
 from uwbposed.types import Line, LineBlock, RangeSample, SampleBlock, byte_rows
@@ -48,6 +48,12 @@ class TiersConfig(LineFormatConfig):
     max_m: float = Field(20.0, gt=0.0, description="distances above this are bogus (m)")
     max_one_way_diff_m: float = Field(
         1.0, gt=0.0, description="a pair's two one-way distances further apart than this are not averaged (m)")
+
+    @model_validator(mode="after")
+    def _range_order(self) -> TiersConfig:
+        if self.min_m >= self.max_m:
+            raise ValueError(f"min_m ({self.min_m:g}) must be below max_m ({self.max_m:g})")
+        return self
 
 
 class TiersFormat(LineFormat):
