@@ -21,7 +21,7 @@ from typing import Any
 
 import structlog
 
-from uwbposed.backoff import Backoff
+from uwbposed.backoff import Backoff, Reconnect
 from uwbposed.clock import Clock, Wakeup
 from uwbposed.robots.base import ActionKind, Robot, RobotConfig, RobotError, known_classes
 from uwbposed.types import Posture
@@ -171,7 +171,10 @@ class RobotRunner:
         self._safe = cls.SAFE_ACTION
         self._working = clock.working  # what a command that waits is under (bounded)
         self.stats = RunnerStats()
-        self._backoff = Backoff(self.config.reconnect_min_s, self.config.reconnect_max_s)
+        self._reconnect = Reconnect(log, "robot", Backoff(self.config.reconnect_min_s, self.config.reconnect_max_s),
+                                    fields={"robot": robot.name},
+                                    names={"lost": "robot_connect_failed", "retry": "robot_connect_failed",
+                                           "still_lost": "robot_still_unreachable", "back": None})
         self._period = 1.0 / self.config.rate_hz
         self._action: str | None = None  # the action last entered
         self._stall_since: float | None = None
@@ -352,22 +355,16 @@ class RobotRunner:
                 async with asyncio.timeout(self.config.command_timeout_s):
                     await self.robot.connect()
         except Exception as e:  # noqa: BLE001 - whatever a backend raises, it is retried with backoff
-            first = self._backoff.failures == 0
-            delay = self._backoff.next_delay()
             msg = self._describe(e, "connect", self.config.command_timeout_s)
-            expected = isinstance(e, (OSError, TimeoutError, ConnectionError))
-            report = self._log.warning if first else self._log.debug
-            if not expected:
-                report = self._log.exception
-            report("robot_connect_failed", error=msg, retry_in_s=round(delay, 2))
+            # Anything but a link that is not there is a backend's bug: logged with its traceback.
+            delay = self._reconnect.failed(msg, exc_info=not isinstance(e, (OSError, TimeoutError, ConnectionError)))
             self.stats.last_error = msg
             await self._close()
             self.first_attempt.set()
             await self._sleep_or_stop(delay)
             return False
-        if self._backoff.failures:
+        if self._reconnect.succeeded():
             self.stats.reconnects += 1
-        self._backoff.reset()
         self.stats.connected = True
         self._log.info("robot_connected")
         self.first_attempt.set()

@@ -37,7 +37,7 @@ from typing import Any, Literal
 
 import structlog
 
-from uwbposed.backoff import Backoff
+from uwbposed.backoff import Backoff, Reconnect
 from uwbposed.clock import Clock
 from uwbposed.config import SerialConfig
 from uwbposed.exits import UnavailableError
@@ -414,14 +414,17 @@ async def serial_forever(
     """Lines from the port (and its gate: SerialSource), reopening them with backoff whenever
     either fails or vanishes; ``pace_hz`` as for SerialLines; ``state`` kept up to date.
 
-    One WARNING when the source is lost, DEBUG while retrying, one INFO when it is back.
-    ``on_open`` runs each time the port is (re)opened, before its first line: the pipeline
-    forgets the values it had, so no frame mixes ranges from before and after the gap.
+    The reports are :class:`~uwbposed.backoff.Reconnect`'s: ``source_lost`` (WARNING), DEBUG
+    retries with a ``source_still_lost`` reminder at growing intervals, ``source_back`` once
+    lines flow again (an open port that stays silent is not back). A device path that is not
+    there is named as such. ``on_open`` runs each time the port is (re)opened, before its first
+    line: the pipeline forgets the values it had, so no frame mixes ranges from before and after
+    the gap.
     """
-    backoff = Backoff(config.reconnect_min_s, config.reconnect_max_s)
-    lost_since: float | None = None
-    first = True
     gate = config.gate.port if config.gate is not None else None
+    reconnect = Reconnect(log, "source", Backoff(config.reconnect_min_s, config.reconnect_max_s),
+                          fields={"port": config.port, "gate": gate})
+    first = True
     while not stop.is_set():
         port = SerialSource(config, clock, pace_hz)
         if state is not None:
@@ -436,28 +439,30 @@ async def serial_forever(
             async for lines in port.chunks():
                 # Back means data again, not just an open port: a reopened port that stays
                 # silent (radio unpowered) must not log "back" at every retry.
-                if lost_since is not None:
-                    log.info("source_back", port=config.port, down_s=round(clock.now() - lost_since, 2),
-                             attempts=backoff.failures)
-                    lost_since = None
-                    if state is not None:
-                        state.fault = None
-                backoff.reset()
+                if reconnect.succeeded() and state is not None:
+                    state.fault = None
                 yield lines
         except (SourceLost, OSError) as e:
             # OSError too: a port that vanishes between open and the first read (or a byte
             # written to an unplugged gate) fails there, not in chunks().
+            reason = absent_device(config.port) or (f"gate: {absent_device(gate)}" if absent_device(gate) else str(e))
             if state is not None:
-                state.fault = str(e)
-            if lost_since is None:
-                lost_since = clock.now()
-                log.warning("source_lost", port=config.port, gate=gate, error=str(e))
-            else:
-                log.debug("source_retry", port=config.port, gate=gate, error=str(e))
+                state.fault = reason
+            delay = reconnect.failed(reason)
+        else:
+            delay = reconnect.failed(f"{config.port} closed")
         finally:
             await port.close()
         if stop.is_set():
             break
         with contextlib.suppress(TimeoutError):
-            async with asyncio.timeout(backoff.next_delay()):
+            async with asyncio.timeout(delay):
                 await stop.wait()
+
+
+def absent_device(port: str | None) -> str | None:
+    """What to tell the user when a device path is not there, and where to look (None: it is
+    there, or is no local path)."""
+    if port is not None and port.startswith("/") and not os.path.exists(port):
+        return f"waiting for {port} (not present): check the cable or the udev rule"
+    return None

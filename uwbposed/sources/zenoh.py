@@ -25,7 +25,7 @@ from typing import Any, NamedTuple
 
 import structlog
 
-from uwbposed.backoff import Backoff
+from uwbposed.backoff import Backoff, Reconnect
 from uwbposed.bus import (
     ALIVE_ANY,
     MAX_POSTURE_BYTES,
@@ -83,7 +83,10 @@ class ZenohSource:
         """What the wearer sends, until ``stop``; the session is reopened with backoff whenever it
         fails or loses every peer (one WARNING, then DEBUG while retrying)."""
         cfg = self.config
-        backoff = Backoff(cfg.reconnect_min_s, cfg.reconnect_max_s)
+        reconnect = Reconnect(log, "zenoh_source", Backoff(cfg.reconnect_min_s, cfg.reconnect_max_s),
+                              fields={"wearer": self.wearer},
+                              names={"lost": "zenoh_source_connect_failed", "retry": "zenoh_source_connect_failed",
+                                     "back": None})
         handler = self._on_posture if self.take == "posture" else self._on_ranges
         max_bytes = MAX_POSTURE_BYTES if self.take == "posture" else MAX_RANGES_BYTES
         while not stop.is_set():
@@ -91,12 +94,12 @@ class ZenohSource:
                 await self.link.open(subscribe={self.key: handler}, max_bytes=max_bytes,
                                      watch={ALIVE_ANY: self._on_alive})
             except ConnectionError as e:
-                report = log.warning if backoff.failures == 0 else log.debug
-                report("zenoh_source_connect_failed", wearer=self.wearer, error=str(e))
+                delay = reconnect.failed(str(e))
                 await self.link.close()
             else:
                 log.info("zenoh_source_open", wearer=self.wearer, take=self.take, key=self.key, peers=self.link.peers())
-                backoff.reset()
+                reconnect.succeeded()
+                delay = reconnect.backoff.next_delay()
                 try:
                     async for event in self._until_lost(stop):
                         yield event
@@ -107,7 +110,7 @@ class ZenohSource:
                 if not stop.is_set():
                     log.warning("zenoh_source_lost", wearer=self.wearer)
             with contextlib.suppress(TimeoutError):
-                async with asyncio.timeout(backoff.next_delay()):
+                async with asyncio.timeout(delay):
                     await stop.wait()
 
     async def _until_lost(self, stop: asyncio.Event) -> AsyncIterator[Event]:
