@@ -56,6 +56,12 @@ def cmd_check_config(args: argparse.Namespace) -> int:
 
     cfg = load_config(args.config, replay=args.replay)
     service = _service(cfg)  # the model contract and the replay checks, without opening anything
+    serial = cfg.root.source.serial
+    for field, port in (("source.serial.port", serial and serial.port),
+                        ("source.serial.gate.port", serial and serial.gate and serial.gate.port)):
+        if port and port.startswith("/") and not Path(port).exists():
+            print(f"warning: {field}: {port} is not present now; `run` waits for it (check the cable or the udev "
+                  "rule, systemd/99-uwb-listener.rules)", file=sys.stderr)
     if unmapped := service.unmapped_classes():
         print(f"warning: no robot maps the model's class(es) {', '.join(unmapped)}: they hold every robot still "
               "(map them in a robot's mapping:)", file=sys.stderr)
