@@ -8,7 +8,7 @@ STAMP := $(VENV)/.installed
 
 # Everything: the daemon, the train extra (scikit-learn, skl2onnx, matplotlib, ...) and the dev
 # tools. A Pi that only runs the daemon needs `pip install .` (see the README).
-$(STAMP): pyproject.toml setup.py
+$(STAMP): pyproject.toml setup.py $(wildcard plugins/*/pyproject.toml)
 	@echo "make: setting up $(VENV) (the first time takes a minute or two; pip's own output is hidden)"
 	@echo "make: [1/4] creating the virtual environment with $(PY)"
 	@$(PY) -m venv $(VENV)
@@ -16,8 +16,8 @@ $(STAMP): pyproject.toml setup.py
 	@$(BIN)/pip install -q --upgrade pip
 	@echo "make: [3/4] installing uwbposed from this checkout (editable) with its train and dev extras"
 	@$(BIN)/pip install -q -e '.[dev]'
-	@echo "make: [4/4] installing the example plugin (plugins/uwbposed-udpjson)"
-	@$(BIN)/pip install -q -e plugins/uwbposed-udpjson
+	@echo "make: [4/4] installing the example plugins (plugins/uwbposed-udpjson, plugins/uwbposed-csvranges)"
+	@$(BIN)/pip install -q -e plugins/uwbposed-udpjson -e plugins/uwbposed-csvranges
 	@touch $(STAMP)
 	@echo "make: $(VENV) is ready ($$($(BIN)/uwbposed --version))"
 

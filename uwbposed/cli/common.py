@@ -106,6 +106,9 @@ def add_serial_args(p: argparse.ArgumentParser, required: bool,
     p.add_argument("--parity", default=f["parity"].default, choices=get_args(f["parity"].annotation),
                    help="N none, E even, O odd, M mark, S space")
     p.add_argument("--stopbits", type=float, default=f["stopbits"].default, choices=STOPBITS, help="stop bits")
+    p.add_argument("--format", default=None, metavar="FORMAT",
+                   help="the listener's line format: a uwbposed.sources plugin's name, or "
+                        "'{name: NAME, option: value}' (default: tiers); written in each recording's header")
     p.add_argument("--gate-port", default=None,
                    help="node 1's serial device, fed 's' before every ranging cycle (the TIERS ToF firmware); "
                         "its line settings are the ones above (default: none)")

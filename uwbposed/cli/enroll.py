@@ -41,7 +41,7 @@ def cmd_enroll(args: argparse.Namespace) -> int:
         return EX_USAGE
     from uwbposed.commands.enroll import enroll_from_files
 
-    return enroll_from_files(args.base, args.recordings, args.output, args.wearer, sys.stderr)
+    return enroll_from_files(args.base, args.recordings, args.output, args.wearer, sys.stderr, args.format)
 
 
 def cmd_evaluate_enrollment(args: argparse.Namespace) -> int:

@@ -30,6 +30,10 @@ def add_commands(sub: Any) -> None:
                         "the source) (default: no robots, the bundled model)")
     p.add_argument("--model", type=Path, default=None, help="ONNX model (default: the config's, else the bundled one)")
     p.add_argument("--no-model", action="store_true", help="frames only, no classifier")
+    p.add_argument("--format", default=None, metavar="FORMAT",
+                   help="the recording's line format: a uwbposed.sources plugin's name, or '{name: NAME, option: "
+                        "value}' (default: the recording's # format: header, else the config's source format, "
+                        "else tiers)")
     p.add_argument("--speed", type=speed, default=None,
                    help="1 = real time, 0 = as fast as possible (default 0; 1 with --ui)")
     p.add_argument("--jsonl", default=None, metavar="FILE",
@@ -41,17 +45,26 @@ def add_commands(sub: Any) -> None:
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    from uwbposed.config import RefusedRun, parse_config
+    from uwbposed.config import ConfigError, OptionsError, RefusedRun, format_option, parse_config
     from uwbposed.model import PostureModel
     from uwbposed.service import Service
     from uwbposed.uwblog import open_uwblog
 
     try:
-        open_uwblog(args.log)  # a file that is no .uwblog: UwblogError
+        header = open_uwblog(args.log).header  # a file that is no .uwblog: UwblogError
     except OSError as e:
         print(f"error: {e}", file=sys.stderr)
         return EX_NOINPUT
     cfg = load_config(args.config, replay=args.log) if args.config else parse_config({}, replay=args.log)
+    spec = args.format or header.get("format")
+    if spec is not None:  # the recording's own format, over the config's
+        src = cfg.root.source.serial or cfg.root.source.replay
+        if src is not None:
+            src.format = format_option(spec)
+            try:
+                src.format_spec("--format" if args.format else f"{args.log}: # format")
+            except ConfigError as e:
+                raise OptionsError(e.errors) from None
     ui_cfg = None
     if args.ui is not None:
         from pydantic import ValidationError

@@ -48,9 +48,9 @@ def cmd_dataset_import(args: argparse.Namespace) -> int:
                 logs = sorted(p.rglob("*.uwblog"))
                 if not logs:
                     raise FileNotFoundError(f"{p}: no <wearer>/<posture>/ bags and no .uwblog files")
-                recordings += [read_uwblog_recording(f) for f in logs]
+                recordings += [read_uwblog_recording(f, fmt=args.format) for f in logs]
             elif p.is_file():
-                recordings.append(read_uwblog_recording(p))
+                recordings.append(read_uwblog_recording(p, fmt=args.format))
             else:
                 raise FileNotFoundError(f"{p}: no such file or folder")
         ds = frames_dataset(recordings, args.nodes, args.rate)
@@ -73,7 +73,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     from uwbposed.training import train
 
     try:
-        ds, source = train.load_data(args.data, args.nodes, args.rate)
+        ds, source = train.load_data(args.data, args.nodes, args.rate, args.format)
         evaluation = json.loads(Path(args.report).read_text()) if args.report else None
         result = train.train(
             ds,
@@ -117,7 +117,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     try:
         for name in names:
             models.get(name)
-        ds, source = train.load_data(args.data, args.nodes, args.rate)
+        ds, source = train.load_data(args.data, args.nodes, args.rate, args.format)
         results = evaluate.evaluate(ds, cfg, log=lambda s: print(s, file=sys.stderr))
     except (OSError, ValueError) as exc:
         _err(str(exc))
@@ -152,6 +152,9 @@ def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
     imp.add_argument("--output", "-o", required=True, help="the .npz to write")
     imp.add_argument("--nodes", type=_nodes, default=BODY_NODES, help=f"node ids (default {body})")
     imp.add_argument("--rate", type=rate_hz, default=DEFAULT_RATE_HZ, help="frame rate in Hz (default 15)")
+    imp.add_argument("--format", default=None, metavar="FORMAT",
+                    help="the line format of .uwblog recordings: a uwbposed.sources plugin's name, or "
+                         "'{name: NAME, option: value}' (default: each recording's # format: header, else tiers)")
     imp.set_defaults(func=cmd_dataset_import)
 
     tr = sub.add_parser(
@@ -166,6 +169,9 @@ def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
     tr.add_argument("--model", default="ours", choices=list(REGISTRY), help="which model (default ours)")
     tr.add_argument("--nodes", type=_nodes, default=None, help=f"node ids (default {body})")
     tr.add_argument("--rate", type=rate_hz, default=DEFAULT_RATE_HZ, help="frame rate in Hz (default 15)")
+    tr.add_argument("--format", default=None, metavar="FORMAT",
+                    help="the line format of .uwblog recordings: a uwbposed.sources plugin's name, or "
+                         "'{name: NAME, option: value}' (default: each recording's # format: header, else tiers)")
     tr.add_argument("--seed", type=int, default=0, help="random seed")
     tr.add_argument("--source", default=None,
                     help="provenance text for the metadata and card (default: what --data names)")
@@ -193,6 +199,9 @@ def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
     ev.add_argument("--quick", action="store_true", help="fewer grid points, noise levels, latency frames")
     ev.add_argument("--nodes", type=_nodes, default=None, help=f"node ids (default {body})")
     ev.add_argument("--rate", type=rate_hz, default=DEFAULT_RATE_HZ, help="frame rate in Hz (default 15)")
+    ev.add_argument("--format", default=None, metavar="FORMAT",
+                    help="the line format of .uwblog recordings: a uwbposed.sources plugin's name, or "
+                         "'{name: NAME, option: value}' (default: each recording's # format: header, else tiers)")
     ev.add_argument("--seed", type=int, default=0, help="random seed")
     ev.add_argument("--jobs", type=int, default=2, help="parallel worker processes (default 2)")
     ev.add_argument("--no-noise", action="store_true", help="skip the noise-robustness section")

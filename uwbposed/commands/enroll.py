@@ -27,7 +27,7 @@ from uwbposed.exits import EX_DATAERR, EX_NOINPUT, EX_USAGE, exit_code, report
 # ---- enrolling from recordings ------------------------------------------------------------------
 
 
-def _read_recordings(paths: Sequence[Path]) -> tuple[list[Any], set[str]]:
+def _read_recordings(paths: Sequence[Path], fmt: str | None = None) -> tuple[list[Any], set[str]]:
     """The recordings and the wearer names their headers give. Raises UwblogError or OSError
     for a file that cannot be read, ValueError naming every file without a posture label."""
     from uwbposed.training.bags import read_uwblog_recording
@@ -39,7 +39,7 @@ def _read_recordings(paths: Sequence[Path]) -> tuple[list[Any], set[str]]:
         if header.get("wearer"):
             wearers.add(header["wearer"])
         try:
-            recordings.append(read_uwblog_recording(p, wearer=header.get("wearer") or "wearer"))
+            recordings.append(read_uwblog_recording(p, wearer=header.get("wearer") or "wearer", fmt=fmt))
         except UwblogError:
             raise
         except ValueError as e:  # no label, or a label that cannot be a class name
@@ -49,7 +49,8 @@ def _read_recordings(paths: Sequence[Path]) -> tuple[list[Any], set[str]]:
     return recordings, wearers
 
 
-def enroll_from_files(base: Path | None, paths: Sequence[Path], output: Path, wearer: str | None, out: TextIO) -> int:
+def enroll_from_files(base: Path | None, paths: Sequence[Path], output: Path, wearer: str | None, out: TextIO,
+                      fmt: str | None = None) -> int:
     from uwbposed.model import ModelError
     from uwbposed.training.enrollment import EnrollError, enroll
     from uwbposed.uwblog import UwblogError
@@ -59,7 +60,7 @@ def enroll_from_files(base: Path | None, paths: Sequence[Path], output: Path, we
         print(f"error: no such recording: {', '.join(missing)}", file=out)
         return EX_NOINPUT
     try:
-        recordings, named = _read_recordings(paths)
+        recordings, named = _read_recordings(paths, fmt)
     except UwblogError as e:
         return report(e, out)
     except ValueError as e:  # no label, or a label that cannot be a class name

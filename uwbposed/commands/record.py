@@ -12,7 +12,6 @@ from uwbposed.config import ConfigError, serial_options
 from uwbposed.exits import EX_CANTCREAT, EX_IOERR, EX_USAGE, report
 from uwbposed.signals import on_stop_signals
 from uwbposed.sources.serial import SerialSource, SourceLost
-from uwbposed.sources.tiers import TiersFormat
 from uwbposed.types import check_class_name
 from uwbposed.uwblog import UwblogWriter, header_problem
 
@@ -38,6 +37,8 @@ async def open_serial(args: argparse.Namespace, out: TextIO) -> tuple[SerialSour
 async def record(args: argparse.Namespace, out: TextIO | None = None) -> int:
     out = out or sys.stderr  # (looked up now: the one of the call, not of the import)
     header = {"port": args.port}
+    if getattr(args, "format", None):
+        header["format"] = args.format  # how replay, train and enroll read the lines again
     if args.gate_port:
         header["gate"] = args.gate_port
     if args.label:
@@ -64,7 +65,7 @@ async def record(args: argparse.Namespace, out: TextIO | None = None) -> int:
         await port.close()
         print(f"error: --output {args.output}: {e.strerror or e}", file=out)
         return EX_CANTCREAT
-    fmt = TiersFormat()
+    fmt = port.config.line_format()
     pairs: dict[tuple[int, int], int] = {}
     stop = asyncio.Event()
     start = clock.now()

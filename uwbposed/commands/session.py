@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
 import math
 import threading
 from collections.abc import Sequence
@@ -23,6 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol, TextIO
 
+from uwbposed.config import DEFAULT_FORMAT
 from uwbposed.exits import UnavailableError
 from uwbposed.types import pairs_of
 
@@ -134,8 +136,6 @@ class Session:
 
     def __init__(self, port: Any, nodes: Sequence[int], rate_hz: float, options: SessionOptions, inp: LineInput,
                  out: TextIO, clock: Any, port_name: str, *, what: str, recorded_by: str) -> None:
-        from uwbposed.sources.tiers import TiersFormat
-
         self.port = port
         self.nodes = tuple(sorted(nodes))
         self.pairs = pairs_of(self.nodes)
@@ -147,7 +147,7 @@ class Session:
         self.port_name = port_name
         self.what = what
         self.recorded_by = recorded_by
-        self.fmt = TiersFormat()
+        self.fmt = port.config.line_format()  # the port's SerialConfig: the command line's --format
 
     def say(self, text: str = "", end: str = "\n") -> None:
         print(text, end=end, file=self.out, flush=True)
@@ -245,6 +245,9 @@ class Session:
             "seconds": f"{self.o.seconds:g}",
             "recorded_by": self.recorded_by,
         }
+        spec = self.port.config.format
+        if spec != DEFAULT_FORMAT:  # how train and enroll read the lines again
+            header["format"] = spec if isinstance(spec, str) else json.dumps(spec)
         if take.of > 1:
             header["take"] = f"{take.number}/{take.of}"
         with UwblogWriter(take.path, header) as w:

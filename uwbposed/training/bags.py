@@ -12,7 +12,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-from uwbposed.sources.tiers import TiersFormat
+from uwbposed.config import line_format_option
 from uwbposed.training.dataset import Recording, normalise_label
 from uwbposed.types import RangeSample
 from uwbposed.uwblog import open_uwblog
@@ -70,9 +70,11 @@ class name, ``nothing`` read as ``standby``)."""
         raise FileNotFoundError(f"{base}: no <wearer>/<posture>/metadata.yaml bags found")
 
 
-def read_uwblog_recording(path: str | Path, wearer: str | None = None) -> Recording:
+def read_uwblog_recording(path: str | Path, wearer: str | None = None, fmt: str | None = None) -> Recording:
     """A labelled .uwblog (``# label:`` header, as ``uwbposed record --label`` and ``uwbposed
-    collect`` write): its label is any class name."""
+    collect`` write): its label is any class name. Its lines are read in ``fmt`` (a command
+    line's ``--format``), else the format its header names (``# format:``, written by
+    ``record`` and ``collect``), else the TIERS format."""
     log = open_uwblog(path)
     label = log.header.get("label")
     if not label:
@@ -81,8 +83,8 @@ def read_uwblog_recording(path: str | Path, wearer: str | None = None) -> Record
         label = normalise_label(label)
     except ValueError as e:
         raise ValueError(f"{path}: {e}") from None
-    fmt = TiersFormat()
-    samples = [s for line in log.lines() if (s := fmt.parse(line.t, line.text)) is not None]
+    parser = line_format_option(fmt or log.header.get("format"))
+    samples = [s for line in log.lines() if (s := parser.parse(line.t, line.text)) is not None]
     return Recording(
         wearer=wearer or log.header.get("wearer", Path(path).stem),
         label=label,

@@ -30,10 +30,12 @@ class TrainError(DataError):
 
 
 def load_data(
-    path: str | Path, nodes: Sequence[int] | None = None, rate_hz: float = DEFAULT_RATE_HZ
+    path: str | Path, nodes: Sequence[int] | None = None, rate_hz: float = DEFAULT_RATE_HZ,
+    fmt: str | None = None,
 ) -> tuple[Dataset, str]:
     """A dataset from a cached .npz, a folder of bags (<wearer>/<posture>/), or labelled .uwblog
-    files (a file or a folder of them). Also a one-line description of the source."""
+    files (a file or a folder of them, read in ``fmt``: read_uwblog_recording). Also a one-line
+    description of the source."""
     p = Path(path)
     if not p.exists():
         raise FileNotFoundError(f"{p}: no such file or folder")
@@ -55,7 +57,7 @@ def load_data(
     files = sorted(p.rglob("*.uwblog")) if p.is_dir() else [p]
     if not files:
         raise FileNotFoundError(f"{p}: no <wearer>/<posture>/ bags and no .uwblog files found")
-    ds = frames_dataset([read_uwblog_recording(f) for f in files], node_set, rate_hz)
+    ds = frames_dataset([read_uwblog_recording(f, fmt=fmt) for f in files], node_set, rate_hz)
     return ds, f"{len(files)} labelled .uwblog recording(s) in {p.name}"
 
 
