@@ -8,10 +8,10 @@ Reading does not go through the transport, though: its read path (pyserial's ``r
 ``select`` calls and a ``read`` per wake-up, then the StreamReader hand-off, plus an
 ``asyncio.timeout`` per read here) cost 2.2-2.8 % of a core at 237 lines/s, more than the daemon's
 whole 2 % budget (``benchmarks/serial_read_cpu.py``). The port is opened, configured,
-written to and closed by pyserial-asyncio-fast exactly as before; once open, the transport's reader
+written to and closed by pyserial-asyncio-fast; once open, the transport's reader
 is paused and the port's fd is read with ``loop.add_reader`` + ``os.read`` (0.8-1.1 %).
 Only a local tty has such an fd: ``socket://`` and ``rfc2217://`` ports (and Windows) still read
-through the transport's StreamReader, as before.
+through the transport's StreamReader.
 
 The daemon reads **paced** (``pace_hz`` = the frame rate): not at every line, but once just after
 each tick of the frame grid, everything the port holds. A frame at tick T holds each pair's latest
