@@ -1,12 +1,11 @@
 """The replay's hot path keeps its behaviour exactly while it is made fast.
 
-Each optimised stage is checked against the plain implementation it replaced (kept here as the
-reference, as it was in commit 5dd2ad9): the TIERS line parser, the .uwblog record reader and the
-frame assembler, on generated input (hypothesis) and on a simulated log. Differences on purpose:
-a .uwblog time such as '²' (a digit to str.isdigit, not to float) used to raise, and one in other
-scripts' digits was read: both are bad records now; and which records are damaged by their time
-is decided by their neighbours (reference_times), where a record out of order with the one
-before used to be all there was to it.
+Each optimised stage is checked against a plain reference implementation kept here: the TIERS
+line parser, the .uwblog record reader and the frame assembler, on generated input (hypothesis)
+and on a simulated log. Where the two differ on purpose, the reference states the rule: a .uwblog
+time such as '²' (a digit to str.isdigit, not to float) or one in other scripts' digits is a bad
+record, and which records are damaged by their time is decided by their neighbours
+(reference_times), not by the one record before alone.
 """
 
 from __future__ import annotations

@@ -11,7 +11,7 @@ from typing import Any
 
 from uwbposed.cli.common import examples, load_config
 from uwbposed.components.control import COMMANDS, ControlError, UntrustedSocket, client_path, request
-from uwbposed.exits import EX_NOPERM, EX_UNAVAILABLE
+from uwbposed.exits import EX_NOPERM, EX_UNAVAILABLE, exit_code, report
 
 
 def cmd_ctl(args: argparse.Namespace) -> int:
@@ -24,10 +24,9 @@ def cmd_ctl(args: argparse.Namespace) -> int:
     except UntrustedSocket as e:
         print(f"error: refusing to talk to this control socket: {e}; nothing was sent "
               "(set XDG_RUNTIME_DIR, or pass --socket PATH to the daemon's own)", file=sys.stderr)
-        return EX_NOPERM
+        return exit_code(e)
     except ControlError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return EX_UNAVAILABLE
+        return report(e)
     except PermissionError:
         print(f"error: no permission to use {path}: run as the service user (sudo -u uwbposed) or root",
               file=sys.stderr)

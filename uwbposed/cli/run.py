@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from uwbposed.cli.common import examples, load_config, setup_logs
-from uwbposed.exits import EX_NOPERM
+from uwbposed.exits import EX_NOPERM, exit_code
 
 if TYPE_CHECKING:
     from uwbposed.service import Service
@@ -82,11 +82,11 @@ def cmd_run(args: argparse.Namespace) -> int:
         try:
             preflight(cfg.root.control.socket)
         except (ControlError, OSError) as e:
-            # A socket the operator cannot hold the robots through is no place to start from:
-            # restarting cannot fix it (the unit does not restart on EX_NOPERM).
+            # A socket the operator cannot hold the robots through is no place to start from
+            # (SocketRefused, UntrustedSocket: EX_NOPERM, which the unit does not restart on).
             print(f"error: control.socket: {e}; not starting: the operator could not hold the robots",
                   file=sys.stderr)
-            return EX_NOPERM
+            return exit_code(e) if isinstance(e, ControlError) else EX_NOPERM
     # Descriptors for the source, the robots and the operator however many clients come (the
     # control socket and the live view also stop accepting before the limit: components/listen.py).
     from uwbposed.components.listen import raise_fd_limit

@@ -67,6 +67,13 @@ class UntrustedSocket(ControlError):
     exit_code = EX_NOPERM
 
 
+class SocketRefused(ControlError):
+    """The daemon cannot serve its control socket where it was told to: the operator could not
+    hold the robots, so it does not start (and restarting would not help)."""
+
+    exit_code = EX_NOPERM
+
+
 def _user_dir() -> Path:
     xdg = os.environ.get("XDG_RUNTIME_DIR")
     if xdg:
@@ -116,13 +123,13 @@ def prepare_dir(d: Path) -> None:
         return
     st = d.lstat()
     if not stat.S_ISDIR(st.st_mode):
-        raise ControlError(f"{d} is not a directory")
+        raise SocketRefused(f"{d} is not a directory")
     if st.st_uid not in (os.getuid(), 0):
-        raise ControlError(f"{d} belongs to another user (uid {st.st_uid}), who could pose as this daemon; "
+        raise SocketRefused(f"{d} belongs to another user (uid {st.st_uid}), who could pose as this daemon; "
                            "set XDG_RUNTIME_DIR or control.socket to a directory of your own")
     if st.st_mode & (stat.S_IWGRP | stat.S_IWOTH):
         # Anyone else could swap our socket for theirs in a directory they can write.
-        raise ControlError(f"{d} is writable by other users; put the control socket in a private directory")
+        raise SocketRefused(f"{d} is writable by other users; put the control socket in a private directory")
 
 
 def _trusted(uid: int) -> bool:
@@ -166,7 +173,7 @@ def _remove_stale(path: Path) -> None:
     except FileNotFoundError:
         return
     if not stat.S_ISSOCK(st.st_mode):
-        raise ControlError(f"{path} exists and is not a socket")
+        raise SocketRefused(f"{path} exists and is not a socket")
     probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
     try:
         probe.settimeout(0.5)
@@ -176,7 +183,7 @@ def _remove_stale(path: Path) -> None:
         return
     finally:
         probe.close()
-    raise ControlError(f"another uwbposed is already listening on {path}")
+    raise SocketRefused(f"another uwbposed is already listening on {path}")
 
 
 def preflight(configured: Path | None) -> Path:

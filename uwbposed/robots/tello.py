@@ -1,7 +1,7 @@
 """The Tello backend: the Ryze/DJI Tello SDK (1.3 / 2.0) over a plain asyncio datagram endpoint.
 
-Protocol facts (the Tello SDK 2.0 user guide; docs/tello.md): UTF-8 text datagrams to the drone's UDP 8889; it answers to
-the sender's source port, so ours is ephemeral by default. ``command`` enters SDK mode.
+Protocol facts (the Tello SDK 2.0 user guide, docs/tello.md): UTF-8 text datagrams to the drone's
+UDP 8889; it answers to the sender's source port, so ours is ephemeral by default. ``command`` enters SDK mode.
 ``takeoff``/``land`` answer ``ok`` (or an error text) only when the manoeuvre ends; ``rc a b c d``
 is a setpoint streamed at ``rate_hz``, sent without waiting for an answer (most drones give none,
 but the SDK 2.0 table lists ``ok``/``error`` for it, and some firmwares and emulators answer it).

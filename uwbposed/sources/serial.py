@@ -16,7 +16,7 @@ through the transport's StreamReader.
 The daemon reads **paced** (``pace_hz`` = the frame rate): not at every line, but once just after
 each tick of the frame grid, everything the port holds. A frame at tick T holds each pair's latest
 sample up to T, so nothing before T is needed sooner, and everything up to T is there at T: the
-lines read then are stamped just before T, and the frame goes out at once (it no longer waits for
+lines read then are stamped just before T, and the frame goes out at once (rather than waiting for
 the first line after T, ~2 ms at the real rate). One wake-up per frame instead of one per line
 (237/s): on a 2-vCPU Xeon VM reading alone cost 4.3-5.8 % of a core per arrival (a bare
 ``add_reader`` + ``os.read`` 2.6-3.5 %) and 0.50-0.55 % paced (``benchmarks/serial_read_cpu.py``). The port
