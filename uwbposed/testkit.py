@@ -144,6 +144,32 @@ class RobotContract:
 
         asyncio.run(check())
 
+    def test_every_action_goes_through_on_a_live_link(self) -> None:
+        """Each action of the backend's (for the nine postures), once and repeated: none raises on
+        a link that is up (RobotError is for a robot that answered no, not for the backend's own
+        actions)."""
+        async def check() -> None:
+            async with self.peer() as changes:
+                robot = self.robot_class(self.make_config(**changes), lambda _: None)
+                robot.attach(VirtualClock(1000.0))
+                await robot.connect()
+                try:
+                    for action in self.robot_class.actions(POSTURES):
+                        if action in self.manoeuvres():
+                            continue
+                        posture = Posture(1000.0, action, action, 0.99)
+                        await robot.perform(action, posture, False)
+                        await robot.perform(action, posture, True)
+                finally:
+                    await robot.close()
+
+        asyncio.run(check())
+
+    def manoeuvres(self) -> set[str]:
+        """Actions the live-link check leaves out (a manoeuvre the peer must answer, like a
+        Tello's takeoff). Default: none."""
+        return set()
+
     def test_stale_input_gets_the_safe_action_and_keeps_it(self) -> None:
         asyncio.run(self._fail_safe())
 
