@@ -116,11 +116,11 @@ def test_replay_of_a_damaged_file_counts_and_exits_0(good: Path, tmp_path: Path)
     assert sum(summary["skipped"].values()) > 0
 
 
-def test_replay_of_a_non_log_exits_66(tmp_path: Path) -> None:
+def test_replay_of_a_non_log_exits_65(tmp_path: Path) -> None:
     p = tmp_path / "n.uwblog"
     p.write_bytes(b"\x89PNG\r\n")
     rc, err = _replay(str(p), "--no-model")
-    assert rc == 66 and "not a .uwblog" in err
+    assert rc == 65 and "not a .uwblog" in err  # EX_DATAERR, as from enroll (uwbposed.exits)
 
 
 def test_times_going_back_or_jumping_far_ahead_are_damage() -> None:
