@@ -13,7 +13,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any, get_args
 
-from uwbposed.exits import EX_CONFIG, EX_UNAVAILABLE
+from uwbposed.exits import EX_UNAVAILABLE, report
 
 EX_PIPE = 141  # what a shell reports for a command ended by SIGPIPE (128 + 13)
 
@@ -89,9 +89,7 @@ def load_config(path: Path, replay: Path | None = None) -> Any:
     try:
         return load(path, replay=replay)
     except ConfigError as e:
-        for err in e.errors:
-            print(f"config error: {err}", file=sys.stderr)
-        raise SystemExit(EX_CONFIG) from None
+        raise SystemExit(report(e)) from None
 
 
 def add_serial_args(p: argparse.ArgumentParser, required: bool,
@@ -108,6 +106,9 @@ def add_serial_args(p: argparse.ArgumentParser, required: bool,
     p.add_argument("--parity", default=f["parity"].default, choices=get_args(f["parity"].annotation),
                    help="N none, E even, O odd, M mark, S space")
     p.add_argument("--stopbits", type=float, default=f["stopbits"].default, choices=STOPBITS, help="stop bits")
+    p.add_argument("--format", default=None, metavar="FORMAT",
+                   help="the listener's line format: a uwbposed.sources plugin's name, or "
+                        "'{name: NAME, option: value}' (default: tiers); written in each recording's header")
     p.add_argument("--gate-port", default=None,
                    help="node 1's serial device, fed 's' before every ranging cycle (the TIERS ToF firmware); "
                         "its line settings are the ones above (default: none)")

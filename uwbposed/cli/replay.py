@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from uwbposed.cli.common import examples, load_config, setup_logs, speed, stdout_closed
-from uwbposed.exits import EX_CANTCREAT, EX_CONFIG, EX_IOERR, EX_NOINPUT, EX_UNAVAILABLE, EX_USAGE
+from uwbposed.exits import EX_CANTCREAT, EX_IOERR, EX_NOINPUT, EX_UNAVAILABLE, EX_USAGE
 
 
 def add_commands(sub: Any) -> None:
@@ -30,6 +30,10 @@ def add_commands(sub: Any) -> None:
                         "the source) (default: no robots, the bundled model)")
     p.add_argument("--model", type=Path, default=None, help="ONNX model (default: the config's, else the bundled one)")
     p.add_argument("--no-model", action="store_true", help="frames only, no classifier")
+    p.add_argument("--format", default=None, metavar="FORMAT",
+                   help="the recording's line format: a uwbposed.sources plugin's name, or '{name: NAME, option: "
+                        "value}' (default: the recording's # format: header, else the config's source format, "
+                        "else tiers)")
     p.add_argument("--speed", type=speed, default=None,
                    help="1 = real time, 0 = as fast as possible (default 0; 1 with --ui)")
     p.add_argument("--jsonl", default=None, metavar="FILE",
@@ -41,17 +45,26 @@ def add_commands(sub: Any) -> None:
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    from uwbposed.config import ConfigError, parse_config
-    from uwbposed.model import ModelError, PostureModel
+    from uwbposed.config import ConfigError, OptionsError, RefusedRun, format_option, parse_config
+    from uwbposed.model import PostureModel
     from uwbposed.service import Service
-    from uwbposed.uwblog import UwblogError, open_uwblog
+    from uwbposed.uwblog import open_uwblog
 
     try:
-        open_uwblog(args.log)
-    except (OSError, UwblogError) as e:
+        header = open_uwblog(args.log).header  # a file that is no .uwblog: UwblogError
+    except OSError as e:
         print(f"error: {e}", file=sys.stderr)
         return EX_NOINPUT
     cfg = load_config(args.config, replay=args.log) if args.config else parse_config({}, replay=args.log)
+    spec = args.format or header.get("format")
+    if spec is not None:  # the recording's own format, over the config's
+        src = cfg.root.source.serial or cfg.root.source.replay
+        if src is not None:
+            src.format = format_option(spec)
+            try:
+                src.format_spec("--format" if args.format else f"{args.log}: # format")
+            except ConfigError as e:
+                raise OptionsError(e.errors) from None
     ui_cfg = None
     if args.ui is not None:
         from pydantic import ValidationError
@@ -72,20 +85,16 @@ def cmd_replay(args: argparse.Namespace) -> int:
     except OSError as e:
         print(f"error: --jsonl {args.jsonl}: {e.strerror or e}", file=sys.stderr)
         return EX_CANTCREAT
-    try:
+    try:  # a model that does not load (ModelError), a mapping of a class it lacks (ConfigError)
         model = None if args.no_model else PostureModel.load(args.model or cfg.root.model)
         service = Service(cfg, replay=args.log, speed=speed, jsonl=out, model=model, use_model=not args.no_model)
-    except ModelError as e:
-        print(f"error: model: {e}", file=sys.stderr)
-        return EX_CONFIG
-    except ConfigError as e:  # a mapping of a class the model lacks
-        for error in e.errors:
-            print(f"config error: {error}", file=sys.stderr)
-        return EX_CONFIG
-    refusal = service.replay_refusal()
-    if refusal is not None:
-        print(f"error: {refusal}", file=sys.stderr)
-        return EX_USAGE
+        refusal = service.replay_refusal()
+        if refusal is not None:
+            raise RefusedRun([refusal])
+    except BaseException:
+        if out is not None and out is not sys.stdout:
+            out.close()
+        raise
     try:
         if ui_cfg is not None:
             from uwbposed.components.ui.server import replay_with_ui

@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from uwbposed.cli.common import examples, load_config, setup_logs
-from uwbposed.exits import EX_CONFIG, EX_NOPERM
+from uwbposed.exits import EX_NOPERM, exit_code
 
 if TYPE_CHECKING:
     from uwbposed.service import Service
@@ -40,23 +40,14 @@ def add_commands(sub: Any) -> None:
 
 
 def _service(cfg: Any) -> Service:
-    """The service of ``cfg`` (nothing opened yet), or exit 78 naming what the config cannot do."""
-    from uwbposed.config import ConfigError
-    from uwbposed.model import ModelError
+    """The service of ``cfg`` (nothing opened yet); a UwbposedError names what the config cannot
+    do (the model's, a mapping of a class it lacks, a replay it refuses)."""
+    from uwbposed.config import RefusedRun
     from uwbposed.service import Service
 
-    try:
-        service = Service(cfg)
-    except ModelError as e:
-        print(f"config error: model: {e}", file=sys.stderr)
-        raise SystemExit(EX_CONFIG) from None
-    except ConfigError as e:  # what the config asks of the model (a mapping of a class it lacks)
-        for err in e.errors:
-            print(f"config error: {err}", file=sys.stderr)
-        raise SystemExit(EX_CONFIG) from None
+    service = Service(cfg)
     if (refusal := service.replay_refusal()) is not None:
-        print(f"config error: source.replay.speed: {refusal}", file=sys.stderr)
-        raise SystemExit(EX_CONFIG)
+        raise RefusedRun([f"source.replay.speed: {refusal}"])
     return service
 
 
@@ -65,6 +56,12 @@ def cmd_check_config(args: argparse.Namespace) -> int:
 
     cfg = load_config(args.config, replay=args.replay)
     service = _service(cfg)  # the model contract and the replay checks, without opening anything
+    serial = cfg.root.source.serial
+    for field, port in (("source.serial.port", serial and serial.port),
+                        ("source.serial.gate.port", serial and serial.gate and serial.gate.port)):
+        if port and port.startswith("/") and not Path(port).exists():
+            print(f"warning: {field}: {port} is not present now; `run` waits for it (check the cable or the udev "
+                  "rule, systemd/99-uwb-listener.rules)", file=sys.stderr)
     if unmapped := service.unmapped_classes():
         print(f"warning: no robot maps the model's class(es) {', '.join(unmapped)}: they hold every robot still "
               "(map them in a robot's mapping:)", file=sys.stderr)
@@ -85,9 +82,11 @@ def cmd_run(args: argparse.Namespace) -> int:
         try:
             preflight(cfg.root.control.socket)
         except (ControlError, OSError) as e:
+            # A socket the operator cannot hold the robots through is no place to start from
+            # (SocketRefused, UntrustedSocket: EX_NOPERM, which the unit does not restart on).
             print(f"error: control.socket: {e}; not starting: the operator could not hold the robots",
                   file=sys.stderr)
-            return EX_NOPERM
+            return exit_code(e) if isinstance(e, ControlError) else EX_NOPERM
     # Descriptors for the source, the robots and the operator however many clients come (the
     # control socket and the live view also stop accepting before the limit: components/listen.py).
     from uwbposed.components.listen import raise_fd_limit

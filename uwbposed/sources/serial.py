@@ -8,15 +8,15 @@ Reading does not go through the transport, though: its read path (pyserial's ``r
 ``select`` calls and a ``read`` per wake-up, then the StreamReader hand-off, plus an
 ``asyncio.timeout`` per read here) cost 2.2-2.8 % of a core at 237 lines/s, more than the daemon's
 whole 2 % budget (``benchmarks/serial_read_cpu.py``). The port is opened, configured,
-written to and closed by pyserial-asyncio-fast exactly as before; once open, the transport's reader
+written to and closed by pyserial-asyncio-fast; once open, the transport's reader
 is paused and the port's fd is read with ``loop.add_reader`` + ``os.read`` (0.8-1.1 %).
 Only a local tty has such an fd: ``socket://`` and ``rfc2217://`` ports (and Windows) still read
-through the transport's StreamReader, as before.
+through the transport's StreamReader.
 
 The daemon reads **paced** (``pace_hz`` = the frame rate): not at every line, but once just after
 each tick of the frame grid, everything the port holds. A frame at tick T holds each pair's latest
 sample up to T, so nothing before T is needed sooner, and everything up to T is there at T: the
-lines read then are stamped just before T, and the frame goes out at once (it no longer waits for
+lines read then are stamped just before T, and the frame goes out at once (rather than waiting for
 the first line after T, ~2 ms at the real rate). One wake-up per frame instead of one per line
 (237/s): on a 2-vCPU Xeon VM reading alone cost 4.3-5.8 % of a core per arrival (a bare
 ``add_reader`` + ``os.read`` 2.6-3.5 %) and 0.50-0.55 % paced (``benchmarks/serial_read_cpu.py``). The port
@@ -46,9 +46,10 @@ from typing import Any, Literal
 
 import structlog
 
-from uwbposed.backoff import Backoff
+from uwbposed.backoff import Backoff, Reconnect
 from uwbposed.clock import Clock
 from uwbposed.config import SerialConfig
+from uwbposed.exits import UnavailableError
 from uwbposed.sources.gate import Gate
 from uwbposed.ticker import Ticker
 from uwbposed.types import Line
@@ -65,8 +66,8 @@ PACE_LAG_S = 0.00002  # a paced read this long after its tick (the float error a
 PACE_STAMP_LEAD_S = 1e-5
 
 
-class SourceLost(ConnectionError):
-    pass
+class SourceLost(UnavailableError, ConnectionError):
+    """The port cannot be opened or read (it is not there, refuses its settings, or went quiet)."""
 
 
 # How the user changes the line settings, named in the error of a port that refuses them: the
@@ -497,14 +498,17 @@ async def serial_forever(
     """Lines from the port (and its gate: SerialSource), reopening them with backoff whenever
     either fails or vanishes; ``pace_hz`` as for SerialLines; ``state`` kept up to date.
 
-    One WARNING when the source is lost, DEBUG while retrying, one INFO when it is back.
-    ``on_open`` runs each time the port is (re)opened, before its first line: the pipeline
-    forgets the values it had, so no frame mixes ranges from before and after the gap.
+    The reports are :class:`~uwbposed.backoff.Reconnect`'s: ``source_lost`` (WARNING), DEBUG
+    retries with a ``source_still_lost`` reminder at growing intervals, ``source_back`` once
+    lines flow again (an open port that stays silent is not back). A device path that is not
+    there is named as such. ``on_open`` runs each time the port is (re)opened, before its first
+    line: the pipeline forgets the values it had, so no frame mixes ranges from before and after
+    the gap.
     """
-    backoff = Backoff(config.reconnect_min_s, config.reconnect_max_s)
-    lost_since: float | None = None
-    first = True
     gate = config.gate.port if config.gate is not None else None
+    reconnect = Reconnect(log, "source", Backoff(config.reconnect_min_s, config.reconnect_max_s),
+                          fields={"port": config.port, "gate": gate})
+    first = True
     while not stop.is_set():
         port = SerialSource(config, clock, pace_hz)
         if state is not None:
@@ -519,28 +523,30 @@ async def serial_forever(
             async for lines in port.chunks():
                 # Back means data again, not just an open port: a reopened port that stays
                 # silent (radio unpowered) must not log "back" at every retry.
-                if lost_since is not None:
-                    log.info("source_back", port=config.port, down_s=round(clock.now() - lost_since, 2),
-                             attempts=backoff.failures)
-                    lost_since = None
-                    if state is not None:
-                        state.fault = None
-                backoff.reset()
+                if reconnect.succeeded() and state is not None:
+                    state.fault = None
                 yield lines
         except (SourceLost, OSError) as e:
             # OSError too: a port that vanishes between open and the first read (or a byte
             # written to an unplugged gate) fails there, not in chunks().
+            reason = absent_device(config.port) or (f"gate: {absent_device(gate)}" if absent_device(gate) else str(e))
             if state is not None:
-                state.fault = str(e)
-            if lost_since is None:
-                lost_since = clock.now()
-                log.warning("source_lost", port=config.port, gate=gate, error=str(e))
-            else:
-                log.debug("source_retry", port=config.port, gate=gate, error=str(e))
+                state.fault = reason
+            delay = reconnect.failed(reason)
+        else:
+            delay = reconnect.failed(f"{config.port} closed")
         finally:
             await port.close()
         if stop.is_set():
             break
         with contextlib.suppress(TimeoutError):
-            async with asyncio.timeout(backoff.next_delay()):
+            async with asyncio.timeout(delay):
                 await stop.wait()
+
+
+def absent_device(port: str | None) -> str | None:
+    """What to tell the user when a device path is not there, and where to look (None: it is
+    there, or is no local path)."""
+    if port is not None and port.startswith("/") and not os.path.exists(port):
+        return f"waiting for {port} (not present): check the cable or the udev rule"
+    return None
