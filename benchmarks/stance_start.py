@@ -19,7 +19,8 @@ never entered (of 57 per wearer), and when the wearer was first armed (s from th
 wearer's standby moved part of the way to their ``toward`` posture (``chain.misread_standby``),
 as far as makes their fold's model read ``fraction`` of its frames as ``toward``; once started
 in standby with automatic arming, once armed by the operator ``--arm-at`` s after the first
-frame (automatic arming off). ``--no-arming`` runs the same models with no gate at all. Reads the dataset (never needed by the tests); about 2 min.
+frame (automatic arming off). ``--no-arming`` runs the same models with no gate at all. Reads
+the dataset (never needed by the tests); about 3 min.
 """
 
 from __future__ import annotations

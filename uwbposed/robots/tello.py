@@ -1,7 +1,7 @@
 """The Tello backend: the Ryze/DJI Tello SDK (1.3 / 2.0) over a plain asyncio datagram endpoint.
 
-Protocol facts (the Tello SDK 2.0 user guide, docs/tello.md): UTF-8 text datagrams to the drone's UDP 8889; it answers to
-the sender's source port. A Tello EDU keeps answering only the port it first heard from (a second
+Protocol facts (the Tello SDK 2.0 user guide, docs/tello.md): UTF-8 text datagrams to the
+drone's UDP 8889; it answers to the sender's source port. A Tello EDU keeps answering only the port it first heard from (a second
 run from a new port hangs on its first ``command``: djitellopy binds 8889 for that reason,
 ``djitellopy/tello.py``), so ours is ``local_port`` (8889), bound again on every reconnect; with
 ``local_port: 0`` the first ephemeral port the kernel gave is kept likewise. ``command`` enters
