@@ -149,9 +149,11 @@ def test_ranges_round_trip_and_damage_is_refused_by_reason() -> None:
 
 def test_posture_json_is_checked_field_by_field() -> None:
     good = encode_posture(12.5, "left", 0.91234, "ann")
-    assert json.loads(good) == {"t": 12.5, "posture": "left", "confidence": 0.9123, "wearer": "ann"}
-    assert decode_posture(good.encode()) == (12.5, "left", 0.9123, "ann")
-    assert decode_posture(b'{"t": 3, "posture": null, "confidence": null, "extra": [1]}') == (3.0, None, None, None)
+    assert json.loads(good) == {"t": 12.5, "posture": "left", "confidence": 0.9123, "wearer": "ann", "hold": None}
+    assert decode_posture(good.encode()) == (12.5, "left", 0.9123, "ann", None)
+    assert decode_posture(b'{"t": 3, "posture": null, "confidence": null, "extra": [1]}') == \
+        (3.0, None, None, None, None)
+    assert decode_posture(encode_posture(1, None, None, "ann", "land").encode()).hold == "land"
 
     def reason(data: bytes | str) -> str:
         with pytest.raises(BadMessage) as e:
@@ -170,6 +172,14 @@ def test_posture_json_is_checked_field_by_field() -> None:
     assert reason('{"t": 1, "posture": "up", "confidence": 1.5}') == "bad_confidence"
     assert reason('{"t": 1, "posture": "up", "wearer": 5}') == "bad_wearer"
     assert reason(json.dumps({"t": 1, "pad": "x" * 2000})) == "too_large"
+    assert reason('{"t": 1, "posture": "up", "hold": "fly"}') == "bad_hold"
+    # Huge numbers anywhere in the object: refused by reason, never an exception of another kind.
+    assert reason('{"t": ' + "9" * 400 + ', "posture": "up"}') == "huge_number"
+    assert reason('{"t": 1, "posture": "up", "extra": -' + "9" * 21 + '}') == "huge_number"
+    assert reason('{"t": 1e400, "posture": "up"}') == "huge_number"
+    assert reason('{"t": 1, "confidence": ' + "1" * 900 + '}') == "huge_number"
+    assert reason('{"t": Infinity, "posture": "up"}') == "bad_time"
+    assert decode_posture(b'{"t": 12345678901234567890, "posture": "up"}').t == 12345678901234567890.0  # 20 digits
 
 
 @pytest.mark.parametrize(("data", "words"), [
@@ -380,7 +390,8 @@ async def test_two_wearers_on_one_bus_drive_two_robots_without_crosstalk(tmp_pat
         for f, task in zip((fa, fb), followers, strict=True):
             await stop(f, task)
     assert pb.status()["robots"]["bus"]["ranges_sent"] > 0
-    assert fb.status()["remote"]["received"] > 0 and not fb.status()["remote"]["refused"]
+    # (bob's first heartbeats, which bob's follower reads for the hold, may outrun his token)
+    assert fb.status()["remote"]["received"] > 0 and set(fb.status()["remote"]["refused"]) <= {"not_alive"}
     climbs = {rc(c) for c in drone_a.commands() if rc(c)}
     sinks = {rc(c) for c in drone_b.commands() if rc(c)}
     assert drone_a.commands("takeoff") == ["takeoff"] and drone_b.commands("takeoff") == ["takeoff"]

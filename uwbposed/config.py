@@ -15,12 +15,12 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from uwbposed import plugins
-from uwbposed.bus import wearer_key
+from uwbposed.bus import BusSecurity, load_key, wearer_key
 from uwbposed.frames import DEFAULT_RATE_HZ, DEFAULT_STALE_S
 from uwbposed.posture import PostureConfig
 from uwbposed.robots.base import Robot, RobotConfig
 from uwbposed.types import MAX_NODES, NODE_ID_MAX
-from uwbposed.zenoh_session import ZenohConfig, check_chunk
+from uwbposed.zenoh_session import ZenohConfig, check_chunk, load_zenoh_config, open_endpoints
 
 if TYPE_CHECKING:
     from uwbposed.model import ModelInfo
@@ -153,14 +153,20 @@ class ReplaySourceConfig(_RangeSourceConfig):
     speed: float = Field(0.0, ge=0.0, le=1000.0, description="1 = real time, 0 = as fast as possible")
 
 
-class ZenohSourceConfig(ZenohConfig):
+class ZenohSourceConfig(ZenohConfig, BusSecurity):
     """Another daemon's wearer, over Zenoh: its postures, or its ranges for our own model."""
 
     wearer: str | None = Field(None, description="the wearer to follow (default: the config's wearer)")
     take: Literal["posture", "ranges"] = Field("posture", description="their postures, or their ranges "
                                                 "classified by this daemon's model")
     max_ahead_s: float = Field(5.0, gt=0.0, le=3600.0,
-                               description="a message this far ahead of our clock is refused (s)")
+                               description="a posture or frame time this far ahead of our clock is refused (s)")
+    max_skew_s: float = Field(1.0, gt=0.0, le=60.0,
+                              description="with a key: a message sent further ahead of our clock, or longer "
+                                          "ago, is refused (s; keep both machines on NTP)")
+    lost_after_s: float = Field(1.0, gt=0.0, le=60.0,
+                                description="with a key: the wearer is lost this long after their last "
+                                            "authenticated message, whatever tokens are there (s)")
     reconnect_min_s: float = Field(0.5, gt=0, le=300)
     reconnect_max_s: float = Field(10.0, gt=0, le=300)
 
@@ -470,6 +476,11 @@ def parse_config(data: Any, base_dir: Path | None = None, path: Path | None = No
         root.model = base / root.model
     if root.source.replay is not None and not root.source.replay.file.is_absolute():
         root.source.replay.file = base / root.source.replay.file
+    sessions: list[tuple[str, BaseModel]] = [(f"robots.{i}", cfg) for i, (_, cfg) in enumerate(robots)]
+    if root.source.zenoh is not None:
+        sessions.append(("source.zenoh", root.source.zenoh))
+    for where, session in sessions:
+        errors += _session_files(where, session, base)
     if root.control.socket is not None and not root.control.socket.is_absolute():
         root.control.socket = base / root.control.socket
     for key in ("serial", "replay"):
@@ -486,6 +497,33 @@ def parse_config(data: Any, base_dir: Path | None = None, path: Path | None = No
     if errors:
         raise ConfigError(errors)
     return Config(root, robots, path)
+
+
+def _session_files(where: str, cfg: BaseModel, base: Path) -> list[str]:
+    """A Zenoh session's files resolved against ``base`` and checked (a zenoh config zenoh takes,
+    a key only its owner reads); and a posture bus beyond loopback needs a key or ``insecure``."""
+    errors = []
+    if isinstance(cfg, ZenohConfig) and cfg.zenoh_config is not None:
+        if not cfg.zenoh_config.is_absolute():
+            cfg.zenoh_config = base / cfg.zenoh_config
+        try:
+            load_zenoh_config(cfg.zenoh_config)
+        except ValueError as e:
+            errors.append(f"{where}.zenoh_config: {e}")
+    if not isinstance(cfg, BusSecurity):
+        return errors
+    if cfg.key_file is not None:
+        if not cfg.key_file.is_absolute():
+            cfg.key_file = base / cfg.key_file
+        try:
+            load_key(cfg.key_file)
+        except ValueError as e:
+            errors.append(f"{where}.key_file: {e}")
+    elif isinstance(cfg, ZenohConfig) and not cfg.insecure and (beyond := open_endpoints(cfg)):
+        errors.append(f"{where}.insecure: an unauthenticated posture bus beyond loopback ({', '.join(beyond)}) "
+                      "lets anyone there drive the robots: give key_file (the wearer's key, made by "
+                      "uwbposed bus-key FILE), or insecure: true")
+    return errors
 
 
 def _republishes(cfg: RobotConfig, remote: ZenohSourceConfig) -> bool:

@@ -23,15 +23,17 @@ from typing import IO, TYPE_CHECKING, Any
 import structlog
 
 from uwbposed import __version__, plugins
+from uwbposed.bus import listed
 from uwbposed.clock import Clock, VirtualClock, WallClock, settle
 from uwbposed.config import Config, ConfigError
 from uwbposed.frames import FrameAssembler
 from uwbposed.model import PostureModel, check_nodes, resolve_wearer
 from uwbposed.posture import Debouncer
 from uwbposed.robots.base import PostureMailbox, Robot, RobotConfig, RobotRunner, known_classes, manoeuvre_classes
+from uwbposed.robots.zenoh_posture import ZenohPostureRobot
 from uwbposed.signals import exit_now, on_stop_signals
 from uwbposed.sources.base import LineFormat, LineFormatConfig
-from uwbposed.sources.zenoh import Lost, ZenohSource
+from uwbposed.sources.zenoh import HoldChanged, Lost, ZenohSource
 from uwbposed.types import Frame, Line, LineBlock, Posture, Prediction, RangeSample
 from uwbposed.uwblog import open_uwblog
 
@@ -298,6 +300,7 @@ class Service:
         self.started = time.monotonic()
         self.components: list[Component] = []
         self.override_state: str | None = None  # the operator's hover/land, until resume
+        self.remote_hold: str | None = None  # the followed wearer's operator's, as their daemon says
         self.control_socket: Path | None = None  # set by the control component once listening
         self.ui_url: str | None = None  # the live view's URL with its token, set by the ui component (ctl ui-url)
         self._source_task: asyncio.Task[None] | None = None
@@ -407,6 +410,15 @@ class Service:
         value = None if command == "resume" else command
         self.override_state = value
         log.warning("override", command=command)
+        for r in self.runners:  # a wearer's daemon tells its followers (before the runner sends)
+            if isinstance(r.robot, ZenohPostureRobot):
+                r.robot.relay_hold("land" if value == "land" else "hover" if value else None)
+        self._hold_robots()
+
+    def _hold_robots(self) -> None:
+        """Every robot held by the operator's override here, or the followed wearer's (land wins)."""
+        holds = (self.override_state, self.remote_hold)
+        value = "land" if "land" in holds else "hover" if "hover" in holds else None
         for r in self.runners:
             r.mailbox.set_override(value)
 
@@ -460,10 +472,12 @@ class Service:
             }
             for r in self.runners
         }
-        # Every wearer whose liveliness token a Zenoh session of this daemon sees.
+        # Every wearer whose liveliness token a Zenoh session of this daemon sees (capped).
         seen = {w for r in robots.values() for w in r.get("wearers_seen", ())}
+        unlisted = sum(r.get("wearers_unlisted", 0) for r in robots.values())
         if self.remote is not None:
-            seen |= self.remote.wearers_seen
+            seen |= self.remote.wearers_seen.wearers()
+            unlisted += self.remote.wearers_seen.untracked
         return {
             "version": __version__,
             "model": self.model_status(),
@@ -485,7 +499,7 @@ class Service:
             "robots": robots,
             "failed_robots": dict(self.failed_robots),
             "remote": self.remote.status() if self.remote is not None else None,
-            "wearers_seen": sorted(seen),
+            **listed(seen, unlisted),
         } | ({"source": self.source_state.status()} if self.source_state is not None else {})
 
     # -- the supervisor -------------------------------------------------------------------
@@ -621,8 +635,14 @@ class Service:
         async for event in remote.events(self.stop_event):
             if isinstance(event, Posture):
                 self.pipeline.take(event)
+            elif isinstance(event, HoldChanged):
+                self.remote_hold = event.hold
+                self._hold_robots()
             elif isinstance(event, Lost):
                 self.pipeline.reset()  # no frame mixes ranges from before and after the gap
+                if self.remote_hold is not None:  # the stall's fail-safe governs from here
+                    self.remote_hold = None
+                    self._hold_robots()
                 for r in self.runners:
                     r.mailbox.expire()
             else:  # one frame's ranges, stamped at its tick: that frame is final now

@@ -35,6 +35,8 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
+import ipaddress
 import json
 import re
 import threading
@@ -55,6 +57,8 @@ _TLS_FILE_KEYS = ("root_ca_certificate", "listen_private_key", "listen_certifica
                   "connect_private_key", "connect_certificate")
 _KEY_FORBIDDEN = ("*", "$", "?", "#")  # wildcard and selector characters: not a publishable key
 INBOX_SAMPLES = 256  # samples of one subscriber waiting for the loop; older ones are dropped
+ALIVE_PENDING = 1024  # token changes of one liveliness subscriber waiting for the loop, by key
+MAX_ATTACHMENT_BYTES = 256  # an attachment past this is dropped with its sample (ours are 65 bytes)
 CLOSE_RECHECK_S = (0.25, 2.0)  # after a close event, when to look again at a node still listed
 
 
@@ -96,6 +100,10 @@ class ZenohConfig(BaseModel):
                                description="endpoints to connect to, e.g. tcp/192.168.1.20:7447")
     tls: dict[str, str | bool | int] | None = Field(
         None, description="zenoh transport/link/tls settings, e.g. root_ca_certificate: /etc/uwbposed/ca.pem")
+    zenoh_config: Path | None = Field(
+        None, description="a zenoh config file (.json5) the session starts from: TLS/mTLS, usrpwd, access "
+                          "control, ...; mode, endpoints, scouting and the settings here go over it "
+                          "(relative to the config's folder)")
     require_peer: bool = Field(True, description="count as connected only with a router or peer on the other end")
     connect_timeout_s: float = Field(2.0, gt=0.0, le=60.0, validate_default=True,
                                      description="how long one open may take, waiting for a router or peer (s)")
@@ -169,7 +177,7 @@ def zenoh_config(cfg: ZenohConfig) -> Any:
     """The ``zenoh.Config`` for these settings; ValueError naming the setting zenoh refused."""
     import zenoh
 
-    zc = zenoh.Config()
+    zc = load_zenoh_config(cfg.zenoh_config) if cfg.zenoh_config is not None else zenoh.Config()
     items: list[tuple[str, Any]] = [
         ("mode", cfg.mode),
         ("scouting/multicast/enabled", cfg.scouting),
@@ -193,8 +201,38 @@ def zenoh_config(cfg: ZenohConfig) -> Any:
     return zc
 
 
-SampleHandler = Callable[[str, bytes], None]
-"""Called on the loop thread with each received sample's key and payload."""
+def load_zenoh_config(path: Path) -> Any:
+    """``zenoh.Config.from_file``; ValueError (one line) when zenoh refuses the file."""
+    import zenoh
+
+    try:
+        return zenoh.Config.from_file(str(path))
+    except zenoh.ZError as e:
+        raise ValueError(f"zenoh refused {path}: {_short(e)}") from None
+
+
+def is_local_endpoint(endpoint: str) -> bool:
+    """Whether a zenoh endpoint stays on this host: a loopback address, localhost, a Unix socket."""
+    proto, _, address = endpoint.partition("/")
+    if proto.startswith("unixsock"):
+        return True
+    host = re.split(r"[?#]", address, maxsplit=1)[0].rsplit(":", 1)[0].strip("[]")
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host.split("%", 1)[0]).is_loopback
+    except ValueError:
+        return False  # a host name: anywhere
+
+
+def open_endpoints(cfg: ZenohConfig) -> list[str]:
+    """What makes a session reachable beyond this host: endpoints off loopback, scouting."""
+    out = [e for e in (*cfg.listen, *cfg.connect) if not is_local_endpoint(e)]
+    return out + (["scouting"] if cfg.scouting else [])
+
+
+SampleHandler = Callable[[str, bytes, bytes | None], None]
+"""Called on the loop thread with each received sample's key, payload and attachment (or None)."""
 AliveHandler = Callable[[str, bool], None]
 """Called on the loop thread when a liveliness token appears (True) or goes (False)."""
 
@@ -208,7 +246,7 @@ class _Inbox:
         self._handler = handler
         self._max_bytes = max_bytes
         self._current = current  # False once the session it belongs to is closed
-        self._queue: deque[tuple[str, bytes]] = deque(maxlen=INBOX_SAMPLES)
+        self._queue: deque[tuple[str, bytes, bytes | None]] = deque(maxlen=INBOX_SAMPLES)
         self._scheduled = False
         self._lock = threading.Lock()  # only for the counters (Zenoh may call from several threads)
         self.too_large = 0
@@ -216,14 +254,16 @@ class _Inbox:
 
     def on_sample(self, sample: Any) -> None:  # on a Zenoh thread
         payload = sample.payload
-        if len(payload) > self._max_bytes:
+        attachment = sample.attachment
+        if len(payload) > self._max_bytes or (attachment is not None and len(attachment) > MAX_ATTACHMENT_BYTES):
             with self._lock:
                 self.too_large += 1
             return
         if len(self._queue) == INBOX_SAMPLES:
             with self._lock:
                 self.overflow += 1
-        self._queue.append((str(sample.key_expr), payload.to_bytes()))
+        self._queue.append((str(sample.key_expr), payload.to_bytes(),
+                            attachment.to_bytes() if attachment is not None else None))
         if not self._scheduled:
             self._scheduled = True
             with contextlib.suppress(RuntimeError):  # the loop closed: nobody left to tell
@@ -236,11 +276,56 @@ class _Inbox:
             queue.clear()
             return
         while queue:
-            key, payload = queue.popleft()
+            key, payload, attachment = queue.popleft()
             try:
-                self._handler(key, payload)
+                self._handler(key, payload, attachment)
             except Exception:  # a handler bug must not leave the rest of the inbox behind
                 log.exception("zenoh_sample_handler_failed", key=key)
+
+
+class _AliveInbox:
+    """One liveliness subscriber's token changes, from Zenoh's threads to its handler on the loop.
+
+    Changes wait coalesced by key (the latest state of each), at most ``ALIVE_PENDING`` keys; a
+    flood of tokens beyond that is dropped and counted, but a key ``keep`` says is wanted (the
+    followed wearer's) is always let in. One ``call_soon_threadsafe`` per batch."""
+
+    def __init__(self, loop: asyncio.AbstractEventLoop, handler: AliveHandler, current: Callable[[], bool],
+                 keep: Callable[[str], bool] | None) -> None:
+        self._loop = loop
+        self._handler = handler
+        self._current = current
+        self._keep = keep
+        self._pending: dict[str, bool] = {}
+        self._lock = threading.Lock()
+        self._scheduled = False
+        self.overflow = 0
+
+    def on_sample(self, sample: Any, kind_put: Any) -> None:  # on a Zenoh thread
+        key, alive = str(sample.key_expr), sample.kind == kind_put
+        with self._lock:
+            if key not in self._pending and len(self._pending) >= ALIVE_PENDING and not (
+                    self._keep is not None and self._keep(key)):
+                self.overflow += 1
+                return
+            self._pending.pop(key, None)  # a change moves its key to the end: the order of events
+            self._pending[key] = alive
+            if self._scheduled:
+                return
+            self._scheduled = True
+        with contextlib.suppress(RuntimeError):  # the loop closed: nobody left to tell
+            self._loop.call_soon_threadsafe(self._drain)
+
+    def _drain(self) -> None:  # on the loop
+        with self._lock:
+            pending, self._pending, self._scheduled = self._pending, {}, False
+        if not self._current():
+            return
+        for key, alive in pending.items():
+            try:
+                self._handler(key, alive)
+            except Exception:  # a handler bug must not leave the rest behind
+                log.exception("zenoh_alive_handler_failed", key=key)
 
 
 class ZenohLink:
@@ -254,7 +339,8 @@ class ZenohLink:
         self.publishers: dict[str, Any] = {}
         self._declared: list[Any] = []  # everything to undeclare before the close
         self._inboxes: list[_Inbox] = []
-        self._dropped = {"too_large": 0, "overflow": 0}  # of closed sessions' inboxes
+        self._alive_inboxes: list[_AliveInbox] = []
+        self._dropped = {"too_large": 0, "overflow": 0, "token_overflow": 0}  # of closed sessions' inboxes
         self._transports: dict[str, int] = {}  # zid -> open transports, kept on the loop thread
         self._generation = 0  # events of an older session, still queued on the loop, are ignored
         self._changed = asyncio.Event()
@@ -268,17 +354,21 @@ class ZenohLink:
         return sorted(self._transports)
 
     def dropped(self) -> dict[str, int]:
-        """Received samples dropped before their handler: over max_bytes, or the inbox full."""
+        """Received samples dropped before their handler: over max_bytes, or the inbox full;
+        token changes dropped in a flood of tokens."""
         return {"too_large": self._dropped["too_large"] + sum(i.too_large for i in self._inboxes),
-                "overflow": self._dropped["overflow"] + sum(i.overflow for i in self._inboxes)}
+                "overflow": self._dropped["overflow"] + sum(i.overflow for i in self._inboxes),
+                "token_overflow": self._dropped["token_overflow"] + sum(i.overflow for i in self._alive_inboxes)}
 
     async def open(self, publish: Sequence[str] = (), *, subscribe: Mapping[str, SampleHandler] | None = None,
                    max_bytes: int = 65536, tokens: Sequence[str] = (),
-                   watch: Mapping[str, AliveHandler] | None = None, matched: Sequence[str] = ()) -> None:
+                   watch: Mapping[str, AliveHandler] | None = None, matched: Sequence[str] = (),
+                   keep: Callable[[str], bool] | None = None) -> None:
         """Open the session; declare a publisher per key of ``publish``, a subscriber per key
         expression of ``subscribe`` (payloads over ``max_bytes`` dropped), a liveliness token per
         key of ``tokens`` and a liveliness subscriber (with history: the tokens already there
-        are reported too) per key expression of ``watch``. ConnectionError if nobody is there.
+        are reported too) per key expression of ``watch`` (``keep``: the token keys never
+        dropped in a flood, see :class:`_AliveInbox`). ConnectionError if nobody is there.
         ``matched``: published keys to wait for a subscriber of, within the same
         ``connect_timeout_s`` (a put before Zenoh knows one is dropped at our end; nobody after
         it is no error: ``matching`` says so)."""
@@ -299,13 +389,8 @@ class ZenohLink:
             with contextlib.suppress(RuntimeError):  # the loop closed: nobody left to tell
                 loop.call_soon_threadsafe(self._on_transport, generation, zid, opened)
 
-        def on_alive(handler: AliveHandler) -> Callable[[Any], None]:
-            def on_sample(sample: Any) -> None:  # on a Zenoh thread
-                key, alive = str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT
-                with contextlib.suppress(RuntimeError):
-                    loop.call_soon_threadsafe(lambda: handler(key, alive) if current() else None)
-            return on_sample
-
+        put_kind = zenoh.SampleKind.PUT
+        alive_inboxes = [(key, _AliveInbox(loop, handler, current, keep)) for key, handler in (watch or {}).items()]
         inboxes = [(key, _Inbox(loop, handler, max_bytes, current)) for key, handler in (subscribe or {}).items()]
 
         def open_blocking() -> tuple[Any, list[Any], dict[str, Any]]:
@@ -317,8 +402,9 @@ class ZenohLink:
                 declared += pubs.values()
                 declared += [session.declare_subscriber(k, inbox.on_sample) for k, inbox in inboxes]
                 declared += [session.liveliness().declare_token(k) for k in tokens]
-                declared += [session.liveliness().declare_subscriber(k, on_alive(h), history=True)
-                             for k, h in (watch or {}).items()]
+                declared += [session.liveliness().declare_subscriber(
+                    k, functools.partial(inbox.on_sample, kind_put=put_kind), history=True)
+                    for k, inbox in alive_inboxes]
             except BaseException:
                 session.close()
                 raise
@@ -335,6 +421,7 @@ class ZenohLink:
         except zenoh.ZError as e:
             raise ConnectionError(f"zenoh: {_short(e)}") from None
         self._inboxes = [inbox for _, inbox in inboxes]
+        self._alive_inboxes = [inbox for _, inbox in alive_inboxes]
         if self.cfg.require_peer:
             await self._wait_for_peer(deadline)
         unmatched = await self._wait_matching(matched, deadline)
@@ -409,13 +496,13 @@ class ZenohLink:
         if not self.connected:
             raise ConnectionError("zenoh: no router or peer connected")
 
-    def put(self, key: str, payload: bytes) -> None:
+    def put(self, key: str, payload: bytes, attachment: bytes | None = None) -> None:
         """Publish; ConnectionError when not connected. A put does not block (congestion: drop)."""
         import zenoh
 
         self.check()
         try:
-            self.publishers[key].put(payload)
+            self.publishers[key].put(payload, attachment=attachment)
         except zenoh.ZError as e:
             raise ConnectionError(f"zenoh: put on {key} failed: {e}") from None
 
@@ -457,7 +544,7 @@ class ZenohLink:
         self.session, self._declared, self.publishers = None, [], {}
         for key, value in self.dropped().items():
             self._dropped[key] = value
-        self._inboxes = []
+        self._inboxes, self._alive_inboxes = [], []
         self._transports.clear()
         self._generation += 1
         self._changed.set()  # wait_lost() returns: the session is gone

@@ -6,13 +6,16 @@ One session publishes, for the wearer (``wearer``, else the config's top-level o
   with no wearer), at once on each change and again at ``rate_hz`` (a heartbeat, 10 Hz: a
   daemon driving robots from it goes safe ``stall_s`` after the last message);
 - every frame's ranges on ``uwbposed/<wearer>/ranges`` (``ranges: false`` turns them off);
-- the liveliness token ``uwbposed/<wearer>/alive`` while the session is up: a daemon that
+- the liveliness token ``uwbposed/<wearer>/alive/<sid>`` while the session is up: a daemon that
   takes this wearer sees it go when this one dies or loses the network.
 
 The formats are in :mod:`uwbposed.bus`. ``posture`` is null while the daemon is unsure, the
-input is stale, or the operator holds the robots (the safe action ``unsure``). The same session
-watches every wearer's token (``wearers_seen`` in the status). Any process, anywhere on the Zenoh
-network, can subscribe without a serial port of its own.
+input is stale, or the operator holds the robots (the safe action ``unsure``); the operator's
+hover or land also goes out as ``hold`` at once (:meth:`ZenohPostureRobot.relay_hold`), and
+followers hold their robots the same way. With ``key_file`` every message is sealed under the
+wearer's key (a fresh session id at each connect) and the token's key carries its tag. The same
+session watches every wearer's token (``wearers_seen`` in the status, capped). Any process on
+the Zenoh network can subscribe without a serial port of its own.
 """
 
 from __future__ import annotations
@@ -25,7 +28,17 @@ from typing import Any, Literal
 import structlog
 from pydantic import Field, field_validator
 
-from uwbposed.bus import ALIVE_ANY, RangesEncoder, alive_wearer, encode_posture, wearer_key
+from uwbposed.bus import (
+    ALIVE_ANY,
+    BusSecurity,
+    Hold,
+    RangesEncoder,
+    Sealer,
+    WearersSeen,
+    encode_posture,
+    load_key,
+    wearer_key,
+)
 from uwbposed.robots.base import ActionKind, Robot
 from uwbposed.types import Frame, Posture
 from uwbposed.zenoh_session import ZenohLink, ZenohRobotConfig, check_chunk, check_key
@@ -36,7 +49,7 @@ UNSURE = "unsure"
 LEGACY_KEY = "uwbposed/posture"  # the key without a wearer
 
 
-class ZenohPostureConfig(ZenohRobotConfig):
+class ZenohPostureConfig(ZenohRobotConfig, BusSecurity):
     type: Literal["zenoh"] = "zenoh"
     key: str | None = Field(None, description="the posture JSON's key (default uwbposed/<wearer>/posture)")
     wearer: str | None = Field(None, description="who wears the nodes (default: the config's wearer)")
@@ -83,11 +96,13 @@ class ZenohPostureRobot(Robot):
         self.key = config.posture_key
         wearer = config.wearer
         self.ranges_key = wearer_key(wearer, "ranges") if wearer and config.ranges else None
-        self.alive_key = wearer_key(wearer, "alive") if wearer else None
+        self.alive_key: str | None = None  # the session's token, once connected (with a wearer)
         self.sent = 0
         self.ranges_sent = 0
         self.ranges_dropped = 0  # frames while the session was down
-        self.wearers_seen: set[str] = set()
+        self.wearers_seen = WearersSeen()
+        self.hold: Hold | None = None  # the operator's override, published with every posture
+        self._sealer = Sealer(None)
         self._t = -math.inf  # the last t sent: t never goes backwards within a session
 
     def message(self, action: str, posture: Posture | None) -> str:
@@ -95,22 +110,32 @@ class ZenohPostureRobot(Robot):
         t = posture.t if posture is not None else clock()  # before the first posture: the time now
         self._t = max(self._t, t)
         return encode_posture(self._t, None if action == UNSURE else action,
-                              posture.confidence if posture is not None else None, self.config.wearer)
+                              posture.confidence if posture is not None else None, self.config.wearer,
+                              self.hold)
+
+    def relay_hold(self, hold: Hold | None) -> None:
+        """The operator's hover or land on this daemon (None: resume), in every posture message
+        from now: the runner, woken by the same override, sends one at once."""
+        self.hold = hold
 
     async def connect(self) -> None:
         self.wearers_seen.clear()
         self._t = -math.inf
+        cfg = self.config
+        try:
+            secret = load_key(cfg.key_file) if cfg.key_file is not None else None
+        except ValueError as e:
+            raise ConnectionError(str(e)) from None
+        self._sealer = Sealer(secret)  # a new session id, its sequence numbers from 1
+        self.alive_key = self._sealer.token_key(cfg.wearer) if cfg.wearer else None
         await self.link.open([self.key, *([self.ranges_key] if self.ranges_key else [])],
-                             tokens=[self.alive_key] if self.alive_key else [], watch={ALIVE_ANY: self._on_alive})
-
-    def _on_alive(self, key: str, alive: bool) -> None:
-        wearer = alive_wearer(key)
-        if wearer is not None:
-            (self.wearers_seen.add if alive else self.wearers_seen.discard)(wearer)
+                             tokens=[self.alive_key] if self.alive_key else [],
+                             watch={ALIVE_ANY: self.wearers_seen.update})
 
     async def perform(self, action: str, posture: Posture | None, repeat: bool) -> None:
         text = self.message(action, posture)
-        self.link.put(self.key, text.encode())
+        payload = text.encode()
+        self.link.put(self.key, payload, self._sealer.seal(self.key, payload))
         self.sent += 1
         self.emit(text)
 
@@ -126,8 +151,9 @@ class ZenohPostureRobot(Robot):
         link = self.link
 
         def publish(frame: Frame) -> None:
+            payload = encoder.encode(frame.t, frame.values)
             try:
-                link.put(key, encoder.encode(frame.t, frame.values))
+                link.put(key, payload, self._sealer.seal(key, payload))
             except ConnectionError:  # the runner finds the link down at its next send and reconnects
                 self.ranges_dropped += 1
             else:
@@ -141,4 +167,5 @@ class ZenohPostureRobot(Robot):
     def status(self) -> dict[str, Any]:
         return {"key": self.key, "sent": self.sent, "ranges_sent": self.ranges_sent,
                 "ranges_dropped": self.ranges_dropped, "peers": self.link.peers(),
-                "subscribed": self.link.matching(self.key), "wearers_seen": sorted(self.wearers_seen)}
+                "subscribed": self.link.matching(self.key), "hold": self.hold,
+                "authenticated": self.config.key_file is not None, **self.wearers_seen.status()}

@@ -1,17 +1,32 @@
 """A remote wearer as the daemon's source: their postures, or their ranges, over Zenoh.
 
 ``source: {zenoh: {wearer: NAME, take: posture | ranges, connect/listen: ...}}`` subscribes to
-``uwbposed/<NAME>/posture`` (or ``.../ranges``, classified by this daemon's own model) and watches
-every wearer's liveliness token (:mod:`uwbposed.bus`). What it yields goes through the same
-pipeline, runners, fail-safe, override, ``ctl`` and live view as lines from a serial port.
+``uwbposed/<NAME>/posture`` (and ``.../ranges`` with ``take: ranges``, classified by this daemon's
+own model) and watches every wearer's liveliness token (:mod:`uwbposed.bus`). What it yields goes
+through the same pipeline, runners, fail-safe, override, ``ctl`` and live view as lines from a
+serial port. The wearer's operator's hold (``hold`` in their posture messages) is yielded as
+:class:`HoldChanged`, whichever stream is taken: the robots here hold (or land) with theirs.
 
-Everything received is untrusted: a message that does not decode, whose posture is no class name or names
-another wearer, arrives while the wearer's token is absent, goes back in time, or lies more than
-``max_ahead_s`` ahead of our clock is refused and counted by reason (``status()["refused"]``);
-the first of each reason is logged. The wearer's token going away (their daemon died or lost the
-network) is yielded as :class:`Lost`: every robot goes safe at once. A wearer that just goes
-silent is a stall like a silent serial port: each robot is safe ``stall_s`` after the last
-posture. The session reconnects with backoff, as a robot's does.
+Everything received is untrusted, and refused and counted by reason (``status()["refused"]``;
+the first of each reason is logged):
+
+- with ``key_file`` (the wearer's key), a message whose envelope does not open under it
+  (``unauthenticated``, ``bad_envelope``, ``bad_mac``); sent further than ``max_skew_s`` ahead
+  of our wall clock (``future``) or longer ago (``stale``); of a session older than the one
+  followed (``old_session``); or whose sequence number is not past the last one taken on its
+  key (``replay``). A session with a later start replaces the one followed (their daemon
+  restarted). What is refused changes nothing here: no lie can move the times or lock the
+  publisher out. A token whose last chunk does not carry the wearer's tag is ``bad_token``.
+- a message that does not decode (the decoders' reasons, ``huge_number`` among them), whose
+  posture names another wearer, arrives while the wearer is not alive, goes back in time, or
+  whose time lies more than ``max_ahead_s`` ahead of our clock.
+
+**Alive.** Without a key: while a token of the wearer's is there. With a key: while the token
+of the session followed is there *and* an authenticated message of that session came within
+``lost_after_s``; so another process's token, even a copy of the real one, keeps nobody alive.
+The wearer lost is yielded as :class:`Lost`: every robot goes safe at once. A wearer that just
+goes silent is also a stall, like a silent serial port: each robot is safe ``stall_s`` after
+the last posture. The session reconnects with backoff, as a robot's does.
 """
 
 from __future__ import annotations
@@ -19,8 +34,10 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import math
+import time
 from collections import Counter, deque
 from collections.abc import AsyncIterator
+from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
 import structlog
@@ -30,10 +47,18 @@ from uwbposed.bus import (
     ALIVE_ANY,
     MAX_POSTURE_BYTES,
     MAX_RANGES_BYTES,
+    MAX_TOKENS,
     BadMessage,
+    Envelope,
+    Hold,
+    WearersSeen,
+    alive_chunk,
     alive_wearer,
     decode_posture,
     decode_ranges,
+    load_key,
+    open_envelope,
+    token_sid,
     wearer_key,
 )
 from uwbposed.clock import Clock
@@ -45,12 +70,29 @@ log = structlog.get_logger("uwbposed.zenoh_source")
 
 
 class Lost(NamedTuple):
-    """The wearer is gone (their token went, or our session did): robots go safe now."""
+    """The wearer is gone (their token went, their messages stopped, or our session went):
+    robots go safe now."""
 
     reason: str
 
 
-Event = Posture | list[RangeSample] | Lost
+class HoldChanged(NamedTuple):
+    """The wearer's operator holds their robots (``hover``, ``land``), or resumed (None)."""
+
+    hold: Hold | None
+
+
+Event = Posture | list[RangeSample] | Lost | HoldChanged
+
+
+@dataclass
+class _Session:
+    """The wearer's publishing session followed (with a key): whose messages are taken."""
+
+    sid: bytes
+    started: float
+    seq: dict[str, int] = field(default_factory=dict)  # per key, the last sequence number taken
+    last: float = -math.inf  # time.monotonic() at its last authenticated message
 
 
 class ZenohSource:
@@ -62,20 +104,33 @@ class ZenohSource:
         self.wearer = config.wearer
         self.take = config.take
         self.key = wearer_key(self.wearer, config.take)
+        self.posture_key = wearer_key(self.wearer, "posture")  # the hold comes with the postures
+        self._alive_prefix = wearer_key(self.wearer, "alive")
         self.link = ZenohLink(config, f"source:{self.wearer}")
         self.received = 0
         self.refused: Counter[str] = Counter()
-        self.alive = False  # the followed wearer's token is there
-        self.wearers_seen: set[str] = set()
+        self.alive = False
+        self.hold: Hold | None = None
+        self.wearers_seen = WearersSeen()
         self.last_received: float | None = None  # our clock, at the last message taken
-        self._last_t = -math.inf  # the time of the last message taken (theirs)
+        self._secret: bytes | None = None
+        self._tokens: dict[str, bytes | None] = {}  # the followed wearer's token keys -> their sid
+        self._session: _Session | None = None
+        self._last_t: dict[str, float] = {}  # per key, the time of the last message taken (theirs)
         self._events: deque[Event] = deque()
         self._wakeup = asyncio.Event()
 
+    @property
+    def authenticated(self) -> bool:
+        return self.config.key_file is not None
+
     def status(self) -> dict[str, Any]:
         now = self.clock.now()
+        session = self._session
         return {"wearer": self.wearer, "take": self.take, "key": self.key, "connected": self.link.connected,
-                "peers": self.link.peers(), "alive": self.alive, "received": self.received,
+                "peers": self.link.peers(), "alive": self.alive, "authenticated": self.authenticated,
+                "session": session.sid.hex() if session is not None else None, "hold": self.hold,
+                "received": self.received,
                 "refused": dict(self.refused) | {k: v for k, v in self.link.dropped().items() if v},
                 "silent_s": round(now - self.last_received, 3) if self.last_received is not None else None}
 
@@ -84,18 +139,21 @@ class ZenohSource:
         fails or loses every peer (one WARNING, then DEBUG while retrying)."""
         cfg = self.config
         backoff = Backoff(cfg.reconnect_min_s, cfg.reconnect_max_s)
-        handler = self._on_posture if self.take == "posture" else self._on_ranges
-        max_bytes = MAX_POSTURE_BYTES if self.take == "posture" else MAX_RANGES_BYTES
+        subscribe = {self.posture_key: self._on_posture}
+        if self.take == "ranges":
+            subscribe[self.key] = self._on_ranges
         while not stop.is_set():
             try:
-                await self.link.open(subscribe={self.key: handler}, max_bytes=max_bytes,
-                                     watch={ALIVE_ANY: self._on_alive})
-            except ConnectionError as e:
+                self._secret = load_key(cfg.key_file) if cfg.key_file is not None else None
+                await self.link.open(subscribe=subscribe, max_bytes=max(MAX_POSTURE_BYTES, MAX_RANGES_BYTES),
+                                     watch={ALIVE_ANY: self._on_alive}, keep=self._keep)
+            except (ConnectionError, ValueError) as e:
                 report = log.warning if backoff.failures == 0 else log.debug
                 report("zenoh_source_connect_failed", wearer=self.wearer, error=str(e))
                 await self.link.close()
             else:
-                log.info("zenoh_source_open", wearer=self.wearer, take=self.take, key=self.key, peers=self.link.peers())
+                log.info("zenoh_source_open", wearer=self.wearer, take=self.take, key=self.key, peers=self.link.peers(),
+                         authenticated=self.authenticated)
                 backoff.reset()
                 try:
                     async for event in self._until_lost(stop):
@@ -123,7 +181,13 @@ class ZenohSource:
                     return
                 wake.clear()
                 if not self._events:
-                    await wake.wait()
+                    # With a key, the wearer is lost lost_after_s after their last message: wake then.
+                    session = self._session
+                    due = session.last + self.config.lost_after_s if self.alive and session is not None else None
+                    with contextlib.suppress(TimeoutError):
+                        async with asyncio.timeout(None if due is None else max(0.0, due - time.monotonic())):
+                            await wake.wait()
+                    self._update_alive()
         finally:
             for w in waits:
                 w.cancel()
@@ -131,7 +195,9 @@ class ZenohSource:
 
     def _forget(self) -> None:
         """The session is gone: its tokens and times with it."""
-        self.alive, self._last_t = False, -math.inf
+        self.alive, self._session, self.hold = False, None, None
+        self._last_t.clear()
+        self._tokens.clear()
         self.wearers_seen.clear()
         self._events.clear()
 
@@ -142,50 +208,128 @@ class ZenohSource:
         self._events.append(event)
         self._wakeup.set()
 
-    # -- on the loop, per sample ----------------------------------------------------------------
+    # -- liveliness -------------------------------------------------------------------------------
+    def _keep(self, key: str) -> bool:  # on a Zenoh thread: the tokens never dropped in a flood
+        if alive_wearer(key) != self.wearer:
+            return False
+        if self._secret is None:
+            return True
+        try:
+            token_sid(self._secret, self.wearer, alive_chunk(key))
+        except BadMessage:
+            return False
+        return True
+
     def _on_alive(self, key: str, alive: bool) -> None:
-        wearer = alive_wearer(key)
-        if wearer is None:
+        self.wearers_seen.update(key, alive)
+        if alive_wearer(key) != self.wearer:
             return
-        if wearer != self.wearer:
-            (self.wearers_seen.add if alive else self.wearers_seen.discard)(wearer)
-            return
-        # Zenoh reports a key's tokens as one: a put when the first appears (a restarted daemon's
-        # overlapping the old one's is no second put), a delete when the last is gone. A put seen
-        # twice (the history and the live one) is still one token.
+        if not alive:
+            self._tokens.pop(key, None)
+        elif key not in self._tokens:
+            try:
+                if self._secret is not None:
+                    sid: bytes | None = token_sid(self._secret, self.wearer, alive_chunk(key))
+                else:  # without a key any token of theirs counts (the sid, when there is one, is not checked)
+                    sid = None
+                    if len(self._tokens) >= MAX_TOKENS:
+                        raise BadMessage("too_many_tokens")
+            except BadMessage as e:
+                self._refuse(e.reason, str(e))
+                return
+            self._tokens[key] = sid
+        self._update_alive()
+
+    def _update_alive(self) -> None:
+        """Alive or not by the rules of the module's docstring; the change logged, a loss yielded."""
+        if self._secret is None:
+            alive = bool(self._tokens)
+        else:
+            s = self._session
+            alive = (s is not None and s.sid in self._tokens.values()
+                     and time.monotonic() - s.last <= self.config.lost_after_s)
         if alive and not self.alive:
             self.alive = True
-            self._last_t = -math.inf  # a new session of theirs: its times may start over (a replay)
-            self.wearers_seen.add(wearer)
-            log.info("remote_wearer_alive", wearer=wearer)
+            if self._secret is None:  # their token is back: a new session, whose times may start over
+                self._last_t.clear()
+            log.info("remote_wearer_alive", wearer=self.wearer,
+                     session=self._session.sid.hex() if self._session is not None else None)
         elif not alive and self.alive:
             self.alive = False
-            self.wearers_seen.discard(wearer)
-            log.warning("remote_wearer_lost", wearer=wearer)
-            self._push(Lost("liveliness token gone"))
+            s = self._session
+            silent = s is not None and s.sid in self._tokens.values()
+            reason = f"no authenticated message for {self.config.lost_after_s:g} s" if silent else \
+                "liveliness token gone"
+            log.warning("remote_wearer_lost", wearer=self.wearer, reason=reason)
+            self._push(Lost(reason))
 
+    # -- messages, on the loop ------------------------------------------------------------------
     def _refuse(self, reason: str, detail: str = "") -> None:
         first = reason not in self.refused
         self.refused[reason] += 1
         (log.warning if first else log.debug)("remote_message_refused", wearer=self.wearer, reason=reason,
                                               detail=detail)
 
-    def _fresh(self, t: float) -> bool:
+    def _authentic(self, key: str, payload: bytes, attachment: bytes | None) -> bool:
+        """With a key: the message opens under it, is fresh, of the session followed (or a later
+        one, which is followed from now) and past its key's last sequence number."""
+        secret = self._secret
+        if secret is None:
+            return True
+        try:
+            env = open_envelope(secret, key, payload, attachment)
+        except BadMessage as e:
+            self._refuse(e.reason, str(e))
+            return False
+        now = time.time()
+        skew = self.config.max_skew_s
+        if env.sent > now + skew or env.started > now + skew:
+            self._refuse("future", f"sent {env.sent - now:.1f} s ahead of our clock")
+            return False
+        if env.sent < now - skew:
+            self._refuse("stale", f"sent {now - env.sent:.1f} s ago")
+            return False
+        session = self._session
+        if session is None or env.sid != session.sid:
+            if session is not None and env.started <= session.started:
+                self._refuse("old_session", env.sid.hex())
+                return False
+            session = self._new_session(env)
+        if env.seq <= session.seq.get(key, 0):
+            self._refuse("replay", f"sequence {env.seq} after {session.seq.get(key, 0)}")
+            return False
+        session.seq[key] = env.seq
+        session.last = time.monotonic()
+        self._update_alive()
+        return True
+
+    def _new_session(self, env: Envelope) -> _Session:
+        old = self._session
+        self._session = _Session(env.sid, env.started)
+        self._last_t.clear()  # a new session of theirs: its times may start over (a replay)
+        log.info("remote_session", wearer=self.wearer, session=env.sid.hex(),
+                 replaces=old.sid.hex() if old is not None else None)
+        return self._session
+
+    def _fresh(self, key: str, t: float) -> bool:
         """A message at its time ``t`` may be taken: the wearer is alive, and t is in order."""
+        last = self._last_t.get(key, -math.inf)
         if not self.alive:
             self._refuse("not_alive")
-        elif t < self._last_t:
-            self._refuse("time_backwards", f"{t:.6f} after {self._last_t:.6f}")
+        elif t < last:
+            self._refuse("time_backwards", f"{t:.6f} after {last:.6f}")
         elif t > self.clock.now() + self.config.max_ahead_s:
             self._refuse("time_ahead", f"{t:.6f} is {t - self.clock.now():.1f} s ahead of ours")
         else:
-            self._last_t = t
+            self._last_t[key] = t
             self.received += 1
             self.last_received = self.clock.now()
             return True
         return False
 
-    def _on_posture(self, key: str, payload: bytes) -> None:
+    def _on_posture(self, key: str, payload: bytes, attachment: bytes | None) -> None:
+        if not self._authentic(key, payload, attachment):
+            return
         try:
             msg = decode_posture(payload)
         except BadMessage as e:
@@ -193,16 +337,23 @@ class ZenohSource:
             return
         if msg.wearer is not None and msg.wearer != self.wearer:
             self._refuse("wrong_wearer", msg.wearer[:40])
-        elif self._fresh(msg.t):
-            self._push(Posture(msg.t, msg.posture, msg.posture, msg.confidence or 0.0))
+        elif self._fresh(key, msg.t):
+            if msg.hold != self.hold:
+                self.hold = msg.hold
+                log.warning("remote_hold", wearer=self.wearer, hold=msg.hold)
+                self._push(HoldChanged(msg.hold))
+            if self.take == "posture":
+                self._push(Posture(msg.t, msg.posture, msg.posture, msg.confidence or 0.0))
 
-    def _on_ranges(self, key: str, payload: bytes) -> None:
+    def _on_ranges(self, key: str, payload: bytes, attachment: bytes | None) -> None:
+        if not self._authentic(key, payload, attachment):
+            return
         try:
             ranges = decode_ranges(payload)
         except BadMessage as e:
             self._refuse(e.reason, str(e))
             return
-        if self._fresh(ranges.t):
+        if self._fresh(key, ranges.t):
             t = ranges.t
             self._push([RangeSample(t, a, b, m) for (a, b), m in zip(ranges.pairs, ranges.values.tolist(),
                                                                       strict=True)])
