@@ -13,10 +13,13 @@ source:
     mode: client                  # a client of the Pi's listening peer
     connect: [tcp/192.168.1.30:7447]   # the Pi's address
     scouting: false
+    key_file: w1.key              # the wearer's key, the Pi's copy: nothing else is taken (docs/zenoh.md)
     connect_timeout_s: 2.0        # one connect attempt
     reconnect_min_s: 0.5          # a lost Pi is retried with backoff between these
     reconnect_max_s: 10.0
-    max_ahead_s: 5.0              # a message this far ahead of our clock is refused (keep both on NTP)
+    max_ahead_s: 5.0              # a posture time this far ahead of our clock is refused (keep both on NTP)
+    max_skew_s: 1.0               # a sealed message sent further ahead, or longer ago, is refused
+    lost_after_s: 1.0             # no sealed message for this long: the wearer is lost, robots safe
     # lease_s: 3                  # how soon the Pi drops us when we vanish; we drop a silent Pi after ITS lease
 
 # model: ../models/default.onnx   # used with take: ranges only (omitted: the bundled default model)

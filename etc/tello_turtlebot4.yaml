@@ -47,3 +47,4 @@ robots:
   - name: postures                # optional: the wearer on the same Zenoh router (uwbposed/w1/...)
     type: zenoh
     connect: [tcp/192.168.1.20:7447]
+    key_file: w1.key              # sealed with the wearer's key (uwbposed bus-key w1.key)

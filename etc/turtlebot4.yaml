@@ -61,11 +61,13 @@ robots:
 
   # The wearer for anyone on the Zenoh network (another daemon, a logger, a UI): the posture JSON
   # {"t", "posture", "confidence", "wearer"} on uwbposed/w1/posture at each change and at rate_hz,
-  # every frame's ranges on uwbposed/w1/ranges, and the liveliness token uwbposed/w1/alive
+  # every frame's ranges on uwbposed/w1/ranges, and the liveliness token uwbposed/w1/alive/<session>
   # (docs/zenoh.md, "The wearer on Zenoh").
   - name: postures
     type: zenoh
     connect: [tcp/192.168.1.20:7447]   # the same router
+    key_file: w1.key              # every message sealed with the wearer's key (uwbposed bus-key w1.key);
+                                  # a follower takes nothing else. Off loopback, no key needs insecure: true
     # key: uwbposed/posture       # the posture JSON's key (default uwbposed/<wearer>/posture)
     # wearer: w1                  # default: the top-level wearer
     rate_hz: 10                   # heartbeat: a daemon driving robots from it needs one within stall_s

@@ -16,6 +16,7 @@ source:
     mode: client
     connect: [tcp/192.168.1.30:7447]   # the wearer's Pi
     scouting: false
+    key_file: w1.key              # the wearer's key, the Pi's copy (etc/pi-listener.yaml)
 
 posture:
   # Not used here (the wearer's Pi debounces); on the Pi, a class mapped to a manoeuvre (a ONCE

@@ -506,23 +506,22 @@ def _is_subsequence(part: list[Any], whole: list[Any]) -> bool:
     return all(any(x == y for y in it) for x in part)
 
 
-ETC = Path(__file__).resolve().parents[1] / "etc"
-
-
-def test_example_config_turtlebot4_is_valid() -> None:
+def test_example_config_turtlebot4_is_valid(tmp_path: Path) -> None:
+    from tests.test_etc import etc_with_keys
     from uwbposed.config import load_config
 
-    config = load_config(ETC / "turtlebot4.yaml")
+    config = load_config(etc_with_keys(tmp_path) / "turtlebot4.yaml")
     (_, tb4), (_, postures) = config.robots
     assert tb4.type == "turtlebot4" and tb4.key == "robot1/cmd_vel"  # type: ignore[attr-defined]
     assert postures.type == "zenoh"
 
 
-def test_example_config_tello_and_turtlebot4_is_valid() -> None:
+def test_example_config_tello_and_turtlebot4_is_valid(tmp_path: Path) -> None:
     pytest.importorskip("uwbposed.robots.tello")
+    from tests.test_etc import etc_with_keys
     from uwbposed.config import load_config
 
-    config = load_config(ETC / "tello_turtlebot4.yaml")
+    config = load_config(etc_with_keys(tmp_path) / "tello_turtlebot4.yaml")
     assert [cfg.type for _, cfg in config.robots] == ["tello", "turtlebot4", "zenoh"]
 
 

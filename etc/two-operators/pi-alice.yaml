@@ -18,3 +18,4 @@ robots:
     listen: [tcp/0.0.0.0:7447]
     require_peer: false
     scouting: false
+    key_file: alice.key           # alice's key (uwbposed bus-key alice.key), copied to the base station

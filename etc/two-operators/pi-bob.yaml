@@ -14,3 +14,4 @@ robots:
     listen: [tcp/0.0.0.0:7447]
     require_peer: false
     scouting: false
+    key_file: bob.key             # bob's key (uwbposed bus-key bob.key), copied to the base station

@@ -13,6 +13,7 @@ source:
     mode: peer
     connect: [tcp/192.168.1.30:7447, tcp/192.168.1.31:7447]   # alice's Pi, bob's Pi
     scouting: false
+    key_file: alice.key           # alice's key, alice's Pi's copy: only alice's daemon is followed
 
 robots:
   - name: tello-alice

@@ -11,6 +11,7 @@ source:
     mode: peer
     connect: [tcp/192.168.1.30:7447, tcp/192.168.1.31:7447]
     scouting: false
+    key_file: bob.key             # bob's key, bob's Pi's copy: only bob's daemon is followed
 
 # model: /var/lib/uwbposed/bob.onnx   # bob's enrolled model (omitted: the bundled default model)
 

@@ -9,11 +9,11 @@ import sys
 from collections.abc import Sequence
 
 from uwbposed import __version__
-from uwbposed.cli import bench, collect, ctl, demo, enroll, model, record, replay, run, simulate, standin, train
+from uwbposed.cli import bench, buskey, collect, ctl, demo, enroll, model, record, replay, run, simulate, standin, train
 from uwbposed.cli.common import Parser, examples, stdout_closed
 from uwbposed.exits import EX_INTERRUPTED
 
-COMMAND_MODULES = (run, replay, record, collect, simulate, enroll, train, model, ctl, standin, bench, demo)
+COMMAND_MODULES = (run, replay, record, collect, simulate, enroll, train, model, ctl, standin, bench, demo, buskey)
 
 
 def build_parser() -> Parser:
