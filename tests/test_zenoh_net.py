@@ -238,7 +238,8 @@ async def test_untrusted_postures_are_refused_and_counted_and_liveliness_decides
         h.put(key, msg(now, "up"))
         await eventually(lambda: svc.runners[0].stats.last_action == "up")
         for payload in (b"not json", msg(now + 1, "Fly!"), msg(now - 10, "down"), msg(now + 3600, "down"),
-                        msg(now + 1, "down", wearer="bob"), msg(now + 1, "down", pad="x" * 2000)):
+                        msg(now + 1, "down", wearer="bob"), msg(now + 1, "down", pad="x" * 2000),
+                        msg(now + 1, "down").replace(f"{now + 1}", "9" * 400)):
             h.put(key, payload)
         h.put(key, msg(now + 1, "forward"))  # in order after all that
         await eventually(lambda: svc.runners[0].stats.last_action == "forward")
@@ -247,7 +248,7 @@ async def test_untrusted_postures_are_refused_and_counted_and_liveliness_decides
         status = svc.status()["remote"]
         assert status["received"] == 3
         assert status["refused"] == {"not_alive": 1, "not_json": 1, "unknown_posture": 1, "time_backwards": 1,
-                                     "time_ahead": 1, "wrong_wearer": 1, "too_large": 1}
+                                     "time_ahead": 1, "wrong_wearer": 1, "too_large": 1, "huge_number": 1}
         assert [c for r in map(json.loads, out.getvalue().splitlines()) if (c := r.get("command")) != "hold"] \
             == ["up", "forward"]  # nothing refused ever reached the robot
 

@@ -39,10 +39,10 @@ async def test_posture_json_arrives_on_the_wearers_key_with_t_always_set() -> No
         await robot.close()
     got = [json.loads(p) for p in b.received[key]]
     assert got == [
-        {"t": 10.0, "posture": None, "confidence": None, "wearer": "w2"},
-        {"t": 12.5, "posture": "forward", "confidence": 0.9712, "wearer": "w2"},
-        {"t": 13.0, "posture": None, "confidence": 0.41, "wearer": "w2"},
-        {"t": 13.0, "posture": None, "confidence": 0.0, "wearer": "w2"},
+        {"t": 10.0, "posture": None, "confidence": None, "wearer": "w2", "hold": None},
+        {"t": 12.5, "posture": "forward", "confidence": 0.9712, "wearer": "w2", "hold": None},
+        {"t": 13.0, "posture": None, "confidence": 0.41, "wearer": "w2", "hold": None},
+        {"t": 13.0, "posture": None, "confidence": 0.0, "wearer": "w2", "hold": None},
     ]
     assert [json.loads(e) for e in emitted] == got  # the jsonl shows the exact text sent
     assert robot.status()["key"] == key
@@ -51,10 +51,9 @@ async def test_posture_json_arrives_on_the_wearers_key_with_t_always_set() -> No
 def test_the_key_defaults_to_the_wearers_and_key_overrides_it() -> None:
     assert make_robot(connect=["tcp/127.0.0.1:7447"])[0].key == "uwbposed/posture"  # no wearer
     robot, _ = make_robot(connect=["tcp/127.0.0.1:7447"], wearer="ann")
-    assert (robot.key, robot.ranges_key, robot.alive_key) == ("uwbposed/ann/posture", "uwbposed/ann/ranges",
-                                                              "uwbposed/ann/alive")
+    assert (robot.key, robot.ranges_key) == ("uwbposed/ann/posture", "uwbposed/ann/ranges")
     robot, _ = make_robot(connect=["tcp/127.0.0.1:7447"], wearer="ann", key="team/postures", ranges=False)
-    assert (robot.key, robot.ranges_key, robot.alive_key) == ("team/postures", None, "uwbposed/ann/alive")
+    assert (robot.key, robot.ranges_key) == ("team/postures", None)
 
 
 async def test_changes_at_once_and_heartbeat_at_rate_on_log_time() -> None:
