@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any, ClassVar
 
 import pytest
+import structlog
 from uwbposed_csvranges import CsvRanges
 
 from tests.helpers import eventually
@@ -25,6 +26,14 @@ from uwbposed.service import Service
 from uwbposed.sources.tiers import TiersFormat
 from uwbposed.testkit import LineFormatContract
 from uwbposed.uwblog import open_uwblog
+
+
+@pytest.fixture(autouse=True)
+def _logging_restored() -> Any:
+    """Commands run here configure structlog for this process: put the defaults back after each."""
+    yield
+    structlog.reset_defaults()
+
 
 PTY = {"bytesize": 8, "parity": "N", "stopbits": 1}
 CSV_CM = {"name": "csv", "unit": "cm"}
