@@ -338,9 +338,9 @@ class ModelStream:
     """The model applied to one live stream of frames (its own feature window). A model with a
     standby class and an anchored stance baseline gets an :class:`~uwbposed.stance.Arming`: until
     the wearer is armed on their standby, only standby predictions come out (the others are None,
-    as while the window fills); once armed, the predictions carry the calibration fitted on the arming seconds, and (a model
-    with an anchored stance baseline) a wrong anchor is taken anew. ``auto``: automatic arming
-    (else only :meth:`arm`)."""
+    as while the window fills); once armed, the predictions carry the calibration fitted on the
+    arming seconds, and (a model with an anchored stance baseline) a wrong anchor is taken anew.
+    ``auto``: automatic arming (else only :meth:`arm`)."""
 
     def __init__(self, model: PostureModel, *, auto: bool = True) -> None:
         self.model = model

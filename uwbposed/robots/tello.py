@@ -1,18 +1,17 @@
 """The Tello backend: the Ryze/DJI Tello SDK (1.3 / 2.0) over a plain asyncio datagram endpoint.
 
-Protocol facts (the Tello SDK 2.0 user guide, docs/tello.md): UTF-8 text datagrams to the
-drone's UDP 8889; it answers to the sender's source port. A Tello EDU keeps answering only the
-port it first heard from (a second run from a new port hangs on its first ``command``: djitellopy binds 8889 for that reason,
-``djitellopy/tello.py``), so ours is ``local_port`` (8889), bound again on every reconnect; with
-``local_port: 0`` the first ephemeral port the kernel gave is kept likewise. ``command`` enters
-SDK mode.
-``takeoff``/``land`` answer ``ok`` (or an error text) only when the manoeuvre ends; ``rc a b c d``
-is a setpoint streamed at ``rate_hz``, sent without waiting for an answer (most drones give none,
-but the SDK 2.0 table lists ``ok``/``error`` for it, and some firmwares and emulators answer it).
-Without any command for 15 s the drone
-lands by itself; the runner streams the safe setpoint (``rc 0 0 0 0``) even after ONCE actions,
-so something is sent every 1/rate_hz s. The state stream (``key:value;`` pairs, about 10 Hz) goes
-to the host's UDP 8890.
+Protocol facts (the Tello SDK 2.0 user guide, docs/tello.md): UTF-8 text datagrams to the drone's
+UDP 8889; it answers to the sender's source port. A Tello EDU keeps answering only the port it
+first heard from (a second run from a new port hangs on its first ``command``: djitellopy binds
+8889 for that reason, ``djitellopy/tello.py``), so ours is ``local_port`` (8889), bound again on
+every reconnect; with ``local_port: 0`` the first ephemeral port the kernel gave is kept likewise.
+``command`` enters SDK mode. ``takeoff``/``land`` answer ``ok`` (or an error text) only when the
+manoeuvre ends; ``rc a b c d`` is a setpoint streamed at ``rate_hz``, sent without waiting for an
+answer (most drones give none, but the SDK 2.0 table lists ``ok``/``error`` for it, and some
+firmwares and emulators answer it). Without any command for 15 s the drone lands by itself; the
+runner streams the safe setpoint (``rc 0 0 0 0``) even after ONCE actions, so something is sent
+every 1/rate_hz s. The state stream (``key:value;`` pairs, about 10 Hz) goes to the host's UDP
+8890.
 
 Why not djitellopy: it binds the global ports 8889 and 8890 in threads, blocks for up to 7 s per
 command (20 s for takeoff) and retries by re-sending takeoff, and can take a late ``ok`` as the
