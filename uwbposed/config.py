@@ -586,8 +586,7 @@ def parse_config(data: Any, base_dir: Path | None = None, path: Path | None = No
         if cfg.name in names:
             errors.append(f"robots.{i}.name: duplicate robot name {cfg.name!r}")
         names.add(cfg.name)
-        port = getattr(cfg, "local_port", 0)
-        if isinstance(port, int) and port:
+        for port in sorted(cls.local_ports(cfg)):
             if port in local_ports:
                 # One socket per port: the second robot could never bind it (a drone answers only there).
                 errors.append(f"robots.{i}.local_port: {cfg.name!r} and {local_ports[port]!r} both use local "

@@ -18,7 +18,7 @@ model lacks are left out. An action with a confirmation hold (``confirm_s``: the
 
 Every hook the core calls is a method of :class:`Robot` with a default: ``configure`` (the
 config with the daemon's context), ``attach`` (the daemon's clock), ``frame_listener``,
-``status``, ``wearers`` and ``publishes``. Errors: ``connect`` and ``perform`` raise
+``status``, ``wearers``, ``publishes`` and ``local_ports``. Errors: ``connect`` and ``perform`` raise
 OSError/ConnectionError/TimeoutError when the link is gone (the runner reconnects with backoff)
 and :class:`RobotError` when the robot refused a command (the link stays up); any other
 exception is a bug, logged with its traceback, and handled as a lost link. ``close`` never
@@ -144,6 +144,12 @@ class Robot(ABC):
         """The Zenoh keys this robot would publish a wearer's postures, ranges or liveliness on,
         in a daemon whose wearer is ``wearer``: a daemon that follows a wearer over Zenoh refuses a
         robot that would publish on that wearer's keys (a loop). Default: none."""
+        return set()
+
+    @classmethod
+    def local_ports(cls, config: RobotConfig) -> set[int]:
+        """The local UDP ports this robot binds (0, an ephemeral port, is none): the config
+        refuses two robots on one. Default: none."""
         return set()
 
     def attach(self, clock: Clock) -> None:

@@ -201,6 +201,11 @@ class TelloRobot(Robot):
     LAND_ACTION = "land"
     REAL_RATE = True
 
+    @classmethod
+    def local_ports(cls, config: RobotConfig) -> set[int]:
+        port = config.local_port if isinstance(config, TelloConfig) else 0
+        return {port} if port else set()
+
     def __init__(self, config: RobotConfig, emit: Callable[[str], None]) -> None:
         if not isinstance(config, TelloConfig):
             raise TypeError(f"TelloRobot needs a TelloConfig, not {type(config).__name__}")
