@@ -149,3 +149,15 @@ def test_a_bad_format_option_is_one_line_and_a_usage_error(tmp_path: Path, bad: 
     with contextlib.redirect_stderr(err):
         assert main(["replay", str(log), "--no-model", "--format", bad]) == 64
     assert err.getvalue().startswith("error: --format") and len(err.getvalue().strip().splitlines()) == 1
+
+
+def test_a_recording_whose_format_is_not_installed_is_one_line_and_a_data_error(tmp_path: Path) -> None:
+    log = tmp_path / "r.uwblog"
+    log.write_text("# uwbposed-log 1\n# label: up\n# format: hovercraft\n1.000000\t2,3,155\n")
+    npz = str(tmp_path / "d.npz")
+    for argv in (["replay", str(log), "--no-model"], ["dataset", "import", str(log), "--output", npz]):
+        err = io.StringIO()
+        with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+            assert main(argv) == 65, err.getvalue()
+        lines = err.getvalue().strip().splitlines()
+        assert len(lines) == 1 and f"{log}: # format: unknown line format type 'hovercraft'" in lines[0], lines

@@ -250,6 +250,20 @@ def format_option(text: str | None) -> str | dict[str, Any]:
     return value
 
 
+def recorded_format(fmt: str | None, header: dict[str, str], path: Path | str) -> LineFormat:
+    """A parser of a recording's lines: in ``fmt`` (a command line's ``--format``; OptionsError
+    if it cannot be), else in the format its header names (``# format:``; a UwblogError naming
+    the file if it cannot be), else in the default format."""
+    if fmt is not None or "format" not in header:
+        return line_format_option(fmt)
+    from uwbposed.uwblog import UwblogError
+
+    try:
+        return line_format_option(header["format"])
+    except ConfigError as e:
+        raise UwblogError(f"{path}: # format: {e.errors[0].removeprefix('--format: ')}") from None
+
+
 def line_format_option(text: str | None) -> LineFormat:
     """A parser of the lines a command line's ``--format`` names; OptionsError if it cannot be."""
     try:

@@ -48,7 +48,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     from uwbposed.config import ConfigError, OptionsError, RefusedRun, format_option, parse_config
     from uwbposed.model import PostureModel
     from uwbposed.service import Service
-    from uwbposed.uwblog import open_uwblog
+    from uwbposed.uwblog import UwblogError, open_uwblog
 
     try:
         header = open_uwblog(args.log).header  # a file that is no .uwblog: UwblogError
@@ -57,14 +57,15 @@ def cmd_replay(args: argparse.Namespace) -> int:
         return EX_NOINPUT
     cfg = load_config(args.config, replay=args.log) if args.config else parse_config({}, replay=args.log)
     spec = args.format or header.get("format")
-    if spec is not None:  # the recording's own format, over the config's
-        src = cfg.root.source.serial or cfg.root.source.replay
-        if src is not None:
+    src = cfg.root.source.serial or cfg.root.source.replay
+    if spec is not None and src is not None:  # the recording's own format, over the config's
+        try:
             src.format = format_option(spec)
-            try:
-                src.format_spec("--format" if args.format else f"{args.log}: # format")
-            except ConfigError as e:
+            src.format_spec("--format")
+        except ConfigError as e:
+            if args.format:
                 raise OptionsError(e.errors) from None
+            raise UwblogError(f"{args.log}: # format: {e.errors[0].removeprefix('--format: ')}") from None
     ui_cfg = None
     if args.ui is not None:
         from pydantic import ValidationError

@@ -12,7 +12,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-from uwbposed.config import line_format_option
+from uwbposed.config import recorded_format
 from uwbposed.training.dataset import Recording, normalise_label
 from uwbposed.types import RangeSample
 from uwbposed.uwblog import open_uwblog
@@ -83,7 +83,7 @@ def read_uwblog_recording(path: str | Path, wearer: str | None = None, fmt: str 
         label = normalise_label(label)
     except ValueError as e:
         raise ValueError(f"{path}: {e}") from None
-    parser = line_format_option(fmt or log.header.get("format"))
+    parser = recorded_format(fmt, log.header, path)
     samples = [s for line in log.lines() if (s := parser.parse(line.t, line.text)) is not None]
     return Recording(
         wearer=wearer or log.header.get("wearer", Path(path).stem),
