@@ -20,8 +20,9 @@ class TestConsoleContract(RobotContract):
 
 class TestTelloContract(RobotContract):
     robot_class = TelloRobot
+    # local_port 0: an ephemeral command port, so the check never waits on another program's 8889
     config: ClassVar[dict[str, Any]] = {"name": "t", "type": "tello", "host": "127.0.0.1", "port": 8889,
-                                        "state_port": None}
+                                        "state_port": None, "local_port": 0}
 
     @contextlib.asynccontextmanager
     async def peer(self) -> AsyncIterator[dict[str, Any]]:
