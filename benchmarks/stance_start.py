@@ -12,7 +12,8 @@ posture put before them: the daemon started while the wearer holds it. Each log 
 offline chain (the real ``ModelStream`` with its arming, ``Debouncer``, the runner's rule), scored
 as the evaluation scores it: posture-state accuracy from 1.5 s into each posture (the start
 segment included), frame accuracy from 1 s in, the median time from a change of posture to the
-state, spurious takeoff/land, wrong postures entered (a robot moved the wrong way), segments
+state, spurious takeoff/land (and of them, those sent while the wearer stood in standby: a drone
+launched or landed at rest), wrong postures entered (a robot moved the wrong way), segments
 never entered (of 57 per wearer), and when the wearer was first armed (s from the first frame).
 
 ``--misread toward:fraction`` adds rows on a wearer the recordings do not have: the left-out
@@ -60,36 +61,11 @@ def run(model: PostureModel, frames: Sequence[Frame], no_arming: bool, arm_at: f
     return preds, armed
 
 
-def misread(ds: Dataset, wearer: str, model: PostureModel, toward: str, fraction: float) -> Dataset:
-    """``chain.misread_standby`` with the share (bisected) that makes ``fraction`` of the wearer's
-    standby frames read as ``toward`` by their fold's model, with no arming."""
-    def misread_fraction(d: Dataset) -> float:
-        hits = total = 0
-        for lg in chain.logs(d, wearer):
-            frames = lg.frames()
-            preds, _ = run(model, frames, True, None)
-            truth = lg.truth([f.t for f in frames])
-            for p, t in zip(preds, truth, strict=True):
-                if t == "standby" and p is not None:
-                    total += 1
-                    hits += p.label == toward
-        return hits / max(total, 1)
-
-    lo, hi = 0.0, 1.0
-    for _ in range(8):
-        mid = (lo + hi) / 2
-        lo, hi = (mid, hi) if misread_fraction(chain.misread_standby(ds, wearer, toward, mid)) < fraction else (lo, mid)
-    share = (lo + hi) / 2
-    print(f"# {wearer}: standby moved {share:.2f} of the way to {toward} reads {toward} "
-          f"{misread_fraction(chain.misread_standby(ds, wearer, toward, share)):.0%}", flush=True)
-    return chain.misread_standby(ds, wearer, toward, share)
-
-
 def row(name: str, ds: Dataset, fold: dict[str, PostureModel], start: str, a: argparse.Namespace,
         arm_at: float | None = None) -> None:
     cfg = PostureConfig()
     acc, frame_acc, lat, armed_after = [], [], [], []
-    spurious = wrong = missed = 0
+    spurious = wrong = missed = at_rest = 0
     for w in ds.wearers:
         logs = chain.logs(ds, w)
         if start != "standby":
@@ -102,7 +78,11 @@ def row(name: str, ds: Dataset, fold: dict[str, PostureModel], start: str, a: ar
             frames = lg.frames()
             preds, armed = run(fold[w], frames, a.no_arming, arm_at)
             armed_after.append(np.inf if armed is None else armed)
-            scores.append(chain.score(lg, chain.offline(lg, fold[w], cfg, frames, preds)))
+            chained = chain.offline(lg, fold[w], cfg, frames, preds)
+            scores.append(chain.score(lg, chained))
+            truth = lg.truth([t for t, _ in chained.commands])
+            at_rest += sum(c in chain.COSTLY and held == "standby"
+                           for (_, c), held in zip(chained.commands, truth, strict=True))
         s = chain.summarise(logs, scores)
         acc.append(s["state_accuracy"])
         frame_acc.append(s["frame_accuracy"])
@@ -112,7 +92,8 @@ def row(name: str, ds: Dataset, fold: dict[str, PostureModel], start: str, a: ar
         missed += s["segments_missed"]
     arm = "-" if a.no_arming else f"{np.median(armed_after):.1f} / {max(armed_after):.1f}"
     print(f"{name:24} | {' '.join(f'{x:.3f}' for x in acc)} | {np.mean(acc):.3f} / {min(acc):.3f}"
-          f" | {np.mean(frame_acc):.3f} | {np.nanmedian(lat):.2f} | {spurious} | {wrong} | {missed} | {arm}",
+          f" | {np.mean(frame_acc):.3f} | {np.nanmedian(lat):.2f} | {spurious} ({at_rest}) | {wrong} | {missed}"
+          f" | {arm}",
           flush=True)
 
 
@@ -136,7 +117,8 @@ def main() -> None:
             fitted = models.fit("ours", train, models.FitOptions(seed=0, params=ours.Choice().params()))
             fold[w] = export_model(fitted, train, Path(tmp) / f"ours-{w}.onnx", f"ours (fold without {w})")
         print(f"{'start':24} | state accuracy {' '.join(f'{w:>7}' for w in ds.wearers)} | mean / worst"
-              " | frame accuracy | median change->state s | spurious takeoff/land | wrong postures entered"
+              " | frame accuracy | median change->state s | spurious takeoff/land (of them in standby)"
+              " | wrong postures entered"
               " | segments never entered | armed after s (median / worst)")
         for start in a.start.split(","):
             row(start, ds, fold, start, a)
@@ -144,7 +126,9 @@ def main() -> None:
             toward, _, share = a.misread.partition(":")
             mis = ds  # each wearer's standby misread (each fold's model never saw the left-out one)
             for w in ds.wearers:
-                mis = misread(mis, w, fold[w], toward, float(share or 0.5))
+                share_w = chain.misread_share(fold[w], ds, w, toward, float(share or 0.5))
+                mis = chain.misread_standby(mis, w, toward, share_w)
+                print(f"# {w}: standby moved {share_w:.2f} of the way to {toward}", flush=True)
             row(f"misread standby ({a.misread})", mis, fold, "standby", a)
             if not a.no_arming:
                 row(f"  ctl arm at {a.arm_at:g} s", mis, fold, "standby", a, arm_at=a.arm_at)

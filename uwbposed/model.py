@@ -23,7 +23,7 @@ import numpy.typing as npt
 from uwbposed.exits import EX_CONFIG, EX_NOINPUT, UwbposedError
 from uwbposed.features import FeaturePipeline, FeatureSpec
 from uwbposed.posture import DEFAULT_MIN_CONFIDENCE
-from uwbposed.stance import STANDBY, Arming, BodyCheck, calibrate
+from uwbposed.stance import STANDBY, Arming, BodyCheck, calibrated
 from uwbposed.types import MAX_NODES, NODE_ID_MAX, Frame, Prediction, check_class_name, pairs_of
 
 _F32 = np.dtype(np.float32)
@@ -336,11 +336,11 @@ class PostureModel:
 
 class ModelStream:
     """The model applied to one live stream of frames (its own feature window). A model with a
-    standby class and an anchored stance baseline gets an :class:`~uwbposed.stance.Arming`: until
-    the wearer is armed on their standby, only standby predictions come out (the others are None,
-    as while the window fills); once armed, the predictions carry the calibration fitted on the arming seconds, and (a model
-    with an anchored stance baseline) a wrong anchor is taken anew. ``auto``: automatic arming
-    (else only :meth:`arm`)."""
+    standby class and an anchored stance baseline gets an :class:`~uwbposed.stance.Arming`:
+    until the wearer is armed on their standby, only standby predictions come out (the others
+    are None, as while the window fills); once armed, the predictions carry the calibration
+    fitted on the arming seconds, and (a model with an anchored stance baseline) a wrong anchor
+    is taken anew. ``auto``: automatic arming (else only :meth:`arm`)."""
 
     def __init__(self, model: PostureModel, *, auto: bool = True) -> None:
         self.model = model
@@ -453,7 +453,7 @@ class ModelStream:
         for i, t in enumerate(ts):
             new = arming.step(t, features[i].copy(), raw[i], values[i], probs[i], taking[i], anchor)
             if arming.bias:
-                probs[i] = calibrate(probs[i : i + 1], standby, arming.bias)[0]
+                probs[i] = calibrated(probs[i], standby, arming.bias)
                 labels[i] = int(np.argmax(probs[i]))
             armed[i] = arming.armed
             if new is not None:

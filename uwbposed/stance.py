@@ -44,7 +44,6 @@ frame by frame or in chunks, take the same steps.
 
 from __future__ import annotations
 
-import itertools
 import math
 from collections import deque
 from collections.abc import Callable, Sequence
@@ -135,9 +134,16 @@ def least_bias(logp: npt.NDArray[np.float64], standby: int, share: float = ARM_S
     return float(np.sort(need)[k - 1])
 
 
-def _frame_need(logp: npt.NDArray[np.float64], standby: int) -> float:
-    """The shift of standby's log-probability that makes one row's argmax standby."""
-    return least_bias(logp[None, :], standby, 1.0)
+def frame_needs(logp: npt.NDArray[np.float64], standby: int) -> npt.NDArray[np.float64]:
+    """Per row of log-probabilities, the shift of standby's that makes its argmax standby (as
+    :func:`least_bias` of that row alone)."""
+    others = logp.copy()
+    others[:, standby] = -np.inf
+    need = others.max(axis=1) - logp[:, standby]
+    if standby > 0:
+        need = np.nextafter(need, np.inf)
+    out: npt.NDArray[np.float64] = np.maximum(need, 0.0)
+    return out
 
 
 def log_probs(probs: npt.NDArray[np.float32]) -> npt.NDArray[np.float64]:
@@ -152,6 +158,14 @@ def calibrate(probs: npt.NDArray[np.float32], standby: int, bias: float) -> npt.
     out = np.array(probs, np.float32, copy=True)
     out[:, standby] *= np.float32(math.exp(bias))
     out /= out.sum(axis=1, keepdims=True)
+    return out
+
+
+def calibrated(probs: npt.NDArray[np.float32], standby: int, bias: float) -> npt.NDArray[np.float32]:
+    """:func:`calibrate` of one row."""
+    out = probs.astype(np.float32, copy=True)
+    out[standby] *= np.float32(math.exp(bias))
+    out /= out.sum()
     return out
 
 
@@ -175,6 +189,7 @@ class _Row:
     features: npt.NDArray[np.float32]
     raw: float  # the anchored feature column before the anchor (the ankle range's)
     values: npt.NDArray[np.float32]  # the frame's ranges
+    probs: npt.NDArray[np.float32]  # the model's, uncalibrated
 
 
 @dataclass
@@ -276,9 +291,9 @@ class Arming:
         """One prediction (its features, raw anchored column, the frame's ranges, the model's
         probabilities, uncalibrated), whether the anchor is still being taken, the anchor now.
         Returns a new anchor, or None to keep it. Calibrate the row with ``bias`` after it."""
-        self._rows.append(_Row(t, features, raw, values))
+        self._rows.append(_Row(t, features, raw, values, probs.copy()))  # the caller calibrates its row
         if self.armed:
-            self._recalibrate(values, log_probs(probs[None, :])[0])
+            self._recalibrate()
         if not self.armed:
             self._waiting(t, anchor)
         if self.anchored:
@@ -289,7 +304,7 @@ class Arming:
             return self._decide(t, anchor, "operator") if t >= self._until - 1e-9 and not taking else None
         if not self.armed:
             return self._decide(t, anchor, "auto") if self.auto and not taking and self._window_full(t) else None
-        p = calibrate(probs[None, :], self.standby, self.bias)[0] if self.bias else probs
+        p = calibrated(probs, self.standby, self.bias) if self.bias else probs
         label = int(np.argmax(p))
         return self._check_stretch(t, label == self.standby and float(p[label]) >= self.min_confidence, anchor)
 
@@ -369,7 +384,7 @@ class Arming:
         self._count, self._cool = 0, self.frames - 1
         self._ref = np.nanmedian(np.array([r.values for r in rows], np.float64), axis=0)
         self._cal.clear()
-        self._cal.extend(_frame_need(row, self.standby) for row in logp_final)
+        self._cal.extend(frame_needs(logp_final, self.standby).tolist())
         self._told = self.bias
         self.events.append(ArmEvent("armed", t, anchor if moved is None else moved, how=how, bias=self.bias))
         return moved
@@ -383,27 +398,31 @@ class Arming:
         logp = log_probs(self.predict(F))
         return least_bias(logp, self.standby), logp
 
-    def _recalibrate(self, values: npt.NDArray[np.float32], logp: npt.NDArray[np.float64]) -> None:
+    def _recalibrate(self) -> None:
         """While armed, every frame: one whose last SAME_FRAMES frames are the arming's standby
-        again (each pair's median within SAME_M of the arming's: its ranges, not the model's
+        again (each pair's median within SAME_M of the arming's: their ranges, not the model's
         reading) joins the calibration, which rises to what they all need; it never comes down
         (a stretch that reads well says nothing of those that do not)."""
-        if self._ref is None:
+        rows = self._rows
+        if self._ref is None or len(rows) < SAME_FRAMES:
             return
-        recent = list(itertools.islice(reversed(self._rows), SAME_FRAMES))
-        with np.errstate(all="ignore"):
-            med = np.nanmedian(np.array([r.values for r in recent], np.float64), axis=0)
-            if bool((np.abs(med - self._ref) > SAME_M).any()):
-                return
-        self._cal.append(_frame_need(logp, self.standby))
-        need = float(np.quantile(np.fromiter(self._cal, np.float64), ARM_SHARE, method="higher"))
+        values = np.array([rows[-k].values for k in range(1, SAME_FRAMES + 1)], np.float64)
+        med = np.partition(values, SAME_FRAMES // 2, axis=0)[SAME_FRAMES // 2]
+        if bool((np.abs(med - self._ref) > SAME_M).any()):  # NaN (a missing range) compares False
+            return
+        with np.errstate(divide="ignore"):
+            need = float(frame_needs(np.log(rows[-1].probs.astype(np.float64))[None, :], self.standby)[0])
+        self._cal.append(need)
+        if need + BIAS_MARGIN <= self.bias:
+            return  # a frame this calibration already reads standby cannot raise it
+        need = float(np.quantile(np.fromiter(self._cal, np.float64, len(self._cal)), ARM_SHARE, method="higher"))
         cap = OPERATOR_BIAS_MAX if self.how == "operator" else AUTO_BIAS_MAX
         bias = round(need + BIAS_MARGIN, 3) if need > 0 else 0.0
         if bias > self.bias and need <= cap:
             self.bias = bias
             if bias >= self._told + CALIBRATION_TELL:
                 self._told = bias
-                self.events.append(ArmEvent("calibrated", self._rows[-1].t, math.nan, bias=bias))
+                self.events.append(ArmEvent("calibrated", rows[-1].t, math.nan, bias=bias))
 
     def _check_stretch(self, t: float, ok: bool, anchor: float) -> float | None:
         """While armed: a recognised standby stretch far from the anchor moves it."""

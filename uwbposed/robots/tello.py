@@ -2,10 +2,10 @@
 
 Protocol facts (the Tello SDK 2.0 user guide, docs/tello.md): UTF-8 text datagrams to the
 drone's UDP 8889; it answers to the sender's source port. A Tello EDU keeps answering only the
-port it first heard from (a second run from a new port hangs on its first ``command``: djitellopy binds 8889 for that reason,
-``djitellopy/tello.py``), so ours is ``local_port`` (8889), bound again on every reconnect; with
-``local_port: 0`` the first ephemeral port the kernel gave is kept likewise. ``command`` enters
-SDK mode.
+port it first heard from (a second run from a new port hangs on its first ``command``:
+djitellopy binds 8889 for that reason, ``djitellopy/tello.py``), so ours is ``local_port``
+(8889), bound again on every reconnect; with ``local_port: 0`` the first ephemeral port the
+kernel gave is kept likewise. ``command`` enters SDK mode.
 ``takeoff``/``land`` answer ``ok`` (or an error text) only when the manoeuvre ends; ``rc a b c d``
 is a setpoint streamed at ``rate_hz``, sent without waiting for an answer (most drones give none,
 but the SDK 2.0 table lists ``ok``/``error`` for it, and some firmwares and emulators answer it).

@@ -270,6 +270,33 @@ def misread_standby(ds: Dataset, wearer: str, toward: str = "takeoff", share: fl
     return Dataset(X, ds.y, ds.t, ds.wearer, ds.segment, ds.classes, ds.nodes, ds.rate_hz)
 
 
+MISREAD_TOWARD = "takeoff"
+MISREAD_FRACTION = 0.5
+
+
+def misread_share(model: PostureModel, ds: Dataset, wearer: str, toward: str = MISREAD_TOWARD,
+                  fraction: float = MISREAD_FRACTION, steps: int = 8) -> float:
+    """The share for :func:`misread_standby` (bisected) that makes ``model``, with no arming,
+    read ``fraction`` of the wearer's standby frames in their logs as ``toward``."""
+    def misread(share: float) -> float:
+        hits = total = 0
+        for lg in logs(misread_standby(ds, wearer, toward, share), wearer):
+            frames = lg.frames()
+            stream = model.stream()
+            stream.arming = None
+            for p, t in zip(stream.push_many(frames), lg.truth([f.t for f in frames]), strict=True):
+                if t == "standby" and p is not None:
+                    total += 1
+                    hits += p.label == toward
+        return hits / max(total, 1)
+
+    lo, hi = 0.0, 1.0
+    for _ in range(steps):
+        mid = (lo + hi) / 2
+        lo, hi = (mid, hi) if misread(mid) < fraction else (lo, mid)
+    return round((lo + hi) / 2, 3)
+
+
 # ---- running the chain -----------------------------------------------------------------------
 
 

@@ -491,6 +491,9 @@ def evaluate(ds: Dataset, cfg: EvalConfig, log: Callable[[str], None] | None = N
     return results
 
 
+MISREAD_ROW = "ours, fixed, standby misread as takeoff"
+
+
 def chain_evaluation(ds: Dataset, fits: dict[str, dict[str, models.Fitted]], cfg: EvalConfig,
                      bar: Any = None) -> dict[str, Any]:
     """Every chain model's fold on its left-out wearer's logs through the real Service (and
@@ -549,6 +552,18 @@ def chain_evaluation(ds: Dataset, fits: dict[str, dict[str, models.Fitted]], cfg
                     variants.setdefault("ours, fixed", {"runs": {}, "min_confidence": {}})
                     variants["ours, fixed"]["runs"][w] = run.summary
                     variants["ours, fixed"]["min_confidence"][w] = fmodel.info.min_confidence
+                    # A wearer none of the recordings has: this one's standby moved toward their
+                    # takeoff until the fold reads half of it so (arming and its calibration).
+                    share = chain.misread_share(fmodel, ds, w)
+                    mlogs = chain.logs(chain.misread_standby(ds, w, chain.MISREAD_TOWARD, share), w,
+                                       orders=ccfg.orders, repeats=ccfg.repeats, seconds=ccfg.seconds,
+                                       skip_s=ccfg.skip_s, seed=ccfg.seed)
+                    run = chain.run_logs(fmodel, mlogs, defaults, folder, ccfg.service)
+                    note(MISREAD_ROW, w, run)
+                    v = variants.setdefault(MISREAD_ROW, {"runs": {}, "min_confidence": {}, "share": {}})
+                    v["runs"][w] = run.summary
+                    v["min_confidence"][w] = fmodel.info.min_confidence
+                    v["share"][w] = share
                     model = export_model(fitted, train, folder / f"{m}-{w}.onnx", f"{m} (fold without {w})")
                     nested = PostureConfig(**posture) if posture else defaults
                     run = chain.run_logs(model, logs[w], nested, folder, ccfg.service)

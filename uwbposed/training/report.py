@@ -28,7 +28,7 @@ LIMITS = [
     "A model with a stance baseline (`feature_spec.baseline`) takes the wearer's stance from the "
     "first seconds of the stream (`baseline_s`; with none, the narrowest ankle range seen since it "
     "started): stand in standby (feet together) when the daemon starts or the nodes reconnect, "
-    "for a few seconds, before any other posture (`uwbposed ctl stance` takes it anew). Its stance "
+    "for a few seconds, before any other posture (`uwbposed ctl arm` takes it anew). Its stance "
     "veto makes takeoff and land impossible while the ankles are wider apart than in standby: do "
     "them with the feet together. "
     "Its hands veto makes them impossible while the wrists are apart (wrist-wrist over the two "
@@ -141,7 +141,10 @@ def chain_markdown(results: dict[str, Any]) -> list[str]:
         "four wearers, so this row is fixed-choice (optimistic). *ours, nested*: each fold's model as it chose "
         "itself by leave-one-wearer-out on its three training wearers (window, C, stance baseline, stance veto, "
         "temperature, threshold; the hands veto's threshold fitted on them) with the debouncer it chose there: "
-        "the honest estimate.",
+        "the honest estimate. *ours, fixed, standby misread as takeoff*: the same models on a wearer none of the "
+        "recordings has, each left-out wearer's standby frames moved part of the way to their takeoff "
+        "(`chain.misread_standby`) until their fold reads half of them as takeoff with no arming; the daemon "
+        "arms them and calibrates its standby on their first standby (`uwbposed.stance`).",
         "",
         CHAIN_HEAD.format(what="model (zero-shot)"),
         sep,
