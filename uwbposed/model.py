@@ -23,7 +23,7 @@ import numpy.typing as npt
 from uwbposed.exits import EX_CONFIG, EX_NOINPUT, UwbposedError
 from uwbposed.features import FeaturePipeline, FeatureSpec
 from uwbposed.posture import DEFAULT_MIN_CONFIDENCE
-from uwbposed.stance import STANDBY, Arming, BodyCheck, calibrate
+from uwbposed.stance import STANDBY, Arming, BodyCheck, calibrated
 from uwbposed.types import MAX_NODES, NODE_ID_MAX, Frame, Prediction, check_class_name, pairs_of
 
 _F32 = np.dtype(np.float32)
@@ -453,7 +453,7 @@ class ModelStream:
         for i, t in enumerate(ts):
             new = arming.step(t, features[i].copy(), raw[i], values[i], probs[i], taking[i], anchor)
             if arming.bias:
-                probs[i] = calibrate(probs[i : i + 1], standby, arming.bias)[0]
+                probs[i] = calibrated(probs[i], standby, arming.bias)
                 labels[i] = int(np.argmax(probs[i]))
             armed[i] = arming.armed
             if new is not None:
