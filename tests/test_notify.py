@@ -139,3 +139,21 @@ def test_status_says_no_frames_rather_than_a_stale_posture(tmp_path: Path) -> No
     assert status_text(svc).startswith("posture none (no frames), 0.0 frames/s, robots 0/0 connected")
     svc.override("hover")
     assert status_text(svc).startswith("posture OVERRIDE hover")
+
+
+def test_status_says_the_wearer_is_not_armed(tmp_path: Path) -> None:
+    """`systemctl status` tells an operator why the robots wait: the wearer is not armed, and what
+    arms them; once armed it shows the posture again."""
+    from uwbposed.components.notify import status_text
+    from uwbposed.model import DEFAULT_MODEL, PostureModel
+
+    if not DEFAULT_MODEL.is_file():
+        pytest.skip("no bundled models/default.onnx")
+    log = tmp_path / "a.uwblog"
+    simulate(parse_script("standby:1"), log, SimOptions(seed=2))
+    svc = Service(parse_config({"source": {"replay": str(log)}}), model=PostureModel.load())
+    assert status_text(svc).startswith("posture NOT ARMED (ctl arm, or stand still in standby)")
+    stream = svc.pipeline.stream
+    assert stream is not None and stream.arming is not None
+    stream.arm()
+    assert status_text(svc).startswith("posture NOT ARMED (arming)")
