@@ -27,7 +27,7 @@ from uwbposed import __version__
 from uwbposed.cli import build_parser, main
 from uwbposed.cli.common import EX_PIPE
 from uwbposed.commands.record import REDRAW_S, record
-from uwbposed.config import parse_config
+from uwbposed.config import load_config, parse_config
 from uwbposed.exits import EX_CONFIG, EX_NOINPUT, EX_UNAVAILABLE
 from uwbposed.model import DEFAULT_MODEL, PostureModel
 from uwbposed.service import Service
@@ -108,9 +108,117 @@ def test_replay_with_a_config_of_robots_only(tmp_path: Path, demo_log: Path, tin
     checked = _run("check-config", "--config", str(cfg), "--replay", str(demo_log))
     assert checked.returncode == 0, checked.stderr
     assert yaml.safe_load(checked.stdout)["source"]["replay"]["file"] == str(demo_log.resolve())
-    # `run` still needs one
+    # `run` still needs one, and is told what to do without it
     r = _run("check-config", "--config", str(cfg))
-    assert r.returncode == 78 and "source: Field required" in r.stderr
+    assert r.returncode == 78 and r.stderr.count("\n") == 1, r.stderr
+    assert r.stderr.startswith("config error: source: missing: say where the ranges come from")
+    assert "--replay LOG" in r.stderr
+
+
+def _tello_only(tmp_path: Path) -> Path:
+    cfg = tmp_path / "robots.yaml"
+    cfg.write_text(yaml.safe_dump({"robots": [{"name": "tello", "type": "tello", "host": "127.0.0.1", "port": 9,
+                                               "state_port": None}]}))
+    return cfg
+
+
+def test_check_config_replays_a_network_robot_in_real_time_unless_told(tmp_path: Path, demo_log: Path) -> None:
+    """The help's own example: a robots-only config of a drone, checked against a recording, as
+    `replay` would run it (real time, since a drone takes commands only at their real rate)."""
+    cfg = _tello_only(tmp_path)
+    r = _run("check-config", "--config", str(cfg), "--replay", str(demo_log))
+    assert r.returncode == 0, r.stderr
+    assert yaml.safe_load(r.stdout)["source"]["replay"]["speed"] == 1.0
+    r = _run("check-config", "--config", str(cfg), "--replay", str(demo_log), "--speed", "0.5")
+    assert r.returncode == 0 and yaml.safe_load(r.stdout)["source"]["replay"]["speed"] == 0.5
+    r = _run("check-config", "--config", str(cfg), "--replay", str(demo_log), "--speed", "0")
+    assert r.returncode == 78 and "flat out (speed 0) would send robot 'tello' (tello)" in r.stderr
+    # a console only replays flat out, as `replay` does
+    r = _run("check-config", "--config", str(_robots_only(tmp_path)), "--replay", str(demo_log))
+    assert r.returncode == 0 and yaml.safe_load(r.stdout)["source"]["replay"]["speed"] == 0.0
+    # --speed is about a replay
+    live = tmp_path / "live.yaml"
+    live.write_text(yaml.safe_dump({"source": {"serial": {"port": "/dev/uwb-listener"}}}))
+    r = _run("check-config", "--config", str(live), "--speed", "1")
+    assert r.returncode == 64 and "--speed" in r.stderr and "--replay" in r.stderr
+
+
+def test_replay_to_a_network_robot_defaults_to_real_time(tmp_path: Path, demo_log: Path) -> None:
+    """Without --speed, `replay` with a drone in the config runs in real time (and says so)
+    rather than refusing; asked for flat out, it refuses."""
+    from uwbposed.cli.common import replay_speed
+
+    cfg = load_config(_tello_only(tmp_path), replay=demo_log)
+    assert replay_speed(None, cfg) == 1.0 and replay_speed(0.0, cfg) == 0.0
+    console = load_config(_robots_only(tmp_path), replay=demo_log)
+    assert replay_speed(None, console) == 0.0 and replay_speed(None, console, ui=True) == 1.0
+    r = _run("replay", str(demo_log), "--config", str(_tello_only(tmp_path)), "--no-model", "--speed", "0")
+    assert r.returncode == 64 and "in bursts" in r.stderr
+
+
+def test_replay_of_a_missing_file_is_one_clear_line(tmp_path: Path) -> None:
+    r = _run("replay", str(tmp_path / "nosuch.uwblog"))
+    assert r.returncode == EX_NOINPUT
+    assert r.stderr == f"error: {tmp_path / 'nosuch.uwblog'}: cannot read the recording: No such file or directory\n"
+    assert "Errno" not in r.stderr
+
+
+@pytest.mark.parametrize(("entry", "said"), [
+    ({"robots": [{"name": "c", "type": "console", "maping": {}}]}, "robots.0.maping: Extra inputs are not "
+                                                                    "permitted; did you mean `mapping`?"),
+    ({"robots": [{"name": "t", "type": "tello", "hots": "1.2.3.4"}]}, "robots.0.hots: Extra inputs are not "
+                                                                       "permitted; did you mean `host`?"),
+    ({"robot": []}, "robot: Extra inputs are not permitted; did you mean `robots`?"),
+    ({"posture": {"long_hold_ss": 1}}, "posture.long_hold_ss: Extra inputs are not permitted; did you mean "
+                                       "`long_hold_s`?"),
+    ({"source": {"serail": {"port": "/dev/x"}}}, "source.serail: Extra inputs are not permitted; did you mean "
+                                                 "`serial`?"),
+    ({"ui": {"xyzzy": 1}}, "ui.xyzzy: Extra inputs are not permitted\n"),  # nothing close: no guess
+])
+def test_a_typo_in_a_key_gets_the_field_it_is_closest_to(tmp_path: Path, demo_log: Path, entry: dict[str, Any],
+                                                          said: str) -> None:
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text(yaml.safe_dump({"source": {"replay": str(demo_log)}} | entry))
+    r = _run("check-config", "--config", str(cfg))
+    assert r.returncode == 78 and f"config error: {said}" in r.stderr, r.stderr
+
+
+def _with_metadata(src: Path, dst: Path, meta: dict[str, str]) -> Path:
+    import onnx
+
+    m = onnx.load(str(src))
+    for key, value in meta.items():
+        prop = m.metadata_props.add()
+        prop.key, prop.value = key, value
+    onnx.save(m, str(dst))
+    return dst
+
+
+def test_a_wearer_other_than_the_models_is_warned_about(tmp_path: Path, demo_log: Path, tiny_model: Path) -> None:
+    """check-config says it in a line of its own on stderr (its stdout stays the YAML); run logs it."""
+    zoe = _with_metadata(tiny_model, tmp_path / "zoe.onnx", {"uwbposed.wearer": "zoe"})
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text(yaml.safe_dump({"source": {"replay": {"file": str(demo_log), "speed": 1}}, "model": str(zoe),
+                                   "wearer": "ann", "robots": [{"name": "c", "type": "console"}]}))
+    r = _run("check-config", "--config", str(cfg))
+    assert r.returncode == 0, r.stderr
+    assert "warning: wearer: config wearer 'ann' but model zoe.onnx is enrolled for 'zoe'" in r.stderr
+    assert yaml.safe_load(r.stdout)["wearer"] == "ann"  # the warning is not in the YAML
+    structlog.reset_defaults()  # check-config logged errors only
+    with capture_logs() as logs:
+        Service(load_config(cfg))  # as `run` makes it
+    assert [e for e in logs if e["event"] == "wearer_mismatch"]
+    cfg.write_text(yaml.safe_dump({"source": {"replay": str(demo_log)}, "model": str(zoe), "wearer": "zoe"}))
+    assert "warning" not in _run("check-config", "--config", str(cfg)).stderr
+
+
+def test_a_turtlebot_is_not_warned_about_the_drones_postures(tmp_path: Path, demo_log: Path) -> None:
+    cfg = tmp_path / "c.yaml"
+    robots = [{"name": "bot", "type": "turtlebot4", "connect": ["tcp/127.0.0.1:9"]}]
+    cfg.write_text(yaml.safe_dump({"source": {"replay": {"file": str(demo_log), "speed": 1}}, "robots": robots}))
+    r = _run("check-config", "--config", str(cfg))
+    assert r.returncode == 0 and "warning" not in r.stderr, r.stderr
+    assert Service(load_config(cfg)).unmapped_classes() == []
 
 
 def test_check_config_prints_what_the_daemon_will_run(tmp_path: Path, demo_log: Path) -> None:

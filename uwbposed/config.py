@@ -6,10 +6,11 @@ Relative paths resolve against the config file's folder.
 
 from __future__ import annotations
 
+import difflib
 import ipaddress
 from collections.abc import Iterable
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Any, Literal
+from typing import TYPE_CHECKING, Annotated, Any, Literal, get_args
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
@@ -495,13 +496,48 @@ def _fmt(loc: tuple[int | str, ...], msg: str, prefix: str = "") -> str:
     return f"{path}: {msg}" if path else msg
 
 
-def _errors(e: ValidationError, prefix: str = "") -> list[str]:
+def _errors(e: ValidationError, prefix: str = "", model: type[BaseModel] | None = None) -> list[str]:
+    """Each error of ``e`` as ``path: message``; an unknown key of ``model`` (the model ``e``
+    validated) with the field it is closest to, if one is close."""
     out = []
     for err in e.errors():
         loc = tuple(p for p in err["loc"] if not (isinstance(p, str) and p.startswith("function-")))
         msg = err["msg"].removeprefix("Value error, ")
+        if err["type"] == "extra_forbidden" and model is not None and loc and isinstance(loc[-1], str):
+            msg += _did_you_mean(loc[-1], _fields_at(model, loc[:-1]))
         out.append(_fmt(loc, msg, prefix).replace(": : ", ": "))
     return out
+
+
+def _did_you_mean(key: str, fields: Iterable[str]) -> str:
+    close = difflib.get_close_matches(key, list(fields), n=1, cutoff=0.6)
+    return f"; did you mean `{close[0]}`?" if close else ""
+
+
+def _fields_at(model: type[BaseModel], loc: tuple[int | str, ...]) -> list[str]:
+    """The field names of the model found at ``loc`` below ``model`` (list indices and the
+    optional's None skipped); none if the path leads to no model."""
+    current: Any = model
+    for part in loc:
+        if isinstance(part, int):
+            continue
+        fields = getattr(current, "model_fields", None)
+        if fields is None or part not in fields:
+            return []
+        current = _model_in(fields[part].annotation)
+        if current is None:
+            return []
+    return list(getattr(current, "model_fields", {}))
+
+
+def _model_in(annotation: Any) -> type[BaseModel] | None:
+    """The pydantic model an annotation holds (``X``, ``X | None``, ``list[X]``), if any."""
+    if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+        return annotation
+    for arg in get_args(annotation):
+        if (found := _model_in(arg)) is not None:
+            return found
+    return None
 
 
 def _nul_bytes(data: Any, where: str = "", seen: set[int] | None = None) -> list[str]:
@@ -565,7 +601,7 @@ def parse_config(data: Any, base_dir: Path | None = None, path: Path | None = No
     try:
         root = RootConfig.model_validate(data)
     except ValidationError as e:
-        errors.extend(_errors(e))
+        errors.extend(NO_SOURCE if err == "source: Field required" else err for err in _errors(e, model=RootConfig))
     # Robots are checked even when the root has errors, so one run reports every mistake.
     entries = data.get("robots") or []
     robots: list[tuple[type[Robot], RobotConfig]] = []
@@ -587,7 +623,7 @@ def parse_config(data: Any, base_dir: Path | None = None, path: Path | None = No
         try:
             cfg = cls.Config.model_validate(entry)
         except ValidationError as e:
-            errors.extend(_errors(e, prefix))
+            errors.extend(_errors(e, prefix, model=cls.Config))
             continue
         try:
             cls.validate_mapping(cfg)
@@ -641,6 +677,11 @@ def parse_config(data: Any, base_dir: Path | None = None, path: Path | None = No
     if errors:
         raise ConfigError(errors)
     return Config(root, robots, path)
+
+
+NO_SOURCE = ("source: missing: say where the ranges come from (source: {serial: {port: /dev/uwb-listener}}, "
+             "or replay:, zenoh:); a config of robots only is for `uwbposed replay LOG --config F`: check it "
+             "with `uwbposed check-config --config F --replay LOG`")
 
 
 def _session_files(where: str, cfg: BaseModel, base: Path) -> list[str]:

@@ -37,7 +37,7 @@ from uwbposed.signals import exit_now, on_stop_signals
 from uwbposed.sources.base import LineFormat
 from uwbposed.sources.zenoh import HoldChanged, Lost, ZenohSource
 from uwbposed.stance import ARM_S, HOW_TO_ARM, STANDBY, ArmEvent
-from uwbposed.types import Frame, Line, LineBlock, Posture, Prediction, RangeSample
+from uwbposed.types import POSTURES, Frame, Line, LineBlock, Posture, Prediction, RangeSample
 from uwbposed.uwblog import open_uwblog
 
 if TYPE_CHECKING:  # imported when live only: a replay never loads the serial stack
@@ -365,12 +365,15 @@ class Service:
         return manoeuvre_classes(self.config.robots, classes, relayed)
 
     def unmapped_classes(self) -> list[str]:
-        """The model's classes that no robot maps to an action: they hold every robot still."""
+        """The model's classes that no robot maps to an action: they hold every robot still. Not
+        those of the nine (POSTURES) that backends with default mappings all leave out (a
+        TurtleBot's takeoff): they chose what of the nine they act on."""
         if self.model is None or not self.config.robots:
             return []
         classes = self.model.info.classes
         mapped = {c for cls, rcfg in self.config.robots for c in cls.validate_mapping(rcfg, classes)}
-        return [c for c in classes if c not in mapped]
+        chose = any(cls.DEFAULT_MAPPING for cls, _ in self.config.robots)
+        return [c for c in classes if c not in mapped and not (chose and c in POSTURES)]
 
     def _add_robot(self, cls: type[Robot], rcfg: RobotConfig) -> None:
         name = rcfg.name

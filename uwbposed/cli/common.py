@@ -141,4 +141,19 @@ def number(low: float, high: float, what: str, *, above_low: bool = False) -> Ca
 
 
 speed = number(0.0, 1000.0, "1 = real time, 0 = flat out")
+SPEED_DEFAULT = "1 with a network robot (tello, turtlebot4, zenoh) or the live view, else 0"
+
+
+def real_rate_robots(cfg: Any) -> list[str]:
+    """The robots of ``cfg`` that take commands only at their real rate (REAL_RATE: the network
+    backends), as ``'name' (type)``: a replay faster than real time would send them bursts."""
+    return [f"{rcfg.name!r} ({rcfg.type})" for cls, rcfg in cfg.robots if cls.REAL_RATE]
+
+
+def replay_speed(given: float | None, cfg: Any, ui: bool = False) -> float:
+    """A replay's speed (SPEED_DEFAULT): the one given; else real time with a robot that takes
+    commands only at their real rate or with the live view, else flat out."""
+    if given is not None:
+        return given
+    return 1.0 if ui or real_rate_robots(cfg) else 0.0
 rate_hz = number(0.0, 200.0, "Hz", above_low=True)

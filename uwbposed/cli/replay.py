@@ -11,7 +11,16 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from uwbposed.cli.common import examples, load_config, setup_logs, speed, stdout_closed
+from uwbposed.cli.common import (
+    SPEED_DEFAULT,
+    examples,
+    load_config,
+    real_rate_robots,
+    replay_speed,
+    setup_logs,
+    speed,
+    stdout_closed,
+)
 from uwbposed.exits import EX_CANTCREAT, EX_IOERR, EX_NOINPUT, EX_UNAVAILABLE, EX_USAGE
 
 
@@ -35,7 +44,7 @@ def add_commands(sub: Any) -> None:
                         "value}' (default: the recording's # format: header, else the config's source format, "
                         "else tiers)")
     p.add_argument("--speed", type=speed, default=None,
-                   help="1 = real time, 0 = as fast as possible (default 0; 1 with --ui)")
+                   help=f"1 = real time, 0 = as fast as possible (default: {SPEED_DEFAULT})")
     p.add_argument("--jsonl", default=None, metavar="FILE",
                    help="write frames and commands as JSON lines to FILE, or - for stdout (default: off)")
     p.add_argument("--ui", nargs="?", const="", default=None, metavar="HOST:PORT",
@@ -53,7 +62,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     try:
         header = open_uwblog(args.log).header  # a file that is no .uwblog: UwblogError
     except OSError as e:
-        print(f"error: {e}", file=sys.stderr)
+        print(f"error: {args.log}: cannot read the recording: {e.strerror or e}", file=sys.stderr)
         return EX_NOINPUT
     cfg = load_config(args.config, replay=args.log) if args.config else parse_config({}, replay=args.log)
     spec = args.format or header.get("format")
@@ -79,8 +88,11 @@ def cmd_replay(args: argparse.Namespace) -> int:
             for err in e.errors():
                 print(f"error: --ui: {err['msg'].removeprefix('Value error, ')}", file=sys.stderr)
             return EX_USAGE
-    speed = args.speed if args.speed is not None else (1.0 if ui_cfg is not None else 0.0)
+    speed = replay_speed(args.speed, cfg, ui=ui_cfg is not None)
     setup_logs(args, cfg.root.log.format, "warning")
+    if args.speed is None and speed > 0 and (real := real_rate_robots(cfg)):
+        print(f"note: replaying in real time: {', '.join(real)} takes commands only at their real rate "
+              "(--speed to choose)", file=sys.stderr)
     try:
         out = sys.stdout if args.jsonl == "-" else (open(args.jsonl, "w", encoding="utf-8") if args.jsonl else None)  # noqa: SIM115
     except OSError as e:

@@ -8,8 +8,8 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from uwbposed.cli.common import examples, load_config, setup_logs
-from uwbposed.exits import EX_NOPERM, exit_code
+from uwbposed.cli.common import SPEED_DEFAULT, examples, load_config, replay_speed, setup_logs, speed
+from uwbposed.exits import EX_NOPERM, UsageError, exit_code
 
 if TYPE_CHECKING:
     from uwbposed.service import Service
@@ -31,11 +31,15 @@ def add_commands(sub: Any) -> None:
                                    "classes given the long hold, secrets masked. A mapping naming a class the "
                                    "model lacks is an error; a class no robot maps is warned about.",
                        epilog=examples("uwbposed check-config --config etc/tello.yaml",
-                                       "uwbposed check-config --config robots.yaml --replay rec.uwblog"))
+                                       "uwbposed check-config --config robots.yaml --replay rec.uwblog",
+                                       "uwbposed check-config --config robots.yaml --replay rec.uwblog --speed 0"))
     p.add_argument("--config", required=True, type=Path, help="the YAML config")
     p.add_argument("--replay", type=Path, default=None, metavar="LOG",
                    help="check it as `uwbposed replay LOG --config` would use it: LOG is the source if the "
                         "config names none")
+    p.add_argument("--speed", type=speed, default=None,
+                   help="the replay's speed as `replay --speed` takes it, 1 = real time, 0 = flat out (default: "
+                        f"the config's source.replay.speed; with --replay, as `replay` picks it: {SPEED_DEFAULT})")
     p.set_defaults(func=cmd_check_config)
 
 
@@ -54,7 +58,16 @@ def _service(cfg: Any) -> Service:
 def cmd_check_config(args: argparse.Namespace) -> int:
     import yaml
 
+    from uwbposed.model import resolve_wearer
+
+    # Quiet logs: the effective config is the output, and what is wrong is said below in words.
+    setup_logs(args, "console", "error")
     cfg = load_config(args.config, replay=args.replay)
+    if args.speed is not None and cfg.root.source.replay is None:
+        raise UsageError("--speed: the config's source is no replay; give --replay LOG to check one")
+    if cfg.root.source.replay is not None and (args.speed is not None or args.replay is not None):
+        # `replay LOG --config F` picks its speed by the robots; a config's own replay says its own.
+        cfg.root.source.replay.speed = replay_speed(args.speed, cfg)
     service = _service(cfg)  # the model contract and the replay checks, without opening anything
     serial = cfg.root.source.serial
     for field, port in (("source.serial.port", serial and serial.port),
@@ -62,6 +75,9 @@ def cmd_check_config(args: argparse.Namespace) -> int:
         if port and port.startswith("/") and not Path(port).exists():
             print(f"warning: {field}: {port} is not present now; `run` waits for it (check the cable or the udev "
                   "rule, systemd/99-uwb-listener.rules)", file=sys.stderr)
+    _, mismatch = resolve_wearer(cfg.root.wearer, service.model.info if service.model else None)
+    if mismatch:
+        print(f"warning: wearer: {mismatch}", file=sys.stderr)
     if unmapped := service.unmapped_classes():
         print(f"warning: no robot maps the model's class(es) {', '.join(unmapped)}: they hold every robot still "
               "(map them in a robot's mapping:)", file=sys.stderr)
