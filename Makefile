@@ -31,13 +31,18 @@ test: $(STAMP)
 	$(BIN)/mypy
 	$(BIN)/pytest -q
 
-# Rebuild the bundled default model from ../shared/datasets/uwb-posture.
+# The paper's recordings (docs/data.md): `make model DATA=path/to/UWB-based-posture-recognition`.
+DATA ?= ../shared/datasets/uwb-posture
+
+# Rebuild the bundled default model (and its card) from $(DATA).
 model: $(STAMP)
-	$(BIN)/uwbposed train --data ../shared/datasets/uwb-posture --output models/default.onnx --report models/evaluation/results.json
+	@test -d "$(DATA)" || { echo "make: no recordings at DATA=$(DATA); get them and say where: docs/data.md" >&2; exit 66; }
+	$(BIN)/uwbposed train --data $(DATA) --output models/default.onnx --report models/evaluation/results.json
 
 evaluate: $(STAMP)
-	$(BIN)/uwbposed evaluate --data ../shared/datasets/uwb-posture --output models/evaluation --paper-config
-	$(BIN)/uwbposed evaluate-enrollment --data ../shared/datasets/uwb-posture --output models/evaluation
+	@test -d "$(DATA)" || { echo "make: no recordings at DATA=$(DATA); get them and say where: docs/data.md" >&2; exit 66; }
+	$(BIN)/uwbposed evaluate --data $(DATA) --output models/evaluation --paper-config
+	$(BIN)/uwbposed evaluate-enrollment --data $(DATA) --output models/evaluation
 
 bench: $(STAMP)
 	$(BIN)/uwbposed bench

@@ -194,6 +194,20 @@ def _with_metadata(src: Path, dst: Path, meta: dict[str, str]) -> Path:
     return dst
 
 
+def test_model_info_says_why_a_model_has_no_lowo_figures(tmp_path: Path, tiny_model: Path) -> None:
+    def said(meta: dict[str, str]) -> str:
+        path = _with_metadata(tiny_model, tmp_path / "m.onnx", meta)
+        r = _run("model", "info", str(path))
+        assert r.returncode == 0, r.stderr
+        (line,) = [x for x in r.stdout.splitlines() if x.startswith("accuracy (LOWO)")]
+        return line
+
+    assert "trained on one wearer; it takes two or more" in said({"uwbposed.training_wearers": '["zoe"]'})
+    assert "trained with --no-lowo" in said({"uwbposed.training_wearers": '["a", "b"]'})
+    assert "an enrolled model" in said({"uwbposed.wearer": "zoe", "uwbposed.training_wearers": '["zoe"]'})
+    assert "--no-lowo" not in said({})
+
+
 def test_a_wearer_other_than_the_models_is_warned_about(tmp_path: Path, demo_log: Path, tiny_model: Path) -> None:
     """check-config says it in a line of its own on stderr (its stdout stays the YAML); run logs it."""
     zoe = _with_metadata(tiny_model, tmp_path / "zoe.onnx", {"uwbposed.wearer": "zoe"})
@@ -351,3 +365,20 @@ def test_the_daemon_imports_nothing_of_the_train_extra(demo_log: Path, tmp_path:
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip().splitlines()[-1] == "[]"
+
+
+def test_no_help_or_card_names_a_folder_of_the_machine_that_made_them() -> None:
+    """The recordings are named by where a user gets them; a card records `--data DATA`."""
+    from uwbposed.cli.common import recorded_command
+
+    for name, parser in _parsers(build_parser()):
+        assert "shared/datasets" not in parser.format_help(), name
+    for name in ("train", "evaluate", "evaluate-enrollment"):
+        assert "UWB-based-posture-recognition" in dict(_parsers(build_parser()))[f"uwbposed {name}"].format_help()
+    assert recorded_command(["train", "--data", "../x/uwb-posture", "--output", "m.onnx"]) == \
+        "uwbposed train --data DATA --output m.onnx"
+    assert recorded_command(["evaluate", "--data=/home/me/d", "--quick"]) == "uwbposed evaluate --data=DATA --quick"
+    repo = Path(__file__).resolve().parent.parent
+    for card in (repo / "models").rglob("*"):
+        if card.suffix in (".md", ".json"):
+            assert "shared/datasets" not in card.read_text(), card

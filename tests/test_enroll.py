@@ -93,9 +93,10 @@ def test_the_recordings_labels_are_the_enrolled_classes(
     the base model's in its order first; both differences are told."""
     some = [p for p in enroll_logs if p.stem not in ("takeoff", "left")]
     jump = tmp_path / "jump.uwblog"
-    up = next(p for p in enroll_logs if p.stem == "up")
+    # a posture none of the others is (a copy of one of them would be refused: not told apart)
+    takeoff = next(p for p in enroll_logs if p.stem == "takeoff")
     with UwblogWriter(jump, {"label": "jump", "wearer": "zoe"}) as w:
-        for ln in open_uwblog(up).lines():
+        for ln in open_uwblog(takeoff).lines():
             w.write(ln.t, ln.text)
     out = tmp_path / "x.onnx"
     assert main(["enroll", "--base", str(tiny_model), "--output", str(out), *map(str, some), str(jump)]) == 0
@@ -413,3 +414,59 @@ def test_base_with_a_long_feature_window(tmp_path: Path, tiny_model: Path) -> No
     assert main(["enroll", "--base", str(windowed), "--output", str(out), *map(str, logs)]) == 0
     spec = PostureModel.load(out).info.spec
     assert (spec.name, spec.window) == ("raw", 1)
+
+
+# -- a poor enrollment is refused, naming what to redo -------------------------------------------
+def _all_standby(folder: Path, seconds: float = 4.0) -> list[Path]:
+    """Nine "postures" that are all the wearer standing in standby, each under another label."""
+    from uwbposed.devtools.simulate import Segment, simulate
+
+    folder.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for i, label in enumerate(POSTURES):
+        path = folder / f"{label}.uwblog"
+        options = dataclasses.replace(NEW_WEARER, seed=700 + i, start=1000.0 + 10 * i)
+        simulate([Segment("standby", seconds)], path, options, {"label": label, "wearer": "ann"})
+        paths.append(path)
+    return paths
+
+
+def test_nine_standbys_are_refused_and_the_wearer_told_what_to_redo(
+    tmp_path: Path, tiny_model: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    logs = _all_standby(tmp_path / "rec")
+    out = tmp_path / "ann.onnx"
+    rc = main(["enroll", "--base", str(tiny_model), "--output", str(out), *map(str, logs)])
+    err = capsys.readouterr().err
+    assert rc == EX_DATAERR and not out.exists(), err
+    first, *rest = err.splitlines()
+    assert first.startswith("error: the enrolled model mistakes the wearer's postures (self-check accuracy 0.")
+    assert "model not written" in first
+    assert any(re.match(r"  \w+ and \w+ cannot be told apart \(\d+% of \w+'s frames taken for \w+\)", x) for x in rest)
+    redo = rest[-1]
+    assert redo.startswith("redo: ") and "uwbposed record --port DEV --label " in redo and "--accept-poor" in redo
+    assert str(tmp_path / "rec") in redo  # the file to record again
+    # Asked for, it is written, and its card says how poor it is.
+    rc = main(["enroll", "--base", str(tiny_model), "--output", str(out), "--accept-poor", *map(str, logs)])
+    assert rc == 0 and out.exists()
+    enrollment = json.loads(PostureModel.load(out).info.metadata["uwbposed.enrollment"])
+    assert enrollment["self_check_accuracy"] < 0.85 and enrollment["self_check_confused"]
+
+
+def test_poor_self_check_rules() -> None:
+    from uwbposed.training.enrollment import MIN_SELF_CHECK, poor_self_check
+
+    assert poor_self_check({"self_check_accuracy": None}) is None  # too short to check: not refused
+    assert poor_self_check({"self_check_accuracy": 0.97, "self_check_confused": [],
+                            "self_check_recall": {"up": 0.9, "down": 1.0}}) is None
+    low = poor_self_check({"self_check_accuracy": MIN_SELF_CHECK - 0.01, "self_check_confused": [],
+                           "self_check_recall": {"up": 0.5, "down": 1.0, "left": 0.8}})
+    assert low is not None and low.redo == ("up", "left")
+    confused = [["up", "down", 0.4], ["down", "up", 0.3]]
+    pair = poor_self_check({"self_check_accuracy": 0.9, "self_check_confused": confused,
+                            "self_check_recall": {"up": 0.6, "down": 0.7}})
+    assert pair is not None and str(pair).count("cannot be told apart") == 1  # the pair once
+    assert "up and down cannot be told apart (40% of up's frames taken for down)" in str(pair)
+    assert pair.redo == ("up", "down")
+    sub = next(a for a in build_parser()._actions if a.dest == "command").choices["enroll"]  # type: ignore[attr-defined]
+    assert f"below {MIN_SELF_CHECK:g}" in sub.format_help().replace("\n", " ").replace("  ", " ")

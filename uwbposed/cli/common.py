@@ -7,6 +7,7 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import os
+import shlex
 import sys
 import textwrap
 from collections.abc import Callable
@@ -14,6 +15,10 @@ from pathlib import Path
 from typing import Any, get_args
 
 from uwbposed.exits import EX_UNAVAILABLE, report
+
+DATA_HELP = ("The paper's recordings (ROS 2 bags, a folder a wearer): git clone "
+             "https://github.com/salmasalimii/UWB-based-posture-recognition, then --data "
+             "UWB-based-posture-recognition (docs/data.md).")
 
 EX_PIPE = 141  # what a shell reports for a command ended by SIGPIPE (128 + 13)
 
@@ -112,6 +117,19 @@ def add_serial_args(p: argparse.ArgumentParser, required: bool,
     p.add_argument("--gate-port", default=None,
                    help="node 1's serial device, fed 's' before every ranging cycle (the TIERS ToF firmware); "
                         "its line settings are the ones above (default: none)")
+
+
+def recorded_command(argv: list[str] | None = None) -> str:
+    """The command line (default: this process's) as a model card or report records it: the
+    ``--data`` folder as ``DATA``, since it is a path of the machine that made them (the card's
+    source line names the recordings; docs/data.md says where to get them)."""
+    args = list(sys.argv[1:] if argv is None else argv)
+    for i, a in enumerate(args):
+        if a == "--data" and i + 1 < len(args):
+            args[i + 1] = "DATA"
+        elif a.startswith("--data="):
+            args[i] = "--data=DATA"
+    return "uwbposed " + " ".join("DATA" if a == "DATA" else shlex.quote(a) for a in args)
 
 
 def stdout_closed() -> int:

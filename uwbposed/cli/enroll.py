@@ -5,12 +5,11 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import shlex
 import sys
 from pathlib import Path
 from typing import Any
 
-from uwbposed.cli.common import add_serial_args, examples, require_extra
+from uwbposed.cli.common import DATA_HELP, add_serial_args, examples, recorded_command, require_extra
 from uwbposed.exits import EX_DATAERR, EX_NOINPUT, EX_USAGE
 
 
@@ -41,7 +40,8 @@ def cmd_enroll(args: argparse.Namespace) -> int:
         return EX_USAGE
     from uwbposed.commands.enroll import enroll_from_files
 
-    return enroll_from_files(args.base, args.recordings, args.output, args.wearer, sys.stderr, args.format)
+    return enroll_from_files(args.base, args.recordings, args.output, args.wearer, sys.stderr, args.format,
+                             accept_poor=args.accept_poor)
 
 
 def cmd_evaluate_enrollment(args: argparse.Namespace) -> int:
@@ -79,7 +79,7 @@ def cmd_evaluate_enrollment(args: argparse.Namespace) -> int:
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return EX_USAGE
-    command = "uwbposed " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    command = recorded_command()
     md = write_report(res, args.output, command)
     print(md.read_text(), end="")
     print(f"wrote {md} and {md.with_suffix('.json')}", file=sys.stderr)
@@ -107,6 +107,10 @@ def add_commands(sub: Any) -> None:
     p.add_argument("--base", type=Path, default=None, help="the model to adapt (default: the bundled one)")
     p.add_argument("--output", required=True, type=Path, help="the wearer's model (.onnx)")
     p.add_argument("--wearer", default=None, help="the wearer's name (default: the recordings' wearer header)")
+    p.add_argument("--accept-poor", action="store_true",
+                   help="write the model even when its self-check mistakes the wearer's postures (accuracy "
+                        "below 0.85, or two postures it cannot tell apart); without it such a model is refused "
+                        "and the postures to record again are named")
     p.add_argument("--seconds", type=float, default=3.0, help="guided session: seconds per posture")
     p.add_argument("--countdown", type=float, default=2.0,
                    help="guided session: countdown before each posture, time to move into it (s)")
@@ -117,8 +121,8 @@ def add_commands(sub: Any) -> None:
         "evaluate-enrollment", help="measure enrollment: zero-shot vs enrolled, per wearer",
         description="Leave one wearer out: the base model trained on the others, the held-out wearer enrolled "
                     "with the first seconds of each posture, both tested on the same later frames. Writes "
-                    "enrollment.md and enrollment.json. Needs the train extra.",
-        epilog=examples("uwbposed evaluate-enrollment --data ../shared/datasets/uwb-posture --output "
+                    "enrollment.md and enrollment.json. Needs the train extra. " + DATA_HELP,
+        epilog=examples("uwbposed evaluate-enrollment --data UWB-based-posture-recognition --output "
                         "models/evaluation"))
     p.add_argument("--data", required=True, type=Path, help="dataset folder, .npz cache or .uwblog files")
     p.add_argument("--output", required=True, type=Path, help="report folder (enrollment.md, enrollment.json)")

@@ -70,7 +70,7 @@ def text_lines(d: dict[str, Any]) -> list[tuple[str, str]]:
         out.append(("accuracy (LOWO)", f"mean {lowo['mean_accuracy']:.3f}"
                     + (f", balanced {balanced:.3f}" if balanced is not None else "") + (f"; {folds}" if folds else "")))
     else:
-        out.append(("accuracy (LOWO)", "(not measured: trained with --no-lowo, or an enrolled model)"))
+        out.append(("accuracy (LOWO)", f"(not measured: {_why_no_lowo(d)})"))
     if d["card"]:
         out.append(("model card", d["card"]))
     enrollment = d["enrollment"]
@@ -80,3 +80,15 @@ def text_lines(d: dict[str, Any]) -> list[tuple[str, str]]:
         out.append(("enrollment", f"{enrollment.get('method', '?')}: {sum(frames.values())} frames"
                     + (f", self-check accuracy {check:.3f}" if check is not None else "")))
     return out
+
+
+def _why_no_lowo(d: dict[str, Any]) -> str:
+    """Why a model has no leave-one-wearer-out figures, as far as its metadata tells."""
+    if d["enrollment"] or d["wearer"]:
+        return "an enrolled model, of one wearer: see its self-check below"
+    wearers = d["training_wearers"]
+    if not isinstance(wearers, list):
+        return "the model does not say why"
+    if len(wearers) < 2:
+        return f"trained on {'one wearer' if wearers else 'no named wearer'}; it takes two or more"
+    return "trained with --no-lowo"

@@ -4,11 +4,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import shlex
 import sys
 from pathlib import Path
 
-from uwbposed.cli.common import examples, rate_hz, require_extra
+from uwbposed.cli.common import DATA_HELP, examples, rate_hz, recorded_command, require_extra
 from uwbposed.exits import EX_DATAERR, exit_code
 from uwbposed.frames import DEFAULT_RATE_HZ
 from uwbposed.types import MAX_NODES, NODE_ID_MAX
@@ -31,7 +30,7 @@ def _err(msg: str) -> None:
 
 
 def _command_line() -> str:
-    return "uwbposed " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    return recorded_command()
 
 
 def cmd_dataset_import(args: argparse.Namespace) -> int:
@@ -138,14 +137,14 @@ def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
     body = ",".join(map(str, BODY_NODES))
 
     ds = sub.add_parser("dataset", help="build training datasets",
-                        epilog=examples("uwbposed dataset import ../shared/datasets/uwb-posture -o frames.npz"))
+                        epilog=examples("uwbposed dataset import UWB-based-posture-recognition -o frames.npz"))
     ds_sub = ds.add_subparsers(dest="dataset_command", required=True, metavar="COMMAND")
     imp = ds_sub.add_parser(
         "import",
         help="ROS 2 bags (<wearer>/<posture>/) or labelled .uwblog files -> frames .npz",
         description="Read ROS 2 bags of sensor_msgs/Range (<wearer>/<posture>/ folders) or labelled .uwblog "
-                    "files and write their frames, as the daemon assembles them, to one .npz.",
-        epilog=examples("uwbposed dataset import ../shared/datasets/uwb-posture -o frames.npz",
+                    "files and write their frames, as the daemon assembles them, to one .npz. " + DATA_HELP,
+        epilog=examples("uwbposed dataset import UWB-based-posture-recognition -o frames.npz",
                         "uwbposed dataset import rec/ --nodes 2,3,4,5,6 -o mine.npz"),
     )
     imp.add_argument("paths", nargs="+", metavar="PATH", help="bag dataset folder, .uwblog file or folder")
@@ -161,8 +160,8 @@ def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
         "train", help="fit a model on all wearers, export ONNX and its model card",
         description="Fit a model on every wearer of the data, export it to ONNX with its contract and "
                     "leave-one-wearer-out figures as metadata, and write its model card (.json, .md) beside it. "
-                    "Needs the train extra.",
-        epilog=examples("uwbposed train --data ../shared/datasets/uwb-posture --output models/mine.onnx",
+                    "Needs the train extra. " + DATA_HELP,
+        epilog=examples("uwbposed train --data UWB-based-posture-recognition --output models/mine.onnx",
                         "uwbposed train --data frames.npz --model svm --quick --output /tmp/svm.onnx"))
     tr.add_argument("--data", required=True, help="bag dataset folder, .uwblog file/folder, or .npz")
     tr.add_argument("--output", "-o", required=True, help="the .onnx to write (its card goes beside it)")
@@ -184,8 +183,8 @@ def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
         "evaluate", help="leave-one-wearer-out benchmark with report and plots",
         description="Train each model on all wearers but one and test it on every frame of that one, for each "
                     "wearer; a report (report.md, results.json, plots) with noise, node ablation and latency. "
-                    "Needs the train extra.",
-        epilog=examples("uwbposed evaluate --data ../shared/datasets/uwb-posture --output models/evaluation "
+                    "Needs the train extra. " + DATA_HELP,
+        epilog=examples("uwbposed evaluate --data UWB-based-posture-recognition --output models/evaluation "
                         "--paper-config",
                         "uwbposed evaluate --data frames.npz --models ours,svm --quick"))
     ev.add_argument("--data", required=True, help="bag dataset folder, .uwblog file/folder, or .npz")

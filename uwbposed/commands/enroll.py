@@ -50,9 +50,11 @@ def _read_recordings(paths: Sequence[Path], fmt: str | None = None) -> tuple[lis
 
 
 def enroll_from_files(base: Path | None, paths: Sequence[Path], output: Path, wearer: str | None, out: TextIO,
-                      fmt: str | None = None) -> int:
+                      fmt: str | None = None, accept_poor: bool = False, port: str | None = None) -> int:
+    """``fmt``: the recordings' line format; ``port``: the listener's device, for the command that
+    records a posture again."""
     from uwbposed.model import ModelError
-    from uwbposed.training.enrollment import EnrollError, enroll
+    from uwbposed.training.enrollment import EnrollError, PoorEnrollment, enroll
     from uwbposed.uwblog import UwblogError
 
     missing = [str(p) for p in paths if not p.is_file()]
@@ -78,9 +80,13 @@ def enroll_from_files(base: Path | None, paths: Sequence[Path], output: Path, we
     for r in recordings:
         r.wearer = wearer
     try:
-        res = enroll(base, recordings, output, wearer)
+        res = enroll(base, recordings, output, wearer, accept_poor=accept_poor)
     except ModelError as e:
         print(f"error: base model: {e}", file=out)
+        return exit_code(e)
+    except PoorEnrollment as e:
+        print(f"error: {e}", file=out)
+        print(redo_hint(e.redo, recordings, wearer, port), file=out)
         return exit_code(e)
     except EnrollError as e:
         return report(e, out)
@@ -102,6 +108,21 @@ def enroll_from_files(base: Path | None, paths: Sequence[Path], output: Path, we
               f"enrolled model; map {'it' if one else 'them'} in a robot's mapping:", file=out)
     print(f"wrote {res.path} in {res.wall_s:.2f} s; run it with `model: {res.path}` in the config", file=out)
     return 0
+
+
+def redo_hint(redo: Sequence[str], recordings: Sequence[Any], wearer: str, port: str | None) -> str:
+    """What the wearer does about a poor enrollment: record the named postures again, each held
+    still for the whole take and unlike the others, and enroll again (or write it anyway)."""
+    files: dict[str, Path] = {}
+    for r in recordings:
+        files.setdefault(r.label, Path(r.source))
+    first = redo[0] if redo else "POSTURE"
+    target = files.get(first) or Path(f"{first}.uwblog")
+    record = (f"uwbposed record --port {port or 'DEV'} --label {first} --wearer {wearer} --duration 3 "
+              f"--output {target}")
+    return (f"redo: {', '.join(redo)}: hold each still for the whole take, unlike the others (the guided "
+            f"session re-records one on request); e.g. `{record}`, then enroll again from the recordings; "
+            "--accept-poor writes the model anyway")
 
 
 async def guided(args: argparse.Namespace, inp: LineInput, out: TextIO) -> int:
@@ -128,7 +149,8 @@ async def guided(args: argparse.Namespace, inp: LineInput, out: TextIO) -> int:
     if isinstance(saved, int):
         return saved
     print(f"\nsaved {len(saved)} recordings in {folder}/", file=out)
-    return enroll_from_files(args.base, saved, args.output, args.wearer, out)
+    return enroll_from_files(args.base, saved, args.output, args.wearer, out, accept_poor=args.accept_poor,
+                             port=args.port)
 
 
 def recordings_dir(output: Path) -> Path:

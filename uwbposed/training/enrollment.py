@@ -52,6 +52,13 @@ sharpened votes; chosen on the whole chain (``uwbposed evaluate``, docs/enrollme
 # Below this many complete frames a posture is not enrolled (about 0.7 s at 15 Hz).
 MIN_FRAMES_PER_POSTURE = 10
 MIN_ONNX_AGREEMENT = 0.999
+MIN_SELF_CHECK = 0.85
+"""A self-check accuracy below this is a model that mistakes the wearer's postures: not written
+unless asked for (`evaluate-enrollment`: the dataset's wearers, enrolled from 2 s a posture,
+score 0.97-1.00 on their later frames)."""
+CONFUSED = 0.25
+"""A posture whose self-check frames are taken for one other posture this often is not told apart
+from it."""
 DEFAULT_BUDGETS_S: tuple[float, ...] = (1.0, 2.0, 3.0, 5.0)
 DEFAULT_GAP_S = 1.0
 
@@ -60,6 +67,38 @@ Array = npt.NDArray[np.float32]
 
 class EnrollError(DataError, ValueError):
     """Recordings that cannot enroll a wearer on this model. The message names them."""
+
+
+class PoorEnrollment(EnrollError):
+    """The enrolled model mistakes the wearer's own postures (its self-check): ``redo`` names the
+    postures to record again, the worst first."""
+
+    def __init__(self, message: str, redo: Sequence[str]) -> None:
+        super().__init__(message)
+        self.redo = tuple(redo)
+
+
+def poor_self_check(figures: dict[str, Any]) -> PoorEnrollment | None:
+    """Why a model of these figures must not be written, or None: a self-check accuracy below
+    MIN_SELF_CHECK, or two postures it cannot tell apart (CONFUSED)."""
+    accuracy = figures.get("self_check_accuracy")
+    if accuracy is None:
+        return None
+    confused = figures.get("self_check_confused", [])
+    if accuracy >= MIN_SELF_CHECK and not confused:
+        return None
+    lines = [f"the enrolled model mistakes the wearer's postures (self-check accuracy {accuracy:.3f}, "
+             f"{MIN_SELF_CHECK:g} wanted); model not written"]
+    said: set[frozenset[str]] = set()
+    for a, b, share in confused:
+        if frozenset((a, b)) not in said:
+            said.add(frozenset((a, b)))
+            lines.append(f"  {a} and {b} cannot be told apart ({share:.0%} of {a}'s frames taken for {b})")
+    recall = figures.get("self_check_recall", {})
+    redo = list(dict.fromkeys(p for a, b, _ in confused for p in (a, b)))
+    redo += [c for c, r in sorted(recall.items(), key=lambda kv: kv[1]) if r < MIN_SELF_CHECK and c not in redo]
+    redo.sort(key=lambda c: recall.get(c, 0.0))
+    return PoorEnrollment("\n".join(lines), redo)
 
 
 # ---- checking the recordings -------------------------------------------------------------------
@@ -208,7 +247,11 @@ def adapt(info: ModelInfo, ds: Dataset, seed: int = 0, self_check: bool = True) 
         "onnx_agreement": round(agreement, 5),
     }
     if self_check:
-        figures["self_check_accuracy"] = _self_check(ds, spec, seed)
+        check = _self_check(ds, spec, seed)
+        figures["self_check_accuracy"] = check.accuracy if check is not None else None
+        if check is not None:
+            figures["self_check_recall"] = check.recall
+            figures["self_check_confused"] = check.confused
     figures["compute_s"] = round(time.perf_counter() - t0, 3)
     return Adapted(onx, spec, figures)
 
@@ -221,9 +264,17 @@ def _seconds(ds: Dataset, label: int) -> float:
     return total
 
 
-def _self_check(ds: Dataset, spec: FeatureSpec, seed: int) -> float | None:
+@dataclass
+class SelfCheck:
+    accuracy: float
+    recall: dict[str, float]  # posture -> the fraction of its frames recognised
+    confused: list[tuple[str, str, float]]  # (posture, taken for, fraction of its frames), CONFUSED or more
+
+
+def _self_check(ds: Dataset, spec: FeatureSpec, seed: int) -> SelfCheck | None:
     """Accuracy on the last third of every recording of a model fitted on the first two thirds
-    (the time split, so near-duplicate neighbouring frames cannot flatter it)."""
+    (the time split, so near-duplicate neighbouring frames cannot flatter it), each posture's
+    recall, and the postures taken for another."""
     first = np.zeros(len(ds.X), bool)
     last = np.zeros(len(ds.X), bool)
     for s in np.unique(ds.segment):
@@ -239,7 +290,20 @@ def _self_check(ds: Dataset, spec: FeatureSpec, seed: int) -> float | None:
     if len(set(a.y[ka].tolist())) < len(ds.classes) or len(Fb) == 0:
         return None
     pred = fit_wearer_trees(Fa, a.y[ka], seed).predict(Fb)
-    return round(float(np.mean(pred == b.y[kb])), 4)
+    truth = b.y[kb]
+    recall: dict[str, float] = {}
+    confused: list[tuple[str, str, float]] = []
+    for i, c in enumerate(ds.classes):
+        mine = pred[truth == i]
+        if not len(mine):
+            continue
+        recall[c] = round(float(np.mean(mine == i)), 4)
+        for j, other in enumerate(ds.classes):
+            share = float(np.mean(mine == j))
+            if j != i and share >= CONFUSED:
+                confused.append((c, other, round(share, 4)))
+    confused.sort(key=lambda x: -x[2])
+    return SelfCheck(round(float(np.mean(pred == truth)), 4), recall, confused)
 
 
 def _onnx_agreement(est: Any, onx: Any, F: Array) -> float:
@@ -314,14 +378,19 @@ def enroll(
     output: str | Path,
     wearer: str,
     seed: int = 0,
+    accept_poor: bool = False,
 ) -> EnrollResult:
-    """Check the recordings against the base model, adapt, export ``output`` with its metadata."""
+    """Check the recordings against the base model, adapt, export ``output`` with its metadata.
+    PoorEnrollment, nothing written, if the self-check finds it mistakes the wearer's postures
+    (unless ``accept_poor``)."""
     from uwbposed.training import export
 
     t0 = time.perf_counter()
     info = PostureModel.load(base).info
     ds = enrollment_frames(info, recordings)
     adapted = adapt(info, ds, seed)
+    if not accept_poor and (poor := poor_self_check(adapted.figures)) is not None:
+        raise poor
     meta = enrollment_metadata(info, adapted.spec, wearer, adapted.figures, [Path(r.source).name for r in recordings],
                                ds.classes, X=ds.X)
     export.set_metadata(adapted.onnx, meta)

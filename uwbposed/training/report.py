@@ -236,7 +236,8 @@ def write_model_card(model_path: Path, card: dict[str, Any], evaluation: dict[st
                 "",
             ]
     else:
-        lines += ["Not measured (fewer than two wearers).", ""]
+        few = len(card.get("training_wearers") or []) < 2
+        lines += [f"Not measured ({'fewer than two wearers' if few else 'trained with --no-lowo'}).", ""]
     if evaluation is not None:
         ev = card["evaluation"]
         lines += [

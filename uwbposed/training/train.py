@@ -51,7 +51,7 @@ def load_data(
     if p.is_dir() and any(p.glob("*/*/metadata.yaml")):
         ds = frames_dataset(iter_dataset_dir(p), node_set, rate_hz)
         source = f"ROS 2 bags in {p.name}/"
-        if p.name == "uwb-posture":
+        if p.name in ("uwb-posture", PAPER_REPO.split("/")[1]):  # its usual name, or a clone's
             source = f"uwb-posture dataset (GitHub {PAPER_REPO}), {len(ds.wearers)} wearers"
         return ds, source
     files = sorted(p.rglob("*.uwblog")) if p.is_dir() else [p]
