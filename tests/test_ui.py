@@ -168,6 +168,20 @@ async def test_override_reaches_the_service(demo_log: Path, tiny_model: Path) ->
         assert mb.override == "hover"
 
 
+async def test_the_listening_line_says_what_the_buttons_need(demo_log: Path, tiny_model: Path) -> None:
+    from structlog.testing import capture_logs
+
+    svc = _service(demo_log, tiny_model)
+    with capture_logs() as logs:
+        async with UiServer(svc, "127.0.0.1:0"):
+            pass
+        async with UiServer(svc, "127.0.0.1:0", TOKEN):
+            pass
+    loopback, tokened = [e for e in logs if e["event"] == "ui_listening"]
+    assert "token" not in loopback and "`uwbposed ctl ui-url`" in loopback["access"]
+    assert "every request needs ui.token" in tokened["access"] and TOKEN not in str(tokened)
+
+
 async def test_arm_and_disarm_buttons_need_the_token(demo_log: Path, tiny_model: Path) -> None:
     """POST api/arm and api/disarm (with the token): the status shows the wearer disarmed and why
     every robot waits; a model with no arming answers 409."""
@@ -291,6 +305,9 @@ def test_replay_with_ui_serves_until_interrupted(demo_log: Path, tiny_model: Pat
         assert operator_url is not None and operator_url.startswith(url + "?token=")
         token = operator_url.split("?token=")[1]
         assert asyncio.run(_post_status(url + "api/override/hover")) == 401  # the terminal's token is needed
+        # No control socket here: the refusal points at the URL this replay printed, not `ctl ui-url`.
+        refusal = asyncio.run(_post_text(url + "api/override/hover"))
+        assert "ctl ui-url" not in refusal and "`uwbposed replay --ui` printed" in refusal
         assert asyncio.run(_post_status(url + "api/override/hover", token)) == 409  # nothing left to hold
         proc.send_signal(signal.SIGINT)
         _, err = proc.communicate(timeout=10)
@@ -306,6 +323,11 @@ async def _get_json(url: str) -> Any:
     async with aiohttp.ClientSession() as http, http.get(url) as r:
         assert r.status == 200
         return await r.json()
+
+
+async def _post_text(url: str) -> str:
+    async with aiohttp.ClientSession() as http, http.post(url) as r:
+        return await r.text()
 
 
 async def _post_status(url: str, token: str | None = None) -> int:

@@ -145,15 +145,19 @@ class UiServer:
     service component, ``service.components.append(UiServer(service).run)``.
 
     ``token``: ``ui.token``, needed by every request. ``override_token``: without ``token``, the
-    one overrides need (default: a new random one); :attr:`operator_url` carries it."""
+    one overrides need (default: a new random one); :attr:`operator_url` carries it. ``where_url``:
+    where the operator finds that URL (the daemon: ``uwbposed ctl ui-url``), said to a request
+    without the token."""
 
     def __init__(self, service: Service, listen: str = "127.0.0.1:8080", token: str | None = None, *,
                  override_token: str | None = None, max_connections: int | None = None,
-                 queue_events: int = CLIENT_QUEUE_EVENTS, status_interval_s: float = STATUS_INTERVAL_S) -> None:
+                 queue_events: int = CLIENT_QUEUE_EVENTS, status_interval_s: float = STATUS_INTERVAL_S,
+                 where_url: str = "the URL `uwbposed ctl ui-url` prints") -> None:
         cfg = UiConfig(listen=listen, token=token)  # the same rule as the config: off loopback needs a token
         self.service = service
         self.host, self.port = parse_listen(listen)
         self.token = token
+        self.where_url = where_url
         self._secret = token or override_token or secrets.token_urlsafe(32)
         self.max_connections = max_connections or cfg.max_connections
         self.queue_events = queue_events
@@ -215,7 +219,10 @@ class UiServer:
         self.service.ui_url = self.operator_url
         self._tasks = [asyncio.create_task(self.doorman.serve(), name="ui-accept"),
                        asyncio.create_task(self._status_ticker(), name="ui-status")]
-        log.info("ui_listening", url=self.url, token=self.token is not None, max_connections=self.max_connections)
+        # What the operator does to use the buttons (and, with ui.token, to see the page at all).
+        access = ("every request needs ui.token (?token=<ui.token> or Authorization: Bearer)" if self.token is not None
+                  else f"the page is open on loopback; its buttons need the token: open {self.where_url}")
+        log.info("ui_listening", url=self.url, access=access, max_connections=self.max_connections)
         return self.url
 
     async def close(self) -> None:
@@ -398,7 +405,7 @@ class UiServer:
             if request.method == "POST":
                 # The same authority as the owner-only control socket: only its user has the token.
                 raise _closing(web.HTTPUnauthorized(
-                    text="401: overrides need the ui token: open the URL `uwbposed ctl ui-url` prints\n",
+                    text=f"401: overrides need the ui token: open {self.where_url}\n",
                     headers={"WWW-Authenticate": "Bearer"}))
         if request.method == "POST":
             origin = request.headers.get("Origin")
@@ -546,7 +553,11 @@ async def replay_with_ui(service: Service, cfg: UiConfig) -> int:
     until Ctrl-C or SIGTERM, so the session can be looked at after the fact. A stop signal during
     the replay ends both at once."""
     raise_fd_limit()
-    async with UiServer(service, cfg.listen, cfg.token, max_connections=cfg.max_connections) as server:
+    # No control socket in a replay: the URL with the token is the one printed below.
+    where = ("the page with ?token=<ui.token>" if cfg.token else
+             "the URL after `overrides:` that `uwbposed replay --ui` printed (its token is this replay's)")
+    async with UiServer(service, cfg.listen, cfg.token, max_connections=cfg.max_connections,
+                        where_url=where) as server:
         # A configured token is not printed; a generated one is this terminal's to use.
         hint = " (add ?token=<ui.token>)" if cfg.token else f" (overrides: {server.operator_url})"
         print(f"ui: {server.url}{hint}", file=sys.stderr, flush=True)
