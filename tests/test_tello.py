@@ -474,3 +474,32 @@ async def test_emergency_goes_out_at_once_and_its_silence_is_no_lost_link() -> N
         await eventually(lambda: drone.commands()[-1:] == ["rc 0 0 0 0"])
         await robot.close()
     assert sent == ["command", "takeoff", "rc 0 0 40 0", "emergency", "rc 0 0 0 0"]
+
+
+# -- a drone that is not there is counted -----------------------------------------------------------
+async def test_an_unreachable_drone_counts_every_failed_connect() -> None:
+    """Every failed connect is counted (the stop line's robot_connect_failures), not only the first
+    one logged; the reminders while it stays unreachable are backoff.Reconnect's."""
+    from uwbposed.clock import WallClock
+    from uwbposed.robots.runner import PostureMailbox, RobotRunner
+
+    cfg = TelloConfig(name="t", host="127.0.0.1", port=free_udp_port(), state_port=None, local_port=0,
+                      reconnect_min_s=0.001, reconnect_max_s=0.002)  # nothing listens there
+    runner = RobotRunner(TelloRobot(cfg, lambda _: None), WallClock(), PostureMailbox())
+    with capture_logs() as logs:
+        task = asyncio.create_task(runner.run())
+        try:
+            await eventually(lambda: runner.stats.connect_failures >= 5, timeout_s=60)
+        finally:
+            runner.mailbox.stop()
+            await asyncio.wait_for(task, 30)
+    failed = [e for e in logs if e["event"] in ("robot_connect_failed", "robot_still_unreachable")]
+    assert runner.stats.connect_failures == len(failed) >= 5 and not runner.stats.connected
+    assert failed[0]["log_level"] == "warning"
+
+
+def test_the_stop_line_counts_a_robots_failed_connects(demo_log: Path) -> None:
+    robots = [{"name": "t", "type": "tello", "host": "127.0.0.1", "port": 9, "state_port": None}]
+    svc = Service(parse_config({"source": {"replay": str(demo_log)}, "robots": robots}), use_model=False)
+    svc.runners[0].stats.connect_failures = 3
+    assert svc.counters()["robot_connect_failures"] == {"t": 3}

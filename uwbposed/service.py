@@ -659,7 +659,8 @@ class Service:
     def counters(self) -> dict[str, Any]:
         s = self.status()
         return {k: s[k] for k in ("lines", "skipped", "frames", "incomplete_frames", "commands")} | {
-            "robot_errors": {n: r["errors"] for n, r in s["robots"].items()}
+            "robot_errors": {n: r["errors"] for n, r in s["robots"].items()},
+            "robot_connect_failures": {r.robot.name: r.stats.connect_failures for r in self.runners},
         }
 
     async def _stats_loop(self) -> None:

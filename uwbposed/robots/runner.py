@@ -141,6 +141,7 @@ class PostureMailbox:
 class RunnerStats:
     commands: int = 0
     errors: int = 0
+    connect_failures: int = 0  # every connect that failed, the first included
     reconnects: int = 0
     connected: bool = False
     last_action: str | None = None
@@ -358,6 +359,7 @@ class RobotRunner:
             msg = self._describe(e, "connect", self.config.command_timeout_s)
             # Anything but a link that is not there is a backend's bug: logged with its traceback.
             delay = self._reconnect.failed(msg, exc_info=not isinstance(e, (OSError, TimeoutError, ConnectionError)))
+            self.stats.connect_failures += 1
             self.stats.last_error = msg
             await self._close()
             self.first_attempt.set()
