@@ -3,28 +3,37 @@ PY ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
+# pip's own output (stdout and stderr: its notes, setuptools' warnings) goes here, and is shown
+# only when a step fails.
+PIP_LOG := $(VENV)/pip.log
+PIP := $(BIN)/pip install -q --disable-pip-version-check
+PIP_FAILED = { echo "make: pip failed; the end of its output ($(PIP_LOG)):" >&2; tail -n 40 $(PIP_LOG) >&2; exit 1; }
+ACTIVATE_HINT = make: to have the uwbposed command in this shell: . $(VENV)/bin/activate (or run $(BIN)/uwbposed)
 
 .PHONY: venv demo test lint typecheck pytest model evaluate bench clean
 
 # Everything: the daemon, the train extra (scikit-learn, skl2onnx, matplotlib, ...) and the dev
 # tools. A Pi that only runs the daemon needs `pip install .` (see the README).
 $(STAMP): pyproject.toml setup.py $(wildcard plugins/*/pyproject.toml)
-	@echo "make: setting up $(VENV) (the first time takes a minute or two; pip's own output is hidden)"
+	@echo "make: setting up $(VENV) (the first time takes a minute or two; pip's own output goes to $(PIP_LOG))"
 	@echo "make: [1/4] creating the virtual environment with $(PY)"
 	@$(PY) -m venv $(VENV)
+	@: > $(PIP_LOG)
 	@echo "make: [2/4] upgrading pip"
-	@$(BIN)/pip install -q --upgrade pip
+	@$(PIP) --upgrade pip >>$(PIP_LOG) 2>&1 || $(PIP_FAILED)
 	@echo "make: [3/4] installing uwbposed from this checkout (editable) with its train and dev extras"
-	@$(BIN)/pip install -q -e '.[dev]'
+	@$(PIP) -e '.[dev]' >>$(PIP_LOG) 2>&1 || $(PIP_FAILED)
 	@echo "make: [4/4] installing the example plugins (plugins/uwbposed-udpjson, plugins/uwbposed-csvranges)"
-	@$(BIN)/pip install -q -e plugins/uwbposed-udpjson -e plugins/uwbposed-csvranges
+	@$(PIP) -e plugins/uwbposed-udpjson -e plugins/uwbposed-csvranges >>$(PIP_LOG) 2>&1 || $(PIP_FAILED)
 	@touch $(STAMP)
 	@echo "make: $(VENV) is ready ($$($(BIN)/uwbposed --version))"
+	@echo "$(ACTIVATE_HINT)"
 
 venv: $(STAMP)
 
 demo: $(STAMP)
 	$(BIN)/uwbposed demo
+	@echo "$(ACTIVATE_HINT); then try the README's next steps"
 
 test: $(STAMP)
 	$(BIN)/ruff check uwbposed tests benchmarks plugins
