@@ -28,22 +28,27 @@ def _run(*cmd: str | Path, cwd: Path) -> subprocess.CompletedProcess[str]:
     return r
 
 
-@pytest.fixture(scope="module")
-def installed(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """The bin/ folder of a fresh venv with the wheel of this source tree installed."""
-    tmp = tmp_path_factory.mktemp("wheel")
+def wheel_venv(tmp: Path, venv: Path | None = None) -> Path:
+    """A copy of this source tree in ``tmp/src`` and a fresh venv (default ``tmp/venv``) with its
+    wheel installed; the venv's bin/ folder."""
     src = tmp / "src"
     shutil.copytree(REPO, src, ignore=shutil.ignore_patterns(*NOT_SOURCE))
     _run(sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation", "-w", tmp / "dist", src,
          cwd=tmp)
     (wheel,) = (tmp / "dist").glob("uwbposed-*.whl")
-    venv = tmp / "venv"
+    venv = venv or tmp / "venv"
     _run(sys.executable, "-m", "venv", "--without-pip", venv, cwd=tmp)
     python = venv / "bin" / "python"
     _run(sys.executable, "-m", "pip", "--python", python, "install", "-q", "--no-deps", wheel, cwd=tmp)
     purelib = _run(python, "-c", "import sysconfig; print(sysconfig.get_path('purelib'))", cwd=tmp).stdout.strip()
     (Path(purelib) / "dependencies.pth").write_text("\n".join(site.getsitepackages()) + "\n")
     return venv / "bin"
+
+
+@pytest.fixture(scope="module")
+def installed(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The bin/ folder of a fresh venv with the wheel of this source tree installed."""
+    return wheel_venv(tmp_path_factory.mktemp("wheel"))
 
 
 @pytest.mark.slow
