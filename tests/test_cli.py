@@ -156,11 +156,18 @@ def test_replay_to_a_network_robot_defaults_to_real_time(tmp_path: Path, demo_lo
     assert r.returncode == 64 and "in bursts" in r.stderr
 
 
-def test_replay_of_a_missing_file_is_one_clear_line(tmp_path: Path) -> None:
-    r = _run("replay", str(tmp_path / "nosuch.uwblog"))
+@pytest.mark.parametrize("command", [("replay",), ("demo", "--log")])
+def test_replay_of_a_missing_file_is_one_clear_line(tmp_path: Path, command: tuple[str, ...]) -> None:
+    r = _run(*command, str(tmp_path / "nosuch.uwblog"))
     assert r.returncode == EX_NOINPUT
     assert r.stderr == f"error: {tmp_path / 'nosuch.uwblog'}: cannot read the recording: No such file or directory\n"
     assert "Errno" not in r.stderr
+
+
+def test_a_commands_own_option_is_not_taken_for_an_abbreviated_global_one(demo_log: Path) -> None:
+    """`demo --log F` is demo's --log, not an ambiguous --log-format/--log-level."""
+    args = build_parser().parse_args(["demo", "--log", str(demo_log)])
+    assert args.log == demo_log
 
 
 @pytest.mark.parametrize(("entry", "said"), [

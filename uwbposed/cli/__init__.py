@@ -17,7 +17,8 @@ COMMAND_MODULES = (run, replay, record, collect, simulate, enroll, train, model,
 
 
 def build_parser() -> Parser:
-    ap = Parser(prog="uwbposed", description="Robots controlled by body postures over UWB.",
+    # No abbreviations at the top: its --log-format/--log-level would make a command's --log ambiguous.
+    ap = Parser(prog="uwbposed", description="Robots controlled by body postures over UWB.", allow_abbrev=False,
                 epilog=examples("uwbposed demo", "uwbposed replay rec.uwblog --jsonl - | head",
                                 "uwbposed check-config --config etc/tello.yaml",
                                 "uwbposed run --config /etc/uwbposed/config.yaml --log-level warning",

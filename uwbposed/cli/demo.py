@@ -31,4 +31,15 @@ def cmd_demo(args: argparse.Namespace) -> int:
     if not DEFAULT_MODEL.is_file():
         print(f"no default model at {DEFAULT_MODEL}; run `make model` first", file=sys.stderr)
         return EX_NOINPUT
-    return asyncio.run(run_demo(args.speed, args.log or demo_log()))
+    log = args.log or demo_log()
+    from uwbposed.uwblog import UwblogError, open_uwblog
+
+    try:
+        open_uwblog(log)
+    except OSError as e:
+        print(f"error: {log}: cannot read the recording: {e.strerror or e}", file=sys.stderr)
+        return EX_NOINPUT
+    except UwblogError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EX_NOINPUT
+    return asyncio.run(run_demo(args.speed, log))
