@@ -14,6 +14,9 @@ to the README is run too:
 A stand-in's fixed port (the drone's 8889) is the one thing changed: a free one, in the command
 and in the copy of the config it is used with, so the test runs beside anything on the machine.
 ``CHECKS`` holds what a command's output must show.
+
+Then the live path without nodes, in the same shell: ``uwbposed standin listener`` (the TIERS
+boards on two ptys, docs/enrollment.md) and the daemon reading it, driving the stand-in drone.
 """
 
 from __future__ import annotations
@@ -58,8 +61,9 @@ class Background:
     """A command running in the background, its output collected as it comes."""
 
     def __init__(self, argv: list[str], cwd: Path, env: dict[str, str]) -> None:
-        self.proc = subprocess.Popen(argv, cwd=cwd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                     text=True, start_new_session=True)
+        # stdin kept open: a stand-in listener reads the wearer's postures from it
+        self.proc = subprocess.Popen(argv, cwd=cwd, env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                     stderr=subprocess.STDOUT, text=True, start_new_session=True)
         self.lines: list[str] = []
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()
@@ -81,9 +85,9 @@ class Background:
             time.sleep(0.05)
         raise AssertionError(f"{what}; its output:\n{''.join(self.lines)}")
 
-    def stop(self) -> int:
+    def stop(self, sig: int = signal.SIGINT) -> int:
         if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)
+            self.proc.send_signal(sig)
         try:
             return self.proc.wait(RUN_S)
         finally:
@@ -153,9 +157,47 @@ def test_the_readme_quick_start_runs_as_written(fresh: Path) -> None:
                 # The stand-in drone was driven: it got the SDK's `command`, then the demo's takeoff.
                 tello = running["uwbposed standin tello"]
                 assert "  command  -> ok" in "".join(tello.lines) and " takeoff" in "".join(tello.lines), tello.lines
+        live_path(fresh, env, prelude, running, drone, state)
     finally:
         codes = {command: bg.stop() for command, bg in running.items()}
     assert codes == dict.fromkeys(running, 0), {c: running[c].lines[-5:] for c in codes}
+
+
+def live_path(fresh: Path, env: dict[str, str], prelude: list[str], running: dict[str, Background],
+              drone: int, state: int) -> None:
+    """The stand-in listener in the background, a config of its two ptys (8N1, as ptys take) and
+    the stand-in drone, checked, then the daemon on it until it reads the wearer's standby and
+    streams to the drone; SIGTERM ends it, exit 0."""
+    dev = fresh / "dev"
+
+    def shell(line: str) -> list[str]:
+        return ["bash", "-c", " && ".join([*prelude, f"exec {line}"])]
+
+    listener = running["uwbposed standin listener"] = Background(
+        shell(f"uwbposed standin listener --dir {dev} --seed 3"), fresh, env)
+    listener.wait_for(lambda out: "type a posture" in out, "the stand-in listener did not start")
+    pty = {"bytesize": 8, "parity": "N", "stopbits": 1}
+    (fresh / "live.yaml").write_text(yaml.safe_dump({
+        "source": {"serial": {"port": str(dev / "uwb-listener"), **pty, "gate": {"port": str(dev / "uwb-node1")}}},
+        "robots": [{"name": "tello", "type": "tello", "host": "127.0.0.1", "port": drone, "state_port": state,
+                    "local_port": 0}],
+        "control": {"socket": str(fresh / "run" / "control.sock")},  # not another daemon's default one
+    }))
+    r = subprocess.run(shell("uwbposed check-config --config live.yaml"), cwd=fresh, env=env, capture_output=True,
+                       text=True, timeout=RUN_S)
+    assert r.returncode == 0 and yaml.safe_load(r.stdout)["source"]["serial"]["bytesize"] == 8, r.stderr
+    (fresh / "run").mkdir(mode=0o700)
+    daemon = Background(shell("uwbposed run --config live.yaml --log-level info"), fresh, env)
+    tello = running["uwbposed standin tello"]
+    try:
+        daemon.wait_for(lambda out: re.search(r"\bposture\b.*state=.?standby", out) is not None,
+                        "the daemon never read the stand-in wearer's standby")
+        seen = len(tello.lines)
+        tello.wait_for(lambda _: any(" rc " in x for x in tello.lines[seen:]), "no setpoint reached the drone")
+    finally:
+        rc = daemon.stop(signal.SIGTERM)
+    assert rc == 0, daemon.lines[-10:]
+    assert "Traceback" not in "".join(daemon.lines), daemon.lines
 
 
 def test_the_service_runs_the_lean_install_it_documents() -> None:
