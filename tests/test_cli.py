@@ -153,7 +153,7 @@ def test_replay_to_a_network_robot_defaults_to_real_time(tmp_path: Path, demo_lo
     console = load_config(_robots_only(tmp_path), replay=demo_log)
     assert replay_speed(None, console) == 0.0 and replay_speed(None, console, ui=True) == 1.0
     r = _run("replay", str(demo_log), "--config", str(_tello_only(tmp_path)), "--no-model", "--speed", "0")
-    assert r.returncode == 64 and "in bursts" in r.stderr
+    assert r.returncode == EX_CONFIG and "in bursts" in r.stderr
 
 
 @pytest.mark.parametrize("command", [("replay",), ("demo", "--log")])
