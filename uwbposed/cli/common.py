@@ -159,6 +159,7 @@ def number(low: float, high: float, what: str, *, above_low: bool = False) -> Ca
 
 
 speed = number(0.0, 1000.0, "1 = real time, 0 = flat out")
+rate_hz = number(0.0, 200.0, "Hz", above_low=True)
 SPEED_DEFAULT = "1 with a network robot (tello, turtlebot4, zenoh) or the live view, else 0"
 
 
@@ -174,4 +175,3 @@ def replay_speed(given: float | None, cfg: Any, ui: bool = False) -> float:
     if given is not None:
         return given
     return 1.0 if ui or real_rate_robots(cfg) else 0.0
-rate_hz = number(0.0, 200.0, "Hz", above_low=True)
