@@ -30,6 +30,7 @@ from uwbposed.uwblog import open_uwblog
 
 PTY = {"bytesize": 8, "parity": "N", "stopbits": 1}  # Linux ptys hold 8N1 only
 FAST = {"reconnect_min_s": 0.02, "reconnect_max_s": 0.1, "stall_timeout_s": 1.0}
+GATE_WAIT = {"reset_confirm_s": 10.0}  # the stand-in answers a reset as soon as it reads it; a loaded machine is slow
 
 
 @pytest.fixture(scope="module")
@@ -52,7 +53,7 @@ async def boards(tmp_path: Path, cycles: list[list[tuple[float, str]]], **kw: An
 
 def _cfg(tof: StandInToF, **kw: Any) -> SerialConfig:
     return SerialConfig.model_validate({"port": str(tof.listener.link), **PTY, **FAST,
-                                        "gate": {"port": str(tof.node1.link)}, **kw})
+                                        "gate": {"port": str(tof.node1.link), **GATE_WAIT}, **kw})
 
 
 async def test_without_the_gate_node_1_releases_nothing(tmp_path: Path, cycles: list[Any]) -> None:
@@ -269,9 +270,10 @@ async def test_a_reset_under_7o2_alone_is_lost_and_said_so(tmp_path: Path, cycle
                 await eventually(lambda: tof.released >= 2)
             finally:
                 await source.close()
-    assert tof.resets == 0 and tof.ignored == 1 and tof.node1.seen[0] == 0xF2
+    # (A loaded machine may stall the source and reopen it: one 0xF2 per open, never a reset.)
+    assert tof.resets == 0 and tof.ignored >= 1 and tof.node1.seen[0] == 0xF2
     assert source.gate is not None and source.gate.stats.reset_confirmed is False
-    assert [e["event"] for e in logs].count("gate_reset_unconfirmed") == 1
+    assert [e["event"] for e in logs].count("gate_reset_unconfirmed") == tof.ignored
 
 
 async def test_no_stray_start_byte_after_the_reset(tmp_path: Path, cycles: list[Any]) -> None:

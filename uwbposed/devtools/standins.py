@@ -196,6 +196,8 @@ class StandInToF:
         self.counter = 0  # node 1's cycle counter (printed at each cycle's end)
         self.transmissions = 1  # the reset broadcasts sent (one at boot), printed at each
         self.ignored = 0  # bytes read at position 0 that were neither the start nor the reset byte
+        # Node 1 booted before anyone opened its port (a host's open flushes what it printed).
+        self._say(b"Singled Sided Two Way Ranging Responder Example \r\nNODE_ID 1\r\nTransmission # : 1\r\n")
 
     def _say(self, text: bytes) -> None:
         if self.node1.master is not None:
@@ -204,7 +206,6 @@ class StandInToF:
     async def run(self) -> None:
         """Node 1's main loop: gate, range one cycle (the listener prints it), count; forever."""
         loop = asyncio.get_running_loop()
-        self._say(b"Singled Sided Two Way Ranging Responder Example \r\nNODE_ID 1\r\nTransmission # : 1\r\n")
         while True:
             while True:  # position 0: one read per wait, as the firmware's loop
                 b = self.node1.read_byte()
