@@ -65,6 +65,25 @@ def test_standin_tello_answers_streams_state_and_prints_each_datagram() -> None:
         assert proc.returncode == 0
 
 
+def test_standin_tello_first_port_only_answers_as_an_edu() -> None:
+    port = free_udp_port()
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as first, \
+            socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as other:
+        first.settimeout(WAIT_S)
+        with _command("standin", "tello", "--port", str(port), "--no-state", "--first-port-only") as proc:
+            assert proc.stdout is not None
+            first.sendto(b"command", ("127.0.0.1", port))
+            assert first.recv(100) == b"ok"
+            other.sendto(b"command", ("127.0.0.1", port))  # a new port: no answer
+            first.sendto(b"battery?", ("127.0.0.1", port))
+            assert first.recv(100) == b"87"
+            printed = [proc.stdout.readline() for _ in range(3)]
+        first_port = first.getsockname()[1]
+    assert printed[0].rstrip().endswith("command  -> ok")
+    assert printed[1].rstrip().endswith(f"command  (not answered: the first datagram came from port {first_port})")
+    assert printed[2].rstrip().endswith("battery?  -> 87")
+
+
 def test_standin_tello_on_a_taken_port_is_one_line() -> None:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as taken:
         taken.bind(("127.0.0.1", 0))
