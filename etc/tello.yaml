@@ -8,7 +8,8 @@ source:
     # A udev symlink per listener serial number (Segger J-Link, USB vendor 1366), e.g.
     #   SUBSYSTEM=="tty", ATTRS{idVendor}=="1366", ATTRS{serial}=="000760012345", SYMLINK+="uwb-listener"
     port: /dev/uwb-listener
-    # The TIERS drivers open the port as 115200 7O2; these are the defaults.
+    # TIERS's host code opens both boards 115200 7O2 (these defaults); the boards' UART is 8N1,
+    # whose text reads intact through 7O2 (docs/tof-gate.md).
     baudrate: 115200
     bytesize: 7
     parity: O
@@ -20,6 +21,7 @@ source:
       port: /dev/uwb-node1        # node 1's udev symlink (its own J-Link serial number)
       # byte: s
       # reset_byte: r
+      # reset_line: 8N1           # 'r' goes out 8N1: under 7O2 node 1 would read 0xF2 and ignore it
 
 # model: ../models/default.onnx   # omitted: the bundled default model (relative to this file)
 

@@ -102,7 +102,7 @@ def add_serial_args(p: argparse.ArgumentParser, required: bool,
     p.add_argument("--port", required=required, default=None, help=port_help)
     p.add_argument("--baudrate", type=int, default=f["baudrate"].default, help="bits per second")
     p.add_argument("--bytesize", type=int, default=f["bytesize"].default, choices=get_args(f["bytesize"].annotation),
-                   help="data bits (the TIERS firmware's port is 7O2; a Linux pty only does 8N1)")
+                   help="data bits (TIERS's host code opens the boards 7O2; a Linux pty only does 8N1)")
     p.add_argument("--parity", default=f["parity"].default, choices=get_args(f["parity"].annotation),
                    help="N none, E even, O odd, M mark, S space")
     p.add_argument("--stopbits", type=float, default=f["stopbits"].default, choices=STOPBITS, help="stop bits")
