@@ -172,6 +172,7 @@ def cmd_standin_listener(args: argparse.Namespace) -> int:
     try:
         if folder is None:
             folder = Path(tempfile.mkdtemp(prefix="uwbposed-standin-"))
+        folder = folder.expanduser().absolute()  # the serial options take absolute device paths
         folder.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         print(f"error: cannot make {folder}: {e.strerror or e}", file=sys.stderr)
