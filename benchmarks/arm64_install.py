@@ -13,9 +13,10 @@ qemu-user-static proot``, and takes long under emulation). It:
    ``manylinux aarch64`` / the root's Python from PyPI through pip (``pip download --platform``,
    binary wheels only: no compiler on the Pi), recording every wheel chosen;
 3. installs them into a venv inside the root (``--no-index``), and under emulation runs
-   ``uwbposed --version``, ``uwbposed model info``, the demo replay (``uwbposed demo``) and a
-   ``--run-s`` (30 s) ``uwbposed run`` reading a simulated recording written into a
-   pseudo-terminal in real time (console robot), taking the daemon's peak RSS (VmHWM).
+   ``uwbposed --version``, ``uwbposed model info``, the demo replay (``uwbposed demo``) and
+   ``uwbposed run`` (console robot) reading a pseudo-terminal into which this script (natively,
+   so the writer does not fall behind under emulation) writes a simulated recording in real time
+   for ``--run-s`` (30 s) from the daemon's ``source_open`` on, taking its peak RSS (VmHWM).
 
 The emulated CPU is a Raspberry Pi 4's (``QEMU_CPU=cortex-a72``), and the root sees a Pi 4's
 ``/proc/cpuinfo`` (bound over the host's under proot): user-mode emulation otherwise shows the
@@ -29,13 +30,17 @@ the translated code in it too), so it is an upper bound of the Pi's.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import re
 import shutil
+import signal
 import subprocess
 import sys
 import tempfile
+import time
+import tty
 from pathlib import Path
 from typing import Any
 
@@ -47,71 +52,6 @@ PI4_CPUINFO = "".join(
     f"processor\t: {i}\nBogoMIPS\t: 108.00\nFeatures\t: fp asimd evtstrm crc32 cpuid\nCPU implementer\t: 0x41\n"
     "CPU architecture: 8\nCPU variant\t: 0x0\nCPU part\t: 0xd08\nCPU revision\t: 3\n\n" for i in range(4)
 ) + "Hardware\t: BCM2835\nModel\t\t: Raspberry Pi 4 Model B\n"
-
-# Runs inside the root (python3 of the root's Debian): writes a simulated recording into a pty in
-# real time while `uwbposed run` reads it, then stops the daemon and reports its peak RSS.
-RUN_ON_PTY = r'''
-import json, os, signal, subprocess, sys, time, tty
-venv, seconds = sys.argv[1], float(sys.argv[2])
-rec = "/tmp/arm64-run.uwblog"
-subprocess.run([f"{venv}/bin/uwbposed", "simulate", "standby:6,up:6,down:6,left:6,right:6,standby:60",
-                "--output", rec], check=True, capture_output=True)
-master, slave = os.openpty()
-tty.setraw(slave)
-port = os.ttyname(slave)
-cfg = "/tmp/arm64-run.yaml"
-with open(cfg, "w") as f:
-    f.write(f"""source:
-  serial: {{port: {port}, bytesize: 8, parity: N, stopbits: 1}}
-robots:
-  - {{name: console, type: console}}
-control: {{enabled: false}}
-""")
-lines = []
-for raw in open(rec, encoding="utf-8"):
-    if raw.startswith("#") or not raw.strip():
-        continue
-    t, _, text = raw.rstrip("\n").partition("\t")
-    lines.append((float(t), text))
-log = open("/tmp/arm64-run.log", "w+")
-proc = subprocess.Popen([f"{venv}/bin/uwbposed", "run", "--config", cfg, "--log-format", "json"],
-                        stdout=subprocess.DEVNULL, stderr=log, text=True)
-t0, first = time.monotonic(), lines[0][0]
-for t, text in lines:
-    wait = t0 + (t - first) - time.monotonic()
-    if wait > 0:
-        time.sleep(wait)
-    os.write(master, text.encode() + b"\r\n")
-    if time.monotonic() - t0 >= seconds:
-        break
-    if proc.poll() is not None:
-        break
-try:
-    for line in open(f"/proc/{proc.pid}/status"):
-        if line.startswith(("VmHWM:", "VmRSS:")):
-            key, value = line.split(":")
-            print(json.dumps({key: int(value.split()[0])}))
-except OSError:
-    print(json.dumps({"note": "the daemon had exited"}))
-if proc.poll() is None:
-    proc.send_signal(signal.SIGTERM)
-proc.wait(timeout=120)
-log.seek(0)
-err = log.read()
-events = []
-for l in err.splitlines():
-    try:
-        events.append(json.loads(l))
-    except ValueError:
-        pass
-postures = [e["state"] for e in events if e.get("event") == "posture" and e.get("state")]
-stopped = next((e for e in events if e.get("event") == "stopped"), {})
-print(json.dumps({"exit": proc.returncode, "postures_seen": postures, "lines": stopped.get("lines"),
-                  "frames": stopped.get("frames"), "commands": stopped.get("commands"),
-                  "log_tail": err.splitlines()[-3:] if proc.returncode else [],
-                  "ran_s": round(time.monotonic() - t0, 1)}))
-'''
-
 
 def sh(*cmd: str | Path, check: bool = True, **kw: Any) -> subprocess.CompletedProcess[str]:
     return subprocess.run([str(c) for c in cmd], check=check, capture_output=True, text=True, **kw)
@@ -142,20 +82,104 @@ class Root:
         self.how = "chroot" if binfmt_aarch64() else "proot"
         self.cpuinfo = path.parent / (path.name + ".cpuinfo")
         self.cpuinfo.write_text(PI4_CPUINFO)
+        self.env = {"PATH": "/usr/local/bin:/usr/bin:/bin:/usr/sbin:/sbin", "HOME": "/root", "LANG": "C.UTF-8",
+                    "DEBOOTSTRAP_DIR": "/debootstrap", "QEMU_CPU": "cortex-a72"}
+
+    def argv(self, *cmd: str) -> list[str]:
+        if self.how == "chroot":
+            return ["chroot", str(self.path), *cmd]
+        return ["proot", "-q", QEMU, "-0", "-r", str(self.path), "-b", "/dev", "-b", "/proc", "-b", "/sys",
+                "-b", f"{self.cpuinfo}:/proc/cpuinfo", "-w", "/", *cmd]
+
+    def popen(self, *cmd: str, stderr: Any) -> subprocess.Popen[str]:
+        return subprocess.Popen(self.argv(*cmd), stdout=subprocess.DEVNULL, stderr=stderr, text=True, env=self.env)
 
     def run(self, *cmd: str, check: bool = True, timeout: float | None = None) -> subprocess.CompletedProcess[str]:
-        env = {"PATH": "/usr/local/bin:/usr/bin:/bin:/usr/sbin:/sbin", "HOME": "/root", "LANG": "C.UTF-8",
-               "DEBOOTSTRAP_DIR": "/debootstrap", "QEMU_CPU": "cortex-a72"}
-        if self.how == "chroot":
-            full = ["chroot", str(self.path), *cmd]
-        else:
-            full = ["proot", "-q", QEMU, "-0", "-r", str(self.path), "-b", "/dev", "-b", "/proc", "-b", "/sys",
-                    "-b", f"{self.cpuinfo}:/proc/cpuinfo", "-w", "/", *cmd]
-        done = subprocess.run(full, check=False, capture_output=True, text=True, env=env, timeout=timeout)
+        done = subprocess.run(self.argv(*cmd), check=False, capture_output=True, text=True, env=self.env,
+                              timeout=timeout)
         if check and done.returncode:
             tail = "\n".join((done.stdout + done.stderr).strip().splitlines()[-15:])
             raise SystemExit(f"error: {' '.join(cmd)} failed in the arm64 root (exit {done.returncode}):\n{tail}")
         return done
+
+
+def descendants(pid: int) -> list[int]:
+    """Every process under ``pid`` (proot's tracees: the emulated programs)."""
+    children: dict[int, list[int]] = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        children.setdefault(int(fields[1]), []).append(int(stat.parent.name))
+    out, todo = [], [pid]
+    while todo:
+        for child in children.get(todo.pop(), []):
+            out.append(child)
+            todo.append(child)
+    return out
+
+
+def peak_rss_kb(pids: list[int]) -> int:
+    """The largest VmHWM among ``pids`` (the emulated daemon is the largest process)."""
+    best = 0
+    for pid in pids:
+        with contextlib.suppress(OSError, ValueError):
+            for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+                if line.startswith("VmHWM:"):
+                    best = max(best, int(line.split()[1]))
+    return best
+
+
+def run_on_pty(root: Root, venv: str, seconds: float) -> dict[str, Any]:
+    """``uwbposed run`` in the root, reading a pty this (native) process writes a simulated
+    recording into in real time, from the daemon's ``source_open`` on for ``seconds``."""
+    from uwbposed.devtools.simulate import SimOptions, parse_script, simulate
+    from uwbposed.uwblog import open_uwblog
+
+    with tempfile.TemporaryDirectory() as tmp:
+        rec = Path(tmp) / "run.uwblog"
+        simulate(parse_script("standby:8,up:6,down:6,left:6,right:6,standby:60"), rec, SimOptions(seed=1))
+        lines = [(ln.t, ln.text) for ln in open_uwblog(rec).lines()]
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    (root.path / "tmp/arm64-run.yaml").write_text(
+        f"source:\n  serial: {{port: {os.ttyname(slave)}, bytesize: 8, parity: N, stopbits: 1}}\n"
+        "robots:\n  - {name: console, type: console}\ncontrol: {enabled: false}\n")
+    log_path = root.path / "tmp/arm64-run.log"
+    with open(log_path, "w+") as log:
+        proc = root.popen(f"{venv}/bin/uwbposed", "run", "--config", "/tmp/arm64-run.yaml", "--log-format", "json",
+                          stderr=log)
+        try:
+            deadline = time.monotonic() + 600
+            while '"source_open"' not in log_path.read_text() and proc.poll() is None:
+                if time.monotonic() > deadline:
+                    raise SystemExit("error: the emulated daemon did not open the pty within 600 s")
+                time.sleep(0.2)
+            t0, first = time.monotonic(), lines[0][0]
+            for t, text in lines:
+                wait = t0 + (t - first) - time.monotonic()
+                if wait > 0:
+                    time.sleep(wait)
+                os.write(master, text.encode() + b"\r\n")
+                if time.monotonic() - t0 >= seconds or proc.poll() is not None:
+                    break
+            hwm = peak_rss_kb([proc.pid, *descendants(proc.pid)])
+            proc.send_signal(signal.SIGTERM)
+            proc.wait(timeout=300)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+            os.close(master)
+            os.close(slave)
+    events = []
+    for line in log_path.read_text().splitlines():
+        with contextlib.suppress(ValueError):
+            events.append(json.loads(line))
+    stopped = next((e for e in events if e.get("event") == "stopped"), {})
+    return {"exit": proc.returncode, "read_s": round(time.monotonic() - t0, 1),
+            "postures_seen": [e["state"] for e in events if e.get("event") == "posture" and e.get("state")],
+            "lines": stopped.get("lines"), "frames": stopped.get("frames"), "peak_rss_mb": round(hwm / 1024, 1)}
 
 
 def dist_sizes(root: Root, venv: str) -> dict[str, int]:
@@ -239,21 +263,7 @@ def main() -> int:
     report["demo"] = {"exit": demo.returncode, "last_lines": demo.stdout.splitlines()[-3:],
                       "stderr": demo.stderr.strip().splitlines()[-2:] if demo.returncode else []}
 
-    (args.root / "tmp/arm64_run.py").write_text(RUN_ON_PTY)
-    run = root.run(f"{venv}/bin/python", "/tmp/arm64_run.py", venv, str(args.run_s), check=False,
-                   timeout=args.run_s + 900)
-    figures: dict[str, Any] = {}
-    for line in run.stdout.splitlines():
-        with_json = line.strip()
-        if with_json.startswith("{"):
-            figures.update(json.loads(with_json))
-    if "VmHWM" in figures:
-        figures["peak_rss_mb"] = round(figures.pop("VmHWM") / 1024, 1)
-    if "VmRSS" in figures:
-        figures["rss_at_end_mb"] = round(figures.pop("VmRSS") / 1024, 1)
-    if run.returncode:
-        figures["error"] = run.stderr.strip().splitlines()[-3:]
-    report["run_on_pty"] = figures
+    report["run_on_pty"] = run_on_pty(root, venv, args.run_s)
     print(json.dumps(report, indent=2))
     return 0
 
