@@ -164,8 +164,12 @@ def run_on_pty(root: Root, venv: str, seconds: float) -> dict[str, Any]:
                 os.write(master, text.encode() + b"\r\n")
                 if time.monotonic() - t0 >= seconds or proc.poll() is not None:
                     break
-            hwm = peak_rss_kb([proc.pid, *descendants(proc.pid)])
-            proc.send_signal(signal.SIGTERM)
+            read_s = time.monotonic() - t0
+            tracees = descendants(proc.pid)
+            hwm = peak_rss_kb([proc.pid, *tracees])
+            for pid in tracees or [proc.pid]:  # the daemon itself: proot does not pass SIGTERM on
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(pid, signal.SIGTERM)
             proc.wait(timeout=300)
         finally:
             if proc.poll() is None:
@@ -177,7 +181,7 @@ def run_on_pty(root: Root, venv: str, seconds: float) -> dict[str, Any]:
         with contextlib.suppress(ValueError):
             events.append(json.loads(line))
     stopped = next((e for e in events if e.get("event") == "stopped"), {})
-    return {"exit": proc.returncode, "read_s": round(time.monotonic() - t0, 1),
+    return {"exit": proc.returncode, "read_s": round(read_s, 1),
             "postures_seen": [e["state"] for e in events if e.get("event") == "posture" and e.get("state")],
             "lines": stopped.get("lines"), "frames": stopped.get("frames"), "peak_rss_mb": round(hwm / 1024, 1)}
 
