@@ -38,8 +38,11 @@ import contextlib
 import functools
 import ipaddress
 import json
+import os
 import re
+import sys
 import threading
+import time
 from collections import deque
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -411,7 +414,7 @@ class ZenohLink:
             return session, declared, pubs
 
         self._transports.clear()
-        fut = _in_thread(open_blocking)
+        fut = _in_thread(open_blocking, orphan=lambda r: _close_blocking(r[0], r[1]))
         try:
             self.session, self._declared, self.publishers = await asyncio.shield(fut)
         except asyncio.CancelledError:
@@ -568,14 +571,17 @@ class ZenohLink:
 _T = TypeVar("_T")
 
 
-def _in_thread(fn: Callable[..., _T], *args: Any) -> asyncio.Future[_T]:
-    """``fn(*args)`` on a daemon thread of its own, as a future of the running loop.
+def _in_thread(fn: Callable[..., _T], *args: Any, orphan: Callable[[_T], None] | None = None,
+               daemon: bool = True) -> asyncio.Future[_T]:
+    """``fn(*args)`` on a thread of its own, as a future of the running loop.
 
     Not ``asyncio.to_thread``: ``asyncio.run`` waits for the default executor's threads before it
     returns, and a ``zenoh.open`` towards an unreachable router blocks for ``connect_timeout_s``
     whatever the caller's timeout, so a shutdown that retried the connect would exit only when
     that open gave up (2.1 s after SIGTERM, past the 2 s promise). A daemon thread is left behind
-    at exit instead; on a loop that goes on, its result is handed over as before."""
+    at exit instead; on a loop that goes on, its result is handed over as before. ``orphan``
+    disposes of a result nobody is left to take (the loop closed meanwhile: a session opened
+    too late is closed, not left delivering callbacks into an exiting interpreter)."""
     loop = asyncio.get_running_loop()
     fut: asyncio.Future[_T] = loop.create_future()
 
@@ -594,11 +600,43 @@ def _in_thread(fn: Callable[..., _T], *args: Any) -> asyncio.Future[_T]:
             result = fn(*args)
         except BaseException as e:  # noqa: BLE001 - handed to the loop, raised there
             error = e
-        with contextlib.suppress(RuntimeError):  # the loop has closed meanwhile: nobody is waiting
+        try:
             loop.call_soon_threadsafe(deliver, result, error)
+        except RuntimeError:  # the loop has closed meanwhile: nobody is waiting
+            if orphan is not None and error is None:
+                with contextlib.suppress(Exception):
+                    orphan(result)
+        finally:
+            _threads.discard(thread)
 
-    threading.Thread(target=work, name=f"zenoh-{getattr(fn, '__name__', 'call')}", daemon=True).start()
+    thread = threading.Thread(target=work, name=f"zenoh-{getattr(fn, '__name__', 'call')}", daemon=daemon)
+    _threads.add(thread)
+    thread.start()
     return fut
+
+
+_threads: set[threading.Thread] = set()  # opens and closes under way
+EXIT_WAIT_S = 1.0  # at exit, how long closes still under way are waited for
+
+
+def exit_process(rc: int) -> int:
+    """End the daemon's process with ``rc`` once it has stopped (its sessions closed).
+
+    With zenoh loaded the interpreter's own exit is skipped (``os._exit``): a zenoh thread that
+    calls back into Python while the interpreter finalises (a session still closing, a token
+    flood's callbacks under way) is ended there by the interpreter, through Rust frames, and the
+    process aborts ("FATAL: exception not rethrown", SIGABRT) or blocks. Closes still under way
+    get ``EXIT_WAIT_S``; stdout and stderr are flushed first. Without zenoh, ``rc`` is returned."""
+    if "zenoh" not in sys.modules:
+        return rc
+    deadline = time.monotonic() + EXIT_WAIT_S
+    for thread in list(_threads):
+        if thread.name == "zenoh-_close_blocking":
+            thread.join(max(0.0, deadline - time.monotonic()))
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(Exception):
+            stream.flush()
+    os._exit(rc)
 
 
 def _close_blocking(session: Any, declared: list[Any]) -> None:

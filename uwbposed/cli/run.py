@@ -118,4 +118,6 @@ def cmd_run(args: argparse.Namespace) -> int:
         from uwbposed.components.ui import ui_component
 
         service.components.append(ui_component)
-    return asyncio.run(service.run())
+    from uwbposed.zenoh_session import exit_process
+
+    return exit_process(asyncio.run(service.run()))  # no interpreter exit under zenoh: it can abort
