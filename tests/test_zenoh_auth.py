@@ -13,6 +13,8 @@ import contextlib
 import io
 import json
 import os
+import shutil
+import subprocess
 import time
 from collections.abc import AsyncIterator
 from pathlib import Path
@@ -22,7 +24,8 @@ import pytest
 from structlog.testing import capture_logs
 
 from tests.helpers import eventually
-from tests.test_turtlebot4 import FAST_RECONNECT
+from tests.test_etc import ETC
+from tests.test_turtlebot4 import FAST_RECONNECT, free_port
 from tests.test_zenoh_net import Hub, follower, hub, publisher, rc, stop, tello
 from uwbposed.bus import MAX_LISTED, Sealer, load_key, make_key
 from uwbposed.config import ConfigError, parse_config
@@ -53,10 +56,11 @@ def posture_json(posture: str | None, t: float | None = None, **extra: Any) -> b
 class Wearer:
     """The wearer's daemon's ``zenoh`` robot, sending one posture at 10 Hz as its runner would."""
 
-    def __init__(self, endpoint: str, key: Path | None) -> None:
+    def __init__(self, endpoint: str | None, key: Path | None, **robot: Any) -> None:
+        """``robot``: more of the robot's settings (``endpoint`` None: they say where it is)."""
         config = parse_config({"source": {"serial": {"port": "/dev/null"}}, "wearer": "w1", "robots": [
-            {"name": "bus", "type": "zenoh", "wearer": "w1", "connect": [endpoint], **FAST_RECONNECT,
-             **({"key_file": str(key)} if key else {})}]})
+            {"name": "bus", "type": "zenoh", "wearer": "w1", **({"connect": [endpoint]} if endpoint else {}),
+             **FAST_RECONNECT, **({"key_file": str(key)} if key else {}), **robot}]})
         self.robot = ZenohPostureRobot(config.robots[0][1], lambda _: None)  # type: ignore[arg-type]
         self.state: str | None = "standby"
         self._task: asyncio.Task[None] | None = None
@@ -332,3 +336,77 @@ async def test_a_flood_of_tokens_bounds_the_status_and_keeps_the_wearer(tmp_path
             assert len(json.dumps(status)) < 16_000
         await stop(svc, task)
 
+
+
+# -- zenoh's own transport security: the hardened set-up on 127.0.0.1 -------------------------------
+def make_certificates(d: Path) -> None:
+    """A CA and a certificate of it for each of pi, base-station and rogue (names for localhost)."""
+    def run(*cmd: str) -> None:
+        subprocess.run(["openssl", *cmd], cwd=d, check=True, capture_output=True)
+
+    run("req", "-x509", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes", "-keyout", "ca.key",
+        "-out", "ca.pem", "-days", "2", "-subj", "/CN=test CA")
+    (d / "san.ext").write_text("subjectAltName=DNS:localhost,IP:127.0.0.1\n")
+    for name in ("pi", "base-station", "rogue"):
+        run("req", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes", "-keyout", f"{name}.key",
+            "-out", f"{name}.csr", "-subj", f"/CN={name}")
+        run("x509", "-req", "-in", f"{name}.csr", "-CA", "ca.pem", "-CAkey", "ca.key", "-CAcreateserial",
+            "-out", f"{name}.pem", "-days", "2", "-extfile", "san.ext")
+
+
+def hardened_json5(d: Path, side: str) -> Path:
+    """The example's json5 (etc/hardened/) with this test's certificate paths."""
+    text = (ETC / "hardened" / f"{side}-zenoh.json5").read_text(encoding="utf-8")
+    for name in ("ca", "pi", "base"):
+        text = text.replace(f"/etc/uwbposed/tls/{name}.", f"{d}/{'base-station' if name == 'base' else name}.")
+    path = d / f"{side}-zenoh.json5"
+    path.write_text(text, encoding="utf-8")
+    return path
+
+
+@pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl makes the test certificates")
+async def test_the_hardened_set_up_keeps_a_rogue_with_a_certificate_off_the_bus(tmp_path: Path) -> None:
+    """mTLS and access control of etc/hardened/: the base station follows the Pi; a process with
+    a certificate of the same CA but another name reaches nobody; one without cannot connect."""
+    import zenoh
+
+    make_certificates(tmp_path)
+    key = key_file(tmp_path)
+    port = free_port()
+    w = await Wearer(None, key, mode="peer", listen=[f"tls/127.0.0.1:{port}"], require_peer=False,
+                     zenoh_config=str(hardened_json5(tmp_path, "pi"))).start()
+    try:
+        svc = Service(parse_config(follower(f"tls/localhost:{port}", "w1", [{"name": "c", "type": "console"}],
+                                            key_file=str(key), zenoh_config=str(hardened_json5(tmp_path, "base")))))
+        task = asyncio.create_task(svc.run())
+        remote = svc.remote
+        assert remote is not None
+        await eventually(lambda: remote.alive and remote.received > 0, 30)
+
+        def client(cert: str | None) -> Any:
+            c = zenoh.Config()
+            c.insert_json5("mode", '"client"')
+            c.insert_json5("scouting/multicast/enabled", "false")
+            c.insert_json5("connect/endpoints", json.dumps([f"tls/localhost:{port}"]))
+            tls: dict[str, Any] = {"root_ca_certificate": str(tmp_path / "ca.pem"), "enable_mtls": True}
+            if cert:
+                tls |= {"connect_certificate": str(tmp_path / f"{cert}.pem"),
+                        "connect_private_key": str(tmp_path / f"{cert}.key")}
+            c.insert_json5("transport/link/tls", json.dumps(tls))
+            return zenoh.open(c)
+
+        with pytest.raises(zenoh.ZError):
+            await asyncio.to_thread(client, None)
+        rogue = await asyncio.to_thread(client, "rogue")
+        try:
+            for _ in range(20):
+                rogue.put(POSTURE, posture_json("takeoff"))
+                await asyncio.sleep(0.05)
+            n = remote.received
+            await eventually(lambda: remote.received >= n + 5)  # the wearer's messages came on meanwhile
+        finally:
+            await asyncio.to_thread(rogue.close)
+        assert remote.refused == {}  # the rogue's puts never reached the base station at all
+        await stop(svc, task)
+    finally:
+        await w.close()
