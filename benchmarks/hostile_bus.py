@@ -192,7 +192,9 @@ class Layout:
                                  "reconnect_max_s": 0.2, "connect_timeout_s": 0.5, **auth}},
             "control": {"socket": str(self.base_sock)}, "ui": {"listen": f"127.0.0.1:{self.ui_port}"}, "log": log,
             "robots": [{"name": "drone", "type": "tello", "host": "127.0.0.1", "port": drone.port,
-                        "state_port": None, "stall_s": 0.5}]}
+                        "state_port": None, "stall_s": 0.5,
+                        # 8889 may be another's on a shared machine (a tree without local_port: its own port)
+                        **({} if args.source_tree else {"local_port": 0})}]}
         self.pi: Daemon | None = None
         self.base: Daemon | None = None
         self.pty: Pty | None = None
@@ -377,9 +379,22 @@ async def flood(layout: Layout, tokens: int) -> dict[str, Any]:
         exits = await layout.close()  # SIGTERM while the rogue's tokens are all there
     assert layout.base is not None and layout.pi is not None
     aborts = [d.name for d in (layout.base, layout.pi) if "FATAL" in d.log.read_text(errors="replace")]
+    stops = {d.name: stop_s(d) for d in (layout.base, layout.pi)}
     return {"tokens": tokens, "declare_s": declared_s, "base_status_bytes": base_status,
             "pi_status_bytes": pi_status, "sse_bytes_per_s": round(sse / 5.0), "setpoint_gap_max_ms": gap,
-            "exit": {k: {"code": v[0], "s": v[1]} for k, v in exits.items()}, "fatal_in_log": aborts}
+            "exit": {k: {"code": v[0], "s": v[1], "stopping_to_stopped_s": stops[k]} for k, v in exits.items()},
+            "fatal_in_log": aborts}
+
+
+def stop_s(daemon: Daemon) -> float | None:
+    """From the daemon's ``stopping`` log line to its ``stopped``: its own shutdown, in its log."""
+    from datetime import datetime
+
+    ts = {e["event"]: datetime.fromisoformat(e["timestamp"]) for e in daemon.events()
+          if e.get("event") in ("stopping", "stopped") and "timestamp" in e}
+    if len(ts) < 2:
+        return None
+    return round((ts["stopped"] - ts["stopping"]).total_seconds(), 2)
 
 
 async def run(args: argparse.Namespace, name: str, tmp: Path) -> dict[str, Any]:

@@ -616,7 +616,7 @@ def _in_thread(fn: Callable[..., _T], *args: Any, orphan: Callable[[_T], None] |
 
 
 _threads: set[threading.Thread] = set()  # opens and closes under way
-EXIT_WAIT_S = 1.0  # at exit, how long closes still under way are waited for
+EXIT_WAIT_S = 0.5  # at exit, how long closes still under way are waited for
 
 
 def exit_process(rc: int) -> int:
