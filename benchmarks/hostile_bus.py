@@ -25,7 +25,7 @@ with the wearer's key; ``--no-key`` runs them unauthenticated (what a tree witho
   between the drone's setpoints, then SIGTERM to both daemons: their exit codes and exit times.
 
     .venv/bin/python benchmarks/hostile_bus.py
-    .venv/bin/python benchmarks/hostile_bus.py --no-key --source-tree /tmp/old   # a tree without keys
+    .venv/bin/python benchmarks/hostile_bus.py --no-key --source-tree ../before   # a tree without keys
     .venv/bin/python benchmarks/hostile_bus.py --only flood --repeat 5
 
 Prints one line per scenario and a JSON summary as the last line.

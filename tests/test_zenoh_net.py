@@ -265,6 +265,27 @@ async def test_untrusted_postures_are_refused_and_counted_and_liveliness_decides
         await stop(svc, task)
 
 
+async def test_a_message_from_the_future_locks_nobody_out() -> None:
+    """Unauthenticated (loopback): a message 4.5 s ahead passes max_ahead_s, but the wearer's next
+    ones, behind it, are still taken: a last time in our future is no order to keep."""
+    async with hub() as h:
+        svc = Service(parse_config(follower(h.endpoint, "ann", [{"name": "c", "type": "console", "stall_s": 5.0}])))
+        task = asyncio.create_task(svc.run())
+        remote, runner = svc.remote, svc.runners[0]
+        assert remote is not None
+        h.token("uwbposed/ann/alive")
+        await eventually(lambda: remote.alive)
+        key = "uwbposed/ann/posture"
+        h.put(key, encode_posture(time.time() + 4.5, "up", 0.9, "ann"))
+        await eventually(lambda: runner.stats.last_action == "up")
+        for _ in range(3):
+            h.put(key, encode_posture(time.time(), "down", 0.9, "ann"))
+            await asyncio.sleep(0.05)
+        await eventually(lambda: remote.received >= 4 and runner.stats.last_action == "down")
+        assert "time_backwards" not in remote.refused
+        await stop(svc, task)
+
+
 async def test_a_lost_bus_is_safe_at_once_and_reconnected_with_backoff() -> None:
     port = free_port()
     svc = Service(parse_config(follower(f"tcp/127.0.0.1:{port}", "ann", [{"name": "c", "type": "console"}])))

@@ -290,7 +290,8 @@ class ZenohSourceConfig(ZenohConfig, BusSecurity):
                                description="a posture or frame time this far ahead of our clock is refused (s)")
     max_skew_s: float = Field(1.0, gt=0.0, le=60.0,
                               description="with a key: a message sent further ahead of our clock, or longer "
-                                          "ago, is refused (s; keep both machines on NTP)")
+                                          "ago, is refused; a time past ours by more than this locks no later "
+                                          "message out (s; keep both machines on NTP)")
     lost_after_s: float = Field(1.0, gt=0.0, le=60.0,
                                 description="with a key: the wearer is lost this long after their last "
                                             "authenticated message, whatever tokens are there (s)")

@@ -18,8 +18,9 @@ the first of each reason is logged):
   restarted). What is refused changes nothing here: no lie can move the times or lock the
   publisher out. A token whose last chunk does not carry the wearer's tag is ``bad_token``.
 - a message that does not decode (the decoders' reasons, ``huge_number`` among them), whose
-  posture names another wearer, arrives while the wearer is not alive, goes back in time, or
-  whose time lies more than ``max_ahead_s`` ahead of our clock.
+  posture names another wearer, arrives while the wearer is not alive, goes back in time (behind
+  a last time that is not itself in our future: see :meth:`ZenohSource._fresh`), or whose time
+  lies more than ``max_ahead_s`` ahead of our clock.
 
 **Alive.** Without a key: while a token of the wearer's is there. With a key: while the token
 of the session followed is there *and* an authenticated message of that session came within
@@ -315,11 +316,14 @@ class ZenohSource:
         return self._session
 
     def _fresh(self, key: str, t: float) -> bool:
-        """A message at its time ``t`` may be taken: the wearer is alive, and t is in order."""
+        """A message at its time ``t`` may be taken: the wearer is alive, and t is in order. A time
+        behind the last one taken counts as going back only while that last one is not ahead of
+        our clock by more than ``max_skew_s``: a message from the future (a lie on an
+        unauthenticated bus, a clock put back) locks nobody out."""
         last = self._last_t.get(key, -math.inf)
         if not self.alive:
             self._refuse("not_alive")
-        elif t < last:
+        elif t < last <= self.clock.now() + self.config.max_skew_s:
             self._refuse("time_backwards", f"{t:.6f} after {last:.6f}")
         elif t > self.clock.now() + self.config.max_ahead_s:
             self._refuse("time_ahead", f"{t:.6f} is {t - self.clock.now():.1f} s ahead of ours")
