@@ -192,7 +192,7 @@ def test_evaluate_runs_the_whole_chain(sim: Dataset, tmp_path: Path) -> None:
     results = evaluate.evaluate(sim, cfg)
     ch = results["chain"]
     assert ch["service_matches_offline"] is True
-    assert set(ch["models"]) == {"ours, fixed", "ours, nested", "mlp, defaults"}
+    assert set(ch["models"]) == {"ours, fixed", "ours, nested", "mlp, defaults", evaluate.MISREAD_ROW}
     assert set(ch["enrolled"]) == set(SIM_WEARERS)
     for w in SIM_WEARERS:
         r = ch["models"]["ours, fixed"]["runs"][w]
@@ -201,6 +201,9 @@ def test_evaluate_runs_the_whole_chain(sim: Dataset, tmp_path: Path) -> None:
         assert ch["enrolled"][w]["min_confidence"] is not None
         assert ch["models"]["mlp, defaults"]["min_confidence"][w] is None  # no threshold of its own: 0.6
         assert ch["differing"]["ours, nested"][w] == {"frames": 0, "commands": 0}
+        # the wearer whose standby the fold reads half as takeoff: moved part of the way there
+        assert 0 < ch["models"][evaluate.MISREAD_ROW]["share"][w] < 1
+        assert ch["models"][evaluate.MISREAD_ROW]["runs"][w]["segments"] == 18
     results["meta"]["command"] = "uwbposed evaluate (test)"
     text = report.write_report(results, tmp_path / "rep").read_text()
     assert "## The whole chain" in text and "| ours, fixed | person1 |" in text
