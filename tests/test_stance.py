@@ -49,8 +49,8 @@ def _arming(probs: dict[str, float] | None = None) -> Arming:
 def _steps(a: Arming, n: int, *, t0: float = 0.0, raw: float = 0.40, anchor: float = 0.40, taking: bool = False,
            values: npt.NDArray[np.float32] | None = None, label: int = 0) -> list[float | None]:
     v = np.full(10, 1.0, np.float32) if values is None else values
-    p = np.array([0.9, 0.05, 0.05], np.float32) if label == 0 else np.array([0.05, 0.9, 0.05], np.float32)
-    return [a.step(t0 + i / RATE, np.zeros(3, np.float32), raw, v, p, taking, anchor) for i in range(n)]
+    return [a.step(t0 + i / RATE, np.zeros(3, np.float32), raw, v, 0.0 if label == 0 else 2.9, label, 0.9, taking,
+                   anchor, False) for i in range(n)]
 
 
 def test_arming_on_a_steady_standby_and_its_calibration() -> None:
@@ -76,7 +76,7 @@ def test_arming_on_a_steady_standby_and_its_calibration() -> None:
     rng = np.random.default_rng(0)
     for i in range(100):
         d.step(i / RATE, np.zeros(3, np.float32), 0.4, (1 + 0.5 * rng.random(10)).astype(np.float32),
-               np.array([0.9, 0.05, 0.05], np.float32), False, 0.4)
+               0.0, 0, 0.9, False, 0.4, False)
     assert not d.armed
 
 
@@ -116,7 +116,7 @@ def test_the_operator_arms_refuses_with_a_reason_and_disarms() -> None:
     rng = np.random.default_rng(0)
     for i in range(46):
         a.step(400 / RATE + i / RATE, np.zeros(3, np.float32), 0.4, (1 + 0.5 * rng.random(10)).astype(np.float32),
-               np.array([0.9, 0.05, 0.05], np.float32), False, 0.4)
+               0.0, 0, 0.9, False, 0.4, False)
     assert not a.armed and "not steady" in (a.refusal or "")
     # armed, then ankles held 0.2 m inside the anchor for a second: disarmed, the anchor moved
     b = _arming()

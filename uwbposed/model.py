@@ -23,7 +23,7 @@ import numpy.typing as npt
 from uwbposed.exits import EX_CONFIG, EX_NOINPUT, UwbposedError
 from uwbposed.features import FeaturePipeline, FeatureSpec
 from uwbposed.posture import DEFAULT_MIN_CONFIDENCE
-from uwbposed.stance import STANDBY, Arming, BodyCheck, calibrated
+from uwbposed.stance import STANDBY, Arming, BodyCheck, calibrate, frame_needs
 from uwbposed.types import MAX_NODES, NODE_ID_MAX, Frame, Prediction, check_class_name, pairs_of
 
 _F32 = np.dtype(np.float32)
@@ -438,7 +438,9 @@ class ModelStream:
                ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float32], list[bool]]:
         """The arming's steps over a batch of rows, in order: each row calibrated, a new anchor
         re-reading the rows after it. Also returns which rows came while armed (of the others,
-        only standby is a prediction)."""
+        only standby is a prediction). What does not depend on the arming's state (each row's
+        need, its run of ranges, its calibrated reading) is computed for the whole batch, and
+        again for the rows after one where the state changed."""
         arming = self.arming
         assert arming is not None
         n = len(ts)
@@ -450,11 +452,16 @@ class ModelStream:
         spec = self.model.info.spec
         standby = self._standby
         armed = [False] * n
+        with np.errstate(divide="ignore"):
+            needs = frame_needs(np.log(probs.astype(np.float64)), standby).tolist()
+        same = arming.same_runs(values)
+        bias, ref = arming.bias, arming.reference
+        cal = calibrate(probs, standby, bias) if bias else probs
+        best = np.argmax(cal, axis=1)
+        read, sure = best.tolist(), cal[np.arange(n), best].tolist()
         for i, t in enumerate(ts):
-            new = arming.step(t, features[i].copy(), raw[i], values[i], probs[i], taking[i], anchor)
-            if arming.bias:
-                probs[i] = calibrated(probs[i], standby, arming.bias)
-                labels[i] = int(np.argmax(probs[i]))
+            new = arming.step(t, features[i], raw[i], values[i], needs[i], read[i], sure[i], taking[i], anchor,
+                              same[i])
             armed[i] = arming.armed
             if new is not None:
                 anchor = new
@@ -463,11 +470,21 @@ class ModelStream:
                     rest = features[i + 1 :].copy()
                     rest[:, spec.baseline[0]] = (spec.baseline_scale * (np.asarray(raw[i + 1 :]) - new)
                                                  ).astype(np.float32)
-                    more_labels, more_probs = self.model.predict_features(rest)
+                    more_probs = self.model.predict_features(rest)[1]
                     features = np.concatenate([features[: i + 1], rest])
-                    labels = np.concatenate([labels[: i + 1], more_labels])
                     probs = np.concatenate([probs[: i + 1], more_probs])
-        return labels, probs, armed
+                    with np.errstate(divide="ignore"):
+                        needs[i + 1 :] = frame_needs(np.log(more_probs.astype(np.float64)), standby).tolist()
+            if arming.reference is not ref:
+                ref = arming.reference
+                same[i + 1 :] = arming.same_runs(values[i + 1 :])
+            if arming.bias != bias or new is not None:
+                bias = arming.bias
+                tail = calibrate(probs[i:], standby, bias) if bias else probs[i:]
+                cal = np.concatenate([cal[:i], tail]) if i else tail
+                best = np.argmax(tail, axis=1)
+                read[i:], sure[i:] = best.tolist(), tail[np.arange(n - i), best].tolist()
+        return np.argmax(cal, axis=1), cal, armed
 
     def _check_width(self, frame: Frame) -> None:
         if len(frame.values) != self._n_pairs:

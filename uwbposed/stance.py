@@ -161,14 +161,6 @@ def calibrate(probs: npt.NDArray[np.float32], standby: int, bias: float) -> npt.
     return out
 
 
-def calibrated(probs: npt.NDArray[np.float32], standby: int, bias: float) -> npt.NDArray[np.float32]:
-    """:func:`calibrate` of one row."""
-    out = probs.astype(np.float32, copy=True)
-    out[standby] *= np.float32(math.exp(bias))
-    out /= out.sum()
-    return out
-
-
 def steadiness(values: npt.NDArray[np.float32]) -> float:
     """The median over pairs of each pair's 10th-90th percentile span of ``values`` (frames,
     pairs), in metres (missing ranges left out)."""
@@ -183,13 +175,13 @@ Predict = Callable[[npt.NDArray[np.float32]], npt.NDArray[np.float32]]
 """Feature rows -> class probabilities (the model, for re-reading the arming seconds)."""
 
 
-@dataclass
+@dataclass(slots=True)
 class _Row:
     t: float
     features: npt.NDArray[np.float32]
     raw: float  # the anchored feature column before the anchor (the ankle range's)
     values: npt.NDArray[np.float32]  # the frame's ranges
-    probs: npt.NDArray[np.float32]  # the model's, uncalibrated
+    need: float  # the calibration that reads it standby (frame_needs)
 
 
 @dataclass
@@ -236,6 +228,11 @@ class Arming:
                  scale: float, *, auto: bool = True, anchored: bool = True) -> Arming:
         return cls(max(1, round(ARM_S * rate_hz)), tuple(classes), min_confidence, predict, column, scale,
                    max(1, round(NARROW_S * rate_hz)), auto, anchored)
+
+    @property
+    def reference(self) -> npt.NDArray[np.float64] | None:
+        """The arming's per-pair medians (None: not armed)."""
+        return self._ref
 
     # -- the operator ----------------------------------------------------------------------------
     @property
@@ -286,14 +283,44 @@ class Arming:
         self.events.append(ArmEvent("refused", t, math.nan, how="operator", reason=reason))
 
     # -- every row -------------------------------------------------------------------------------
+    def same_runs(self, values: npt.NDArray[np.float32]) -> list[bool]:
+        """Per frame of ``values`` (frames, pairs; the next ones, in order): whether its last
+        SAME_FRAMES frames, with the rows before them, have every pair's median within SAME_M of
+        the arming's (the wearer's standby again, by its ranges). All False before an arming."""
+        n, k = len(values), SAME_FRAMES
+        if self._ref is None or n == 0:
+            return [False] * n
+        if n == 1:  # live: one frame at a time
+            if len(self._rows) < k - 1:
+                return [False]
+            last = np.array([*(self._rows[-j].values for j in range(k - 1, 0, -1)), values[0]], np.float64)
+            med = np.partition(last, k // 2, axis=0)[k // 2]
+            return [not bool((np.abs(med - self._ref) > SAME_M).any())]
+        before = [self._rows[-j].values for j in range(min(k - 1, len(self._rows)), 0, -1)]
+        X = np.concatenate([np.array(before, np.float64).reshape(len(before), values.shape[1]),
+                            np.asarray(values, np.float64)])
+        out = [False] * n
+        if len(X) < k:
+            return out
+        runs = np.lib.stride_tricks.sliding_window_view(X, k, axis=0)  # (windows, pairs, k)
+        med = np.partition(runs, k // 2, axis=2)[..., k // 2]
+        ok = ~(np.abs(med - self._ref) > SAME_M).any(axis=1)  # NaN (a missing range) compares False
+        first = k - 1 - len(before)  # the frame the first window ends at
+        for j, v in enumerate(ok.tolist()):
+            if j + first >= 0:
+                out[j + first] = v
+        return out
+
     def step(self, t: float, features: npt.NDArray[np.float32], raw: float, values: npt.NDArray[np.float32],
-             probs: npt.NDArray[np.float32], taking: bool, anchor: float) -> float | None:
-        """One prediction (its features, raw anchored column, the frame's ranges, the model's
-        probabilities, uncalibrated), whether the anchor is still being taken, the anchor now.
-        Returns a new anchor, or None to keep it. Calibrate the row with ``bias`` after it."""
-        self._rows.append(_Row(t, features, raw, values, probs.copy()))  # the caller calibrates its row
-        if self.armed:
-            self._recalibrate()
+             need: float, label: int, confidence: float, taking: bool, anchor: float, same: bool) -> float | None:
+        """One prediction: its features, raw anchored column and frame's ranges, the calibration
+        that reads it standby (``frame_needs``), its label and confidence calibrated as the
+        arming stood before it, whether the anchor is still being taken, the anchor now, and
+        whether it is the arming's standby again (``same_runs``). Returns a new anchor, or None
+        to keep it; ``bias`` may have changed (calibrate the row with it)."""
+        self._rows.append(_Row(t, features, raw, values, need))
+        if self.armed and same:
+            self._recalibrate(need)
         if not self.armed:
             self._waiting(t, anchor)
         if self.anchored:
@@ -304,9 +331,7 @@ class Arming:
             return self._decide(t, anchor, "operator") if t >= self._until - 1e-9 and not taking else None
         if not self.armed:
             return self._decide(t, anchor, "auto") if self.auto and not taking and self._window_full(t) else None
-        p = calibrated(probs, self.standby, self.bias) if self.bias else probs
-        label = int(np.argmax(p))
-        return self._check_stretch(t, label == self.standby and float(p[label]) >= self.min_confidence, anchor)
+        return self._check_stretch(t, label == self.standby and confidence >= self.min_confidence, anchor)
 
     def _waiting(self, t: float, anchor: float) -> None:
         self._since = t if self._since is None else self._since
@@ -398,20 +423,10 @@ class Arming:
         logp = log_probs(self.predict(F))
         return least_bias(logp, self.standby), logp
 
-    def _recalibrate(self) -> None:
-        """While armed, every frame: one whose last SAME_FRAMES frames are the arming's standby
-        again (each pair's median within SAME_M of the arming's: their ranges, not the model's
-        reading) joins the calibration, which rises to what they all need; it never comes down
-        (a stretch that reads well says nothing of those that do not)."""
-        rows = self._rows
-        if self._ref is None or len(rows) < SAME_FRAMES:
-            return
-        values = np.array([rows[-k].values for k in range(1, SAME_FRAMES + 1)], np.float64)
-        med = np.partition(values, SAME_FRAMES // 2, axis=0)[SAME_FRAMES // 2]
-        if bool((np.abs(med - self._ref) > SAME_M).any()):  # NaN (a missing range) compares False
-            return
-        with np.errstate(divide="ignore"):
-            need = float(frame_needs(np.log(rows[-1].probs.astype(np.float64))[None, :], self.standby)[0])
+    def _recalibrate(self, need: float) -> None:
+        """While armed, a frame that is the arming's standby again (``same_runs``: by its ranges,
+        not by the model's reading) joins the calibration, which rises to what they all need; it
+        never comes down (a stretch that reads well says nothing of those that do not)."""
         self._cal.append(need)
         if need + BIAS_MARGIN <= self.bias:
             return  # a frame this calibration already reads standby cannot raise it
@@ -422,7 +437,7 @@ class Arming:
             self.bias = bias
             if bias >= self._told + CALIBRATION_TELL:
                 self._told = bias
-                self.events.append(ArmEvent("calibrated", rows[-1].t, math.nan, bias=bias))
+                self.events.append(ArmEvent("calibrated", self._rows[-1].t, math.nan, bias=bias))
 
     def _check_stretch(self, t: float, ok: bool, anchor: float) -> float | None:
         """While armed: a recognised standby stretch far from the anchor moves it."""
