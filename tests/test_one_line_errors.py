@@ -31,6 +31,7 @@ import structlog
 import yaml
 from onnx import TensorProto, helper, numpy_helper
 
+from tests.onnx_builders import looping_model
 from uwbposed.cli import main
 from uwbposed.devtools.simulate import SimOptions, parse_script, simulate
 from uwbposed.exits import EX_CANTCREAT, EX_CONFIG, EX_INTERRUPTED, EX_IOERR, EX_UNAVAILABLE, EX_USAGE
@@ -185,6 +186,8 @@ _CRAFTED = {
     "window-a-string": ({"window": "30"}, 'uwbposed.feature_spec: window must be an integer from 1 to 1000, not "30"'),
     "gap-inf": ({"gap_factor": float("inf")}, "uwbposed.feature_spec: gap_factor must be a number above 1"),
     "fails-at-run-time": (None, "the model fails on a test input"),
+    "loop-for-a-frame": ("loop", "op Loop (control flow) in node 'forever' of the main graph"),
+    "loop-in-an-if": ("if", "op If (control flow) in node 'choose' of the main graph"),
 }
 
 
@@ -193,7 +196,13 @@ def crafted(request: pytest.FixtureRequest, tiny_model: Path, tmp_path_factory: 
             ) -> tuple[Path, str]:
     changes, needle = _CRAFTED[request.param]
     dst = tmp_path_factory.mktemp("crafted") / f"{request.param}.onnx"
-    model = _failing_at_run_time(tiny_model, dst) if changes is None else _with_spec(tiny_model, dst, **changes)
+    if changes in ("loop", "if"):
+        model = looping_model(dst, nested="choose" if changes == "if" else None)
+    elif changes is None:
+        model = _failing_at_run_time(tiny_model, dst)
+    else:
+        assert isinstance(changes, dict)
+        model = _with_spec(tiny_model, dst, **changes)
     return model, needle
 
 
@@ -217,6 +226,14 @@ def test_a_crafted_model_is_one_line_and_exit_78(tmp_path: Path, log: Path, craf
     argv = ("replay", str(log), "--model", str(model)) if command == "replay" else (command, "--config", str(cfg))
     rc, _, err = _cli(*argv)
     assert rc == EX_CONFIG
+    line = _one_line(err)
+    assert str(model) in line and needle in line
+
+
+def test_model_info_of_a_crafted_model(crafted: tuple[Path, str]) -> None:
+    model, needle = crafted
+    rc, _, err = _cli("model", "info", str(model))
+    assert rc == EX_NOINPUT
     line = _one_line(err)
     assert str(model) in line and needle in line
 

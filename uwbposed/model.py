@@ -11,6 +11,9 @@ import dataclasses
 import hashlib
 import json
 import math
+import os
+import queue
+import threading
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from importlib import resources
@@ -22,6 +25,7 @@ import numpy.typing as npt
 
 from uwbposed.exits import EX_CONFIG, EX_NOINPUT, UwbposedError
 from uwbposed.features import FeaturePipeline, FeatureSpec
+from uwbposed.onnxgraph import refusal
 from uwbposed.posture import DEFAULT_MIN_CONFIDENCE
 from uwbposed.stance import STANDBY, Arming, BodyCheck, calibrate, frame_needs
 from uwbposed.types import MAX_NODES, NODE_ID_MAX, Frame, Prediction, check_class_name, pairs_of
@@ -59,6 +63,19 @@ class ModelNotFound(ModelError):
     """A model file that is not there."""
 
     exit_code = EX_NOINPUT
+
+
+class ModelTimeout(ModelError):
+    """A run of the model took past its deadline: it was told to stop and is not run again."""
+
+
+MAX_MODEL_BYTES = 256 << 20  # a model file past this is refused before it is read
+# The deadline of one run of the model: this, and PER_ROW_S for each row of the batch. The
+# bundled model takes 13 µs a frame on a 2-vCPU VM (a Pi some ten times that): a run past it is a
+# graph that runs as long as it likes, not a slow machine.
+RUN_DEADLINE_S = 1.0
+PER_ROW_S = 0.002
+CHECK_DEADLINE_S = 10.0  # the run at load, on two rows of zeros
 
 
 @dataclass(frozen=True)
@@ -231,6 +248,89 @@ def binding_run(session: Any) -> Any:
     return run if callable(run) else session.run
 
 
+class _Result:
+    __slots__ = ("done", "error", "value")
+
+    def __init__(self) -> None:
+        self.done = threading.Event()
+        self.value: Any = None
+        self.error: BaseException | None = None
+
+
+class DeadlineRun:
+    """onnxruntime's run in a thread of its own, waited for at most a deadline.
+
+    The caller (the daemon's event loop) never waits past the deadline: then the run is told to
+    stop (``RunOptions.terminate``, which onnxruntime checks between nodes and in every step of a
+    Scan's body), the model is marked hung and every later call raises ModelTimeout at once. The
+    thread is a daemon thread: one that never comes back (a kernel that ignores ``terminate``)
+    keeps neither the loop nor the exit waiting. onnxruntime releases the GIL while it runs."""
+
+    def __init__(self, run: Any, path: Path) -> None:
+        self._run = run
+        self._path = path
+        self._jobs: queue.SimpleQueue[tuple[Any, Any, Any, _Result]] = queue.SimpleQueue()
+        self._lock = threading.Lock()  # one run at a time
+        self._pid = -1  # the process the thread was started in (a forked child starts its own)
+        self.hung: str | None = None
+
+    def _work(self) -> None:
+        while True:
+            outputs, feed, options, result = self._jobs.get()
+            try:
+                result.value = self._run(outputs, feed, options)
+            except BaseException as exc:  # noqa: BLE001 - handed to the caller as it is
+                result.error = exc
+            result.done.set()
+
+    def __call__(self, outputs: Any, feed: Any, options: Any, deadline_s: float) -> Any:
+        if self.hung is not None:
+            raise ModelTimeout(self.hung)
+        with self._lock:
+            if self._pid != os.getpid():
+                self._pid = os.getpid()
+                threading.Thread(target=self._work, name=f"onnxruntime:{self._path.name}", daemon=True).start()
+            result = _Result()
+            self._jobs.put((outputs, feed, options, result))
+            if not result.done.wait(deadline_s):
+                options.terminate = True
+                self.hung = (f"{self._path}: a run of the model took over {deadline_s:g} s (the deadline); "
+                             "it was stopped, and the model is not run again")
+                raise ModelTimeout(self.hung)
+        if result.error is not None:
+            raise result.error
+        return result.value
+
+
+def read_model_bytes(p: Path) -> bytes:
+    """The bytes of a model file, at most MAX_MODEL_BYTES (ModelError naming the file)."""
+    try:
+        fd = os.open(p, os.O_RDONLY | os.O_NONBLOCK)
+    except OSError as exc:
+        raise ModelError(f"{p}: cannot read the model ({exc.strerror or exc})") from None
+    with os.fdopen(fd, "rb") as f:
+        st = os.fstat(f.fileno())
+        if not (st.st_mode & 0o170000 == 0o100000):
+            raise ModelError(f"{p}: model file not found (not a regular file)")
+        if st.st_size > MAX_MODEL_BYTES:
+            raise ModelError(f"{p}: {st.st_size} bytes; a model file may have at most {MAX_MODEL_BYTES} bytes")
+        try:
+            data = f.read(MAX_MODEL_BYTES + 1)
+        except OSError as exc:
+            raise ModelError(f"{p}: cannot read the model ({exc.strerror or exc})") from None
+    if len(data) > MAX_MODEL_BYTES:
+        raise ModelError(f"{p}: a model file may have at most {MAX_MODEL_BYTES} bytes")
+    return data
+
+
+def check_graph(path: Path, data: bytes) -> None:
+    """ModelError naming the op and its node if the graph holds an op the project's exporters do
+    not write (control flow, above all: see uwbposed.onnxgraph)."""
+    why = refusal(data)
+    if why is not None:
+        raise ModelError(f"{path}: {why}")
+
+
 class PostureModel:
     """A loaded ONNX posture classifier. Use :meth:`load`."""
 
@@ -257,8 +357,9 @@ class PostureModel:
         if isinstance(got, int) and got != self._n_features:
             raise ModelError(f"{info.path}: the model takes {got} features "
                              f"but its feature spec makes {self._n_features}")
-        self._run = binding_run(session)
+        self._run = DeadlineRun(binding_run(session), info.path)
         self._run_options = ort.RunOptions()
+        self._run_options.log_severity_level = 4  # a failed run is our own one-line error, not onnxruntime's
         self._outputs_as_returned = self._check_outputs()
 
     @classmethod
@@ -268,12 +369,15 @@ class PostureModel:
         p = Path(path) if path is not None else DEFAULT_MODEL
         if not p.is_file():
             raise ModelNotFound(f"{p}: model file not found")
+        # The bytes checked are the bytes run: read once, the graph checked, the session made of them.
+        data = read_model_bytes(p)
+        check_graph(p, data)
         try:
-            session = ort.InferenceSession(str(p), _session_options(), providers=["CPUExecutionProvider"])
+            session = ort.InferenceSession(data, _session_options(), providers=["CPUExecutionProvider"])
         except Exception as exc:  # noqa: BLE001 - onnxruntime raises several private types
             raise ModelError(f"{p}: not a loadable ONNX model ({_first_line(exc)})") from None
         info = parse_metadata(p, dict(session.get_modelmeta().custom_metadata_map))
-        info = dataclasses.replace(info, sha256=file_sha256(p))
+        info = dataclasses.replace(info, sha256=hashlib.sha256(data).hexdigest())
         return cls(session, info)
 
     @property
@@ -293,7 +397,7 @@ class PostureModel:
         n = shape[0]
         if n == 0:
             return np.zeros(0, np.int64), np.zeros((0, self._n_classes), np.float32)
-        labels, probs = self._run(self._outputs, {self._input: F}, self._run_options)
+        labels, probs = self._run(self._outputs, {self._input: F}, self._run_options, RUN_DEADLINE_S + n * PER_ROW_S)
         if not self._outputs_as_returned:
             labels = np.asarray(labels, np.int64).reshape(-1)
             probs = np.asarray(probs, np.float32).reshape(n, self._n_classes)
@@ -311,7 +415,10 @@ class PostureModel:
         quiet = ort.RunOptions()
         quiet.log_severity_level = 4  # fatal only: a failure is this method's one-line ModelError
         try:
-            labels, probs = self._run(self._outputs, {self._input: zeros}, quiet)
+            labels, probs = self._run(self._outputs, {self._input: zeros}, quiet, CHECK_DEADLINE_S)
+        except ModelTimeout:
+            raise ModelTimeout(f"{self.info.path}: the model took over {CHECK_DEADLINE_S:g} s on a test input "
+                               "of two rows (a graph that runs as long as it likes)") from None
         except Exception as exc:  # noqa: BLE001 - onnxruntime raises several private types
             raise ModelError(f"{self.info.path}: the model fails on a test input ({_first_line(exc)})") from None
         as_returned = bool(isinstance(labels, np.ndarray) and labels.dtype == _I64 and labels.shape == (2,)

@@ -28,7 +28,7 @@ from uwbposed.bus import listed
 from uwbposed.clock import Clock, VirtualClock, WallClock, settle
 from uwbposed.config import Config, ConfigError, line_format_option
 from uwbposed.frames import FrameAssembler
-from uwbposed.model import PostureModel, check_nodes, resolve_wearer
+from uwbposed.model import ModelTimeout, PostureModel, check_nodes, resolve_wearer
 from uwbposed.posture import Debouncer
 from uwbposed.robots.base import Robot, RobotConfig, known_classes
 from uwbposed.robots.runner import PostureMailbox, RobotRunner, manoeuvre_classes
@@ -158,9 +158,13 @@ class Pipeline:
     async def _dispatch(self, frames: list[Frame], last_t: float | None) -> None:
         """Classify the frames and publish each on the samples' clock; ``last_t``: the time of
         the last line they came from."""
-        preds: Sequence[Prediction | None] = (
-            self.stream.push_many(frames) if self.stream is not None else [None] * len(frames)
-        )
+        try:
+            preds: Sequence[Prediction | None] = (
+                self.stream.push_many(frames) if self.stream is not None else [None] * len(frames)
+            )
+        except ModelTimeout as e:
+            self._model_hung(str(e))
+            preds = [None] * len(frames)
         body = self.stream.body if self.stream is not None else None
         votes_void: set[float] = set()  # frames where the nodes went off or came back on
         if body is not None and body.events:
@@ -230,6 +234,16 @@ class Pipeline:
             if not fut.done():
                 fut.set_result(reply)
         self.arm_waiters.clear()
+
+    def _model_hung(self, error: str) -> None:
+        """A run of the model passed its deadline: no posture is read from here on, and every
+        robot goes to its safe state now (not stall_s after the last posture)."""
+        log.error("model_hung", model=str(self.model.info.path) if self.model else None, error=error,
+                  detail="no posture is read from here on; the robots are held safe")
+        self.model = self.stream = None
+        self.posture = None
+        for mb in self.mailboxes:
+            mb.expire()
 
     def _publish(self, frame: Frame, pred: Prediction | None) -> bool:
         """Hand the frame's posture to every robot; True if the posture state changed."""
