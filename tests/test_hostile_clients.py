@@ -85,16 +85,44 @@ async def test_connections_beyond_the_cap_are_refused_and_logged_once(demo_log: 
             assert ui.doorman.active == 4
             refused = []
             for _ in range(20):
-                reader, writer = await _connect(ui.url)
-                refused.append(await _read_until_closed(reader))
-                writer.close()
+                async with _events(ui.url) as (reader, _):
+                    refused.append(await _read_until_closed(reader))
             assert all(r.startswith(b"HTTP/1.1 503") and b"too many connections" in r for r in refused)
-            assert ui.doorman.refusals.total["full"] == 20
-            assert ui.status()["ui"]["connections"] == 4 and ui.status()["ui"]["refused"] == {"full": 20}
+            assert ui.doorman.refusals.total["viewers_full"] == 20
+            await eventually(lambda: ui.status()["ui"]["connections"] == 4)
+            assert ui.status()["ui"]["refused"] == {"viewers_full": 20}
     # One event for the first refusal; the rest are counted and logged with their count at the
     # interval's end (here: when the view closes), not one line per connection.
     events = [e for e in logs if e["event"] == "connections_refused"]
-    assert [(e["kind"], e["count"]) for e in events] == [("full", 1), ("full", 19)]
+    assert [(e["kind"], e["count"]) for e in events] == [("viewers_full", 1), ("viewers_full", 19)]
+
+
+async def test_viewers_filling_every_slot_never_keep_the_operator_out(demo_log: Path, tiny_model: Path) -> None:
+    """Reading viewers fill the view's every slot, and idle connections the operator's: the
+    operator's page (the token in the URL), its stream (the cookie) and its buttons still get in."""
+    svc = _replay_service(demo_log, tiny_model)
+    async with UiServer(svc, "127.0.0.1:0", max_connections=4, override_token="t" * 32) as ui, \
+            contextlib.AsyncExitStack() as stack:
+        assert ui.url is not None and ui.doorman is not None
+        for _ in range(4):
+            reader, _ = await stack.enter_async_context(_events(ui.url))
+            assert (await reader.readuntil(b"event: hello\n")).startswith(b"HTTP/1.1 200")
+        async with _events(ui.url) as (reader, _):  # one viewer more: refused
+            assert (await _read_until_closed(reader)).startswith(b"HTTP/1.1 503")
+        idle = [await _connect(ui.url) for _ in range(ui_server.OPERATOR_SLOTS)]
+        await eventually(lambda: ui.doorman is not None and ui.doorman.active == 4 + ui_server.OPERATOR_SLOTS)
+        jar = aiohttp.CookieJar(unsafe=True)
+        async with aiohttp.ClientSession(cookie_jar=jar) as http_:
+            assert ui.operator_url is not None
+            async with http_.get(ui.operator_url) as r:
+                assert r.status == 200
+            async with http_.get(ui.url + "api/status") as r:  # the cookie
+                assert r.status == 200
+            async with http_.post(ui.url + "api/override/hover", headers={"Authorization": "Bearer " + "t" * 32}) as r:
+                assert r.status == 200 and svc.override_state == "hover"
+        assert ui.doorman.refusals.total["evicted"] >= 1  # an idle connection made room for the operator
+        for _, w in idle:
+            w.close()
 
 
 async def test_idle_connections_make_room_for_a_client_that_asks(demo_log: Path, tiny_model: Path) -> None:
@@ -103,8 +131,9 @@ async def test_idle_connections_make_room_for_a_client_that_asks(demo_log: Path,
     svc = _replay_service(demo_log, tiny_model)
     async with UiServer(svc, "127.0.0.1:0", max_connections=2) as ui:
         assert ui.url is not None and ui.doorman is not None
-        idle = [await _connect(ui.url) for _ in range(2)]
-        await eventually(lambda: ui.doorman is not None and ui.doorman.active == 2)
+        slots = 2 + ui_server.OPERATOR_SLOTS
+        idle = [await _connect(ui.url) for _ in range(slots)]
+        await eventually(lambda: ui.doorman is not None and ui.doorman.active == slots)
         async with _events(ui.url) as (reader, _):
             assert (await reader.readuntil(b"event: hello\n")).startswith(b"HTTP/1.1 200")
         assert await _read_until_closed(idle[0][0]) == b""  # the oldest idle one made room

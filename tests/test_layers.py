@@ -21,7 +21,7 @@ LAYERS: list[tuple[str, tuple[str, ...]]] = [
               "uwbposed.logs", "uwbposed.plugins", "uwbposed.exits", "uwbposed.signals")),
     ("core", ("uwbposed.config", "uwbposed.uwblog", "uwbposed.frames", "uwbposed.features", "uwbposed.stance",
               "uwbposed.model", "uwbposed.posture", "uwbposed.zenoh_session", "uwbposed.bus", "uwbposed.sources",
-              "uwbposed.robots")),
+              "uwbposed.robots", "uwbposed.onnxgraph", "uwbposed.override")),
     ("service", ("uwbposed.service",)),
     ("components", ("uwbposed.components",)),
     ("commands", ("uwbposed.commands", "uwbposed.training", "uwbposed.devtools", "uwbposed.testkit")),

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import asyncio
 import functools
-import itertools
 import json
 import math
 import time
@@ -28,6 +27,7 @@ from uwbposed.bus import listed
 from uwbposed.clock import Clock, VirtualClock, WallClock, settle
 from uwbposed.config import Config, ConfigError, line_format_option
 from uwbposed.frames import FrameAssembler
+from uwbposed.override import OverrideLimiter
 from uwbposed.model import ModelTimeout, PostureModel, check_nodes, resolve_wearer
 from uwbposed.posture import Debouncer
 from uwbposed.robots.base import Robot, RobotConfig, known_classes
@@ -38,7 +38,7 @@ from uwbposed.sources.base import LineFormat
 from uwbposed.sources.zenoh import HoldChanged, Lost, ZenohSource
 from uwbposed.stance import ARM_S, HOW_TO_ARM, STANDBY, ArmEvent
 from uwbposed.types import POSTURES, Frame, Line, LineBlock, Posture, Prediction, RangeSample
-from uwbposed.uwblog import open_uwblog
+from uwbposed.uwblog import READ_BYTES, open_uwblog
 
 if TYPE_CHECKING:  # imported when live only: a replay never loads the serial stack
     from uwbposed.sources.serial import SourceState
@@ -53,6 +53,7 @@ SHUTDOWN_BUDGET_S = 1.6
 RUNNER_STOP_S = 0.3  # a runner finishing the command it is in, before the shutdown action
 REPLAY_CHUNK_LINES = 4096  # a flat-out replay's chunk: ~17 s of log, ~10 ms of work between turns of the loop
 REPLAY_TAIL_S = 1.0  # after the last line, let robots see the stall and go safe
+FIRST_TIME_SCAN_BYTES = 64 << 20  # where a replay looks for the first record's time (where its clock starts)
 REPLAY_CONNECT_WAIT_S = 5.0  # a replay waits this long at most for every robot's first connect
 ARM_WAIT_S = 3.0  # ctl arm: past its seconds, how long to wait for the frames to come
 LIVE_FINAL_PAST_STAMP_S = 2e-5  # past a live chunk's last stamp (> the paced read's 1e-5 s lead)
@@ -333,6 +334,7 @@ class Service:
         self.components: list[Component] = []
         self.override_state: str | None = None  # the operator's hover/land, until resume
         self.remote_hold: str | None = None  # the followed wearer's operator's, as their daemon says
+        self.overrides = OverrideLimiter(self._set_override)  # coalesced, rate-limited requests
         self.control_socket: Path | None = None  # set by the control component once listening
         self.ui_url: str | None = None  # the live view's URL with its token, set by the ui component (ctl ui-url)
         self._source_task: asyncio.Task[None] | None = None
@@ -436,13 +438,13 @@ class Service:
                 "to drive a real robot, or replay without it")
 
     # -- operator override ------------------------------------------------------------------
-    def override(self, command: str) -> None:
-        """``hover`` or ``land`` hold every robot until ``resume``."""
-        if command not in ("hover", "land", "resume"):
-            raise ValueError(f"unknown override {command!r}")
-        value = None if command == "resume" else command
+    def override(self, command: str, via: str = "") -> None:
+        """``hover`` or ``land`` hold every robot until ``resume`` (uwbposed/override.py: a
+        repeat changes nothing, a weaker hold or a resume is rate-limited)."""
+        self.overrides.request(command, via)
+
+    def _set_override(self, value: str | None) -> None:
         self.override_state = value
-        log.warning("override", command=command)
         for r in self.runners:  # a wearer's daemon tells its followers (before the runner sends)
             if isinstance(r.robot, ZenohPostureRobot):
                 r.robot.relay_hold("land" if value == "land" else "hover" if value else None)
@@ -750,9 +752,13 @@ def _robot_waiting(runner: RobotRunner, waiting: str | None) -> str | None:
 
 
 def _first_time(path: Path) -> float:
-    """The log time of a recording's first line (where its virtual clock starts)."""
-    for line in open_uwblog(path).lines():
-        return line.t
+    """The log time of a recording's first line (where its virtual clock starts), looked for in
+    its first FIRST_TIME_SCAN_BYTES (then 0.0, as for a recording with none)."""
+    for i, lines in enumerate(open_uwblog(path).line_reads()):
+        if lines:
+            return lines[0].t
+        if (i + 1) * READ_BYTES >= FIRST_TIME_SCAN_BYTES:
+            break
     return 0.0
 
 
@@ -766,7 +772,7 @@ def _report_task_death(task: asyncio.Task[None]) -> None:
 async def replay_lines(path: Path, speed: float) -> AsyncIterator[list[Line]]:
     """The lines of a .uwblog in chunks; paced at ``speed`` x real time (0: flat out)."""
     log_file = open_uwblog(path)
-    chunks = _paced(log_file.lines(), speed) if speed > 0 else _flat_out(log_file.lines())
+    chunks = _paced(log_file.line_reads(), speed) if speed > 0 else _flat_out(log_file.line_reads())
     async for chunk in chunks:
         yield chunk
     if log_file.bad_records:
@@ -777,7 +783,10 @@ async def replay_blocks(path: Path) -> AsyncIterator[LineBlock]:
     """replay_lines(path, 0) as LineBlocks: the same lines in the same chunks (so the replay's
     clock takes the same steps), without an object per line."""
     log_file = open_uwblog(path)
-    for block in log_file.blocks(REPLAY_CHUNK_LINES):
+    for block in log_file.block_reads(REPLAY_CHUNK_LINES):
+        if block is None:  # a read without a record (a run of NUL bytes): give way all the same
+            await asyncio.sleep(0)
+            continue
         yield block
         if len(block) == REPLAY_CHUNK_LINES:
             await asyncio.sleep(0)
@@ -785,19 +794,40 @@ async def replay_blocks(path: Path) -> AsyncIterator[LineBlock]:
         log.warning("replay_bad_records", file=str(path), count=log_file.bad_records)
 
 
-async def _flat_out(lines: Iterator[Line]) -> AsyncIterator[list[Line]]:
-    # Whole chunks at once, sliced in C rather than appended line by line.
-    while chunk := list(itertools.islice(lines, REPLAY_CHUNK_LINES)):
-        yield chunk
-        if len(chunk) == REPLAY_CHUNK_LINES:
+async def _flat_out(reads: Iterator[list[Line]]) -> AsyncIterator[list[Line]]:
+    # Whole chunks at once, sliced in C rather than appended line by line; a read without a
+    # record gives way to the loop all the same.
+    held: list[Line] = []
+    for lines in reads:
+        if not lines:
             await asyncio.sleep(0)
+            continue
+        held.extend(lines)
+        whole = len(held) - len(held) % REPLAY_CHUNK_LINES
+        for i in range(0, whole, REPLAY_CHUNK_LINES):
+            yield held[i : i + REPLAY_CHUNK_LINES]
+            await asyncio.sleep(0)
+        del held[:whole]
+    if held:
+        yield held
 
 
-async def _paced(lines: Iterator[Line], speed: float) -> AsyncIterator[list[Line]]:
+def _lines_giving_way(reads: Iterator[list[Line]]) -> Iterator[Line | None]:
+    for lines in reads:
+        yield from lines if lines else (None,)
+
+
+async def _paced(reads: Iterator[list[Line]], speed: float) -> AsyncIterator[list[Line]]:
     chunk: list[Line] = []
     t0_log: float | None = None
     t0_wall = time.monotonic()
-    for line in lines:
+    for line in _lines_giving_way(reads):
+        if line is None:  # a read without a record: what is due goes out, and the loop gets a turn
+            if chunk:
+                yield chunk
+                chunk = []
+            await asyncio.sleep(0)
+            continue
         if t0_log is None:
             t0_log = line.t
         due = t0_wall + (line.t - t0_log) / speed

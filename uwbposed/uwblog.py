@@ -14,17 +14,24 @@ tab, and the line as received without CR/LF, decoded as UTF-8 with ``errors='bac
 A reader skips (and counts) lines that do not have this shape (the time is ASCII digits and one
 '.'), and records whose time does not fit their neighbours' (see _TimeOrder), so a truncated or
 damaged file loses only its damaged lines.
+
+A reader's memory and time per step are bounded, whatever the file holds: it reads READ_BYTES
+at a time; a line of over MAX_RECORD_BYTES (a run of NUL bytes after a power cut, a file that is
+not a recording, a sparse file's hole) is skipped as it is read, never held whole, and counted
+as one bad record; and :meth:`Uwblog.block_reads` and :meth:`Uwblog.line_reads` give something
+(None, or an empty list) after every read, so an event loop gives way between reads even where
+gigabytes hold no record. The header is read a line of at most MAX_RECORD_BYTES at a time, at
+most MAX_HEADER_LINES lines.
 """
 
 from __future__ import annotations
 
-import contextlib
 import io
 import itertools
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import AnyStr, BinaryIO, TextIO
+from typing import BinaryIO, TextIO
 
 import numpy as np
 import numpy.typing as npt
@@ -37,8 +44,12 @@ _Offsets = npt.NDArray[np.intp]
 MAGIC = "# uwbposed-log 1"
 MAX_JUMP_S = 3600.0  # a record further ahead of the one before is damaged, not a pause
 MAX_TIME_S = 1e11  # a record time past this (the year 5138) is damaged (and keeps time * rate finite)
-READ_CHARS = 1 << 18  # a reader's read: some 6000 lines, checked and split at once
-READ_BYTES = 1 << 18  # the same for blocks(), which reads bytes
+READ_CHARS = 1 << 18  # the read of a reader of text in memory (read_text, tests)
+READ_BYTES = 1 << 18  # a reader's read of a file: some 6000 lines, checked and split at once
+# A longer line is damage: a serial line is cut at 512 bytes (sources/serial.py), which with its
+# time, escapes and invalid bytes written as \xNN is under 2,100 bytes in a record.
+MAX_RECORD_BYTES = 4096
+MAX_HEADER_LINES = 1000
 
 
 class UwblogError(DataError, ValueError):
@@ -125,51 +136,70 @@ class Uwblog:
     bad_records: int = 0
 
     def lines(self) -> Iterator[Line]:
-        with self._open() as f:
-            yield from self._records(f)
+        for block in self._file_reads():
+            if block is not None:
+                yield from _lines(block)
+
+    def line_reads(self) -> Iterator[list[Line]]:
+        """The records of :meth:`lines`, a list for each read of the file (empty where a read
+        gave none): a caller may give way between reads."""
+        for block in self._file_reads():
+            yield [] if block is None else list(_lines(block))
 
     def blocks(self, size: int) -> Iterator[LineBlock]:
         """The records of :meth:`lines` as LineBlocks of ``size`` lines (the last one shorter):
-        the same records, the same bad_records. Read as bytes: most blocks are raw (ASCII bytes
-        and offsets, no object per line; see _byte_blocks)."""
+        the same records, the same bad_records. Most blocks are raw (ASCII bytes and offsets,
+        no object per line; see _byte_blocks)."""
+        return (b for b in self.block_reads(size) if b is not None)
+
+    def block_reads(self, size: int) -> Iterator[LineBlock | None]:
+        """:meth:`blocks`, with None after each read of the file that completed no block."""
+        return _rechunk(self._file_reads(), size)
+
+    def _file_reads(self) -> Iterator[LineBlock | None]:
         with self.path.open("rb") as f:
             _skip_header(f, self.path)
-            yield from _rechunk(self._byte_blocks(f), size)
-
-    @contextlib.contextmanager
-    def _open(self) -> Iterator[TextIO]:
-        with self.path.open("r", encoding="utf-8", errors="backslashreplace", newline="\n") as f:
-            _read_header(f, self.path)
-            yield f
+            yield from self._byte_blocks(f.read, READ_BYTES)
 
     def _records(self, f: TextIO) -> Iterator[Line]:
+        """The records of text after the header (a file's lines() reads its bytes)."""
         for block in self._blocks(f):
-            # tuple.__new__: Line's own __new__ is a Python-level function.
-            yield from map(tuple.__new__, itertools.repeat(Line), zip(block.t.tolist(), block.texts, strict=True))
+            yield from _lines(block)
 
     def _blocks(self, f: TextIO) -> Iterator[LineBlock]:
-        """The records after the header, read READ_CHARS at a time: each read's whole lines are
-        checked at once and, in the common case (every line a record of the usual shape, see
-        _fast_records), turned into columns by whole-array operations; a read with any other
-        line goes line by line (_parsed_records, the one definition of a record's shape). Then
-        _TimeOrder keeps the records whose times fit their neighbours'."""
+        """The records of text after the header, read READ_CHARS at a time, as the file's
+        bytes are read (each read encoded)."""
+        def read(n: int) -> bytes:
+            return f.read(n).encode("utf-8", "surrogatepass")
+
+        return (b for b in self._byte_blocks(read, READ_CHARS) if b is not None)
+
+    def _byte_blocks(self, read: Callable[[int], bytes], size: int) -> Iterator[LineBlock | None]:
+        """The records after the header, ``size`` bytes at a time: a read of ASCII bytes whose
+        every line is a record of the usual shape (_fast_columns) is a raw block, its texts left
+        in the bytes, and turned into columns by whole-array operations; any other read is
+        decoded (a '\n' ends any UTF-8 sequence, so decoding each read on its own gives the
+        text of the whole file) and goes line by line (_parsed_records, the one definition of a
+        record's shape). Then _TimeOrder keeps the records whose times fit their neighbours'.
+        None after a read that gave no record."""
         order = _TimeOrder(self)
-        for lines in _whole_lines(f.read, READ_CHARS, "\n"):
-            yield from order.push(self._records_of(lines))
+        for lines in _whole_lines(read, size, self._too_long):
+            given = False
+            if lines:
+                for block in order.push(self._byte_records_of(lines)):
+                    given = True
+                    yield block
+            if not given:
+                yield None
         yield from order.end()
 
-    def _byte_blocks(self, f: BinaryIO) -> Iterator[LineBlock]:
-        """_blocks over the file's bytes, READ_BYTES at a time: a read of ASCII bytes whose every
-        line is a record of the usual shape (_fast_columns, as for _fast_records) is a raw
-        block, its texts left in the bytes; any other read is decoded as the text reader decodes
-        it and goes _blocks' way. (A read is whole lines: a '\n' ends any UTF-8 sequence, so
-        decoding each read on its own gives the text of the whole file.)"""
-        order = _TimeOrder(self)
-        for lines in _whole_lines(f.read, READ_BYTES, b"\n"):
-            yield from order.push(self._byte_records_of(lines))
-        yield from order.end()
+    def _too_long(self) -> None:
+        self.bad_records += 1
 
     def _byte_records_of(self, raw: bytes) -> LineBlock:
+        raw = self._without_long_lines(raw)
+        if not raw:
+            return LineBlock(np.empty(0, dtype=np.float64), [])
         if not raw.isascii():
             return self._records_of(raw.decode("utf-8", errors="backslashreplace"))
         fast = None if b"\r" in raw else _fast_columns(raw)
@@ -177,6 +207,24 @@ class Uwblog:
             return self._parsed_records(raw.decode("ascii"))
         t, tabs, ends = fast
         return LineBlock(t, raw=(raw, tabs + 1, ends))
+
+    def _without_long_lines(self, raw: bytes) -> bytes:
+        """Whole lines of a read without those of over MAX_RECORD_BYTES (each counted bad)."""
+        if len(raw) <= MAX_RECORD_BYTES:
+            return raw
+        ends = np.flatnonzero(np.frombuffer(raw, dtype=np.uint8) == 10)
+        lengths = np.diff(ends, prepend=-1) - 1
+        long = np.flatnonzero(lengths > MAX_RECORD_BYTES)
+        if not len(long):
+            return raw
+        self.bad_records += len(long)
+        keep, start = [], 0
+        for i in long.tolist():
+            line_start = int(ends[i - 1]) + 1 if i else 0
+            keep.append(raw[start:line_start])
+            start = int(ends[i]) + 1
+        keep.append(raw[start:])
+        return b"".join(keep)
 
     def _records_of(self, text: str) -> LineBlock:
         fast = _fast_records(text)
@@ -293,23 +341,49 @@ def _kept(block: LineBlock, keep: list[bool]) -> LineBlock:
     return LineBlock(t, raw=(data, starts[: len(keep)][mask], ends[: len(keep)][mask]))
 
 
-def _whole_lines(read: Callable[[int], AnyStr], size: int, newline: AnyStr) -> Iterator[AnyStr]:
+def _lines(block: LineBlock) -> Iterator[Line]:
+    # tuple.__new__: Line's own __new__ is a Python-level function.
+    return map(tuple.__new__, itertools.repeat(Line), zip(block.t.tolist(), block.texts, strict=True))
+
+
+def _whole_lines(read: Callable[[int], bytes], size: int, too_long: Callable[[], None]) -> Iterator[bytes]:
     """A file's contents in reads of ``size``, each cut after its last newline, the rest carried
-    to the next; the last line is given its newline if it lacks one. A read with no newline is
-    held and joined once with what follows (a line longer than a read, a run of NUL bytes after
-    a power cut, costs its length, not its length times the reads it spans)."""
-    held: list[AnyStr] = []  # the start of a line that has not ended yet
+    to the next; the last line is given its newline if it lacks one. One piece for every read
+    (empty where the read ended no line). A line that grows past MAX_RECORD_BYTES across reads
+    is dropped as it is read (``too_long`` is called once for it) and the rest of it skipped up
+    to its newline: memory stays within a read and MAX_RECORD_BYTES, however long the line."""
+    held: list[bytes] = []  # the start of a line that has not ended yet
+    held_n = 0
+    skipping = False  # within a line already dropped
     while data := read(size):
-        cut = data.rfind(newline) + 1
+        if skipping:
+            first = data.find(b"\n")
+            if first < 0:
+                yield b""
+                continue
+            skipping, data = False, data[first + 1 :]
+        cut = data.rfind(b"\n") + 1
         if not cut:
             held.append(data)
+            held_n += len(data)
+            if held_n > MAX_RECORD_BYTES:
+                held, held_n, skipping = [], 0, True
+                too_long()
+            yield b""
             continue
+        if held and held_n + data.find(b"\n") > MAX_RECORD_BYTES:  # the held line ends here, too long
+            too_long()
+            first = data.find(b"\n") + 1
+            held, data, cut = [], data[first:], cut - first
         held.append(data[:cut])
-        yield newline[:0].join(held)
-        held = [data[cut:]] if cut < len(data) else []
+        yield b"".join(held)
+        held, held_n = ([data[cut:]], len(data) - cut) if cut < len(data) else ([], 0)
+        if held_n > MAX_RECORD_BYTES:  # a read's tail already too long to be a record
+            held, held_n, skipping = [], 0, True
+            too_long()
     if held:  # the file's last line, without its newline
-        held.append(newline)
-        yield newline[:0].join(held)
+        held.append(b"\n")
+        yield b"".join(held)
 
 
 def _fast_records(text: str) -> LineBlock | None:
@@ -366,13 +440,16 @@ def _fast_columns(raw: bytes) -> tuple[npt.NDArray[np.float64], _Offsets, _Offse
     return t, tabs, ends
 
 
-def _rechunk(blocks: Iterable[LineBlock], size: int) -> Iterator[LineBlock]:
+def _rechunk(blocks: Iterable[LineBlock | None], size: int) -> Iterator[LineBlock | None]:
     """The same lines in blocks of ``size`` lines (the last one shorter, none empty). Each is a
     part of one block when it can be (a raw block's parts are raw: they share its bytes); only
-    one that straddles two or more is joined."""
+    one that straddles two or more is joined. A None in is a None out (a read that gave none)."""
     pending: list[LineBlock] = []  # the lines of the next block, fewer than size
     count = 0
     for block in blocks:
+        if block is None:
+            yield None
+            continue
         start = 0
         if count:
             need = size - count
@@ -392,30 +469,32 @@ def _rechunk(blocks: Iterable[LineBlock], size: int) -> Iterator[LineBlock]:
 
 
 def _read_header(f: TextIO, path: Path) -> dict[str, str]:
-    first = f.readline().rstrip("\r\n")
+    first = f.readline(len(MAGIC) + 2).rstrip("\r\n")
     if first != MAGIC:
         raise UwblogError(f"{path}: not a .uwblog file (first line is {first[:40]!r}, want {MAGIC!r})")
     header: dict[str, str] = {}
-    while True:
+    for _ in range(MAX_HEADER_LINES):
         pos = f.tell()
-        raw = f.readline()
-        if not raw.startswith("# "):
+        raw = f.readline(MAX_RECORD_BYTES + 1)
+        if not raw.startswith("# ") or not raw.endswith("\n"):  # (a longer one is a bad record)
             f.seek(pos)
-            return header
+            break
         key, sep, value = raw[2:].rstrip("\r\n").partition(":")
         if sep:
             header[key.strip()] = value.strip()
+    return header
 
 
 def _skip_header(f: BinaryIO, path: Path) -> None:
     """_read_header for a file read as bytes: the same test of the first line, the same lines
     skipped."""
-    first = f.readline().decode("utf-8", errors="backslashreplace").rstrip("\r\n")
+    first = f.readline(len(MAGIC) + 2).decode("utf-8", errors="backslashreplace").rstrip("\r\n")
     if first != MAGIC:
         raise UwblogError(f"{path}: not a .uwblog file (first line is {first[:40]!r}, want {MAGIC!r})")
-    while True:
+    for _ in range(MAX_HEADER_LINES):
         pos = f.tell()
-        if not f.readline().startswith(b"# "):
+        raw = f.readline(MAX_RECORD_BYTES + 1)
+        if not raw.startswith(b"# ") or not raw.endswith(b"\n"):
             f.seek(pos)
             return
 

@@ -221,7 +221,7 @@ async def handle_request(service: Service, text: str) -> dict[str, Any]:
     if command == "status":
         return {"ok": True, "status": service.status()}
     if command in ("hover", "land", "resume"):
-        service.override(command)
+        service.override(command, via="ctl")
         return {"ok": True, "override": None if command == "resume" else command}
     if command in ("arm", "stance"):  # stance: the anchor taken anew, which is an arming
         return await service.arm()
@@ -257,8 +257,8 @@ async def control_component(service: Service) -> None:
                 reply: dict[str, Any] = {"ok": False, "error": "request too long"}
             else:
                 reply = await handle_request(service, text)
-            # Overrides are state changes (INFO, and the service logs a WARNING); the rest are not.
-            report = log.debug if text.strip() in ("status", "ui-url") else log.info
+            # The service logs overrides (a WARNING, rate-limited); the rest are not state changes.
+            report = log.debug if text.strip() in ("status", "ui-url", "hover", "land", "resume") else log.info
             report("control_request", command=text.strip()[:40], ok=reply["ok"])
             writer.write(json.dumps(reply, default=str).encode("utf-8") + b"\n")
             await writer.drain()

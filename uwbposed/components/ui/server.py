@@ -13,8 +13,11 @@ own task encodes and writes it. What every viewer is sent on arrival is built on
 the ``hello``'s 30 s of history from rows each encoded once, the ``status`` at most once per
 status interval (or when the override changes).
 
-Clients are bounded (:mod:`uwbposed.components.listen`): at most ``ui.max_connections`` at once
-(one more is answered 503 and closed), ``ACCEPT_RATE_PER_S`` new ones a second, none when the
+Clients are bounded (:mod:`uwbposed.components.listen`): at most ``ui.max_connections`` viewers at
+once, and ``OPERATOR_SLOTS`` connections more that the viewers cannot take: a request that carries
+the token is always served (the operator's page, its stream and buttons), one without it past
+the viewers' share is answered 503 and closed; past both, a new connection is answered 503 at
+once, unless one that has sent nothing yet makes room; ``ACCEPT_RATE_PER_S`` new ones a second, none when the
 process nears its descriptor limit; a connection must send its request within
 ``REQUEST_TIMEOUT_S``, may then idle ``KEEPALIVE_TIMEOUT_S``; a viewer that reads nothing for
 ``WRITE_TIMEOUT_S`` is dropped.
@@ -76,6 +79,7 @@ REQUEST_TIMEOUT_S = 5.0  # from the connection to its first request's head
 KEEPALIVE_TIMEOUT_S = 15.0  # idle between requests
 WRITE_TIMEOUT_S = 30.0  # a viewer whose stream takes nothing for this long is dropped
 FD_RESERVE_FRACTION = 4  # the view stops accepting with fewer than limit/4 descriptors left
+OPERATOR_SLOTS = 4  # connections past ui.max_connections, for requests that carry the token
 REFUSAL = (b"HTTP/1.1 503 Service Unavailable\r\nContent-Type: text/plain\r\nContent-Length: 43\r\n"
            b"Retry-After: 5\r\nConnection: close\r\n\r\n503: too many connections to the live view\n")
 
@@ -188,6 +192,7 @@ class UiServer:
         self._sock: socket.socket | None = None
         self._tasks: list[asyncio.Task[None]] = []
         self._awaiting_request: dict[asyncio.Transport, asyncio.TimerHandle] = {}
+        self._operators: set[asyncio.BaseTransport] = set()  # connections that sent the token
 
     # -- lifecycle ------------------------------------------------------------------------
     async def start(self) -> str:
@@ -212,7 +217,8 @@ class UiServer:
         host, port = sock.getsockname()[:2]
         self.url = f"http://{f'[{host}]' if ':' in host else host}:{port}/"
         self.operator_url = f"{self.url}?token={self._secret}"
-        self.doorman = Doorman("ui", sock, self._admit, limit=self.max_connections, rate_per_s=ACCEPT_RATE_PER_S,
+        self.doorman = Doorman("ui", sock, self._admit, limit=self.max_connections + OPERATOR_SLOTS,
+                               rate_per_s=ACCEPT_RATE_PER_S,
                          reserve=fd_limit() // FD_RESERVE_FRACTION, refusal=REFUSAL, make_room=self._evict_idle)
         self.service.pipeline.listeners.append(self._on_frame)
         self.service.command_listeners.append(self._on_command)
@@ -407,6 +413,15 @@ class UiServer:
                 raise _closing(web.HTTPUnauthorized(
                     text=f"401: overrides need the ui token: open {self.where_url}\n",
                     headers={"WWW-Authenticate": "Bearer"}))
+        if request.transport is not None:
+            if authorized:
+                self._operators.add(request.transport)
+            elif request.transport not in self._operators and self._viewer_connections() > self.max_connections:
+                # The viewers' share is full: what is left is the operator's.
+                assert self.doorman is not None
+                self.doorman.refusals.add("viewers_full")
+                raise _closing(web.HTTPServiceUnavailable(text="503: too many connections to the live view\n",
+                                                          headers={"Retry-After": "5"}))
         if request.method == "POST":
             origin = request.headers.get("Origin")
             if origin and urlsplit(origin).netloc != request.host:
@@ -415,6 +430,13 @@ class UiServer:
         if authorized and not resp.prepared:
             self._set_cookie(request, resp)
         return resp
+
+    def _viewer_connections(self) -> int:
+        """Open connections that sent a request without the token (the operator's sent it; the
+        rest have sent nothing yet, and make room when the view is full)."""
+        self._operators = {t for t in self._operators if not t.is_closing()}
+        active = self.doorman.active if self.doorman is not None else 0
+        return active - len(self._operators) - sum(not t.is_closing() for t in self._awaiting_request)
 
     def _authorized(self, request: web.Request) -> bool:
         given = request.query.get("token") or request.cookies.get(TOKEN_COOKIE)
@@ -438,8 +460,7 @@ class UiServer:
         command = request.match_info["command"]
         if self.finished:
             raise web.HTTPConflict(text="409: the replay has ended; its robots were already sent their safe state\n")
-        self.service.override(command)
-        log.warning("ui_override", command=command, peer=request.remote)
+        self.service.override(command, via=f"ui {request.remote}")  # logged there, rate-limited
         return web.json_response({"ok": True, "override": None if command == "resume" else command})
 
     async def _arm(self, request: web.Request) -> web.Response:
