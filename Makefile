@@ -46,12 +46,12 @@ DATA ?= ../shared/datasets/uwb-posture
 # Rebuild the bundled default model (and its card) from $(DATA).
 model: $(STAMP)
 	@test -d "$(DATA)" || { echo "make: no recordings at DATA=$(DATA); get them and say where: docs/data.md" >&2; exit 66; }
-	$(BIN)/uwbposed train --data $(DATA) --output models/default.onnx --report models/evaluation/results.json
+	$(BIN)/uwbposed train --data $(DATA) --output models/default.onnx --report models/evaluation/results.json --force
 
 evaluate: $(STAMP)
 	@test -d "$(DATA)" || { echo "make: no recordings at DATA=$(DATA); get them and say where: docs/data.md" >&2; exit 66; }
-	$(BIN)/uwbposed evaluate --data $(DATA) --output models/evaluation --paper-config
-	$(BIN)/uwbposed evaluate-enrollment --data $(DATA) --output models/evaluation
+	$(BIN)/uwbposed evaluate --data $(DATA) --output models/evaluation --paper-config --force
+	$(BIN)/uwbposed evaluate-enrollment --data $(DATA) --output models/evaluation --force
 
 bench: $(STAMP)
 	$(BIN)/uwbposed bench

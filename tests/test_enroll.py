@@ -158,7 +158,9 @@ def test_simulate_writes_one_labelled_recording(tmp_path: Path, capsys: pytest.C
     assert (rec.label, rec.wearer) == ("up", "zoe") and rec.samples
     assert main(["simulate", "up:2,down:2", "--label", "up", "--output", str(out)]) == 64
     assert "a labelled recording holds one posture; the script has down, up" in capsys.readouterr().err
-    assert main(["simulate", "up:2", "--label", "climb", "--output", str(out)]) == 0  # up's geometry, a name of ours
+    assert main(["simulate", "up:2", "--label", "climb", "--output", str(out)]) == 73  # it is there
+    assert "a file is already there; add --force" in capsys.readouterr().err
+    assert main(["simulate", "up:2", "--label", "climb", "--output", str(out), "--force"]) == 0  # up's geometry
     assert read_uwblog_recording(out).label == "climb"
     assert main(["simulate", "up:2", "--label", "Climb", "--output", str(out)]) == 64
     assert "--label: posture name 'Climb' must be lower-case" in capsys.readouterr().err

@@ -8,7 +8,8 @@ from uwbposed import exits, plugins
 from uwbposed.commands.session import LinkError
 from uwbposed.components.control import ControlError, SocketRefused, UntrustedSocket
 from uwbposed.config import ConfigError, OptionsError, RefusedRun
-from uwbposed.model import ModelError, ModelNotFound
+from uwbposed.model import ModelError, ModelNotFound, ModelTimeout
+from uwbposed.outputs import OutputError
 from uwbposed.robots.base import RobotError
 from uwbposed.sources.serial import SourceLost
 from uwbposed.training.enrollment import EnrollError
@@ -23,6 +24,7 @@ def test_every_refusal_is_a_uwbposed_error_with_its_code() -> None:
         UwblogError: exits.EX_DATAERR, EnrollError: exits.EX_DATAERR, TrainError: exits.EX_DATAERR,
         SourceLost: exits.EX_UNAVAILABLE, ControlError: exits.EX_UNAVAILABLE, RobotError: exits.EX_UNAVAILABLE,
         LinkError: exits.EX_UNAVAILABLE, UntrustedSocket: exits.EX_NOPERM, SocketRefused: exits.EX_NOPERM,
+        OutputError: exits.EX_CANTCREAT, ModelTimeout: exits.EX_CONFIG,
     }
     for cls, code in want.items():
         e = cls(["x"]) if issubclass(cls, ConfigError) else cls("x")

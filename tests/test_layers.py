@@ -18,7 +18,7 @@ PACKAGE = Path(__file__).resolve().parent.parent / "uwbposed"
 PACKAGE_ITSELF = "uwbposed"
 LAYERS: list[tuple[str, tuple[str, ...]]] = [
     ("base", (PACKAGE_ITSELF, "uwbposed.types", "uwbposed.clock", "uwbposed.ticker", "uwbposed.backoff",
-              "uwbposed.logs", "uwbposed.plugins", "uwbposed.exits", "uwbposed.signals")),
+              "uwbposed.logs", "uwbposed.plugins", "uwbposed.exits", "uwbposed.signals", "uwbposed.outputs")),
     ("core", ("uwbposed.config", "uwbposed.uwblog", "uwbposed.frames", "uwbposed.features", "uwbposed.stance",
               "uwbposed.model", "uwbposed.posture", "uwbposed.zenoh_session", "uwbposed.bus", "uwbposed.sources",
               "uwbposed.robots", "uwbposed.onnxgraph", "uwbposed.override")),

@@ -233,7 +233,7 @@ def test_a_crafted_model_is_one_line_and_exit_78(tmp_path: Path, log: Path, craf
 def test_model_info_of_a_crafted_model(crafted: tuple[Path, str]) -> None:
     model, needle = crafted
     rc, _, err = _cli("model", "info", str(model))
-    assert rc == EX_NOINPUT
+    assert rc == EX_CONFIG
     line = _one_line(err)
     assert str(model) in line and needle in line
 

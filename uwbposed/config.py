@@ -22,7 +22,7 @@ from uwbposed.frames import DEFAULT_RATE_HZ, DEFAULT_STALE_S
 from uwbposed.posture import PostureConfig
 from uwbposed.robots.base import Robot, RobotConfig
 from uwbposed.sources.base import LineFormat, LineFormatConfig
-from uwbposed.types import MAX_NODES, NODE_ID_MAX
+from uwbposed.types import MAX_NODES, NODE_ID_MAX, check_wearer_name
 from uwbposed.zenoh_session import ZenohConfig, check_chunk, load_zenoh_config, open_endpoints
 
 if TYPE_CHECKING:
@@ -301,7 +301,7 @@ class ZenohSourceConfig(ZenohConfig, BusSecurity):
     @field_validator("wearer")
     @classmethod
     def _wearer(cls, v: str | None) -> str | None:
-        return check_chunk(v, "wearer") if v is not None else None
+        return check_chunk(check_wearer_name(v), "wearer") if v is not None else None
 
     @model_validator(mode="after")
     def _backoff_order(self) -> ZenohSourceConfig:
@@ -418,7 +418,7 @@ class RootConfig(_Strict):
     @field_validator("wearer")
     @classmethod
     def _wearer(cls, v: str | None) -> str | None:
-        return check_chunk(v, "wearer") if v is not None else None
+        return check_chunk(check_wearer_name(v), "wearer") if v is not None else None
 
     @model_validator(mode="after")
     def _followed_wearer(self) -> RootConfig:

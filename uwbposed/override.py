@@ -15,6 +15,7 @@ the rest of the interval's changes and requests are logged with their counts whe
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import time
 from collections import Counter
 from collections.abc import Callable
@@ -121,10 +122,8 @@ class OverrideLimiter:
             return
         log.warning("override", command=(self.wanted or "resume") if kind != "applied" else (value or "resume"),
                     result=kind, holding=self.state or "none", via=via or None)
-        try:
+        with contextlib.suppress(RuntimeError):  # (no loop: every request is logged)
             self._log_timer = asyncio.get_running_loop().call_later(self.log_interval_s, self._flush_log)
-        except RuntimeError:
-            pass
 
     def _flush_log(self) -> None:
         self._log_timer = None

@@ -27,8 +27,8 @@ from uwbposed.bus import listed
 from uwbposed.clock import Clock, VirtualClock, WallClock, settle
 from uwbposed.config import Config, ConfigError, line_format_option
 from uwbposed.frames import FrameAssembler
-from uwbposed.override import OverrideLimiter
 from uwbposed.model import ModelTimeout, PostureModel, check_nodes, resolve_wearer
+from uwbposed.override import OverrideLimiter
 from uwbposed.posture import Debouncer
 from uwbposed.robots.base import Robot, RobotConfig, known_classes
 from uwbposed.robots.runner import PostureMailbox, RobotRunner, manoeuvre_classes

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import itertools
 import re
+import unicodedata
 from collections.abc import Sequence
 from typing import NamedTuple
 
@@ -48,6 +49,30 @@ def check_class_name(name: object) -> str:
                          "(e.g. climb, yaw_left)")
     if name in RESERVED_CLASS_NAMES:
         raise ValueError(f"posture name {shown} is reserved (it means no posture)")
+    return name
+
+
+MAX_WEARER_NAME = 64
+
+
+def check_wearer_name(name: object) -> str:
+    """A wearer's name, wherever one is given (the config's ``wearer:``, ``--wearer`` of record,
+    simulate, enroll and collect, a recording's ``# wearer:`` header): letters of any script,
+    digits, ``_``, ``.`` and ``-``, starting with a letter or digit, at most ``MAX_WEARER_NAME``
+    characters, since it names a folder, a Zenoh key's chunk and a header line. Returns it;
+    ValueError saying what is wrong, in one line."""
+    if not isinstance(name, str):
+        raise ValueError(f"a wearer's name is text, not {type(name).__name__}")
+    shown = repr(name) if len(name) <= MAX_WEARER_NAME else repr(name[:MAX_WEARER_NAME]) + "..."
+    if not name:
+        raise ValueError("a wearer's name must not be empty")
+    if len(name) > MAX_WEARER_NAME:
+        raise ValueError(f"wearer {shown} is longer than {MAX_WEARER_NAME} characters")
+    if any(unicodedata.category(c)[0] in "CZ" and c != " " for c in name):
+        raise ValueError(f"wearer {shown} holds a control character or a line break")
+    if not (name[0].isalnum() and all(c.isalnum() or c in "_.-" for c in name)):
+        raise ValueError(f"wearer {shown} must be letters, digits, '_', '.' and '-', starting with a letter or "
+                         "digit (it names a folder and a Zenoh key)")
     return name
 
 

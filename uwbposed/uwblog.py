@@ -31,11 +31,12 @@ import itertools
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import BinaryIO, TextIO
+from typing import IO, BinaryIO, TextIO
 
 import numpy as np
 import numpy.typing as npt
 
+from uwbposed import outputs
 from uwbposed.exits import DataError
 from uwbposed.types import Line, LineBlock, byte_rows
 
@@ -77,14 +78,16 @@ class UwblogWriter:
     """Writes a .uwblog. A write or flush that fails (a full disk) raises OSError once, to its
     caller: closing afterwards drops what could not be written instead of raising it again."""
 
-    def __init__(self, path: str | Path, header: dict[str, str] | None = None) -> None:
+    def __init__(self, path: str | Path, header: dict[str, str] | None = None, *, force: bool = False) -> None:
+        """``force``: replace a file already at ``path`` (else OutputError); made as
+        uwbposed.outputs makes every output, never through a link, and in place at once."""
         header = header or {}
         for k, v in header.items():  # before the file is made: a bad header leaves no partial file
             problem = header_problem(k, v)
             if problem is not None:
                 raise ValueError(f"bad header entry {k!r}: {problem}")
         self.path = Path(path)
-        self._f: TextIO = self.path.open("w", encoding="utf-8", newline="\n")
+        self._f: IO[str] = outputs.writing(self.path, force=force)
         self._failed = False
         self.lines = 0
         try:  # flushed: a full disk is found now, not at the first flush of records

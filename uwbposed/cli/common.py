@@ -64,6 +64,12 @@ class Parser(argparse.ArgumentParser):
                             "command's own)")
 
 
+def add_force(p: argparse.ArgumentParser, what: str = "the output") -> None:
+    """``--force``: replace an output file that is there (uwbposed.outputs; never through a link)."""
+    p.add_argument("--force", action="store_true",
+                   help=f"replace {what} if it is there (default: refuse; a link there is replaced, never followed)")
+
+
 def examples(*lines: str) -> str:
     """A command's help epilog: ``examples:`` and one command line each."""
     return "examples:\n" + "\n".join(f"  {line}" for line in lines)

@@ -9,12 +9,25 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from uwbposed.cli.common import DATA_HELP, add_serial_args, examples, recorded_command, require_extra
-from uwbposed.exits import EX_DATAERR, EX_NOINPUT, EX_USAGE
+from uwbposed.cli.common import DATA_HELP, add_force, add_serial_args, examples, recorded_command, require_extra
+from uwbposed.exits import EX_CANTCREAT, EX_DATAERR, EX_NOINPUT, EX_USAGE
+from uwbposed.outputs import OutputError, check
+from uwbposed.types import check_wearer_name
 
 
 def cmd_enroll(args: argparse.Namespace) -> int:
     require_extra("train", "enroll")
+    if args.wearer is not None:
+        try:
+            check_wearer_name(args.wearer)
+        except ValueError as e:
+            print(f"error: --wearer: {e}", file=sys.stderr)
+            return EX_USAGE
+    try:
+        check(args.output, args.force)  # before a session or a fit
+    except OutputError as e:
+        print(f"error: --output {e}", file=sys.stderr)
+        return EX_CANTCREAT
     if args.port is not None:
         if args.recordings:
             print("error: give either --port (guided session) or recordings, not both", file=sys.stderr)
@@ -41,7 +54,7 @@ def cmd_enroll(args: argparse.Namespace) -> int:
     from uwbposed.commands.enroll import enroll_from_files
 
     return enroll_from_files(args.base, args.recordings, args.output, args.wearer, sys.stderr, args.format,
-                             accept_poor=args.accept_poor)
+                             accept_poor=args.accept_poor, force=args.force)
 
 
 def cmd_evaluate_enrollment(args: argparse.Namespace) -> int:
@@ -80,7 +93,11 @@ def cmd_evaluate_enrollment(args: argparse.Namespace) -> int:
         print(f"error: {e}", file=sys.stderr)
         return EX_USAGE
     command = recorded_command()
-    md = write_report(res, args.output, command)
+    try:
+        md = write_report(res, args.output, command, force=args.force)
+    except OSError as e:
+        print(f"error: {e if isinstance(e, OutputError) else f'{args.output}: {e.strerror or e}'}", file=sys.stderr)
+        return EX_CANTCREAT
     print(md.read_text(), end="")
     print(f"wrote {md} and {md.with_suffix('.json')}", file=sys.stderr)
     return 0
@@ -115,6 +132,7 @@ def add_commands(sub: Any) -> None:
     p.add_argument("--countdown", type=float, default=2.0,
                    help="guided session: countdown before each posture, time to move into it (s)")
     add_serial_args(p, required=False, port_help="guided session on this serial device (e.g. /dev/ttyACM0)")
+    add_force(p, "the model")
     p.set_defaults(func=cmd_enroll)
 
     p = sub.add_parser(
@@ -131,4 +149,5 @@ def add_commands(sub: Any) -> None:
     p.add_argument("--base-model", default="ours", help="registry name of the zero-shot base model")
     p.add_argument("--alternatives", default="", help="also measure these methods (comma-separated)")
     p.add_argument("--seed", type=int, default=0, help="random seed of the base model and the trees")
+    add_force(p, "a report in the folder")
     p.set_defaults(func=cmd_evaluate_enrollment)

@@ -7,7 +7,7 @@ import asyncio
 from pathlib import Path
 from typing import Any
 
-from uwbposed.cli.common import add_serial_args, examples, setup_logs
+from uwbposed.cli.common import add_force, add_serial_args, examples, setup_logs
 
 
 def add_commands(sub: Any) -> None:
@@ -24,6 +24,7 @@ def add_commands(sub: Any) -> None:
     p.add_argument("--wearer", default=None, help="who wears the nodes (# wearer: header) (default: none)")
     p.add_argument("--duration", type=float, default=None, help="seconds (default: until Ctrl-C)")
     p.add_argument("--output", required=True, type=Path, help="the .uwblog to write")
+    add_force(p, "the .uwblog")
     p.set_defaults(func=cmd_record)
 
 

@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from uwbposed.cli.common import examples
+from uwbposed.cli.common import add_force, examples
 from uwbposed.exits import EX_CANTCREAT, EX_USAGE
 
 
@@ -47,6 +47,7 @@ def add_commands(sub: Any) -> None:
     p.add_argument("--dropout", type=float, default=0.02, help="fraction of missing exchanges")
     p.add_argument("--outliers", type=float, default=0.01, help="fraction of outlier distances")
     p.add_argument("--link-drops", type=float, default=0.0, help="short link drop-outs per second")
+    add_force(p, "the .uwblog (with --enrollment, the folder's recordings)")
     p.set_defaults(func=cmd_simulate)
 
 
@@ -57,8 +58,14 @@ def _error(msg: str, rc: int = EX_USAGE) -> int:
 
 def cmd_simulate(args: argparse.Namespace) -> int:
     from uwbposed.devtools.simulate import SimOptions, bodies, parse_script, simulate, simulate_enrollment
-    from uwbposed.types import check_class_name
+    from uwbposed.outputs import OutputError
+    from uwbposed.types import check_class_name, check_wearer_name
 
+    if args.wearer is not None:
+        try:
+            check_wearer_name(args.wearer)
+        except ValueError as e:
+            return _error(f"--wearer: {e}")
     if args.body is not None and args.body not in bodies():
         return _error(f"--body {args.body}: the measured bodies are {', '.join(bodies())}")
     opts = SimOptions(seed=args.seed, body=args.body, body_scale=args.body_scale, garbage_rate=args.garbage,
@@ -69,7 +76,9 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         if not 0 < args.enrollment <= 3600:
             return _error("--enrollment must be seconds in (0, 3600]")
         try:
-            paths = simulate_enrollment(args.output, args.enrollment, opts, args.wearer)
+            paths = simulate_enrollment(args.output, args.enrollment, opts, args.wearer, force=args.force)
+        except OutputError as e:
+            return _error(f"--output {e}", EX_CANTCREAT)
         except OSError as e:
             return _error(f"cannot write into {args.output}: {e.strerror or e}", EX_CANTCREAT)
         who = f" of {args.wearer}" if args.wearer else ""
@@ -94,7 +103,9 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         header["label"] = args.label
     try:
         args.output.parent.mkdir(parents=True, exist_ok=True)
-        info = simulate(segs, args.output, opts, header)
+        info = simulate(segs, args.output, opts, header, force=args.force)
+    except OutputError as e:
+        return _error(f"--output {e}", EX_CANTCREAT)
     except OSError as e:
         return _error(f"cannot write {args.output}: {e.strerror or e}", EX_CANTCREAT)
     dur = info["end"] - info["start"]

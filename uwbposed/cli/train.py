@@ -7,9 +7,10 @@ import json
 import sys
 from pathlib import Path
 
-from uwbposed.cli.common import DATA_HELP, examples, rate_hz, recorded_command, require_extra
-from uwbposed.exits import EX_DATAERR, exit_code
+from uwbposed.cli.common import DATA_HELP, add_force, examples, rate_hz, recorded_command, require_extra
+from uwbposed.exits import EX_CANTCREAT, EX_DATAERR, exit_code
 from uwbposed.frames import DEFAULT_RATE_HZ
+from uwbposed.outputs import OutputError, check
 from uwbposed.types import MAX_NODES, NODE_ID_MAX
 
 
@@ -38,6 +39,11 @@ def cmd_dataset_import(args: argparse.Namespace) -> int:
     from uwbposed.training.dataset import frames_dataset
 
     try:
+        check(args.output, args.force)
+    except OutputError as exc:
+        _err(str(exc))
+        return EX_CANTCREAT
+    try:
         recordings = []
         for src in args.paths:
             p = Path(src)
@@ -58,7 +64,11 @@ def cmd_dataset_import(args: argparse.Namespace) -> int:
         return EX_DATAERR
     out = Path(args.output)
     out.parent.mkdir(parents=True, exist_ok=True)
-    ds.save(out)
+    try:
+        ds.save(out, force=args.force)
+    except OSError as exc:
+        _err(str(exc) if isinstance(exc, OutputError) else f"{out}: {exc.strerror or exc}")
+        return EX_CANTCREAT
     samples = sum(len(r.samples) for r in recordings)
     print(
         f"{len(recordings)} recordings, {samples} samples -> {len(ds.X)} frames of {len(ds.pairs)} pairs "
@@ -82,7 +92,11 @@ def cmd_train(args: argparse.Namespace) -> int:
             seed=args.seed,
             lowo=not args.no_lowo,
             quick=args.quick,
+            force=args.force,
         )
+    except OutputError as exc:
+        _err(str(exc))
+        return EX_CANTCREAT
     except train.TrainError as exc:
         _err(str(exc))
         return exit_code(exc)
@@ -92,7 +106,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     from uwbposed.training.report import write_model_card
 
     # Rewritten with the command that made it (and the benchmark, if given).
-    write_model_card(result.path, result.card | {"command": _command_line()}, evaluation)
+    write_model_card(result.path, result.card | {"command": _command_line()}, evaluation, force=True)
     return 0
 
 
@@ -114,6 +128,12 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         chain_orders=args.chain_orders,
     )
     try:
+        for name in ("report.md", "results.json"):  # before the hours of work, not after
+            check(Path(args.output) / name, args.force)
+    except OutputError as exc:
+        _err(str(exc))
+        return EX_CANTCREAT
+    try:
         for name in names:
             models.get(name)
         ds, source = train.load_data(args.data, args.nodes, args.rate, args.format)
@@ -123,7 +143,11 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         return EX_DATAERR
     results["meta"]["command"] = _command_line()
     results["meta"]["source"] = source
-    path = report.write_report(results, args.output)
+    try:
+        path = report.write_report(results, args.output, force=args.force)
+    except OSError as exc:
+        _err(str(exc) if isinstance(exc, OutputError) else f"{args.output}: {exc.strerror or exc}")
+        return EX_CANTCREAT
     print(report.headline_table(results))
     print(f"report: {path}")
     return 0
@@ -154,6 +178,7 @@ def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
     imp.add_argument("--format", default=None, metavar="FORMAT",
                     help="the line format of .uwblog recordings: a uwbposed.sources plugin's name, or "
                          "'{name: NAME, option: value}' (default: each recording's # format: header, else tiers)")
+    add_force(imp, "the .npz")
     imp.set_defaults(func=cmd_dataset_import)
 
     tr = sub.add_parser(
@@ -177,6 +202,7 @@ def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
     tr.add_argument("--no-lowo", action="store_true", help="skip the leave-one-wearer-out figures")
     tr.add_argument("--quick", action="store_true", help="smaller tuning grids")
     tr.add_argument("--report", default=None, help="an evaluate results.json to put in the model card")
+    add_force(tr, "the model and its card")
     tr.set_defaults(func=cmd_train)
 
     ev = sub.add_parser(
@@ -209,4 +235,5 @@ def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
     ev.add_argument("--no-chain", action="store_true", help="skip the whole-chain replays of each left-out wearer")
     ev.add_argument("--chain-orders", type=int, default=3,
                     help="replayed logs (shuffled orders) per left-out wearer in the whole chain (default 3)")
+    add_force(ev, "a report in the folder")
     ev.set_defaults(func=cmd_evaluate)

@@ -19,9 +19,7 @@ from typing import TextIO
 
 from uwbposed.commands.session import LineInput, Session, SessionOptions, Take, ids, run_session
 from uwbposed.exits import EX_USAGE
-from uwbposed.types import check_class_name
-
-_WEARER = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
+from uwbposed.types import check_class_name, check_wearer_name
 
 
 def parse_postures(text: str) -> tuple[str, ...]:
@@ -37,11 +35,8 @@ def parse_postures(text: str) -> tuple[str, ...]:
 
 
 def check_wearer(name: str) -> str:
-    """A wearer's name, which names their folder of recordings."""
-    if not _WEARER.fullmatch(name):
-        raise ValueError(f"wearer {name!r}: letters, digits, '_', '.' and '-' (at most 64, not starting with "
-                         "'.', '_' or '-'), since it names a folder")
-    return name
+    """A wearer's name, which names their folder of recordings (types.check_wearer_name)."""
+    return check_wearer_name(name)
 
 
 def plan(folder: Path, postures: Sequence[str], takes: int) -> list[Take]:

@@ -22,7 +22,9 @@ from pathlib import Path
 from typing import Any, TextIO
 
 from uwbposed.commands.session import LineInput, Session, SessionOptions, Take, ids, run_session
-from uwbposed.exits import EX_DATAERR, EX_NOINPUT, EX_USAGE, exit_code, report
+from uwbposed.exits import EX_CANTCREAT, EX_DATAERR, EX_NOINPUT, EX_USAGE, exit_code, report
+from uwbposed.outputs import OutputError
+from uwbposed.types import check_wearer_name
 
 # ---- enrolling from recordings ------------------------------------------------------------------
 
@@ -50,7 +52,8 @@ def _read_recordings(paths: Sequence[Path], fmt: str | None = None) -> tuple[lis
 
 
 def enroll_from_files(base: Path | None, paths: Sequence[Path], output: Path, wearer: str | None, out: TextIO,
-                      fmt: str | None = None, accept_poor: bool = False, port: str | None = None) -> int:
+                      fmt: str | None = None, accept_poor: bool = False, port: str | None = None,
+                      force: bool = False) -> int:
     """``fmt``: the recordings' line format; ``port``: the listener's device, for the command that
     records a posture again."""
     from uwbposed.model import ModelError
@@ -77,10 +80,18 @@ def enroll_from_files(base: Path | None, paths: Sequence[Path], output: Path, we
             print(f"error: name the wearer with --wearer ({found})", file=out)
             return EX_USAGE
         wearer = named.pop()
+        try:
+            check_wearer_name(wearer)
+        except ValueError as e:
+            print(f"error: the recordings' # wearer: header: {e}; name the wearer with --wearer", file=out)
+            return EX_DATAERR
     for r in recordings:
         r.wearer = wearer
     try:
-        res = enroll(base, recordings, output, wearer, accept_poor=accept_poor)
+        res = enroll(base, recordings, output, wearer, accept_poor=accept_poor, force=force)
+    except OutputError as e:
+        print(f"error: --output {e}", file=out)
+        return EX_CANTCREAT
     except ModelError as e:
         print(f"error: base model: {e}", file=out)
         return exit_code(e)
@@ -150,7 +161,7 @@ async def guided(args: argparse.Namespace, inp: LineInput, out: TextIO) -> int:
         return saved
     print(f"\nsaved {len(saved)} recordings in {folder}/", file=out)
     return enroll_from_files(args.base, saved, args.output, args.wearer, out, accept_poor=args.accept_poor,
-                             port=args.port)
+                             port=args.port, force=getattr(args, "force", False))
 
 
 def recordings_dir(output: Path) -> Path:

@@ -7,12 +7,14 @@ import asyncio
 import sys
 from typing import TextIO
 
+from uwbposed import outputs
 from uwbposed.clock import WallClock
 from uwbposed.config import ConfigError, serial_options
 from uwbposed.exits import EX_CANTCREAT, EX_IOERR, EX_USAGE, report
+from uwbposed.outputs import OutputError
 from uwbposed.signals import on_stop_signals
 from uwbposed.sources.serial import SerialSource, SourceLost
-from uwbposed.types import check_class_name
+from uwbposed.types import check_class_name, check_wearer_name
 from uwbposed.uwblog import UwblogWriter, header_problem
 
 REDRAW_S = 0.25  # the live count's redraw period: readable, and no terminal output at the line rate
@@ -47,20 +49,29 @@ async def record(args: argparse.Namespace, out: TextIO | None = None) -> int:
         header["wearer"] = args.wearer
     for key, value in header.items():  # before anything is opened
         problem = header_problem(key, value)
-        if problem is None and key == "label":
-            try:
-                check_class_name(value)  # what train and enroll will take
+        if problem is None and key in ("label", "wearer"):
+            try:  # what train and enroll will take
+                (check_class_name if key == "label" else check_wearer_name)(value)
             except ValueError as e:
                 problem = str(e)
         if problem is not None:
             print(f"error: --{key}: {problem}", file=out)
             return EX_USAGE
+    try:
+        outputs.check(args.output, getattr(args, "force", False))
+    except OutputError as e:
+        print(f"error: --output {e}", file=out)
+        return EX_CANTCREAT
     opened = await open_serial(args, out)
     if isinstance(opened, int):
         return opened
     port, clock = opened
     try:
-        writer = UwblogWriter(args.output, header)
+        writer = UwblogWriter(args.output, header, force=getattr(args, "force", False))
+    except OutputError as e:
+        await port.close()
+        print(f"error: --output {e}", file=out)
+        return EX_CANTCREAT
     except OSError as e:
         await port.close()
         print(f"error: --output {args.output}: {e.strerror or e}", file=out)

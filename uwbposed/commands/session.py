@@ -250,7 +250,7 @@ class Session:
             header["format"] = spec if isinstance(spec, str) else json.dumps(spec)
         if take.of > 1:
             header["take"] = f"{take.number}/{take.of}"
-        with UwblogWriter(take.path, header) as w:
+        with UwblogWriter(take.path, header, force=True) as w:  # (this session's folder: a take again replaces it)
             for ln in lines:
                 w.write(ln.t, ln.text)
         return take.path

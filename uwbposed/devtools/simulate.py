@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from uwbposed import outputs
 from uwbposed.types import POSTURES
 from uwbposed.uwblog import UwblogWriter
 
@@ -91,8 +92,9 @@ def _cycle(pairs: list[tuple[int, int]]) -> list[tuple[int, int]]:
 
 
 def simulate(segments: list[Segment], output: str | Path, options: SimOptions | None = None,
-             header: dict[str, str] | None = None) -> dict[str, Any]:
-    """Write the .uwblog; return a summary (lines, per-posture truth intervals)."""
+             header: dict[str, str] | None = None, *, force: bool = False) -> dict[str, Any]:
+    """Write the .uwblog (``force``: over one already there, else OutputError); return a
+    summary (lines, per-posture truth intervals)."""
     o = options or SimOptions()
     rng = np.random.default_rng(o.seed)
     g = geometry()
@@ -118,7 +120,7 @@ def simulate(segments: list[Segment], output: str | Path, options: SimOptions | 
     hdr["script"] = ",".join(f"{s.posture}:{s.seconds:g}" for s in segments)
     hdr["start"] = f"{o.start + (0.3 if o.banner else 0.0):.6f}"  # where the first segment starts
     n_lines = 0
-    with UwblogWriter(output, hdr) as w:
+    with UwblogWriter(output, hdr, force=force) as w:
         if o.banner:
             w.write(t, "Singled Sided Two Way Ranging Listener Example")
             for _ in range(3):
@@ -167,18 +169,22 @@ def bodies() -> list[str]:
 
 
 def simulate_enrollment(folder: str | Path, seconds: float, options: SimOptions | None = None,
-                        wearer: str | None = None, postures: tuple[str, ...] = POSTURES) -> list[Path]:
+                        wearer: str | None = None, postures: tuple[str, ...] = POSTURES, *,
+                        force: bool = False) -> list[Path]:
     """One labelled recording per posture, ``<folder>/<posture>.uwblog``, as ``uwbposed record
     --label`` writes them (``uwbposed enroll`` takes the folder's files): one after the other in
     time, each with its own seed."""
     o = options or SimOptions()
     out = Path(folder)
+    for posture in postures:  # every file refused before any is written
+        outputs.check(out / f"{posture}.uwblog", force)
     out.mkdir(parents=True, exist_ok=True)
     paths, start = [], o.start
     for i, posture in enumerate(postures):
         path = out / f"{posture}.uwblog"
         header = {"label": posture, **({"wearer": wearer} if wearer else {})}
-        info = simulate([Segment(posture, seconds)], path, replace(o, seed=o.seed + i, start=start), header)
+        info = simulate([Segment(posture, seconds)], path, replace(o, seed=o.seed + i, start=start), header,
+                        force=force)
         start = info["end"] + 1.0
         paths.append(path)
     return paths

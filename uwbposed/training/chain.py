@@ -155,7 +155,7 @@ class ChainLog:
         p = Path(path)
         whole_cm = np.abs(self.metres * 100 - np.round(self.metres * 100)) < 1e-6
         texts = [f"{m:.2f}" if c else f"{m:.4f}" for m, c in zip(self.metres.tolist(), whole_cm.tolist(), strict=True)]
-        with UwblogWriter(p, header) as w:
+        with UwblogWriter(p, header, force=True) as w:  # (an evaluation's own working folder)
             for t, a, b, m, j, k in zip(self.t.tolist(), self.a.tolist(), self.b.tolist(), texts,
                                         junk.tolist(), which.tolist(), strict=True):
                 if j:

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
+from uwbposed import outputs
 from uwbposed.frames import DEFAULT_RATE_HZ, DEFAULT_STALE_S, FrameAssembler
 from uwbposed.types import POSTURES, RangeSample, check_class_name, pairs_of
 
@@ -84,11 +85,13 @@ class Dataset:
             self.classes, tuple(sorted(nodes)), self.rate_hz,
         )
 
-    def save(self, path: str | Path) -> None:
-        np.savez_compressed(
-            path, X=self.X, y=self.y, t=self.t, wearer=self.wearer, segment=self.segment,
-            classes=np.array(self.classes), nodes=np.array(self.nodes), rate_hz=self.rate_hz,
-        )
+    def save(self, path: str | Path, *, force: bool = False) -> None:
+        """The frames as one .npz, written as uwbposed.outputs writes every output."""
+        with outputs.atomic(path, force=force, binary=True) as f:
+            np.savez_compressed(
+                f, X=self.X, y=self.y, t=self.t, wearer=self.wearer, segment=self.segment,
+                classes=np.array(self.classes), nodes=np.array(self.nodes), rate_hz=self.rate_hz,
+            )
 
     @classmethod
     def load(cls, path: str | Path) -> Dataset:

@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from uwbposed import outputs
 from uwbposed.exits import DataError
 from uwbposed.features import FeaturePipeline, FeatureSpec
 from uwbposed.model import META_PREFIX, ModelInfo, PostureModel
@@ -379,6 +380,8 @@ def enroll(
     wearer: str,
     seed: int = 0,
     accept_poor: bool = False,
+    *,
+    force: bool = False,
 ) -> EnrollResult:
     """Check the recordings against the base model, adapt, export ``output`` with its metadata.
     PoorEnrollment, nothing written, if the self-check finds it mistakes the wearer's postures
@@ -394,7 +397,7 @@ def enroll(
     meta = enrollment_metadata(info, adapted.spec, wearer, adapted.figures, [Path(r.source).name for r in recordings],
                                ds.classes, X=ds.X)
     export.set_metadata(adapted.onnx, meta)
-    path = export.save(adapted.onnx, output)
+    path = export.save(adapted.onnx, output, force=force)
     PostureModel.load(path)  # what the daemon will do: refuse to report success on a bad file
     return EnrollResult(path, wearer, adapted.figures, round(time.perf_counter() - t0, 3), ds.classes, info.classes)
 
@@ -607,7 +610,7 @@ def experiment(
                     estimator=base_model,
                 ),
             )
-            base_path = export.save(onx, folder / f"base-without-{w}.onnx")
+            base_path = export.save(onx, folder / f"base-without-{w}.onnx", force=True)
             info = PostureModel.load(base_path).info
             row["enrolled"] = {}
             row["alternatives"] = {a: {} for a in alternatives}
@@ -618,7 +621,7 @@ def experiment(
                 adapted = adapt(info, enrol, seed, self_check=False)
                 export.set_metadata(adapted.onnx, enrollment_metadata(info, adapted.spec, w, adapted.figures, [],
                                                                          X=enrol.X))
-                path = export.save(adapted.onnx, folder / f"{w}-{b:g}s.onnx")
+                path = export.save(adapted.onnx, folder / f"{w}-{b:g}s.onnx", force=True)
                 wall = time.perf_counter() - t0
                 model = PostureModel.load(path)
                 Fe, ke = _features(test, model.info.spec)
@@ -741,14 +744,15 @@ def _cell(x: dict[str, float] | None) -> str:
     return f"{x['frame_accuracy']:.3f} / {x['debounced_accuracy']:.3f} / {x['unsure_fraction']:.3f}"
 
 
-def write_report(results: dict[str, Any], out_dir: str | Path, command: str = "") -> Path:
-    """``enrollment.json`` and ``enrollment.md`` in ``out_dir``."""
+def write_report(results: dict[str, Any], out_dir: str | Path, command: str = "", *, force: bool = False) -> Path:
+    """``enrollment.json`` and ``enrollment.md`` in ``out_dir`` (``force``: replace them; else
+    OutputError before either is written)."""
     out = Path(out_dir)
+    for name in ("enrollment.json", "enrollment.md"):
+        outputs.check(out / name, force)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "enrollment.json").write_text(json.dumps(results, indent=2, sort_keys=True) + "\n")
-    md = out / "enrollment.md"
-    md.write_text(report_markdown(results, command))
-    return md
+    outputs.write_text(out / "enrollment.json", json.dumps(results, indent=2, sort_keys=True) + "\n", force=force)
+    return outputs.write_text(out / "enrollment.md", report_markdown(results, command), force=force)
 
 
 def _ids(xs: Sequence[int]) -> str:

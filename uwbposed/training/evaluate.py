@@ -204,7 +204,7 @@ def measure_latency(fitted: models.Fitted, F: npt.NDArray[np.float32], ds: Datas
         ),
     )
     with tempfile.TemporaryDirectory() as tmp:
-        path = export.save(onx, Path(tmp) / "probe.onnx")
+        path = export.save(onx, Path(tmp) / "probe.onnx", force=True)
         model = PostureModel.load(path)
         ort: list[float] = []
         for i in range(len(rows)):
@@ -612,7 +612,7 @@ def export_model(fitted: Any, train: Dataset, path: Path, estimator: str) -> Pos
     export.set_metadata(onx, export.contract_metadata(
         train.classes, train.nodes, fitted.spec, wearers=train.wearers, source="uwbposed evaluate (fold)",
         estimator=estimator, min_confidence=fitted.min_confidence, body_floor=body_floors(train.X)))
-    return PostureModel.load(export.save(onx, path))
+    return PostureModel.load(export.save(onx, path, force=True))
 
 
 def enrolled_model(base: PostureModel, ds: Dataset, wearer: str, seconds: float, path: Path,
@@ -626,4 +626,4 @@ def enrolled_model(base: PostureModel, ds: Dataset, wearer: str, seconds: float,
     adapted = enrollment.adapt(base.info, enrol, seed, self_check=False)
     export.set_metadata(adapted.onnx, enrollment.enrollment_metadata(base.info, adapted.spec, wearer,
                                                                      adapted.figures, []))
-    return PostureModel.load(export.save(adapted.onnx, path))
+    return PostureModel.load(export.save(adapted.onnx, path, force=True))

@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from uwbposed import outputs
 from uwbposed.features import FEATURE_VERSION, FeatureSpec
 from uwbposed.model import META_PREFIX
 from uwbposed.types import pairs_of
@@ -151,10 +152,9 @@ def agreement(estimator: Any, onx: Any, F: npt.NDArray[np.float32]) -> float:
     return float(np.mean(ref == got))
 
 
-def save(onx: Any, path: str | Path) -> Path:
+def save(onx: Any, path: str | Path, *, force: bool = False) -> Path:
+    """The model written whole or not at all (uwbposed.outputs: never through a link, nor over
+    an existing file without ``force``), its folder made if missing."""
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
-    tmp = p.with_suffix(p.suffix + ".tmp")
-    tmp.write_bytes(onx.SerializeToString())
-    tmp.replace(p)  # never leave a half-written model where the daemon looks
-    return p
+    return outputs.write_bytes(p, onx.SerializeToString(), force=force)

@@ -9,6 +9,8 @@ from typing import Any
 
 import numpy as np
 
+from uwbposed import outputs
+
 # ---- model card ------------------------------------------------------------------------------
 
 INTENDED_USE = (
@@ -183,11 +185,19 @@ def _veto_text(veto: float | None) -> str:
     return "off" if veto is None else f"{veto:g} m"
 
 
-def write_model_card(model_path: Path, card: dict[str, Any], evaluation: dict[str, Any] | None = None) -> None:
-    """``<model>.md`` and ``<model>.json`` beside the model."""
+def card_paths(model_path: Path) -> tuple[Path, Path]:
+    """Where a model's card goes: ``<model>.json`` and ``<model>.md`` beside it."""
+    return model_path.with_suffix(".json"), model_path.with_suffix(".md")
+
+
+def write_model_card(model_path: Path, card: dict[str, Any], evaluation: dict[str, Any] | None = None, *,
+                     force: bool = False) -> None:
+    """``<model>.md`` and ``<model>.json`` beside the model (``force``: replace them)."""
     if evaluation is not None:
         card = card | {"evaluation": _evaluation_summary(evaluation)}
-    model_path.with_suffix(".json").write_text(json.dumps(card, indent=2, sort_keys=True) + "\n")
+    json_path, md_path = card_paths(model_path)
+    outputs.check(md_path, force)  # both refused before either is written
+    outputs.write_text(json_path, json.dumps(card, indent=2, sort_keys=True) + "\n", force=force)
     lowo = card.get("lowo") or {}
     lines = [
         f"# Model card: `{card['model']}`",
@@ -257,7 +267,7 @@ def write_model_card(model_path: Path, card: dict[str, Any], evaluation: dict[st
         if ev.get("chain"):
             lines += [ev["chain"].replace("## The whole chain", "### The whole chain", 1), ""]
     lines += ["## Limits", "", *[f"- {x}" for x in LIMITS], ""]
-    model_path.with_suffix(".md").write_text("\n".join(lines))
+    outputs.write_text(md_path, "\n".join(lines), force=force)
 
 
 def _evaluation_summary(results: dict[str, Any]) -> dict[str, Any]:
@@ -285,12 +295,21 @@ def _plt() -> Any:
     return plt
 
 
+def _png(fig: Any, path: Path) -> None:
+    """The figure as a PNG at ``path`` (its report's folder was checked: replaced if there)."""
+    import io
+
+    buf = io.BytesIO()
+    fig.savefig(buf, dpi=110, format="png")
+    outputs.write_bytes(path, buf.getvalue(), force=True)
+
+
 def _save(fig: Any, out: Path, name: str) -> str:
     """Lay out, write as PNG, close; the file name is what the report links."""
     import matplotlib.pyplot as plt
 
     fig.tight_layout()
-    fig.savefig(out / name, dpi=110)
+    _png(fig, out / name)
     plt.close(fig)
     return name
 
@@ -325,7 +344,7 @@ def plot_confusion(results: dict[str, Any], out: Path) -> list[str]:
         fig.colorbar(im, ax=ax, fraction=0.046)
         fig.tight_layout()
         name = f"confusion_{m}.png"
-        fig.savefig(out / name, dpi=110)
+        _png(fig, out / name)
         plt.close(fig)
         files.append(name)
     return files
@@ -347,7 +366,7 @@ def plot_per_class(results: dict[str, Any], out: Path, metric: str) -> str:
     ax.legend(fontsize=7, ncol=4)
     fig.tight_layout()
     name = f"per_class_{metric}.png"
-    fig.savefig(out / name, dpi=110)
+    _png(fig, out / name)
     plt.close(fig)
     return name
 
@@ -451,11 +470,14 @@ def plot_latency(results: dict[str, Any], out: Path) -> str:
     return _save(fig, out, "latency.png")
 
 
-def write_report(results: dict[str, Any], out_dir: str | Path) -> Path:
-    """results.json, the PNG plots and report.md into ``out_dir``."""
+def write_report(results: dict[str, Any], out_dir: str | Path, *, force: bool = False) -> Path:
+    """results.json, the PNG plots and report.md into ``out_dir``; a folder that holds a report
+    already is refused without ``force`` (OutputError) before anything is written."""
     out = Path(out_dir)
+    for name in ("report.md", "results.json"):
+        outputs.check(out / name, force)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "results.json").write_text(json.dumps(results, indent=1, sort_keys=False) + "\n")
+    outputs.write_text(out / "results.json", json.dumps(results, indent=1, sort_keys=False) + "\n", force=True)
     meta = results["meta"]
     classes = meta["classes"]
     md = [
@@ -584,6 +606,4 @@ def write_report(results: dict[str, Any], out_dir: str | Path) -> Path:
         md += ["", f"![latency]({plot_latency(results, out)})", ""]
     md += chain_markdown(results)
     md += ["Every figure is in `results.json`.", ""]
-    path = out / "report.md"
-    path.write_text("\n".join(md))
-    return path
+    return outputs.write_text(out / "report.md", "\n".join(md), force=True)

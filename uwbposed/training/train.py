@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 
+from uwbposed import outputs
 from uwbposed.exits import DataError
 from uwbposed.frames import DEFAULT_RATE_HZ
 from uwbposed.stance import body_floors
@@ -78,8 +79,14 @@ def train(
     lowo: bool = True,
     quick: bool = False,
     log: Callable[[str], None] = print,
+    force: bool = False,
 ) -> TrainResult:
-    """Fit ``name`` on all of ``ds``, export and verify the ONNX, write it with its model card."""
+    """Fit ``name`` on all of ``ds``, export and verify the ONNX, write it with its model card
+    (``force``: replace them; else OutputError, before any fit, if one is there)."""
+    from uwbposed.training.report import card_paths
+
+    for p in (Path(output), *card_paths(Path(output))):
+        outputs.check(p, force)
     ds = evaluate.present_classes(ds)
     kind = models.get(name)
     if not kind.shippable:
@@ -136,7 +143,7 @@ def train(
         body_floor=body_floors(ds.X),
     )
     export.set_metadata(onx, meta)
-    path = export.save(onx, output)
+    path = export.save(onx, output, force=force)
     latency = _latency(path, F_all)
     card = {
         "model": path.name,
@@ -163,7 +170,7 @@ def train(
     }
     from uwbposed.training.report import write_model_card
 
-    write_model_card(path, card)
+    write_model_card(path, card, force=force)
     log(
         f"wrote {path} ({card['size_bytes']} bytes) and its model card; onnx agreement "
         + ", ".join(f"{k} {v:.4%}" for k, v in checks.items())
