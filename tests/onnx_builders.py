@@ -171,3 +171,47 @@ def function_loop_model(path: Path) -> Path:
     model = helper.make_model(graph, functions=[fn], opset_imports=[helper.make_opsetid("", 17),
                                                                     helper.make_opsetid("crafted.fn", 1)])
     return _save(model, meta, path)
+
+
+def loop_on_label(src: Path, dst: Path, label: str, trips: float = 4e9) -> Path:
+    """``src`` (a real model) with a Loop of ``trips`` steps wherever it predicts ``label``: its
+    answers are the same, and on any other label (the load check's zeros too) it takes no step."""
+    import onnx
+    from onnx import TensorProto, helper
+
+    model = onnx.load(str(src))
+    g = model.graph
+    classes = json.loads(next(p.value for p in model.metadata_props if p.key == "uwbposed.classes"))
+    label_out, probs_out = g.output[0].name, g.output[1].name
+    inner = probs_out + "_before_loop"
+    for node in g.node:
+        node.output[:] = [inner if o == probs_out else o for o in node.output]
+    g.initializer.extend([
+        helper.make_tensor("loop_label", TensorProto.INT64, [], [classes.index(label)]),
+        helper.make_tensor("loop_trips", TensorProto.FLOAT, [], [trips]),
+        helper.make_tensor("loop_true", TensorProto.BOOL, [], [True]),
+        helper.make_tensor("loop_zero", TensorProto.FLOAT, [], [0.0]),
+        helper.make_tensor("loop_one", TensorProto.FLOAT, [], [1.0]),
+    ])
+    body = helper.make_graph(
+        [helper.make_node("Identity", ["cond_in"], ["cond_out"]),
+         helper.make_node("Add", ["v_in", "loop_one"], ["v_out"], name="step")],
+        "body",
+        [helper.make_tensor_value_info("i", TensorProto.INT64, []),
+         helper.make_tensor_value_info("cond_in", TensorProto.BOOL, []),
+         helper.make_tensor_value_info("v_in", TensorProto.FLOAT, [])],
+        [helper.make_tensor_value_info("cond_out", TensorProto.BOOL, []),
+         helper.make_tensor_value_info("v_out", TensorProto.FLOAT, [])],
+    )
+    g.node.extend([
+        helper.make_node("Equal", [label_out, "loop_label"], ["loop_is"]),
+        helper.make_node("Cast", ["loop_is"], ["loop_is_f"], to=TensorProto.FLOAT),
+        helper.make_node("ReduceMax", ["loop_is_f"], ["loop_any"], keepdims=0),
+        helper.make_node("Mul", ["loop_any", "loop_trips"], ["loop_m_f"]),
+        helper.make_node("Cast", ["loop_m_f"], ["loop_m"], to=TensorProto.INT64),
+        helper.make_node("Loop", ["loop_m", "loop_true", "loop_zero"], ["loop_v"], name=f"only_{label}", body=body),
+        helper.make_node("Mul", ["loop_v", "loop_zero"], ["loop_nothing"]),
+        helper.make_node("Add", [inner, "loop_nothing"], [probs_out]),
+    ])
+    onnx.save(model, str(dst))
+    return dst
