@@ -168,7 +168,7 @@ def test_onnx_without_contract_is_refused(tmp_path: Path) -> None:
     # Wrong feature count for its spec: the contract does not fit the graph.
     meta = export.contract_metadata(ds.classes, (2, 3, 4), models.raw_spec(3), wearers=[], source="t", estimator="t")
     export.set_metadata(onx, meta)
-    export.save(onx, path)
+    export.save(onx, path, force=True)
     with pytest.raises(ModelError, match="takes 10 features but its feature spec makes 3"):
         PostureModel.load(path)
 

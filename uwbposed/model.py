@@ -72,8 +72,10 @@ class ModelTimeout(ModelError):
 MAX_MODEL_BYTES = 256 << 20  # a model file past this is refused before it is read
 # The deadline of one run of the model: this, and PER_ROW_S for each row of the batch. The
 # bundled model takes 13 µs a frame on a 2-vCPU VM (a Pi some ten times that): a run past it is a
-# graph that runs as long as it likes, not a slow machine.
-RUN_DEADLINE_S = 1.0
+# graph that runs as long as it likes, not a slow machine. The event loop waits for a run (it is
+# not awaited: the model's stream is not shared across threads), so this is also the longest a
+# hung model holds the loop: no longer than the default stall_s, the fail-safe of a silent source.
+RUN_DEADLINE_S = 0.5
 PER_ROW_S = 0.002
 CHECK_DEADLINE_S = 10.0  # the run at load, on two rows of zeros
 
