@@ -67,9 +67,11 @@ def _env(tree: Path | None) -> dict[str, str]:
 
 
 def _gap_ms(drone: StandInTello, since: float, until: float) -> float | None:
+    """The longest time without an rc setpoint at the drone within [since, until], the silence
+    from the last one to ``until`` included."""
     ts = [r.t for r in drone.received if r.text.startswith("rc ") and since <= r.t <= until]
-    gaps = [b - a for a, b in itertools.pairwise(ts)]
-    return round(max(gaps) * 1000, 1) if gaps else None
+    gaps = [b - a for a, b in itertools.pairwise([*ts, until])]
+    return round(max(gaps) * 1000, 1) if ts else None
 
 
 def _hwm_mb(pid: int) -> int | None:
@@ -130,13 +132,15 @@ async def _replay_to_drone(tmp: Path, tree: Path | None, log: Path, drone: Stand
         sent = time.monotonic()
         if proc.poll() is None:
             proc.send_signal(signal.SIGTERM)
-        try:
-            await asyncio.to_thread(proc.wait, 30)
-            out["sigterm_to_exit_s"] = None if out["exited_by_itself"] else round(time.monotonic() - sent, 2)
-        except subprocess.TimeoutExpired:
+        while proc.poll() is None and time.monotonic() < sent + 30:
+            look()
+            await asyncio.sleep(0.05)
+        if proc.poll() is None:
             out["sigterm_to_exit_s"] = ">30 (killed)"
             proc.kill()
             proc.wait()
+        else:
+            out["sigterm_to_exit_s"] = None if out["exited_by_itself"] else round(time.monotonic() - sent, 2)
         out["setpoint_gap_max_ms"] = _gap_ms(drone, t_mark - 1.0, sent)
         rcs = [r for r in drone.received if r.text.startswith("rc ") and r.t <= sent]
         out["last_rc_before_sigterm"] = rcs[-1].text if rcs else None

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import pytest
 
+from tests.helpers import eventually
 from uwbposed import service, uwblog
 from uwbposed.devtools.simulate import SimOptions, parse_script, simulate
 from uwbposed.uwblog import MAX_RECORD_BYTES, UwblogError, open_uwblog
@@ -160,3 +161,26 @@ def test_sigterm_ends_a_replay_in_the_middle_of_a_huge_hole(flight: Path, tmp_pa
     summary = json.loads(err.strip().splitlines()[-1])["summary"]
     # Every record of the flight but the last, which waits for the next record to be decided.
     assert summary["lines"] == len(_records(flight)) - 1
+
+
+async def test_a_paced_replay_s_time_passes_in_a_hole_so_the_robots_go_safe(flight: Path, tmp_path: Path) -> None:
+    """Reading 20 GB of nothing after a flight at 20x real time: the replay's clock goes on with
+    the wall's, frames go out stale, and the robot's fail-safe holds it (a replay's clock used to
+    stand still there, the robot left in its last action)."""
+    from uwbposed.config import parse_config
+    from uwbposed.model import PostureModel
+    from uwbposed.service import Service
+
+    path = _with_hole(flight, tmp_path / "cut.uwblog", 20 << 30, [])
+    svc = Service(parse_config({"source": {"replay": str(path)}, "robots": [{"name": "c", "type": "console"}]}),
+                  speed=20.0, model=PostureModel.load())
+    runner = svc.runners[0]
+    task = asyncio.create_task(svc.run())
+    try:
+        await eventually(lambda: runner.stats.last_action == "forward", 60)  # the flight
+        await eventually(lambda: runner.stats.fail_safe, 60)  # the hole: no posture, the fail-safe
+        assert not task.done()  # still reading the hole
+        assert runner.stats.last_action == "hold"
+    finally:
+        svc.stop_event.set()
+        await asyncio.wait_for(task, 60)

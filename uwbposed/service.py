@@ -16,7 +16,7 @@ import json
 import math
 import time
 from collections import Counter
-from collections.abc import AsyncIterator, Callable, Coroutine, Iterator, Sequence
+from collections.abc import AsyncIterator, Awaitable, Callable, Coroutine, Iterator, Sequence
 from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any
 
@@ -53,6 +53,9 @@ SHUTDOWN_BUDGET_S = 1.6
 RUNNER_STOP_S = 0.3  # a runner finishing the command it is in, before the shutdown action
 REPLAY_CHUNK_LINES = 4096  # a flat-out replay's chunk: ~17 s of log, ~10 ms of work between turns of the loop
 REPLAY_TAIL_S = 1.0  # after the last line, let robots see the stall and go safe
+# A paced replay's time passes with the wall's after this many reads in a row without a record
+# (a run of NUL bytes; one such read, a recording's last, is only its held record).
+IDLE_READS = 4
 FIRST_TIME_SCAN_BYTES = 64 << 20  # where a replay looks for the first record's time (where its clock starts)
 REPLAY_CONNECT_WAIT_S = 5.0  # a replay waits this long at most for every robot's first connect
 ARM_WAIT_S = 3.0  # ctl arm: past its seconds, how long to wait for the frames to come
@@ -724,9 +727,17 @@ class Service:
             else:  # one frame's ranges, stamped at its tick: that frame is final now
                 await self.pipeline.feed_samples(event, event[0].t + LIVE_FINAL_PAST_STAMP_S)
 
+    async def _replay_idle(self, t: float) -> None:
+        """A paced replay reads on without a record (a run of NUL bytes): its time passes as the
+        wall's, as it would live, so frames go out stale and the robots' fail-safe sees the silence."""
+        if t > self.clock.now():
+            await self.pipeline.feed([], read_until=t)
+            if isinstance(self.clock, VirtualClock):
+                await self.clock.advance(t)
+
     async def _lines(self) -> AsyncIterator[Sequence[Line]]:
         if self.replay is not None:
-            async for chunk in replay_lines(self.replay, self.speed):
+            async for chunk in replay_lines(self.replay, self.speed, self._replay_idle):
                 yield chunk
             return
         from uwbposed.sources.serial import serial_forever
@@ -769,10 +780,12 @@ def _report_task_death(task: asyncio.Task[None]) -> None:
         log.error("task_died", task=task.get_name(), error=repr(task.exception()))
 
 
-async def replay_lines(path: Path, speed: float) -> AsyncIterator[list[Line]]:
-    """The lines of a .uwblog in chunks; paced at ``speed`` x real time (0: flat out)."""
+async def replay_lines(path: Path, speed: float,
+                       idle: Callable[[float], Awaitable[None]] | None = None) -> AsyncIterator[list[Line]]:
+    """The lines of a .uwblog in chunks; paced at ``speed`` x real time (0: flat out). Paced,
+    ``idle(t)`` is awaited after each read without a record, ``t`` the log time it has reached."""
     log_file = open_uwblog(path)
-    chunks = _paced(log_file.line_reads(), speed) if speed > 0 else _flat_out(log_file.line_reads())
+    chunks = _paced(log_file.line_reads(), speed, idle) if speed > 0 else _flat_out(log_file.line_reads())
     async for chunk in chunks:
         yield chunk
     if log_file.bad_records:
@@ -817,17 +830,23 @@ def _lines_giving_way(reads: Iterator[list[Line]]) -> Iterator[Line | None]:
         yield from lines if lines else (None,)
 
 
-async def _paced(reads: Iterator[list[Line]], speed: float) -> AsyncIterator[list[Line]]:
+async def _paced(reads: Iterator[list[Line]], speed: float,
+                 idle: Callable[[float], Awaitable[None]] | None = None) -> AsyncIterator[list[Line]]:
     chunk: list[Line] = []
     t0_log: float | None = None
     t0_wall = time.monotonic()
+    empty = 0  # reads in a row without a record
     for line in _lines_giving_way(reads):
         if line is None:  # a read without a record: what is due goes out, and the loop gets a turn
             if chunk:
                 yield chunk
                 chunk = []
+            empty += 1
+            if idle is not None and t0_log is not None and empty >= IDLE_READS:
+                await idle(t0_log + (time.monotonic() - t0_wall) * speed)
             await asyncio.sleep(0)
             continue
+        empty = 0
         if t0_log is None:
             t0_log = line.t
         due = t0_wall + (line.t - t0_log) / speed
