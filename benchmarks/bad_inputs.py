@@ -294,13 +294,22 @@ async def case_viewers(tmp: Path, tree: Path | None, viewers: int) -> dict[str, 
 
 
 async def case_overrides(tmp: Path, tree: Path | None, seconds: float) -> dict[str, Any]:
+    from service_latency import feed, script_lines
+
     port = free_port()
+    stop_feed = asyncio.Event()
     async with StandInTello() as drone:
         proc, sock, err_path = await _daemon(tmp, tree, drone, port, {})
+        feeder = asyncio.create_task(feed(proc.pty, script_lines("standby:6,takeoff:3,up:900"),  # type: ignore[attr-defined]
+                                          stop_feed))
         try:
             url = await asyncio.to_thread(_token_url, sock)
             token = url.split("token=", 1)[1]
-            await asyncio.sleep(1.0)
+            t0 = time.monotonic()
+            flying = False
+            while not flying and time.monotonic() - t0 < 60:  # the drone flies up
+                flying = "rc 0 0 40 0" in [r.text for r in drone.received[-5:]]
+                await asyncio.sleep(0.1)
             n0, lines0 = len(drone.received), err_path.read_bytes().count(b"\n")
 
             def flood() -> int:
@@ -324,9 +333,13 @@ async def case_overrides(tmp: Path, tree: Path | None, seconds: float) -> dict[s
             lines = text.count("\n") - lines0
             warnings = sum(1 for x in text.splitlines()[lines0:] if '"level": "warning"' in x)
         finally:
+            stop_feed.set()
+            feeder.cancel()
+            await asyncio.gather(feeder, return_exceptions=True)
             rc = await _stop(proc)
     return {"seconds": seconds, "overrides_sent": sent, "overrides_per_s": round(sent / seconds),
-            "datagrams_at_drone": datagrams, "daemon_log_lines": lines, "warnings": warnings, "exit_code": rc}
+            "datagrams_at_drone": datagrams, "datagrams_per_s": round(datagrams / seconds),
+            "daemon_log_lines": lines, "warnings": warnings, "exit_code": rc}
 
 
 def case_outputs(tmp: Path, tree: Path | None) -> dict[str, Any]:
