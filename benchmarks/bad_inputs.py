@@ -19,7 +19,9 @@ models built with onnx.helper, sparse files for gigabytes of NUL bytes.
   datagrams the drone got and the daemon's log lines meanwhile;
 - outputs: ``simulate --output`` over an existing file and over a link to another file: exit
   code, and whether the file or the link's target changed;
-- wearer: ``simulate --wearer $'w\\n...'``: exit code, a traceback.
+- wearer: ``simulate --wearer $'w\\n...'``: exit code, a traceback;
+- inference: what the run deadline costs, the bundled model's ``predict_features`` on one row
+  (median of 5 x 2000 calls, in µs).
 
     .venv/bin/python benchmarks/bad_inputs.py                      # this checkout
     .venv/bin/python benchmarks/bad_inputs.py --source-tree ../old  # another version's source
@@ -54,7 +56,7 @@ from tests.onnx_builders import loop_on_label, looping_model
 from uwbposed.devtools.simulate import SimOptions, parse_script, simulate
 from uwbposed.devtools.standins import StandInTello, free_port
 
-CASES = ("model", "hole", "line", "viewers", "overrides", "outputs", "wearer")
+CASES = ("model", "hole", "line", "viewers", "overrides", "outputs", "wearer", "inference")
 MOVING = "rc 0 40 0 0"  # forward
 SAFE = "rc 0 0 0 0"
 
@@ -360,6 +362,17 @@ def case_wearer(tmp: Path, tree: Path | None) -> dict[str, Any]:
     return {"exit_code": rc, "traceback": "Traceback" in err, "stderr_lines": len(err.strip().splitlines())}
 
 
+def case_inference(tmp: Path, tree: Path | None) -> dict[str, Any]:
+    code = ("import statistics, time\nimport numpy as np\nfrom uwbposed.model import PostureModel\n"
+            "m = PostureModel.load()\nrow = np.zeros((1, m.n_features), np.float32)\nruns = []\n"
+            "for _ in range(5):\n    t = time.perf_counter_ns()\n    for _ in range(2000):\n"
+            "        m.predict_features(row)\n    runs.append((time.perf_counter_ns() - t) / 2000 / 1e3)\n"
+            "print(round(statistics.median(runs), 1))\n")
+    p = subprocess.run([sys.executable, "-c", code], env=_env(tree), cwd=tmp, capture_output=True, text=True,
+                       timeout=300, check=False)
+    return {"predict_features_one_row_us": float(p.stdout.strip() or "nan")}
+
+
 async def run(args: argparse.Namespace) -> dict[str, Any]:
     only = args.only.split(",") if args.only else CASES
     out: dict[str, Any] = {"source_tree": str(args.source_tree) if args.source_tree else "this checkout"}
@@ -380,6 +393,8 @@ async def run(args: argparse.Namespace) -> dict[str, Any]:
                 out[case] = case_outputs(tmp, args.source_tree)
             elif case == "wearer":
                 out[case] = case_wearer(tmp, args.source_tree)
+            elif case == "inference":
+                out[case] = case_inference(tmp, args.source_tree)
         print(f"{case}: {json.dumps(out[case])}", flush=True)
     return out
 

@@ -244,7 +244,9 @@ def binding_run(session: Any) -> Any:
     where the binding's own ``run`` with one RunOptions kept for every call takes 13.0 µs (median
     of 30 x 1000 interleaved calls on a 2-vCPU Xeon VM). Our input name is read off
     the session at load. ``_sess`` is onnxruntime's binding object (so named since 1.0); without
-    it, the public run, which takes the same arguments.
+    it, the public run, which takes the same arguments. (PostureModel calls it through
+    DeadlineRun, in a thread of its own: that hand-off costs more than this saves, see
+    docs/bad-input.md.)
     """
     run = getattr(getattr(session, "_sess", None), "run", None)
     return run if callable(run) else session.run

@@ -21,6 +21,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, TextIO
 
+from uwbposed import outputs
 from uwbposed.commands.session import LineInput, Session, SessionOptions, Take, ids, run_session
 from uwbposed.exits import EX_CANTCREAT, EX_DATAERR, EX_NOINPUT, EX_USAGE, exit_code, report
 from uwbposed.outputs import OutputError
@@ -147,11 +148,17 @@ async def guided(args: argparse.Namespace, inp: LineInput, out: TextIO) -> int:
     except ModelError as e:
         print(f"error: base model: {e}", file=out)
         return exit_code(e)
+    folder = recordings_dir(args.output)
+    try:  # the session replaces a take of its own, never a recording that was there before it
+        for c in info.classes:
+            outputs.check(folder / f"{c}.uwblog", getattr(args, "force", False))
+    except OutputError as e:
+        print(f"error: {e}", file=out)
+        return EX_CANTCREAT
     opened = await open_serial(args, out)
     if isinstance(opened, int):
         return opened
     port, clock = opened
-    folder = recordings_dir(args.output)
     session = Session(port, info.nodes, info.spec.rate_hz, SessionOptions(args.wearer, args.seconds, args.countdown),
                       inp, out, clock, args.port, what="enrollment", recorded_by="uwbposed enroll")
     intro = (f"enrolling {args.wearer}: {len(info.classes)} postures, {args.seconds:g} s each "
