@@ -614,3 +614,24 @@ def _other_user_http(host: str, port: int, token_file: Path) -> dict[str, Any]:
     except OSError as e:
         out["token_file"] = type(e).__name__
     return out
+
+
+async def test_a_flood_of_overrides_with_the_token_is_coalesced(demo_log: Path, tiny_model: Path) -> None:
+    """Hundreds of token-bearing hover/resume posts: each is answered, a few move the robots, and
+    the log says so once a second with the count, not once a post."""
+    from uwbposed.override import BURST, RATE_PER_S
+
+    svc = _replay_service(demo_log, tiny_model)
+    headers = {"Authorization": "Bearer " + "t" * 32}
+    with capture_logs() as logs:
+        async with UiServer(svc, "127.0.0.1:0", override_token="t" * 32) as ui, aiohttp.ClientSession() as http_:
+            t0 = time.monotonic()
+            for i in range(300):
+                async with http_.post(f"{ui.url}api/override/{'hover' if i % 2 else 'resume'}", headers=headers) as r:
+                    assert r.status == 200
+            elapsed = time.monotonic() - t0
+            svc.overrides.close()
+    applied = svc.overrides.counts["applied"]
+    assert 2 <= applied <= 2 * (BURST + RATE_PER_S * elapsed) + 2
+    lines = [e for e in logs if e["event"] in ("override", "overrides_coalesced")]
+    assert len(lines) <= 2 + elapsed and sum(e.get("requests", 1) for e in lines) == 300
