@@ -17,7 +17,7 @@ from uwbposed.clock import VirtualClock
 from uwbposed.model import DEFAULT_MODEL, ModelError, ModelTimeout, PostureModel, parse_metadata
 from uwbposed.onnxgraph import nodes, refusal
 from uwbposed.posture import Debouncer
-from uwbposed.robots.base import PostureMailbox
+from uwbposed.robots.runner import PostureMailbox
 from uwbposed.service import Pipeline
 from uwbposed.sources.tiers import TiersFormat
 from uwbposed.types import RangeSample, pairs_of
