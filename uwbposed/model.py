@@ -14,6 +14,7 @@ import math
 import os
 import queue
 import threading
+import weakref
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from importlib import resources
@@ -273,19 +274,23 @@ class DeadlineRun:
     def __init__(self, run: Any, path: Path) -> None:
         self._run = run
         self._path = path
-        self._jobs: queue.SimpleQueue[tuple[Any, Any, Any, _Result]] = queue.SimpleQueue()
+        self._jobs: queue.SimpleQueue[tuple[Any, Any, Any, Any, _Result] | None] = queue.SimpleQueue()
         self._lock = threading.Lock()  # one run at a time
         self._pid = -1  # the process the thread was started in (a forked child starts its own)
         self.hung: str | None = None
+        # The thread holds the queue, not this object: once the model is dropped, it is told to end.
+        weakref.finalize(self, self._jobs.put, None)
 
-    def _work(self) -> None:
-        while True:
-            outputs, feed, options, result = self._jobs.get()
+    @staticmethod
+    def _work(jobs: queue.SimpleQueue[tuple[Any, Any, Any, Any, _Result] | None]) -> None:
+        while (job := jobs.get()) is not None:
+            run, outputs, feed, options, result = job
             try:
-                result.value = self._run(outputs, feed, options)
+                result.value = run(outputs, feed, options)
             except BaseException as exc:  # noqa: BLE001 - handed to the caller as it is
                 result.error = exc
             result.done.set()
+            del job, run, outputs, feed, options, result
 
     def __call__(self, outputs: Any, feed: Any, options: Any, deadline_s: float) -> Any:
         if self.hung is not None:
@@ -293,9 +298,10 @@ class DeadlineRun:
         with self._lock:
             if self._pid != os.getpid():
                 self._pid = os.getpid()
-                threading.Thread(target=self._work, name=f"onnxruntime:{self._path.name}", daemon=True).start()
+                threading.Thread(target=self._work, args=(self._jobs,), name=f"onnxruntime:{self._path.name}",
+                                 daemon=True).start()
             result = _Result()
-            self._jobs.put((outputs, feed, options, result))
+            self._jobs.put((self._run, outputs, feed, options, result))
             if not result.done.wait(deadline_s):
                 options.terminate = True
                 self.hung = (f"{self._path}: a run of the model took over {deadline_s:g} s (the deadline); "
