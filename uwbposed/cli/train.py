@@ -39,7 +39,7 @@ def cmd_dataset_import(args: argparse.Namespace) -> int:
     from uwbposed.training.dataset import frames_dataset
 
     try:
-        check(args.output, args.force)
+        check(args.output, getattr(args, "force", False))
     except OutputError as exc:
         _err(str(exc))
         return EX_CANTCREAT
@@ -65,7 +65,7 @@ def cmd_dataset_import(args: argparse.Namespace) -> int:
     out = Path(args.output)
     out.parent.mkdir(parents=True, exist_ok=True)
     try:
-        ds.save(out, force=args.force)
+        ds.save(out, force=getattr(args, "force", False))
     except OSError as exc:
         _err(str(exc) if isinstance(exc, OutputError) else f"{out}: {exc.strerror or exc}")
         return EX_CANTCREAT
