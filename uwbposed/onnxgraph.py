@@ -1,7 +1,7 @@
 """What a model file's graph runs, read from its bytes before onnxruntime is given it.
 
 The daemon's install has onnxruntime and not the ``onnx`` package (it is the train extra's: it and
-its protobuf runtime are some 30 MB the daemon has no other use for), so the ModelProto is read
+its protobuf runtime are 23 MB installed on x86_64 that the daemon has no other use for), so the ModelProto is read
 here with a protobuf wire-format reader of its own: only the few fields that say which operators
 run (``onnx/onnx.proto``'s field numbers, stable since ONNX 1.0), every other field skipped by its
 length, never copied. It finds every node: the main graph's, those of every subgraph (a node's
