@@ -262,6 +262,53 @@ class _Result:
         self.error: BaseException | None = None
 
 
+_Job = tuple[Any, Any, Any, Any, _Result]
+
+
+class _Worker:
+    """The thread that runs a model's jobs, and what it and its callers share (never the model:
+    the thread must not keep it alive). It ends after IDLE_S without a job, or once told to
+    (None), and is started again by the next job."""
+
+    IDLE_S = 1.0
+
+    def __init__(self, name: str) -> None:
+        self.name = name
+        self.jobs: queue.SimpleQueue[_Job | None] = queue.SimpleQueue()
+        self.lock = threading.Lock()  # guards alive against a job put as the thread ends
+        self.alive = False
+        self.pid = -1  # the process the thread runs in (a forked child has none)
+
+    def put(self, job: _Job) -> None:
+        with self.lock:
+            self.jobs.put(job)
+            if not self.alive or self.pid != os.getpid():
+                self.alive, self.pid = True, os.getpid()
+                threading.Thread(target=self.serve, name=self.name, daemon=True).start()
+
+    def serve(self) -> None:
+        while True:
+            try:
+                job = self.jobs.get(timeout=self.IDLE_S)
+            except queue.Empty:
+                with self.lock:
+                    if self.jobs.empty():
+                        self.alive = False
+                        return
+                continue
+            if job is None:
+                with self.lock:
+                    self.alive = False
+                return
+            run, outputs, feed, options, result = job
+            try:
+                result.value = run(outputs, feed, options)
+            except BaseException as exc:  # noqa: BLE001 - handed to the caller as it is
+                result.error = exc
+            result.done.set()
+            del job, run, outputs, feed, options, result
+
+
 class DeadlineRun:
     """onnxruntime's run in a thread of its own, waited for at most a deadline.
 
@@ -274,34 +321,17 @@ class DeadlineRun:
     def __init__(self, run: Any, path: Path) -> None:
         self._run = run
         self._path = path
-        self._jobs: queue.SimpleQueue[tuple[Any, Any, Any, Any, _Result] | None] = queue.SimpleQueue()
+        self._worker = _Worker(f"onnxruntime:{path.name}")
         self._lock = threading.Lock()  # one run at a time
-        self._pid = -1  # the process the thread was started in (a forked child starts its own)
         self.hung: str | None = None
-        # The thread holds the queue, not this object: once the model is dropped, it is told to end.
-        weakref.finalize(self, self._jobs.put, None)
-
-    @staticmethod
-    def _work(jobs: queue.SimpleQueue[tuple[Any, Any, Any, Any, _Result] | None]) -> None:
-        while (job := jobs.get()) is not None:
-            run, outputs, feed, options, result = job
-            try:
-                result.value = run(outputs, feed, options)
-            except BaseException as exc:  # noqa: BLE001 - handed to the caller as it is
-                result.error = exc
-            result.done.set()
-            del job, run, outputs, feed, options, result
+        weakref.finalize(self, self._worker.jobs.put, None)  # the model dropped: the thread ends
 
     def __call__(self, outputs: Any, feed: Any, options: Any, deadline_s: float) -> Any:
         if self.hung is not None:
             raise ModelTimeout(self.hung)
         with self._lock:
-            if self._pid != os.getpid():
-                self._pid = os.getpid()
-                threading.Thread(target=self._work, args=(self._jobs,), name=f"onnxruntime:{self._path.name}",
-                                 daemon=True).start()
             result = _Result()
-            self._jobs.put((self._run, outputs, feed, options, result))
+            self._worker.put((self._run, outputs, feed, options, result))
             if not result.done.wait(deadline_s):
                 options.terminate = True
                 self.hung = (f"{self._path}: a run of the model took over {deadline_s:g} s (the deadline); "
