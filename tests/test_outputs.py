@@ -7,9 +7,11 @@ from __future__ import annotations
 import contextlib
 import io
 import os
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+import structlog
 
 from tests.test_training import write_labelled_log
 from uwbposed import outputs
@@ -17,6 +19,13 @@ from uwbposed.cli import main
 from uwbposed.exits import EX_CANTCREAT, EX_USAGE
 from uwbposed.model import PostureModel
 from uwbposed.training import export
+
+
+@pytest.fixture(autouse=True)
+def _restore_logging() -> Iterator[None]:
+    """`record` and `train` configure structlog for this process: put the defaults back."""
+    yield
+    structlog.reset_defaults()
 
 
 def _cli(*argv: str) -> tuple[int, str]:
