@@ -21,8 +21,11 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, TextIO
 
+from uwbposed import outputs
 from uwbposed.commands.session import LineInput, Session, SessionOptions, Take, ids, run_session
-from uwbposed.exits import EX_DATAERR, EX_NOINPUT, EX_USAGE, exit_code, report
+from uwbposed.exits import EX_CANTCREAT, EX_DATAERR, EX_NOINPUT, EX_USAGE, exit_code, report
+from uwbposed.outputs import OutputError
+from uwbposed.types import check_wearer_name
 
 # ---- enrolling from recordings ------------------------------------------------------------------
 
@@ -50,7 +53,8 @@ def _read_recordings(paths: Sequence[Path], fmt: str | None = None) -> tuple[lis
 
 
 def enroll_from_files(base: Path | None, paths: Sequence[Path], output: Path, wearer: str | None, out: TextIO,
-                      fmt: str | None = None, accept_poor: bool = False, port: str | None = None) -> int:
+                      fmt: str | None = None, accept_poor: bool = False, port: str | None = None,
+                      force: bool = False) -> int:
     """``fmt``: the recordings' line format; ``port``: the listener's device, for the command that
     records a posture again."""
     from uwbposed.model import ModelError
@@ -77,10 +81,18 @@ def enroll_from_files(base: Path | None, paths: Sequence[Path], output: Path, we
             print(f"error: name the wearer with --wearer ({found})", file=out)
             return EX_USAGE
         wearer = named.pop()
+        try:
+            check_wearer_name(wearer)
+        except ValueError as e:
+            print(f"error: the recordings' # wearer: header: {e}; name the wearer with --wearer", file=out)
+            return EX_DATAERR
     for r in recordings:
         r.wearer = wearer
     try:
-        res = enroll(base, recordings, output, wearer, accept_poor=accept_poor)
+        res = enroll(base, recordings, output, wearer, accept_poor=accept_poor, force=force)
+    except OutputError as e:
+        print(f"error: --output {e}", file=out)
+        return EX_CANTCREAT
     except ModelError as e:
         print(f"error: base model: {e}", file=out)
         return exit_code(e)
@@ -136,11 +148,17 @@ async def guided(args: argparse.Namespace, inp: LineInput, out: TextIO) -> int:
     except ModelError as e:
         print(f"error: base model: {e}", file=out)
         return exit_code(e)
+    folder = recordings_dir(args.output)
+    try:  # the session replaces a take of its own, never a recording that was there before it
+        for c in info.classes:
+            outputs.check(folder / f"{c}.uwblog", getattr(args, "force", False))
+    except OutputError as e:
+        print(f"error: {e}", file=out)
+        return EX_CANTCREAT
     opened = await open_serial(args, out)
     if isinstance(opened, int):
         return opened
     port, clock = opened
-    folder = recordings_dir(args.output)
     session = Session(port, info.nodes, info.spec.rate_hz, SessionOptions(args.wearer, args.seconds, args.countdown),
                       inp, out, clock, args.port, what="enrollment", recorded_by="uwbposed enroll")
     intro = (f"enrolling {args.wearer}: {len(info.classes)} postures, {args.seconds:g} s each "
@@ -150,7 +168,7 @@ async def guided(args: argparse.Namespace, inp: LineInput, out: TextIO) -> int:
         return saved
     print(f"\nsaved {len(saved)} recordings in {folder}/", file=out)
     return enroll_from_files(args.base, saved, args.output, args.wearer, out, accept_poor=args.accept_poor,
-                             port=args.port)
+                             port=args.port, force=getattr(args, "force", False))
 
 
 def recordings_dir(output: Path) -> Path:
