@@ -12,8 +12,8 @@ import hashlib
 import json
 import math
 import os
-import queue
 import threading
+import time
 import weakref
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
@@ -245,101 +245,82 @@ def binding_run(session: Any) -> Any:
     where the binding's own ``run`` with one RunOptions kept for every call takes 13.0 µs (median
     of 30 x 1000 interleaved calls on a 2-vCPU Xeon VM). Our input name is read off
     the session at load. ``_sess`` is onnxruntime's binding object (so named since 1.0); without
-    it, the public run, which takes the same arguments. (PostureModel calls it through
-    DeadlineRun, in a thread of its own: that hand-off costs more than this saves, see
-    docs/bad-input.md.)
+    it, the public run, which takes the same arguments (through DeadlineRun, which watches it).
     """
     run = getattr(getattr(session, "_sess", None), "run", None)
     return run if callable(run) else session.run
 
 
-class _Result:
-    __slots__ = ("done", "error", "value")
-
-    def __init__(self) -> None:
-        self.done = threading.Event()
-        self.value: Any = None
-        self.error: BaseException | None = None
-
-
-_Job = tuple[Any, Any, Any, Any, _Result]
-
-
-class _Worker:
-    """The thread that runs a model's jobs, and what it and its callers share (never the model:
-    the thread must not keep it alive). It ends after IDLE_S without a job, or once told to
-    (None), and is started again by the next job."""
-
-    IDLE_S = 1.0
-
-    def __init__(self, name: str) -> None:
-        self.name = name
-        self.jobs: queue.SimpleQueue[_Job | None] = queue.SimpleQueue()
-        self.lock = threading.Lock()  # guards alive against a job put as the thread ends
-        self.alive = False
-        self.pid = -1  # the process the thread runs in (a forked child has none)
-
-    def put(self, job: _Job) -> None:
-        with self.lock:
-            self.jobs.put(job)
-            if not self.alive or self.pid != os.getpid():
-                self.alive, self.pid = True, os.getpid()
-                threading.Thread(target=self.serve, name=self.name, daemon=True).start()
-
-    def serve(self) -> None:
-        while True:
-            try:
-                job = self.jobs.get(timeout=self.IDLE_S)
-            except queue.Empty:
-                with self.lock:
-                    if self.jobs.empty():
-                        self.alive = False
-                        return
-                continue
-            if job is None:
-                with self.lock:
-                    self.alive = False
-                return
-            run, outputs, feed, options, result = job
-            try:
-                result.value = run(outputs, feed, options)
-            except BaseException as exc:  # noqa: BLE001 - handed to the caller as it is
-                result.error = exc
-            result.done.set()
-            del job, run, outputs, feed, options, result
-
-
 class DeadlineRun:
-    """onnxruntime's run in a thread of its own, waited for at most a deadline.
+    """onnxruntime's run in the caller's thread, watched for a deadline.
 
-    The caller (the daemon's event loop) never waits past the deadline: then the run is told to
+    A watchdog thread looks at the run under way every WATCH_S; one past its deadline is told to
     stop (``RunOptions.terminate``, which onnxruntime checks between nodes and in every step of a
-    Scan's body), the model is marked hung and every later call raises ModelTimeout at once. The
-    thread is a daemon thread: one that never comes back (a kernel that ignores ``terminate``)
-    keeps neither the loop nor the exit waiting. onnxruntime releases the GIL while it runs."""
+    Scan's body, and which makes the run raise), the model is marked hung and every later call
+    raises ModelTimeout at once. onnxruntime releases the GIL while it runs, so the watchdog runs
+    meanwhile. A run costs its caller two clock reads (a run handed to a thread of its own cost
+    35-90 µs more, 4 times the run itself). The loop is held for the deadline, once; a graph
+    whose runs could last longer is refused at load (``uwbposed.onnxgraph``). The watchdog ends
+    when the model is dropped, and after IDLE_S without a run (the next run starts it again)."""
+
+    WATCH_S = 0.05
+    IDLE_S = 1.0
 
     def __init__(self, run: Any, path: Path) -> None:
         self._run = run
         self._path = path
-        self._worker = _Worker(f"onnxruntime:{path.name}")
-        self._lock = threading.Lock()  # one run at a time
         self.hung: str | None = None
-        weakref.finalize(self, self._worker.jobs.put, None)  # the model dropped: the thread ends
+        self._since = 0.0  # when the run under way began (monotonic; 0: none)
+        self._last = 0.0  # when the last run began
+        self._deadline_s = 0.0
+        self._options: Any = None
+        self._lock = threading.Lock()  # guards the watchdog's start against its end
+        self._watching = False
+        self._pid = -1
 
     def __call__(self, outputs: Any, feed: Any, options: Any, deadline_s: float) -> Any:
         if self.hung is not None:
             raise ModelTimeout(self.hung)
+        if not self._watching or self._pid != os.getpid():
+            self._watch()
+        self._options, self._deadline_s = options, deadline_s
+        self._last = self._since = time.monotonic()
+        try:
+            return self._run(outputs, feed, options)
+        except Exception:
+            if self.hung is not None:
+                raise ModelTimeout(self.hung) from None
+            raise
+        finally:
+            self._since = 0.0
+
+    def _watch(self) -> None:
         with self._lock:
-            result = _Result()
-            self._worker.put((self._run, outputs, feed, options, result))
-            if not result.done.wait(deadline_s):
-                options.terminate = True
-                self.hung = (f"{self._path}: a run of the model took over {deadline_s:g} s (the deadline); "
-                             "it was stopped, and the model is not run again")
-                raise ModelTimeout(self.hung)
-        if result.error is not None:
-            raise result.error
-        return result.value
+            if self._watching and self._pid == os.getpid():
+                return
+            self._watching, self._pid = True, os.getpid()
+            me = weakref.ref(self)  # the watchdog must not keep the model alive
+            threading.Thread(target=DeadlineRun._watchdog, args=(me,), name=f"deadline:{self._path.name}",
+                             daemon=True).start()
+
+    @staticmethod
+    def _watchdog(me: weakref.ref[DeadlineRun]) -> None:
+        while True:
+            time.sleep(DeadlineRun.WATCH_S)
+            run = me()
+            if run is None:
+                return
+            now = time.monotonic()
+            since = run._since
+            if since and now - since > run._deadline_s and run.hung is None and run._since == since:
+                run._options.terminate = True
+                run.hung = (f"{run._path}: a run of the model took over {run._deadline_s:g} s (the deadline); "
+                            "it was stopped, and the model is not run again")
+            if not since and now - run._last > DeadlineRun.IDLE_S:
+                with run._lock:
+                    run._watching = False
+                return
+            del run
 
 
 def read_model_bytes(p: Path) -> bytes:
