@@ -108,6 +108,7 @@ async def test_a_hung_model_sends_the_robots_safe_and_is_named(tmp_path: Path,
         t += 1 / 15
         await pipeline.feed_samples([RangeSample(t, a, b, 1.0) for a, b in pairs_of(NODES)], t + 1e-3)
     assert pipeline.model is None and pipeline.stream is None
+    assert pipeline.hung is not None and "forward.onnx" in pipeline.hung  # the watchdog is told (health)
     assert mailbox.received == float("-inf")  # expired: every runner goes to its safe state now
     assert "model_hung" in capsys.readouterr().out
     await asyncio.sleep(0)

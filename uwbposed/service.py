@@ -116,6 +116,7 @@ class Pipeline:
         self.stream = model.stream(auto_arm=auto_arm) if model else None
         # The operator's armings under way: each resolved with its outcome (ctl arm, the live view).
         self.arm_waiters: list[asyncio.Future[dict[str, Any]]] = []
+        self.hung: str | None = None  # the model ran past its deadline (why): nothing is read since
         self.assembler = FrameAssembler(nodes, rate_hz, stale_s)
         self.debouncer = debouncer
         self.clock = clock
@@ -244,6 +245,7 @@ class Pipeline:
         robot goes to its safe state now (not stall_s after the last posture)."""
         log.error("model_hung", model=str(self.model.info.path) if self.model else None, error=error,
                   detail="no posture is read from here on; the robots are held safe")
+        self.hung = error
         self.model = self.stream = None
         self.posture = None
         for mb in self.mailboxes:
@@ -496,6 +498,8 @@ class Service:
         robots follow the wearer."""
         if self.override_state is not None:
             return f"held by the operator ({self.override_state}): `uwbposed ctl resume` lets them go"
+        if self.pipeline.hung is not None:
+            return "the model ran past its deadline and is not run again: restart the daemon (another model?)"
         stream = self.pipeline.stream
         arming = stream.arming if stream is not None else None
         if arming is None or arming.armed:
@@ -530,6 +534,8 @@ class Service:
         dead = [t.get_name() for t in self._runner_tasks if t.done()]
         if dead and not self.stopping.is_set():
             return "robot task(s) ended: " + ", ".join(dead)
+        if self.pipeline.hung is not None:
+            return f"the model hung: {self.pipeline.hung}"
         return None
 
     def model_status(self) -> dict[str, Any] | None:
