@@ -27,9 +27,10 @@ from uwbposed.devtools import bench
 from uwbposed.devtools.standins import StandInTello
 from uwbposed.logs import setup_logging
 from uwbposed.model import DEFAULT_MODEL, ModelStream, PostureModel
+from uwbposed.pipeline import Pipeline
 from uwbposed.robots import tello
 from uwbposed.robots.runner import PostureMailbox
-from uwbposed.service import Pipeline, Service
+from uwbposed.service import Service
 from uwbposed.sources.serial import SerialLines
 
 marks: dict[str, float] = {}

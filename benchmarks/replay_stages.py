@@ -26,7 +26,8 @@ from uwbposed.devtools.simulate import SimOptions, parse_script, simulate
 from uwbposed.frames import FrameAssembler
 from uwbposed.model import DEFAULT_MODEL, PostureModel
 from uwbposed.posture import Debouncer
-from uwbposed.service import REPLAY_CHUNK_LINES, Service
+from uwbposed.replay import REPLAY_CHUNK_LINES
+from uwbposed.service import Service
 from uwbposed.sources.tiers import TiersFormat
 from uwbposed.uwblog import open_uwblog
 

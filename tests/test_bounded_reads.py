@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 
 from tests.helpers import eventually
-from uwbposed import service, uwblog
+from uwbposed import replay, uwblog
 from uwbposed.devtools.simulate import SimOptions, parse_script, simulate
 from uwbposed.uwblog import MAX_RECORD_BYTES, UwblogError, open_uwblog
 
@@ -121,7 +121,7 @@ async def test_a_replay_gives_way_to_the_loop_across_a_hole(flight: Path, tmp_pa
         turns = 0
         done.clear()
         task = asyncio.create_task(other_task())
-        chunks = service.replay_lines(path, 0) if reader == "lines" else service.replay_blocks(path)
+        chunks = replay.replay_lines(path, 0) if reader == "lines" else replay.replay_blocks(path)
         seen = 0
         async for chunk in chunks:
             seen += len(chunk)

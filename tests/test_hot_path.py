@@ -317,10 +317,10 @@ def test_a_simulated_log_goes_through_every_stage_as_before(demo_log: Path) -> N
 
 
 async def test_flat_out_replay_chunks_every_line_in_order(demo_log: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    from uwbposed import service
+    from uwbposed import replay
 
-    monkeypatch.setattr(service, "REPLAY_CHUNK_LINES", 100)
-    chunks = [c async for c in service.replay_lines(demo_log, 0.0)]
+    monkeypatch.setattr(replay, "REPLAY_CHUNK_LINES", 100)
+    chunks = [c async for c in replay.replay_lines(demo_log, 0.0)]
     assert [ln for c in chunks for ln in c] == list(open_uwblog(demo_log).lines())
     assert all(len(c) == 100 for c in chunks[:-1]) and 0 < len(chunks[-1]) <= 100
 

@@ -22,7 +22,7 @@ LAYERS: list[tuple[str, tuple[str, ...]]] = [
     ("core", ("uwbposed.config", "uwbposed.uwblog", "uwbposed.frames", "uwbposed.features", "uwbposed.stance",
               "uwbposed.model", "uwbposed.posture", "uwbposed.zenoh_session", "uwbposed.bus", "uwbposed.sources",
               "uwbposed.robots", "uwbposed.onnxgraph", "uwbposed.override")),
-    ("service", ("uwbposed.service",)),
+    ("service", ("uwbposed.pipeline", "uwbposed.replay", "uwbposed.service")),
     ("components", ("uwbposed.components",)),
     ("commands", ("uwbposed.commands", "uwbposed.training", "uwbposed.devtools", "uwbposed.testkit")),
     ("cli", ("uwbposed.cli", "uwbposed.__main__")),

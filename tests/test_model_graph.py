@@ -16,9 +16,9 @@ from tests.onnx_builders import NODES, function_loop_model, looping_model, scan_
 from uwbposed.clock import VirtualClock
 from uwbposed.model import DEFAULT_MODEL, ModelError, ModelTimeout, PostureModel, parse_metadata
 from uwbposed.onnxgraph import nodes, refusal
+from uwbposed.pipeline import Pipeline
 from uwbposed.posture import Debouncer
 from uwbposed.robots.runner import PostureMailbox
-from uwbposed.service import Pipeline
 from uwbposed.sources.tiers import TiersFormat
 from uwbposed.types import RangeSample, pairs_of
 

@@ -21,12 +21,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from tests.test_hot_path import _other, _range_line, reference_times
-from uwbposed import service, uwblog
+from uwbposed import replay, uwblog
 from uwbposed.config import parse_config
 from uwbposed.devtools.simulate import SimOptions, parse_script, simulate
 from uwbposed.frames import FrameAssembler
 from uwbposed.model import PostureModel
-from uwbposed.service import Pipeline, Service
+from uwbposed.pipeline import Pipeline
+from uwbposed.service import Service
 from uwbposed.sources import tiers
 from uwbposed.sources.base import LineFormat
 from uwbposed.sources.tiers import TiersFormat
@@ -403,9 +404,9 @@ async def test_replay_blocks_are_replay_lines_chunks(tmp_path: Path, monkeypatch
     body = "".join(f"{1750000000 + i / 16:.6f}\t3;2;1.{i % 90:02d};1.55;0.00;0.00\n" for i in range(1000))
     body = body.replace("1750000030.000000", "1750000030.0000x0").replace("1750000040.000000", "1700000040.000000")
     log.write_text(MAGIC + "\n# k: v\n" + body, encoding="utf-8")
-    monkeypatch.setattr(service, "REPLAY_CHUNK_LINES", 100)
-    lines = [c async for c in service.replay_lines(log, 0.0)]
-    blocks = [c async for c in service.replay_blocks(log)]
+    monkeypatch.setattr(replay, "REPLAY_CHUNK_LINES", 100)
+    lines = [c async for c in replay.replay_lines(log, 0.0)]
+    blocks = [c async for c in replay.replay_blocks(log)]
     assert [[Line(t, x) for t, x in zip(b.t.tolist(), b.texts, strict=True)] for b in blocks] == lines
     assert sum(map(len, lines)) == 998
 

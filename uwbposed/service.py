@@ -1,4 +1,5 @@
-"""The daemon: one pipeline and one supervisor, live (``run``) or from a recording (``replay``).
+"""The daemon: one pipeline (:mod:`uwbposed.pipeline`) and one supervisor, live (``run``) or
+from a recording (``replay``: :mod:`uwbposed.replay`).
 
     lines -> RangeSample -> Frame -> Prediction -> Posture -> one mailbox per robot -> runner
 
@@ -11,12 +12,9 @@ place of lines, or postures straight to the mailboxes.
 from __future__ import annotations
 
 import asyncio
-import functools
-import json
-import math
 import time
 from collections import Counter
-from collections.abc import AsyncIterator, Awaitable, Callable, Coroutine, Iterator, Sequence
+from collections.abc import AsyncIterator, Callable, Coroutine, Sequence
 from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any
 
@@ -26,19 +24,18 @@ from uwbposed import __version__
 from uwbposed.bus import listed
 from uwbposed.clock import Clock, VirtualClock, WallClock, settle
 from uwbposed.config import Config, ConfigError, line_format_option
-from uwbposed.frames import FrameAssembler
-from uwbposed.model import ModelTimeout, PostureModel, check_nodes, resolve_wearer
+from uwbposed.model import PostureModel, check_nodes, resolve_wearer
 from uwbposed.override import OverrideLimiter
+from uwbposed.pipeline import JsonlSink, Pipeline
 from uwbposed.posture import Debouncer
+from uwbposed.replay import first_time, replay_blocks, replay_lines
 from uwbposed.robots.base import Robot, RobotConfig, known_classes
 from uwbposed.robots.runner import PostureMailbox, RobotRunner, manoeuvre_classes
 from uwbposed.robots.zenoh_posture import ZenohPostureRobot
 from uwbposed.signals import exit_now, on_stop_signals
-from uwbposed.sources.base import LineFormat
 from uwbposed.sources.zenoh import HoldChanged, Lost, ZenohSource
-from uwbposed.stance import ARM_S, HOW_TO_ARM, STANDBY, ArmEvent
-from uwbposed.types import POSTURES, Frame, Line, LineBlock, Posture, Prediction, RangeSample
-from uwbposed.uwblog import READ_BYTES, open_uwblog
+from uwbposed.stance import ARM_S, HOW_TO_ARM
+from uwbposed.types import POSTURES, Line, Posture
 
 if TYPE_CHECKING:  # imported when live only: a replay never loads the serial stack
     from uwbposed.sources.serial import SourceState
@@ -51,236 +48,15 @@ log = structlog.get_logger("uwbposed.service")
 # systemd's and the daemon's promised 2 s of the signal however the robots fail.
 SHUTDOWN_BUDGET_S = 1.6
 RUNNER_STOP_S = 0.3  # a runner finishing the command it is in, before the shutdown action
-REPLAY_CHUNK_LINES = 4096  # a flat-out replay's chunk: ~17 s of log, ~10 ms of work between turns of the loop
 REPLAY_TAIL_S = 1.0  # after the last line, let robots see the stall and go safe
-# A paced replay's time passes with the wall's after this many reads in a row without a record
-# (a run of NUL bytes; one such read, a recording's last, is only its held record).
-IDLE_READS = 4
-FIRST_TIME_SCAN_BYTES = 64 << 20  # where a replay looks for the first record's time (where its clock starts)
 REPLAY_CONNECT_WAIT_S = 5.0  # a replay waits this long at most for every robot's first connect
 ARM_WAIT_S = 3.0  # ctl arm: past its seconds, how long to wait for the frames to come
 LIVE_FINAL_PAST_STAMP_S = 2e-5  # past a live chunk's last stamp (> the paced read's 1e-5 s lead)
 
 
-FrameListener = Callable[[Frame, Prediction | None, Posture | None], None]
 Component = Callable[["Service"], Coroutine[Any, Any, None]]
 """A long-running part started with the service (notify, control socket, web UI): it runs until
 cancelled at shutdown, after the robots were sent their safe state."""
-
-
-class JsonlSink:
-    """``--jsonl``: one object per frame and one per robot command, in log time.
-
-    If the reader goes away (``--jsonl - | head``), the sink closes and calls ``on_closed``
-    (the service stops: nobody is reading any more)."""
-
-    def __init__(self, out: IO[str], on_closed: Callable[[], None] = lambda: None) -> None:
-        self.out = out
-        self.on_closed = on_closed
-        self.closed = False  # the reader went away
-        self.error: OSError | None = None  # the first write that failed (a full disk): none is tried after it
-
-    def write(self, text: str) -> None:
-        if self.closed or self.error is not None:
-            return
-        try:
-            self.out.write(text)
-        except BrokenPipeError:
-            self.closed = True
-            self.on_closed()
-        except OSError as e:
-            self.error = e
-
-    def frame(self, frame: Frame, pairs: Sequence[tuple[int, int]], pred: Prediction | None, posture: Posture | None,
-              with_model: bool) -> None:
-        d: dict[str, Any] = {"t": round(frame.t, 6)}
-        if with_model:
-            d["label"] = pred.label if pred else None
-            d["confidence"] = round(pred.confidence, 4) if pred else None
-            d["posture"] = posture.state if posture else None
-        else:
-            d["ranges"] = {f"{a}-{b}": round(float(v), 3) for (a, b), v in zip(pairs, frame.values, strict=True)}
-        self.write(json.dumps(d) + "\n")
-
-    def command(self, t: float, robot: str, command: str) -> None:
-        self.write(json.dumps({"t": round(t, 6), "robot": robot, "command": command}) + "\n")
-
-
-class Pipeline:
-    """Lines in, postures out to every mailbox. Synchronous work, on the samples' clock."""
-
-    def __init__(self, fmt: LineFormat, model: PostureModel | None, nodes: tuple[int, ...],
-                 rate_hz: float, stale_s: float, debouncer: Debouncer, clock: Clock, *, auto_arm: bool = True) -> None:
-        self.fmt = fmt
-        self.model = model
-        self.stream = model.stream(auto_arm=auto_arm) if model else None
-        # The operator's armings under way: each resolved with its outcome (ctl arm, the live view).
-        self.arm_waiters: list[asyncio.Future[dict[str, Any]]] = []
-        self.hung: str | None = None  # the model ran past its deadline (why): nothing is read since
-        self.assembler = FrameAssembler(nodes, rate_hz, stale_s)
-        self.debouncer = debouncer
-        self.clock = clock
-        self.mailboxes: list[PostureMailbox] = []
-        self.listeners: list[FrameListener] = []
-        self.posture: Posture | None = None
-        self.last_frame_t: float | None = None
-        self.postures: Counter[str] = Counter()
-        self.wearer: str | None = None
-        # The model's stance anchor is being taken (logged once it is: `stance_anchored`).
-        self.stance_pending = self.stream is not None and self.stream.stance() is not None
-
-    def reset(self) -> None:
-        """Forget everything built from earlier samples (the source reconnected): stale ranges
-        must not fill the first frames after the gap, nor old votes decide the posture."""
-        self.assembler.reset()
-        if self.stream is not None:
-            self.stream.reset(self.last_frame_t if self.last_frame_t is not None else 0.0,
-                              "the source reconnected")
-            self.stance_pending = self.stream.stance() is not None
-        self.debouncer.reset()
-
-    async def feed(self, lines: Sequence[Line], read_until: float | None = None) -> None:
-        """``read_until``: a live source read every line up to this time, so the frames before
-        it are final and go out now (a replay's next line may still belong to them: None)."""
-        frames = self.assembler.push_all(self.fmt.parse_many(lines))
-        if read_until is not None:
-            frames.extend(self.assembler.advance(read_until))
-        await self._dispatch(frames, lines[-1].t if lines else None)
-
-    async def feed_samples(self, samples: Sequence[RangeSample], read_until: float) -> None:
-        """Live samples that are not lines (a remote wearer's ranges); every sample before
-        ``read_until`` is in, so the frames before it go out now."""
-        frames = self.assembler.push_all(samples)
-        frames.extend(self.assembler.advance(read_until))
-        await self._dispatch(frames, None)
-
-    async def feed_block(self, block: LineBlock) -> None:
-        """feed(lines) for the same lines as a LineBlock (a flat-out replay): the same frames,
-        counts and clock steps, parsed and assembled by whole-array operations."""
-        frames = self.assembler.push_block(self.fmt.parse_block(block))
-        await self._dispatch(frames, float(block.t[-1]) if len(block.t) else None)
-
-    async def _dispatch(self, frames: list[Frame], last_t: float | None) -> None:
-        """Classify the frames and publish each on the samples' clock; ``last_t``: the time of
-        the last line they came from."""
-        try:
-            preds: Sequence[Prediction | None] = (
-                self.stream.push_many(frames) if self.stream is not None else [None] * len(frames)
-            )
-        except ModelTimeout as e:
-            self._model_hung(str(e))
-            preds = [None] * len(frames)
-        body = self.stream.body if self.stream is not None else None
-        votes_void: set[float] = set()  # frames where the nodes went off or came back on
-        if body is not None and body.events:
-            for bev in body.events:
-                votes_void.add(bev.t)
-                if bev.kind == "off":
-                    log.warning("nodes_off_body", t=round(bev.t, 3), pairs=bev.pairs, wearer=self.wearer,
-                                detail="these ranges are shorter than any body of the model's gives: the nodes "
-                                       "are not worn (or not as trained); no posture is read until they are")
-                else:
-                    log.info("nodes_on_body", t=round(bev.t, 3), wearer=self.wearer,
-                             detail="the stance is taken anew: stand in standby, feet together")
-                    self.stance_pending = self.stream is not None and self.stream.stance() is not None
-            body.events.clear()
-        if self.stance_pending and frames and self.stream is not None:
-            stance = self.stream.stance()
-            if stance is not None and not stance["taking"]:
-                self.stance_pending = False
-                log.info("stance_anchored", anchor_m=stance["anchor_m"], wearer=self.wearer)
-        arming = self.stream.arming if self.stream is not None else None
-        if arming is not None and arming.events:
-            self._arming_events(arming.events)
-            arming.events.clear()
-        clock = self.clock if isinstance(self.clock, VirtualClock) else None  # a replay's
-        for frame, pred in zip(frames, preds, strict=True):
-            if clock is not None and not clock.advance_nowait(frame.t):
-                await clock.advance(frame.t)
-            if votes_void and frame.t in votes_void:
-                self.debouncer.reset()  # votes from before the nodes went off (or came on) decide nothing
-            if self._publish(frame, pred):
-                # Let the robots act on the new posture now: at this frame's time in a replay;
-                # live, before the rest of this read's work (the woken runners go first).
-                await (settle() if clock is not None else asyncio.sleep(0))
-        if clock is not None and last_t is not None:
-            # Not past the next frame's tick: that frame comes with a later line, and robots
-            # must see it before any deadline after it, however the lines were chunked.
-            await clock.advance(min(last_t, self.assembler.next_tick))
-
-    def _arming_events(self, events: Sequence[ArmEvent]) -> None:
-        for ev in events:
-            if ev.kind == "armed":
-                log.info("armed", t=round(ev.t, 3), how=ev.how, calibration=f"standby {ev.bias:+.2f}",
-                         anchor_m=None if math.isinf(ev.anchor) else round(ev.anchor, 3), wearer=self.wearer,
-                         detail="the robots follow the wearer's postures")
-                self._answer({"ok": True, "armed": ev.how, "calibration": {STANDBY: ev.bias}})
-            elif ev.kind == "refused":
-                log.warning("arm_refused", t=round(ev.t, 3), reason=ev.reason, wearer=self.wearer)
-                self._answer({"ok": False, "error": f"not armed: {ev.reason}"})
-            elif ev.kind == "calibrated":
-                log.info("calibrated", t=round(ev.t, 3), calibration=f"standby {ev.bias:+.2f}", wearer=self.wearer,
-                         detail="more of the wearer's standby: the calibration rises to what it needs")
-            elif ev.kind == "disarmed":
-                log.warning("disarmed", t=round(ev.t, 3), reason=ev.reason, wearer=self.wearer,
-                            detail="the robots hold their safe state until the wearer is armed again: " + HOW_TO_ARM)
-            elif ev.kind == "reanchored":
-                why = ("a recognised standby lies far from the stance anchor" if ev.because == "standby"
-                       else "the ankles were held far closer than the stance anchor")
-                log.warning("stance_reanchored", t=round(ev.t, 3), anchor_m=round(ev.anchor, 3),
-                            to_m=round(ev.to or 0.0, 3), because=ev.because, wearer=self.wearer,
-                            detail=f"{why}: the anchor is taken from them now")
-            elif ev.kind == "waiting":
-                log.warning("not_armed", t=round(ev.t, 3), waited_s=round(ev.waited_s or 0.0, 1), wearer=self.wearer,
-                            detail="the robots wait until the wearer is armed: " + HOW_TO_ARM)
-
-    def _answer(self, reply: dict[str, Any]) -> None:
-        for fut in self.arm_waiters:
-            if not fut.done():
-                fut.set_result(reply)
-        self.arm_waiters.clear()
-
-    def _model_hung(self, error: str) -> None:
-        """A run of the model passed its deadline: no posture is read from here on, and every
-        robot goes to its safe state now (not stall_s after the last posture)."""
-        log.error("model_hung", model=str(self.model.info.path) if self.model else None, error=error,
-                  detail="no posture is read from here on; the robots are held safe")
-        self.hung = error
-        self.model = self.stream = None
-        self.posture = None
-        for mb in self.mailboxes:
-            mb.expire()
-
-    def _publish(self, frame: Frame, pred: Prediction | None) -> bool:
-        """Hand the frame's posture to every robot; True if the posture state changed."""
-        posture = self.debouncer.push(frame.t, pred) if self.model is not None else None
-        changed = self.take(posture) if posture is not None else False
-        self.last_frame_t = frame.t
-        for listener in self.listeners:
-            try:
-                listener(frame, pred, posture)
-            except Exception:  # a view or sink must never stop the robots' pipeline
-                log.exception("frame_listener_failed", listener=getattr(listener, "__qualname__", repr(listener)))
-                self.listeners = [x for x in self.listeners if x is not listener]
-        return changed
-
-    def take(self, posture: Posture) -> bool:
-        """Hand a posture (the debouncer's, or a remote wearer's) to every robot; True if its
-        state changed."""
-        changed = self.posture is None or posture.state != self.posture.state
-        self.posture = posture
-        now = self.clock.now()
-        for mb in self.mailboxes:
-            mb.put(posture, now)
-        if changed:
-            # Logged at the loop's next turn, after the robots woken by the put have sent:
-            # rendering a log line cold costs ~0.1 ms, not to be spent on the command's path.
-            asyncio.get_running_loop().call_soon(functools.partial(
-                log.info, "posture", state=posture.state, label=posture.label, wearer=self.wearer,
-                confidence=round(posture.confidence, 3), t=round(posture.t, 3)))
-            if posture.state is not None:
-                self.postures[posture.state] += 1
-        return changed
 
 
 class Service:
@@ -296,7 +72,7 @@ class Service:
             speed = root.source.replay.speed if speed is None else speed
         self.replay = replay
         self.speed = speed or 0.0
-        self.clock: Clock = VirtualClock(_first_time(replay)) if replay is not None else WallClock()
+        self.clock: Clock = VirtualClock(first_time(replay)) if replay is not None else WallClock()
         self.jsonl = JsonlSink(jsonl, lambda: self.stop_event.set()) if jsonl is not None else None
         remote = root.source.zenoh if replay is None else None  # `replay LOG --config` replays LOG
         # A remote wearer's postures need no model here; their ranges are classified by ours.
@@ -488,7 +264,7 @@ class Service:
             return {"ok": False, "error": "this model has no arming (no standby class with a stance anchor): "
                                           "nothing gates the robots"}
         if stream.arming is not None and stream.arming.events:
-            self.pipeline._arming_events(stream.arming.events)
+            self.pipeline.arming_events(stream.arming.events)
             stream.arming.events.clear()
         log.warning("disarm", wearer=self.pipeline.wearer)
         return {"ok": True, "armed": False}
@@ -768,105 +544,8 @@ def _robot_waiting(runner: RobotRunner, waiting: str | None) -> str | None:
     return None
 
 
-def _first_time(path: Path) -> float:
-    """The log time of a recording's first line (where its virtual clock starts), looked for in
-    its first FIRST_TIME_SCAN_BYTES (then 0.0, as for a recording with none)."""
-    for i, lines in enumerate(open_uwblog(path).line_reads()):
-        if lines:
-            return lines[0].t
-        if (i + 1) * READ_BYTES >= FIRST_TIME_SCAN_BYTES:
-            break
-    return 0.0
-
-
 def _report_task_death(task: asyncio.Task[None]) -> None:
     """A robot runner or a component that ended by an exception is a bug: say so loudly (the
     watchdog stops being fed; the service's health() names the task)."""
     if not task.cancelled() and task.exception() is not None:
         log.error("task_died", task=task.get_name(), error=repr(task.exception()))
-
-
-async def replay_lines(path: Path, speed: float,
-                       idle: Callable[[float], Awaitable[None]] | None = None) -> AsyncIterator[list[Line]]:
-    """The lines of a .uwblog in chunks; paced at ``speed`` x real time (0: flat out). Paced,
-    ``idle(t)`` is awaited after each read without a record, ``t`` the log time it has reached."""
-    log_file = open_uwblog(path)
-    chunks = _paced(log_file.line_reads(), speed, idle) if speed > 0 else _flat_out(log_file.line_reads())
-    async for chunk in chunks:
-        yield chunk
-    if log_file.bad_records:
-        log.warning("replay_bad_records", file=str(path), count=log_file.bad_records)
-
-
-async def replay_blocks(path: Path) -> AsyncIterator[LineBlock]:
-    """replay_lines(path, 0) as LineBlocks: the same lines in the same chunks (so the replay's
-    clock takes the same steps), without an object per line."""
-    log_file = open_uwblog(path)
-    for block in log_file.block_reads(REPLAY_CHUNK_LINES):
-        if block is None:  # a read without a record (a run of NUL bytes): give way all the same
-            await asyncio.sleep(0)
-            continue
-        yield block
-        if len(block) == REPLAY_CHUNK_LINES:
-            await asyncio.sleep(0)
-    if log_file.bad_records:
-        log.warning("replay_bad_records", file=str(path), count=log_file.bad_records)
-
-
-async def _flat_out(reads: Iterator[list[Line]]) -> AsyncIterator[list[Line]]:
-    # Whole chunks at once, sliced in C rather than appended line by line; a read without a
-    # record gives way to the loop all the same.
-    held: list[Line] = []
-    for lines in reads:
-        if not lines:
-            await asyncio.sleep(0)
-            continue
-        held.extend(lines)
-        whole = len(held) - len(held) % REPLAY_CHUNK_LINES
-        for i in range(0, whole, REPLAY_CHUNK_LINES):
-            yield held[i : i + REPLAY_CHUNK_LINES]
-            await asyncio.sleep(0)
-        del held[:whole]
-    if held:
-        yield held
-
-
-def _lines_giving_way(reads: Iterator[list[Line]]) -> Iterator[Line | None]:
-    for lines in reads:
-        yield from lines if lines else (None,)
-
-
-async def _paced(reads: Iterator[list[Line]], speed: float,
-                 idle: Callable[[float], Awaitable[None]] | None = None) -> AsyncIterator[list[Line]]:
-    chunk: list[Line] = []
-    t0_log: float | None = None
-    t0_wall = time.monotonic()
-    empty = 0  # reads in a row without a record
-    for line in _lines_giving_way(reads):
-        if line is None:  # a read without a record: what is due goes out, and the loop gets a turn
-            if chunk:
-                yield chunk
-                chunk = []
-            empty += 1
-            if idle is not None and t0_log is not None and empty >= IDLE_READS:
-                await idle(t0_log + (time.monotonic() - t0_wall) * speed)
-            await asyncio.sleep(0)
-            continue
-        empty = 0
-        if t0_log is None:
-            t0_log = line.t
-        due = t0_wall + (line.t - t0_log) / speed
-        delay = due - time.monotonic()
-        if delay > 0.002:
-            if chunk:
-                yield chunk
-                chunk = []
-            await asyncio.sleep(delay)
-        chunk.append(line)
-        if len(chunk) >= REPLAY_CHUNK_LINES:
-            yield chunk
-            chunk = []
-            await asyncio.sleep(0)
-    if chunk:
-        yield chunk
-
