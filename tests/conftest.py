@@ -7,11 +7,20 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+import structlog
 
 from tests.helpers import train_tiny_model
 from uwbposed.devtools.simulate import SimOptions, parse_script, simulate
 
 DEMO_SCRIPT = "standby:4,takeoff:3,standby:2,up:3,forward:3,left:3,right:3,backward:3,down:3,standby:2,land:3,standby:2"
+
+
+@pytest.fixture(autouse=True)
+def _logging_as_structlog_has_it() -> Iterator[None]:
+    """A command run in the test process configures logging (a level filter, a renderer): put
+    structlog's defaults back after every test, so no test's logs depend on the one before."""
+    yield
+    structlog.reset_defaults()
 
 
 @pytest.fixture(autouse=True)

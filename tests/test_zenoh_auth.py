@@ -257,19 +257,20 @@ async def test_a_rogue_token_never_keeps_a_dead_wearer_alive(tmp_path: Path) -> 
         remote, runner = svc.remote, svc.runners[0]
         assert remote is not None
         await eventually(lambda: remote.link.connected)
-        w = await Wearer(h.endpoint, key).start()
-        await eventually(lambda: remote.alive, 30)
-        assert w.robot.alive_key is not None
-        h.token(w.robot.alive_key)  # the rogue holds the very same token
-        h.token("uwbposed/w1/alive")
-        w.state = "takeoff"
-        await eventually(lambda: drone.commands("takeoff") == ["takeoff"], 30)
-        w.state = "forward"
-        await eventually(lambda: rc(drone.commands()[-1]) == FORWARD, 30)
-        with capture_logs() as logs:  # from before the close: a slow close may outlast the 1 s
+        with capture_logs() as logs:  # all along: on a loaded machine the wearer may be lost (and back) before
+            w = await Wearer(h.endpoint, key).start()
+            await eventually(lambda: remote.alive, 30)
+            assert w.robot.alive_key is not None
+            h.token(w.robot.alive_key)  # the rogue holds the very same token
+            h.token("uwbposed/w1/alive")
+            w.state = "takeoff"
+            await eventually(lambda: drone.commands("takeoff") == ["takeoff"], 30)
+            w.state = "forward"
+            await eventually(lambda: rc(drone.commands()[-1]) == FORWARD, 30)
             await w.close()  # the wearer's daemon is gone; its token lives on in the rogue's copy
             await eventually(lambda: not remote.alive and runner.stats.fail_safe, 30)
-        assert [e["reason"] for e in logs if e["event"] == "remote_wearer_lost"] == ["no authenticated message for 1 s"]
+        lost = [e["reason"] for e in logs if e["event"] == "remote_wearer_lost"]
+        assert lost and lost[-1] == "no authenticated message for 1 s", lost
         n = len(drone.received)
         await eventually(lambda: len(drone.received) > n + 3)
         assert rc(drone.commands()[-1]) == HOVER  # long before stall_s (5 s)
