@@ -169,7 +169,7 @@ def test_a_stream_started_in_forward_waits_for_standby_then_reads_forward_as_for
     wide, own = events[0].anchor, events[0].to
     assert own is not None and wide - own > REANCHOR_M  # narrower: the wearer's standby
     armed_at = events[1].t
-    before = {p.label for f, p in zip(frames, preds, strict=True) if p is not None and f.t <= armed_at}
+    before = {p.label for f, p in zip(frames, preds, strict=True) if p is not None and f.t < armed_at}
     assert before <= {"standby"}
     stance = stream.stance()
     assert stance is not None and stance["anchor_m"] == pytest.approx(events[1].anchor, abs=0.001)

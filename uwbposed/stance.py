@@ -69,6 +69,9 @@ STEADY_M = 0.15
 """Steady: over the arming seconds, half the pairs or more span less than this between their
 10th and 90th percentile (metres). Still postures span 0.07-0.14 m (99th percentile over the
 recorded wearers' 3 s windows); a window across a change of posture 0.11-0.7 m."""
+ARM_RETRY_FRAMES = 5
+"""Disarmed, automatic arming looks at the last ARM_S every this many frames (a third of a
+second at 15 Hz), not at every frame: each look runs the model over the window."""
 MIN_FRAMES_SHARE = 0.8
 """The arming seconds must hold at least this share of their frames (the rest: missing frames,
 frames off the body)."""
@@ -165,7 +168,10 @@ def steadiness(values: npt.NDArray[np.float32]) -> float:
     """The median over pairs of each pair's 10th-90th percentile span of ``values`` (frames,
     pairs), in metres (missing ranges left out)."""
     with np.errstate(all="ignore"):
-        lo, hi = np.nanpercentile(values, [10, 90], axis=0)
+        # np.percentile where nothing is missing: the same figures, without nanpercentile's
+        # column-by-column path (a tenth of the time)
+        pct = np.nanpercentile if np.isnan(values).any() else np.percentile
+        lo, hi = pct(values, [10, 90], axis=0)
     spans = hi - lo
     spans = spans[~np.isnan(spans)]
     return float(np.median(spans)) if len(spans) else math.inf
@@ -222,6 +228,7 @@ class Arming:
         # each calibration frame's need (the shift that reads it standby)
         self._cal: deque[float] = deque(maxlen=max(1, round(MAX_CALIBRATION_S / ARM_S)) * self.frames)
         self._told = 0.0  # the calibration last logged
+        self._retry = 0  # frames until automatic arming looks again
 
     @classmethod
     def for_rate(cls, rate_hz: float, classes: Sequence[str], min_confidence: float, predict: Predict, column: int,
@@ -330,7 +337,13 @@ class Arming:
         if self._until is not None:
             return self._decide(t, anchor, "operator") if t >= self._until - 1e-9 and not taking else None
         if not self.armed:
-            return self._decide(t, anchor, "auto") if self.auto and not taking and self._window_full(t) else None
+            if not self.auto or taking or not self._window_full(t):
+                return None
+            if self._retry:
+                self._retry -= 1
+                return None
+            self._retry = ARM_RETRY_FRAMES - 1  # a window that did not arm: look again a few frames on
+            return self._decide(t, anchor, "auto")
         return self._check_stretch(t, label == self.standby and confidence >= self.min_confidence, anchor)
 
     def _waiting(self, t: float, anchor: float) -> None:
