@@ -561,7 +561,7 @@ class ModelStream:
             return None
         return {"on_body": self.body.on_body, "off_frames": self.body.off_frames}
 
-    def _gated(self, features: npt.NDArray[np.float32], labels: npt.NDArray[np.int64],
+    def _gated(self, features: npt.NDArray[np.float32],
                probs: npt.NDArray[np.float32], ts: Sequence[float], values: npt.NDArray[np.float32]
                ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float32], list[bool]]:
         """The arming's steps over a batch of rows, in order: each row calibrated, a new anchor
@@ -646,7 +646,7 @@ class ModelStream:
         labels, probs = self.model.predict_features(f[None, :])
         if self.arming is not None:
             values = np.asarray(frame.values, np.float32)[None, :]
-            labels, probs, armed = self._gated(f[None, :], labels, probs, (frame.t,), values)
+            labels, probs, armed = self._gated(f[None, :], probs, (frame.t,), values)
             if not armed[0] and labels[0] != self._standby:
                 return None
         return self.model.prediction(frame.t, int(labels[0]), probs[0])
@@ -698,7 +698,7 @@ class ModelStream:
             labels, probs = self.model.predict_features(features)
             armed: list[bool] | None = None
             if self.arming is not None:
-                labels, probs, armed = self._gated(features, labels, probs, [frames[i].t for i in where],
+                labels, probs, armed = self._gated(features, probs, [frames[i].t for i in where],
                                                    rows[where])
             # prediction() for each, in whole-array steps: the same floats (float32 -> Python
             # float either way), no numpy scalar per frame.

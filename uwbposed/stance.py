@@ -126,20 +126,16 @@ def least_bias(logp: npt.NDArray[np.float64], standby: int, share: float = ARM_S
     n = len(logp)
     if n == 0:
         return math.inf
-    others = np.delete(logp, standby, axis=1)
-    if others.shape[1] == 0:
+    if logp.shape[1] == 1:
         return 0.0
-    need = np.max(others, axis=1) - logp[:, standby]
-    if standby > 0:
-        need = np.nextafter(need, np.inf)  # strictly above an earlier class
-    need = np.maximum(need, 0.0)
     k = max(1, math.ceil(share * n - 1e-9))
-    return float(np.sort(need)[k - 1])
+    return float(np.sort(frame_needs(logp, standby))[k - 1])
 
 
 def frame_needs(logp: npt.NDArray[np.float64], standby: int) -> npt.NDArray[np.float64]:
-    """Per row of log-probabilities, the shift of standby's that makes its argmax standby (as
-    :func:`least_bias` of that row alone)."""
+    """Per row of log-probabilities (rows, classes), the shift of standby's that makes its
+    argmax standby: strictly above an earlier class (argmax takes the first), inf where standby
+    is impossible."""
     others = logp.copy()
     others[:, standby] = -np.inf
     need = others.max(axis=1) - logp[:, standby]
